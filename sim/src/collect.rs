@@ -1,0 +1,304 @@
+//! Data collection: a robot wanders a world under a random-walk policy, the camera records
+//! what it sees, and every step becomes a dataset row. After a collision the episode ends and
+//! the robot is put back at a random free pose.
+//!
+//! Row `t` holds the image, state and (odometry) pose at `t`, whether the robot is in
+//! collision at `t`, and the action executed from `t` with the pose change it caused. A
+//! collision row is its episode's last (`done`): no action is executed from it.
+
+use std::fmt;
+use std::str::FromStr;
+
+use rand::{RngExt, SeedableRng};
+use serde::{Deserialize, Serialize};
+
+use crate::camera::{Camera, IMAGE_BYTES, IMAGE_CHANNELS, IMAGE_HEIGHT, IMAGE_WIDTH};
+use crate::dataset::{DatasetMeta, SCHEMA_VERSION, Step};
+use crate::geometry::Pose;
+use crate::robot::{RobotKind, RobotSim, gauss};
+use crate::world::{EnvKind, World};
+
+/// How actions are drawn during collection.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Policy {
+    /// Ornstein-Uhlenbeck random walk: each action drifts from the last, so the robot drives
+    /// smooth curves and straight runs (the paper's perception data).
+    Correlated,
+    /// Independent uniform actions within the bounds (the paper's dynamics data).
+    Uniform,
+}
+
+impl Policy {
+    /// Name on the command line and in datasets.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Correlated => "correlated",
+            Self::Uniform => "uniform",
+        }
+    }
+}
+
+impl fmt::Display for Policy {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for Policy {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "correlated" => Ok(Self::Correlated),
+            "uniform" => Ok(Self::Uniform),
+            _ => Err(format!("unknown policy '{s}'; valid policies: correlated, uniform")),
+        }
+    }
+}
+
+/// Random-walk action source for one robot.
+#[derive(Clone, Debug)]
+pub struct RandomWalk {
+    policy: Policy,
+    low: Vec<f32>,
+    high: Vec<f32>,
+    /// Mean the correlated walk reverts to, per component (forward speeds lean fast).
+    mean: Vec<f32>,
+    current: Vec<f32>,
+}
+
+impl RandomWalk {
+    /// A walk within `kind`'s action bounds.
+    pub fn new(kind: RobotKind, policy: Policy) -> Self {
+        let spec = kind.spec();
+        let mean: Vec<f32> = (0..spec.action_dim())
+            .map(|i| {
+                let (lo, hi) = (spec.action_low[i], spec.action_high[i]);
+                // Linear velocity components drive mostly forward; turn rates centre.
+                if spec.action_names[i] == "linear_velocity" { lo + 0.75 * (hi - lo) } else { 0.5 * (lo + hi) }
+            })
+            .collect();
+        Self { policy, low: spec.action_low.clone(), high: spec.action_high, current: mean.clone(), mean }
+    }
+
+    /// Starts afresh (after a reset).
+    pub fn reset(&mut self) {
+        self.current.clone_from(&self.mean);
+    }
+
+    /// Next action.
+    pub fn sample(&mut self, rng: &mut impl rand::Rng) -> Vec<f32> {
+        for i in 0..self.current.len() {
+            let (lo, hi) = (self.low[i], self.high[i]);
+            self.current[i] = match self.policy {
+                Policy::Uniform => {
+                    if hi > lo { rng.random_range(lo..=hi) } else { lo }
+                }
+                Policy::Correlated => {
+                    let half = 0.5 * (hi - lo);
+                    let a = self.current[i] + 0.15 * (self.mean[i] - self.current[i]) + 0.35 * half * gauss(rng);
+                    a.clamp(lo, hi)
+                }
+            };
+        }
+        self.current.clone()
+    }
+}
+
+/// What to collect.
+#[derive(Clone, Debug)]
+pub struct CollectConfig {
+    /// Robot kind.
+    pub robot: RobotKind,
+    /// Environment family.
+    pub env: EnvKind,
+    /// Steps (rows) to record.
+    pub steps: u64,
+    /// Seed of the world and of everything random in the collection.
+    pub seed: u64,
+    /// Action source.
+    pub policy: Policy,
+}
+
+impl CollectConfig {
+    /// The dataset metadata this collection writes.
+    pub fn meta(&self) -> DatasetMeta {
+        let spec = self.robot.spec();
+        DatasetMeta {
+            schema_version: SCHEMA_VERSION,
+            robot: self.robot.name().to_string(),
+            env: self.env.name().to_string(),
+            dt: spec.dt,
+            image_shape: [IMAGE_HEIGHT, IMAGE_WIDTH, IMAGE_CHANNELS],
+            action_names: spec.action_names.iter().map(|s| s.to_string()).collect(),
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+            state_names: spec.state_names.iter().map(|s| s.to_string()).collect(),
+            policy: self.policy.name().to_string(),
+            seed: Some(self.seed),
+            created_by: format!("hint-sim {}", env!("CARGO_PKG_VERSION")),
+        }
+    }
+}
+
+/// A running collection: yields one [`Step`] per call until `steps` are done.
+pub struct Collector {
+    config: CollectConfig,
+    world: World,
+    robot: RobotSim,
+    camera: Camera,
+    walk: RandomWalk,
+    rng: rand_pcg::Pcg64,
+    emitted: u64,
+    episode: u32,
+    step_in_episode: u32,
+    in_collision: bool,
+}
+
+impl Collector {
+    /// Generates the world from the seed and places the robot.
+    pub fn new(config: CollectConfig) -> Self {
+        let world = World::generate(config.env, config.seed);
+        let mut rng = rand_pcg::Pcg64::seed_from_u64(config.seed.wrapping_add(0x5eed));
+        let spec = config.robot.spec();
+        let start = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
+        Self {
+            robot: RobotSim::new(config.robot, start),
+            camera: Camera::new(spec.camera),
+            walk: RandomWalk::new(config.robot, config.policy),
+            world,
+            rng,
+            config,
+            emitted: 0,
+            episode: 0,
+            step_in_episode: 0,
+            in_collision: false,
+        }
+    }
+
+    /// The world being collected in.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// Produces the next row into `step` (reusing its buffers); returns false when done.
+    pub fn next_into(&mut self, step: &mut Step) -> bool {
+        if self.emitted >= self.config.steps {
+            return false;
+        }
+        let last_row = self.emitted + 1 == self.config.steps;
+        step.image.resize(IMAGE_BYTES, 0);
+        self.camera.render(&self.world, self.robot.pose, self.robot.camera_height(), &mut step.image);
+        step.episode = self.episode;
+        step.step = self.step_in_episode;
+        step.state = self.robot.state();
+        step.pose = self.robot.measured;
+        step.collision = self.in_collision;
+        let a_dim = self.robot.spec().action_dim();
+        if self.in_collision || last_row {
+            step.action = vec![0.0; a_dim];
+            step.pose_change = Pose::default();
+            step.done = true;
+            self.start_episode();
+        } else {
+            let action = self.walk.sample(&mut self.rng);
+            let before = self.robot.measured;
+            let path = self.robot.step(&action, &mut self.rng);
+            let spec = self.robot.spec();
+            let hit = path
+                .iter()
+                .position(|p| self.world.collides(p.position(), spec.footprint_radius, spec.collides_above));
+            if let Some(i) = hit {
+                // The bumper stops the robot where it first touched.
+                self.robot.stop_at(path[i]);
+            }
+            self.in_collision = hit.is_some();
+            let spec = self.robot.spec();
+            step.action = spec.clip_action(&action);
+            step.pose_change = before.relative(self.robot.measured);
+            step.done = false;
+            self.step_in_episode += 1;
+        }
+        self.emitted += 1;
+        true
+    }
+
+    fn start_episode(&mut self) {
+        let spec = self.robot.spec().clone();
+        let pose = self.world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut self.rng);
+        self.robot.reset(pose);
+        self.walk.reset();
+        self.in_collision = false;
+        self.episode += 1;
+        self.step_in_episode = 0;
+    }
+}
+
+impl Iterator for Collector {
+    type Item = Step;
+    fn next(&mut self) -> Option<Step> {
+        let mut s = Step {
+            episode: 0,
+            step: 0,
+            image: Vec::new(),
+            state: Vec::new(),
+            action: Vec::new(),
+            pose: Pose::default(),
+            pose_change: Pose::default(),
+            collision: false,
+            done: false,
+        };
+        self.next_into(&mut s).then_some(s)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn config(robot: RobotKind, env: EnvKind, seed: u64) -> CollectConfig {
+        CollectConfig { robot, env, steps: 400, seed, policy: Policy::Correlated }
+    }
+
+    #[test]
+    fn same_seed_same_data() {
+        let a: Vec<Step> = Collector::new(config(RobotKind::Jackal, EnvKind::Urban, 4)).collect();
+        let b: Vec<Step> = Collector::new(config(RobotKind::Jackal, EnvKind::Urban, 4)).collect();
+        let c: Vec<Step> = Collector::new(config(RobotKind::Jackal, EnvKind::Urban, 5)).collect();
+        assert_eq!(a, b);
+        assert_ne!(a, c);
+        assert_eq!(a.len(), 400);
+    }
+
+    #[test]
+    fn collisions_end_episodes_and_reset() {
+        let steps: Vec<Step> = Collector::new(CollectConfig { steps: 3000, ..config(RobotKind::Car, EnvKind::Room, 1) }).collect();
+        let collisions: Vec<usize> = (0..steps.len()).filter(|&i| steps[i].collision).collect();
+        assert!(collisions.len() > 5, "a random car in a cluttered room collides: {}", collisions.len());
+        for &i in &collisions {
+            assert!(steps[i].done, "collision row {i} ends its episode");
+            if i + 1 < steps.len() {
+                assert_eq!(steps[i + 1].episode, steps[i].episode + 1);
+                assert_eq!(steps[i + 1].step, 0);
+                assert!(!steps[i + 1].collision);
+            }
+        }
+        assert!(steps.last().unwrap().done);
+    }
+
+    #[test]
+    fn actions_within_bounds_for_every_robot() {
+        for robot in RobotKind::ALL {
+            let spec = robot.spec();
+            for policy in [Policy::Correlated, Policy::Uniform] {
+                let c = CollectConfig { robot, env: EnvKind::Office, steps: 200, seed: 2, policy };
+                for s in Collector::new(c) {
+                    for (i, a) in s.action.iter().enumerate() {
+                        assert!(*a >= spec.action_low[i] && *a <= spec.action_high[i], "{robot}: {a}");
+                    }
+                    assert_eq!(s.state.len(), spec.state_dim());
+                }
+            }
+        }
+    }
+}
