@@ -260,8 +260,12 @@ mod tests {
         w
     }
 
+    fn is_red(p: &[u8]) -> bool {
+        p[0] > 40 && p[1] < 8 && p[2] < 8
+    }
+
     fn red_pixels(img: &[u8]) -> usize {
-        img.chunks_exact(3).filter(|p| p[0] > 100 && p[1] < 20 && p[2] < 20).count()
+        img.chunks_exact(3).filter(|p| is_red(p)).count()
     }
 
     #[test]
@@ -279,7 +283,7 @@ mod tests {
         // Centred: the box is as wide on the left half of the image as on the right half.
         let left: usize = (0..IMAGE_HEIGHT)
             .flat_map(|r| (0..IMAGE_WIDTH / 2).map(move |c| (r, c)))
-            .filter(|&(r, c)| img[(r * IMAGE_WIDTH + c) * 3] > 100 && img[(r * IMAGE_WIDTH + c) * 3 + 1] < 20)
+            .filter(|&(r, c)| is_red(&img[(r * IMAGE_WIDTH + c) * 3..]))
             .count();
         assert!((2 * left as i64 - last as i64).abs() <= 2 * IMAGE_HEIGHT as i64, "{left} of {last}");
     }
@@ -294,7 +298,7 @@ mod tests {
         let mut right = 0;
         let mut left = 0;
         for (i, p) in img.chunks_exact(3).enumerate() {
-            if p[0] > 100 && p[1] < 20 {
+            if is_red(p) {
                 if i % IMAGE_WIDTH >= IMAGE_WIDTH / 2 { right += 1 } else { left += 1 }
             }
         }

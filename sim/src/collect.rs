@@ -293,10 +293,14 @@ mod tests {
             for policy in [Policy::Correlated, Policy::Uniform] {
                 let c = CollectConfig { robot, env: EnvKind::Office, steps: 200, seed: 2, policy };
                 for s in Collector::new(c) {
+                    assert_eq!(s.state.len(), spec.state_dim());
+                    if s.done {
+                        assert!(s.action.iter().all(|&a| a == 0.0), "done rows carry zero actions");
+                        continue;
+                    }
                     for (i, a) in s.action.iter().enumerate() {
                         assert!(*a >= spec.action_low[i] && *a <= spec.action_high[i], "{robot}: {a}");
                     }
-                    assert_eq!(s.state.len(), spec.state_dim());
                 }
             }
         }

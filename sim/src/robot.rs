@@ -506,17 +506,21 @@ mod tests {
 
     #[test]
     fn fast_drone_turns_wider_than_slow() {
-        let radius = |kind| {
+        // Full turn command from straight flight: how far sideways is the drone once it has
+        // turned 90 degrees? That offset is about the turning radius.
+        let offset_at_quarter_turn = |kind| {
             let mut sim = RobotSim::new(kind, Pose::default());
             let mut r = rng();
-            for _ in 0..8 {
+            for _ in 0..200 {
                 sim.step(&[1.5], &mut r);
+                if sim.pose.yaw >= PI / 2.0 {
+                    return sim.pose.x.abs();
+                }
             }
-            // Lateral offset per unit of forward distance travelled: smaller = wider turn.
-            let p = sim.pose;
-            p.x.abs() / (p.x.hypot(p.y))
+            panic!("{kind} never turned 90 degrees");
         };
-        assert!(radius(RobotKind::DroneSlow) > 1.5 * radius(RobotKind::DroneFast));
+        let (slow, fast) = (offset_at_quarter_turn(RobotKind::DroneSlow), offset_at_quarter_turn(RobotKind::DroneFast));
+        assert!(fast > 2.0 * slow, "slow {slow:.2} m, fast {fast:.2} m");
     }
 
     #[test]

@@ -602,6 +602,26 @@ mod tests {
     }
 
     #[test]
+    fn collisions_happen_at_the_footprint_edge() {
+        let mut w = World::empty(EnvKind::Room, 10.0);
+        let m = Material::solid([1.0; 3], 0.0, 0);
+        w.obstacles.push(Obstacle { shape: Shape::Circle { c: Vec2::new(0.0, 3.0), r: 0.5 }, height: 1.0, material: m });
+        w.obstacles.push(Obstacle { shape: rect(Vec2::new(4.0, 0.0), 1.0, 0.5, 0.0), height: 0.4, material: m });
+        let r = 0.25;
+        // Approaching the cylinder along y: free until the footprint, not the centre, touches.
+        assert!(!w.collides(Vec2::new(0.0, 3.0 - 0.5 - r - 0.01), r, 0.0));
+        assert!(w.collides(Vec2::new(0.0, 3.0 - 0.5 - r + 0.01), r, 0.0));
+        // The box's long side is 1 m from its centre along x.
+        assert!(!w.collides(Vec2::new(4.0 - 1.0 - r - 0.01, 0.0), r, 0.0));
+        assert!(w.collides(Vec2::new(4.0 - 1.0 - r + 0.01, 0.0), r, 0.0));
+        // A drone (collides only above 0.8 m) flies over the 0.4 m box but not the cylinder.
+        assert!(!w.collides(Vec2::new(4.0, 0.0), r, 0.8));
+        assert!(w.collides(Vec2::new(0.0, 3.0), r, 0.8));
+        // Leaving the walkable area is a collision too.
+        assert!(w.collides(Vec2::new(9.9, 0.0), r, 0.0));
+    }
+
+    #[test]
     fn free_poses_are_free() {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(3);
         for env in EnvKind::ALL {
