@@ -43,8 +43,9 @@ pub fn run(frames: usize, steps: u64) -> anyhow::Result<BenchReport> {
         let spec = RobotKind::Jackal.spec();
         let camera = Camera::new(spec.camera);
         let mut rng = rand_pcg::Pcg64::seed_from_u64(2);
-        let poses: Vec<Pose> =
-            (0..frames).map(|_| world.random_free_pose(spec.footprint_radius, 0.0, &mut rng)).collect();
+        let poses: Vec<Pose> = (0..frames)
+            .map(|_| world.random_free_pose(spec.footprint_radius, 0.0, &mut rng))
+            .collect();
         let start = Instant::now();
         let mut checksum = 0u64;
         for p in &poses {
@@ -59,7 +60,13 @@ pub fn run(frames: usize, steps: u64) -> anyhow::Result<BenchReport> {
     }
 
     let dir = tempfile::tempdir()?;
-    let config = CollectConfig { robot: RobotKind::Car, env: EnvKind::Room, steps, seed: 3, policy: Policy::Correlated };
+    let config = CollectConfig {
+        robot: RobotKind::Car,
+        env: EnvKind::Room,
+        steps,
+        seed: 3,
+        policy: Policy::Correlated,
+    };
     let start = Instant::now();
     let mut writer = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
     let mut collector = Collector::new(config);

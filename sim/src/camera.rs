@@ -285,7 +285,10 @@ mod tests {
             .flat_map(|r| (0..IMAGE_WIDTH / 2).map(move |c| (r, c)))
             .filter(|&(r, c)| is_red(&img[(r * IMAGE_WIDTH + c) * 3..]))
             .count();
-        assert!((2 * left as i64 - last as i64).abs() <= 2 * IMAGE_HEIGHT as i64, "{left} of {last}");
+        assert!(
+            (2 * left as i64 - last as i64).abs() <= 2 * IMAGE_HEIGHT as i64,
+            "{left} of {last}"
+        );
     }
 
     #[test]
@@ -324,7 +327,12 @@ mod tests {
         for i in 0..means.len() {
             for j in i + 1..means.len() {
                 let d: f64 = (0..3).map(|c| (means[i][c] - means[j][c]).abs()).sum();
-                assert!(d > 10.0, "{:?} and {:?} look alike: {d}", EnvKind::ALL[i], EnvKind::ALL[j]);
+                assert!(
+                    d > 10.0,
+                    "{:?} and {:?} look alike: {d}",
+                    EnvKind::ALL[i],
+                    EnvKind::ALL[j]
+                );
             }
         }
     }

@@ -75,10 +75,20 @@ impl RandomWalk {
             .map(|i| {
                 let (lo, hi) = (spec.action_low[i], spec.action_high[i]);
                 // Linear velocity components drive mostly forward; turn rates centre.
-                if spec.action_names[i] == "linear_velocity" { lo + 0.75 * (hi - lo) } else { 0.5 * (lo + hi) }
+                if spec.action_names[i] == "linear_velocity" {
+                    lo + 0.75 * (hi - lo)
+                } else {
+                    0.5 * (lo + hi)
+                }
             })
             .collect();
-        Self { policy, low: spec.action_low.clone(), high: spec.action_high, current: mean.clone(), mean }
+        Self {
+            policy,
+            low: spec.action_low.clone(),
+            high: spec.action_high,
+            current: mean.clone(),
+            mean,
+        }
     }
 
     /// Starts afresh (after a reset).
@@ -92,11 +102,17 @@ impl RandomWalk {
             let (lo, hi) = (self.low[i], self.high[i]);
             self.current[i] = match self.policy {
                 Policy::Uniform => {
-                    if hi > lo { rng.random_range(lo..=hi) } else { lo }
+                    if hi > lo {
+                        rng.random_range(lo..=hi)
+                    } else {
+                        lo
+                    }
                 }
                 Policy::Correlated => {
                     let half = 0.5 * (hi - lo);
-                    let a = self.current[i] + 0.15 * (self.mean[i] - self.current[i]) + 0.35 * half * gauss(rng);
+                    let a = self.current[i]
+                        + 0.15 * (self.mean[i] - self.current[i])
+                        + 0.35 * half * gauss(rng);
                     a.clamp(lo, hi)
                 }
             };
@@ -188,7 +204,12 @@ impl Collector {
         }
         let last_row = self.emitted + 1 == self.config.steps;
         step.image.resize(IMAGE_BYTES, 0);
-        self.camera.render(&self.world, self.robot.pose, self.robot.camera_height(), &mut step.image);
+        self.camera.render(
+            &self.world,
+            self.robot.pose,
+            self.robot.camera_height(),
+            &mut step.image,
+        );
         step.episode = self.episode;
         step.step = self.step_in_episode;
         step.state = self.robot.state();
@@ -205,9 +226,9 @@ impl Collector {
             let before = self.robot.measured;
             let path = self.robot.step(&action, &mut self.rng);
             let spec = self.robot.spec();
-            let hit = path
-                .iter()
-                .position(|p| self.world.collides(p.position(), spec.footprint_radius, spec.collides_above));
+            let hit = path.iter().position(|p| {
+                self.world.collides(p.position(), spec.footprint_radius, spec.collides_above)
+            });
             if let Some(i) = hit {
                 // The bumper stops the robot where it first touched.
                 self.robot.stop_at(path[i]);
@@ -225,7 +246,8 @@ impl Collector {
 
     fn start_episode(&mut self) {
         let spec = self.robot.spec().clone();
-        let pose = self.world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut self.rng);
+        let pose =
+            self.world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut self.rng);
         self.robot.reset(pose);
         self.walk.reset();
         self.in_collision = false;
@@ -272,9 +294,17 @@ mod tests {
 
     #[test]
     fn collisions_end_episodes_and_reset() {
-        let steps: Vec<Step> = Collector::new(CollectConfig { steps: 3000, ..config(RobotKind::Car, EnvKind::Room, 1) }).collect();
+        let steps: Vec<Step> = Collector::new(CollectConfig {
+            steps: 3000,
+            ..config(RobotKind::Car, EnvKind::Room, 1)
+        })
+        .collect();
         let collisions: Vec<usize> = (0..steps.len()).filter(|&i| steps[i].collision).collect();
-        assert!(collisions.len() > 5, "a random car in a cluttered room collides: {}", collisions.len());
+        assert!(
+            collisions.len() > 5,
+            "a random car in a cluttered room collides: {}",
+            collisions.len()
+        );
         for &i in &collisions {
             assert!(steps[i].done, "collision row {i} ends its episode");
             if i + 1 < steps.len() {
@@ -299,7 +329,10 @@ mod tests {
                         continue;
                     }
                     for (i, a) in s.action.iter().enumerate() {
-                        assert!(*a >= spec.action_low[i] && *a <= spec.action_high[i], "{robot}: {a}");
+                        assert!(
+                            *a >= spec.action_low[i] && *a <= spec.action_high[i],
+                            "{robot}: {a}"
+                        );
                     }
                 }
             }

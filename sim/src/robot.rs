@@ -340,7 +340,10 @@ impl RobotSim {
                 self.internal = [self.internal[1], self.internal[2], a[0]];
                 car_step(start, executed, dt)
             }
-            RobotKind::Jackal | RobotKind::JackalLimited | RobotKind::Kobuki | RobotKind::Person => {
+            RobotKind::Jackal
+            | RobotKind::JackalLimited
+            | RobotKind::Kobuki
+            | RobotKind::Person => {
                 let m = motion(self.spec.kind);
                 let [v, w, _] = &mut self.internal;
                 *v += (a[0] - *v).clamp(-m.accel.0 * dt, m.accel.0 * dt);
@@ -441,7 +444,9 @@ mod tests {
     }
 
     fn close(a: Pose, b: Pose) -> bool {
-        (a.x - b.x).abs() < 1e-5 && (a.y - b.y).abs() < 1e-5 && wrap_angle(a.yaw - b.yaw).abs() < 1e-5
+        (a.x - b.x).abs() < 1e-5
+            && (a.y - b.y).abs() < 1e-5
+            && wrap_angle(a.yaw - b.yaw).abs() < 1e-5
     }
 
     #[test]
@@ -501,7 +506,9 @@ mod tests {
         assert!((s[0] - 0.5).abs() < 1e-6, "v after one step: {}", s[0]);
         assert!((s[1] - 1.5).abs() < 1e-6, "w after one step: {}", s[1]);
         let limited = RobotKind::JackalLimited.spec();
-        assert!((limited.action_high[1] - 0.4 * RobotKind::Jackal.spec().action_high[1]).abs() < 1e-6);
+        assert!(
+            (limited.action_high[1] - 0.4 * RobotKind::Jackal.spec().action_high[1]).abs() < 1e-6
+        );
     }
 
     #[test]
@@ -519,7 +526,10 @@ mod tests {
             }
             panic!("{kind} never turned 90 degrees");
         };
-        let (slow, fast) = (offset_at_quarter_turn(RobotKind::DroneSlow), offset_at_quarter_turn(RobotKind::DroneFast));
+        let (slow, fast) = (
+            offset_at_quarter_turn(RobotKind::DroneSlow),
+            offset_at_quarter_turn(RobotKind::DroneFast),
+        );
         assert!(fast > 2.0 * slow, "slow {slow:.2} m, fast {fast:.2} m");
     }
 

@@ -54,8 +54,10 @@ impl Canvas {
     /// I/O or encoding errors, with the path.
     pub fn save_png(&self, path: &Path) -> anyhow::Result<()> {
         use anyhow::Context;
-        let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), self.width as u32, self.height as u32);
+        let file =
+            std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+        let mut enc =
+            png::Encoder::new(std::io::BufWriter::new(file), self.width as u32, self.height as u32);
         enc.set_color(png::ColorType::Rgb);
         enc.set_depth(png::BitDepth::Eight);
         let mut w = enc.write_header().with_context(|| format!("writing {}", path.display()))?;
@@ -111,7 +113,10 @@ impl MapProjection {
 
     /// World point at the centre of a pixel.
     pub fn to_world(&self, px: usize, py: usize) -> Vec2 {
-        Vec2::new(self.max.x - (px as f32 + 0.5) / self.scale, self.max.y - (py as f32 + 0.5) / self.scale)
+        Vec2::new(
+            self.max.x - (px as f32 + 0.5) / self.scale,
+            self.max.y - (py as f32 + 0.5) / self.scale,
+        )
     }
 }
 
@@ -128,13 +133,18 @@ pub fn draw_world(world: &World, max_pixels: usize) -> (Canvas, MapProjection) {
     for py in 0..h {
         for px in 0..w {
             let p = proj.to_world(px, py);
-            let inside = p.x >= world.min.x && p.x <= world.max.x && p.y >= world.min.y && p.y <= world.max.y;
-            let mut colour = if inside { to_u8(world.floor.sample(p.x, p.y)) } else { [40, 40, 40] };
+            let inside = p.x >= world.min.x
+                && p.x <= world.max.x
+                && p.y >= world.min.y
+                && p.y <= world.max.y;
+            let mut colour =
+                if inside { to_u8(world.floor.sample(p.x, p.y)) } else { [40, 40, 40] };
             // Later obstacles are drawn over earlier ones; walls come first.
             for o in &world.obstacles {
                 let d = o.shape.distance(p);
                 if d <= 0.0 {
-                    colour = if d > -1.5 / proj.scale { [20, 20, 20] } else { to_u8(o.material.base) };
+                    colour =
+                        if d > -1.5 / proj.scale { [20, 20, 20] } else { to_u8(o.material.base) };
                 }
             }
             let i = (py * w + px) * 3;
@@ -145,16 +155,32 @@ pub fn draw_world(world: &World, max_pixels: usize) -> (Canvas, MapProjection) {
 }
 
 /// Draws a robot: footprint circle, heading and field-of-view rays.
-pub fn draw_robot(canvas: &mut Canvas, proj: &MapProjection, spec: &RobotSpec, pose: Pose, colour: [u8; 3]) {
+pub fn draw_robot(
+    canvas: &mut Canvas,
+    proj: &MapProjection,
+    spec: &RobotSpec,
+    pose: Pose,
+    colour: [u8; 3],
+) {
     let c = proj.to_px(pose.position());
     let r = spec.footprint_radius * proj.scale;
     let steps = 48;
     for i in 0..steps {
-        let (a0, a1) = (i as f32 / steps as f32 * std::f32::consts::TAU, (i + 1) as f32 / steps as f32 * std::f32::consts::TAU);
-        canvas.line((c.0 + r * a0.cos(), c.1 + r * a0.sin()), (c.0 + r * a1.cos(), c.1 + r * a1.sin()), colour, 2);
+        let (a0, a1) = (
+            i as f32 / steps as f32 * std::f32::consts::TAU,
+            (i + 1) as f32 / steps as f32 * std::f32::consts::TAU,
+        );
+        canvas.line(
+            (c.0 + r * a0.cos(), c.1 + r * a0.sin()),
+            (c.0 + r * a1.cos(), c.1 + r * a1.sin()),
+            colour,
+            2,
+        );
     }
     let half = spec.camera.hfov_deg.to_radians() * 0.5;
-    for (angle, len, col) in [(0.0, 1.2, colour), (-half, 4.0, [255, 255, 255]), (half, 4.0, [255, 255, 255])] {
+    for (angle, len, col) in
+        [(0.0, 1.2, colour), (-half, 4.0, [255, 255, 255]), (half, 4.0, [255, 255, 255])]
+    {
         let tip = pose.position() + Vec2::heading(pose.yaw + angle) * len;
         canvas.line(c, proj.to_px(tip), col, 2);
     }

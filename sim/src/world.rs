@@ -239,7 +239,8 @@ impl World {
 
     /// Distance from `p` to the nearest obstacle taller than `above` or the area's edge.
     pub fn clearance(&self, p: Vec2, above: f32) -> f32 {
-        let edge = (p.x - self.min.x).min(self.max.x - p.x).min(p.y - self.min.y).min(self.max.y - p.y);
+        let edge =
+            (p.x - self.min.x).min(self.max.x - p.x).min(p.y - self.min.y).min(self.max.y - p.y);
         self.obstacles
             .iter()
             .filter(|o| o.height > above)
@@ -385,7 +386,8 @@ fn office(seed: u64, rng: &mut impl rand::Rng) -> World {
     w.ceiling = Some((2.8, [0.95, 0.95, 0.97]));
     w.fog = [0.9, 0.9, 0.92];
     w.fog_distance = 22.0;
-    let wood = |rng: &mut _| Material::solid(hsv(0.08, 0.5, range(rng, 0.45, 0.7)), 0.15, seed32(rng));
+    let wood =
+        |rng: &mut _| Material::solid(hsv(0.08, 0.5, range(rng, 0.45, 0.7)), 0.15, seed32(rng));
     let metal = |rng: &mut _| Material {
         base: [0.55, 0.57, 0.6],
         alt: [0.35, 0.36, 0.4],
@@ -402,10 +404,18 @@ fn office(seed: u64, rng: &mut impl rand::Rng) -> World {
                 + Vec2::new(range(rng, -0.8, 0.8), range(rng, -0.8, 0.8));
             let angle = if u01(rng) < 0.5 { 0.0 } else { std::f32::consts::FRAC_PI_2 };
             let m = wood(rng);
-            w.obstacles.push(Obstacle { shape: rect(c, 0.7, 0.35, angle), height: 0.75, material: m });
+            w.obstacles.push(Obstacle {
+                shape: rect(c, 0.7, 0.35, angle),
+                height: 0.75,
+                material: m,
+            });
             if u01(rng) < 0.6 {
                 let off = Vec2::new(0.0, 0.9).rotate(angle);
-                w.obstacles.push(Obstacle { shape: rect(c + off, 0.7, 0.35, angle), height: 0.75, material: m });
+                w.obstacles.push(Obstacle {
+                    shape: rect(c + off, 0.7, 0.35, angle),
+                    height: 0.75,
+                    material: m,
+                });
             }
         }
     }
@@ -413,7 +423,11 @@ fn office(seed: u64, rng: &mut impl rand::Rng) -> World {
     for _ in 0..rng.random_range(5..9) {
         let c = Vec2::new(range(rng, -9.5, 9.5), range(rng, -6.5, 6.5));
         let m = metal(rng);
-        w.obstacles.push(Obstacle { shape: rect(c, 0.25, 0.45, range(rng, 0.0, 3.2)), height: 1.8, material: m });
+        w.obstacles.push(Obstacle {
+            shape: rect(c, 0.25, 0.45, range(rng, 0.0, 3.2)),
+            height: 1.8,
+            material: m,
+        });
     }
     for _ in 0..rng.random_range(2..5) {
         let c = Vec2::new(range(rng, -8.0, 8.0), range(rng, -5.5, 5.5));
@@ -425,7 +439,11 @@ fn office(seed: u64, rng: &mut impl rand::Rng) -> World {
         let c = Vec2::new(range(rng, -7.0, 7.0), range(rng, -4.5, 4.5));
         let m = Material::solid([0.35, 0.5, 0.62], 0.2, seed32(rng));
         let angle = if u01(rng) < 0.5 { 0.0 } else { std::f32::consts::FRAC_PI_2 };
-        w.obstacles.push(Obstacle { shape: rect(c, range(rng, 1.0, 2.0), 0.04, angle), height: 1.5, material: m });
+        w.obstacles.push(Obstacle {
+            shape: rect(c, range(rng, 1.0, 2.0), 0.04, angle),
+            height: 1.5,
+            material: m,
+        });
     }
     w
 }
@@ -461,12 +479,22 @@ fn urban(seed: u64, rng: &mut impl rand::Rng) -> World {
         let m = Material {
             base: hsv(range(rng, 0.0, 0.12), range(rng, 0.1, 0.5), range(rng, 0.5, 0.85)),
             alt: [0.12, 0.16, 0.22],
-            pattern: if u01(rng) < 0.5 { Pattern::Windows { w: 2.0, h: 3.0 } } else { Pattern::Bricks { w: 0.4, h: 0.15 } },
+            pattern: if u01(rng) < 0.5 {
+                Pattern::Windows { w: 2.0, h: 3.0 }
+            } else {
+                Pattern::Bricks { w: 0.4, h: 0.15 }
+            },
             seed: seed32(rng),
         };
-        w.obstacles.push(Obstacle { shape: rect(c, hx, hy, 0.0), height: range(rng, 8.0, 18.0), material: m });
+        w.obstacles.push(Obstacle {
+            shape: rect(c, hx, hy, 0.0),
+            height: range(rng, 8.0, 18.0),
+            material: m,
+        });
     }
-    let place = |rng: &mut rand_pcg::Pcg64, w: &mut World, make: &dyn Fn(&mut rand_pcg::Pcg64, Vec2) -> Obstacle| {
+    let place = |rng: &mut rand_pcg::Pcg64,
+                 w: &mut World,
+                 make: &dyn Fn(&mut rand_pcg::Pcg64, Vec2) -> Obstacle| {
         let c = Vec2::new(range(rng, -15.0, 15.0), range(rng, -15.0, 15.0));
         let o = make(rng, c);
         w.obstacles.push(o);
@@ -476,7 +504,12 @@ fn urban(seed: u64, rng: &mut impl rand::Rng) -> World {
         place(&mut local, &mut w, &|rng, c| Obstacle {
             shape: Shape::Circle { c, r: range(rng, 0.15, 0.3) },
             height: range(rng, 3.5, 5.0),
-            material: Material { base: [0.35, 0.24, 0.15], alt: hsv(range(rng, 0.22, 0.36), 0.6, 0.45), pattern: Pattern::Tree { split: range(rng, 1.6, 2.2) }, seed: seed32(rng) },
+            material: Material {
+                base: [0.35, 0.24, 0.15],
+                alt: hsv(range(rng, 0.22, 0.36), 0.6, 0.45),
+                pattern: Pattern::Tree { split: range(rng, 1.6, 2.2) },
+                seed: seed32(rng),
+            },
         });
     }
     for _ in 0..8 {
@@ -492,7 +525,12 @@ fn urban(seed: u64, rng: &mut impl rand::Rng) -> World {
             Obstacle {
                 shape: rect(c, 0.9, 2.1, angle),
                 height: 1.45,
-                material: Material { base: hsv(u01(rng), range(rng, 0.6, 0.9), range(rng, 0.5, 0.9)), alt: [0.1, 0.12, 0.15], pattern: Pattern::StripesH { period: 1.0 }, seed: seed32(rng) },
+                material: Material {
+                    base: hsv(u01(rng), range(rng, 0.6, 0.9), range(rng, 0.5, 0.9)),
+                    alt: [0.1, 0.12, 0.15],
+                    pattern: Pattern::StripesH { period: 1.0 },
+                    seed: seed32(rng),
+                },
             }
         });
     }
@@ -500,14 +538,24 @@ fn urban(seed: u64, rng: &mut impl rand::Rng) -> World {
         place(&mut local, &mut w, &|rng, c| Obstacle {
             shape: rect(c, 0.8, 0.25, range(rng, 0.0, 3.2)),
             height: 0.5,
-            material: Material { base: [0.5, 0.33, 0.18], alt: [0.2, 0.2, 0.2], pattern: Pattern::StripesH { period: 0.12 }, seed: seed32(rng) },
+            material: Material {
+                base: [0.5, 0.33, 0.18],
+                alt: [0.2, 0.2, 0.2],
+                pattern: Pattern::StripesH { period: 0.12 },
+                seed: seed32(rng),
+            },
         });
     }
     for _ in 0..10 {
         place(&mut local, &mut w, &|rng, c| Obstacle {
             shape: Shape::Circle { c, r: 0.12 },
             height: 0.9,
-            material: Material { base: [0.75, 0.75, 0.72], alt: [0.85, 0.6, 0.1], pattern: Pattern::StripesH { period: 0.3 }, seed: seed32(rng) },
+            material: Material {
+                base: [0.75, 0.75, 0.72],
+                alt: [0.85, 0.6, 0.1],
+                pattern: Pattern::StripesH { period: 0.3 },
+                seed: seed32(rng),
+            },
         });
     }
     for _ in 0..5 {
@@ -543,29 +591,61 @@ fn industrial(seed: u64, rng: &mut impl rand::Rng) -> World {
     for _ in 0..4 {
         let c = spot(r);
         let angle = if u01(r) < 0.5 { 0.0 } else { std::f32::consts::FRAC_PI_2 };
-        let material = Material { base: [0.9, 0.45, 0.08], alt: [0.15, 0.25, 0.55], pattern: Pattern::StripesH { period: 0.6 }, seed: seed32(r) };
-        w.obstacles.push(Obstacle { shape: rect(c, range(r, 1.5, 3.0), 0.5, angle), height: 3.0, material });
+        let material = Material {
+            base: [0.9, 0.45, 0.08],
+            alt: [0.15, 0.25, 0.55],
+            pattern: Pattern::StripesH { period: 0.6 },
+            seed: seed32(r),
+        };
+        w.obstacles.push(Obstacle {
+            shape: rect(c, range(r, 1.5, 3.0), 0.5, angle),
+            height: 3.0,
+            material,
+        });
     }
     for _ in 0..12 {
         let c = spot(r);
-        let material = Material { base: [0.72, 0.55, 0.32], alt: [0.4, 0.28, 0.15], pattern: Pattern::Planks { width: 0.14 }, seed: seed32(r) };
-        w.obstacles.push(Obstacle { shape: rect(c, range(r, 0.4, 0.7), range(r, 0.4, 0.6), range(r, -0.3, 0.3)), height: range(r, 0.3, 1.6), material });
+        let material = Material {
+            base: [0.72, 0.55, 0.32],
+            alt: [0.4, 0.28, 0.15],
+            pattern: Pattern::Planks { width: 0.14 },
+            seed: seed32(r),
+        };
+        w.obstacles.push(Obstacle {
+            shape: rect(c, range(r, 0.4, 0.7), range(r, 0.4, 0.6), range(r, -0.3, 0.3)),
+            height: range(r, 0.3, 1.6),
+            material,
+        });
     }
     for _ in 0..12 {
         let c = spot(r);
         let base = if u01(r) < 0.5 { [0.1, 0.25, 0.7] } else { [0.75, 0.12, 0.1] };
-        let material = Material { base, alt: [0.2, 0.2, 0.2], pattern: Pattern::StripesH { period: 0.3 }, seed: seed32(r) };
+        let material = Material {
+            base,
+            alt: [0.2, 0.2, 0.2],
+            pattern: Pattern::StripesH { period: 0.3 },
+            seed: seed32(r),
+        };
         w.obstacles.push(Obstacle { shape: Shape::Circle { c, r: 0.3 }, height: 0.9, material });
     }
     for _ in 0..6 {
         let c = spot(r);
-        let material = Material { base: [0.95, 0.8, 0.05], alt: [0.08, 0.08, 0.08], pattern: Pattern::Hazard { period: 0.3 }, seed: seed32(r) };
+        let material = Material {
+            base: [0.95, 0.8, 0.05],
+            alt: [0.08, 0.08, 0.08],
+            pattern: Pattern::Hazard { period: 0.3 },
+            seed: seed32(r),
+        };
         w.obstacles.push(Obstacle { shape: rect(c, 0.25, 0.25, 0.0), height: 6.0, material });
     }
     for _ in 0..3 {
         let c = spot(r);
         let material = Material::solid([0.95, 0.72, 0.05], 0.15, seed32(r));
-        w.obstacles.push(Obstacle { shape: rect(c, 0.6, 1.1, range(r, 0.0, 3.2)), height: 2.1, material });
+        w.obstacles.push(Obstacle {
+            shape: rect(c, 0.6, 1.1, range(r, 0.0, 3.2)),
+            height: 2.1,
+            material,
+        });
     }
     w
 }
@@ -591,7 +671,9 @@ mod tests {
         assert!((hit.t - 4.5).abs() < 1e-5 && (hit.normal.y + 1.0).abs() < 1e-5);
         assert!(s.intersect(Vec2::default(), Vec2::new(0.0, -1.0)).is_none());
         let rotated = rect(Vec2::new(0.0, 5.0), 1.0, 0.5, std::f32::consts::FRAC_PI_2);
-        assert!((rotated.intersect(Vec2::default(), Vec2::new(0.0, 1.0)).unwrap().t - 4.0).abs() < 1e-5);
+        assert!(
+            (rotated.intersect(Vec2::default(), Vec2::new(0.0, 1.0)).unwrap().t - 4.0).abs() < 1e-5
+        );
     }
 
     #[test]
@@ -605,8 +687,16 @@ mod tests {
     fn collisions_happen_at_the_footprint_edge() {
         let mut w = World::empty(EnvKind::Room, 10.0);
         let m = Material::solid([1.0; 3], 0.0, 0);
-        w.obstacles.push(Obstacle { shape: Shape::Circle { c: Vec2::new(0.0, 3.0), r: 0.5 }, height: 1.0, material: m });
-        w.obstacles.push(Obstacle { shape: rect(Vec2::new(4.0, 0.0), 1.0, 0.5, 0.0), height: 0.4, material: m });
+        w.obstacles.push(Obstacle {
+            shape: Shape::Circle { c: Vec2::new(0.0, 3.0), r: 0.5 },
+            height: 1.0,
+            material: m,
+        });
+        w.obstacles.push(Obstacle {
+            shape: rect(Vec2::new(4.0, 0.0), 1.0, 0.5, 0.0),
+            height: 0.4,
+            material: m,
+        });
         let r = 0.25;
         // Approaching the cylinder along y: free until the footprint, not the centre, touches.
         assert!(!w.collides(Vec2::new(0.0, 3.0 - 0.5 - r - 0.01), r, 0.0));

@@ -172,7 +172,10 @@ fn run(cli: Cli) -> Result<()> {
                 for (env, fps) in &r.frames_per_s_by_env {
                     println!("  {env:>10}: {fps:.0}");
                 }
-                println!("collect steps/s (one core, Parquet included): {:.0}", r.collect_steps_per_s);
+                println!(
+                    "collect steps/s (one core, Parquet included): {:.0}",
+                    r.collect_steps_per_s
+                );
                 println!("dataset size: {:.1} MB per 10k steps", r.dataset_mb_per_10k_steps);
             }
         }
@@ -193,7 +196,12 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
-fn collect(config: CollectConfig, out: &Path, options: WriteOptions, progress: bool) -> Result<serde_json::Value> {
+fn collect(
+    config: CollectConfig,
+    out: &Path,
+    options: WriteOptions,
+    progress: bool,
+) -> Result<serde_json::Value> {
     if config.steps == 0 {
         bail!("--steps must be at least 1");
     }
@@ -301,7 +309,13 @@ fn inspect(dir: &Path) -> Result<serde_json::Value> {
     }))
 }
 
-fn render(robot: RobotKind, env: EnvKind, seed: u64, out: &Path, scale: usize) -> Result<(PathBuf, PathBuf)> {
+fn render(
+    robot: RobotKind,
+    env: EnvKind,
+    seed: u64,
+    out: &Path,
+    scale: usize,
+) -> Result<(PathBuf, PathBuf)> {
     if scale == 0 || scale > 32 {
         bail!("--scale must be between 1 and 32");
     }
@@ -318,7 +332,8 @@ fn render(robot: RobotKind, env: EnvKind, seed: u64, out: &Path, scale: usize) -
     };
     let (fpv, map) = (with_suffix("-fpv.png"), with_suffix("-map.png"));
     if let Some(parent) = fpv.parent().filter(|p| !p.as_os_str().is_empty()) {
-        std::fs::create_dir_all(parent).with_context(|| format!("creating {}", parent.display()))?;
+        std::fs::create_dir_all(parent)
+            .with_context(|| format!("creating {}", parent.display()))?;
     }
     viz::upscale(&image, scale).save_png(&fpv)?;
     let (mut canvas, proj) = viz::draw_world(&world, 800);
@@ -348,9 +363,20 @@ fn list(json: bool) {
     for k in RobotKind::ALL {
         let s = k.spec();
         let bounds: Vec<String> = (0..s.action_dim())
-            .map(|i| format!("{} in [{:.2}, {:.2}]", s.action_names[i], s.action_low[i], s.action_high[i]))
+            .map(|i| {
+                format!(
+                    "{} in [{:.2}, {:.2}]",
+                    s.action_names[i], s.action_low[i], s.action_high[i]
+                )
+            })
             .collect();
-        println!("  {:<15} dt {:.2} s  {}  state [{}]", k.name(), s.dt, bounds.join(", "), s.state_names.join(", "));
+        println!(
+            "  {:<15} dt {:.2} s  {}  state [{}]",
+            k.name(),
+            s.dt,
+            bounds.join(", "),
+            s.state_names.join(", ")
+        );
     }
     println!("environments: {}", envs.join(", "));
 }
@@ -368,7 +394,8 @@ fn demo(out: &Path, steps: u64, json: bool) -> Result<()> {
     for (i, (robot, env)) in sources.into_iter().enumerate() {
         let name = format!("{robot}-{env}");
         let data = out.join("data").join(&name);
-        let config = CollectConfig { robot, env, steps, seed: i as u64, policy: Policy::Correlated };
+        let config =
+            CollectConfig { robot, env, steps, seed: i as u64, policy: Policy::Correlated };
         let options = WriteOptions { force: true, ..WriteOptions::default() };
         collect(config, &data, options, true)?;
         let summary = inspect(&data)?;
@@ -395,6 +422,10 @@ fn demo(out: &Path, steps: u64, json: bool) -> Result<()> {
             r["bytes"].as_f64().unwrap_or(0.0) / 1e6
         );
     }
-    println!("datasets under {}/data, pictures (*-fpv.png, *-map.png) in {}", out.display(), out.display());
+    println!(
+        "datasets under {}/data, pictures (*-fpv.png, *-map.png) in {}",
+        out.display(),
+        out.display()
+    );
     Ok(())
 }

@@ -94,8 +94,19 @@ mod tests {
     use crate::world::EnvKind;
 
     fn collect(dir: &std::path::Path, steps: u64, chunk_rows: u64) -> Vec<Step> {
-        let config = CollectConfig { robot: RobotKind::Car, env: EnvKind::Room, steps, seed: 9, policy: Policy::Correlated };
-        let mut w = DatasetWriter::create(dir, config.meta(), WriteOptions { chunk_rows, ..Default::default() }).unwrap();
+        let config = CollectConfig {
+            robot: RobotKind::Car,
+            env: EnvKind::Room,
+            steps,
+            seed: 9,
+            policy: Policy::Correlated,
+        };
+        let mut w = DatasetWriter::create(
+            dir,
+            config.meta(),
+            WriteOptions { chunk_rows, ..Default::default() },
+        )
+        .unwrap();
         let steps: Vec<Step> = Collector::new(config).collect();
         for s in &steps {
             w.write(s).unwrap();
@@ -125,13 +136,25 @@ mod tests {
     /// Two episodes: 0 = rows 0..3 ending in a collision, 1 = rows 3..7 ending with the data.
     /// The robot drives 1 m forward per step and turns 0.1 rad right.
     fn synthetic(dir: &std::path::Path) -> Vec<Step> {
-        let mut w = DatasetWriter::create(dir, synthetic_meta(), WriteOptions { chunk_rows: 2, ..Default::default() }).unwrap();
+        let mut w = DatasetWriter::create(
+            dir,
+            synthetic_meta(),
+            WriteOptions { chunk_rows: 2, ..Default::default() },
+        )
+        .unwrap();
         let mut out = Vec::new();
         let mut pose = Pose::new(5.0, 5.0, 1.0);
-        for (i, (episode, done, collision)) in
-            [(0, false, false), (0, false, false), (0, true, true), (1, false, false), (1, false, false), (1, false, false), (1, true, false)]
-                .into_iter()
-                .enumerate()
+        for (i, (episode, done, collision)) in [
+            (0, false, false),
+            (0, false, false),
+            (0, true, true),
+            (1, false, false),
+            (1, false, false),
+            (1, false, false),
+            (1, true, false),
+        ]
+        .into_iter()
+        .enumerate()
         {
             let change = if done { Pose::default() } else { Pose::new(0.0, 1.0, 0.1) };
             let s = Step {
@@ -184,7 +207,8 @@ mod tests {
         assert_eq!(w.prev_image, &steps[0].image[..], "first step of an episode repeats o_t");
         assert_eq!(w.state, &[0.0]);
         // dp_1 = pose at t+2 in the frame at t: two 1 m steps with a 0.1 rad right turn between.
-        let expect = Pose::default().compose(Pose::new(0.0, 1.0, 0.1)).compose(Pose::new(0.0, 1.0, 0.1));
+        let expect =
+            Pose::default().compose(Pose::new(0.0, 1.0, 0.1)).compose(Pose::new(0.0, 1.0, 0.1));
         assert!((w.pose_changes[3] - expect.x).abs() < 1e-5);
         assert!((w.pose_changes[4] - expect.y).abs() < 1e-5);
         assert!((w.pose_changes[5] - 0.2).abs() < 1e-5);
@@ -212,7 +236,10 @@ mod tests {
                     break;
                 }
                 p = p.compose(steps[t + k].pose_change);
-                assert!((w.pose_changes[k * 3] - p.x).abs() < 1e-4 && (w.pose_changes[k * 3 + 1] - p.y).abs() < 1e-4);
+                assert!(
+                    (w.pose_changes[k * 3] - p.x).abs() < 1e-4
+                        && (w.pose_changes[k * 3 + 1] - p.y).abs() < 1e-4
+                );
                 assert_eq!(w.collisions[k] > 0.0, (1..=k + 1).any(|j| steps[t + j].collision));
             }
         }
@@ -223,7 +250,8 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         std::fs::write(dir.path().join("notes.txt"), "mine").unwrap();
         let meta = synthetic_meta();
-        let e = DatasetWriter::create(dir.path(), meta.clone(), WriteOptions::default()).err().unwrap();
+        let e =
+            DatasetWriter::create(dir.path(), meta.clone(), WriteOptions::default()).err().unwrap();
         assert!(matches!(e, DatasetError::NotEmpty(_)), "{e}");
         synthetic(&dir.path().join("sub"));
         let forced = WriteOptions { force: true, ..Default::default() };
@@ -235,7 +263,8 @@ mod tests {
     #[test]
     fn bad_steps_are_refused_naming_the_field() {
         let dir = tempfile::tempdir().unwrap();
-        let mut w = DatasetWriter::create(dir.path(), synthetic_meta(), WriteOptions::default()).unwrap();
+        let mut w =
+            DatasetWriter::create(dir.path(), synthetic_meta(), WriteOptions::default()).unwrap();
         let good = Step {
             episode: 0,
             step: 0,
@@ -295,7 +324,8 @@ mod tests {
         // Manifest problems.
         let manifest = dir.path().join(schema::MANIFEST);
         let text = std::fs::read_to_string(&manifest).unwrap();
-        std::fs::write(&manifest, text.replace("\"schema_version\": 1", "\"schema_version\": 99")).unwrap();
+        std::fs::write(&manifest, text.replace("\"schema_version\": 1", "\"schema_version\": 99"))
+            .unwrap();
         let e = Dataset::load(dir.path()).unwrap_err().to_string();
         assert!(e.contains("schema_version 99"), "{e}");
         std::fs::write(&manifest, "{ not json").unwrap();

@@ -12,8 +12,8 @@ use arrow_array::{
 use arrow_schema::DataType;
 use parquet::arrow::arrow_reader::{ParquetRecordBatchReader, ParquetRecordBatchReaderBuilder};
 
-use super::schema::{DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 use super::DatasetError;
+use super::schema::{DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 use crate::geometry::Pose;
 
 /// Reads and validates `DIR/manifest.json`.
@@ -38,11 +38,17 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     m.meta.validate(&path)?;
     let rows: u64 = m.chunks.iter().map(|c| c.rows).sum();
     if rows != m.steps {
-        return Err(DatasetError::invalid(&path, format!("steps is {} but the chunks hold {rows} rows", m.steps)));
+        return Err(DatasetError::invalid(
+            &path,
+            format!("steps is {} but the chunks hold {rows} rows", m.steps),
+        ));
     }
     for c in &m.chunks {
         if c.file.contains('/') || c.file.contains('\\') || c.file.starts_with('.') {
-            return Err(DatasetError::invalid(&path, format!("chunk file name '{}' must be a plain file name", c.file)));
+            return Err(DatasetError::invalid(
+                &path,
+                format!("chunk file name '{}' must be a plain file name", c.file),
+            ));
         }
     }
     Ok(m)
@@ -94,11 +100,20 @@ impl StepReader {
             .key_value_metadata()
             .and_then(|kv| kv.iter().find(|k| k.key == META_KEY))
             .and_then(|k| k.value.clone())
-            .ok_or_else(|| DatasetError::invalid(&path, format!("Parquet metadata key '{META_KEY}' is missing")))?;
-        let stored: DatasetMeta = serde_json::from_str(&stored)
-            .map_err(|e| DatasetError::invalid(&path, format!("'{META_KEY}' does not parse: {e}")))?;
+            .ok_or_else(|| {
+                DatasetError::invalid(
+                    &path,
+                    format!("Parquet metadata key '{META_KEY}' is missing"),
+                )
+            })?;
+        let stored: DatasetMeta = serde_json::from_str(&stored).map_err(|e| {
+            DatasetError::invalid(&path, format!("'{META_KEY}' does not parse: {e}"))
+        })?;
         if stored != self.manifest.meta {
-            return Err(DatasetError::invalid(&path, "chunk metadata differs from manifest.json (mixed datasets?)"));
+            return Err(DatasetError::invalid(
+                &path,
+                "chunk metadata differs from manifest.json (mixed datasets?)",
+            ));
         }
         if file_meta.num_rows() as u64 != info.rows {
             return Err(DatasetError::invalid(
@@ -127,7 +142,10 @@ impl StepReader {
                     let steps = decode(&batch, path, &self.manifest.meta)?;
                     for s in &steps {
                         if self.last_episode.is_some_and(|e| s.episode < e) {
-                            return Err(DatasetError::invalid(&*path, format!("episode {} appears after a later one", s.episode)));
+                            return Err(DatasetError::invalid(
+                                &*path,
+                                format!("episode {} appears after a later one", s.episode),
+                            ));
                         }
                         self.last_episode = Some(s.episode);
                     }
@@ -140,7 +158,10 @@ impl StepReader {
                 }
                 None => {
                     if *seen != *rows {
-                        return Err(DatasetError::invalid(&*path, format!("ended after {seen} of {rows} rows (truncated?)")));
+                        return Err(DatasetError::invalid(
+                            &*path,
+                            format!("ended after {seen} of {rows} rows (truncated?)"),
+                        ));
                     }
                     self.current = None;
                 }
@@ -171,11 +192,15 @@ impl Iterator for StepReader {
 }
 
 /// Checks that every column the schema needs is there with a compatible type.
-fn check_columns(path: &Path, schema: &arrow_schema::Schema, image_bytes: usize) -> Result<(), DatasetError> {
+fn check_columns(
+    path: &Path,
+    schema: &arrow_schema::Schema,
+    image_bytes: usize,
+) -> Result<(), DatasetError> {
     for want in arrow_schema(image_bytes).fields() {
-        let got = schema
-            .field_with_name(want.name())
-            .map_err(|_| DatasetError::invalid(path, format!("column '{}' is missing", want.name())))?;
+        let got = schema.field_with_name(want.name()).map_err(|_| {
+            DatasetError::invalid(path, format!("column '{}' is missing", want.name()))
+        })?;
         let ok = match (want.data_type(), got.data_type()) {
             (DataType::List(_), DataType::List(item)) => item.data_type() == &DataType::Float32,
             (w, g) => w == g,
@@ -183,32 +208,44 @@ fn check_columns(path: &Path, schema: &arrow_schema::Schema, image_bytes: usize)
         if !ok {
             return Err(DatasetError::invalid(
                 path,
-                format!("column '{}' has type {}, expected {}", want.name(), got.data_type(), want.data_type()),
+                format!(
+                    "column '{}' has type {}, expected {}",
+                    want.name(),
+                    got.data_type(),
+                    want.data_type()
+                ),
             ));
         }
     }
     Ok(())
 }
 
-fn column<'a, T: 'static>(batch: &'a RecordBatch, path: &Path, name: &str) -> Result<&'a T, DatasetError> {
+fn column<'a, T: 'static>(
+    batch: &'a RecordBatch,
+    path: &Path,
+    name: &str,
+) -> Result<&'a T, DatasetError> {
     let c = batch
         .column_by_name(name)
         .ok_or_else(|| DatasetError::invalid(path, format!("column '{name}' is missing")))?;
     if c.null_count() > 0 {
         return Err(DatasetError::invalid(path, format!("column '{name}' has null values")));
     }
-    c.as_any()
-        .downcast_ref::<T>()
-        .ok_or_else(|| DatasetError::invalid(path, format!("column '{name}' has type {}", c.data_type())))
+    c.as_any().downcast_ref::<T>().ok_or_else(|| {
+        DatasetError::invalid(path, format!("column '{name}' has type {}", c.data_type()))
+    })
 }
 
-fn lists(batch: &RecordBatch, path: &Path, name: &str, dim: usize) -> Result<Vec<Vec<f32>>, DatasetError> {
+fn lists(
+    batch: &RecordBatch,
+    path: &Path,
+    name: &str,
+    dim: usize,
+) -> Result<Vec<Vec<f32>>, DatasetError> {
     let l: &ListArray = column(batch, path, name)?;
-    let values = l
-        .values()
-        .as_any()
-        .downcast_ref::<Float32Array>()
-        .ok_or_else(|| DatasetError::invalid(path, format!("column '{name}' items are not float32")))?;
+    let values = l.values().as_any().downcast_ref::<Float32Array>().ok_or_else(|| {
+        DatasetError::invalid(path, format!("column '{name}' items are not float32"))
+    })?;
     if values.null_count() > 0 {
         return Err(DatasetError::invalid(path, format!("column '{name}' has null items")));
     }
@@ -217,7 +254,10 @@ fn lists(batch: &RecordBatch, path: &Path, name: &str, dim: usize) -> Result<Vec
         .map(|i| {
             let (a, b) = (offsets[i] as usize, offsets[i + 1] as usize);
             if b - a != dim {
-                return Err(DatasetError::invalid(path, format!("column '{name}' row {i} has {} values, expected {dim}", b - a)));
+                return Err(DatasetError::invalid(
+                    path,
+                    format!("column '{name}' row {i} has {} values, expected {dim}", b - a),
+                ));
             }
             Ok(values.values()[a..b].to_vec())
         })
@@ -244,7 +284,10 @@ fn decode(batch: &RecordBatch, path: &Path, meta: &DatasetMeta) -> Result<Vec<St
             .chain(&action)
             .all(|v| v.is_finite());
         if !finite {
-            return Err(DatasetError::invalid(path, format!("row {i} has a non-finite pose, state or action")));
+            return Err(DatasetError::invalid(
+                path,
+                format!("row {i} has a non-finite pose, state or action"),
+            ));
         }
         out.push(Step {
             episode: episode.value(i),

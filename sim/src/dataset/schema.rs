@@ -100,8 +100,12 @@ impl DatasetMeta {
             ));
         }
         for i in 0..n {
-            if !(self.action_low[i] <= self.action_high[i]) {
-                return bad(format!("action bound {i}: low {} > high {}", self.action_low[i], self.action_high[i]));
+            let (lo, hi) = (self.action_low[i], self.action_high[i]);
+            if lo.is_nan() || hi.is_nan() || lo > hi {
+                return bad(format!(
+                    "action bound {i}: low {} > high {}",
+                    self.action_low[i], self.action_high[i]
+                ));
             }
         }
         Ok(())

@@ -82,9 +82,8 @@ impl Dataset {
         let mut last = [0.0f32; 3];
         for h in 0..horizon {
             let next = t + h + 1;
-            let valid = next < self.len()
-                && self.episodes[next] == self.episodes[t]
-                && !self.done[t + h];
+            let valid =
+                next < self.len() && self.episodes[next] == self.episodes[t] && !self.done[t + h];
             if valid {
                 w.actions[h * a_dim..(h + 1) * a_dim].copy_from_slice(self.action(t + h));
                 let d = origin.relative(self.poses[next]);

@@ -7,19 +7,19 @@ use std::fs::{self, File};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use arrow_buffer::{OffsetBuffer, ScalarBuffer};
 use arrow_array::{
     ArrayRef, BooleanArray, FixedSizeBinaryArray, Float32Array, ListArray, RecordBatch,
     StringArray, UInt32Array,
 };
+use arrow_buffer::{OffsetBuffer, ScalarBuffer};
 use parquet::arrow::ArrowWriter;
 use parquet::basic::{Compression, ZstdLevel};
-use parquet::file::properties::WriterProperties;
 use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
 use parquet::schema::types::ColumnPath;
 
-use super::schema::{ChunkInfo, DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 use super::DatasetError;
+use super::schema::{ChunkInfo, DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 
 /// Rows per Parquet row group (about 16 MB of raw images).
 pub const ROW_GROUP: usize = 1024;
@@ -76,7 +76,11 @@ impl DatasetWriter {
     /// # Errors
     /// [`DatasetError::NotEmpty`] when `dir` has files and `options.force` is false;
     /// [`DatasetError::Invalid`] when `meta` is inconsistent; I/O errors naming the path.
-    pub fn create(dir: &Path, meta: DatasetMeta, options: WriteOptions) -> Result<Self, DatasetError> {
+    pub fn create(
+        dir: &Path,
+        meta: DatasetMeta,
+        options: WriteOptions,
+    ) -> Result<Self, DatasetError> {
         meta.validate(&dir.join(MANIFEST))?;
         if options.chunk_rows == 0 {
             return Err(DatasetError::invalid(dir, "chunk_rows must be at least 1"));
@@ -93,7 +97,8 @@ impl DatasetWriter {
                 // Remove only what a dataset consists of; other files are the user's.
                 for e in entries {
                     let name = e.file_name().to_string_lossy().into_owned();
-                    if name == MANIFEST || (name.starts_with("chunk-") && name.contains(".parquet")) {
+                    if name == MANIFEST || (name.starts_with("chunk-") && name.contains(".parquet"))
+                    {
                         fs::remove_file(e.path()).map_err(|err| DatasetError::io(e.path(), err))?;
                     }
                 }
@@ -144,20 +149,35 @@ impl DatasetWriter {
     pub fn write(&mut self, s: &Step) -> Result<(), DatasetError> {
         let bad = |m: String| Err(DatasetError::BadStep { index: self.steps, message: m });
         if s.image.len() != self.meta.image_bytes() {
-            return bad(format!("image has {} bytes, expected {}", s.image.len(), self.meta.image_bytes()));
+            return bad(format!(
+                "image has {} bytes, expected {}",
+                s.image.len(),
+                self.meta.image_bytes()
+            ));
         }
         if s.state.len() != self.meta.state_names.len() {
-            return bad(format!("state has {} values, expected {}", s.state.len(), self.meta.state_names.len()));
+            return bad(format!(
+                "state has {} values, expected {}",
+                s.state.len(),
+                self.meta.state_names.len()
+            ));
         }
         if s.action.len() != self.meta.action_names.len() {
-            return bad(format!("action has {} values, expected {}", s.action.len(), self.meta.action_names.len()));
+            return bad(format!(
+                "action has {} values, expected {}",
+                s.action.len(),
+                self.meta.action_names.len()
+            ));
         }
-        let p = [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
+        let p =
+            [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
         if !(p.iter().chain(&s.state).chain(&s.action).all(|v| v.is_finite())) {
             return bad("pose, pose change, state and action must be finite".into());
         }
         match self.last_episode {
-            Some(e) if s.episode < e => return bad(format!("episode {} after episode {e}", s.episode)),
+            Some(e) if s.episode < e => {
+                return bad(format!("episode {} after episode {e}", s.episode));
+            }
             Some(e) if s.episode == e => {}
             _ => self.episodes += 1,
         }
@@ -195,8 +215,12 @@ impl DatasetWriter {
             let name = format!("chunk-{:05}.parquet", self.chunks.len());
             let partial = self.dir.join(format!("{name}.partial"));
             let file = File::create(&partial).map_err(|e| DatasetError::io(&partial, e))?;
-            let w = ArrowWriter::try_new(file, arrow_schema(self.meta.image_bytes()), Some(self.props.clone()))
-                .map_err(|e| DatasetError::Parquet { path: partial.clone(), source: e })?;
+            let w = ArrowWriter::try_new(
+                file,
+                arrow_schema(self.meta.image_bytes()),
+                Some(self.props.clone()),
+            )
+            .map_err(|e| DatasetError::Parquet { path: partial.clone(), source: e })?;
             self.current = Some((w, partial, name, 0));
         }
         let batch = self.take_batch()?;
@@ -214,19 +238,27 @@ impl DatasetWriter {
         let rows = c.episode.len();
         let path = self.dir.clone();
         let arrow = |e| DatasetError::Arrow { path: path.clone(), source: e };
-        let image = FixedSizeBinaryArray::try_from_iter(c.image.chunks_exact(self.meta.image_bytes()))
-            .map_err(arrow)?;
+        let image =
+            FixedSizeBinaryArray::try_from_iter(c.image.chunks_exact(self.meta.image_bytes()))
+                .map_err(arrow)?;
         let text = |s: &str| Arc::new(StringArray::from(vec![s; rows])) as ArrayRef;
         let [x, y, yaw, dx, dy, dyaw] = c.pose.map(|v| Arc::new(Float32Array::from(v)) as ArrayRef);
         let schema = arrow_schema(self.meta.image_bytes());
-        let list = |(values, ends): (Vec<f32>, Vec<i32>), i: usize| -> Result<ArrayRef, DatasetError> {
-            let arrow_schema::DataType::List(item) = schema.field(i).data_type() else {
-                unreachable!("column {i} of the schema is a list")
+        let list =
+            |(values, ends): (Vec<f32>, Vec<i32>), i: usize| -> Result<ArrayRef, DatasetError> {
+                let arrow_schema::DataType::List(item) = schema.field(i).data_type() else {
+                    unreachable!("column {i} of the schema is a list")
+                };
+                let offsets =
+                    OffsetBuffer::new(ScalarBuffer::from_iter(std::iter::once(0).chain(ends)));
+                let a = ListArray::try_new(
+                    item.clone(),
+                    offsets,
+                    Arc::new(Float32Array::from(values)),
+                    None,
+                );
+                Ok(Arc::new(a.map_err(arrow)?))
             };
-            let offsets = OffsetBuffer::new(ScalarBuffer::from_iter(std::iter::once(0).chain(ends)));
-            let a = ListArray::try_new(item.clone(), offsets, Arc::new(Float32Array::from(values)), None);
-            Ok(Arc::new(a.map_err(arrow)?))
-        };
         let columns: Vec<ArrayRef> = vec![
             Arc::new(UInt32Array::from(c.episode)),
             Arc::new(UInt32Array::from(c.step)),
@@ -244,7 +276,8 @@ impl DatasetWriter {
             text(&self.meta.robot),
             text(&self.meta.env),
         ];
-        RecordBatch::try_new(schema, columns).map_err(|e| DatasetError::Arrow { path: self.dir.clone(), source: e })
+        RecordBatch::try_new(schema, columns)
+            .map_err(|e| DatasetError::Arrow { path: self.dir.clone(), source: e })
     }
 
     fn close_chunk(&mut self) -> Result<(), DatasetError> {
@@ -279,4 +312,3 @@ impl DatasetWriter {
         Ok(manifest)
     }
 }
-
