@@ -416,9 +416,9 @@ fn demo(out: &Path, steps: u64, json: bool) -> Result<()> {
         println!(
             "{:<26} {:>7} {:>9} {:>11} {:>9.1}",
             format!("{} in {}", r["robot"].as_str().unwrap_or(""), r["env"].as_str().unwrap_or("")),
-            r["steps"],
-            r["episodes"],
-            r["collisions"],
+            r["steps"].as_u64().unwrap_or(0),
+            r["episodes"].as_u64().unwrap_or(0),
+            r["collisions"].as_u64().unwrap_or(0),
             r["bytes"].as_f64().unwrap_or(0.0) / 1e6
         );
     }
