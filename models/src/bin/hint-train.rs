@@ -1,0 +1,431 @@
+//! `hint-train`: train and evaluate HInt's perception and dynamics models on hint datasets.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result, bail};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde_json::json;
+
+use hint_models::data::{Source, pose_change_std};
+use hint_models::device::DeviceChoice;
+use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
+use hint_models::perception::PerceptionConfig;
+use hint_models::repo::{self, DatasetRef, LoadedModel, ModelKind, ModelManifest, TrainingSummary};
+use hint_models::train::{self, TrainOptions};
+use hint_models::{plot, weights};
+
+#[derive(Parser)]
+#[command(
+    name = "hint-train",
+    version,
+    about = "Train and evaluate HInt's perception and dynamics models",
+    long_about = "Train and evaluate HInt's perception and dynamics models.\n\n\
+        `perception` trains the shared collision model on any mix of datasets from any robots \
+        (collision windows rebalanced 50:50, sources rebalanced by --env-ratio); `dynamics` trains \
+        one robot's dynamics model on its own data; `eval` reports held-out-style metrics of a \
+        saved model on any datasets. Models are written as model directories (manifest.json, \
+        config.json, weights.safetensors) that the model repository and the planners load."
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Args, Clone)]
+struct Common {
+    /// Output model directory; must be empty or absent unless --force.
+    #[arg(long)]
+    out: PathBuf,
+    /// Where to train: cpu (burn flex) or gpu (burn wgpu).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: DeviceChoice,
+    /// Optimiser steps.
+    #[arg(long)]
+    steps: Option<usize>,
+    /// Seed of initialisation and batch sampling.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Windows per batch.
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Horizon H (steps).
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// Adam learning rate.
+    #[arg(long)]
+    lr: Option<f64>,
+    /// L2 weight decay (added to the gradient, as Adam's weight_decay in PyTorch).
+    #[arg(long)]
+    weight_decay: Option<f64>,
+    /// Gradient-norm clip (0 disables).
+    #[arg(long, default_value_t = 10.0)]
+    grad_clip: f64,
+    /// Validate every N steps (0: only at the end).
+    #[arg(long, default_value_t = 500)]
+    val_every: usize,
+    /// Model name in the manifest (default: from the data).
+    #[arg(long)]
+    name: Option<String>,
+    /// Model version in the manifest.
+    #[arg(long, default_value = "1")]
+    model_version: String,
+    /// Replace a model already in --out.
+    #[arg(long)]
+    force: bool,
+    /// Print the final metrics as one JSON object on stdout.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Train the shared perception model on datasets from any robots and environments.
+    Perception {
+        /// Dataset directories (hint-sim collect or converted logs).
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        /// Sampling ratio per dataset, in --data order (default: equal).
+        #[arg(long, num_args = 1..)]
+        env_ratio: Option<Vec<f32>>,
+        /// Fraction of each batch drawn from windows that hold a collision.
+        #[arg(long, default_value_t = 0.5)]
+        collision_fraction: f32,
+        /// Stack the previous frame with the current one (6 channels).
+        #[arg(long)]
+        stack_previous: bool,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Train one robot's dynamics model on its own data.
+    Dynamics {
+        /// Dataset directory of that robot.
+        #[arg(long)]
+        data: PathBuf,
+        /// Network: mlp (what the planners run) or lstm.
+        #[arg(long, default_value = "mlp")]
+        arch: DynamicsArch,
+        #[command(flatten)]
+        common: Common,
+    },
+    /// Evaluate a saved model on datasets (all their windows).
+    Eval {
+        /// Model directory.
+        #[arg(long)]
+        model: PathBuf,
+        /// Dataset directories.
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        /// Only the held-out split (every 10th episode) instead of all windows.
+        #[arg(long)]
+        holdout: bool,
+        /// Cap on windows per dataset.
+        #[arg(long, default_value_t = 20_000)]
+        max_windows: usize,
+        /// cpu or gpu.
+        #[arg(long, value_enum, default_value = "cpu")]
+        device: DeviceChoice,
+        /// Print one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn main() {
+    if let Err(e) = run(Cli::parse()) {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run(cli: Cli) -> Result<()> {
+    match cli.command {
+        Command::Perception { data, env_ratio, collision_fraction, stack_previous, common } => {
+            perception(&data, env_ratio, collision_fraction, stack_previous, &common)
+        }
+        Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
+        Command::Eval { model, data, holdout, max_windows, device, json } => {
+            eval(&model, &data, holdout, max_windows, device, json)
+        }
+    }
+}
+
+fn prepare_out(out: &Path, force: bool) -> Result<()> {
+    if out.exists() {
+        let mut entries = std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?;
+        if entries.next().is_some() && !force {
+            bail!("{}: directory is not empty (pass --force to replace the model in it)", out.display());
+        }
+    }
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
+}
+
+fn bar(what: &str) -> ProgressBar {
+    let pb = ProgressBar::new(0);
+    pb.set_style(
+        ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {per_sec} eta {eta} {msg}")
+            .expect("valid template")
+            .progress_chars("=> "),
+    );
+    pb.set_prefix(what.to_string());
+    pb
+}
+
+fn git_commit() -> Option<String> {
+    let out = std::process::Command::new("git").args(["rev-parse", "HEAD"]).output().ok()?;
+    out.status.success().then(|| String::from_utf8_lossy(&out.stdout).trim().to_string())
+}
+
+fn now_unix() -> u64 {
+    std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map_or(0, |d| d.as_secs())
+}
+
+fn dataset_ref(dir: &Path, s: &Source) -> DatasetRef {
+    let m = &s.data.manifest;
+    DatasetRef {
+        dir: dir.display().to_string(),
+        robot: m.meta.robot.clone(),
+        env: m.meta.env.clone(),
+        steps: m.steps,
+        seed: m.meta.seed,
+    }
+}
+
+fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOptions {
+    TrainOptions {
+        steps: c.steps.unwrap_or(steps),
+        batch_size: c.batch_size.unwrap_or(batch),
+        learning_rate: c.lr.unwrap_or(lr),
+        weight_decay: c.weight_decay.unwrap_or(wd),
+        grad_clip: c.grad_clip,
+        seed: c.seed,
+        val_every: c.val_every,
+        val_windows: 1500,
+        final_val_windows: 20_000,
+        env_ratios: None,
+        collision_fraction: 0.5,
+    }
+}
+
+fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> TrainingSummary {
+    TrainingSummary {
+        steps: o.steps,
+        batch_size: o.batch_size,
+        learning_rate: o.learning_rate,
+        weight_decay: o.weight_decay,
+        grad_clip: o.grad_clip,
+        seed: o.seed,
+        seconds,
+        samples_per_s,
+        device: c.device.describe(),
+        env_ratios: o.env_ratios.clone().unwrap_or_default(),
+        collision_fraction: o.collision_fraction,
+    }
+}
+
+fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction: f32, stack: bool, c: &Common) -> Result<()> {
+    if c.steps == Some(0) || c.batch_size == Some(0) {
+        bail!("--steps and --batch-size must be at least 1");
+    }
+    if !(0.0..=1.0).contains(&collision_fraction) {
+        bail!("--collision-fraction must be in [0, 1], got {collision_fraction}");
+    }
+    prepare_out(&c.out, c.force)?;
+    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
+    for s in &sources {
+        eprintln!(
+            "{}: {} training windows ({} with a collision), {} held out",
+            s.name,
+            s.train_len(),
+            s.train_collision.len(),
+            s.val.len()
+        );
+    }
+    let mut config = PerceptionConfig::new().with_horizon(c.horizon).with_stack_previous(stack);
+    config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
+    let mut o = options(c, 20_000, 32, 1e-4, 1e-4);
+    o.env_ratios = env_ratio;
+    o.collision_fraction = collision_fraction;
+    let device = c.device.device();
+    let pb = bar("perception");
+    let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
+    pb.finish_and_clear();
+    let metrics = json!({
+        "overall": report.overall,
+        "per_dataset": report.per_source,
+    });
+    let name = c.name.clone().unwrap_or_else(|| {
+        format!("perception-{}", sources.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join("+"))
+    });
+    let manifest = ModelManifest {
+        format: repo::FORMAT.into(),
+        format_version: repo::FORMAT_VERSION,
+        name,
+        version: c.model_version.clone(),
+        kind: ModelKind::Perception,
+        horizon: c.horizon,
+        robot: None,
+        dt: None,
+        action_names: vec![],
+        action_low: vec![],
+        action_high: vec![],
+        state_names: vec![],
+        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+        image_shape: Some([hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS]),
+        stack_previous: Some(stack),
+        datasets: data.iter().zip(&sources).map(|(d, s)| dataset_ref(d, s)).collect(),
+        commit: git_commit(),
+        created_unix: now_unix(),
+        training: summary(&o, c, report.seconds, report.samples_per_s),
+        metrics: metrics.clone(),
+        tensors: Default::default(),
+    };
+    repo::save_model(&c.out, manifest, &config, &weights::perception_tensors(&model))?;
+    finish(c, "perception", &report.curve, &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }))?;
+    eprintln!(
+        "held-out collision AUC {:.3}, accuracy {:.3}; {:.0} s at {:.0} windows/s; saved to {}",
+        report.overall.collision_auc.unwrap_or(f64::NAN),
+        report.overall.collision_accuracy,
+        report.seconds,
+        report.samples_per_s,
+        c.out.display()
+    );
+    for (name, m) in &report.per_source {
+        eprintln!("  {name:<24} auc {:.3} accuracy {:.3} ({} steps)", m.collision_auc.unwrap_or(f64::NAN), m.collision_accuracy, m.steps);
+    }
+    Ok(())
+}
+
+fn finish(c: &Common, what: &str, curve: &[train::CurvePoint], report: &serde_json::Value) -> Result<()> {
+    std::fs::write(c.out.join("training.json"), serde_json::to_vec_pretty(report)?)
+        .with_context(|| format!("writing {}", c.out.join("training.json").display()))?;
+    plot::training_curve(&c.out.join("training-curve.png"), &format!("{what}: {}", c.out.display()), curve)?;
+    if c.json {
+        println!("{}", report["metrics"]);
+    }
+    Ok(())
+}
+
+fn dynamics(data: &Path, arch: DynamicsArch, c: &Common) -> Result<()> {
+    if c.steps == Some(0) || c.batch_size == Some(0) {
+        bail!("--steps and --batch-size must be at least 1");
+    }
+    prepare_out(&c.out, c.force)?;
+    let src = Source::load(data, c.horizon)?;
+    let meta = src.data.meta().clone();
+    let state_scale = state_std(&src);
+    let config = DynamicsConfig::new(c.horizon, meta.state_names.len(), meta.action_names.len(), meta.action_low.clone(), meta.action_high.clone())
+        .with_arch(arch)
+        .with_hidden(if arch == DynamicsArch::Mlp { vec![128, 128] } else { vec![64] })
+        .with_state_scale(state_scale)
+        .with_output_scale(pose_change_std(std::slice::from_ref(&src), c.horizon, 4000));
+    let o = options(c, 4000, 256, 1e-3, 0.0);
+    let device = c.device.device();
+    let pb = bar(&format!("dynamics {}", meta.robot));
+    let (model, report) = train::train_dynamics(&config, &src, &o, &device, &pb)?;
+    pb.finish_and_clear();
+    let metrics = json!({ "validation": report.validation });
+    let manifest = ModelManifest {
+        format: repo::FORMAT.into(),
+        format_version: repo::FORMAT_VERSION,
+        name: c.name.clone().unwrap_or_else(|| format!("dynamics-{}", meta.robot)),
+        version: c.model_version.clone(),
+        kind: ModelKind::Dynamics,
+        horizon: c.horizon,
+        robot: Some(meta.robot.clone()),
+        dt: Some(meta.dt),
+        action_names: meta.action_names.clone(),
+        action_low: meta.action_low.clone(),
+        action_high: meta.action_high.clone(),
+        state_names: meta.state_names.clone(),
+        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+        image_shape: None,
+        stack_previous: None,
+        datasets: vec![dataset_ref(data, &src)],
+        commit: git_commit(),
+        created_unix: now_unix(),
+        training: summary(&o, c, report.seconds, report.samples_per_s),
+        metrics: metrics.clone(),
+        tensors: Default::default(),
+    };
+    repo::save_model(&c.out, manifest, &config, &weights::dynamics_tensors(&model))?;
+    finish(c, "dynamics", &report.curve, &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }))?;
+    let v = &report.validation;
+    eprintln!(
+        "held-out pose RMSE at step 1 {:.3} m, at step {} {:.3} m (yaw {:.3} rad); {:.0} s; saved to {}",
+        v.pose_rmse.first().copied().unwrap_or(0.0),
+        c.horizon,
+        v.pose_rmse.last().copied().unwrap_or(0.0),
+        v.yaw_rmse.last().copied().unwrap_or(0.0),
+        report.seconds,
+        c.out.display()
+    );
+    Ok(())
+}
+
+fn state_std(src: &Source) -> Vec<f32> {
+    let d = src.data.meta().state_names.len();
+    let n = src.data.len().max(1);
+    (0..d)
+        .map(|k| {
+            let vals: Vec<f32> = (0..src.data.len()).map(|t| src.data.state(t)[k]).collect();
+            let mean = vals.iter().sum::<f32>() / n as f32;
+            let var = vals.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n as f32;
+            var.sqrt().max(0.05)
+        })
+        .collect()
+}
+
+fn eval(model: &Path, data: &[PathBuf], holdout: bool, max_windows: usize, device: DeviceChoice, json_out: bool) -> Result<()> {
+    let device = device.device();
+    let loaded = repo::load_model(model, &device)?;
+    let horizon = match &loaded {
+        LoadedModel::Perception(p) => p.config.horizon,
+        LoadedModel::Dynamics(d) => d.config.horizon,
+    };
+    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, horizon)).collect::<Result<_>>()?;
+    let out = match &loaded {
+        LoadedModel::Perception(p) => {
+            let (per, overall) = train::evaluate_perception(&p.model, &p.config, &sources, max_windows, holdout, &device);
+            let per_json: serde_json::Map<String, serde_json::Value> = per
+                .iter()
+                .map(|(k, m)| (k.clone(), json!({ "collision_accuracy": m.collision_accuracy, "collision_auc": m.collision_auc, "steps": m.steps, "positives": m.positives })))
+                .collect();
+            json!({
+                "kind": "perception",
+                "model": p.manifest.name,
+                "collision_accuracy": overall.collision_accuracy,
+                "collision_auc": overall.collision_auc,
+                "steps": overall.steps,
+                "per_dataset": per_json,
+            })
+        }
+        LoadedModel::Dynamics(d) => {
+            let robot = d.manifest.robot.clone().unwrap_or_default();
+            let mut per = serde_json::Map::new();
+            for s in &sources {
+                if s.data.meta().robot != robot {
+                    bail!("{} holds {} data, but the model is the dynamics of {robot}", s.data.dir.display(), s.data.meta().robot);
+                }
+                let starts = if holdout { s.val.clone() } else { s.data.window_starts() };
+                let starts: Vec<usize> = starts.into_iter().take(max_windows).collect();
+                let m = train::evaluate_dynamics(&d.model, &d.config, s, &starts, &device);
+                per.insert(s.name.clone(), serde_json::to_value(&m)?);
+            }
+            let first = per.values().next().cloned().unwrap_or_default();
+            json!({
+                "kind": "dynamics",
+                "model": d.manifest.name,
+                "pose_rmse": first["pose_rmse"],
+                "yaw_rmse": first["yaw_rmse"],
+                "per_dataset": per,
+            })
+        }
+    };
+    if json_out {
+        println!("{out}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(())
+}

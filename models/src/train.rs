@@ -1,0 +1,401 @@
+//! Training loops for both models, and their evaluation on held-out windows.
+//!
+//! Both use Adam with L2 weight decay and gradient-norm clipping (the paper's settings, all
+//! settable); perception batches are rebalanced 50:50 between windows with and without a
+//! collision and across sources by ratio; dynamics batches are uniform over one robot's windows.
+
+use std::collections::BTreeMap;
+use std::time::Instant;
+
+use anyhow::{Result, bail};
+use burn::grad_clipping::GradientClippingConfig;
+use burn::module::Module;
+use burn::optim::decay::WeightDecayConfig;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::prelude::*;
+use burn::tensor::activation::sigmoid;
+use indicatif::ProgressBar;
+use rand::SeedableRng;
+use serde::{Deserialize, Serialize};
+
+use crate::data::{Source, SourceSampler};
+use crate::dynamics::{DynamicsConfig, DynamicsModel};
+use crate::metrics::{CollisionMetrics, PoseMetrics};
+use crate::perception::{PerceptionConfig, PerceptionModel, images_to_chw};
+use crate::weights::values;
+use hint_sim::wrap_angle;
+
+/// Optimiser and schedule settings.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainOptions {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Windows per batch.
+    pub batch_size: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// L2 weight decay added to the gradients.
+    pub weight_decay: f64,
+    /// Gradient-norm clip.
+    pub grad_clip: f64,
+    /// Seed of initialisation and sampling.
+    pub seed: u64,
+    /// Validate every this many steps (0: only at the end).
+    pub val_every: usize,
+    /// Validation windows per source during training (the final evaluation uses all, up to
+    /// `final_val_windows`).
+    pub val_windows: usize,
+    /// Cap on validation windows per source in the final evaluation.
+    pub final_val_windows: usize,
+    /// Source ratios (perception); equal when `None`.
+    pub env_ratios: Option<Vec<f32>>,
+    /// Fraction of each batch from windows that hold a collision (perception).
+    pub collision_fraction: f32,
+}
+
+/// One point of the training curve.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct CurvePoint {
+    /// Optimiser step.
+    pub step: usize,
+    /// Mean training loss since the previous point.
+    pub train_loss: f64,
+    /// Validation loss at this step, when validated.
+    pub val_loss: Option<f64>,
+}
+
+/// What perception training reports.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct PerceptionReport {
+    /// Loss curve.
+    pub curve: Vec<CurvePoint>,
+    /// Held-out metrics per source.
+    pub per_source: BTreeMap<String, CollisionMetrics>,
+    /// Held-out metrics over all sources together.
+    pub overall: CollisionMetrics,
+    /// Wall-clock training seconds.
+    pub seconds: f64,
+    /// Training windows per second.
+    pub samples_per_s: f64,
+}
+
+/// What dynamics training reports.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct DynamicsReport {
+    /// Loss curve.
+    pub curve: Vec<CurvePoint>,
+    /// Held-out pose error.
+    pub validation: PoseMetrics,
+    /// Wall-clock training seconds.
+    pub seconds: f64,
+    /// Training windows per second.
+    pub samples_per_s: f64,
+}
+
+fn adam(o: &TrainOptions) -> burn::optim::ModuleOptimizer {
+    AdamConfig::new()
+        .with_weight_decay((o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32)))
+        .with_grad_clipping((o.grad_clip > 0.0).then_some(GradientClippingConfig::Norm(o.grad_clip as f32)))
+        .init()
+}
+
+fn scalar(t: Tensor<1>) -> f64 {
+    values(t)[0] as f64
+}
+
+/// Masked mean sigmoid cross-entropy of `logits` against `labels`.
+pub fn masked_bce(logits: Tensor<2>, labels: Tensor<2>, mask: Tensor<2>) -> Tensor<1> {
+    let per = logits.clone().clamp_min(0.0) - logits.clone() * labels + logits.abs().neg().exp().log1p();
+    (per * mask.clone()).sum() / mask.sum().clamp_min(1.0)
+}
+
+/// A batch of perception windows as tensors.
+pub struct PerceptionBatch {
+    /// `[B, C, 54, 96]` in `[-1, 1]`.
+    pub images: Tensor<4>,
+    /// `[B, H, 3]`, divided by `pose_scale`.
+    pub pose_changes: Tensor<3>,
+    /// `[B, H]` cumulative collision labels.
+    pub labels: Tensor<2>,
+    /// `[B, H]` validity.
+    pub mask: Tensor<2>,
+}
+
+/// Builds a batch from `(source, window start)` pairs.
+pub fn perception_batch(config: &PerceptionConfig, items: &[(&Source, usize)], device: &Device) -> PerceptionBatch {
+    let h = config.horizon;
+    let b = items.len();
+    let mut frames = Vec::with_capacity(b * 2);
+    let (mut dp, mut labels, mut mask) = (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
+    for (src, t) in items {
+        let w = src.data.window(*t, h);
+        frames.push(w.image);
+        if config.stack_previous {
+            frames.push(w.prev_image);
+        }
+        for (k, v) in w.pose_changes.iter().enumerate() {
+            dp.push(v / config.pose_scale[k % 3]);
+        }
+        labels.extend_from_slice(&w.collisions);
+        mask.extend_from_slice(&w.mask);
+    }
+    let mut pixels = Vec::new();
+    images_to_chw(&frames, config.in_channels(), &mut pixels);
+    let [ih, iw] = crate::perception::IMAGE_HW;
+    PerceptionBatch {
+        images: Tensor::from_data(TensorData::new(pixels, [b, config.in_channels(), ih, iw]), device),
+        pose_changes: Tensor::from_data(TensorData::new(dp, [b, h, 3]), device),
+        labels: Tensor::from_data(TensorData::new(labels, [b, h]), device),
+        mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
+    }
+}
+
+fn evenly(starts: &[usize], n: usize) -> Vec<usize> {
+    if starts.len() <= n {
+        return starts.to_vec();
+    }
+    (0..n).map(|i| starts[i * starts.len() / n]).collect()
+}
+
+/// Collision probabilities and labels of every masked step of the windows `starts` of `src`.
+pub fn predict_collisions(
+    model: &PerceptionModel,
+    config: &PerceptionConfig,
+    src: &Source,
+    starts: &[usize],
+    device: &Device,
+) -> (Vec<f32>, Vec<bool>) {
+    let (mut probs, mut labels) = (Vec::new(), Vec::new());
+    for chunk in starts.chunks(128) {
+        let items: Vec<(&Source, usize)> = chunk.iter().map(|&t| (src, t)).collect();
+        let batch = perception_batch(config, &items, device);
+        let p = values(sigmoid(model.forward(batch.images, batch.pose_changes)));
+        
+        let l = values(batch.labels);
+        let m = values(batch.mask);
+        for i in 0..p.len() {
+            if m[i] > 0.0 {
+                probs.push(p[i]);
+                labels.push(l[i] > 0.5);
+            }
+        }
+    }
+    (probs, labels)
+}
+
+/// Held-out collision metrics of `model` per source and overall, on up to `cap` validation
+/// windows per source.
+pub fn evaluate_perception(
+    model: &PerceptionModel,
+    config: &PerceptionConfig,
+    sources: &[Source],
+    cap: usize,
+    use_validation_split: bool,
+    device: &Device,
+) -> (BTreeMap<String, CollisionMetrics>, CollisionMetrics) {
+    let mut per = BTreeMap::new();
+    let (mut all_p, mut all_l) = (Vec::new(), Vec::new());
+    for s in sources {
+        let starts = if use_validation_split { s.val.clone() } else { s.data.window_starts() };
+        let (p, l) = predict_collisions(model, config, s, &evenly(&starts, cap), device);
+        per.insert(s.name.clone(), CollisionMetrics::compute(&p, &l));
+        all_p.extend(p);
+        all_l.extend(l);
+    }
+    (per, CollisionMetrics::compute(&all_p, &all_l))
+}
+
+/// Trains a perception model on `sources`.
+///
+/// # Errors
+/// When the options do not fit the data (ratios, empty sources).
+pub fn train_perception(
+    config: &PerceptionConfig,
+    sources: &[Source],
+    o: &TrainOptions,
+    device: &Device,
+    pb: &ProgressBar,
+) -> Result<(PerceptionModel, PerceptionReport)> {
+    if sources.is_empty() {
+        bail!("no datasets to train on");
+    }
+    let sampler = SourceSampler::new(sources.len(), o.env_ratios.as_deref())?;
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
+    let train_device = device.clone().autodiff();
+    Device::seed(&train_device, o.seed);
+    let mut model = config.init(&train_device);
+    let mut optim = adam(o);
+    let mut curve = Vec::new();
+    let (mut loss_sum, mut loss_n) = (0.0, 0usize);
+    let start = Instant::now();
+    pb.set_length(o.steps as u64);
+    for step in 1..=o.steps {
+        let items: Vec<(&Source, usize)> = (0..o.batch_size)
+            .map(|_| {
+                let s = &sources[sampler.sample(&mut rng)];
+                (s, s.sample_train(o.collision_fraction, &mut rng))
+            })
+            .collect();
+        let batch = perception_batch(config, &items, &train_device);
+        let logits = model.forward(batch.images, batch.pose_changes);
+        let loss = masked_bce(logits, batch.labels, batch.mask);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(o.learning_rate, model, grads);
+        loss_sum += scalar(loss);
+        loss_n += 1;
+        let validate = step == o.steps || (o.val_every > 0 && step % o.val_every == 0);
+        if validate {
+            let valid = model.valid();
+            let (_, overall) = evaluate_perception(&valid, config, sources, o.val_windows, true, device);
+            let train_loss = loss_sum / loss_n as f64;
+            pb.set_message(format!(
+                "loss {train_loss:.4} val {:.4} auc {:.3}",
+                overall.loss,
+                overall.collision_auc.unwrap_or(f64::NAN)
+            ));
+            curve.push(CurvePoint { step, train_loss, val_loss: Some(overall.loss) });
+            (loss_sum, loss_n) = (0.0, 0);
+        }
+        pb.inc(1);
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let model = model.valid();
+    let (per_source, overall) = evaluate_perception(&model, config, sources, o.final_val_windows, true, device);
+    let report = PerceptionReport {
+        curve,
+        per_source,
+        overall,
+        seconds,
+        samples_per_s: (o.steps * o.batch_size) as f64 / seconds,
+    };
+    Ok((model, report))
+}
+
+/// A batch of dynamics windows as tensors.
+pub struct DynamicsBatch {
+    /// `[B, S]`.
+    pub state: Tensor<2>,
+    /// `[B, H, A]` raw actions.
+    pub actions: Tensor<3>,
+    /// `[B, H, 3]` pose changes.
+    pub targets: Tensor<3>,
+    /// `[B, H]` validity.
+    pub mask: Tensor<2>,
+}
+
+/// Builds a dynamics batch from window starts of `src`.
+pub fn dynamics_batch(config: &DynamicsConfig, src: &Source, starts: &[usize], device: &Device) -> DynamicsBatch {
+    let (h, a, s) = (config.horizon, config.action_dim, config.state_dim);
+    let b = starts.len();
+    let (mut state, mut actions, mut targets, mut mask) =
+        (Vec::with_capacity(b * s), Vec::with_capacity(b * h * a), Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h));
+    for &t in starts {
+        let w = src.data.window(t, h);
+        state.extend_from_slice(w.state);
+        actions.extend_from_slice(&w.actions);
+        targets.extend_from_slice(&w.pose_changes);
+        mask.extend_from_slice(&w.mask);
+    }
+    DynamicsBatch {
+        state: Tensor::from_data(TensorData::new(state, [b, s]), device),
+        actions: Tensor::from_data(TensorData::new(actions, [b, h, a]), device),
+        targets: Tensor::from_data(TensorData::new(targets, [b, h, 3]), device),
+        mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
+    }
+}
+
+/// Masked mean squared error of scaled pose changes (each component divided by `scale`).
+pub fn masked_pose_mse(pred: Tensor<3>, targets: Tensor<3>, mask: Tensor<2>, scale: [f32; 3]) -> Tensor<1> {
+    let device = pred.device();
+    let inv: Tensor<3> = Tensor::<1>::from_data(TensorData::new(scale.map(|s| 1.0 / s).to_vec(), [3]), &device).reshape([1, 1, 3]);
+    let err = (pred - targets) * inv;
+    let m: Tensor<3> = mask.clone().unsqueeze_dim(2);
+    (err.powi_scalar(2) * m).sum() / (mask.sum() * 3.0).clamp_min(1.0)
+}
+
+/// Per-step pose error of `model` on the windows `starts` of `src`.
+pub fn evaluate_dynamics(
+    model: &DynamicsModel,
+    config: &DynamicsConfig,
+    src: &Source,
+    starts: &[usize],
+    device: &Device,
+) -> PoseMetrics {
+    let h = config.horizon;
+    let (mut pos, mut yaw, mut counts) = (vec![0.0f64; h], vec![0.0f64; h], vec![0usize; h]);
+    let mut sq_total = 0.0;
+    for chunk in starts.chunks(512) {
+        let b = dynamics_batch(config, src, chunk, device);
+        let pred = values(model.forward(b.state, b.actions));
+        let target = values(b.targets);
+        let mask = values(b.mask);
+        for (i, &m) in mask.iter().enumerate() {
+            if m == 0.0 {
+                continue;
+            }
+            let k = i % h;
+            let (dx, dy) = ((pred[i * 3] - target[i * 3]) as f64, (pred[i * 3 + 1] - target[i * 3 + 1]) as f64);
+            let dyaw = wrap_angle(pred[i * 3 + 2] - target[i * 3 + 2]) as f64;
+            pos[k] += dx * dx + dy * dy;
+            yaw[k] += dyaw * dyaw;
+            sq_total += dx * dx + dy * dy + dyaw * dyaw;
+            counts[k] += 1;
+        }
+    }
+    let n: usize = counts.iter().sum();
+    PoseMetrics {
+        pose_rmse: pos.iter().zip(&counts).map(|(s, &c)| (s / c.max(1) as f64).sqrt()).collect(),
+        yaw_rmse: yaw.iter().zip(&counts).map(|(s, &c)| (s / c.max(1) as f64).sqrt()).collect(),
+        mse: sq_total / (3 * n.max(1)) as f64,
+        windows: starts.len(),
+    }
+}
+
+/// Trains a dynamics model on one robot's data.
+///
+/// # Errors
+/// When the source has no windows.
+pub fn train_dynamics(
+    config: &DynamicsConfig,
+    src: &Source,
+    o: &TrainOptions,
+    device: &Device,
+    pb: &ProgressBar,
+) -> Result<(DynamicsModel, DynamicsReport)> {
+    let train: Vec<usize> = src.train_free.iter().chain(&src.train_collision).copied().collect();
+    if train.is_empty() {
+        bail!("{}: no training windows", src.name);
+    }
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
+    let train_device = device.clone().autodiff();
+    Device::seed(&train_device, o.seed);
+    let mut model = config.init(&train_device);
+    let mut optim = adam(o);
+    let val = evenly(&src.val, o.val_windows);
+    let mut curve = Vec::new();
+    let (mut loss_sum, mut loss_n) = (0.0, 0usize);
+    let start = Instant::now();
+    pb.set_length(o.steps as u64);
+    for step in 1..=o.steps {
+        let starts: Vec<usize> = (0..o.batch_size).map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())]).collect();
+        let b = dynamics_batch(config, src, &starts, &train_device);
+        let pred = model.forward(b.state, b.actions);
+        let loss = masked_pose_mse(pred, b.targets, b.mask, config.output_scale);
+        let grads = GradientsParams::from_grads(loss.backward(), &model);
+        model = optim.step(o.learning_rate, model, grads);
+        loss_sum += scalar(loss);
+        loss_n += 1;
+        if step == o.steps || (o.val_every > 0 && step % o.val_every == 0) {
+            let m = evaluate_dynamics(&model.valid(), config, src, &val, device);
+            let train_loss = loss_sum / loss_n as f64;
+            pb.set_message(format!("loss {train_loss:.5} val rmse@H {:.3} m", m.pose_rmse.last().copied().unwrap_or(0.0)));
+            curve.push(CurvePoint { step, train_loss, val_loss: Some(m.mse) });
+            (loss_sum, loss_n) = (0.0, 0);
+        }
+        pb.inc(1);
+    }
+    let seconds = start.elapsed().as_secs_f64();
+    let model = model.valid();
+    let validation = evaluate_dynamics(&model, config, src, &evenly(&src.val, o.final_val_windows), device);
+    Ok((model, DynamicsReport { curve, validation, seconds, samples_per_s: (o.steps * o.batch_size) as f64 / seconds }))
+}
