@@ -20,3 +20,6 @@ pub mod plot;
 pub mod repo;
 pub mod train;
 pub mod weights;
+
+#[cfg(test)]
+pub(crate) mod testutil;

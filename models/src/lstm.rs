@@ -22,9 +22,10 @@ impl LstmCell {
     pub fn new(d_input: usize, hidden: usize, device: &Device) -> Self {
         let mut input = LinearConfig::new(d_input, 4 * hidden).init(device);
         if let Some(bias) = input.bias.take() {
-            let b = bias.val();
-            let ones = Tensor::<1>::ones([hidden], device);
-            input.bias = Some(burn::module::Param::from_tensor(b.slice_assign([hidden..2 * hidden], ones)));
+            let mut b = crate::weights::values(bias.val());
+            b[hidden..2 * hidden].fill(1.0);
+            let t = Tensor::<1>::from_data(TensorData::new(b, [4 * hidden]), device);
+            input.bias = Some(burn::module::Param::from_tensor(t));
         }
         let hidden_layer = LinearConfig::new(hidden, 4 * hidden).with_bias(false).init(device);
         Self { input, hidden: hidden_layer }

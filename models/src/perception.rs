@@ -185,7 +185,8 @@ impl PerceptionHead {
                 x = relu(x);
             }
         }
-        let x: Tensor<3> = x.reshape([batch, horizon, 0]); // [B, H, 16]
+        let width = x.dims()[1];
+        let x: Tensor<3> = x.reshape([batch, horizon, width]); // [B, H, 16]
         let mut outs = Vec::with_capacity(horizon);
         for t in 0..horizon {
             let xt: Tensor<2> = x.clone().narrow(1, t, 1).squeeze_dim(1); // [B, 16]

@@ -381,3 +381,171 @@ impl ModelRepository {
         Ok(Self { dir: dir.to_path_buf(), perception, dynamics })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::{dynamics_tensors, perception_tensors, values};
+
+    fn perception_manifest(config: &PerceptionConfig) -> ModelManifest {
+        ModelManifest {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            name: "test".into(),
+            version: "1".into(),
+            kind: ModelKind::Perception,
+            horizon: config.horizon,
+            robot: None,
+            dt: None,
+            action_names: vec![],
+            action_low: vec![],
+            action_high: vec![],
+            state_names: vec![],
+            pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+            image_shape: Some([54, 96, 3]),
+            stack_previous: Some(config.stack_previous),
+            datasets: vec![],
+            commit: None,
+            created_unix: 0,
+            training: TrainingSummary::default(),
+            metrics: serde_json::Value::Null,
+            tensors: BTreeMap::new(),
+        }
+    }
+
+    fn dynamics_parts() -> (DynamicsConfig, ModelManifest) {
+        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0]).with_state_scale(vec![1.0, 2.0]);
+        let manifest = ModelManifest {
+            kind: ModelKind::Dynamics,
+            horizon: 4,
+            robot: Some("jackal".into()),
+            dt: Some(0.25),
+            action_names: vec!["v".into(), "w".into()],
+            action_low: vec![0.0, -1.0],
+            action_high: vec![1.0, 1.0],
+            state_names: vec!["v".into(), "w".into()],
+            image_shape: None,
+            stack_previous: None,
+            ..perception_manifest(&PerceptionConfig::new())
+        };
+        (config, manifest)
+    }
+
+    fn inputs(device: &Device, horizon: usize, channels: usize) -> (Tensor<4>, Tensor<3>) {
+        let n = 2 * channels * 54 * 96;
+        let img: Vec<f32> = (0..n).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect();
+        let dp: Vec<f32> = (0..2 * horizon * 3).map(|i| (i as f32 * 0.37).sin()).collect();
+        (
+            Tensor::from_data(TensorData::new(img, [2, channels, 54, 96]), device),
+            Tensor::from_data(TensorData::new(dp, [2, horizon, 3]), device),
+        )
+    }
+
+    #[test]
+    fn perception_save_load_gives_identical_outputs() {
+        let dir = tempfile::tempdir().unwrap();
+        let device = Device::flex();
+        for stack in [false, true] {
+            let config = PerceptionConfig::new().with_horizon(5).with_stack_previous(stack);
+            let model = config.init(&device);
+            let path = dir.path().join(format!("p{stack}"));
+            save_model(&path, perception_manifest(&config), &config, &perception_tensors(&model)).unwrap();
+            let loaded = load_perception(&path, &device).unwrap();
+            assert_eq!(loaded.config, config);
+            let (img, dp) = inputs(&device, 5, config.in_channels());
+            let a = values(model.forward(img.clone(), dp.clone()));
+            let b = values(loaded.model.forward(img, dp));
+            assert_eq!(a, b);
+        }
+    }
+
+    #[test]
+    fn dynamics_save_load_gives_identical_outputs() {
+        let dir = tempfile::tempdir().unwrap();
+        let device = Device::flex();
+        let (config, manifest) = dynamics_parts();
+        for arch in [crate::dynamics::DynamicsArch::Mlp, crate::dynamics::DynamicsArch::Lstm] {
+            let config = config.clone().with_arch(arch).with_hidden(if arch == crate::dynamics::DynamicsArch::Mlp { vec![16, 16] } else { vec![8] });
+            let model = config.init(&device);
+            let path = dir.path().join(format!("{arch:?}"));
+            save_model(&path, manifest.clone(), &config, &dynamics_tensors(&model)).unwrap();
+            let loaded = load_dynamics(&path, &device).unwrap();
+            let s = Tensor::<2>::from_data(TensorData::new(vec![0.3f32, -0.2, 0.9, 0.1], [2, 2]), &device);
+            let a = Tensor::<3>::from_data(TensorData::new((0..16).map(|i| (i as f32 * 0.3).cos()).collect::<Vec<f32>>(), [2, 4, 2]), &device);
+            assert_eq!(values(model.forward(s.clone(), a.clone())), values(loaded.model.forward(s, a)));
+        }
+    }
+
+    #[test]
+    fn broken_or_mismatched_models_are_refused_with_the_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let device = Device::flex();
+        let (config, manifest) = dynamics_parts();
+        let model = config.init(&device);
+        let good = dir.path().join("good");
+        save_model(&good, manifest.clone(), &config, &dynamics_tensors(&model)).unwrap();
+        let copy = |name: &str| {
+            let d = dir.path().join(name);
+            std::fs::create_dir_all(&d).unwrap();
+            for f in [MANIFEST, CONFIG, WEIGHTS] {
+                std::fs::copy(good.join(f), d.join(f)).unwrap();
+            }
+            d
+        };
+        let err = |d: &Path| load_dynamics(d, &device).unwrap_err().to_string();
+
+        // Truncated weights.
+        let d = copy("truncated");
+        let bytes = std::fs::read(d.join(WEIGHTS)).unwrap();
+        std::fs::write(d.join(WEIGHTS), &bytes[..bytes.len() - 10]).unwrap();
+        assert!(err(&d).contains("weights.safetensors"), "{}", err(&d));
+
+        // A weight with the wrong shape (another model's file with other sizes).
+        let d = copy("shape");
+        let other = config.clone().with_hidden(vec![32, 128]);
+        let mut tensors = dynamics_tensors(&other.init(&device));
+        save_model(&d.join("x"), manifest.clone(), &other, &tensors).unwrap();
+        std::fs::copy(d.join("x").join(WEIGHTS), d.join(WEIGHTS)).unwrap();
+        let e = err(&d);
+        assert!(e.contains("weights.safetensors") && e.contains("differ"), "{e}");
+        // ... and with the manifest agreeing, the loader names the tensor.
+        std::fs::copy(d.join("x").join(MANIFEST), d.join(MANIFEST)).unwrap();
+        let e = err(&d);
+        assert!(e.contains("dynamics.layers.0.weight") && e.contains("shape"), "{e}");
+
+        // A non-finite value.
+        let d = copy("nan");
+        tensors = dynamics_tensors(&model);
+        tensors[0].data[3] = f32::NAN;
+        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
+        assert!(err(&d).contains("non-finite"), "{}", err(&d));
+
+        // A missing tensor.
+        let d = copy("missing");
+        tensors = dynamics_tensors(&model);
+        tensors.pop();
+        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
+        assert!(err(&d).contains("missing"), "{}", err(&d));
+
+        // Wrong kind, unsupported version, bad JSON, missing file.
+        let d = copy("kind");
+        assert!(load_perception(&d, &device).unwrap_err().to_string().contains("expected perception"));
+        let text = std::fs::read_to_string(d.join(MANIFEST)).unwrap();
+        std::fs::write(d.join(MANIFEST), text.replace("\"format_version\": 1", "\"format_version\": 7")).unwrap();
+        assert!(err(&d).contains("format_version 7"), "{}", err(&d));
+        std::fs::write(d.join(MANIFEST), "[").unwrap();
+        assert!(err(&d).contains("manifest.json"));
+        std::fs::remove_file(d.join(CONFIG)).unwrap();
+        let d2 = copy("noconfig");
+        std::fs::remove_file(d2.join(CONFIG)).unwrap();
+        assert!(err(&d2).contains("config.json"), "{}", err(&d2));
+
+        // The repository refuses a dynamics model filed under another robot's name.
+        let repo = dir.path().join("repo");
+        let pconfig = PerceptionConfig::new().with_horizon(4);
+        save_model(&repo.join("perception"), perception_manifest(&pconfig), &pconfig, &perception_tensors(&pconfig.init(&device))).unwrap();
+        save_model(&repo.join("dynamics").join("kobuki"), manifest, &config, &dynamics_tensors(&model)).unwrap();
+        let e = ModelRepository::load(&repo, &device).unwrap_err().to_string();
+        assert!(e.contains("dynamics/kobuki"), "{e}");
+    }
+}

@@ -23,7 +23,6 @@ use crate::dynamics::{DynamicsConfig, DynamicsModel};
 use crate::metrics::{CollisionMetrics, PoseMetrics};
 use crate::perception::{PerceptionConfig, PerceptionModel, images_to_chw};
 use crate::weights::values;
-use hint_sim::wrap_angle;
 
 /// Optimiser and schedule settings.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -90,6 +89,15 @@ pub struct DynamicsReport {
     pub seconds: f64,
     /// Training windows per second.
     pub samples_per_s: f64,
+}
+
+/// Shows `msg` on the progress bar, or prints it when there is no terminal to draw on (logs of
+/// background runs).
+fn log_progress(pb: &ProgressBar, step: usize, steps: usize, msg: String) {
+    if pb.is_hidden() {
+        eprintln!("step {step}/{steps}: {msg}");
+    }
+    pb.set_message(msg);
 }
 
 fn adam(o: &TrainOptions) -> burn::optim::ModuleOptimizer {
@@ -248,11 +256,12 @@ pub fn train_perception(
             let valid = model.valid();
             let (_, overall) = evaluate_perception(&valid, config, sources, o.val_windows, true, device);
             let train_loss = loss_sum / loss_n as f64;
-            pb.set_message(format!(
+            let msg = format!(
                 "loss {train_loss:.4} val {:.4} auc {:.3}",
                 overall.loss,
                 overall.collision_auc.unwrap_or(f64::NAN)
-            ));
+            );
+            log_progress(pb, step, o.steps, msg);
             curve.push(CurvePoint { step, train_loss, val_loss: Some(overall.loss) });
             (loss_sum, loss_n) = (0.0, 0);
         }
@@ -283,14 +292,14 @@ pub struct DynamicsBatch {
     pub mask: Tensor<2>,
 }
 
-/// Builds a dynamics batch from window starts of `src`.
-pub fn dynamics_batch(config: &DynamicsConfig, src: &Source, starts: &[usize], device: &Device) -> DynamicsBatch {
+/// Builds a dynamics batch from `(source index, window start)` pairs.
+pub fn dynamics_batch(config: &DynamicsConfig, sources: &[Source], starts: &[(usize, usize)], device: &Device) -> DynamicsBatch {
     let (h, a, s) = (config.horizon, config.action_dim, config.state_dim);
     let b = starts.len();
     let (mut state, mut actions, mut targets, mut mask) =
         (Vec::with_capacity(b * s), Vec::with_capacity(b * h * a), Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h));
-    for &t in starts {
-        let w = src.data.window(t, h);
+    for &(i, t) in starts {
+        let w = sources[i].data.window(t, h);
         state.extend_from_slice(w.state);
         actions.extend_from_slice(&w.actions);
         targets.extend_from_slice(&w.pose_changes);
@@ -313,6 +322,19 @@ pub fn masked_pose_mse(pred: Tensor<3>, targets: Tensor<3>, mask: Tensor<2>, sca
     (err.powi_scalar(2) * m).sum() / (mask.sum() * 3.0).clamp_min(1.0)
 }
 
+/// Per-step pose error of `model` on the windows `starts[i]` of each `sources[i]`, together.
+pub fn evaluate_dynamics_all(
+    model: &DynamicsModel,
+    config: &DynamicsConfig,
+    sources: &[Source],
+    starts: &[Vec<usize>],
+    device: &Device,
+) -> PoseMetrics {
+    let picks: Vec<(usize, usize)> =
+        starts.iter().enumerate().flat_map(|(i, s)| s.iter().map(move |&t| (i, t))).collect();
+    pose_metrics(model, config, sources, &picks, device)
+}
+
 /// Per-step pose error of `model` on the windows `starts` of `src`.
 pub fn evaluate_dynamics(
     model: &DynamicsModel,
@@ -321,11 +343,22 @@ pub fn evaluate_dynamics(
     starts: &[usize],
     device: &Device,
 ) -> PoseMetrics {
+    let picks: Vec<(usize, usize)> = starts.iter().map(|&t| (0, t)).collect();
+    pose_metrics(model, config, std::slice::from_ref(src), &picks, device)
+}
+
+fn pose_metrics(
+    model: &DynamicsModel,
+    config: &DynamicsConfig,
+    sources: &[Source],
+    starts: &[(usize, usize)],
+    device: &Device,
+) -> PoseMetrics {
     let h = config.horizon;
     let (mut pos, mut yaw, mut counts) = (vec![0.0f64; h], vec![0.0f64; h], vec![0usize; h]);
     let mut sq_total = 0.0;
     for chunk in starts.chunks(512) {
-        let b = dynamics_batch(config, src, chunk, device);
+        let b = dynamics_batch(config, sources, chunk, device);
         let pred = values(model.forward(b.state, b.actions));
         let target = values(b.targets);
         let mask = values(b.mask);
@@ -335,7 +368,7 @@ pub fn evaluate_dynamics(
             }
             let k = i % h;
             let (dx, dy) = ((pred[i * 3] - target[i * 3]) as f64, (pred[i * 3 + 1] - target[i * 3 + 1]) as f64);
-            let dyaw = wrap_angle(pred[i * 3 + 2] - target[i * 3 + 2]) as f64;
+            let dyaw = (pred[i * 3 + 2] - target[i * 3 + 2]) as f64;
             pos[k] += dx * dx + dy * dy;
             yaw[k] += dyaw * dyaw;
             sq_total += dx * dx + dy * dy + dyaw * dyaw;
@@ -357,28 +390,34 @@ pub fn evaluate_dynamics(
 /// When the source has no windows.
 pub fn train_dynamics(
     config: &DynamicsConfig,
-    src: &Source,
+    sources: &[Source],
     o: &TrainOptions,
     device: &Device,
     pb: &ProgressBar,
 ) -> Result<(DynamicsModel, DynamicsReport)> {
-    let train: Vec<usize> = src.train_free.iter().chain(&src.train_collision).copied().collect();
+    // Every training window of every source, sampled uniformly.
+    let train: Vec<(usize, usize)> = sources
+        .iter()
+        .enumerate()
+        .flat_map(|(i, s)| s.train_free.iter().chain(&s.train_collision).map(move |&t| (i, t)))
+        .collect();
     if train.is_empty() {
-        bail!("{}: no training windows", src.name);
+        bail!("no training windows");
     }
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();
     Device::seed(&train_device, o.seed);
     let mut model = config.init(&train_device);
     let mut optim = adam(o);
-    let val = evenly(&src.val, o.val_windows);
+    let val: Vec<Vec<usize>> = sources.iter().map(|s| evenly(&s.val, o.val_windows / sources.len().max(1))).collect();
     let mut curve = Vec::new();
     let (mut loss_sum, mut loss_n) = (0.0, 0usize);
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let starts: Vec<usize> = (0..o.batch_size).map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())]).collect();
-        let b = dynamics_batch(config, src, &starts, &train_device);
+        let picks: Vec<(usize, usize)> =
+            (0..o.batch_size).map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())]).collect();
+        let b = dynamics_batch(config, sources, &picks, &train_device);
         let pred = model.forward(b.state, b.actions);
         let loss = masked_pose_mse(pred, b.targets, b.mask, config.output_scale);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
@@ -386,9 +425,10 @@ pub fn train_dynamics(
         loss_sum += scalar(loss);
         loss_n += 1;
         if step == o.steps || (o.val_every > 0 && step % o.val_every == 0) {
-            let m = evaluate_dynamics(&model.valid(), config, src, &val, device);
+            let m = evaluate_dynamics_all(&model.valid(), config, sources, &val, device);
             let train_loss = loss_sum / loss_n as f64;
-            pb.set_message(format!("loss {train_loss:.5} val rmse@H {:.3} m", m.pose_rmse.last().copied().unwrap_or(0.0)));
+            let msg = format!("loss {train_loss:.5} val rmse@H {:.3} m", m.pose_rmse.last().copied().unwrap_or(0.0));
+            log_progress(pb, step, o.steps, msg);
             curve.push(CurvePoint { step, train_loss, val_loss: Some(m.mse) });
             (loss_sum, loss_n) = (0.0, 0);
         }
@@ -396,6 +436,79 @@ pub fn train_dynamics(
     }
     let seconds = start.elapsed().as_secs_f64();
     let model = model.valid();
-    let validation = evaluate_dynamics(&model, config, src, &evenly(&src.val, o.final_val_windows), device);
+    let final_val: Vec<Vec<usize>> = sources.iter().map(|s| evenly(&s.val, o.final_val_windows)).collect();
+    let validation = evaluate_dynamics_all(&model, config, sources, &final_val, device);
     Ok((model, DynamicsReport { curve, validation, seconds, samples_per_s: (o.steps * o.batch_size) as f64 / seconds }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::data::pose_change_std;
+    use crate::dynamics::DynamicsArch;
+    use crate::testutil::collect;
+    use hint_sim::collect::Policy;
+    use hint_sim::{EnvKind, RobotKind};
+
+    fn options(steps: usize, batch: usize, lr: f64) -> TrainOptions {
+        TrainOptions {
+            steps,
+            batch_size: batch,
+            learning_rate: lr,
+            weight_decay: 0.0,
+            grad_clip: 10.0,
+            seed: 1,
+            val_every: 0,
+            val_windows: 300,
+            final_val_windows: 300,
+            env_ratios: None,
+            collision_fraction: 0.5,
+        }
+    }
+
+    #[test]
+    fn perception_loss_falls_on_a_small_dataset() {
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), RobotKind::Car, EnvKind::Room, 1500, Policy::Correlated);
+        let horizon = 4;
+        let sources = vec![Source::load(dir.path(), horizon).unwrap()];
+        let mut config = PerceptionConfig::new().with_horizon(horizon);
+        config.pose_scale = pose_change_std(&sources, horizon, 500);
+        let device = Device::flex();
+        let model = config.init(&device);
+        let (_, before) = evaluate_perception(&model, &config, &sources, 300, true, &device);
+        let (_, report) = train_perception(&config, &sources, &options(60, 16, 1e-3), &device, &ProgressBar::hidden()).unwrap();
+        assert!(
+            report.overall.loss < 0.9 * before.loss,
+            "held-out loss {:.4} did not fall below 90% of the untrained {:.4}",
+            report.overall.loss,
+            before.loss
+        );
+    }
+
+    #[test]
+    fn dynamics_loss_falls_for_both_architectures() {
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), RobotKind::Jackal, EnvKind::Urban, 2500, Policy::Uniform);
+        let horizon = 5;
+        let src = Source::load(dir.path(), horizon).unwrap();
+        let meta = src.data.meta().clone();
+        for arch in [DynamicsArch::Mlp, DynamicsArch::Lstm] {
+            let config = DynamicsConfig::new(horizon, 2, 2, meta.action_low.clone(), meta.action_high.clone())
+                .with_arch(arch)
+                .with_hidden(if arch == DynamicsArch::Mlp { vec![64, 64] } else { vec![32] })
+                .with_state_scale(vec![1.0, 1.0])
+                .with_output_scale(pose_change_std(std::slice::from_ref(&src), horizon, 500));
+            let device = Device::flex();
+            let before = evaluate_dynamics(&config.init(&device), &config, &src, &src.val, &device);
+            let (_, report) = train_dynamics(&config, std::slice::from_ref(&src), &options(300, 64, 3e-3), &device, &ProgressBar::hidden())
+                .unwrap();
+            assert!(
+                report.validation.mse < 0.3 * before.mse,
+                "{arch:?}: held-out mse {:.5} vs untrained {:.5}",
+                report.validation.mse,
+                before.mse
+            );
+        }
+    }
 }

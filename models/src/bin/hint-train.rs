@@ -99,9 +99,9 @@ enum Command {
     },
     /// Train one robot's dynamics model on its own data.
     Dynamics {
-        /// Dataset directory of that robot.
-        #[arg(long)]
-        data: PathBuf,
+        /// Dataset directories, all of that one robot (e.g. a uniform and a correlated walk).
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
         /// Network: mlp (what the planners run) or lstm.
         #[arg(long, default_value = "mlp")]
         arch: DynamicsArch,
@@ -306,23 +306,29 @@ fn finish(c: &Common, what: &str, curve: &[train::CurvePoint], report: &serde_js
     Ok(())
 }
 
-fn dynamics(data: &Path, arch: DynamicsArch, c: &Common) -> Result<()> {
+fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
     if c.steps == Some(0) || c.batch_size == Some(0) {
         bail!("--steps and --batch-size must be at least 1");
     }
     prepare_out(&c.out, c.force)?;
-    let src = Source::load(data, c.horizon)?;
-    let meta = src.data.meta().clone();
-    let state_scale = state_std(&src);
+    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
+    let meta = sources[0].data.meta().clone();
+    for (d, s) in data.iter().zip(&sources) {
+        let m = s.data.meta();
+        if m.robot != meta.robot || m.action_names != meta.action_names || m.state_names != meta.state_names {
+            bail!("{} holds {} data; a dynamics model trains on one robot's data only ({})", d.display(), m.robot, meta.robot);
+        }
+    }
+    let state_scale = state_std(&sources[0]);
     let config = DynamicsConfig::new(c.horizon, meta.state_names.len(), meta.action_names.len(), meta.action_low.clone(), meta.action_high.clone())
         .with_arch(arch)
         .with_hidden(if arch == DynamicsArch::Mlp { vec![128, 128] } else { vec![64] })
         .with_state_scale(state_scale)
-        .with_output_scale(pose_change_std(std::slice::from_ref(&src), c.horizon, 4000));
+        .with_output_scale(pose_change_std(&sources, c.horizon, 4000));
     let o = options(c, 4000, 256, 1e-3, 0.0);
     let device = c.device.device();
     let pb = bar(&format!("dynamics {}", meta.robot));
-    let (model, report) = train::train_dynamics(&config, &src, &o, &device, &pb)?;
+    let (model, report) = train::train_dynamics(&config, &sources, &o, &device, &pb)?;
     pb.finish_and_clear();
     let metrics = json!({ "validation": report.validation });
     let manifest = ModelManifest {
@@ -341,7 +347,7 @@ fn dynamics(data: &Path, arch: DynamicsArch, c: &Common) -> Result<()> {
         pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
         image_shape: None,
         stack_previous: None,
-        datasets: vec![dataset_ref(data, &src)],
+        datasets: data.iter().zip(&sources).map(|(d, s)| dataset_ref(d, s)).collect(),
         commit: git_commit(),
         created_unix: now_unix(),
         training: summary(&o, c, report.seconds, report.samples_per_s),

@@ -230,6 +230,7 @@ mod tests {
         for t in d.window_starts() {
             let w = d.window(t, h);
             let mut p = Pose::default();
+            let mut yaw = 0.0f32;
             for k in 0..h {
                 if w.mask[k] == 0.0 {
                     assert!(w.mask[k..].iter().all(|&m| m == 0.0), "mask never comes back");

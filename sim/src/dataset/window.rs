@@ -4,7 +4,9 @@
 //! - `state` `s_t`,
 //! - `actions` `a_{t..t+H}` (`H * action_dim`, zeros where masked),
 //! - `pose_changes` `dp_h` for `h = 0..H`: the pose at `t+h+1` in the robot frame at `t`
-//!   (`H * 3` as `dx, dy, dyaw`; held at the last valid value where masked),
+//!   (`H * 3` as `dx, dy, dyaw`; held at the last valid value where masked). `dyaw` is the
+//!   *unwrapped* heading change (the sum of the per-step changes), so a robot that turns more
+//!   than half a circle within the horizon has a continuous target,
 //! - `collisions` `c_h`: 1 if the robot has collided at or before `t+h+1` (cumulative),
 //! - `mask` `m_h`: 1 while step `t+h+1` belongs to the same episode, 0 after it ended.
 //!
@@ -12,6 +14,7 @@
 //! with `mask = 1`. Rewards are `r_h = -c_h`.
 
 use super::reader::Dataset;
+use crate::geometry::wrap_angle;
 
 /// One training window (see the module docs for the layout).
 #[derive(Clone, Debug, PartialEq)]
@@ -80,6 +83,7 @@ impl Dataset {
         };
         let mut collided = false;
         let mut last = [0.0f32; 3];
+        let mut yaw = 0.0f32;
         for h in 0..horizon {
             let next = t + h + 1;
             let valid =
@@ -87,7 +91,8 @@ impl Dataset {
             if valid {
                 w.actions[h * a_dim..(h + 1) * a_dim].copy_from_slice(self.action(t + h));
                 let d = origin.relative(self.poses[next]);
-                last = [d.x, d.y, d.yaw];
+                yaw += wrap_angle(self.poses[next].yaw - self.poses[next - 1].yaw);
+                last = [d.x, d.y, yaw];
                 collided |= self.collisions[next];
                 w.mask[h] = 1.0;
             }
