@@ -51,7 +51,7 @@ if [ "$only" != perception ]; then
     collect "$robot" urban 20000 "$seed" uniform "$data/dyn-$robot-uniform"
     collect "$robot" urban 20000 "$((seed + 50))" correlated "$data/dyn-$robot-correlated"
     "$train" dynamics --force --out "$out/dynamics/$robot" \
-      --data "$data/dyn-$robot-uniform" "$data/dyn-$robot-correlated" --steps 6000 --seed 1
+      --data "$data/dyn-$robot-uniform" "$data/dyn-$robot-correlated" --steps 20000 --seed 1
   done
 fi
 

@@ -78,8 +78,10 @@ pub struct PoseMetrics {
     pub pose_rmse: Vec<f64>,
     /// RMSE of the yaw (radians) per horizon step.
     pub yaw_rmse: Vec<f64>,
-    /// Mean of the squared error over x, y, yaw and all steps (the training loss, unscaled).
+    /// Mean of the squared error over x, y, yaw and all steps (metres^2 and rad^2 mixed).
     pub mse: f64,
+    /// The training loss on these windows: squared errors divided by the model's output scale.
+    pub loss: f64,
     /// Windows evaluated.
     pub windows: usize,
 }

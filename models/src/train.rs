@@ -288,7 +288,7 @@ pub struct DynamicsBatch {
     pub actions: Tensor<3>,
     /// `[B, H, 3]` pose changes.
     pub targets: Tensor<3>,
-    /// `[B, H]` validity.
+    /// `[B, H]` validity (steps up to, not including, a collision).
     pub mask: Tensor<2>,
 }
 
@@ -303,7 +303,9 @@ pub fn dynamics_batch(config: &DynamicsConfig, sources: &[Source], starts: &[(us
         state.extend_from_slice(w.state);
         actions.extend_from_slice(&w.actions);
         targets.extend_from_slice(&w.pose_changes);
-        mask.extend_from_slice(&w.mask);
+        // A collision stops the robot against the obstacle: that step's motion is not the
+        // robot's dynamics, so it (and anything after it) is left out.
+        mask.extend(w.mask.iter().zip(&w.collisions).map(|(m, c)| m * (1.0 - c)));
     }
     DynamicsBatch {
         state: Tensor::from_data(TensorData::new(state, [b, s]), device),
@@ -357,6 +359,8 @@ fn pose_metrics(
     let h = config.horizon;
     let (mut pos, mut yaw, mut counts) = (vec![0.0f64; h], vec![0.0f64; h], vec![0usize; h]);
     let mut sq_total = 0.0;
+    let mut scaled_total = 0.0;
+    let scale = config.output_scale.map(f64::from);
     for chunk in starts.chunks(512) {
         let b = dynamics_batch(config, sources, chunk, device);
         let pred = values(model.forward(b.state, b.actions));
@@ -372,6 +376,7 @@ fn pose_metrics(
             pos[k] += dx * dx + dy * dy;
             yaw[k] += dyaw * dyaw;
             sq_total += dx * dx + dy * dy + dyaw * dyaw;
+            scaled_total += (dx / scale[0]).powi(2) + (dy / scale[1]).powi(2) + (dyaw / scale[2]).powi(2);
             counts[k] += 1;
         }
     }
@@ -380,6 +385,7 @@ fn pose_metrics(
         pose_rmse: pos.iter().zip(&counts).map(|(s, &c)| (s / c.max(1) as f64).sqrt()).collect(),
         yaw_rmse: yaw.iter().zip(&counts).map(|(s, &c)| (s / c.max(1) as f64).sqrt()).collect(),
         mse: sq_total / (3 * n.max(1)) as f64,
+        loss: scaled_total / (3 * n.max(1)) as f64,
         windows: starts.len(),
     }
 }
@@ -429,7 +435,7 @@ pub fn train_dynamics(
             let train_loss = loss_sum / loss_n as f64;
             let msg = format!("loss {train_loss:.5} val rmse@H {:.3} m", m.pose_rmse.last().copied().unwrap_or(0.0));
             log_progress(pb, step, o.steps, msg);
-            curve.push(CurvePoint { step, train_loss, val_loss: Some(m.mse) });
+            curve.push(CurvePoint { step, train_loss, val_loss: Some(m.loss) });
             (loss_sum, loss_n) = (0.0, 0);
         }
         pb.inc(1);
@@ -504,10 +510,10 @@ mod tests {
             let (_, report) = train_dynamics(&config, std::slice::from_ref(&src), &options(300, 64, 3e-3), &device, &ProgressBar::hidden())
                 .unwrap();
             assert!(
-                report.validation.mse < 0.3 * before.mse,
+                report.validation.loss < 0.3 * before.loss,
                 "{arch:?}: held-out mse {:.5} vs untrained {:.5}",
-                report.validation.mse,
-                before.mse
+                report.validation.loss,
+                before.loss
             );
         }
     }
