@@ -34,9 +34,16 @@ impl Source {
     /// # Errors
     /// When the dataset does not load, or has no training windows.
     pub fn load(dir: &Path, horizon: usize) -> Result<Self> {
-        let data = Dataset::load(dir).with_context(|| format!("loading dataset {}", dir.display()))?;
+        let data =
+            Dataset::load(dir).with_context(|| format!("loading dataset {}", dir.display()))?;
         let name = format!("{}-{}", data.meta().robot, data.meta().env);
-        let mut s = Source { name, train_collision: Vec::new(), train_free: Vec::new(), val: Vec::new(), data };
+        let mut s = Source {
+            name,
+            train_collision: Vec::new(),
+            train_free: Vec::new(),
+            val: Vec::new(),
+            data,
+        };
         for t in s.data.window_starts() {
             if s.data.episodes[t] % HOLDOUT == HOLDOUT - 1 {
                 s.val.push(t);
@@ -64,10 +71,11 @@ impl Source {
     /// collision (when there are any).
     pub fn sample_train(&self, collision_fraction: f32, rng: &mut impl rand::Rng) -> usize {
         let want_collision = rng.random::<f32>() < collision_fraction;
-        let pool = match (want_collision, self.train_collision.is_empty(), self.train_free.is_empty()) {
-            (true, false, _) | (false, false, true) => &self.train_collision,
-            _ => &self.train_free,
-        };
+        let pool =
+            match (want_collision, self.train_collision.is_empty(), self.train_free.is_empty()) {
+                (true, false, _) | (false, false, true) => &self.train_collision,
+                _ => &self.train_free,
+            };
         pool[rng.random_range(0..pool.len())]
     }
 }
@@ -93,7 +101,15 @@ impl SourceSampler {
         }
         let total: f32 = r.iter().sum();
         let mut acc = 0.0;
-        Ok(Self { cumulative: r.iter().map(|v| { acc += v / total; acc }).collect() })
+        Ok(Self {
+            cumulative: r
+                .iter()
+                .map(|v| {
+                    acc += v / total;
+                    acc
+                })
+                .collect(),
+        })
     }
 
     /// Index of the next source.

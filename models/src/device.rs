@@ -4,7 +4,9 @@ use burn::prelude::*;
 use burn::tensor::DeviceKind;
 
 /// Where to train or evaluate.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(
+    Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum DeviceChoice {
     /// burn's flex backend on the CPU (all cores).

@@ -83,13 +83,25 @@ impl DynamicsConfig {
             return Err("horizon and action_dim must be at least 1".into());
         }
         if self.action_low.len() != self.action_dim || self.action_high.len() != self.action_dim {
-            return Err(format!("action_low and action_high must have action_dim ({}) entries", self.action_dim));
+            return Err(format!(
+                "action_low and action_high must have action_dim ({}) entries",
+                self.action_dim
+            ));
         }
-        if self.action_low.iter().zip(&self.action_high).any(|(l, h)| !(h > l)) {
+        if self
+            .action_low
+            .iter()
+            .zip(&self.action_high)
+            .any(|(l, h)| l.is_nan() || h.is_nan() || h <= l)
+        {
             return Err("every action_high must exceed its action_low".into());
         }
         if self.state_scale.len() != self.state_dim {
-            return Err(format!("state_scale has {} entries, state_dim is {}", self.state_scale.len(), self.state_dim));
+            return Err(format!(
+                "state_scale has {} entries, state_dim is {}",
+                self.state_scale.len(),
+                self.state_dim
+            ));
         }
         if self.hidden.is_empty() || (self.arch == DynamicsArch::Lstm && self.hidden.len() != 1) {
             return Err("hidden must have one width per layer (exactly one for lstm)".into());
@@ -155,8 +167,11 @@ impl Normalisation {
     fn tensors(self, device: &Device) -> NormTensors {
         let t = |v: Vec<f32>| {
             let n = v.len();
-            burn::module::Param::from_tensor(Tensor::<1>::from_data(TensorData::new(v, [n]), device))
-                .set_require_grad(false)
+            burn::module::Param::from_tensor(Tensor::<1>::from_data(
+                TensorData::new(v, [n]),
+                device,
+            ))
+            .set_require_grad(false)
         };
         NormTensors {
             action_mid: t(self.action_mid),
@@ -214,7 +229,8 @@ impl DynamicsModel {
                 let hidden = lstm.hidden_size();
                 let s = state.unwrap_or_else(|| Tensor::zeros([batch, 1], &actions.device()));
                 let hc = init.forward(s);
-                let (mut h, mut c) = (hc.clone().narrow(1, 0, hidden), hc.narrow(1, hidden, hidden));
+                let (mut h, mut c) =
+                    (hc.clone().narrow(1, 0, hidden), hc.narrow(1, hidden, hidden));
                 let mut outs = Vec::with_capacity(horizon);
                 for t in 0..horizon {
                     let at: Tensor<2> = actions.clone().narrow(1, t, 1).squeeze_dim(1);

@@ -71,10 +71,17 @@ impl PerceptionConfig {
             return Err("horizon must be at least 1".into());
         }
         if self.conv_channels.len() != 3 {
-            return Err(format!("conv_channels must have 3 entries, has {}", self.conv_channels.len()));
+            return Err(format!(
+                "conv_channels must have 3 entries, has {}",
+                self.conv_channels.len()
+            ));
         }
         if self.dense.is_empty() || *self.dense.last().expect("non-empty") != 2 * self.lstm_hidden {
-            return Err(format!("the last of dense {:?} must be 2 * lstm_hidden ({})", self.dense, 2 * self.lstm_hidden));
+            return Err(format!(
+                "the last of dense {:?} must be 2 * lstm_hidden ({})",
+                self.dense,
+                2 * self.lstm_hidden
+            ));
         }
         if self.pose_embed.is_empty() {
             return Err("pose_embed must have at least one layer".into());
@@ -94,7 +101,9 @@ impl PerceptionConfig {
             panic!("invalid perception config: {e}");
         }
         let c = &self.conv_channels;
-        let conv = |i: usize, o: usize, k: usize| Conv2dConfig::new([i, o], [k, k]).with_stride([2, 2]).init(device);
+        let conv = |i: usize, o: usize, k: usize| {
+            Conv2dConfig::new([i, o], [k, k]).with_stride([2, 2]).init(device)
+        };
         let [h, w] = self.conv_output_hw();
         let mut dense = Vec::new();
         let mut width = c[2] * h * w;

@@ -49,7 +49,11 @@ pub fn training_curve(path: &Path, title: &str, curve: &[CurvePoint]) -> Result<
     let (lo, hi) = if values.is_empty() { (1e-3, 1.0) } else { (lo * 0.8, hi * 1.25) };
     let max_step = curve.last().map_or(1, |p| p.step).max(1);
     let mut builder = ChartBuilder::on(&root);
-    builder.margin(20).x_label_area_size(if text { 40 } else { 5 }).y_label_area_size(if text { 60 } else { 5 });
+    builder.margin(20).x_label_area_size(if text { 40 } else { 5 }).y_label_area_size(if text {
+        60
+    } else {
+        5
+    });
     if text {
         builder.caption(title, ("sans-serif", 22));
     }
@@ -65,12 +69,16 @@ pub fn training_curve(path: &Path, title: &str, curve: &[CurvePoint]) -> Result<
             .map_err(|e| anyhow!("{}: {e}", path.display()))?;
     }
     let train: Vec<(usize, f64)> = curve.iter().map(|p| (p.step, p.train_loss)).collect();
-    let val: Vec<(usize, f64)> = curve.iter().filter_map(|p| p.val_loss.map(|v| (p.step, v))).collect();
-    let s = chart.draw_series(LineSeries::new(train, BLUE.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
+    let val: Vec<(usize, f64)> =
+        curve.iter().filter_map(|p| p.val_loss.map(|v| (p.step, v))).collect();
+    let s = chart
+        .draw_series(LineSeries::new(train, BLUE.stroke_width(2)))
+        .map_err(|e| anyhow!("{e}"))?;
     if text {
         s.label("train").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], BLUE));
     }
-    let s = chart.draw_series(LineSeries::new(val, RED.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
+    let s =
+        chart.draw_series(LineSeries::new(val, RED.stroke_width(2))).map_err(|e| anyhow!("{e}"))?;
     if text {
         s.label("validation").legend(|(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], RED));
         chart

@@ -177,24 +177,42 @@ fn write(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
 pub fn read_manifest(dir: &Path) -> Result<ModelManifest, ModelError> {
     let path = dir.join(MANIFEST);
     let bytes = read(&path)?;
-    let m: ModelManifest = serde_json::from_slice(&bytes)
-        .map_err(|e| ModelError::invalid(&path, format!("does not parse as a model manifest: {e}")))?;
+    let m: ModelManifest = serde_json::from_slice(&bytes).map_err(|e| {
+        ModelError::invalid(&path, format!("does not parse as a model manifest: {e}"))
+    })?;
     if m.format != FORMAT {
-        return Err(ModelError::invalid(&path, format!("format is '{}', expected '{FORMAT}'", m.format)));
+        return Err(ModelError::invalid(
+            &path,
+            format!("format is '{}', expected '{FORMAT}'", m.format),
+        ));
     }
     if m.format_version != FORMAT_VERSION {
         return Err(ModelError::invalid(
             &path,
-            format!("format_version {} is not supported (this build reads {FORMAT_VERSION})", m.format_version),
+            format!(
+                "format_version {} is not supported (this build reads {FORMAT_VERSION})",
+                m.format_version
+            ),
         ));
     }
     if m.pose_names != ["dx", "dy", "dyaw"] {
-        return Err(ModelError::invalid(&path, format!("pose_names {:?} must be [dx, dy, dyaw]", m.pose_names)));
+        return Err(ModelError::invalid(
+            &path,
+            format!("pose_names {:?} must be [dx, dy, dyaw]", m.pose_names),
+        ));
     }
     if m.kind == ModelKind::Dynamics {
         let n = m.action_names.len();
-        if m.robot.is_none() || m.dt.is_none() || n == 0 || m.action_low.len() != n || m.action_high.len() != n {
-            return Err(ModelError::invalid(&path, "a dynamics manifest needs robot, dt, and one bound per action"));
+        if m.robot.is_none()
+            || m.dt.is_none()
+            || n == 0
+            || m.action_low.len() != n
+            || m.action_high.len() != n
+        {
+            return Err(ModelError::invalid(
+                &path,
+                "a dynamics manifest needs robot, dt, and one bound per action",
+            ));
         }
     }
     Ok(m)
@@ -204,16 +222,21 @@ fn read_config<C: Config>(dir: &Path) -> Result<C, ModelError> {
     let path = dir.join(CONFIG);
     let bytes = read(&path)?;
     let text = String::from_utf8(bytes).map_err(|_| ModelError::invalid(&path, "is not UTF-8"))?;
-    C::load_binary(text.as_bytes()).map_err(|e| ModelError::invalid(&path, format!("does not parse: {e}")))
+    C::load_binary(text.as_bytes())
+        .map_err(|e| ModelError::invalid(&path, format!("does not parse: {e}")))
 }
 
 fn read_weights(dir: &Path, manifest: &ModelManifest) -> Result<TensorMap, ModelError> {
     let path = dir.join(WEIGHTS);
     let bytes = read(&path)?;
     let tensors = weights::decode(&bytes).map_err(|m| ModelError::invalid(&path, m))?;
-    let shapes: BTreeMap<String, Vec<usize>> = tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
+    let shapes: BTreeMap<String, Vec<usize>> =
+        tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
     if shapes != manifest.tensors {
-        return Err(ModelError::invalid(&path, "tensor names or shapes differ from manifest.json's tensors"));
+        return Err(ModelError::invalid(
+            &path,
+            "tensor names or shapes differ from manifest.json's tensors",
+        ));
     }
     Ok(tensors)
 }
@@ -252,9 +275,9 @@ pub struct LoadedDynamics {
 #[derive(Debug)]
 pub enum LoadedModel {
     /// A perception model.
-    Perception(LoadedPerception),
+    Perception(Box<LoadedPerception>),
     /// A dynamics model.
-    Dynamics(LoadedDynamics),
+    Dynamics(Box<LoadedDynamics>),
 }
 
 /// Loads whichever kind of model `dir` holds.
@@ -263,8 +286,8 @@ pub enum LoadedModel {
 /// [`ModelError`] naming the file and what is wrong.
 pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel, ModelError> {
     Ok(match read_manifest(dir)?.kind {
-        ModelKind::Perception => LoadedModel::Perception(load_perception(dir, device)?),
-        ModelKind::Dynamics => LoadedModel::Dynamics(load_dynamics(dir, device)?),
+        ModelKind::Perception => LoadedModel::Perception(Box::new(load_perception(dir, device)?)),
+        ModelKind::Dynamics => LoadedModel::Dynamics(Box::new(load_dynamics(dir, device)?)),
     })
 }
 
@@ -276,15 +299,27 @@ pub fn load_perception(dir: &Path, device: &Device) -> Result<LoadedPerception, 
     let manifest = read_manifest(dir)?;
     let mpath = dir.join(MANIFEST);
     if manifest.kind != ModelKind::Perception {
-        return Err(ModelError::invalid(&mpath, format!("kind is {:?}, expected perception", manifest.kind)));
+        return Err(ModelError::invalid(
+            &mpath,
+            format!("kind is {:?}, expected perception", manifest.kind),
+        ));
     }
     let config: PerceptionConfig = read_config(dir)?;
     config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
-    if config.horizon != manifest.horizon || Some(config.stack_previous) != manifest.stack_previous {
-        return Err(ModelError::invalid(&mpath, "horizon or stack_previous differs from config.json"));
+    if config.horizon != manifest.horizon || Some(config.stack_previous) != manifest.stack_previous
+    {
+        return Err(ModelError::invalid(
+            &mpath,
+            "horizon or stack_previous differs from config.json",
+        ));
     }
-    if manifest.image_shape != Some([hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS]) {
-        return Err(ModelError::invalid(&mpath, format!("image_shape {:?} must be [54, 96, 3]", manifest.image_shape)));
+    if manifest.image_shape
+        != Some([hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS])
+    {
+        return Err(ModelError::invalid(
+            &mpath,
+            format!("image_shape {:?} must be [54, 96, 3]", manifest.image_shape),
+        ));
     }
     let tensors = read_weights(dir, &manifest)?;
     let model = weights::perception_from(&config, &tensors, device)
@@ -300,7 +335,10 @@ pub fn load_dynamics(dir: &Path, device: &Device) -> Result<LoadedDynamics, Mode
     let manifest = read_manifest(dir)?;
     let mpath = dir.join(MANIFEST);
     if manifest.kind != ModelKind::Dynamics {
-        return Err(ModelError::invalid(&mpath, format!("kind is {:?}, expected dynamics", manifest.kind)));
+        return Err(ModelError::invalid(
+            &mpath,
+            format!("kind is {:?}, expected dynamics", manifest.kind),
+        ));
     }
     let config: DynamicsConfig = read_config(dir)?;
     config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
@@ -310,11 +348,14 @@ pub fn load_dynamics(dir: &Path, device: &Device) -> Result<LoadedDynamics, Mode
         || config.action_low != manifest.action_low
         || config.action_high != manifest.action_high
     {
-        return Err(ModelError::invalid(&mpath, "horizon, action or state layout differs from config.json"));
+        return Err(ModelError::invalid(
+            &mpath,
+            "horizon, action or state layout differs from config.json",
+        ));
     }
     let tensors = read_weights(dir, &manifest)?;
-    let model =
-        weights::dynamics_from(&config, &tensors, device).map_err(|m| ModelError::invalid(&dir.join(WEIGHTS), m))?;
+    let model = weights::dynamics_from(&config, &tensors, device)
+        .map_err(|m| ModelError::invalid(&dir.join(WEIGHTS), m))?;
     Ok(LoadedDynamics { dir: dir.to_path_buf(), manifest, config, tensors, model })
 }
 
@@ -329,7 +370,8 @@ pub fn save_model<C: Config>(
     config: &C,
     tensors: &[NamedTensor],
 ) -> Result<ModelManifest, ModelError> {
-    std::fs::create_dir_all(dir).map_err(|e| ModelError::Io { path: dir.to_path_buf(), source: e })?;
+    std::fs::create_dir_all(dir)
+        .map_err(|e| ModelError::Io { path: dir.to_path_buf(), source: e })?;
     manifest.tensors = tensors.iter().map(|t| (t.name.clone(), t.shape.clone())).collect();
     let mut info = std::collections::HashMap::new();
     info.insert("format".to_string(), FORMAT.to_string());
@@ -360,17 +402,23 @@ impl ModelRepository {
     pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
         let perception = load_perception(&dir.join("perception"), device)?;
         let ddir = dir.join("dynamics");
-        let entries = std::fs::read_dir(&ddir).map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
+        let entries = std::fs::read_dir(&ddir)
+            .map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
         let mut dynamics = BTreeMap::new();
-        let mut names: Vec<PathBuf> = entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        let mut names: Vec<PathBuf> =
+            entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
         names.sort();
         for path in names {
-            let robot = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let robot =
+                path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             let m = load_dynamics(&path, device)?;
             if m.manifest.robot.as_deref() != Some(robot.as_str()) {
                 return Err(ModelError::invalid(
                     &path.join(MANIFEST),
-                    format!("robot is {:?} but the directory is dynamics/{robot}", m.manifest.robot),
+                    format!(
+                        "robot is {:?} but the directory is dynamics/{robot}",
+                        m.manifest.robot
+                    ),
                 ));
             }
             dynamics.insert(robot, m);
@@ -414,7 +462,8 @@ mod tests {
     }
 
     fn dynamics_parts() -> (DynamicsConfig, ModelManifest) {
-        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0]).with_state_scale(vec![1.0, 2.0]);
+        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
+            .with_state_scale(vec![1.0, 2.0]);
         let manifest = ModelManifest {
             kind: ModelKind::Dynamics,
             horizon: 4,
@@ -449,7 +498,8 @@ mod tests {
             let config = PerceptionConfig::new().with_horizon(5).with_stack_previous(stack);
             let model = config.init(&device);
             let path = dir.path().join(format!("p{stack}"));
-            save_model(&path, perception_manifest(&config), &config, &perception_tensors(&model)).unwrap();
+            save_model(&path, perception_manifest(&config), &config, &perception_tensors(&model))
+                .unwrap();
             let loaded = load_perception(&path, &device).unwrap();
             assert_eq!(loaded.config, config);
             let (img, dp) = inputs(&device, 5, config.in_channels());
@@ -465,14 +515,28 @@ mod tests {
         let device = Device::flex();
         let (config, manifest) = dynamics_parts();
         for arch in [crate::dynamics::DynamicsArch::Mlp, crate::dynamics::DynamicsArch::Lstm] {
-            let config = config.clone().with_arch(arch).with_hidden(if arch == crate::dynamics::DynamicsArch::Mlp { vec![16, 16] } else { vec![8] });
+            let config = config.clone().with_arch(arch).with_hidden(
+                if arch == crate::dynamics::DynamicsArch::Mlp { vec![16, 16] } else { vec![8] },
+            );
             let model = config.init(&device);
             let path = dir.path().join(format!("{arch:?}"));
             save_model(&path, manifest.clone(), &config, &dynamics_tensors(&model)).unwrap();
             let loaded = load_dynamics(&path, &device).unwrap();
-            let s = Tensor::<2>::from_data(TensorData::new(vec![0.3f32, -0.2, 0.9, 0.1], [2, 2]), &device);
-            let a = Tensor::<3>::from_data(TensorData::new((0..16).map(|i| (i as f32 * 0.3).cos()).collect::<Vec<f32>>(), [2, 4, 2]), &device);
-            assert_eq!(values(model.forward(s.clone(), a.clone())), values(loaded.model.forward(s, a)));
+            let s = Tensor::<2>::from_data(
+                TensorData::new(vec![0.3f32, -0.2, 0.9, 0.1], [2, 2]),
+                &device,
+            );
+            let a = Tensor::<3>::from_data(
+                TensorData::new(
+                    (0..16).map(|i| (i as f32 * 0.3).cos()).collect::<Vec<f32>>(),
+                    [2, 4, 2],
+                ),
+                &device,
+            );
+            assert_eq!(
+                values(model.forward(s.clone(), a.clone())),
+                values(loaded.model.forward(s, a))
+            );
         }
     }
 
@@ -529,9 +593,15 @@ mod tests {
 
         // Wrong kind, unsupported version, bad JSON, missing file.
         let d = copy("kind");
-        assert!(load_perception(&d, &device).unwrap_err().to_string().contains("expected perception"));
+        assert!(
+            load_perception(&d, &device).unwrap_err().to_string().contains("expected perception")
+        );
         let text = std::fs::read_to_string(d.join(MANIFEST)).unwrap();
-        std::fs::write(d.join(MANIFEST), text.replace("\"format_version\": 1", "\"format_version\": 7")).unwrap();
+        std::fs::write(
+            d.join(MANIFEST),
+            text.replace("\"format_version\": 1", "\"format_version\": 7"),
+        )
+        .unwrap();
         assert!(err(&d).contains("format_version 7"), "{}", err(&d));
         std::fs::write(d.join(MANIFEST), "[").unwrap();
         assert!(err(&d).contains("manifest.json"));
@@ -543,8 +613,20 @@ mod tests {
         // The repository refuses a dynamics model filed under another robot's name.
         let repo = dir.path().join("repo");
         let pconfig = PerceptionConfig::new().with_horizon(4);
-        save_model(&repo.join("perception"), perception_manifest(&pconfig), &pconfig, &perception_tensors(&pconfig.init(&device))).unwrap();
-        save_model(&repo.join("dynamics").join("kobuki"), manifest, &config, &dynamics_tensors(&model)).unwrap();
+        save_model(
+            &repo.join("perception"),
+            perception_manifest(&pconfig),
+            &pconfig,
+            &perception_tensors(&pconfig.init(&device)),
+        )
+        .unwrap();
+        save_model(
+            &repo.join("dynamics").join("kobuki"),
+            manifest,
+            &config,
+            &dynamics_tensors(&model),
+        )
+        .unwrap();
         let e = ModelRepository::load(&repo, &device).unwrap_err().to_string();
         assert!(e.contains("dynamics/kobuki"), "{e}");
     }

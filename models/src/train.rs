@@ -102,8 +102,12 @@ fn log_progress(pb: &ProgressBar, step: usize, steps: usize, msg: String) {
 
 fn adam(o: &TrainOptions) -> burn::optim::ModuleOptimizer {
     AdamConfig::new()
-        .with_weight_decay((o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32)))
-        .with_grad_clipping((o.grad_clip > 0.0).then_some(GradientClippingConfig::Norm(o.grad_clip as f32)))
+        .with_weight_decay(
+            (o.weight_decay > 0.0).then(|| WeightDecayConfig::new(o.weight_decay as f32)),
+        )
+        .with_grad_clipping(
+            (o.grad_clip > 0.0).then_some(GradientClippingConfig::Norm(o.grad_clip as f32)),
+        )
         .init()
 }
 
@@ -113,7 +117,8 @@ fn scalar(t: Tensor<1>) -> f64 {
 
 /// Masked mean sigmoid cross-entropy of `logits` against `labels`.
 pub fn masked_bce(logits: Tensor<2>, labels: Tensor<2>, mask: Tensor<2>) -> Tensor<1> {
-    let per = logits.clone().clamp_min(0.0) - logits.clone() * labels + logits.abs().neg().exp().log1p();
+    let per =
+        logits.clone().clamp_min(0.0) - logits.clone() * labels + logits.abs().neg().exp().log1p();
     (per * mask.clone()).sum() / mask.sum().clamp_min(1.0)
 }
 
@@ -130,11 +135,16 @@ pub struct PerceptionBatch {
 }
 
 /// Builds a batch from `(source, window start)` pairs.
-pub fn perception_batch(config: &PerceptionConfig, items: &[(&Source, usize)], device: &Device) -> PerceptionBatch {
+pub fn perception_batch(
+    config: &PerceptionConfig,
+    items: &[(&Source, usize)],
+    device: &Device,
+) -> PerceptionBatch {
     let h = config.horizon;
     let b = items.len();
     let mut frames = Vec::with_capacity(b * 2);
-    let (mut dp, mut labels, mut mask) = (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
+    let (mut dp, mut labels, mut mask) =
+        (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
     for (src, t) in items {
         let w = src.data.window(*t, h);
         frames.push(w.image);
@@ -151,7 +161,10 @@ pub fn perception_batch(config: &PerceptionConfig, items: &[(&Source, usize)], d
     images_to_chw(&frames, config.in_channels(), &mut pixels);
     let [ih, iw] = crate::perception::IMAGE_HW;
     PerceptionBatch {
-        images: Tensor::from_data(TensorData::new(pixels, [b, config.in_channels(), ih, iw]), device),
+        images: Tensor::from_data(
+            TensorData::new(pixels, [b, config.in_channels(), ih, iw]),
+            device,
+        ),
         pose_changes: Tensor::from_data(TensorData::new(dp, [b, h, 3]), device),
         labels: Tensor::from_data(TensorData::new(labels, [b, h]), device),
         mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
@@ -178,7 +191,7 @@ pub fn predict_collisions(
         let items: Vec<(&Source, usize)> = chunk.iter().map(|&t| (src, t)).collect();
         let batch = perception_batch(config, &items, device);
         let p = values(sigmoid(model.forward(batch.images, batch.pose_changes)));
-        
+
         let l = values(batch.labels);
         let m = values(batch.mask);
         for i in 0..p.len() {
@@ -254,7 +267,8 @@ pub fn train_perception(
         let validate = step == o.steps || (o.val_every > 0 && step % o.val_every == 0);
         if validate {
             let valid = model.valid();
-            let (_, overall) = evaluate_perception(&valid, config, sources, o.val_windows, true, device);
+            let (_, overall) =
+                evaluate_perception(&valid, config, sources, o.val_windows, true, device);
             let train_loss = loss_sum / loss_n as f64;
             let msg = format!(
                 "loss {train_loss:.4} val {:.4} auc {:.3}",
@@ -269,7 +283,8 @@ pub fn train_perception(
     }
     let seconds = start.elapsed().as_secs_f64();
     let model = model.valid();
-    let (per_source, overall) = evaluate_perception(&model, config, sources, o.final_val_windows, true, device);
+    let (per_source, overall) =
+        evaluate_perception(&model, config, sources, o.final_val_windows, true, device);
     let report = PerceptionReport {
         curve,
         per_source,
@@ -293,11 +308,20 @@ pub struct DynamicsBatch {
 }
 
 /// Builds a dynamics batch from `(source index, window start)` pairs.
-pub fn dynamics_batch(config: &DynamicsConfig, sources: &[Source], starts: &[(usize, usize)], device: &Device) -> DynamicsBatch {
+pub fn dynamics_batch(
+    config: &DynamicsConfig,
+    sources: &[Source],
+    starts: &[(usize, usize)],
+    device: &Device,
+) -> DynamicsBatch {
     let (h, a, s) = (config.horizon, config.action_dim, config.state_dim);
     let b = starts.len();
-    let (mut state, mut actions, mut targets, mut mask) =
-        (Vec::with_capacity(b * s), Vec::with_capacity(b * h * a), Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h));
+    let (mut state, mut actions, mut targets, mut mask) = (
+        Vec::with_capacity(b * s),
+        Vec::with_capacity(b * h * a),
+        Vec::with_capacity(b * h * 3),
+        Vec::with_capacity(b * h),
+    );
     for &(i, t) in starts {
         let w = sources[i].data.window(t, h);
         state.extend_from_slice(w.state);
@@ -316,9 +340,16 @@ pub fn dynamics_batch(config: &DynamicsConfig, sources: &[Source], starts: &[(us
 }
 
 /// Masked mean squared error of scaled pose changes (each component divided by `scale`).
-pub fn masked_pose_mse(pred: Tensor<3>, targets: Tensor<3>, mask: Tensor<2>, scale: [f32; 3]) -> Tensor<1> {
+pub fn masked_pose_mse(
+    pred: Tensor<3>,
+    targets: Tensor<3>,
+    mask: Tensor<2>,
+    scale: [f32; 3],
+) -> Tensor<1> {
     let device = pred.device();
-    let inv: Tensor<3> = Tensor::<1>::from_data(TensorData::new(scale.map(|s| 1.0 / s).to_vec(), [3]), &device).reshape([1, 1, 3]);
+    let inv: Tensor<3> =
+        Tensor::<1>::from_data(TensorData::new(scale.map(|s| 1.0 / s).to_vec(), [3]), &device)
+            .reshape([1, 1, 3]);
     let err = (pred - targets) * inv;
     let m: Tensor<3> = mask.clone().unsqueeze_dim(2);
     (err.powi_scalar(2) * m).sum() / (mask.sum() * 3.0).clamp_min(1.0)
@@ -371,12 +402,16 @@ fn pose_metrics(
                 continue;
             }
             let k = i % h;
-            let (dx, dy) = ((pred[i * 3] - target[i * 3]) as f64, (pred[i * 3 + 1] - target[i * 3 + 1]) as f64);
+            let (dx, dy) = (
+                (pred[i * 3] - target[i * 3]) as f64,
+                (pred[i * 3 + 1] - target[i * 3 + 1]) as f64,
+            );
             let dyaw = (pred[i * 3 + 2] - target[i * 3 + 2]) as f64;
             pos[k] += dx * dx + dy * dy;
             yaw[k] += dyaw * dyaw;
             sq_total += dx * dx + dy * dy + dyaw * dyaw;
-            scaled_total += (dx / scale[0]).powi(2) + (dy / scale[1]).powi(2) + (dyaw / scale[2]).powi(2);
+            scaled_total +=
+                (dx / scale[0]).powi(2) + (dy / scale[1]).powi(2) + (dyaw / scale[2]).powi(2);
             counts[k] += 1;
         }
     }
@@ -415,14 +450,16 @@ pub fn train_dynamics(
     Device::seed(&train_device, o.seed);
     let mut model = config.init(&train_device);
     let mut optim = adam(o);
-    let val: Vec<Vec<usize>> = sources.iter().map(|s| evenly(&s.val, o.val_windows / sources.len().max(1))).collect();
+    let val: Vec<Vec<usize>> =
+        sources.iter().map(|s| evenly(&s.val, o.val_windows / sources.len().max(1))).collect();
     let mut curve = Vec::new();
     let (mut loss_sum, mut loss_n) = (0.0, 0usize);
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let picks: Vec<(usize, usize)> =
-            (0..o.batch_size).map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())]).collect();
+        let picks: Vec<(usize, usize)> = (0..o.batch_size)
+            .map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())])
+            .collect();
         let b = dynamics_batch(config, sources, &picks, &train_device);
         let pred = model.forward(b.state, b.actions);
         let loss = masked_pose_mse(pred, b.targets, b.mask, config.output_scale);
@@ -433,7 +470,10 @@ pub fn train_dynamics(
         if step == o.steps || (o.val_every > 0 && step % o.val_every == 0) {
             let m = evaluate_dynamics_all(&model.valid(), config, sources, &val, device);
             let train_loss = loss_sum / loss_n as f64;
-            let msg = format!("loss {train_loss:.5} val rmse@H {:.3} m", m.pose_rmse.last().copied().unwrap_or(0.0));
+            let msg = format!(
+                "loss {train_loss:.5} val rmse@H {:.3} m",
+                m.pose_rmse.last().copied().unwrap_or(0.0)
+            );
             log_progress(pb, step, o.steps, msg);
             curve.push(CurvePoint { step, train_loss, val_loss: Some(m.loss) });
             (loss_sum, loss_n) = (0.0, 0);
@@ -442,9 +482,18 @@ pub fn train_dynamics(
     }
     let seconds = start.elapsed().as_secs_f64();
     let model = model.valid();
-    let final_val: Vec<Vec<usize>> = sources.iter().map(|s| evenly(&s.val, o.final_val_windows)).collect();
+    let final_val: Vec<Vec<usize>> =
+        sources.iter().map(|s| evenly(&s.val, o.final_val_windows)).collect();
     let validation = evaluate_dynamics_all(&model, config, sources, &final_val, device);
-    Ok((model, DynamicsReport { curve, validation, seconds, samples_per_s: (o.steps * o.batch_size) as f64 / seconds }))
+    Ok((
+        model,
+        DynamicsReport {
+            curve,
+            validation,
+            seconds,
+            samples_per_s: (o.steps * o.batch_size) as f64 / seconds,
+        },
+    ))
 }
 
 #[cfg(test)]
@@ -483,7 +532,14 @@ mod tests {
         let device = Device::flex();
         let model = config.init(&device);
         let (_, before) = evaluate_perception(&model, &config, &sources, 300, true, &device);
-        let (_, report) = train_perception(&config, &sources, &options(60, 16, 1e-3), &device, &ProgressBar::hidden()).unwrap();
+        let (_, report) = train_perception(
+            &config,
+            &sources,
+            &options(60, 16, 1e-3),
+            &device,
+            &ProgressBar::hidden(),
+        )
+        .unwrap();
         assert!(
             report.overall.loss < 0.9 * before.loss,
             "held-out loss {:.4} did not fall below 90% of the untrained {:.4}",
@@ -500,15 +556,31 @@ mod tests {
         let src = Source::load(dir.path(), horizon).unwrap();
         let meta = src.data.meta().clone();
         for arch in [DynamicsArch::Mlp, DynamicsArch::Lstm] {
-            let config = DynamicsConfig::new(horizon, 2, 2, meta.action_low.clone(), meta.action_high.clone())
-                .with_arch(arch)
-                .with_hidden(if arch == DynamicsArch::Mlp { vec![64, 64] } else { vec![32] })
-                .with_state_scale(vec![1.0, 1.0])
-                .with_output_scale(pose_change_std(std::slice::from_ref(&src), horizon, 500));
+            let config = DynamicsConfig::new(
+                horizon,
+                2,
+                2,
+                meta.action_low.clone(),
+                meta.action_high.clone(),
+            )
+            .with_arch(arch)
+            .with_hidden(if arch == DynamicsArch::Mlp { vec![64, 64] } else { vec![32] })
+            .with_state_scale(vec![1.0, 1.0])
+            .with_output_scale(pose_change_std(
+                std::slice::from_ref(&src),
+                horizon,
+                500,
+            ));
             let device = Device::flex();
             let before = evaluate_dynamics(&config.init(&device), &config, &src, &src.val, &device);
-            let (_, report) = train_dynamics(&config, std::slice::from_ref(&src), &options(300, 64, 3e-3), &device, &ProgressBar::hidden())
-                .unwrap();
+            let (_, report) = train_dynamics(
+                &config,
+                std::slice::from_ref(&src),
+                &options(300, 64, 3e-3),
+                &device,
+                &ProgressBar::hidden(),
+            )
+            .unwrap();
             assert!(
                 report.validation.loss < 0.3 * before.loss,
                 "{arch:?}: held-out mse {:.5} vs untrained {:.5}",

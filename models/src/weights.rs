@@ -23,8 +23,8 @@
 use std::collections::{BTreeMap, HashMap};
 
 use burn::module::Param;
-use burn::nn::conv::Conv2d;
 use burn::nn::Linear;
+use burn::nn::conv::Conv2d;
 use burn::prelude::*;
 use safetensors::{Dtype, SafeTensors, tensor::TensorView};
 
@@ -50,11 +50,15 @@ pub type TensorMap = BTreeMap<String, NamedTensor>;
 pub fn encode(tensors: &[NamedTensor], info: HashMap<String, String>) -> Vec<u8> {
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
-        .map(|t| (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect()))
+        .map(|t| {
+            (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())
+        })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = bytes
         .iter()
-        .map(|(n, s, b)| (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("sizes match")))
+        .map(|(n, s, b)| {
+            (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("sizes match"))
+        })
         .collect();
     safetensors::serialize(views, Some(info)).expect("tensors serialize")
 }
@@ -64,14 +68,18 @@ pub fn encode(tensors: &[NamedTensor], info: HashMap<String, String>) -> Vec<u8>
 /// # Errors
 /// A message naming the tensor that is wrong.
 pub fn decode(bytes: &[u8]) -> Result<TensorMap, String> {
-    let st = SafeTensors::deserialize(bytes).map_err(|e| format!("not a readable safetensors file: {e}"))?;
+    let st = SafeTensors::deserialize(bytes)
+        .map_err(|e| format!("not a readable safetensors file: {e}"))?;
     let mut out = TensorMap::new();
     for (name, view) in st.tensors() {
         if view.dtype() != Dtype::F32 {
             return Err(format!("tensor '{name}' is {:?}, expected F32", view.dtype()));
         }
-        let data: Vec<f32> =
-            view.data().chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect();
+        let data: Vec<f32> = view
+            .data()
+            .chunks_exact(4)
+            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+            .collect();
         if let Some(i) = data.iter().position(|v| !v.is_finite()) {
             return Err(format!("tensor '{name}' has a non-finite value at index {i}"));
         }
@@ -105,7 +113,11 @@ impl Exporter {
 
     fn linear(&mut self, prefix: &str, l: &Linear) {
         let [d_in, d_out] = l.weight.dims();
-        self.push(format!("{prefix}.weight"), vec![d_out, d_in], transpose(&values(l.weight.val()), d_in, d_out));
+        self.push(
+            format!("{prefix}.weight"),
+            vec![d_out, d_in],
+            transpose(&values(l.weight.val()), d_in, d_out),
+        );
         if let Some(b) = &l.bias {
             self.push(format!("{prefix}.bias"), vec![d_out], values(b.val()));
         }
@@ -122,9 +134,18 @@ impl Exporter {
     fn lstm(&mut self, prefix: &str, l: &LstmCell) {
         let [d_in, four_h] = l.input.weight.dims();
         let h = four_h / 4;
-        self.push(format!("{prefix}.weight_ih"), vec![four_h, d_in], transpose(&values(l.input.weight.val()), d_in, four_h));
-        self.push(format!("{prefix}.weight_hh"), vec![four_h, h], transpose(&values(l.hidden.weight.val()), h, four_h));
-        let bias = l.input.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; four_h]);
+        self.push(
+            format!("{prefix}.weight_ih"),
+            vec![four_h, d_in],
+            transpose(&values(l.input.weight.val()), d_in, four_h),
+        );
+        self.push(
+            format!("{prefix}.weight_hh"),
+            vec![four_h, h],
+            transpose(&values(l.hidden.weight.val()), h, four_h),
+        );
+        let bias =
+            l.input.bias.as_ref().map(|b| values(b.val())).unwrap_or_else(|| vec![0.0; four_h]);
         self.push(format!("{prefix}.bias"), vec![four_h], bias);
     }
 }
@@ -230,7 +251,11 @@ impl Importer<'_> {
 ///
 /// # Errors
 /// A message naming the missing, extra or misshapen tensor.
-pub fn perception_from(config: &PerceptionConfig, tensors: &TensorMap, device: &Device) -> Result<PerceptionModel, String> {
+pub fn perception_from(
+    config: &PerceptionConfig,
+    tensors: &TensorMap,
+    device: &Device,
+) -> Result<PerceptionModel, String> {
     let mut m = config.init(device);
     let mut im = Importer { map: tensors, used: Default::default(), device };
     m.encoder.conv1 = im.conv("encoder.conv1", m.encoder.conv1)?;
@@ -257,7 +282,11 @@ pub fn perception_from(config: &PerceptionConfig, tensors: &TensorMap, device: &
 ///
 /// # Errors
 /// A message naming the missing, extra or misshapen tensor.
-pub fn dynamics_from(config: &DynamicsConfig, tensors: &TensorMap, device: &Device) -> Result<DynamicsModel, String> {
+pub fn dynamics_from(
+    config: &DynamicsConfig,
+    tensors: &TensorMap,
+    device: &Device,
+) -> Result<DynamicsModel, String> {
     let mut m = config.init(device);
     let mut im = Importer { map: tensors, used: Default::default(), device };
     m.layers = std::mem::take(&mut m.layers)

@@ -33,9 +33,11 @@ fn cpu_and_wgpu_forwards_agree() {
 
     let pconfig = PerceptionConfig::new().with_horizon(6);
     let pmodel = pconfig.init(&cpu);
-    let tensors = weights::perception_tensors(&pmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
+    let tensors =
+        weights::perception_tensors(&pmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
     let gmodel = weights::perception_from(&pconfig, &tensors, &gpu).unwrap();
-    let img: Vec<f32> = (0..3 * 3 * 54 * 96).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect();
+    let img: Vec<f32> =
+        (0..3 * 3 * 54 * 96).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect();
     let dp: Vec<f32> = (0..3 * 6 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
     let run = |m: &hint_models::perception::PerceptionModel, d: &Device| {
         let i = Tensor::<4>::from_data(TensorData::new(img.clone(), [3, 3, 54, 96]), d);
@@ -46,9 +48,11 @@ fn cpu_and_wgpu_forwards_agree() {
     let diff = max_abs_diff(&a, &b);
     assert!(diff < 1e-3, "perception logits differ by {diff}: cpu {a:?} gpu {b:?}");
 
-    let dconfig = DynamicsConfig::new(6, 3, 1, vec![-2.0], vec![2.0]).with_state_scale(vec![1.0; 3]);
+    let dconfig =
+        DynamicsConfig::new(6, 3, 1, vec![-2.0], vec![2.0]).with_state_scale(vec![1.0; 3]);
     let dmodel = dconfig.init(&cpu);
-    let tensors = weights::dynamics_tensors(&dmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
+    let tensors =
+        weights::dynamics_tensors(&dmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
     let gd = weights::dynamics_from(&dconfig, &tensors, &gpu).unwrap();
     let s: Vec<f32> = vec![0.1, -0.5, 1.0, 0.3, 0.2, -0.1];
     let act: Vec<f32> = (0..12).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();

@@ -152,9 +152,13 @@ fn run(cli: Cli) -> Result<()> {
 
 fn prepare_out(out: &Path, force: bool) -> Result<()> {
     if out.exists() {
-        let mut entries = std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?;
+        let mut entries =
+            std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?;
         if entries.next().is_some() && !force {
-            bail!("{}: directory is not empty (pass --force to replace the model in it)", out.display());
+            bail!(
+                "{}: directory is not empty (pass --force to replace the model in it)",
+                out.display()
+            );
         }
     }
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))
@@ -223,7 +227,13 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
     }
 }
 
-fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction: f32, stack: bool, c: &Common) -> Result<()> {
+fn perception(
+    data: &[PathBuf],
+    env_ratio: Option<Vec<f32>>,
+    collision_fraction: f32,
+    stack: bool,
+    c: &Common,
+) -> Result<()> {
     if c.steps == Some(0) || c.batch_size == Some(0) {
         bail!("--steps and --batch-size must be at least 1");
     }
@@ -231,7 +241,8 @@ fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction:
         bail!("--collision-fraction must be in [0, 1], got {collision_fraction}");
     }
     prepare_out(&c.out, c.force)?;
-    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
+    let sources: Vec<Source> =
+        data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
     for s in &sources {
         eprintln!(
             "{}: {} training windows ({} with a collision), {} held out",
@@ -255,7 +266,10 @@ fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction:
         "per_dataset": report.per_source,
     });
     let name = c.name.clone().unwrap_or_else(|| {
-        format!("perception-{}", sources.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join("+"))
+        format!(
+            "perception-{}",
+            sources.iter().map(|s| s.name.as_str()).collect::<Vec<_>>().join("+")
+        )
     });
     let manifest = ModelManifest {
         format: repo::FORMAT.into(),
@@ -271,7 +285,11 @@ fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction:
         action_high: vec![],
         state_names: vec![],
         pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
-        image_shape: Some([hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS]),
+        image_shape: Some([
+            hint_sim::IMAGE_HEIGHT,
+            hint_sim::IMAGE_WIDTH,
+            hint_sim::IMAGE_CHANNELS,
+        ]),
         stack_previous: Some(stack),
         datasets: data.iter().zip(&sources).map(|(d, s)| dataset_ref(d, s)).collect(),
         commit: git_commit(),
@@ -281,7 +299,12 @@ fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction:
         tensors: Default::default(),
     };
     repo::save_model(&c.out, manifest, &config, &weights::perception_tensors(&model))?;
-    finish(c, "perception", &report.curve, &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }))?;
+    finish(
+        c,
+        "perception",
+        &report.curve,
+        &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }),
+    )?;
     eprintln!(
         "held-out collision AUC {:.3}, accuracy {:.3}; {:.0} s at {:.0} windows/s; saved to {}",
         report.overall.collision_auc.unwrap_or(f64::NAN),
@@ -291,15 +314,29 @@ fn perception(data: &[PathBuf], env_ratio: Option<Vec<f32>>, collision_fraction:
         c.out.display()
     );
     for (name, m) in &report.per_source {
-        eprintln!("  {name:<24} auc {:.3} accuracy {:.3} ({} steps)", m.collision_auc.unwrap_or(f64::NAN), m.collision_accuracy, m.steps);
+        eprintln!(
+            "  {name:<24} auc {:.3} accuracy {:.3} ({} steps)",
+            m.collision_auc.unwrap_or(f64::NAN),
+            m.collision_accuracy,
+            m.steps
+        );
     }
     Ok(())
 }
 
-fn finish(c: &Common, what: &str, curve: &[train::CurvePoint], report: &serde_json::Value) -> Result<()> {
+fn finish(
+    c: &Common,
+    what: &str,
+    curve: &[train::CurvePoint],
+    report: &serde_json::Value,
+) -> Result<()> {
     std::fs::write(c.out.join("training.json"), serde_json::to_vec_pretty(report)?)
         .with_context(|| format!("writing {}", c.out.join("training.json").display()))?;
-    plot::training_curve(&c.out.join("training-curve.png"), &format!("{what}: {}", c.out.display()), curve)?;
+    plot::training_curve(
+        &c.out.join("training-curve.png"),
+        &format!("{what}: {}", c.out.display()),
+        curve,
+    )?;
     if c.json {
         println!("{}", report["metrics"]);
     }
@@ -311,20 +348,35 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
         bail!("--steps and --batch-size must be at least 1");
     }
     prepare_out(&c.out, c.force)?;
-    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
+    let sources: Vec<Source> =
+        data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
     let meta = sources[0].data.meta().clone();
     for (d, s) in data.iter().zip(&sources) {
         let m = s.data.meta();
-        if m.robot != meta.robot || m.action_names != meta.action_names || m.state_names != meta.state_names {
-            bail!("{} holds {} data; a dynamics model trains on one robot's data only ({})", d.display(), m.robot, meta.robot);
+        if m.robot != meta.robot
+            || m.action_names != meta.action_names
+            || m.state_names != meta.state_names
+        {
+            bail!(
+                "{} holds {} data; a dynamics model trains on one robot's data only ({})",
+                d.display(),
+                m.robot,
+                meta.robot
+            );
         }
     }
     let state_scale = state_std(&sources[0]);
-    let config = DynamicsConfig::new(c.horizon, meta.state_names.len(), meta.action_names.len(), meta.action_low.clone(), meta.action_high.clone())
-        .with_arch(arch)
-        .with_hidden(if arch == DynamicsArch::Mlp { vec![128, 128] } else { vec![64] })
-        .with_state_scale(state_scale)
-        .with_output_scale(pose_change_std(&sources, c.horizon, 4000));
+    let config = DynamicsConfig::new(
+        c.horizon,
+        meta.state_names.len(),
+        meta.action_names.len(),
+        meta.action_low.clone(),
+        meta.action_high.clone(),
+    )
+    .with_arch(arch)
+    .with_hidden(if arch == DynamicsArch::Mlp { vec![128, 128] } else { vec![64] })
+    .with_state_scale(state_scale)
+    .with_output_scale(pose_change_std(&sources, c.horizon, 4000));
     let o = options(c, 4000, 256, 1e-3, 0.0);
     let device = c.device.device();
     let pb = bar(&format!("dynamics {}", meta.robot));
@@ -355,7 +407,12 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
         tensors: Default::default(),
     };
     repo::save_model(&c.out, manifest, &config, &weights::dynamics_tensors(&model))?;
-    finish(c, "dynamics", &report.curve, &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }))?;
+    finish(
+        c,
+        "dynamics",
+        &report.curve,
+        &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }),
+    )?;
     let v = &report.validation;
     eprintln!(
         "held-out pose RMSE at step 1 {:.3} m, at step {} {:.3} m (yaw {:.3} rad); {:.0} s; saved to {}",
@@ -382,17 +439,32 @@ fn state_std(src: &Source) -> Vec<f32> {
         .collect()
 }
 
-fn eval(model: &Path, data: &[PathBuf], holdout: bool, max_windows: usize, device: DeviceChoice, json_out: bool) -> Result<()> {
+fn eval(
+    model: &Path,
+    data: &[PathBuf],
+    holdout: bool,
+    max_windows: usize,
+    device: DeviceChoice,
+    json_out: bool,
+) -> Result<()> {
     let device = device.device();
     let loaded = repo::load_model(model, &device)?;
     let horizon = match &loaded {
         LoadedModel::Perception(p) => p.config.horizon,
         LoadedModel::Dynamics(d) => d.config.horizon,
     };
-    let sources: Vec<Source> = data.iter().map(|d| Source::load(d, horizon)).collect::<Result<_>>()?;
+    let sources: Vec<Source> =
+        data.iter().map(|d| Source::load(d, horizon)).collect::<Result<_>>()?;
     let out = match &loaded {
         LoadedModel::Perception(p) => {
-            let (per, overall) = train::evaluate_perception(&p.model, &p.config, &sources, max_windows, holdout, &device);
+            let (per, overall) = train::evaluate_perception(
+                &p.model,
+                &p.config,
+                &sources,
+                max_windows,
+                holdout,
+                &device,
+            );
             let per_json: serde_json::Map<String, serde_json::Value> = per
                 .iter()
                 .map(|(k, m)| (k.clone(), json!({ "collision_accuracy": m.collision_accuracy, "collision_auc": m.collision_auc, "steps": m.steps, "positives": m.positives })))
@@ -411,7 +483,11 @@ fn eval(model: &Path, data: &[PathBuf], holdout: bool, max_windows: usize, devic
             let mut per = serde_json::Map::new();
             for s in &sources {
                 if s.data.meta().robot != robot {
-                    bail!("{} holds {} data, but the model is the dynamics of {robot}", s.data.dir.display(), s.data.meta().robot);
+                    bail!(
+                        "{} holds {} data, but the model is the dynamics of {robot}",
+                        s.data.dir.display(),
+                        s.data.meta().robot
+                    );
                 }
                 let starts = if holdout { s.val.clone() } else { s.data.window_starts() };
                 let starts: Vec<usize> = starts.into_iter().take(max_windows).collect();

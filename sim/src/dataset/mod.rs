@@ -237,10 +237,12 @@ mod tests {
                     break;
                 }
                 p = p.compose(steps[t + k].pose_change);
+                yaw += steps[t + k].pose_change.yaw;
                 assert!(
                     (w.pose_changes[k * 3] - p.x).abs() < 1e-4
                         && (w.pose_changes[k * 3 + 1] - p.y).abs() < 1e-4
                 );
+                assert!((w.pose_changes[k * 3 + 2] - yaw).abs() < 1e-4, "dyaw is unwrapped");
                 assert_eq!(w.collisions[k] > 0.0, (1..=k + 1).any(|j| steps[t + j].collision));
             }
         }
