@@ -272,39 +272,24 @@ fn perception(
         )
     });
     let manifest = ModelManifest {
-        format: repo::FORMAT.into(),
-        format_version: repo::FORMAT_VERSION,
-        name,
-        version: c.model_version.clone(),
-        kind: ModelKind::Perception,
-        horizon: c.horizon,
-        robot: None,
-        dt: None,
-        action_names: vec![],
-        action_low: vec![],
-        action_high: vec![],
-        state_names: vec![],
-        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
         image_shape: Some([
             hint_sim::IMAGE_HEIGHT,
             hint_sim::IMAGE_WIDTH,
             hint_sim::IMAGE_CHANNELS,
         ]),
         stack_previous: Some(stack),
-        datasets: data.iter().zip(&sources).map(|(d, s)| dataset_ref(d, s)).collect(),
-        commit: git_commit(),
-        created_unix: now_unix(),
-        training: summary(&o, c, report.seconds, report.samples_per_s),
-        metrics: metrics.clone(),
-        tensors: Default::default(),
+        ..new_manifest(
+            c,
+            ModelKind::Perception,
+            name,
+            data,
+            &sources,
+            summary(&o, c, report.seconds, report.samples_per_s),
+            metrics.clone(),
+        )
     };
     repo::save_model(&c.out, manifest, &config, &weights::perception_tensors(&model))?;
-    finish(
-        c,
-        "perception",
-        &report.curve,
-        &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }),
-    )?;
+    finish(c, "perception", &metrics, report.seconds, report.samples_per_s, &report.curve)?;
     eprintln!(
         "held-out collision AUC {:.3}, accuracy {:.3}; {:.0} s at {:.0} windows/s; saved to {}",
         report.overall.collision_auc.unwrap_or(f64::NAN),
@@ -324,13 +309,57 @@ fn perception(
     Ok(())
 }
 
+/// A manifest with the fields every model has; callers fill in the kind-specific ones.
+fn new_manifest(
+    c: &Common,
+    kind: ModelKind,
+    name: String,
+    data: &[PathBuf],
+    sources: &[Source],
+    training: TrainingSummary,
+    metrics: serde_json::Value,
+) -> ModelManifest {
+    ModelManifest {
+        format: repo::FORMAT.into(),
+        format_version: repo::FORMAT_VERSION,
+        name,
+        version: c.model_version.clone(),
+        kind,
+        horizon: c.horizon,
+        robot: None,
+        dt: None,
+        action_names: vec![],
+        action_low: vec![],
+        action_high: vec![],
+        state_names: vec![],
+        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+        image_shape: None,
+        stack_previous: None,
+        datasets: data.iter().zip(sources).map(|(d, s)| dataset_ref(d, s)).collect(),
+        commit: git_commit(),
+        created_unix: now_unix(),
+        training,
+        metrics,
+        tensors: Default::default(),
+    }
+}
+
+/// Writes `training.json` and `training-curve.png` beside the model and prints the metrics
+/// with `--json`.
 fn finish(
     c: &Common,
     what: &str,
+    metrics: &serde_json::Value,
+    seconds: f64,
+    samples_per_s: f64,
     curve: &[train::CurvePoint],
-    report: &serde_json::Value,
 ) -> Result<()> {
-    std::fs::write(c.out.join("training.json"), serde_json::to_vec_pretty(report)?)
+    let report = json!({
+        "metrics": metrics,
+        "training": { "seconds": seconds, "samples_per_s": samples_per_s },
+        "curve": curve,
+    });
+    std::fs::write(c.out.join("training.json"), serde_json::to_vec_pretty(&report)?)
         .with_context(|| format!("writing {}", c.out.join("training.json").display()))?;
     plot::training_curve(
         &c.out.join("training-curve.png"),
@@ -383,36 +412,26 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
     let (model, report) = train::train_dynamics(&config, &sources, &o, &device, &pb)?;
     pb.finish_and_clear();
     let metrics = json!({ "validation": report.validation });
+    let name = c.name.clone().unwrap_or_else(|| format!("dynamics-{}", meta.robot));
     let manifest = ModelManifest {
-        format: repo::FORMAT.into(),
-        format_version: repo::FORMAT_VERSION,
-        name: c.name.clone().unwrap_or_else(|| format!("dynamics-{}", meta.robot)),
-        version: c.model_version.clone(),
-        kind: ModelKind::Dynamics,
-        horizon: c.horizon,
         robot: Some(meta.robot.clone()),
         dt: Some(meta.dt),
         action_names: meta.action_names.clone(),
         action_low: meta.action_low.clone(),
         action_high: meta.action_high.clone(),
         state_names: meta.state_names.clone(),
-        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
-        image_shape: None,
-        stack_previous: None,
-        datasets: data.iter().zip(&sources).map(|(d, s)| dataset_ref(d, s)).collect(),
-        commit: git_commit(),
-        created_unix: now_unix(),
-        training: summary(&o, c, report.seconds, report.samples_per_s),
-        metrics: metrics.clone(),
-        tensors: Default::default(),
+        ..new_manifest(
+            c,
+            ModelKind::Dynamics,
+            name,
+            data,
+            &sources,
+            summary(&o, c, report.seconds, report.samples_per_s),
+            metrics.clone(),
+        )
     };
     repo::save_model(&c.out, manifest, &config, &weights::dynamics_tensors(&model))?;
-    finish(
-        c,
-        "dynamics",
-        &report.curve,
-        &json!({ "metrics": metrics, "training": { "seconds": report.seconds, "samples_per_s": report.samples_per_s }, "curve": report.curve }),
-    )?;
+    finish(c, "dynamics", &metrics, report.seconds, report.samples_per_s, &report.curve)?;
     let v = &report.validation;
     eprintln!(
         "held-out pose RMSE at step 1 {:.3} m, at step {} {:.3} m (yaw {:.3} rad); {:.0} s; saved to {}",
