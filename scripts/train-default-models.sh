@@ -2,7 +2,9 @@
 # Regenerates the shipped model repository assets/models/default/ (and, with --single-source,
 # the single-source perception models of the paper experiments in assets/models/sources/).
 #
-#   scripts/train-default-models.sh [--data DIR] [--single-source] [--only perception|dynamics]
+#   scripts/train-default-models.sh [--data DIR] [--single-source] [--only perception|dynamics|sources]
+#
+# --only sources trains just the single-source models (implies --single-source).
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
@@ -37,13 +39,15 @@ collect kobuki office 30000 2 correlated "$data/perc-kobuki-office"
 collect jackal urban 30000 3 correlated "$data/perc-jackal-urban"
 collect person industrial 30000 4 correlated "$data/perc-person-industrial"
 
-if [ "$only" != dynamics ]; then
+if [ "$only" = sources ]; then single=1; fi
+
+if [ "$only" = all ] || [ "$only" = perception ]; then
   "$train" perception --force --out "$out/perception" --name perception-shared \
     --data "$data/perc-car-room" "$data/perc-kobuki-office" "$data/perc-jackal-urban" "$data/perc-person-industrial" \
-    --steps 20000 --seed 1
+    --steps 40000 --val-every 2000 --seed 1
 fi
 
-if [ "$only" != perception ]; then
+if [ "$only" = all ] || [ "$only" = dynamics ]; then
   # Dynamics data: per robot, a uniform and a correlated random walk in the open urban world.
   seed=100
   for robot in car car-limited car-right-only car-lag jackal jackal-limited kobuki drone-slow drone-fast; do
