@@ -50,6 +50,10 @@ pub struct TrainOptions {
     pub env_ratios: Option<Vec<f32>>,
     /// Fraction of each batch from windows that hold a collision (perception).
     pub collision_fraction: f32,
+    /// Start from these weights (a saved model of the same config) instead of a fresh
+    /// initialisation: continued training.
+    #[serde(skip)]
+    pub init: Option<crate::weights::TensorMap>,
 }
 
 /// One point of the training curve.
@@ -244,7 +248,12 @@ pub fn train_perception(
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();
     Device::seed(&train_device, o.seed);
-    let mut model = config.init(&train_device);
+    let mut model = match &o.init {
+        Some(t) => {
+            crate::weights::perception_from(config, t, &train_device).map_err(anyhow::Error::msg)?
+        }
+        None => config.init(&train_device),
+    };
     let mut optim = adam(o);
     let mut curve = Vec::new();
     let (mut loss_sum, mut loss_n) = (0.0, 0usize);
@@ -448,7 +457,12 @@ pub fn train_dynamics(
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();
     Device::seed(&train_device, o.seed);
-    let mut model = config.init(&train_device);
+    let mut model = match &o.init {
+        Some(t) => {
+            crate::weights::dynamics_from(config, t, &train_device).map_err(anyhow::Error::msg)?
+        }
+        None => config.init(&train_device),
+    };
     let mut optim = adam(o);
     let val: Vec<Vec<usize>> =
         sources.iter().map(|s| evenly(&s.val, o.val_windows / sources.len().max(1))).collect();
@@ -518,6 +532,7 @@ mod tests {
             final_val_windows: 300,
             env_ratios: None,
             collision_fraction: 0.5,
+            init: None,
         }
     }
 

@@ -7,6 +7,7 @@ use clap::{Args, Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
+use burn::prelude::Device;
 use hint_models::data::{Source, pose_change_std};
 use hint_models::device::DeviceChoice;
 use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
@@ -73,6 +74,10 @@ struct Common {
     /// Replace a model already in --out.
     #[arg(long)]
     force: bool,
+    /// Continue training from this saved model (its config, normalisation included, is kept;
+    /// the optimiser state starts afresh). --out may be a new directory.
+    #[arg(long)]
+    init: Option<PathBuf>,
     /// Print the final metrics as one JSON object on stdout.
     #[arg(long)]
     json: bool,
@@ -208,6 +213,7 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         final_val_windows: 20_000,
         env_ratios: None,
         collision_fraction: 0.5,
+        init: None,
     }
 }
 
@@ -252,9 +258,29 @@ fn perception(
             s.val.len()
         );
     }
-    let mut config = PerceptionConfig::new().with_horizon(c.horizon).with_stack_previous(stack);
-    config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
     let mut o = options(c, 20_000, 32, 1e-4, 1e-4);
+    let config = match &c.init {
+        Some(dir) => {
+            let init = repo::load_perception(dir, &Device::flex())?;
+            if init.config.horizon != c.horizon || init.config.stack_previous != stack {
+                bail!(
+                    "--init {}: its horizon {} / stack_previous {} differ from --horizon {} / --stack-previous {stack}",
+                    dir.display(),
+                    init.config.horizon,
+                    init.config.stack_previous,
+                    c.horizon
+                );
+            }
+            o.init = Some(init.tensors);
+            init.config
+        }
+        None => {
+            let mut config =
+                PerceptionConfig::new().with_horizon(c.horizon).with_stack_previous(stack);
+            config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
+            config
+        }
+    };
     o.env_ratios = env_ratio;
     o.collision_fraction = collision_fraction;
     let device = c.device.device();
@@ -395,7 +421,7 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
         }
     }
     let state_scale = state_std(&sources[0]);
-    let config = DynamicsConfig::new(
+    let fresh = DynamicsConfig::new(
         c.horizon,
         meta.state_names.len(),
         meta.action_names.len(),
@@ -406,7 +432,25 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
     .with_hidden(if arch == DynamicsArch::Mlp { vec![128, 128] } else { vec![64] })
     .with_state_scale(state_scale)
     .with_output_scale(pose_change_std(&sources, c.horizon, 4000));
-    let o = options(c, 4000, 256, 1e-3, 0.0);
+    let mut o = options(c, 4000, 256, 1e-3, 0.0);
+    let config = match &c.init {
+        Some(dir) => {
+            let init = repo::load_dynamics(dir, &Device::flex())?;
+            if init.config.horizon != fresh.horizon
+                || init.config.action_dim != fresh.action_dim
+                || init.config.state_dim != fresh.state_dim
+                || init.config.arch != arch
+            {
+                bail!(
+                    "--init {}: its horizon, layout or architecture differ from this run's",
+                    dir.display()
+                );
+            }
+            o.init = Some(init.tensors);
+            init.config
+        }
+        None => fresh,
+    };
     let device = c.device.device();
     let pb = bar(&format!("dynamics {}", meta.robot));
     let (model, report) = train::train_dynamics(&config, &sources, &o, &device, &pb)?;
