@@ -41,22 +41,23 @@ struct Common {
     /// Where to train: cpu (burn flex) or gpu (burn wgpu).
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceChoice,
-    /// Optimiser steps.
+    /// Optimiser steps [default: perception 20000, dynamics 4000].
     #[arg(long)]
     steps: Option<usize>,
     /// Seed of initialisation and batch sampling.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Windows per batch.
+    /// Windows per batch [default: perception 32, dynamics 256].
     #[arg(long)]
     batch_size: Option<usize>,
     /// Horizon H (steps).
     #[arg(long, default_value_t = 10)]
     horizon: usize,
-    /// Adam learning rate.
+    /// Adam learning rate [default: perception 1e-4 (the paper's), dynamics 1e-3].
     #[arg(long)]
     lr: Option<f64>,
-    /// L2 weight decay (added to the gradient, as Adam's weight_decay in PyTorch).
+    /// L2 weight decay, added to the gradient as PyTorch Adam's weight_decay [default:
+    /// perception 1e-4, dynamics 0].
     #[arg(long)]
     weight_decay: Option<f64>,
     /// Gradient-norm clip (0 disables).
