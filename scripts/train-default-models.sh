@@ -8,7 +8,8 @@
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
-# machines because of threading). Takes about an hour on a 2-core machine for the defaults.
+# machines because of threading). Takes about 65 minutes on a 2-core machine for the defaults
+# (perception 37 + 17 min, dynamics 9 x 13 s plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -42,9 +43,14 @@ collect person industrial 30000 4 correlated "$data/perc-person-industrial"
 if [ "$only" = sources ]; then single=1; fi
 
 if [ "$only" = all ] || [ "$only" = perception ]; then
+  perc=("$data/perc-car-room" "$data/perc-kobuki-office" "$data/perc-jackal-urban" "$data/perc-person-industrial")
+  # Stage 1: 40k steps with equal source ratios. Stage 2: 24k more from stage 1's weights with
+  # car/room sampled twice as often, since it was the one source still under AUC 0.90.
+  "$train" perception --force --out "$data/perception-stage1" --name perception-shared \
+    --data "${perc[@]}" --steps 40000 --val-every 2000 --seed 1
   "$train" perception --force --out "$out/perception" --name perception-shared \
-    --data "$data/perc-car-room" "$data/perc-kobuki-office" "$data/perc-jackal-urban" "$data/perc-person-industrial" \
-    --steps 40000 --val-every 2000 --seed 1
+    --init "$data/perception-stage1" --data "${perc[@]}" --env-ratio 2 1 1 1 \
+    --steps 24000 --val-every 2000 --seed 2
 fi
 
 if [ "$only" = all ] || [ "$only" = dynamics ]; then
