@@ -133,6 +133,36 @@ pub struct ModelManifest {
     pub tensors: BTreeMap<String, Vec<usize>>,
 }
 
+impl ModelManifest {
+    /// A manifest of this build's format with empty layouts, data and metrics; callers fill in
+    /// what their kind of model has.
+    pub fn new(name: String, version: String, kind: ModelKind, horizon: usize) -> Self {
+        Self {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            name,
+            version,
+            kind,
+            horizon,
+            robot: None,
+            dt: None,
+            action_names: vec![],
+            action_low: vec![],
+            action_high: vec![],
+            state_names: vec![],
+            pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+            image_shape: None,
+            stack_previous: None,
+            datasets: vec![],
+            commit: None,
+            created_unix: 0,
+            training: TrainingSummary::default(),
+            metrics: serde_json::Value::Null,
+            tensors: BTreeMap::new(),
+        }
+    }
+}
+
 /// Everything that goes wrong loading a model; every variant names the file.
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -437,27 +467,9 @@ mod tests {
 
     fn perception_manifest(config: &PerceptionConfig) -> ModelManifest {
         ModelManifest {
-            format: FORMAT.into(),
-            format_version: FORMAT_VERSION,
-            name: "test".into(),
-            version: "1".into(),
-            kind: ModelKind::Perception,
-            horizon: config.horizon,
-            robot: None,
-            dt: None,
-            action_names: vec![],
-            action_low: vec![],
-            action_high: vec![],
-            state_names: vec![],
-            pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
             image_shape: Some([54, 96, 3]),
             stack_previous: Some(config.stack_previous),
-            datasets: vec![],
-            commit: None,
-            created_unix: 0,
-            training: TrainingSummary::default(),
-            metrics: serde_json::Value::Null,
-            tensors: BTreeMap::new(),
+            ..ModelManifest::new("test".into(), "1".into(), ModelKind::Perception, config.horizon)
         }
     }
 

@@ -347,27 +347,12 @@ fn new_manifest(
     metrics: serde_json::Value,
 ) -> ModelManifest {
     ModelManifest {
-        format: repo::FORMAT.into(),
-        format_version: repo::FORMAT_VERSION,
-        name,
-        version: c.model_version.clone(),
-        kind,
-        horizon: c.horizon,
-        robot: None,
-        dt: None,
-        action_names: vec![],
-        action_low: vec![],
-        action_high: vec![],
-        state_names: vec![],
-        pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
-        image_shape: None,
-        stack_previous: None,
         datasets: data.iter().zip(sources).map(|(d, s)| dataset_ref(d, s)).collect(),
         commit: git_commit(),
         created_unix: now_unix(),
         training,
         metrics,
-        tensors: Default::default(),
+        ..ModelManifest::new(name, c.model_version.clone(), kind, c.horizon)
     }
 }
 
