@@ -29,7 +29,8 @@ pub struct Source {
 }
 
 impl Source {
-    /// Loads `dir` and splits its windows for horizon `horizon`.
+    /// Loads `dir` and splits its windows for horizon `horizon`. Training needs held-out
+    /// windows too ([`Source::require_holdout`]); evaluation does not.
     ///
     /// # Errors
     /// When the dataset does not load, or has no training windows.
@@ -56,10 +57,21 @@ impl Source {
         if s.train_collision.is_empty() && s.train_free.is_empty() {
             bail!("{}: no training windows (is the dataset too short?)", dir.display());
         }
-        if s.val.is_empty() {
-            bail!("{}: no validation windows: it needs at least {HOLDOUT} episodes", dir.display());
-        }
         Ok(s)
+    }
+
+    /// Fails unless the held-out split has windows (it needs at least [`HOLDOUT`] episodes).
+    ///
+    /// # Errors
+    /// Naming the dataset.
+    pub fn require_holdout(&self) -> Result<()> {
+        if self.val.is_empty() {
+            bail!(
+                "{}: no held-out windows: a dataset for training needs at least {HOLDOUT} episodes",
+                self.data.dir.display()
+            );
+        }
+        Ok(())
     }
 
     /// Number of training windows.

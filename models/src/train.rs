@@ -244,6 +244,9 @@ pub fn train_perception(
     if sources.is_empty() {
         bail!("no datasets to train on");
     }
+    for s in sources {
+        s.require_holdout()?;
+    }
     let sampler = SourceSampler::new(sources.len(), o.env_ratios.as_deref())?;
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();
@@ -453,6 +456,9 @@ pub fn train_dynamics(
         .collect();
     if train.is_empty() {
         bail!("no training windows");
+    }
+    for s in sources {
+        s.require_holdout()?;
     }
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();

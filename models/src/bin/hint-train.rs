@@ -114,6 +114,22 @@ enum Command {
         #[command(flatten)]
         common: Common,
     },
+    /// Load a whole model repository (checking every model) and measure it on fresh data from
+    /// worlds it never saw: perception AUC per training source, dynamics RMSE per robot.
+    Check {
+        /// Repository directory (perception/, dynamics/<robot>/).
+        #[arg(long, default_value = "assets/models/default")]
+        repo: PathBuf,
+        /// Steps collected per source and per robot.
+        #[arg(long, default_value_t = 3000)]
+        steps: u64,
+        /// Seed of the fresh worlds (the shipped models were trained on seeds below 200).
+        #[arg(long, default_value_t = 1000)]
+        seed: u64,
+        /// Print one JSON object on stdout.
+        #[arg(long)]
+        json: bool,
+    },
     /// Evaluate a saved model on datasets (all their windows).
     Eval {
         /// Model directory.
@@ -150,6 +166,7 @@ fn run(cli: Cli) -> Result<()> {
             perception(&data, env_ratio, collision_fraction, stack_previous, &common)
         }
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
+        Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
         Command::Eval { model, data, holdout, max_windows, device, json } => {
             eval(&model, &data, holdout, max_windows, device, json)
         }
@@ -557,6 +574,117 @@ fn eval(
         println!("{out}");
     } else {
         println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(())
+}
+
+/// Collects `steps` of `robot` in `env` into a fresh temporary dataset and loads it.
+fn fresh_source(
+    robot: &str,
+    env: &str,
+    steps: u64,
+    seed: u64,
+    policy: hint_sim::Policy,
+    horizon: usize,
+) -> Result<(tempfile::TempDir, Source)> {
+    use hint_sim::dataset::{DatasetWriter, WriteOptions};
+    let config =
+        hint_sim::CollectConfig { robot: robot.parse()?, env: env.parse()?, steps, seed, policy };
+    let dir = tempfile::tempdir()?;
+    let mut w = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
+    for s in hint_sim::Collector::new(config) {
+        w.write(&s)?;
+    }
+    w.finish()?;
+    let src = Source::load(dir.path(), horizon)?;
+    Ok((dir, src))
+}
+
+fn check(repo_dir: &Path, steps: u64, seed: u64, json_out: bool) -> Result<()> {
+    let device = Device::flex();
+    let repo = repo::ModelRepository::load(repo_dir, &device)?;
+    let p = &repo.perception;
+    eprintln!(
+        "{}: perception {} v{} (H {}), dynamics for {}",
+        repo_dir.display(),
+        p.manifest.name,
+        p.manifest.version,
+        p.config.horizon,
+        repo.dynamics.keys().cloned().collect::<Vec<_>>().join(", ")
+    );
+    let pb = bar("check");
+    pb.set_length((p.manifest.datasets.len() + repo.dynamics.len()) as u64);
+    let mut perception = serde_json::Map::new();
+    for (i, d) in p.manifest.datasets.iter().enumerate() {
+        let (_dir, src) = fresh_source(
+            &d.robot,
+            &d.env,
+            steps,
+            seed + i as u64,
+            hint_sim::Policy::Correlated,
+            p.config.horizon,
+        )?;
+        let (per, _) = train::evaluate_perception(
+            &p.model,
+            &p.config,
+            std::slice::from_ref(&src),
+            usize::MAX,
+            false,
+            &device,
+        );
+        let m = per.into_values().next().unwrap_or_default();
+        perception.insert(
+            src.name.clone(),
+            json!({ "collision_auc": m.collision_auc, "collision_accuracy": m.collision_accuracy, "steps": m.steps }),
+        );
+        pb.inc(1);
+    }
+    let mut dynamics = serde_json::Map::new();
+    for (i, (robot, d)) in repo.dynamics.iter().enumerate() {
+        let (_dir, src) = fresh_source(
+            robot,
+            "urban",
+            steps,
+            seed + 100 + i as u64,
+            hint_sim::Policy::Correlated,
+            d.config.horizon,
+        )?;
+        let m =
+            train::evaluate_dynamics(&d.model, &d.config, &src, &src.data.window_starts(), &device);
+        dynamics.insert(
+            robot.clone(),
+            json!({ "pose_rmse": m.pose_rmse, "yaw_rmse": m.yaw_rmse, "windows": m.windows }),
+        );
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    if json_out {
+        println!("{}", json!({ "repo": repo_dir, "perception": perception, "dynamics": dynamics }));
+        return Ok(());
+    }
+    println!("perception on fresh worlds ({steps} steps each):");
+    println!("  {:<24} {:>6} {:>9}", "source", "AUC", "accuracy");
+    for (k, v) in &perception {
+        println!(
+            "  {k:<24} {:>6.3} {:>9.3}",
+            v["collision_auc"].as_f64().unwrap_or(f64::NAN),
+            v["collision_accuracy"].as_f64().unwrap_or(f64::NAN)
+        );
+    }
+    println!("dynamics on fresh urban data (position RMSE, m):");
+    println!("  {:<16} {:>8} {:>8} {:>8}", "robot", "step 1", "step 5", "step H");
+    for (k, v) in &dynamics {
+        let r: Vec<f64> = v["pose_rmse"]
+            .as_array()
+            .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+            .unwrap_or_default();
+        let at = |i: usize| r.get(i).copied().unwrap_or(f64::NAN);
+        println!(
+            "  {k:<16} {:>8.3} {:>8.3} {:>8.3}",
+            at(0),
+            at(4),
+            r.last().copied().unwrap_or(f64::NAN)
+        );
     }
     Ok(())
 }

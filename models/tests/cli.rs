@@ -1,0 +1,143 @@
+//! `hint-train` end to end, and the shipped model repository as users get it.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn hint_train(args: &[&str]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_hint-train")).args(args).output().expect("hint-train runs")
+}
+
+fn shipped() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../assets/models/default")
+}
+
+#[test]
+fn shipped_repository_loads_and_checks_on_fresh_data() {
+    let repo = shipped();
+    let out = hint_train(&["check", "--repo", repo.to_str().unwrap(), "--steps", "400", "--json"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let dynamics = v["dynamics"].as_object().unwrap();
+    for robot in [
+        "car",
+        "car-limited",
+        "car-right-only",
+        "car-lag",
+        "jackal",
+        "jackal-limited",
+        "kobuki",
+        "drone-slow",
+        "drone-fast",
+    ] {
+        let rmse = dynamics[robot]["pose_rmse"].as_array().unwrap();
+        assert_eq!(rmse.len(), 10, "{robot}");
+        // A trained model is far better than guessing zero motion (metres per step of travel).
+        assert!(rmse[9].as_f64().unwrap() < 0.3, "{robot}: {rmse:?}");
+    }
+    let perception = v["perception"].as_object().unwrap();
+    for source in ["car-room", "kobuki-office", "jackal-urban", "person-industrial"] {
+        assert!(
+            perception[source]["collision_auc"].as_f64().unwrap() > 0.7,
+            "{source}: {}",
+            perception[source]
+        );
+    }
+}
+
+#[test]
+fn train_eval_round_trip_and_refusals() {
+    let dir = tempfile::tempdir().unwrap();
+    let data = dir.path().join("data");
+    let sim = |robot: &str, steps: u64| {
+        let config = hint_sim::CollectConfig {
+            robot: robot.parse().unwrap(),
+            env: hint_sim::EnvKind::Urban,
+            steps,
+            seed: 3,
+            policy: hint_sim::Policy::Uniform,
+        };
+        let out = data.join(robot);
+        let mut w =
+            hint_sim::dataset::DatasetWriter::create(&out, config.meta(), Default::default())
+                .unwrap();
+        for s in hint_sim::Collector::new(config) {
+            w.write(&s).unwrap();
+        }
+        w.finish().unwrap();
+        out
+    };
+    let jackal = sim("jackal", 1500);
+    let kobuki = sim("kobuki", 2500);
+    let model = dir.path().join("model");
+    let (j, k, m) = (jackal.to_str().unwrap(), kobuki.to_str().unwrap(), model.to_str().unwrap());
+
+    // One robot's data only.
+    let out = hint_train(&["dynamics", "--data", j, k, "--out", m, "--steps", "5"]);
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("one robot"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let out = hint_train(&[
+        "dynamics",
+        "--data",
+        j,
+        "--out",
+        m,
+        "--steps",
+        "50",
+        "--horizon",
+        "5",
+        "--json",
+        "--force",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    for f in [
+        "manifest.json",
+        "config.json",
+        "weights.safetensors",
+        "training.json",
+        "training-curve.png",
+    ] {
+        assert!(model.join(f).exists(), "{f}");
+    }
+    // Refuses to overwrite without --force.
+    let out = hint_train(&["dynamics", "--data", j, "--out", m, "--steps", "5"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--force"));
+
+    let out = hint_train(&["eval", "--model", m, "--data", j, "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["kind"], "dynamics");
+    assert_eq!(v["pose_rmse"].as_array().unwrap().len(), 5);
+    // The dynamics of one robot is not evaluated on another's data.
+    let out = hint_train(&["eval", "--model", m, "--data", k, "--json"]);
+    assert!(!out.status.success());
+
+    let perception = dir.path().join("perception");
+    let p = perception.to_str().unwrap();
+    let out = hint_train(&[
+        "perception",
+        "--data",
+        j,
+        k,
+        "--out",
+        p,
+        "--steps",
+        "3",
+        "--batch-size",
+        "4",
+        "--horizon",
+        "4",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let out = hint_train(&["eval", "--model", p, "--data", j, k, "--max-windows", "200", "--json"]);
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(v["kind"], "perception");
+    assert!(
+        v["collision_accuracy"].is_number()
+            && v["per_dataset"]["kobuki-urban"]["collision_auc"].is_number(),
+        "{v}"
+    );
+}
