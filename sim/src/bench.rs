@@ -70,17 +70,7 @@ pub fn run(frames: usize, steps: u64) -> anyhow::Result<BenchReport> {
     let start = Instant::now();
     let mut writer = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
     let mut collector = Collector::new(config);
-    let mut step = Step {
-        episode: 0,
-        step: 0,
-        image: Vec::new(),
-        state: Vec::new(),
-        action: Vec::new(),
-        pose: Pose::default(),
-        pose_change: Pose::default(),
-        collision: false,
-        done: false,
-    };
+    let mut step = Step::default();
     while collector.next_into(&mut step) {
         writer.write(&step)?;
     }

@@ -259,17 +259,7 @@ impl Collector {
 impl Iterator for Collector {
     type Item = Step;
     fn next(&mut self) -> Option<Step> {
-        let mut s = Step {
-            episode: 0,
-            step: 0,
-            image: Vec::new(),
-            state: Vec::new(),
-            action: Vec::new(),
-            pose: Pose::default(),
-            pose_change: Pose::default(),
-            collision: false,
-            done: false,
-        };
+        let mut s = Step::default();
         self.next_into(&mut s).then_some(s)
     }
 }

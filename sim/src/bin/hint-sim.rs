@@ -16,7 +16,6 @@ use hint_sim::camera::{Camera, IMAGE_BYTES};
 use hint_sim::collect::{CollectConfig, Collector, Policy};
 use hint_sim::dataset::reader::read_manifest;
 use hint_sim::dataset::{DatasetWriter, Step, StepReader, WriteOptions};
-use hint_sim::geometry::Pose;
 use hint_sim::robot::RobotKind;
 use hint_sim::viz;
 use hint_sim::world::{EnvKind, World};
@@ -213,17 +212,7 @@ fn collect(
         ProgressBar::hidden()
     };
     let mut collector = Collector::new(config.clone());
-    let mut step = Step {
-        episode: 0,
-        step: 0,
-        image: Vec::with_capacity(IMAGE_BYTES),
-        state: Vec::new(),
-        action: Vec::new(),
-        pose: Pose::default(),
-        pose_change: Pose::default(),
-        collision: false,
-        done: false,
-    };
+    let mut step = Step { image: Vec::with_capacity(IMAGE_BYTES), ..Step::default() };
     while collector.next_into(&mut step) {
         writer.write(&step)?;
         pb.inc(1);

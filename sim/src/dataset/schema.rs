@@ -138,7 +138,7 @@ pub struct Manifest {
 }
 
 /// One recorded step, as written and read.
-#[derive(Clone, Debug, PartialEq)]
+#[derive(Clone, Debug, Default, PartialEq)]
 pub struct Step {
     /// Episode index.
     pub episode: u32,
