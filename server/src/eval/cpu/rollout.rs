@@ -1,0 +1,260 @@
+//! The fused rollout on the CPU: for a block of up to [`BLOCK`] samples of one request, the
+//! dynamics MLP, the perception head over the horizon and the reward, all in buffers that stay
+//! in cache and are reused from block to block (no allocation per sample or per step). Matrix
+//! products go through `gemm`; the element-wise parts (ReLU, LSTM gates, reward) are plain loops
+//! compiled for the best instruction set the CPU has (`pulp` dispatch), where the rational
+//! activations of [`super::math`] vectorize.
+//!
+//! Twin of `shaders/rollout.wgsl` (issue "Compute-shader evaluator"): same stages in the same
+//! order — dynamics, then per step pose embedding, gates, cell update, output — so the two can be
+//! read side by side.
+
+use pulp::{Simd, WithSimd};
+
+use super::gemm::{Mat, matmul};
+use super::math::{atan2, sigmoid, tanh, wrap};
+use crate::eval::packed::{DenseRef, PackedPerception};
+use crate::eval::{EvalRequest, Samples};
+use crate::reward::Reward;
+
+/// Samples per block: big enough for efficient products, small enough that a block's
+/// activations (about 128 x 512 floats) stay in L2 next to the head's weights.
+pub const BLOCK: usize = 128;
+
+/// Per-thread buffers.
+#[derive(Default)]
+pub struct Scratch {
+    x: Vec<f32>,
+    y: Vec<f32>,
+    xh: Vec<f32>,
+    cell: Vec<f32>,
+    gates: Vec<f32>,
+    out1: Vec<f32>,
+    embed: Vec<f32>,
+}
+
+/// One block of one request, with the output slices it fills.
+pub struct BlockJob<'a> {
+    /// Perception model.
+    pub perception: &'a PackedPerception,
+    /// The request.
+    pub request: &'a EvalRequest<'a>,
+    /// First sample of the block.
+    pub start: usize,
+    /// `[n][H][3]`.
+    pub pose_changes: &'a mut [f32],
+    /// `[n][H]`.
+    pub collision: &'a mut [f32],
+    /// `[n]`.
+    pub reward: &'a mut [f32],
+    /// Buffers.
+    pub scratch: &'a mut Scratch,
+}
+
+impl WithSimd for BlockJob<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _simd: S) {
+        rollout_block(self);
+    }
+}
+
+/// Runs a block with the best SIMD level of this CPU.
+pub fn run_block(job: BlockJob<'_>) {
+    pulp::Arch::new().dispatch(job);
+}
+
+/// `dst[r] = bias` for `rows` rows of `width`.
+#[inline(always)]
+fn broadcast_bias(dst: &mut [f32], bias: &[f32], rows: usize) {
+    let w = bias.len();
+    for r in 0..rows {
+        dst[r * w..(r + 1) * w].copy_from_slice(bias);
+    }
+}
+
+/// `out[k] = relu?(b[k] + sum_j x[j] W[j][k])` for one small input vector.
+#[inline(always)]
+fn dense_vec(buffer: &[f32], layer: &DenseRef, x: &[f32], relu: bool, out: &mut [f32]) {
+    let (w, b) = (layer.weight(buffer), layer.bias(buffer));
+    let o = layer.output;
+    out[..o].copy_from_slice(b);
+    for (j, &xj) in x.iter().enumerate().take(layer.input) {
+        let row = &w[j * o..(j + 1) * o];
+        for (acc, &wk) in out[..o].iter_mut().zip(row) {
+            *acc += xj * wk;
+        }
+    }
+    if relu {
+        out[..o].iter_mut().for_each(|v| *v = v.max(0.0));
+    }
+}
+
+#[inline(always)]
+fn rollout_block(job: BlockJob<'_>) {
+    let BlockJob { perception: p, request: r, start, pose_changes, collision, reward, scratch: s } = job;
+    let h = p.horizon;
+    let n = reward.len();
+    match r.samples {
+        Samples::Actions(actions) => dynamics_block(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes),
+        Samples::PoseChanges(poses) => pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3]),
+    }
+    if r.reward.needs_perception() {
+        head_block(p, r.embedding, pose_changes, n, s, collision);
+    } else {
+        collision.fill(0.0);
+    }
+    let a_dim = r.dynamics.action_dim;
+    for i in 0..n {
+        let acts = match r.samples {
+            Samples::Actions(a) => &a[(start + i) * h * a_dim..(start + i + 1) * h * a_dim],
+            Samples::PoseChanges(_) => &[][..],
+        };
+        reward[i] = task_reward(r.reward, &pose_changes[i * h * 3..(i + 1) * h * 3], &collision[i * h..(i + 1) * h], acts);
+    }
+}
+
+/// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out`.
+#[inline(always)]
+fn dynamics_block(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch, out: &mut [f32]) {
+    let d = r.dynamics;
+    let buf = &d.buffer;
+    let seq = d.horizon * d.action_dim;
+    let inp = d.state_dim + seq;
+    s.x.resize(n * inp, 0.0);
+    for i in 0..n {
+        let row = &mut s.x[i * inp..(i + 1) * inp];
+        row[..d.state_dim].copy_from_slice(r.state);
+        row[d.state_dim..].copy_from_slice(&actions[i * seq..(i + 1) * seq]);
+    }
+    let layers = d.layers.len();
+    for (li, layer) in d.layers.iter().enumerate() {
+        let (i_w, o_w) = (layer.input, layer.output);
+        let last = li + 1 == layers;
+        let dst: &mut [f32] = if last {
+            &mut out[..n * o_w]
+        } else {
+            s.y.resize(n * o_w, 0.0);
+            &mut s.y[..]
+        };
+        broadcast_bias(dst, layer.bias(buf), n);
+        matmul(dst, o_w, Mat::dense(&s.x[..n * i_w], n, i_w), Mat::dense(layer.weight(buf), i_w, o_w), true);
+        if !last {
+            dst.iter_mut().for_each(|v| *v = v.max(0.0));
+            std::mem::swap(&mut s.x, &mut s.y);
+        }
+    }
+}
+
+/// Perception head for `n` samples: pose changes `[n][H][3]` -> collision probabilities `[n][H]`.
+#[inline(always)]
+fn head_block(p: &PackedPerception, init: &[f32], dp: &[f32], n: usize, s: &mut Scratch, collision: &mut [f32]) {
+    let buf = &p.buffer;
+    let (h, hid, e) = (p.horizon, p.hidden, p.embed);
+    let w = e + hid; // one row of [embedding | h]
+    let g4 = 4 * hid;
+    let o1 = p.out1.output;
+    s.xh.resize(n * w, 0.0);
+    s.cell.resize(n * hid, 0.0);
+    s.gates.resize(n * g4, 0.0);
+    s.out1.resize(n * o1, 0.0);
+    let widest = p.pose.iter().map(|l| l.output).max().unwrap_or(0).max(3);
+    s.embed.resize(2 * widest, 0.0);
+    for i in 0..n {
+        s.xh[i * w + e..(i + 1) * w].copy_from_slice(&init[..hid]);
+        s.cell[i * hid..(i + 1) * hid].copy_from_slice(&init[hid..2 * hid]);
+    }
+    let w2 = p.out2.weight(buf);
+    let b2 = p.out2.bias(buf)[0];
+    for t in 0..h {
+        // Pose embedding into the first `e` columns.
+        for i in 0..n {
+            let v = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+            let (a, b) = s.embed.split_at_mut(widest);
+            a[..3].copy_from_slice(v);
+            let mut width = 3;
+            let (mut cur, mut next) = (a, b);
+            for layer in &p.pose {
+                dense_vec(buf, layer, &cur[..width], true, next);
+                width = layer.output;
+                std::mem::swap(&mut cur, &mut next);
+            }
+            s.xh[i * w..i * w + e].copy_from_slice(&cur[..e]);
+        }
+        // Gates: [embedding | h] x W + b, gate order i, f, g, o.
+        broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
+        matmul(&mut s.gates, g4, Mat::dense(&s.xh, n, w), Mat::dense(p.lstm.weight(buf), w, g4), true);
+        // Cell update; the new h goes straight back into the [embedding | h] rows.
+        for i in 0..n {
+            let g = &s.gates[i * g4..(i + 1) * g4];
+            let c = &mut s.cell[i * hid..(i + 1) * hid];
+            let hrow = &mut s.xh[i * w + e..(i + 1) * w];
+            for j in 0..hid {
+                let ig = sigmoid(g[j]);
+                let fg = sigmoid(g[hid + j]);
+                let gg = tanh(g[2 * hid + j]);
+                let og = sigmoid(g[3 * hid + j]);
+                let cj = fg * c[j] + ig * gg;
+                c[j] = cj;
+                hrow[j] = og * tanh(cj);
+            }
+        }
+        // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
+        broadcast_bias(&mut s.out1, p.out1.bias(buf), n);
+        let hview = Mat { data: &s.xh[e..], rows: n, cols: hid, stride: w };
+        matmul(&mut s.out1, o1, hview, Mat::dense(p.out1.weight(buf), hid, o1), true);
+        for i in 0..n {
+            let row = &s.out1[i * o1..(i + 1) * o1];
+            let mut logit = b2;
+            for (v, wk) in row.iter().zip(w2) {
+                logit += v.max(0.0) * wk;
+            }
+            collision[i * h + t] = sigmoid(logit);
+        }
+    }
+}
+
+/// The yaw that faces `(x, y)` in the robot frame (x left, y forward, yaw positive right).
+#[inline(always)]
+fn bearing(x: f32, y: f32) -> f32 {
+    atan2(-x, y)
+}
+
+/// The reward of one sample (formula in [`crate::reward`]).
+#[inline(always)]
+pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) -> f32 {
+    let h = collision.len();
+    let [gx, gy] = rw.goal;
+    let goal_bearing = bearing(gx, gy);
+    let mut total = 0.0f32;
+    let (mut coll, mut heading, mut angle, mut pose, mut track) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    for t in 0..h {
+        let (x, y, yaw) = (dp[t * 3], dp[t * 3 + 1], dp[t * 3 + 2]);
+        coll += collision[t];
+        if rw.heading != 0.0 {
+            heading += wrap(yaw - goal_bearing).abs();
+        }
+        if rw.angle != 0.0 {
+            angle += wrap(bearing(gx - x, gy - y) - yaw).abs();
+        }
+        if rw.pose != 0.0 {
+            pose += x.abs() + y.abs() + yaw.abs();
+        }
+        if rw.track != 0.0 {
+            let tg = &rw.target[t * 3..t * 3 + 3];
+            track += (x - tg[0]).powi(2) + (y - tg[1]).powi(2) + (yaw - tg[2]).powi(2);
+        }
+    }
+    total -= rw.collision * coll + rw.heading * heading + rw.angle * angle + rw.pose * pose + rw.track * track;
+    if rw.progress != 0.0 && h > 0 {
+        let (x, y) = (dp[(h - 1) * 3], dp[(h - 1) * 3 + 1]);
+        let now = (gx * gx + gy * gy).sqrt();
+        let then = ((gx - x).powi(2) + (gy - y).powi(2)).sqrt();
+        total += rw.progress * (now - then);
+    }
+    if rw.action != 0.0 {
+        total -= rw.action * actions.iter().map(|a| a.abs()).sum::<f32>();
+    }
+    total
+}

@@ -1,0 +1,148 @@
+//! Evaluators score sampled sequences with the integrated model: the image encoder once per
+//! request, then per sample the robot's dynamics model and the perception head, then the task
+//! reward. [`Evaluator`] is the interface the planners use; [`cpu::CpuEvaluator`] is the fused
+//! CPU implementation (the fallback every user can run). Requests in one batch may belong to
+//! different robots: each carries its own dynamics model.
+
+pub mod cpu;
+pub mod packed;
+
+pub use packed::{PackError, PackedDynamics, PackedPerception};
+
+use crate::reward::Reward;
+
+/// One camera observation as the robot sends it: `[54][96][3]` RGB bytes (row-major, channel
+/// last), plus the previous frame when the perception model stacks frames.
+#[derive(Clone, Copy, Debug)]
+pub struct ImageInput<'a> {
+    /// Current frame.
+    pub current: &'a [u8],
+    /// Previous frame (required iff the model stacks frames).
+    pub previous: Option<&'a [u8]>,
+}
+
+/// What the sampled sequences are.
+#[derive(Clone, Copy, Debug)]
+pub enum Samples<'a> {
+    /// Action sequences `[K][H][A]` (raw units): rolled out through the dynamics model.
+    Actions(&'a [f32]),
+    /// Pose-change sequences `[K][H][3]`, scored by perception alone (hierarchy baseline, first
+    /// stage).
+    PoseChanges(&'a [f32]),
+}
+
+impl Samples<'_> {
+    fn len(&self) -> usize {
+        match self {
+            Samples::Actions(a) | Samples::PoseChanges(a) => a.len(),
+        }
+    }
+}
+
+/// One request of an evaluation batch.
+#[derive(Clone, Copy, Debug)]
+pub struct EvalRequest<'a> {
+    /// Image embedding from [`Evaluator::encode`] (`h0 ++ c0`); unused if the reward needs no
+    /// perception.
+    pub embedding: &'a [f32],
+    /// The robot's dynamics model (unused for [`Samples::PoseChanges`]).
+    pub dynamics: &'a PackedDynamics,
+    /// The robot's state now.
+    pub state: &'a [f32],
+    /// The K sampled sequences.
+    pub samples: Samples<'a>,
+    /// How to score them.
+    pub reward: &'a Reward,
+}
+
+impl EvalRequest<'_> {
+    /// Number of samples K.
+    pub fn samples_len(&self, horizon: usize) -> usize {
+        match self.samples {
+            Samples::Actions(a) => a.len() / (horizon * self.dynamics.action_dim).max(1),
+            Samples::PoseChanges(p) => p.len() / (horizon * 3),
+        }
+    }
+}
+
+/// Results for one request: per sample, pose changes, collision probabilities and reward.
+#[derive(Clone, Debug, Default)]
+pub struct EvalOutput {
+    /// `[K][H][3]` predicted pose changes (x left, y forward, yaw right; relative to now).
+    pub pose_changes: Vec<f32>,
+    /// `[K][H]` collision probabilities (0 where the reward did not need perception).
+    pub collision: Vec<f32>,
+    /// `[K]` rewards.
+    pub reward: Vec<f32>,
+}
+
+impl EvalOutput {
+    /// Sizes the buffers for `k` samples (reusing their allocations).
+    pub fn resize(&mut self, k: usize, horizon: usize) {
+        self.pose_changes.resize(k * horizon * 3, 0.0);
+        self.collision.resize(k * horizon, 0.0);
+        self.reward.resize(k, 0.0);
+    }
+}
+
+/// An evaluation that cannot run: the request does not fit the models.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum EvalError {
+    /// A request does not fit the models (named field).
+    #[error("{0}")]
+    Invalid(String),
+    /// The backend failed (e.g. a GPU was lost).
+    #[error("evaluator backend failed: {0}")]
+    Backend(String),
+}
+
+/// Scores sampled sequences with the integrated model.
+pub trait Evaluator: Send + Sync {
+    /// Backend name: `cpu`, or the GPU adapter's name.
+    fn backend(&self) -> String;
+
+    /// The perception model this evaluator runs.
+    fn perception(&self) -> &PackedPerception;
+
+    /// Encodes one image per request into `h0 ++ c0` (`2 * hidden` floats each).
+    ///
+    /// # Errors
+    /// [`EvalError::Invalid`] if an image has the wrong size or lacks its previous frame.
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError>;
+
+    /// Evaluates every request of the batch; `out[i]` receives request `i`'s results.
+    ///
+    /// # Errors
+    /// [`EvalError::Invalid`] naming what does not fit (state or sample length, embedding).
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError>;
+}
+
+/// Checks a request against the models; returns K.
+///
+/// # Errors
+/// [`EvalError::Invalid`] naming the field.
+pub fn check_request(p: &PackedPerception, r: &EvalRequest<'_>) -> Result<usize, EvalError> {
+    let h = p.horizon;
+    let d = r.dynamics;
+    let invalid = |m: String| Err(EvalError::Invalid(m));
+    if r.reward.needs_perception() && r.embedding.len() != p.embedding_len() {
+        return invalid(format!("embedding has {} values, expected {}", r.embedding.len(), p.embedding_len()));
+    }
+    r.reward.check(h).map_err(EvalError::Invalid)?;
+    let per = match r.samples {
+        Samples::Actions(_) => {
+            if d.horizon != h {
+                return invalid(format!("dynamics horizon {} differs from perception horizon {h}", d.horizon));
+            }
+            if r.state.len() != d.state_dim {
+                return invalid(format!("state has {} values, the dynamics model takes {}", r.state.len(), d.state_dim));
+            }
+            h * d.action_dim
+        }
+        Samples::PoseChanges(_) => h * 3,
+    };
+    if r.samples.len() % per != 0 || r.samples.len() == 0 {
+        return invalid(format!("samples have {} values, expected a positive multiple of {per}", r.samples.len()));
+    }
+    Ok(r.samples.len() / per)
+}

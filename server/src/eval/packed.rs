@@ -1,0 +1,392 @@
+//! The packed weight layout the plan-time evaluators read: one contiguous `f32` buffer per model,
+//! built deterministically from a model directory's `weights.safetensors` and `config.json`
+//! (the PyTorch-layout tensors documented in `hint_models::weights`). The GPU evaluator uploads
+//! the same buffer as one storage buffer, so the offsets below are the whole interface.
+//!
+//! Every dense layer is stored as its weight **transposed to `[in][out]`** (row-major, so a block
+//! of samples `[n][in]` times it is a plain row-major product) followed by its bias `[out]`.
+//! Constant affine steps are folded in at pack time (in f64), so a kernel only multiplies, adds
+//! and applies activations:
+//!
+//! Perception buffer, in this order:
+//! 1. `conv{1,2,3}`: weight `[(ky, kx, c_in)][c_out]`, bias `[c_out]`. Activations are
+//!    channel-last (`[row][col][channel]`, the camera's own byte order), valid padding, stride 2.
+//! 2. `dense.{i}`: `[in][out]` + bias; the rows of `dense.0` are permuted from PyTorch's
+//!    `[C][H][W]` flatten order to the channel-last order. ReLU after layers 0 and 2 (as trained).
+//!    The last layer's output is `h0 ++ c0`.
+//! 3. `pose.{i}` for all but the last pose-branch layer, ReLU after each; `1 / pose_scale` is folded
+//!    into the first layer's rows (the kernels take pose changes in metres and radians).
+//! 4. `lstm`: `[(embed + hidden)][4 * hidden]` + bias, gate order i, f, g, o. Rows `0..embed`
+//!    take the pose embedding, rows `embed..` the previous `h`. The last pose-branch layer (linear,
+//!    no activation) is folded into the input rows: `W_ih (P x + p) = (W_ih P) x + W_ih p`.
+//! 5. `out1` `[hidden][head_hidden]` + bias (ReLU), `out2` `[head_hidden][1]` + bias (logit).
+//!
+//! Dynamics buffer: `layers.{i}` `[in][out]` + bias, ReLU between layers; the input is the raw
+//! `[state, a_0, ..., a_{H-1}]` (the state scale and the action normalisation `(a - mid) / half`
+//! are folded into layer 0) and the output is the raw `[H][dx, dy, dyaw]` (the output scale is
+//! folded into the last layer).
+
+use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
+use hint_models::perception::{IMAGE_HW, PerceptionConfig};
+use hint_models::weights::TensorMap;
+
+/// Where one dense layer lives in a packed buffer.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct DenseRef {
+    /// Input width (rows of the stored weight).
+    pub input: usize,
+    /// Output width.
+    pub output: usize,
+    /// Offset of the `[input][output]` weight.
+    pub weight: usize,
+    /// Offset of the `[output]` bias.
+    pub bias: usize,
+}
+
+impl DenseRef {
+    /// The weight, `[input][output]` row-major.
+    pub fn weight<'a>(&self, buffer: &'a [f32]) -> &'a [f32] {
+        &buffer[self.weight..self.weight + self.input * self.output]
+    }
+
+    /// The bias.
+    pub fn bias<'a>(&self, buffer: &'a [f32]) -> &'a [f32] {
+        &buffer[self.bias..self.bias + self.output]
+    }
+}
+
+/// A convolution in a packed buffer (stride 2, valid padding, channel-last).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ConvRef {
+    /// Kernel size.
+    pub kernel: usize,
+    /// Input channels.
+    pub in_channels: usize,
+    /// Input `[rows, cols]`.
+    pub in_hw: [usize; 2],
+    /// Output `[rows, cols]`.
+    pub out_hw: [usize; 2],
+    /// The layer as a dense product over `(ky, kx, c_in)` patches.
+    pub dense: DenseRef,
+}
+
+/// Packing failed: the model does not have the tensors or sizes its config promises.
+#[derive(Debug, thiserror::Error)]
+#[error("{model}: {message}")]
+pub struct PackError {
+    /// Which model (directory or name).
+    pub model: String,
+    /// What is wrong.
+    pub message: String,
+}
+
+struct Builder<'a> {
+    model: &'a str,
+    tensors: &'a TensorMap,
+    buffer: Vec<f32>,
+}
+
+impl Builder<'_> {
+    fn err(&self, message: impl Into<String>) -> PackError {
+        PackError { model: self.model.to_string(), message: message.into() }
+    }
+
+    /// A PyTorch `[out, in]` weight and `[out]` bias as f64, shape-checked.
+    fn linear(&self, prefix: &str) -> Result<(Vec<Vec<f64>>, Vec<f64>), PackError> {
+        let w = self.tensor(&format!("{prefix}.weight"))?;
+        let b = self.tensor(&format!("{prefix}.bias"))?;
+        let &[out, inp] = w.shape.as_slice() else {
+            return Err(self.err(format!("{prefix}.weight has shape {:?}, expected 2-D", w.shape)));
+        };
+        if b.shape != [out] {
+            return Err(self.err(format!("{prefix}.bias has shape {:?}, expected [{out}]", b.shape)));
+        }
+        let rows = (0..out).map(|o| w.data[o * inp..(o + 1) * inp].iter().map(|&v| v as f64).collect()).collect();
+        Ok((rows, b.data.iter().map(|&v| v as f64).collect()))
+    }
+
+    fn tensor(&self, name: &str) -> Result<&hint_models::weights::NamedTensor, PackError> {
+        self.tensors.get(name).ok_or_else(|| self.err(format!("tensor '{name}' is missing")))
+    }
+
+    /// Appends a layer given as `w[out][in]`, `b[out]`; stored transposed.
+    fn push(&mut self, w: &[Vec<f64>], b: &[f64]) -> DenseRef {
+        let (output, input) = (w.len(), w.first().map_or(0, Vec::len));
+        let weight = self.buffer.len();
+        for i in 0..input {
+            for row in w {
+                self.buffer.push(row[i] as f32);
+            }
+        }
+        let bias = self.buffer.len();
+        self.buffer.extend(b.iter().map(|&v| v as f32));
+        DenseRef { input, output, weight, bias }
+    }
+}
+
+/// The perception model in the packed layout.
+#[derive(Clone, Debug)]
+pub struct PackedPerception {
+    /// The whole model, laid out as the module docs say.
+    pub buffer: Vec<f32>,
+    /// Horizon H the head was trained for.
+    pub horizon: usize,
+    /// Input channels: 3, or 6 with the previous frame (current frame's channels first).
+    pub in_channels: usize,
+    /// The three convolutions.
+    pub conv: Vec<ConvRef>,
+    /// Encoder dense layers.
+    pub dense: Vec<DenseRef>,
+    /// Pose-branch layers with ReLU (may be empty).
+    pub pose: Vec<DenseRef>,
+    /// LSTM cell, `[embed + hidden][4 hidden]`.
+    pub lstm: DenseRef,
+    /// Output hidden layer.
+    pub out1: DenseRef,
+    /// Output logit.
+    pub out2: DenseRef,
+    /// LSTM hidden size.
+    pub hidden: usize,
+    /// Width of the pose embedding that enters the LSTM.
+    pub embed: usize,
+}
+
+impl PackedPerception {
+    /// Packs a perception model.
+    ///
+    /// # Errors
+    /// [`PackError`] naming the missing or mis-shaped tensor.
+    pub fn pack(model: &str, config: &PerceptionConfig, tensors: &TensorMap) -> Result<Self, PackError> {
+        let mut b = Builder { model, tensors, buffer: Vec::new() };
+        config.check().map_err(|e| b.err(e))?;
+        let in_channels = config.in_channels();
+        let mut conv = Vec::new();
+        let mut hw = IMAGE_HW;
+        let mut channels = in_channels;
+        for (i, kernel) in [5usize, 3, 3].into_iter().enumerate() {
+            let name = format!("encoder.conv{}", i + 1);
+            let w = b.tensor(&format!("{name}.weight"))?.clone();
+            let bias = b.tensor(&format!("{name}.bias"))?.clone();
+            let out_c = config.conv_channels[i];
+            if w.shape != [out_c, channels, kernel, kernel] || bias.shape != [out_c] {
+                return Err(b.err(format!(
+                    "{name} has shapes {:?}/{:?}, expected [{out_c}, {channels}, {kernel}, {kernel}]/[{out_c}]",
+                    w.shape, bias.shape
+                )));
+            }
+            // Rows in (ky, kx, c) order.
+            let rows: Vec<Vec<f64>> = (0..out_c)
+                .map(|o| {
+                    let mut r = Vec::with_capacity(kernel * kernel * channels);
+                    for ky in 0..kernel {
+                        for kx in 0..kernel {
+                            for c in 0..channels {
+                                r.push(w.data[((o * channels + c) * kernel + ky) * kernel + kx] as f64);
+                            }
+                        }
+                    }
+                    r
+                })
+                .collect();
+            let biasv: Vec<f64> = bias.data.iter().map(|&v| v as f64).collect();
+            let out_hw = hw.map(|n| (n - kernel) / 2 + 1);
+            conv.push(ConvRef { kernel, in_channels: channels, in_hw: hw, out_hw, dense: b.push(&rows, &biasv) });
+            hw = out_hw;
+            channels = out_c;
+        }
+        let mut dense = Vec::new();
+        for i in 0..config.dense.len() {
+            let (mut w, bias) = b.linear(&format!("encoder.dense.{i}"))?;
+            if i == 0 {
+                let [rows, cols] = hw;
+                if w[0].len() != rows * cols * channels {
+                    return Err(b.err(format!("encoder.dense.0 takes {} inputs, the convolutions give {}", w[0].len(), rows * cols * channels)));
+                }
+                for row in &mut w {
+                    let torch = row.clone();
+                    for y in 0..rows {
+                        for x in 0..cols {
+                            for c in 0..channels {
+                                row[(y * cols + x) * channels + c] = torch[(c * rows + y) * cols + x];
+                            }
+                        }
+                    }
+                }
+            }
+            dense.push(b.push(&w, &bias));
+        }
+        let hidden = config.lstm_hidden;
+        // Pose branch: the first layer absorbs 1 / pose_scale; the last is folded into the LSTM.
+        let n_pose = config.pose_embed.len();
+        let mut pose_layers = Vec::new();
+        for i in 0..n_pose {
+            pose_layers.push(b.linear(&format!("head.pose.{i}"))?);
+        }
+        let scale_inputs = |w: &mut Vec<Vec<f64>>| {
+            for row in w.iter_mut() {
+                for (v, s) in row.iter_mut().zip(config.pose_scale) {
+                    *v /= s as f64;
+                }
+            }
+        };
+        let (mut w_ih, b_ih) = {
+            let w = b.tensor("head.lstm.weight_ih")?;
+            let bias = b.tensor("head.lstm.bias")?;
+            let inp = config.pose_embed.last().copied().unwrap_or(3);
+            if w.shape != [4 * hidden, inp] || bias.shape != [4 * hidden] {
+                return Err(b.err(format!("head.lstm.weight_ih/bias have shapes {:?}/{:?}, expected [{}, {inp}]/[{}]", w.shape, bias.shape, 4 * hidden, 4 * hidden)));
+            }
+            let rows: Vec<Vec<f64>> = (0..4 * hidden).map(|g| w.data[g * inp..(g + 1) * inp].iter().map(|&v| v as f64).collect()).collect();
+            (rows, bias.data.iter().map(|&v| v as f64).collect::<Vec<f64>>())
+        };
+        let mut b_gates = b_ih;
+        let mut pose = Vec::new();
+        if let Some((p_w, p_b)) = pose_layers.pop() {
+            // gates = W_ih (P e + p) + b  ->  (W_ih P) e + (W_ih p + b)
+            let mut folded = vec![vec![0.0f64; p_w[0].len()]; 4 * hidden];
+            for g in 0..4 * hidden {
+                for (k, prow) in p_w.iter().enumerate() {
+                    for (j, v) in prow.iter().enumerate() {
+                        folded[g][j] += w_ih[g][k] * v;
+                    }
+                    b_gates[g] += w_ih[g][k] * p_b[k];
+                }
+            }
+            w_ih = folded;
+            for (i, (mut w, bias)) in pose_layers.into_iter().enumerate() {
+                if i == 0 {
+                    scale_inputs(&mut w);
+                }
+                pose.push(b.push(&w, &bias));
+            }
+            if n_pose == 1 {
+                scale_inputs(&mut w_ih);
+            }
+        } else {
+            scale_inputs(&mut w_ih);
+        }
+        let embed = w_ih[0].len();
+        let w_hh = b.tensor("head.lstm.weight_hh")?;
+        if w_hh.shape != [4 * hidden, hidden] {
+            return Err(b.err(format!("head.lstm.weight_hh has shape {:?}, expected [{}, {hidden}]", w_hh.shape, 4 * hidden)));
+        }
+        let gates: Vec<Vec<f64>> = (0..4 * hidden)
+            .map(|g| {
+                let mut r = w_ih[g].clone();
+                r.extend(w_hh.data[g * hidden..(g + 1) * hidden].iter().map(|&v| v as f64));
+                r
+            })
+            .collect();
+        let lstm = b.push(&gates, &b_gates);
+        let (w1, b1) = b.linear("head.out1")?;
+        let out1 = b.push(&w1, &b1);
+        let (w2, b2) = b.linear("head.out2")?;
+        let out2 = b.push(&w2, &b2);
+        if out1.input != hidden || out2.input != out1.output || out2.output != 1 {
+            return Err(b.err("head.out1/out2 do not chain hidden -> head_hidden -> 1"));
+        }
+        if dense.last().map(|d| d.output) != Some(2 * hidden) {
+            return Err(b.err("the encoder's last dense layer must give 2 * lstm_hidden values"));
+        }
+        Ok(Self { buffer: b.buffer, horizon: config.horizon, in_channels, conv, dense, pose, lstm, out1, out2, hidden, embed })
+    }
+
+    /// Bytes of one input image (`54 * 96 * 3`), times two when frames are stacked.
+    pub fn image_floats(&self) -> usize {
+        IMAGE_HW[0] * IMAGE_HW[1] * self.in_channels
+    }
+
+    /// Length of an image embedding (`h0 ++ c0`).
+    pub fn embedding_len(&self) -> usize {
+        2 * self.hidden
+    }
+}
+
+/// A dynamics model in the packed layout.
+#[derive(Clone, Debug)]
+pub struct PackedDynamics {
+    /// The whole model, laid out as the module docs say.
+    pub buffer: Vec<f32>,
+    /// Horizon H.
+    pub horizon: usize,
+    /// State length.
+    pub state_dim: usize,
+    /// Action length.
+    pub action_dim: usize,
+    /// Lower action bounds.
+    pub action_low: Vec<f32>,
+    /// Upper action bounds.
+    pub action_high: Vec<f32>,
+    /// MLP layers, ReLU between.
+    pub layers: Vec<DenseRef>,
+}
+
+impl PackedDynamics {
+    /// Packs an MLP dynamics model.
+    ///
+    /// # Errors
+    /// [`PackError`] if the model is not an MLP or its tensors do not match its config.
+    pub fn pack(model: &str, config: &DynamicsConfig, tensors: &TensorMap) -> Result<Self, PackError> {
+        let mut b = Builder { model, tensors, buffer: Vec::new() };
+        config.check().map_err(|e| b.err(e))?;
+        if config.arch != DynamicsArch::Mlp {
+            return Err(b.err("the plan-time evaluators run MLP dynamics models only (arch is lstm)"));
+        }
+        let n = config.hidden.len() + 1;
+        let (s, a, h) = (config.state_dim, config.action_dim, config.horizon);
+        let mut layers = Vec::new();
+        for i in 0..n {
+            let (mut w, mut bias) = b.linear(&format!("dynamics.layers.{i}"))?;
+            if i == 0 {
+                if w[0].len() != s + h * a {
+                    return Err(b.err(format!("dynamics.layers.0 takes {} inputs, expected {}", w[0].len(), s + h * a)));
+                }
+                for (row, bo) in w.iter_mut().zip(bias.iter_mut()) {
+                    for (j, v) in row.iter_mut().enumerate() {
+                        if j < s {
+                            *v /= config.state_scale.get(j).copied().unwrap_or(1.0) as f64;
+                        } else {
+                            let c = (j - s) % a;
+                            let lo = config.action_low[c] as f64;
+                            let hi = config.action_high[c] as f64;
+                            let (mid, half) = ((lo + hi) / 2.0, (hi - lo) / 2.0);
+                            // w (x - mid) / half = (w / half) x - w mid / half
+                            *v /= half;
+                            *bo -= *v * mid;
+                        }
+                    }
+                }
+            }
+            if i + 1 == n {
+                if w.len() != h * 3 {
+                    return Err(b.err(format!("the last dynamics layer gives {} outputs, expected {}", w.len(), h * 3)));
+                }
+                for (o, (row, bo)) in w.iter_mut().zip(bias.iter_mut()).enumerate() {
+                    let scale = config.output_scale[o % 3] as f64;
+                    row.iter_mut().for_each(|v| *v *= scale);
+                    *bo *= scale;
+                }
+            }
+            layers.push(b.push(&w, &bias));
+        }
+        for pair in layers.windows(2) {
+            if pair[0].output != pair[1].input {
+                return Err(b.err("dynamics layers do not chain"));
+            }
+        }
+        Ok(Self {
+            buffer: b.buffer,
+            horizon: h,
+            state_dim: s,
+            action_dim: a,
+            action_low: config.action_low.clone(),
+            action_high: config.action_high.clone(),
+            layers,
+        })
+    }
+
+    /// Input width of the first layer: `state_dim + horizon * action_dim`.
+    pub fn input_len(&self) -> usize {
+        self.state_dim + self.horizon * self.action_dim
+    }
+}

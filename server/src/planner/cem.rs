@@ -1,0 +1,206 @@
+//! The cross-entropy method as LaND runs it: a first round of samples uniform over the bounds
+//! (plus the shifted previous plan, when one comes in), later rounds from a Gaussian with full
+//! covariance fitted to the elites (plus a jitter on the diagonal), samples clipped to the
+//! bounds; the plan is the best sample seen in any round.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems};
+use crate::eval::{EvalError, EvalOutput, Evaluator};
+use crate::rng;
+
+/// CEM settings; the defaults are LaND's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct CemConfig {
+    /// Samples of the first (uniform) round.
+    pub first_samples: usize,
+    /// Samples of every later round.
+    pub samples: usize,
+    /// Elites kept per round.
+    pub elites: usize,
+    /// Rounds in all.
+    pub rounds: usize,
+    /// Added to the covariance's diagonal (in squared action units).
+    pub jitter: f32,
+}
+
+impl Default for CemConfig {
+    fn default() -> Self {
+        Self { first_samples: 8192, samples: 4096, elites: 512, rounds: 3, jitter: 1e-3 }
+    }
+}
+
+impl CemConfig {
+    /// Checks the settings.
+    ///
+    /// # Errors
+    /// A message naming the field.
+    pub fn check(&self) -> Result<(), String> {
+        if self.rounds == 0 || self.first_samples == 0 || (self.rounds > 1 && self.samples == 0) {
+            return Err("cem.rounds, cem.first_samples and cem.samples must be at least 1".into());
+        }
+        if self.elites < 2 || self.elites > self.first_samples.min(if self.rounds > 1 { self.samples } else { usize::MAX }) {
+            return Err("cem.elites must be at least 2 and at most the samples of a round".into());
+        }
+        if !(self.jitter.is_finite() && self.jitter >= 0.0) {
+            return Err("cem.jitter must be finite and non-negative".into());
+        }
+        Ok(())
+    }
+}
+
+/// HInt planning with CEM.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Cem {
+    /// Settings.
+    pub config: CemConfig,
+}
+
+/// A Gaussian over sequences: mean and lower-triangular Cholesky factor of the covariance.
+struct Gaussian {
+    mean: Vec<f32>,
+    chol: Vec<f64>,
+}
+
+impl Cem {
+    /// A CEM planner.
+    pub fn new(config: CemConfig) -> Self {
+        Self { config }
+    }
+
+    /// Runs CEM on every problem; the objective scores all problems' samples of a round at once.
+    ///
+    /// # Errors
+    /// Whatever the objective returns.
+    pub fn optimize(&self, problems: &[Problem<'_>], objective: &mut Objective<'_>) -> Result<Vec<Optimized>, EvalError> {
+        self.config.check().map_err(EvalError::Invalid)?;
+        let c = &self.config;
+        let n = problems.len();
+        let mut best: Vec<(f32, Vec<f32>)> = problems.iter().map(|p| (f32::NEG_INFINITY, p.space.middle())).collect();
+        let mut gaussians: Vec<Option<Gaussian>> = (0..n).map(|_| None).collect();
+        let mut samples: Vec<Vec<f32>> = vec![Vec::new(); n];
+        let mut out = vec![EvalOutput::default(); n];
+        let mut evaluated = 0;
+        for round in 0..c.rounds {
+            let k = if round == 0 { c.first_samples } else { c.samples };
+            evaluated += k;
+            for ((p, g), buf) in problems.iter().zip(&gaussians).zip(&mut samples) {
+                let s = &p.space;
+                let len = s.len();
+                buf.resize(k * len, 0.0);
+                let seed = rng::substream(p.seed, round as u32);
+                match g {
+                    None => {
+                        for (i, v) in buf.iter_mut().enumerate() {
+                            let d = i % s.dim;
+                            *v = s.low[d] + (s.high[d] - s.low[d]) * rng::uniform(seed, i as u32);
+                        }
+                        if p.warm_start.is_some() {
+                            buf[..len].copy_from_slice(&s.warm_start(p.warm_start));
+                        }
+                    }
+                    Some(g) => {
+                        for (kk, seq) in buf.chunks_exact_mut(len).enumerate() {
+                            let base = (kk * len) as u32;
+                            let z: Vec<f64> = (0..len).map(|i| rng::normal(seed, base + i as u32) as f64).collect();
+                            for i in 0..len {
+                                let lz: f64 = (0..=i).map(|j| g.chol[i * len + j] * z[j]).sum();
+                                seq[i] = s.clip(i, g.mean[i] + lz as f32);
+                            }
+                        }
+                    }
+                }
+            }
+            let views: Vec<&[f32]> = samples.iter().map(Vec::as_slice).collect();
+            objective(&views, &mut out)?;
+            for (i, p) in problems.iter().enumerate() {
+                let len = p.space.len();
+                let rewards = &out[i].reward;
+                let mut order: Vec<usize> = (0..rewards.len()).filter(|&j| rewards[j].is_finite()).collect();
+                if order.is_empty() {
+                    continue;
+                }
+                let e = c.elites.min(order.len());
+                order.select_nth_unstable_by(e - 1, |&a, &b| rewards[b].total_cmp(&rewards[a]));
+                let elites = &order[..e];
+                let top = *elites.iter().max_by(|&&a, &&b| rewards[a].total_cmp(&rewards[b])).expect("non-empty");
+                if rewards[top] > best[i].0 {
+                    best[i] = (rewards[top], samples[i][top * len..(top + 1) * len].to_vec());
+                }
+                gaussians[i] = Some(fit(&samples[i], len, elites, c.jitter as f64));
+            }
+        }
+        Ok(best.into_iter().map(|(_, sequence)| Optimized { sequence, samples: evaluated }).collect())
+    }
+}
+
+/// Mean and Cholesky factor of the elites' covariance (+ jitter, raised until it factors).
+fn fit(samples: &[f32], len: usize, elites: &[usize], jitter: f64) -> Gaussian {
+    let e = elites.len() as f64;
+    let mut mean = vec![0.0f64; len];
+    for &j in elites {
+        for (m, &v) in mean.iter_mut().zip(&samples[j * len..(j + 1) * len]) {
+            *m += v as f64 / e;
+        }
+    }
+    let mut cov = vec![0.0f64; len * len];
+    for &j in elites {
+        let x = &samples[j * len..(j + 1) * len];
+        for a in 0..len {
+            let da = x[a] as f64 - mean[a];
+            for b in 0..=a {
+                cov[a * len + b] += da * (x[b] as f64 - mean[b]) / e;
+            }
+        }
+    }
+    let mut jit = jitter.max(1e-9);
+    loop {
+        if let Some(chol) = cholesky(&cov, len, jit) {
+            return Gaussian { mean: mean.iter().map(|&m| m as f32).collect(), chol };
+        }
+        jit *= 10.0;
+    }
+}
+
+/// Lower Cholesky factor of `cov + jitter I` (lower triangle of `cov` used), if positive definite.
+fn cholesky(cov: &[f64], n: usize, jitter: f64) -> Option<Vec<f64>> {
+    let mut l = vec![0.0f64; n * n];
+    for i in 0..n {
+        for j in 0..=i {
+            let mut s = cov[i * n + j] + if i == j { jitter } else { 0.0 };
+            for k in 0..j {
+                s -= l[i * n + k] * l[j * n + k];
+            }
+            if i == j {
+                if s <= 0.0 || !s.is_finite() {
+                    return None;
+                }
+                l[i * n + i] = s.sqrt();
+            } else {
+                l[i * n + j] = s / l[j * n + j];
+            }
+        }
+    }
+    Some(l)
+}
+
+impl Planner for Cem {
+    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError> {
+        let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
+        finish(evaluator, requests, chosen)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cholesky_reconstructs_the_matrix() {
+        let a = [4.0, 0.0, 2.0, 3.0];
+        let l = cholesky(&a, 2, 0.0).expect("positive definite");
+        assert!((l[0] - 2.0).abs() < 1e-12 && (l[2] - 1.0).abs() < 1e-12 && (l[3] - 2f64.sqrt()).abs() < 1e-12);
+        assert!(cholesky(&[-1.0], 1, 0.0).is_none());
+    }
+}

@@ -1,0 +1,146 @@
+//! MPPI as BADGR runs it: one iteration per control step around the shifted previous mean,
+//! Gaussian noise of `noise x half the action range`, temporal smoothing
+//! `a_h = beta (mean_h + eps_h) + (1 - beta) a_{h-1}` (with `a_{-1} = mean_0`), samples clipped to
+//! the bounds, and the new mean the reward-weighted average `sum_k exp(gamma (R_k - max R)) a_k`.
+//! The plan is the new mean.
+
+use serde::{Deserialize, Serialize};
+
+use super::{Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems};
+use crate::eval::{EvalError, EvalOutput, Evaluator};
+use crate::rng;
+
+/// MPPI settings; the defaults are BADGR's.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(default)]
+pub struct MppiConfig {
+    /// Sampled sequences per iteration.
+    pub samples: usize,
+    /// Noise standard deviation as a fraction of half the action range.
+    pub noise: f32,
+    /// Temperature gamma of the exponential weights.
+    pub temperature: f32,
+    /// Smoothing beta (1 = no smoothing).
+    pub smoothing: f32,
+    /// Iterations per plan.
+    pub iterations: usize,
+}
+
+impl Default for MppiConfig {
+    fn default() -> Self {
+        Self { samples: 4096, noise: 1.0, temperature: 50.0, smoothing: 0.6, iterations: 1 }
+    }
+}
+
+impl MppiConfig {
+    /// Checks the settings.
+    ///
+    /// # Errors
+    /// A message naming the field.
+    pub fn check(&self) -> Result<(), String> {
+        if self.samples == 0 {
+            return Err("mppi.samples must be at least 1".into());
+        }
+        if self.iterations == 0 {
+            return Err("mppi.iterations must be at least 1".into());
+        }
+        if !(self.noise.is_finite() && self.noise >= 0.0) {
+            return Err("mppi.noise must be finite and non-negative".into());
+        }
+        if !(self.temperature.is_finite() && self.temperature > 0.0) {
+            return Err("mppi.temperature must be finite and positive".into());
+        }
+        if !(self.smoothing > 0.0 && self.smoothing <= 1.0) {
+            return Err("mppi.smoothing must be in (0, 1]".into());
+        }
+        Ok(())
+    }
+}
+
+/// HInt planning with MPPI.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mppi {
+    /// Settings.
+    pub config: MppiConfig,
+}
+
+impl Mppi {
+    /// An MPPI planner.
+    pub fn new(config: MppiConfig) -> Self {
+        Self { config }
+    }
+
+    /// Runs MPPI on every problem; the objective scores all problems' samples in one call.
+    ///
+    /// # Errors
+    /// Whatever the objective returns.
+    pub fn optimize(&self, problems: &[Problem<'_>], objective: &mut Objective<'_>) -> Result<Vec<Optimized>, EvalError> {
+        self.config.check().map_err(EvalError::Invalid)?;
+        let c = &self.config;
+        let k = c.samples;
+        let mut means: Vec<Vec<f32>> = problems.iter().map(|p| p.space.warm_start(p.warm_start)).collect();
+        let mut samples: Vec<Vec<f32>> = problems.iter().map(|p| vec![0.0; k * p.space.len()]).collect();
+        let mut out = vec![EvalOutput::default(); problems.len()];
+        for iteration in 0..c.iterations {
+            for ((p, mean), buf) in problems.iter().zip(&means).zip(&mut samples) {
+                sample(c, p, mean, iteration as u32, buf);
+            }
+            let views: Vec<&[f32]> = samples.iter().map(Vec::as_slice).collect();
+            objective(&views, &mut out)?;
+            for ((p, mean), (buf, o)) in problems.iter().zip(&mut means).zip(samples.iter().zip(&out)) {
+                weighted_mean(c.temperature, p.space.len(), buf, &o.reward, mean);
+            }
+        }
+        Ok(means.into_iter().map(|sequence| Optimized { sequence, samples: k * c.iterations }).collect())
+    }
+}
+
+/// Draws the smoothed, clipped samples around `mean` into `out` (`[K][H][dim]`).
+fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &mut [f32]) {
+    let s = &p.space;
+    let (len, dim) = (s.len(), s.dim);
+    let sigma: Vec<f32> = (0..dim).map(|d| c.noise * 0.5 * (s.high[d] - s.low[d])).collect();
+    let seed = rng::substream(p.seed, iteration);
+    let beta = c.smoothing;
+    for (kk, seq) in out.chunks_exact_mut(len).enumerate() {
+        let base = (kk * len) as u32;
+        for i in 0..len {
+            let d = i % dim;
+            let u = mean[i] + sigma[d] * rng::normal(seed, base + i as u32);
+            let prev = if i < dim { mean[d] } else { seq[i - dim] };
+            seq[i] = s.clip(i, beta * u + (1.0 - beta) * prev);
+        }
+    }
+}
+
+/// `mean = sum_k w_k a_k / sum_k w_k` with `w_k = exp(gamma (R_k - max R))`.
+fn weighted_mean(gamma: f32, len: usize, samples: &[f32], reward: &[f32], mean: &mut [f32]) {
+    let best = reward.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    if !best.is_finite() {
+        return; // every reward NaN or -inf: keep the previous mean
+    }
+    let mut acc = vec![0.0f64; len];
+    let mut total = 0.0f64;
+    for (seq, &r) in samples.chunks_exact(len).zip(reward) {
+        let w = ((gamma * (r - best)) as f64).exp();
+        if !w.is_finite() || w == 0.0 {
+            continue;
+        }
+        total += w;
+        for (a, &v) in acc.iter_mut().zip(seq) {
+            *a += w * v as f64;
+        }
+    }
+    if total > 0.0 {
+        for (m, a) in mean.iter_mut().zip(acc) {
+            *m = (a / total) as f32;
+        }
+    }
+}
+
+impl Planner for Mppi {
+    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError> {
+        let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
+        finish(evaluator, requests, chosen)
+    }
+}
