@@ -1,2 +1,35 @@
-//! placeholder
-fn main() {}
+//! `hint-bench`: benchmarks of the planner.
+//!
+//! `hint-bench plan` times whole plans (encode the image, roll out every sample through the
+//! dynamics model and the perception head, score, update) on the shipped models with the CPU
+//! evaluator, and runs the same plan in PyTorch with the same weights in the same invocation
+//! (through `$HINT_PYTHON bench/torch_plan.py`, when that interpreter has torch) so the two are
+//! compared side by side.
+
+mod closed_loop;
+mod plan;
+
+use clap::{Parser, Subcommand};
+
+/// Benchmarks of the HInt planner.
+#[derive(Parser)]
+#[command(version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Time full plans (encode + rollout + update) on the shipped models; PyTorch side by side.
+    Plan(plan::PlanArgs),
+    /// Drive simulated robots in-process (no server) from fixed start poses to goal regions.
+    ClosedLoop(closed_loop::ClosedLoopArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    match Cli::parse().command {
+        Command::Plan(args) => plan::run(args),
+        Command::ClosedLoop(args) => closed_loop::run(args),
+    }
+}

@@ -1,1 +1,193 @@
-//! placeholder
+//! Closed-loop episodes without the network: a simulated robot is driven step by step (render,
+//! plan, act) from a start pose towards a goal region, and the episode reports success (goal
+//! region reached without collision within the step limit), collision and time. The planner is
+//! behind [`PlanSource`], so the same loop runs in-process ([`LocalPlanner`]) or through the
+//! server (the robot client implements [`PlanSource`] over gRPC).
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use hint_sim::{Camera, EnvKind, Pose, RobotKind, RobotSim, Vec2, World};
+use rand::SeedableRng;
+use rand_pcg::Pcg64;
+use serde::Serialize;
+
+use crate::eval::{Evaluator, ImageInput, PackedDynamics};
+use crate::planner::{PlanRequest, Planner};
+use crate::reward::{Reward, RewardKind};
+
+/// One episode's setting.
+#[derive(Clone, Debug)]
+pub struct Scenario {
+    /// The world.
+    pub world: Arc<World>,
+    /// The robot.
+    pub robot: RobotKind,
+    /// Where it starts.
+    pub start: Pose,
+    /// Centre of the goal region (world frame).
+    pub goal: Vec2,
+    /// Radius of the goal region, metres.
+    pub goal_radius: f32,
+    /// Control steps before the episode counts as failed.
+    pub max_steps: usize,
+}
+
+impl Scenario {
+    /// `count` fixed scenarios in world `(env, world_seed)`: start poses with clearance, each with
+    /// a free goal 6-10 m away; the same arguments always give the same scenarios.
+    pub fn fixed(env: EnvKind, world_seed: u64, robot: RobotKind, count: usize) -> Vec<Scenario> {
+        let world = Arc::new(World::generate(env, world_seed));
+        let spec = robot.spec();
+        let mut rng = Pcg64::seed_from_u64(world_seed.wrapping_mul(31).wrapping_add(7));
+        let mut out = Vec::with_capacity(count);
+        while out.len() < count {
+            let start = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
+            let goal = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng).position();
+            let d = (goal - start.position()).norm();
+            if !(6.0..=10.0).contains(&d) {
+                continue;
+            }
+            // Time to cover the distance at 0.5 m/s on average: the slowest robot (kobuki) tops at 0.5.
+            let max_steps = (d / (0.5 * spec.dt)).ceil() as usize;
+            out.push(Scenario { world: world.clone(), robot, start, goal, goal_radius: 1.0, max_steps });
+        }
+        out
+    }
+}
+
+/// What a planner sees at one control step.
+#[derive(Clone, Copy, Debug)]
+pub struct Observation<'a> {
+    /// Camera image now, `[54][96][3]`.
+    pub image: &'a [u8],
+    /// Camera image one step ago (equal to `image` at the first step).
+    pub previous: &'a [u8],
+    /// Robot state.
+    pub state: &'a [f32],
+    /// Goal centre in the robot's frame (x left, y forward), metres.
+    pub goal: [f32; 2],
+    /// The previous plan, if any.
+    pub warm_start: Option<&'a [f32]>,
+    /// Seed for this step's plan.
+    pub seed: u64,
+}
+
+/// A planner's answer.
+#[derive(Clone, Debug)]
+pub struct PlanReply {
+    /// Action to execute.
+    pub first_action: Vec<f32>,
+    /// Whole plan (next warm start).
+    pub plan: Vec<f32>,
+}
+
+/// Anything that plans for one robot: in-process, or a client of the server.
+pub trait PlanSource {
+    /// Plans one step.
+    ///
+    /// # Errors
+    /// A message; the episode stops with it.
+    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String>;
+}
+
+/// How an episode went.
+#[derive(Clone, Debug, Serialize)]
+pub struct Episode {
+    /// Reached the goal region without collision within the step limit.
+    pub success: bool,
+    /// Hit something.
+    pub collided: bool,
+    /// Control steps taken.
+    pub steps: usize,
+    /// Simulated time, seconds.
+    pub sim_time_s: f32,
+    /// Wall-clock time of each plan, milliseconds.
+    pub plan_ms: Vec<f64>,
+    /// Distance to the goal centre at the end, metres.
+    pub final_distance: f32,
+    /// Poses after each step (start included).
+    pub path: Vec<Pose>,
+}
+
+/// The reward preset the paper uses for a robot: goal heading for the cars, angle to the goal
+/// (with action magnitude) for the others.
+pub fn default_reward(robot: RobotKind) -> RewardKind {
+    if robot.name().starts_with("car") { RewardKind::GoalHeading } else { RewardKind::GoalAngle }
+}
+
+/// Runs one episode; `seed` seeds the plans.
+///
+/// # Errors
+/// The planner's message if a plan fails.
+pub fn run_episode(s: &Scenario, source: &mut dyn PlanSource, seed: u64) -> Result<Episode, String> {
+    let spec = s.robot.spec();
+    let camera = Camera::new(spec.camera);
+    let mut sim = RobotSim::new(s.robot, s.start);
+    let mut rng = Pcg64::seed_from_u64(seed ^ 0xa5a5);
+    let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
+    let mut previous = vec![0u8; hint_sim::IMAGE_BYTES];
+    camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
+    previous.copy_from_slice(&image);
+    let mut warm: Option<Vec<f32>> = None;
+    let mut ep = Episode { success: false, collided: false, steps: 0, sim_time_s: 0.0, plan_ms: Vec::new(), final_distance: 0.0, path: vec![sim.pose] };
+    let reached = |p: Pose| (p.position() - s.goal).norm() <= s.goal_radius;
+    while ep.steps < s.max_steps && !reached(sim.pose) {
+        let rel = sim.pose.relative(Pose::new(s.goal.x, s.goal.y, 0.0));
+        let state = sim.state();
+        let obs = Observation { image: &image, previous: &previous, state: &state, goal: [rel.x, rel.y], warm_start: warm.as_deref(), seed: seed.wrapping_add(ep.steps as u64 * 0x9e37) };
+        let t0 = Instant::now();
+        let reply = source.plan(&obs)?;
+        ep.plan_ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let action = spec.clip_action(&reply.first_action);
+        let path = sim.step(&action, &mut rng);
+        ep.steps += 1;
+        ep.sim_time_s += spec.dt;
+        let mut last_free = ep.path.last().copied().unwrap_or(s.start);
+        for p in path {
+            if s.world.collides(p.position(), spec.footprint_radius, spec.collides_above) {
+                sim.stop_at(last_free);
+                ep.collided = true;
+                break;
+            }
+            last_free = p;
+            if reached(p) {
+                break;
+            }
+        }
+        ep.path.push(sim.pose);
+        if ep.collided {
+            break;
+        }
+        std::mem::swap(&mut image, &mut previous);
+        camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
+        warm = Some(reply.plan);
+    }
+    ep.success = !ep.collided && reached(sim.pose);
+    ep.final_distance = (sim.pose.position() - s.goal).norm();
+    Ok(ep)
+}
+
+/// Plans in-process with an evaluator, one robot's dynamics model and a planner.
+pub struct LocalPlanner {
+    /// Scores samples.
+    pub evaluator: Arc<dyn Evaluator>,
+    /// The robot's dynamics model.
+    pub dynamics: Arc<PackedDynamics>,
+    /// HInt (MPPI or CEM) or the hierarchy.
+    pub planner: Arc<dyn Planner>,
+    /// Reward preset (the goal comes from each observation).
+    pub reward: RewardKind,
+}
+
+impl PlanSource for LocalPlanner {
+    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
+        let stacked = self.evaluator.perception().in_channels == 6;
+        let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
+        let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
+        let reward = Reward::preset(self.reward, obs.goal);
+        let req = PlanRequest { embedding: &embedding, dynamics: &self.dynamics, state: obs.state, reward: &reward, warm_start: obs.warm_start, seed: obs.seed };
+        let plan = self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
+        Ok(PlanReply { first_action: plan.first_action, plan: plan.actions })
+    }
+}

@@ -1,0 +1,198 @@
+//! `hint-bench plan`: latency of one full plan, and the same plan in PyTorch.
+
+use std::path::PathBuf;
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use hint_server::eval::cpu::CpuEvaluator;
+use hint_server::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
+use hint_server::models::{PlanModels, default_repository};
+use hint_server::planner::{Cem, CemConfig, Mppi, MppiConfig, PlanRequest, Planner, PlannerKind};
+use hint_server::reward::{Reward, RewardKind};
+use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
+use serde_json::json;
+
+/// Arguments of `hint-bench plan`.
+#[derive(Args)]
+pub struct PlanArgs {
+    /// Sampled action sequences per plan (MPPI), or per later round (CEM).
+    #[arg(long, default_value_t = 4096)]
+    samples: usize,
+    /// Planning horizon; must be the models' horizon (10 for the shipped ones).
+    #[arg(long, default_value_t = 10)]
+    horizon: usize,
+    /// mppi or cem (HInt's integrated model either way).
+    #[arg(long, default_value = "mppi")]
+    planner: String,
+    /// Robot whose dynamics model is used.
+    #[arg(long, default_value = "jackal")]
+    robot: String,
+    /// Seed of the plans (and of the rendered scene).
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Evaluator: cpu (the GPU evaluator comes with issue "Compute-shader evaluator").
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// Timed plans (after 3 warm-up plans).
+    #[arg(long, default_value_t = 30)]
+    iterations: usize,
+    /// Model repository.
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Skip the PyTorch comparison.
+    #[arg(long)]
+    no_torch: bool,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+}
+
+fn percentile(sorted: &[f64], q: f64) -> f64 {
+    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
+    sorted[i]
+}
+
+/// Multiply-adds x 2 of one plan: the encoder once, the dynamics MLP and the head per sample.
+fn plan_flops(p: &PackedPerception, d: &PackedDynamics, samples: usize) -> f64 {
+    let dense = |i: usize, o: usize| 2.0 * (i * o) as f64;
+    let mut encoder = 0.0;
+    for c in &p.conv {
+        encoder += dense(c.dense.input, c.dense.output) * (c.out_hw[0] * c.out_hw[1]) as f64;
+    }
+    encoder += p.dense.iter().map(|l| dense(l.input, l.output)).sum::<f64>();
+    let dynamics: f64 = d.layers.iter().map(|l| dense(l.input, l.output)).sum();
+    let step: f64 = p.pose.iter().map(|l| dense(l.input, l.output)).sum::<f64>()
+        + dense(p.lstm.input, p.lstm.output)
+        + dense(p.out1.input, p.out1.output)
+        + dense(p.out2.input, p.out2.output);
+    encoder + samples as f64 * (dynamics + step * p.horizon as f64)
+}
+
+/// Runs the benchmark.
+///
+/// # Errors
+/// Unknown robot or planner, a horizon the models were not trained for, unreadable models.
+pub fn run(args: PlanArgs) -> anyhow::Result<()> {
+    let kind: PlannerKind = args.planner.parse().map_err(anyhow::Error::msg)?;
+    if args.device != "cpu" {
+        bail!("--device {}: only the cpu evaluator exists so far", args.device);
+    }
+    if args.samples == 0 || args.iterations == 0 {
+        bail!("--samples and --iterations must be at least 1");
+    }
+    let dir = args.models.clone().unwrap_or_else(default_repository);
+    let models = PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
+    if args.horizon != models.perception.horizon {
+        bail!("--horizon {}: the models in {} were trained for horizon {}", args.horizon, dir.display(), models.perception.horizon);
+    }
+    let robot = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
+    let robot_kind: RobotKind = args.robot.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
+    let world = World::generate(EnvKind::Urban, args.seed);
+    let spec = robot_kind.spec();
+    let sim = RobotSim::new(robot_kind, world.random_free_pose(spec.footprint_radius, 0.0, &mut rand_seed(args.seed)));
+    let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
+    Camera::new(spec.camera).render(&world, sim.pose, sim.camera_height(), &mut image);
+    let state = sim.state();
+    let reward = Reward::preset(RewardKind::GoalAngle, [2.0, 8.0]);
+    let planner: Box<dyn Planner> = match kind {
+        PlannerKind::HintMppi => Box::new(Mppi::new(MppiConfig { samples: args.samples, ..MppiConfig::default() })),
+        PlannerKind::HintCem => Box::new(Cem::new(CemConfig { samples: args.samples, first_samples: 2 * args.samples, elites: (args.samples / 8).max(2), ..CemConfig::default() })),
+        PlannerKind::Hierarchy => bail!("--planner: the benchmark times mppi or cem"),
+    };
+    let evaluator = CpuEvaluator::new(models.perception.clone());
+    let mut times = Vec::with_capacity(args.iterations);
+    let mut first_action = Vec::new();
+    let mut warm: Option<Vec<f32>> = None;
+    for i in 0..args.iterations + 3 {
+        let t0 = Instant::now();
+        let embedding = evaluator.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
+        let req = PlanRequest { embedding: &embedding, dynamics: &robot.dynamics, state: &state, reward: &reward, warm_start: warm.as_deref(), seed: args.seed };
+        let plan = planner.plan(&evaluator, &[req])?.remove(0);
+        let dt = t0.elapsed().as_secs_f64() * 1e3;
+        if i == 0 {
+            first_action = plan.first_action.clone();
+            warm = Some(plan.actions.clone());
+        }
+        if i >= 3 {
+            times.push(dt);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = percentile(&times, 0.5);
+    let samples_per_plan = match kind {
+        PlannerKind::HintCem => 2 * args.samples + 2 * args.samples,
+        _ => args.samples,
+    } + 1;
+    let flops = plan_flops(&models.perception, &robot.dynamics, samples_per_plan);
+    let mut out = json!({
+        "planner": kind.name(),
+        "robot": args.robot,
+        "samples": args.samples,
+        "horizon": args.horizon,
+        "iterations": args.iterations,
+        "median_ms": median,
+        "p99_ms": percentile(&times, 0.99),
+        "min_ms": times[0],
+        "gflops": flops / (median * 1e-3) / 1e9,
+        "gflop_per_plan": flops / 1e9,
+        "first_action": first_action,
+        "backend": evaluator.backend(),
+        "threads": rayon_threads(),
+    });
+    if !args.no_torch && kind == PlannerKind::HintMppi {
+        match torch_plan(&dir.join("perception"), &dir.join("dynamics").join(&args.robot), &image, &state, &args) {
+            Ok(t) => {
+                let tm = t["median_ms"].as_f64().unwrap_or(f64::NAN);
+                out["torch_median_ms"] = json!(tm);
+                out["speedup_vs_torch"] = json!(tm / median);
+                out["torch"] = t;
+            }
+            Err(e) => out["torch"] = json!(format!("not run: {e:#}")),
+        }
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{} plan, K = {}, H = {}, robot {}: median {:.2} ms, p99 {:.2} ms, {:.1} GFLOP/s ({} threads)", kind.name(), args.samples, args.horizon, args.robot, median, out["p99_ms"].as_f64().unwrap_or(0.0), out["gflops"].as_f64().unwrap_or(0.0), out["threads"]);
+        match out.get("torch_median_ms") {
+            Some(t) => println!("PyTorch, same plan: median {:.2} ms -> {:.1}x", t.as_f64().unwrap_or(0.0), out["speedup_vs_torch"].as_f64().unwrap_or(0.0)),
+            None => println!("PyTorch: {}", out.get("torch").map(|t| t.to_string()).unwrap_or_else(|| "not run".into())),
+        }
+    }
+    Ok(())
+}
+
+fn rayon_threads() -> usize {
+    std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
+}
+
+fn rand_seed(seed: u64) -> impl rand::Rng {
+    use rand::SeedableRng;
+    rand_pcg::Pcg64::seed_from_u64(seed)
+}
+
+/// Runs `bench/torch_plan.py` with `$HINT_PYTHON` (default `python3`).
+fn torch_plan(perception: &std::path::Path, dynamics: &std::path::Path, image: &[u8], state: &[f32], args: &PlanArgs) -> anyhow::Result<serde_json::Value> {
+    let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
+    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("torch_plan.py");
+    let tmp = tempfile::tempdir()?;
+    let image_path = tmp.path().join("image.bin");
+    std::fs::write(&image_path, image)?;
+    let out = Command::new(&python)
+        .arg(&script)
+        .args(["--perception", &perception.display().to_string()])
+        .args(["--dynamics", &dynamics.display().to_string()])
+        .args(["--image", &image_path.display().to_string()])
+        .args(["--state", &state.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")])
+        .args(["--samples", &args.samples.to_string(), "--iterations", &args.iterations.to_string()])
+        .args(["--seed", &args.seed.to_string()])
+        .output()
+        .with_context(|| format!("running {python} (set HINT_PYTHON to an interpreter with torch)"))?;
+    if !out.status.success() {
+        let err = String::from_utf8_lossy(&out.stderr);
+        bail!("{python} {}: {}", script.display(), err.lines().last().unwrap_or("failed"));
+    }
+    Ok(serde_json::from_slice(&out.stdout).context("reading torch_plan.py's JSON")?)
+}
