@@ -50,20 +50,38 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let env: EnvKind = args.env.parse().map_err(|e| anyhow::anyhow!("--env: {e}"))?;
     let kind: PlannerKind = args.planner.parse().map_err(anyhow::Error::msg)?;
     let dir = args.models.clone().unwrap_or_else(default_repository);
-    let models = PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
+    let models =
+        PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
     let rm = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
     let planner: Arc<dyn Planner> = match kind {
         PlannerKind::HintMppi => Arc::new(Mppi::default()),
         PlannerKind::HintCem => Arc::new(Cem::default()),
         PlannerKind::Hierarchy => Arc::new(HierarchyBaseline::default()),
     };
-    let mut local = LocalPlanner { evaluator: Arc::new(CpuEvaluator::new(models.perception.clone())), dynamics: rm.dynamics.clone(), planner, reward: default_reward(robot) };
+    let mut local = LocalPlanner {
+        evaluator: Arc::new(CpuEvaluator::new(models.perception.clone())),
+        dynamics: rm.dynamics.clone(),
+        planner,
+        reward: default_reward(robot),
+    };
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {
         for t in 0..args.trials {
-            let ep = run_episode(s, &mut local, (i * 1000 + t) as u64).map_err(anyhow::Error::msg)?;
+            let ep =
+                run_episode(s, &mut local, (i * 1000 + t) as u64).map_err(anyhow::Error::msg)?;
             if !args.json {
-                println!("start {i} trial {t}: {} after {} steps ({:.1} m to go)", if ep.success { "success" } else if ep.collided { "collision" } else { "timeout" }, ep.steps, ep.final_distance);
+                println!(
+                    "start {i} trial {t}: {} after {} steps ({:.1} m to go)",
+                    if ep.success {
+                        "success"
+                    } else if ep.collided {
+                        "collision"
+                    } else {
+                        "timeout"
+                    },
+                    ep.steps,
+                    ep.final_distance
+                );
             }
             episodes.push(ep);
         }
@@ -73,7 +91,11 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let collisions = episodes.iter().filter(|e| e.collided).count();
     let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.plan_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
-    let pct = |q: f64| ms.get(((ms.len().saturating_sub(1)) as f64 * q).round() as usize).copied().unwrap_or(f64::NAN);
+    let pct = |q: f64| {
+        ms.get(((ms.len().saturating_sub(1)) as f64 * q).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
     let out = json!({
         "robot": args.robot, "env": args.env, "planner": kind.name(), "episodes": n,
         "successes": successes, "success_rate": successes as f64 / n.max(1) as f64, "collisions": collisions,
@@ -82,7 +104,11 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{successes}/{n} successes, {collisions} collisions, plan p50 {:.1} ms p99 {:.1} ms", pct(0.5), pct(0.99));
+        println!(
+            "{successes}/{n} successes, {collisions} collisions, plan p50 {:.1} ms p99 {:.1} ms",
+            pct(0.5),
+            pct(0.99)
+        );
     }
     Ok(())
 }

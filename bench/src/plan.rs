@@ -83,22 +83,38 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         bail!("--samples and --iterations must be at least 1");
     }
     let dir = args.models.clone().unwrap_or_else(default_repository);
-    let models = PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
+    let models =
+        PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
     if args.horizon != models.perception.horizon {
-        bail!("--horizon {}: the models in {} were trained for horizon {}", args.horizon, dir.display(), models.perception.horizon);
+        bail!(
+            "--horizon {}: the models in {} were trained for horizon {}",
+            args.horizon,
+            dir.display(),
+            models.perception.horizon
+        );
     }
     let robot = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
     let robot_kind: RobotKind = args.robot.parse().map_err(|e| anyhow::anyhow!("{e}"))?;
     let world = World::generate(EnvKind::Urban, args.seed);
     let spec = robot_kind.spec();
-    let sim = RobotSim::new(robot_kind, world.random_free_pose(spec.footprint_radius, 0.0, &mut rand_seed(args.seed)));
+    let sim = RobotSim::new(
+        robot_kind,
+        world.random_free_pose(spec.footprint_radius, 0.0, &mut rand_seed(args.seed)),
+    );
     let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
     Camera::new(spec.camera).render(&world, sim.pose, sim.camera_height(), &mut image);
     let state = sim.state();
     let reward = Reward::preset(RewardKind::GoalAngle, [2.0, 8.0]);
     let planner: Box<dyn Planner> = match kind {
-        PlannerKind::HintMppi => Box::new(Mppi::new(MppiConfig { samples: args.samples, ..MppiConfig::default() })),
-        PlannerKind::HintCem => Box::new(Cem::new(CemConfig { samples: args.samples, first_samples: 2 * args.samples, elites: (args.samples / 8).max(2), ..CemConfig::default() })),
+        PlannerKind::HintMppi => {
+            Box::new(Mppi::new(MppiConfig { samples: args.samples, ..MppiConfig::default() }))
+        }
+        PlannerKind::HintCem => Box::new(Cem::new(CemConfig {
+            samples: args.samples,
+            first_samples: 2 * args.samples,
+            elites: (args.samples / 8).max(2),
+            ..CemConfig::default()
+        })),
         PlannerKind::Hierarchy => bail!("--planner: the benchmark times mppi or cem"),
     };
     let evaluator = CpuEvaluator::new(models.perception.clone());
@@ -107,8 +123,16 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let mut warm: Option<Vec<f32>> = None;
     for i in 0..args.iterations + 3 {
         let t0 = Instant::now();
-        let embedding = evaluator.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
-        let req = PlanRequest { embedding: &embedding, dynamics: &robot.dynamics, state: &state, reward: &reward, warm_start: warm.as_deref(), seed: args.seed };
+        let embedding =
+            evaluator.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
+        let req = PlanRequest {
+            embedding: &embedding,
+            dynamics: &robot.dynamics,
+            state: &state,
+            reward: &reward,
+            warm_start: warm.as_deref(),
+            seed: args.seed,
+        };
         let plan = planner.plan(&evaluator, &[req])?.remove(0);
         let dt = t0.elapsed().as_secs_f64() * 1e3;
         if i == 0 {
@@ -142,7 +166,13 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         "threads": rayon_threads(),
     });
     if !args.no_torch && kind == PlannerKind::HintMppi {
-        match torch_plan(&dir.join("perception"), &dir.join("dynamics").join(&args.robot), &image, &state, &args) {
+        match torch_plan(
+            &dir.join("perception"),
+            &dir.join("dynamics").join(&args.robot),
+            &image,
+            &state,
+            &args,
+        ) {
             Ok(t) => {
                 let tm = t["median_ms"].as_f64().unwrap_or(f64::NAN);
                 out["torch_median_ms"] = json!(tm);
@@ -155,10 +185,27 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
-        println!("{} plan, K = {}, H = {}, robot {}: median {:.2} ms, p99 {:.2} ms, {:.1} GFLOP/s ({} threads)", kind.name(), args.samples, args.horizon, args.robot, median, out["p99_ms"].as_f64().unwrap_or(0.0), out["gflops"].as_f64().unwrap_or(0.0), out["threads"]);
+        println!(
+            "{} plan, K = {}, H = {}, robot {}: median {:.2} ms, p99 {:.2} ms, {:.1} GFLOP/s ({} threads)",
+            kind.name(),
+            args.samples,
+            args.horizon,
+            args.robot,
+            median,
+            out["p99_ms"].as_f64().unwrap_or(0.0),
+            out["gflops"].as_f64().unwrap_or(0.0),
+            out["threads"]
+        );
         match out.get("torch_median_ms") {
-            Some(t) => println!("PyTorch, same plan: median {:.2} ms -> {:.1}x", t.as_f64().unwrap_or(0.0), out["speedup_vs_torch"].as_f64().unwrap_or(0.0)),
-            None => println!("PyTorch: {}", out.get("torch").map(|t| t.to_string()).unwrap_or_else(|| "not run".into())),
+            Some(t) => println!(
+                "PyTorch, same plan: median {:.2} ms -> {:.1}x",
+                t.as_f64().unwrap_or(0.0),
+                out["speedup_vs_torch"].as_f64().unwrap_or(0.0)
+            ),
+            None => println!(
+                "PyTorch: {}",
+                out.get("torch").map(|t| t.to_string()).unwrap_or_else(|| "not run".into())
+            ),
         }
     }
     Ok(())
@@ -174,7 +221,13 @@ fn rand_seed(seed: u64) -> impl rand::Rng {
 }
 
 /// Runs `bench/torch_plan.py` with `$HINT_PYTHON` (default `python3`).
-fn torch_plan(perception: &std::path::Path, dynamics: &std::path::Path, image: &[u8], state: &[f32], args: &PlanArgs) -> anyhow::Result<serde_json::Value> {
+fn torch_plan(
+    perception: &std::path::Path,
+    dynamics: &std::path::Path,
+    image: &[u8],
+    state: &[f32],
+    args: &PlanArgs,
+) -> anyhow::Result<serde_json::Value> {
     let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
     let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("torch_plan.py");
     let tmp = tempfile::tempdir()?;
@@ -186,10 +239,17 @@ fn torch_plan(perception: &std::path::Path, dynamics: &std::path::Path, image: &
         .args(["--dynamics", &dynamics.display().to_string()])
         .args(["--image", &image_path.display().to_string()])
         .args(["--state", &state.iter().map(|v| v.to_string()).collect::<Vec<_>>().join(",")])
-        .args(["--samples", &args.samples.to_string(), "--iterations", &args.iterations.to_string()])
+        .args([
+            "--samples",
+            &args.samples.to_string(),
+            "--iterations",
+            &args.iterations.to_string(),
+        ])
         .args(["--seed", &args.seed.to_string()])
         .output()
-        .with_context(|| format!("running {python} (set HINT_PYTHON to an interpreter with torch)"))?;
+        .with_context(|| {
+            format!("running {python} (set HINT_PYTHON to an interpreter with torch)")
+        })?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         bail!("{python} {}: {}", script.display(), err.lines().last().unwrap_or("failed"));

@@ -42,15 +42,25 @@ impl Scenario {
         let mut rng = Pcg64::seed_from_u64(world_seed.wrapping_mul(31).wrapping_add(7));
         let mut out = Vec::with_capacity(count);
         while out.len() < count {
-            let start = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
-            let goal = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng).position();
+            let start =
+                world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
+            let goal = world
+                .random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng)
+                .position();
             let d = (goal - start.position()).norm();
             if !(6.0..=10.0).contains(&d) {
                 continue;
             }
             // Time to cover the distance at 0.5 m/s on average: the slowest robot (kobuki) tops at 0.5.
             let max_steps = (d / (0.5 * spec.dt)).ceil() as usize;
-            out.push(Scenario { world: world.clone(), robot, start, goal, goal_radius: 1.0, max_steps });
+            out.push(Scenario {
+                world: world.clone(),
+                robot,
+                start,
+                goal,
+                goal_radius: 1.0,
+                max_steps,
+            });
         }
         out
     }
@@ -120,7 +130,11 @@ pub fn default_reward(robot: RobotKind) -> RewardKind {
 ///
 /// # Errors
 /// The planner's message if a plan fails.
-pub fn run_episode(s: &Scenario, source: &mut dyn PlanSource, seed: u64) -> Result<Episode, String> {
+pub fn run_episode(
+    s: &Scenario,
+    source: &mut dyn PlanSource,
+    seed: u64,
+) -> Result<Episode, String> {
     let spec = s.robot.spec();
     let camera = Camera::new(spec.camera);
     let mut sim = RobotSim::new(s.robot, s.start);
@@ -130,12 +144,27 @@ pub fn run_episode(s: &Scenario, source: &mut dyn PlanSource, seed: u64) -> Resu
     camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
     previous.copy_from_slice(&image);
     let mut warm: Option<Vec<f32>> = None;
-    let mut ep = Episode { success: false, collided: false, steps: 0, sim_time_s: 0.0, plan_ms: Vec::new(), final_distance: 0.0, path: vec![sim.pose] };
+    let mut ep = Episode {
+        success: false,
+        collided: false,
+        steps: 0,
+        sim_time_s: 0.0,
+        plan_ms: Vec::new(),
+        final_distance: 0.0,
+        path: vec![sim.pose],
+    };
     let reached = |p: Pose| (p.position() - s.goal).norm() <= s.goal_radius;
     while ep.steps < s.max_steps && !reached(sim.pose) {
         let rel = sim.pose.relative(Pose::new(s.goal.x, s.goal.y, 0.0));
         let state = sim.state();
-        let obs = Observation { image: &image, previous: &previous, state: &state, goal: [rel.x, rel.y], warm_start: warm.as_deref(), seed: seed.wrapping_add(ep.steps as u64 * 0x9e37) };
+        let obs = Observation {
+            image: &image,
+            previous: &previous,
+            state: &state,
+            goal: [rel.x, rel.y],
+            warm_start: warm.as_deref(),
+            seed: seed.wrapping_add(ep.steps as u64 * 0x9e37),
+        };
         let t0 = Instant::now();
         let reply = source.plan(&obs)?;
         ep.plan_ms.push(t0.elapsed().as_secs_f64() * 1e3);
@@ -186,8 +215,81 @@ impl PlanSource for LocalPlanner {
         let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
         let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
         let reward = Reward::preset(self.reward, obs.goal);
-        let req = PlanRequest { embedding: &embedding, dynamics: &self.dynamics, state: obs.state, reward: &reward, warm_start: obs.warm_start, seed: obs.seed };
-        let plan = self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
+        let req = PlanRequest {
+            embedding: &embedding,
+            dynamics: &self.dynamics,
+            state: obs.state,
+            reward: &reward,
+            warm_start: obs.warm_start,
+            seed: obs.seed,
+        };
+        let plan =
+            self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
         Ok(PlanReply { first_action: plan.first_action, plan: plan.actions })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Always sends the same action.
+    struct Constant(Vec<f32>);
+
+    impl PlanSource for Constant {
+        fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
+            assert_eq!(obs.image.len(), hint_sim::IMAGE_BYTES);
+            Ok(PlanReply { first_action: self.0.clone(), plan: self.0.clone() })
+        }
+    }
+
+    fn scenario(world: World, goal: Vec2, max_steps: usize) -> Scenario {
+        Scenario {
+            world: Arc::new(world),
+            robot: RobotKind::Car,
+            start: Pose::new(0.0, 0.0, 0.0),
+            goal,
+            goal_radius: 0.5,
+            max_steps,
+        }
+    }
+
+    #[test]
+    fn straight_to_a_goal_ahead_succeeds() {
+        let s = scenario(World::empty(EnvKind::Room, 8.0), Vec2::new(0.0, 4.0), 40);
+        let ep = run_episode(&s, &mut Constant(vec![0.0]), 1).unwrap();
+        assert!(ep.success && !ep.collided, "{ep:?}");
+        // 3.5 m at 0.375 m per step: the goal region is entered during step 10.
+        assert_eq!(ep.steps, 10);
+        assert_eq!(ep.plan_ms.len(), 10);
+        assert!((ep.sim_time_s - 2.5).abs() < 1e-4);
+    }
+
+    #[test]
+    fn a_wall_ends_the_episode_with_a_collision() {
+        let s = scenario(World::empty(EnvKind::Room, 3.0), Vec2::new(0.0, 10.0), 40);
+        let ep = run_episode(&s, &mut Constant(vec![0.0]), 1).unwrap();
+        assert!(ep.collided && !ep.success, "{ep:?}");
+        let last = *ep.path.last().unwrap();
+        assert!(last.y < 3.0 - 0.25 + 1e-3 && last.y > 2.4, "stopped where it touched: {last:?}");
+    }
+
+    #[test]
+    fn the_step_limit_ends_the_episode() {
+        let s = scenario(World::empty(EnvKind::Room, 8.0), Vec2::new(0.0, 7.0), 5);
+        let ep = run_episode(&s, &mut Constant(vec![2.0]), 1).unwrap();
+        assert!(!ep.success && !ep.collided && ep.steps == 5, "{ep:?}");
+    }
+
+    #[test]
+    fn fixed_scenarios_are_fixed() {
+        let a = Scenario::fixed(EnvKind::Urban, 3, RobotKind::Jackal, 4);
+        let b = Scenario::fixed(EnvKind::Urban, 3, RobotKind::Jackal, 4);
+        assert_eq!(a.len(), 4);
+        for (x, y) in a.iter().zip(&b) {
+            assert_eq!((x.start, x.goal), (y.start, y.goal));
+            let d = (x.goal - x.start.position()).norm();
+            assert!((6.0..=10.0).contains(&d));
+        }
     }
 }

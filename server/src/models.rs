@@ -64,7 +64,8 @@ impl PlanModels {
     /// [`LoadError`] naming the model that does not fit.
     pub fn from_repository(repo: ModelRepository) -> Result<Self, LoadError> {
         let pname = repo.perception.dir.display().to_string();
-        let perception = PackedPerception::pack(&pname, &repo.perception.config, &repo.perception.tensors)?;
+        let perception =
+            PackedPerception::pack(&pname, &repo.perception.config, &repo.perception.tensors)?;
         let mut robots = BTreeMap::new();
         for (robot, m) in repo.dynamics {
             let name = m.dir.display().to_string();
@@ -75,9 +76,17 @@ impl PlanModels {
                     dynamics.horizon, perception.horizon
                 )));
             }
-            robots.insert(robot.clone(), RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) });
+            robots.insert(
+                robot.clone(),
+                RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) },
+            );
         }
-        Ok(Self { dir: repo.dir, perception_manifest: repo.perception.manifest, perception: Arc::new(perception), robots })
+        Ok(Self {
+            dir: repo.dir,
+            perception_manifest: repo.perception.manifest,
+            perception: Arc::new(perception),
+            robots,
+        })
     }
 
     /// The model of `robot`.
@@ -86,7 +95,10 @@ impl PlanModels {
     /// A message listing the robots served.
     pub fn robot(&self, robot: &str) -> Result<&RobotModel, String> {
         self.robots.get(robot).ok_or_else(|| {
-            format!("no dynamics model for robot '{robot}'; served: {}", self.robots.keys().cloned().collect::<Vec<_>>().join(", "))
+            format!(
+                "no dynamics model for robot '{robot}'; served: {}",
+                self.robots.keys().cloned().collect::<Vec<_>>().join(", ")
+            )
         })
     }
 }

@@ -47,7 +47,17 @@ pub struct Reward {
 
 impl Default for Reward {
     fn default() -> Self {
-        Self { collision: 1.0, goal: [0.0, 0.0], heading: 0.0, angle: 0.0, progress: 0.0, action: 0.0, pose: 0.0, track: 0.0, target: Vec::new() }
+        Self {
+            collision: 1.0,
+            goal: [0.0, 0.0],
+            heading: 0.0,
+            angle: 0.0,
+            progress: 0.0,
+            action: 0.0,
+            pose: 0.0,
+            track: 0.0,
+            target: Vec::new(),
+        }
     }
 }
 
@@ -80,7 +90,9 @@ impl Reward {
     pub fn preset(kind: RewardKind, goal: [f32; 2]) -> Self {
         match kind {
             RewardKind::GoalHeading => Self { goal, heading: 0.1, ..Self::default() },
-            RewardKind::GoalAngle => Self { goal, angle: 0.3, action: 0.05, progress: 1.0, ..Self::default() },
+            RewardKind::GoalAngle => {
+                Self { goal, angle: 0.3, action: 0.05, progress: 1.0, ..Self::default() }
+            }
             RewardKind::NoGoal => Self { pose: 1.0, ..Self::default() },
         }
     }
@@ -117,7 +129,11 @@ impl Reward {
             }
         }
         if self.track != 0.0 && self.target.len() != horizon * 3 {
-            return Err(format!("reward.target has {} values, expected horizon * 3 = {}", self.target.len(), horizon * 3));
+            return Err(format!(
+                "reward.target has {} values, expected horizon * 3 = {}",
+                self.target.len(),
+                horizon * 3
+            ));
         }
         if self.target.iter().any(|v| !v.is_finite()) {
             return Err("reward.target has a non-finite value".into());

@@ -126,23 +126,37 @@ pub fn check_request(p: &PackedPerception, r: &EvalRequest<'_>) -> Result<usize,
     let d = r.dynamics;
     let invalid = |m: String| Err(EvalError::Invalid(m));
     if r.reward.needs_perception() && r.embedding.len() != p.embedding_len() {
-        return invalid(format!("embedding has {} values, expected {}", r.embedding.len(), p.embedding_len()));
+        return invalid(format!(
+            "embedding has {} values, expected {}",
+            r.embedding.len(),
+            p.embedding_len()
+        ));
     }
     r.reward.check(h).map_err(EvalError::Invalid)?;
     let per = match r.samples {
         Samples::Actions(_) => {
             if d.horizon != h {
-                return invalid(format!("dynamics horizon {} differs from perception horizon {h}", d.horizon));
+                return invalid(format!(
+                    "dynamics horizon {} differs from perception horizon {h}",
+                    d.horizon
+                ));
             }
             if r.state.len() != d.state_dim {
-                return invalid(format!("state has {} values, the dynamics model takes {}", r.state.len(), d.state_dim));
+                return invalid(format!(
+                    "state has {} values, the dynamics model takes {}",
+                    r.state.len(),
+                    d.state_dim
+                ));
             }
             h * d.action_dim
         }
         Samples::PoseChanges(_) => h * 3,
     };
     if r.samples.len() % per != 0 || r.samples.len() == 0 {
-        return invalid(format!("samples have {} values, expected a positive multiple of {per}", r.samples.len()));
+        return invalid(format!(
+            "samples have {} values, expected a positive multiple of {per}",
+            r.samples.len()
+        ));
     }
     Ok(r.samples.len() / per)
 }

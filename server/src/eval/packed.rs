@@ -99,9 +99,13 @@ impl Builder<'_> {
             return Err(self.err(format!("{prefix}.weight has shape {:?}, expected 2-D", w.shape)));
         };
         if b.shape != [out] {
-            return Err(self.err(format!("{prefix}.bias has shape {:?}, expected [{out}]", b.shape)));
+            return Err(
+                self.err(format!("{prefix}.bias has shape {:?}, expected [{out}]", b.shape))
+            );
         }
-        let rows = (0..out).map(|o| w.data[o * inp..(o + 1) * inp].iter().map(|&v| v as f64).collect()).collect();
+        let rows = (0..out)
+            .map(|o| w.data[o * inp..(o + 1) * inp].iter().map(|&v| v as f64).collect())
+            .collect();
         Ok((rows, b.data.iter().map(|&v| v as f64).collect()))
     }
 
@@ -156,7 +160,11 @@ impl PackedPerception {
     ///
     /// # Errors
     /// [`PackError`] naming the missing or mis-shaped tensor.
-    pub fn pack(model: &str, config: &PerceptionConfig, tensors: &TensorMap) -> Result<Self, PackError> {
+    pub fn pack(
+        model: &str,
+        config: &PerceptionConfig,
+        tensors: &TensorMap,
+    ) -> Result<Self, PackError> {
         let mut b = Builder { model, tensors, buffer: Vec::new() };
         config.check().map_err(|e| b.err(e))?;
         let in_channels = config.in_channels();
@@ -181,7 +189,9 @@ impl PackedPerception {
                     for ky in 0..kernel {
                         for kx in 0..kernel {
                             for c in 0..channels {
-                                r.push(w.data[((o * channels + c) * kernel + ky) * kernel + kx] as f64);
+                                r.push(
+                                    w.data[((o * channels + c) * kernel + ky) * kernel + kx] as f64,
+                                );
                             }
                         }
                     }
@@ -190,7 +200,13 @@ impl PackedPerception {
                 .collect();
             let biasv: Vec<f64> = bias.data.iter().map(|&v| v as f64).collect();
             let out_hw = hw.map(|n| (n - kernel) / 2 + 1);
-            conv.push(ConvRef { kernel, in_channels: channels, in_hw: hw, out_hw, dense: b.push(&rows, &biasv) });
+            conv.push(ConvRef {
+                kernel,
+                in_channels: channels,
+                in_hw: hw,
+                out_hw,
+                dense: b.push(&rows, &biasv),
+            });
             hw = out_hw;
             channels = out_c;
         }
@@ -200,14 +216,19 @@ impl PackedPerception {
             if i == 0 {
                 let [rows, cols] = hw;
                 if w[0].len() != rows * cols * channels {
-                    return Err(b.err(format!("encoder.dense.0 takes {} inputs, the convolutions give {}", w[0].len(), rows * cols * channels)));
+                    return Err(b.err(format!(
+                        "encoder.dense.0 takes {} inputs, the convolutions give {}",
+                        w[0].len(),
+                        rows * cols * channels
+                    )));
                 }
                 for row in &mut w {
                     let torch = row.clone();
                     for y in 0..rows {
                         for x in 0..cols {
                             for c in 0..channels {
-                                row[(y * cols + x) * channels + c] = torch[(c * rows + y) * cols + x];
+                                row[(y * cols + x) * channels + c] =
+                                    torch[(c * rows + y) * cols + x];
                             }
                         }
                     }
@@ -234,9 +255,17 @@ impl PackedPerception {
             let bias = b.tensor("head.lstm.bias")?;
             let inp = config.pose_embed.last().copied().unwrap_or(3);
             if w.shape != [4 * hidden, inp] || bias.shape != [4 * hidden] {
-                return Err(b.err(format!("head.lstm.weight_ih/bias have shapes {:?}/{:?}, expected [{}, {inp}]/[{}]", w.shape, bias.shape, 4 * hidden, 4 * hidden)));
+                return Err(b.err(format!(
+                    "head.lstm.weight_ih/bias have shapes {:?}/{:?}, expected [{}, {inp}]/[{}]",
+                    w.shape,
+                    bias.shape,
+                    4 * hidden,
+                    4 * hidden
+                )));
             }
-            let rows: Vec<Vec<f64>> = (0..4 * hidden).map(|g| w.data[g * inp..(g + 1) * inp].iter().map(|&v| v as f64).collect()).collect();
+            let rows: Vec<Vec<f64>> = (0..4 * hidden)
+                .map(|g| w.data[g * inp..(g + 1) * inp].iter().map(|&v| v as f64).collect())
+                .collect();
             (rows, bias.data.iter().map(|&v| v as f64).collect::<Vec<f64>>())
         };
         let mut b_gates = b_ih;
@@ -268,7 +297,11 @@ impl PackedPerception {
         let embed = w_ih[0].len();
         let w_hh = b.tensor("head.lstm.weight_hh")?;
         if w_hh.shape != [4 * hidden, hidden] {
-            return Err(b.err(format!("head.lstm.weight_hh has shape {:?}, expected [{}, {hidden}]", w_hh.shape, 4 * hidden)));
+            return Err(b.err(format!(
+                "head.lstm.weight_hh has shape {:?}, expected [{}, {hidden}]",
+                w_hh.shape,
+                4 * hidden
+            )));
         }
         let gates: Vec<Vec<f64>> = (0..4 * hidden)
             .map(|g| {
@@ -288,7 +321,19 @@ impl PackedPerception {
         if dense.last().map(|d| d.output) != Some(2 * hidden) {
             return Err(b.err("the encoder's last dense layer must give 2 * lstm_hidden values"));
         }
-        Ok(Self { buffer: b.buffer, horizon: config.horizon, in_channels, conv, dense, pose, lstm, out1, out2, hidden, embed })
+        Ok(Self {
+            buffer: b.buffer,
+            horizon: config.horizon,
+            in_channels,
+            conv,
+            dense,
+            pose,
+            lstm,
+            out1,
+            out2,
+            hidden,
+            embed,
+        })
     }
 
     /// Bytes of one input image (`54 * 96 * 3`), times two when frames are stacked.
@@ -326,11 +371,17 @@ impl PackedDynamics {
     ///
     /// # Errors
     /// [`PackError`] if the model is not an MLP or its tensors do not match its config.
-    pub fn pack(model: &str, config: &DynamicsConfig, tensors: &TensorMap) -> Result<Self, PackError> {
+    pub fn pack(
+        model: &str,
+        config: &DynamicsConfig,
+        tensors: &TensorMap,
+    ) -> Result<Self, PackError> {
         let mut b = Builder { model, tensors, buffer: Vec::new() };
         config.check().map_err(|e| b.err(e))?;
         if config.arch != DynamicsArch::Mlp {
-            return Err(b.err("the plan-time evaluators run MLP dynamics models only (arch is lstm)"));
+            return Err(
+                b.err("the plan-time evaluators run MLP dynamics models only (arch is lstm)")
+            );
         }
         let n = config.hidden.len() + 1;
         let (s, a, h) = (config.state_dim, config.action_dim, config.horizon);
@@ -339,7 +390,11 @@ impl PackedDynamics {
             let (mut w, mut bias) = b.linear(&format!("dynamics.layers.{i}"))?;
             if i == 0 {
                 if w[0].len() != s + h * a {
-                    return Err(b.err(format!("dynamics.layers.0 takes {} inputs, expected {}", w[0].len(), s + h * a)));
+                    return Err(b.err(format!(
+                        "dynamics.layers.0 takes {} inputs, expected {}",
+                        w[0].len(),
+                        s + h * a
+                    )));
                 }
                 for (row, bo) in w.iter_mut().zip(bias.iter_mut()) {
                     for (j, v) in row.iter_mut().enumerate() {
@@ -359,7 +414,11 @@ impl PackedDynamics {
             }
             if i + 1 == n {
                 if w.len() != h * 3 {
-                    return Err(b.err(format!("the last dynamics layer gives {} outputs, expected {}", w.len(), h * 3)));
+                    return Err(b.err(format!(
+                        "the last dynamics layer gives {} outputs, expected {}",
+                        w.len(),
+                        h * 3
+                    )));
                 }
                 for (o, (row, bo)) in w.iter_mut().zip(bias.iter_mut()).enumerate() {
                     let scale = config.output_scale[o % 3] as f64;

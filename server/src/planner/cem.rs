@@ -5,7 +5,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems};
+use super::{
+    Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems,
+};
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
 
@@ -40,7 +42,10 @@ impl CemConfig {
         if self.rounds == 0 || self.first_samples == 0 || (self.rounds > 1 && self.samples == 0) {
             return Err("cem.rounds, cem.first_samples and cem.samples must be at least 1".into());
         }
-        if self.elites < 2 || self.elites > self.first_samples.min(if self.rounds > 1 { self.samples } else { usize::MAX }) {
+        if self.elites < 2
+            || self.elites
+                > self.first_samples.min(if self.rounds > 1 { self.samples } else { usize::MAX })
+        {
             return Err("cem.elites must be at least 2 and at most the samples of a round".into());
         }
         if !(self.jitter.is_finite() && self.jitter >= 0.0) {
@@ -73,11 +78,16 @@ impl Cem {
     ///
     /// # Errors
     /// Whatever the objective returns.
-    pub fn optimize(&self, problems: &[Problem<'_>], objective: &mut Objective<'_>) -> Result<Vec<Optimized>, EvalError> {
+    pub fn optimize(
+        &self,
+        problems: &[Problem<'_>],
+        objective: &mut Objective<'_>,
+    ) -> Result<Vec<Optimized>, EvalError> {
         self.config.check().map_err(EvalError::Invalid)?;
         let c = &self.config;
         let n = problems.len();
-        let mut best: Vec<(f32, Vec<f32>)> = problems.iter().map(|p| (f32::NEG_INFINITY, p.space.middle())).collect();
+        let mut best: Vec<(f32, Vec<f32>)> =
+            problems.iter().map(|p| (f32::NEG_INFINITY, p.space.middle())).collect();
         let mut gaussians: Vec<Option<Gaussian>> = (0..n).map(|_| None).collect();
         let mut samples: Vec<Vec<f32>> = vec![Vec::new(); n];
         let mut out = vec![EvalOutput::default(); n];
@@ -103,7 +113,9 @@ impl Cem {
                     Some(g) => {
                         for (kk, seq) in buf.chunks_exact_mut(len).enumerate() {
                             let base = (kk * len) as u32;
-                            let z: Vec<f64> = (0..len).map(|i| rng::normal(seed, base + i as u32) as f64).collect();
+                            let z: Vec<f64> = (0..len)
+                                .map(|i| rng::normal(seed, base + i as u32) as f64)
+                                .collect();
                             for i in 0..len {
                                 let lz: f64 = (0..=i).map(|j| g.chol[i * len + j] * z[j]).sum();
                                 seq[i] = s.clip(i, g.mean[i] + lz as f32);
@@ -117,21 +129,28 @@ impl Cem {
             for (i, p) in problems.iter().enumerate() {
                 let len = p.space.len();
                 let rewards = &out[i].reward;
-                let mut order: Vec<usize> = (0..rewards.len()).filter(|&j| rewards[j].is_finite()).collect();
+                let mut order: Vec<usize> =
+                    (0..rewards.len()).filter(|&j| rewards[j].is_finite()).collect();
                 if order.is_empty() {
                     continue;
                 }
                 let e = c.elites.min(order.len());
                 order.select_nth_unstable_by(e - 1, |&a, &b| rewards[b].total_cmp(&rewards[a]));
                 let elites = &order[..e];
-                let top = *elites.iter().max_by(|&&a, &&b| rewards[a].total_cmp(&rewards[b])).expect("non-empty");
+                let top = *elites
+                    .iter()
+                    .max_by(|&&a, &&b| rewards[a].total_cmp(&rewards[b]))
+                    .expect("non-empty");
                 if rewards[top] > best[i].0 {
                     best[i] = (rewards[top], samples[i][top * len..(top + 1) * len].to_vec());
                 }
                 gaussians[i] = Some(fit(&samples[i], len, elites, c.jitter as f64));
             }
         }
-        Ok(best.into_iter().map(|(_, sequence)| Optimized { sequence, samples: evaluated }).collect())
+        Ok(best
+            .into_iter()
+            .map(|(_, sequence)| Optimized { sequence, samples: evaluated })
+            .collect())
     }
 }
 
@@ -186,7 +205,11 @@ fn cholesky(cov: &[f64], n: usize, jitter: f64) -> Option<Vec<f64>> {
 }
 
 impl Planner for Cem {
-    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError> {
+    fn plan(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+    ) -> Result<Vec<Plan>, EvalError> {
         let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
         finish(evaluator, requests, chosen)
     }
@@ -200,7 +223,11 @@ mod tests {
     fn cholesky_reconstructs_the_matrix() {
         let a = [4.0, 0.0, 2.0, 3.0];
         let l = cholesky(&a, 2, 0.0).expect("positive definite");
-        assert!((l[0] - 2.0).abs() < 1e-12 && (l[2] - 1.0).abs() < 1e-12 && (l[3] - 2f64.sqrt()).abs() < 1e-12);
+        assert!(
+            (l[0] - 2.0).abs() < 1e-12
+                && (l[2] - 1.0).abs() < 1e-12
+                && (l[3] - 2f64.sqrt()).abs() < 1e-12
+        );
         assert!(cholesky(&[-1.0], 1, 0.0).is_none());
     }
 }

@@ -10,7 +10,10 @@
 //! sharply it turns — and not what the integrated model knows: that a right-turn-only car
 //! cannot turn left, or that a lagging car turns late. Both stages use the same optimiser.
 
-use super::{ActionSpace, Mppi, Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated};
+use super::{
+    ActionSpace, Mppi, Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish,
+    integrated,
+};
 use crate::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, PackedDynamics, Samples};
 use crate::reward::Reward;
 use crate::rng;
@@ -30,7 +33,12 @@ pub struct KinematicPrior {
 impl KinematicPrior {
     /// The control space of the prior over `horizon` steps: `[distance, yaw change]` per step.
     pub fn space(&self, horizon: usize) -> ActionSpace {
-        ActionSpace { horizon, dim: 2, low: vec![self.speed_low, -self.yaw_rate], high: vec![self.speed_high.max(self.speed_low), self.yaw_rate] }
+        ActionSpace {
+            horizon,
+            dim: 2,
+            low: vec![self.speed_low, -self.yaw_rate],
+            high: vec![self.speed_high.max(self.speed_low), self.yaw_rate],
+        }
     }
 
     /// Integrates controls `[H][2]` into pose changes `[H][3]` (yaw first, then move along the
@@ -61,7 +69,8 @@ fn envelope_sequences(d: &PackedDynamics) -> Vec<f32> {
         let mut action = vec![0.0; a];
         let mut c = code;
         for (j, v) in action.iter_mut().enumerate() {
-            *v = [d.action_low[j], 0.5 * (d.action_low[j] + d.action_high[j]), d.action_high[j]][c % 3];
+            *v = [d.action_low[j], 0.5 * (d.action_low[j] + d.action_high[j]), d.action_high[j]]
+                [c % 3];
             c /= 3;
         }
         for _ in 0..d.horizon {
@@ -81,13 +90,23 @@ impl HierarchyBaseline {
     ///
     /// # Errors
     /// From the evaluator.
-    pub fn priors(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<KinematicPrior>, EvalError> {
+    pub fn priors(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+    ) -> Result<Vec<KinematicPrior>, EvalError> {
         let seqs: Vec<Vec<f32>> = requests.iter().map(|r| envelope_sequences(r.dynamics)).collect();
         let none = Reward { collision: 0.0, ..Reward::default() };
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(&seqs)
-            .map(|(r, s)| EvalRequest { embedding: r.embedding, dynamics: r.dynamics, state: r.state, samples: Samples::Actions(s), reward: &none })
+            .map(|(r, s)| EvalRequest {
+                embedding: r.embedding,
+                dynamics: r.dynamics,
+                state: r.state,
+                samples: Samples::Actions(s),
+                reward: &none,
+            })
             .collect();
         let mut out = vec![EvalOutput::default(); requests.len()];
         evaluator.evaluate(&batch, &mut out)?;
@@ -118,10 +137,22 @@ impl HierarchyBaseline {
     ///
     /// # Errors
     /// From the evaluator.
-    pub fn plan_poses(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>], priors: &[KinematicPrior]) -> Result<Vec<Vec<f32>>, EvalError> {
+    pub fn plan_poses(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+        priors: &[KinematicPrior],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
         let horizon = evaluator.perception().horizon;
-        let problems: Vec<Problem<'_>> =
-            priors.iter().zip(requests).map(|(p, r)| Problem { space: p.space(horizon), warm_start: None, seed: rng::substream(r.seed, 1000) }).collect();
+        let problems: Vec<Problem<'_>> = priors
+            .iter()
+            .zip(requests)
+            .map(|(p, r)| Problem {
+                space: p.space(horizon),
+                warm_start: None,
+                seed: rng::substream(r.seed, 1000),
+            })
+            .collect();
         let mut poses: Vec<Vec<f32>> = Vec::new();
         let mut objective = |samples: &[&[f32]], out: &mut [EvalOutput]| -> Result<(), EvalError> {
             poses.clear();
@@ -135,7 +166,13 @@ impl HierarchyBaseline {
             let batch: Vec<EvalRequest<'_>> = requests
                 .iter()
                 .zip(&poses)
-                .map(|(r, p)| EvalRequest { embedding: r.embedding, dynamics: r.dynamics, state: r.state, samples: Samples::PoseChanges(p), reward: r.reward })
+                .map(|(r, p)| EvalRequest {
+                    embedding: r.embedding,
+                    dynamics: r.dynamics,
+                    state: r.state,
+                    samples: Samples::PoseChanges(p),
+                    reward: r.reward,
+                })
                 .collect();
             evaluator.evaluate(&batch, out)
         };
@@ -152,12 +189,17 @@ impl HierarchyBaseline {
 }
 
 impl Planner for HierarchyBaseline {
-    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError> {
+    fn plan(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+    ) -> Result<Vec<Plan>, EvalError> {
         let priors = self.priors(evaluator, requests)?;
         let targets = self.plan_poses(evaluator, requests, &priors)?;
         // Stage two: track the poses with the dynamics model only.
         let rewards: Vec<Reward> = targets.into_iter().map(Reward::track).collect();
-        let tracking: Vec<PlanRequest<'_>> = requests.iter().zip(&rewards).map(|(r, rw)| PlanRequest { reward: rw, ..*r }).collect();
+        let tracking: Vec<PlanRequest<'_>> =
+            requests.iter().zip(&rewards).map(|(r, rw)| PlanRequest { reward: rw, ..*r }).collect();
         let problems = super::problems(&tracking);
         let mut objective = integrated(evaluator, &tracking);
         let objective: &mut Objective<'_> = &mut objective;

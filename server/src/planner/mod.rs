@@ -38,7 +38,12 @@ pub struct ActionSpace {
 impl ActionSpace {
     /// The action space of a dynamics model.
     pub fn of(dynamics: &PackedDynamics) -> Self {
-        Self { horizon: dynamics.horizon, dim: dynamics.action_dim, low: dynamics.action_low.clone(), high: dynamics.action_high.clone() }
+        Self {
+            horizon: dynamics.horizon,
+            dim: dynamics.action_dim,
+            low: dynamics.action_low.clone(),
+            high: dynamics.action_high.clone(),
+        }
     }
 
     /// Values in a sequence, `H * dim`.
@@ -177,23 +182,40 @@ pub trait Planner: Send + Sync {
     ///
     /// # Errors
     /// [`EvalError`] from the evaluator (a request that does not fit the models).
-    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError>;
+    fn plan(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+    ) -> Result<Vec<Plan>, EvalError>;
 }
 
 /// Scores action sequences with the integrated model (HInt's objective).
-pub(crate) fn integrated<'o>(evaluator: &'o dyn Evaluator, requests: &'o [PlanRequest<'o>]) -> impl FnMut(&[&[f32]], &mut [EvalOutput]) -> Result<(), EvalError> + 'o {
+pub(crate) fn integrated<'o>(
+    evaluator: &'o dyn Evaluator,
+    requests: &'o [PlanRequest<'o>],
+) -> impl FnMut(&[&[f32]], &mut [EvalOutput]) -> Result<(), EvalError> + 'o {
     move |samples, out| {
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(samples)
-            .map(|(r, s)| EvalRequest { embedding: r.embedding, dynamics: r.dynamics, state: r.state, samples: Samples::Actions(s), reward: r.reward })
+            .map(|(r, s)| EvalRequest {
+                embedding: r.embedding,
+                dynamics: r.dynamics,
+                state: r.state,
+                samples: Samples::Actions(s),
+                reward: r.reward,
+            })
             .collect();
         evaluator.evaluate(&batch, out)
     }
 }
 
 /// Evaluates each chosen sequence once more with the integrated model and makes the plans.
-pub(crate) fn finish(evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>], chosen: Vec<Optimized>) -> Result<Vec<Plan>, EvalError> {
+pub(crate) fn finish(
+    evaluator: &dyn Evaluator,
+    requests: &[PlanRequest<'_>],
+    chosen: Vec<Optimized>,
+) -> Result<Vec<Plan>, EvalError> {
     let seqs: Vec<&[f32]> = chosen.iter().map(|c| c.sequence.as_slice()).collect();
     let mut out = vec![EvalOutput::default(); requests.len()];
     integrated(evaluator, requests)(&seqs, &mut out)?;
@@ -214,5 +236,253 @@ pub(crate) fn finish(evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>], ch
 
 /// The spaces and seeds of a batch of requests.
 pub(crate) fn problems<'a>(requests: &[PlanRequest<'a>]) -> Vec<Problem<'a>> {
-    requests.iter().map(|r| Problem { space: ActionSpace::of(r.dynamics), warm_start: r.warm_start, seed: r.seed }).collect()
+    requests
+        .iter()
+        .map(|r| Problem {
+            space: ActionSpace::of(r.dynamics),
+            warm_start: r.warm_start,
+            seed: r.seed,
+        })
+        .collect()
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    //! Planners against synthetic objectives with known optima, and on the shipped models.
+    use super::*;
+    use crate::eval::cpu::CpuEvaluator;
+    use crate::models::{PlanModels, default_repository};
+    use std::sync::OnceLock;
+
+    /// The shipped repository, loaded once for all tests of this crate.
+    pub(crate) fn shipped() -> &'static PlanModels {
+        static MODELS: OnceLock<PlanModels> = OnceLock::new();
+        MODELS.get_or_init(|| PlanModels::load(&default_repository()).expect("shipped models load"))
+    }
+
+    /// `R = -sum (a - target)^2`, recording every sample it sees.
+    fn quadratic<'a>(
+        targets: &'a [Vec<f32>],
+        seen: &'a mut Vec<Vec<f32>>,
+    ) -> impl FnMut(&[&[f32]], &mut [EvalOutput]) -> Result<(), EvalError> + 'a {
+        move |samples, out| {
+            for ((s, o), t) in samples.iter().zip(out.iter_mut()).zip(targets) {
+                o.reward = s
+                    .chunks_exact(t.len())
+                    .map(|seq| -seq.iter().zip(t).map(|(a, b)| (a - b).powi(2)).sum::<f32>())
+                    .collect();
+                seen.push(s.to_vec());
+            }
+            Ok(())
+        }
+    }
+
+    fn space() -> ActionSpace {
+        ActionSpace { horizon: 6, dim: 2, low: vec![-1.0, 0.0], high: vec![1.0, 2.0] }
+    }
+
+    /// A target inside the box for value 0, and beyond the upper bound (optimum on the bound) at
+    /// the last step of value 1.
+    fn target() -> Vec<f32> {
+        let mut t: Vec<f32> = (0..12)
+            .map(|i| {
+                if i % 2 == 0 {
+                    0.5 * ((i as f32) * 0.7).sin()
+                } else {
+                    1.0 + 0.4 * ((i as f32) * 0.3).cos()
+                }
+            })
+            .collect();
+        t[11] = 3.0;
+        t
+    }
+
+    fn check_optimum(found: &[f32], tol: f32) {
+        let mut want = target();
+        want[11] = 2.0; // clipped
+        for (i, (f, w)) in found.iter().zip(&want).enumerate() {
+            assert!((f - w).abs() < tol, "value {i}: found {f}, optimum {w} (all: {found:?})");
+        }
+    }
+
+    fn check_bounds(space: &ActionSpace, seen: &[Vec<f32>]) {
+        for s in seen {
+            for (i, v) in s.iter().enumerate() {
+                let d = i % space.dim;
+                assert!(
+                    *v >= space.low[d] && *v <= space.high[d],
+                    "sample value {v} outside [{}, {}]",
+                    space.low[d],
+                    space.high[d]
+                );
+            }
+        }
+    }
+
+    fn run_mppi(config: MppiConfig, targets: Vec<Vec<f32>>) -> Vec<f32> {
+        let mut seen = Vec::new();
+        let problems = [Problem { space: space(), warm_start: None, seed: 9 }];
+        let found = Mppi::new(config.clone())
+            .optimize(&problems, &mut quadratic(&targets, &mut seen))
+            .unwrap();
+        check_bounds(&space(), &seen);
+        assert_eq!(found[0].samples, config.iterations * config.samples);
+        found[0].sequence.clone()
+    }
+
+    #[test]
+    fn mppi_finds_the_optimum_of_a_quadratic() {
+        // BADGR's temperature and smoothing, less noise than its 1.0 so that 4096 samples cover
+        // the neighbourhood of the optimum in 12 dimensions. Smoothing averages each sample with
+        // its previous step, so MPPI's fixed point is a smooth sequence: a constant target here
+        // (value 1 beyond its bound, so the optimum is on the bound).
+        let constant: Vec<f32> = (0..12).map(|i| if i % 2 == 0 { 0.3 } else { 3.0 }).collect();
+        let found = run_mppi(
+            MppiConfig { iterations: 25, noise: 0.25, ..MppiConfig::default() },
+            vec![constant],
+        );
+        for (i, f) in found.iter().enumerate() {
+            let want = if i % 2 == 0 { 0.3 } else { 2.0 };
+            assert!(
+                (f - want).abs() < 0.05,
+                "value {i}: found {f}, optimum {want} (all: {found:?})"
+            );
+        }
+        // Without smoothing it finds any sequence.
+        let found = run_mppi(
+            MppiConfig { iterations: 25, noise: 0.1, smoothing: 1.0, ..MppiConfig::default() },
+            vec![target()],
+        );
+        check_optimum(&found, 0.06);
+    }
+
+    #[test]
+    fn cem_finds_the_optimum_of_a_quadratic() {
+        let targets = vec![target()];
+        let mut seen = Vec::new();
+        let cem = Cem::new(CemConfig { rounds: 10, ..CemConfig::default() });
+        let problems = [Problem { space: space(), warm_start: None, seed: 9 }];
+        let found = cem.optimize(&problems, &mut quadratic(&targets, &mut seen)).unwrap();
+        check_optimum(&found[0].sequence, 0.06);
+        check_bounds(&space(), &seen);
+        assert_eq!(seen[0].len(), 8192 * 12, "first round is 8192 samples");
+        assert_eq!(seen[1].len(), 4096 * 12);
+    }
+
+    #[test]
+    fn warm_start_is_the_shifted_previous_plan() {
+        let s = space();
+        let prev: Vec<f32> = (0..12).map(|i| i as f32 * 0.1).collect();
+        let w = s.warm_start(Some(&prev));
+        assert_eq!(&w[..10], &prev[2..], "shifted one step earlier");
+        assert_eq!(
+            &w[10..],
+            &[1.0, prev[11]],
+            "last step repeated, value 0 clipped to its bound 1"
+        );
+        assert_eq!(
+            s.warm_start(Some(&[0.0; 3])),
+            s.middle(),
+            "a warm start of the wrong size is ignored"
+        );
+    }
+
+    fn plan_all(planner: &dyn Planner, robot: &str, seed: u64) -> Plan {
+        let m = shipped();
+        let eval = CpuEvaluator::new(m.perception.clone());
+        let rm = m.robot(robot).unwrap();
+        let img: Vec<u8> = (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 7 + 3) % 251) as u8).collect();
+        let emb = eval
+            .encode(&[crate::eval::ImageInput { current: &img, previous: None }])
+            .unwrap()
+            .remove(0);
+        let state = vec![0.1; rm.dynamics.state_dim];
+        let reward =
+            crate::reward::Reward::preset(crate::reward::RewardKind::GoalAngle, [-3.0, 5.0]);
+        let req = PlanRequest {
+            embedding: &emb,
+            dynamics: &rm.dynamics,
+            state: &state,
+            reward: &reward,
+            warm_start: None,
+            seed,
+        };
+        planner.plan(&eval, &[req]).unwrap().remove(0)
+    }
+
+    #[test]
+    fn plans_respect_every_robots_bounds_and_are_deterministic() {
+        let small_mppi = Mppi::new(MppiConfig { samples: 256, ..MppiConfig::default() });
+        let small_cem = Cem::new(CemConfig {
+            first_samples: 256,
+            samples: 128,
+            elites: 16,
+            ..CemConfig::default()
+        });
+        let hierarchy = HierarchyBaseline::new(small_mppi.clone());
+        let planners: [(&str, &dyn Planner); 3] =
+            [("mppi", &small_mppi), ("cem", &small_cem), ("hierarchy", &hierarchy)];
+        for robot in shipped().robots.keys() {
+            let d = &shipped().robots[robot].dynamics;
+            for (name, planner) in planners {
+                let plan = plan_all(planner, robot, 5);
+                for (i, a) in plan.actions.iter().enumerate() {
+                    let j = i % d.action_dim;
+                    assert!(
+                        *a >= d.action_low[j] && *a <= d.action_high[j],
+                        "{name} on {robot}: action {a} outside [{}, {}]",
+                        d.action_low[j],
+                        d.action_high[j]
+                    );
+                }
+                assert_eq!(plan.first_action, plan.actions[..d.action_dim]);
+                assert_eq!(plan.pose_changes.len(), 30);
+                assert!(plan.collision.iter().all(|p| (0.0..=1.0).contains(p)));
+                let again = plan_all(planner, robot, 5);
+                assert_eq!(plan, again, "{name} on {robot}: same seed, same plan");
+                if robot == "jackal" {
+                    let other = plan_all(planner, robot, 6);
+                    assert_ne!(plan.actions, other.actions, "{name}: another seed, another plan");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn batched_plans_equal_single_plans() {
+        let m = shipped();
+        let eval = CpuEvaluator::new(m.perception.clone());
+        let mppi = Mppi::new(MppiConfig { samples: 300, ..MppiConfig::default() });
+        let img: Vec<u8> = (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 13) % 256) as u8).collect();
+        let emb = eval
+            .encode(&[crate::eval::ImageInput { current: &img, previous: None }])
+            .unwrap()
+            .remove(0);
+        let reward =
+            crate::reward::Reward::preset(crate::reward::RewardKind::GoalHeading, [1.0, 4.0]);
+        let robots = ["car-right-only", "jackal-limited", "drone-fast"];
+        let states: Vec<Vec<f32>> =
+            robots.iter().map(|r| vec![0.2; m.robot(r).unwrap().dynamics.state_dim]).collect();
+        let reqs: Vec<PlanRequest<'_>> = robots
+            .iter()
+            .zip(&states)
+            .enumerate()
+            .map(|(i, (r, s))| PlanRequest {
+                embedding: &emb,
+                dynamics: &m.robot(r).unwrap().dynamics,
+                state: s,
+                reward: &reward,
+                warm_start: None,
+                seed: i as u64,
+            })
+            .collect();
+        let together = mppi.plan(&eval, &reqs).unwrap();
+        for (req, plan) in reqs.iter().zip(&together) {
+            assert_eq!(
+                &mppi.plan(&eval, std::slice::from_ref(req)).unwrap()[0],
+                plan,
+                "a robot's plan does not depend on its batch"
+            );
+        }
+    }
 }

@@ -6,7 +6,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems};
+use super::{
+    Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems,
+};
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
 
@@ -74,12 +76,18 @@ impl Mppi {
     ///
     /// # Errors
     /// Whatever the objective returns.
-    pub fn optimize(&self, problems: &[Problem<'_>], objective: &mut Objective<'_>) -> Result<Vec<Optimized>, EvalError> {
+    pub fn optimize(
+        &self,
+        problems: &[Problem<'_>],
+        objective: &mut Objective<'_>,
+    ) -> Result<Vec<Optimized>, EvalError> {
         self.config.check().map_err(EvalError::Invalid)?;
         let c = &self.config;
         let k = c.samples;
-        let mut means: Vec<Vec<f32>> = problems.iter().map(|p| p.space.warm_start(p.warm_start)).collect();
-        let mut samples: Vec<Vec<f32>> = problems.iter().map(|p| vec![0.0; k * p.space.len()]).collect();
+        let mut means: Vec<Vec<f32>> =
+            problems.iter().map(|p| p.space.warm_start(p.warm_start)).collect();
+        let mut samples: Vec<Vec<f32>> =
+            problems.iter().map(|p| vec![0.0; k * p.space.len()]).collect();
         let mut out = vec![EvalOutput::default(); problems.len()];
         for iteration in 0..c.iterations {
             for ((p, mean), buf) in problems.iter().zip(&means).zip(&mut samples) {
@@ -87,11 +95,16 @@ impl Mppi {
             }
             let views: Vec<&[f32]> = samples.iter().map(Vec::as_slice).collect();
             objective(&views, &mut out)?;
-            for ((p, mean), (buf, o)) in problems.iter().zip(&mut means).zip(samples.iter().zip(&out)) {
+            for ((p, mean), (buf, o)) in
+                problems.iter().zip(&mut means).zip(samples.iter().zip(&out))
+            {
                 weighted_mean(c.temperature, p.space.len(), buf, &o.reward, mean);
             }
         }
-        Ok(means.into_iter().map(|sequence| Optimized { sequence, samples: k * c.iterations }).collect())
+        Ok(means
+            .into_iter()
+            .map(|sequence| Optimized { sequence, samples: k * c.iterations })
+            .collect())
     }
 }
 
@@ -139,7 +152,11 @@ fn weighted_mean(gamma: f32, len: usize, samples: &[f32], reward: &[f32], mean: 
 }
 
 impl Planner for Mppi {
-    fn plan(&self, evaluator: &dyn Evaluator, requests: &[PlanRequest<'_>]) -> Result<Vec<Plan>, EvalError> {
+    fn plan(
+        &self,
+        evaluator: &dyn Evaluator,
+        requests: &[PlanRequest<'_>],
+    ) -> Result<Vec<Plan>, EvalError> {
         let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
         finish(evaluator, requests, chosen)
     }

@@ -14,7 +14,14 @@ pub struct EncodeScratch {
 }
 
 /// `out = bias + x W` for `rows` rows, then ReLU if asked.
-fn dense_rows(buffer: &[f32], layer: &DenseRef, x: &[f32], rows: usize, relu: bool, out: &mut Vec<f32>) {
+fn dense_rows(
+    buffer: &[f32],
+    layer: &DenseRef,
+    x: &[f32],
+    rows: usize,
+    relu: bool,
+    out: &mut Vec<f32>,
+) {
     let (i, o) = (layer.input, layer.output);
     out.clear();
     for _ in 0..rows {

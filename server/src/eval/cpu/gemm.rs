@@ -24,7 +24,12 @@ impl<'a> Mat<'a> {
     }
 
     fn check(&self, what: &str) {
-        assert!(self.cols <= self.stride, "{what}: {} columns exceed stride {}", self.cols, self.stride);
+        assert!(
+            self.cols <= self.stride,
+            "{what}: {} columns exceed stride {}",
+            self.cols,
+            self.stride
+        );
         if self.rows > 0 {
             let need = (self.rows - 1) * self.stride + self.cols;
             assert!(self.data.len() >= need, "{what}: {} elements, need {need}", self.data.len());
@@ -91,14 +96,24 @@ mod tests {
         let lhs: Vec<f32> = (0..m * 9).map(|i| (i as f32 * 0.37).sin()).collect();
         let rhs: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.11).cos()).collect();
         let mut dst = vec![1.0f32; m * 4];
-        matmul(&mut dst, 4, Mat { data: &lhs[2..], rows: m, cols: k, stride: 9 }, Mat::dense(&rhs, k, n), true);
+        matmul(
+            &mut dst,
+            4,
+            Mat { data: &lhs[2..], rows: m, cols: k, stride: 9 },
+            Mat::dense(&rhs, k, n),
+            true,
+        );
         for r in 0..m {
             for c in 0..n {
                 let mut want = 1.0f32;
                 for i in 0..k {
                     want += lhs[2 + r * 9 + i] * rhs[i * n + c];
                 }
-                assert!((dst[r * 4 + c] - want).abs() < 1e-5, "({r},{c}) {} vs {want}", dst[r * 4 + c]);
+                assert!(
+                    (dst[r * 4 + c] - want).abs() < 1e-5,
+                    "({r},{c}) {} vs {want}",
+                    dst[r * 4 + c]
+                );
             }
             assert_eq!(dst[r * 4 + 3], 1.0, "padding column untouched");
         }

@@ -14,7 +14,13 @@ const TANH_CLAMP: f32 = 7.905_311;
 pub fn tanh(x: f32) -> f32 {
     // NaN propagates through the polynomial; the clamp is written with comparisons so that it
     // compiles to min/max without NaN fix-ups.
-    let x = if x > TANH_CLAMP { TANH_CLAMP } else if x < -TANH_CLAMP { -TANH_CLAMP } else { x };
+    let x = if x > TANH_CLAMP {
+        TANH_CLAMP
+    } else if x < -TANH_CLAMP {
+        -TANH_CLAMP
+    } else {
+        x
+    };
     let x2 = x * x;
     let p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
     let p = x2 * p + -8.604_671_5e-11;
@@ -74,7 +80,10 @@ mod tests {
                 worst = worst.max((atan2(y, x) - y.atan2(x)).abs());
             }
             let b = a * 5.0;
-            assert!((wrap(b).sin() - b.sin()).abs() < 1e-4 && wrap(b).abs() <= std::f32::consts::PI + 1e-5);
+            assert!(
+                (wrap(b).sin() - b.sin()).abs() < 1e-4
+                    && wrap(b).abs() <= std::f32::consts::PI + 1e-5
+            );
         }
         assert!(worst < 2e-5, "worst atan2 error {worst}");
         assert_eq!(atan2(0.0, 0.0), 0.0);

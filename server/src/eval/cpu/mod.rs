@@ -13,7 +13,9 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
-use super::{EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request};
+use super::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request,
+};
 use encode::{EncodeScratch, encode_image};
 use rollout::{BLOCK, BlockJob, Scratch, run_block};
 
@@ -44,12 +46,22 @@ impl Evaluator for CpuEvaluator {
         let frame = hint_sim::IMAGE_BYTES;
         for (i, im) in images.iter().enumerate() {
             if im.current.len() != frame {
-                return Err(EvalError::Invalid(format!("image {i} has {} bytes, expected 54 x 96 x 3 = {frame}", im.current.len())));
+                return Err(EvalError::Invalid(format!(
+                    "image {i} has {} bytes, expected 54 x 96 x 3 = {frame}",
+                    im.current.len()
+                )));
             }
             match (p.in_channels == 6, im.previous) {
-                (true, None) => return Err(EvalError::Invalid(format!("image {i}: the perception model stacks frames and needs the previous frame"))),
+                (true, None) => {
+                    return Err(EvalError::Invalid(format!(
+                        "image {i}: the perception model stacks frames and needs the previous frame"
+                    )));
+                }
                 (true, Some(prev)) if prev.len() != frame => {
-                    return Err(EvalError::Invalid(format!("previous image {i} has {} bytes, expected {frame}", prev.len())));
+                    return Err(EvalError::Invalid(format!(
+                        "previous image {i} has {} bytes, expected {frame}",
+                        prev.len()
+                    )));
                 }
                 _ => {}
             }
@@ -78,7 +90,11 @@ impl Evaluator for CpuEvaluator {
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         let p = &*self.perception;
         if out.len() != batch.len() {
-            return Err(EvalError::Invalid(format!("{} outputs for {} requests", out.len(), batch.len())));
+            return Err(EvalError::Invalid(format!(
+                "{} outputs for {} requests",
+                out.len(),
+                batch.len()
+            )));
         }
         let h = p.horizon;
         let mut jobs = Vec::new();
@@ -98,9 +114,20 @@ impl Evaluator for CpuEvaluator {
                 jobs.push((r, b * BLOCK, pose_changes, collision, reward));
             }
         }
-        jobs.into_par_iter().for_each_init(Scratch::default, |scratch, (request, start, pose_changes, collision, reward)| {
-            run_block(BlockJob { perception: p, request, start, pose_changes, collision, reward, scratch });
-        });
+        jobs.into_par_iter().for_each_init(
+            Scratch::default,
+            |scratch, (request, start, pose_changes, collision, reward)| {
+                run_block(BlockJob {
+                    perception: p,
+                    request,
+                    start,
+                    pose_changes,
+                    collision,
+                    reward,
+                    scratch,
+                });
+            },
+        );
         Ok(())
     }
 }
@@ -130,7 +157,16 @@ mod tests {
     }
 
     /// Burn's encoder and head against the CPU evaluator on seeded images and actions.
-    fn compare(pc: &PerceptionConfig, pm: &PerceptionModel, ptensors: &TensorMap, dc: &DynamicsConfig, dm: &DynamicsModel, dtensors: &TensorMap, k: usize, tol: f32) {
+    fn compare(
+        pc: &PerceptionConfig,
+        pm: &PerceptionModel,
+        ptensors: &TensorMap,
+        dc: &DynamicsConfig,
+        dm: &DynamicsModel,
+        dtensors: &TensorMap,
+        k: usize,
+        tol: f32,
+    ) {
         let device = Device::flex();
         let packed = Arc::new(PackedPerception::pack("p", pc, ptensors).expect("packs"));
         let dyn_packed = PackedDynamics::pack("d", dc, dtensors).expect("packs");
@@ -139,13 +175,15 @@ mod tests {
         let frame = hint_sim::IMAGE_BYTES;
         let img: Vec<u8> = (0..frame).map(|_| rng.random_range(0..=255u8)).collect();
         let prev: Vec<u8> = (0..frame).map(|_| rng.random_range(0..=255u8)).collect();
-        let input = ImageInput { current: &img, previous: pc.stack_previous.then_some(prev.as_slice()) };
+        let input =
+            ImageInput { current: &img, previous: pc.stack_previous.then_some(prev.as_slice()) };
         let emb = eval.encode(&[input]).expect("encodes").remove(0);
 
         let frames: Vec<&[u8]> = if pc.stack_previous { vec![&img, &prev] } else { vec![&img] };
         let mut chw = Vec::new();
         images_to_chw(&frames, pc.in_channels(), &mut chw);
-        let images = Tensor::<4>::from_data(TensorData::new(chw, [1, pc.in_channels(), 54, 96]), &device);
+        let images =
+            Tensor::<4>::from_data(TensorData::new(chw, [1, pc.in_channels(), 54, 96]), &device);
         let burn_emb = values(pm.encoder.forward(images));
         let d_emb = max_diff(&emb, &burn_emb);
         assert!(d_emb < tol, "embedding differs by {d_emb}");
@@ -160,7 +198,13 @@ mod tests {
             })
             .collect();
         let reward = Reward::default();
-        let req = EvalRequest { embedding: &burn_emb, dynamics: &dyn_packed, state: &state, samples: Samples::Actions(&actions), reward: &reward };
+        let req = EvalRequest {
+            embedding: &burn_emb,
+            dynamics: &dyn_packed,
+            state: &state,
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+        };
         let mut out = vec![EvalOutput::default()];
         eval.evaluate(&[req], &mut out).expect("evaluates");
 
@@ -171,8 +215,12 @@ mod tests {
         let d_dp = max_diff(&out[0].pose_changes, &burn_dp);
         assert!(d_dp < tol, "pose changes differ by {d_dp}");
 
-        let scale = Tensor::<1>::from_data(TensorData::new(pc.pose_scale.to_vec(), [3]), &device).reshape([1, 1, 3]);
-        let init = Tensor::<2>::from_data(TensorData::new(burn_emb.repeat(k), [k, burn_emb.len()]), &device);
+        let scale = Tensor::<1>::from_data(TensorData::new(pc.pose_scale.to_vec(), [3]), &device)
+            .reshape([1, 1, 3]);
+        let init = Tensor::<2>::from_data(
+            TensorData::new(burn_emb.repeat(k), [k, burn_emb.len()]),
+            &device,
+        );
         let probs = values(sigmoid(pm.head.forward(init, dp / scale)));
         let d_p = max_diff(&out[0].collision, &probs);
         assert!(d_p < tol, "collision probabilities differ by {d_p}");
@@ -183,7 +231,8 @@ mod tests {
 
     #[test]
     fn matches_burn_on_the_shipped_models() {
-        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex()).expect("shipped repository loads");
+        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
+            .expect("shipped repository loads");
         let p = &repo.perception;
         for robot in ["car-lag", "jackal"] {
             let d = &repo.dynamics[robot];
@@ -195,16 +244,41 @@ mod tests {
     #[test]
     fn matches_burn_with_stacked_frames_and_other_widths() {
         let device = Device::flex();
-        let pc = PerceptionConfig::new().with_stack_previous(true).with_horizon(4).with_pose_embed(vec![8, 12, 6]).with_pose_scale([0.5, 2.0, 0.7]);
+        let pc = PerceptionConfig::new()
+            .with_stack_previous(true)
+            .with_horizon(4)
+            .with_pose_embed(vec![8, 12, 6])
+            .with_pose_scale([0.5, 2.0, 0.7]);
         let pm = pc.init(&device);
-        let dc = DynamicsConfig::new(4, 0, 1, vec![-2.0], vec![1.0]).with_hidden(vec![32]).with_output_scale([0.3, 1.5, 0.8]);
+        let dc = DynamicsConfig::new(4, 0, 1, vec![-2.0], vec![1.0])
+            .with_hidden(vec![32])
+            .with_output_scale([0.3, 1.5, 0.8]);
         let dm = dc.init(&device);
-        compare(&pc, &pm, &map(perception_tensors(&pm)), &dc, &dm, &map(dynamics_tensors(&dm)), 130, 1e-4);
+        compare(
+            &pc,
+            &pm,
+            &map(perception_tensors(&pm)),
+            &dc,
+            &dm,
+            &map(dynamics_tensors(&dm)),
+            130,
+            1e-4,
+        );
         let pc1 = PerceptionConfig::new().with_horizon(3).with_pose_embed(vec![16]);
         let pm1 = pc1.init(&device);
-        let dc1 = DynamicsConfig::new(3, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0]).with_state_scale(vec![0.5, 2.0]);
+        let dc1 = DynamicsConfig::new(3, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
+            .with_state_scale(vec![0.5, 2.0]);
         let dm1 = dc1.init(&device);
-        compare(&pc1, &pm1, &map(perception_tensors(&pm1)), &dc1, &dm1, &map(dynamics_tensors(&dm1)), 5, 1e-4);
+        compare(
+            &pc1,
+            &pm1,
+            &map(perception_tensors(&pm1)),
+            &dc1,
+            &dm1,
+            &map(dynamics_tensors(&dm1)),
+            5,
+            1e-4,
+        );
     }
 
     #[test]
@@ -214,20 +288,31 @@ mod tests {
         let pm = pc.init(&device);
         let dc = DynamicsConfig::new(2, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]);
         let dm = dc.init(&device);
-        let eval = CpuEvaluator::new(Arc::new(PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap()));
+        let eval = CpuEvaluator::new(Arc::new(
+            PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap(),
+        ));
         let d = PackedDynamics::pack("d", &dc, &map(dynamics_tensors(&dm))).unwrap();
         let emb = vec![0.0; 128];
         let reward = Reward::default();
         let actions = vec![0.0; 6];
         let mut out = vec![EvalOutput::default()];
-        let bad_state = EvalRequest { embedding: &emb, dynamics: &d, state: &[], samples: Samples::Actions(&actions), reward: &reward };
+        let bad_state = EvalRequest {
+            embedding: &emb,
+            dynamics: &d,
+            state: &[],
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+        };
         let e = eval.evaluate(&[bad_state], &mut out).unwrap_err().to_string();
         assert!(e.contains("state has 0 values"), "{e}");
         let odd = [0.0; 5];
         let bad_len = EvalRequest { state: &[0.0], samples: Samples::Actions(&odd), ..bad_state };
         let e = eval.evaluate(&[bad_len], &mut out).unwrap_err().to_string();
         assert!(e.contains("samples have 5 values"), "{e}");
-        let e = eval.encode(&[ImageInput { current: &[0; 10], previous: None }]).unwrap_err().to_string();
+        let e = eval
+            .encode(&[ImageInput { current: &[0; 10], previous: None }])
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("image 0 has 10 bytes"), "{e}");
     }
 }

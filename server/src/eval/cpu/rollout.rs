@@ -93,12 +93,17 @@ fn dense_vec(buffer: &[f32], layer: &DenseRef, x: &[f32], relu: bool, out: &mut 
 
 #[inline(always)]
 fn rollout_block(job: BlockJob<'_>) {
-    let BlockJob { perception: p, request: r, start, pose_changes, collision, reward, scratch: s } = job;
+    let BlockJob { perception: p, request: r, start, pose_changes, collision, reward, scratch: s } =
+        job;
     let h = p.horizon;
     let n = reward.len();
     match r.samples {
-        Samples::Actions(actions) => dynamics_block(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes),
-        Samples::PoseChanges(poses) => pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3]),
+        Samples::Actions(actions) => {
+            dynamics_block(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes)
+        }
+        Samples::PoseChanges(poses) => {
+            pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3])
+        }
     }
     if r.reward.needs_perception() {
         head_block(p, r.embedding, pose_changes, n, s, collision);
@@ -111,13 +116,24 @@ fn rollout_block(job: BlockJob<'_>) {
             Samples::Actions(a) => &a[(start + i) * h * a_dim..(start + i + 1) * h * a_dim],
             Samples::PoseChanges(_) => &[][..],
         };
-        reward[i] = task_reward(r.reward, &pose_changes[i * h * 3..(i + 1) * h * 3], &collision[i * h..(i + 1) * h], acts);
+        reward[i] = task_reward(
+            r.reward,
+            &pose_changes[i * h * 3..(i + 1) * h * 3],
+            &collision[i * h..(i + 1) * h],
+            acts,
+        );
     }
 }
 
 /// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out`.
 #[inline(always)]
-fn dynamics_block(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch, out: &mut [f32]) {
+fn dynamics_block(
+    r: &EvalRequest<'_>,
+    actions: &[f32],
+    n: usize,
+    s: &mut Scratch,
+    out: &mut [f32],
+) {
     let d = r.dynamics;
     let buf = &d.buffer;
     let seq = d.horizon * d.action_dim;
@@ -139,7 +155,13 @@ fn dynamics_block(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratc
             &mut s.y[..]
         };
         broadcast_bias(dst, layer.bias(buf), n);
-        matmul(dst, o_w, Mat::dense(&s.x[..n * i_w], n, i_w), Mat::dense(layer.weight(buf), i_w, o_w), true);
+        matmul(
+            dst,
+            o_w,
+            Mat::dense(&s.x[..n * i_w], n, i_w),
+            Mat::dense(layer.weight(buf), i_w, o_w),
+            true,
+        );
         if !last {
             dst.iter_mut().for_each(|v| *v = v.max(0.0));
             std::mem::swap(&mut s.x, &mut s.y);
@@ -149,7 +171,14 @@ fn dynamics_block(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratc
 
 /// Perception head for `n` samples: pose changes `[n][H][3]` -> collision probabilities `[n][H]`.
 #[inline(always)]
-fn head_block(p: &PackedPerception, init: &[f32], dp: &[f32], n: usize, s: &mut Scratch, collision: &mut [f32]) {
+fn head_block(
+    p: &PackedPerception,
+    init: &[f32],
+    dp: &[f32],
+    n: usize,
+    s: &mut Scratch,
+    collision: &mut [f32],
+) {
     let buf = &p.buffer;
     let (h, hid, e) = (p.horizon, p.hidden, p.embed);
     let w = e + hid; // one row of [embedding | h]
@@ -184,7 +213,13 @@ fn head_block(p: &PackedPerception, init: &[f32], dp: &[f32], n: usize, s: &mut 
         }
         // Gates: [embedding | h] x W + b, gate order i, f, g, o.
         broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
-        matmul(&mut s.gates, g4, Mat::dense(&s.xh, n, w), Mat::dense(p.lstm.weight(buf), w, g4), true);
+        matmul(
+            &mut s.gates,
+            g4,
+            Mat::dense(&s.xh, n, w),
+            Mat::dense(p.lstm.weight(buf), w, g4),
+            true,
+        );
         // Cell update; the new h goes straight back into the [embedding | h] rows.
         for i in 0..n {
             let g = &s.gates[i * g4..(i + 1) * g4];
@@ -228,7 +263,8 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
     let [gx, gy] = rw.goal;
     let goal_bearing = bearing(gx, gy);
     let mut total = 0.0f32;
-    let (mut coll, mut heading, mut angle, mut pose, mut track) = (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    let (mut coll, mut heading, mut angle, mut pose, mut track) =
+        (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
     for t in 0..h {
         let (x, y, yaw) = (dp[t * 3], dp[t * 3 + 1], dp[t * 3 + 2]);
         coll += collision[t];
@@ -246,7 +282,11 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
             track += (x - tg[0]).powi(2) + (y - tg[1]).powi(2) + (yaw - tg[2]).powi(2);
         }
     }
-    total -= rw.collision * coll + rw.heading * heading + rw.angle * angle + rw.pose * pose + rw.track * track;
+    total -= rw.collision * coll
+        + rw.heading * heading
+        + rw.angle * angle
+        + rw.pose * pose
+        + rw.track * track;
     if rw.progress != 0.0 && h > 0 {
         let (x, y) = (dp[(h - 1) * 3], dp[(h - 1) * 3 + 1]);
         let now = (gx * gx + gy * gy).sqrt();

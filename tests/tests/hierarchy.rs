@@ -1,0 +1,113 @@
+//! HInt against the conventional hierarchy on the robot the hierarchy cannot model: a
+//! right-turn-only car facing a wall that a left swerve would pass. The hierarchy's kinematic
+//! stage plans the left swerve; the car cannot follow it and drives on into the wall. HInt only
+//! scores what the car can do, and turns hard right, away from the wall.
+
+use std::sync::Arc;
+
+use hint_server::closed_loop::{LocalPlanner, Scenario, run_episode};
+use hint_server::eval::cpu::CpuEvaluator;
+use hint_server::eval::{Evaluator, ImageInput};
+use hint_server::models::{PlanModels, default_repository};
+use hint_server::planner::{HierarchyBaseline, Mppi, PlanRequest, Planner};
+use hint_server::reward::{Reward, RewardKind};
+use hint_sim::texture::{Material, Pattern};
+use hint_sim::world::{Obstacle, Shape};
+use hint_sim::{Camera, EnvKind, Pose, RobotKind, Vec2, World};
+
+/// An empty room with a wall 2.3 m ahead that reaches from far right (-x) to 0.5 m left (+x).
+fn wall_world() -> World {
+    let mut w = World::empty(EnvKind::Room, 8.0);
+    let material = Material {
+        base: [0.8, 0.2, 0.1],
+        alt: [0.95, 0.9, 0.2],
+        pattern: Pattern::StripesV { period: 0.4 },
+        seed: 3,
+    };
+    w.obstacles.push(Obstacle {
+        shape: Shape::Rect { c: Vec2::new(-3.0, 2.6), half: Vec2::new(3.5, 0.3), angle: 0.0 },
+        height: 1.5,
+        material,
+    });
+    w
+}
+
+#[test]
+fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
+    let models = PlanModels::load(&default_repository()).expect("shipped models");
+    let robot = models.robot("car-right-only").expect("served");
+    let eval = CpuEvaluator::new(models.perception.clone());
+    let world = wall_world();
+    let spec = RobotKind::CarRightOnly.spec();
+    let start = Pose::new(0.0, 0.0, 0.0);
+    let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
+    Camera::new(spec.camera).render(&world, start, spec.camera.height, &mut image);
+    let emb = eval.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
+    let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 6.0]);
+    let req = PlanRequest {
+        embedding: &emb,
+        dynamics: &robot.dynamics,
+        state: &[],
+        reward: &reward,
+        warm_start: None,
+        seed: 1,
+    };
+
+    let hint = Mppi::default().plan(&eval, &[req]).unwrap().remove(0);
+    let hierarchy = HierarchyBaseline::default();
+    let priors = hierarchy.priors(&eval, &[req]).unwrap();
+    let poses = hierarchy.plan_poses(&eval, &[req], &priors).unwrap().remove(0);
+    let baseline = hierarchy.plan(&eval, &[req]).unwrap().remove(0);
+    let (p_hint, p_base): (f32, f32) =
+        (hint.collision.iter().sum(), baseline.collision.iter().sum());
+    eprintln!("prior {:?}", priors[0]);
+    eprintln!("kinematic plan yaw at the end {:.2}", poses[29]);
+    eprintln!("hint plan {:?} collision sum {p_hint:.2} score {:.2}", hint.actions, hint.score);
+    eprintln!(
+        "hierarchy first {:?} collision sum {p_base:.2} score {:.2}",
+        baseline.first_action, baseline.score
+    );
+
+    assert!(priors[0].yaw_rate > 0.4, "the prior turns both ways: {:?}", priors[0]);
+    assert!(poses[29] < -0.2, "the kinematic stage swerves left (yaw {:.2})", poses[29]);
+    assert!(
+        baseline.first_action[0] < 0.4,
+        "the hierarchy tries to follow the left swerve: {:?}",
+        baseline.first_action
+    );
+    // HInt may drive on for a step or two, but its plan loops hard right before the wall.
+    let sharpest = hint.actions.iter().copied().fold(0.0f32, f32::max);
+    assert!(
+        sharpest > 1.2 && hint.pose_changes[29] > 1.0,
+        "HInt plans a hard right turn: {:?}",
+        hint.actions
+    );
+    assert!(p_hint + 0.5 < p_base, "HInt's plan is predicted safer: {p_hint} vs {p_base}");
+
+    // And in closed loop: a few steps later the hierarchy has hit the wall, HInt has not.
+    let scenario = Scenario {
+        world: Arc::new(world),
+        robot: RobotKind::CarRightOnly,
+        start,
+        goal: Vec2::new(0.0, 6.0),
+        goal_radius: 0.5,
+        max_steps: 12,
+    };
+    let run = |planner: Arc<dyn Planner>| {
+        let mut local = LocalPlanner {
+            evaluator: Arc::new(eval.clone()) as Arc<dyn Evaluator>,
+            dynamics: robot.dynamics.clone(),
+            planner,
+            reward: RewardKind::GoalHeading,
+        };
+        run_episode(&scenario, &mut local, 1).unwrap()
+    };
+    let hint_ep = run(Arc::new(Mppi::default()));
+    let base_ep = run(Arc::new(HierarchyBaseline::default()));
+    eprintln!(
+        "hint: collided {} after {} steps; hierarchy: collided {} after {} steps",
+        hint_ep.collided, hint_ep.steps, base_ep.collided, base_ep.steps
+    );
+    assert!(base_ep.collided, "the hierarchy drives into the wall");
+    assert!(!hint_ep.collided, "HInt avoids it");
+}
