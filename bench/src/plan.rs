@@ -254,5 +254,5 @@ fn torch_plan(
         let err = String::from_utf8_lossy(&out.stderr);
         bail!("{python} {}: {}", script.display(), err.lines().last().unwrap_or("failed"));
     }
-    Ok(serde_json::from_slice(&out.stdout).context("reading torch_plan.py's JSON")?)
+    serde_json::from_slice(&out.stdout).context("reading torch_plan.py's JSON")
 }

@@ -152,7 +152,7 @@ pub fn check_request(p: &PackedPerception, r: &EvalRequest<'_>) -> Result<usize,
         }
         Samples::PoseChanges(_) => h * 3,
     };
-    if r.samples.len() % per != 0 || r.samples.len() == 0 {
+    if !r.samples.len().is_multiple_of(per) || r.samples.len() == 0 {
         return invalid(format!(
             "samples have {} values, expected a positive multiple of {per}",
             r.samples.len()

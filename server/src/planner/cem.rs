@@ -111,14 +111,16 @@ impl Cem {
                         }
                     }
                     Some(g) => {
+                        let mut z = vec![0.0f64; len];
                         for (kk, seq) in buf.chunks_exact_mut(len).enumerate() {
                             let base = (kk * len) as u32;
-                            let z: Vec<f64> = (0..len)
-                                .map(|i| rng::normal(seed, base + i as u32) as f64)
-                                .collect();
-                            for i in 0..len {
-                                let lz: f64 = (0..=i).map(|j| g.chol[i * len + j] * z[j]).sum();
-                                seq[i] = s.clip(i, g.mean[i] + lz as f32);
+                            for (i, zi) in z.iter_mut().enumerate() {
+                                *zi = rng::normal(seed, base + i as u32) as f64;
+                            }
+                            for (i, v) in seq.iter_mut().enumerate() {
+                                let row = &g.chol[i * len..i * len + i + 1];
+                                let lz: f64 = row.iter().zip(&z).map(|(l, zj)| l * zj).sum();
+                                *v = s.clip(i, g.mean[i] + lz as f32);
                             }
                         }
                     }

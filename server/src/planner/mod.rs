@@ -397,8 +397,7 @@ pub(crate) mod tests {
             .unwrap()
             .remove(0);
         let state = vec![0.1; rm.dynamics.state_dim];
-        let reward =
-            crate::reward::Reward::preset(crate::reward::RewardKind::GoalAngle, [-3.0, 5.0]);
+        let reward = Reward::preset(crate::reward::RewardKind::GoalAngle, [-3.0, 5.0]);
         let req = PlanRequest {
             embedding: &emb,
             dynamics: &rm.dynamics,
@@ -458,8 +457,7 @@ pub(crate) mod tests {
             .encode(&[crate::eval::ImageInput { current: &img, previous: None }])
             .unwrap()
             .remove(0);
-        let reward =
-            crate::reward::Reward::preset(crate::reward::RewardKind::GoalHeading, [1.0, 4.0]);
+        let reward = Reward::preset(crate::reward::RewardKind::GoalHeading, [1.0, 4.0]);
         let robots = ["car-right-only", "jackal-limited", "drone-fast"];
         let states: Vec<Vec<f32>> =
             robots.iter().map(|r| vec![0.2; m.robot(r).unwrap().dynamics.state_dim]).collect();

@@ -12,18 +12,11 @@ const TANH_CLAMP: f32 = 7.905_311;
 /// `tanh(x)`, max abs error about 1e-6 over all finite `x`.
 #[inline(always)]
 pub fn tanh(x: f32) -> f32 {
-    // NaN propagates through the polynomial; the clamp is written with comparisons so that it
-    // compiles to min/max without NaN fix-ups.
-    let x = if x > TANH_CLAMP {
-        TANH_CLAMP
-    } else if x < -TANH_CLAMP {
-        -TANH_CLAMP
-    } else {
-        x
-    };
+    // NaN propagates through the clamp and the polynomial.
+    let x = x.clamp(-TANH_CLAMP, TANH_CLAMP);
     let x2 = x * x;
-    let p = x2 * -2.760_768_5e-16 + 2.000_187_9e-13;
-    let p = x2 * p + -8.604_671_5e-11;
+    let p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    let p = x2 * p + -8.604_672e-11;
     let p = x2 * p + 5.122_297e-8;
     let p = x2 * p + 1.485_722_4e-5;
     let p = x2 * p + 6.372_619_3e-4;
@@ -74,7 +67,7 @@ mod tests {
     fn atan2_and_wrap_match_std() {
         let mut worst = 0.0f32;
         for i in 0..4000 {
-            let a = i as f32 * 0.00157 - 3.14;
+            let a = i as f32 * 0.00157 - std::f32::consts::PI;
             for r in [1e-3f32, 0.5, 7.0] {
                 let (y, x) = (r * a.sin(), r * a.cos());
                 worst = worst.max((atan2(y, x) - y.atan2(x)).abs());
