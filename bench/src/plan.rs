@@ -164,6 +164,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         "first_action": first_action,
         "backend": evaluator.backend(),
         "threads": rayon_threads(),
+        "sgemm_peak_gflops": sgemm_peak_gflops(),
     });
     if !args.no_torch && kind == PlannerKind::HintMppi {
         match torch_plan(
@@ -186,7 +187,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
         println!(
-            "{} plan, K = {}, H = {}, robot {}: median {:.2} ms, p99 {:.2} ms, {:.1} GFLOP/s ({} threads)",
+            "{} plan, K = {}, H = {}, robot {}: median {:.2} ms, p99 {:.2} ms, {:.1} GFLOP/s ({} threads; a large sgemm here: {:.0} GFLOP/s)",
             kind.name(),
             args.samples,
             args.horizon,
@@ -194,7 +195,8 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             median,
             out["p99_ms"].as_f64().unwrap_or(0.0),
             out["gflops"].as_f64().unwrap_or(0.0),
-            out["threads"]
+            out["threads"],
+            out["sgemm_peak_gflops"].as_f64().unwrap_or(0.0)
         );
         match out.get("torch_median_ms") {
             Some(t) => println!(
@@ -209,6 +211,32 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// The machine's fp32 matrix-product roofline here: a large product (2 x 2048 x 512 x 512) split
+/// over the cores with the same `gemm` kernels the evaluator uses, median of 5.
+fn sgemm_peak_gflops() -> f64 {
+    use hint_server::eval::cpu::gemm::{Mat, matmul};
+    let threads = rayon_threads();
+    let (m, k, n) = (2048usize, 512usize, 512usize);
+    let lhs: Vec<f32> = (0..m * k).map(|i| (i % 17) as f32 * 0.01).collect();
+    let rhs: Vec<f32> = (0..k * n).map(|i| (i % 13) as f32 * 0.01).collect();
+    let mut times = Vec::new();
+    for _ in 0..6 {
+        let t0 = Instant::now();
+        std::thread::scope(|scope| {
+            for _ in 0..threads {
+                scope.spawn(|| {
+                    let mut dst = vec![0.0f32; m * n];
+                    matmul(&mut dst, n, Mat::dense(&lhs, m, k), Mat::dense(&rhs, k, n), false);
+                    std::hint::black_box(&dst);
+                });
+            }
+        });
+        times.push(t0.elapsed().as_secs_f64());
+    }
+    times.sort_by(f64::total_cmp);
+    2.0 * (threads * m * k * n) as f64 / times[times.len() / 2] / 1e9
 }
 
 fn rayon_threads() -> usize {

@@ -4,6 +4,7 @@
 //! the bounds, and the new mean the reward-weighted average `sum_k exp(gamma (R_k - max R)) a_k`.
 //! The plan is the new mean.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
@@ -115,15 +116,19 @@ fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &m
     let sigma: Vec<f32> = (0..dim).map(|d| c.noise * 0.5 * (s.high[d] - s.low[d])).collect();
     let seed = rng::substream(p.seed, iteration);
     let beta = c.smoothing;
-    for (kk, seq) in out.chunks_exact_mut(len).enumerate() {
-        let base = (kk * len) as u32;
-        for i in 0..len {
-            let d = i % dim;
-            let u = mean[i] + sigma[d] * rng::normal(seed, base + i as u32);
-            let prev = if i < dim { mean[d] } else { seq[i - dim] };
-            seq[i] = s.clip(i, beta * u + (1.0 - beta) * prev);
+    // Counter-based draws: the split over threads does not change a single number.
+    const CHUNK: usize = 256;
+    out.par_chunks_mut(CHUNK * len).enumerate().for_each(|(chunk, block)| {
+        for (kk, seq) in block.chunks_exact_mut(len).enumerate() {
+            let base = ((chunk * CHUNK + kk) * len) as u32;
+            for i in 0..len {
+                let d = i % dim;
+                let u = mean[i] + sigma[d] * rng::normal(seed, base + i as u32);
+                let prev = if i < dim { mean[d] } else { seq[i - dim] };
+                seq[i] = s.clip(i, beta * u + (1.0 - beta) * prev);
+            }
         }
-    }
+    });
 }
 
 /// `mean = sum_k w_k a_k / sum_k w_k` with `w_k = exp(gamma (R_k - max R))`.

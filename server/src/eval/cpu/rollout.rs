@@ -198,18 +198,30 @@ fn head_block(
     let b2 = p.out2.bias(buf)[0];
     for t in 0..h {
         // Pose embedding into the first `e` columns.
-        for i in 0..n {
-            let v = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
-            let (a, b) = s.embed.split_at_mut(widest);
-            a[..3].copy_from_slice(v);
-            let mut width = 3;
-            let (mut cur, mut next) = (a, b);
-            for layer in &p.pose {
-                dense_vec(buf, layer, &cur[..width], true, next);
-                width = layer.output;
-                std::mem::swap(&mut cur, &mut next);
+        if let [layer] = p.pose.as_slice() {
+            // One layer (the usual case): a strided product straight from the pose changes.
+            for i in 0..n {
+                s.xh[i * w..i * w + e].copy_from_slice(layer.bias(buf));
             }
-            s.xh[i * w..i * w + e].copy_from_slice(&cur[..e]);
+            let steps = Mat { data: &dp[t * 3..], rows: n, cols: 3, stride: h * 3 };
+            matmul(&mut s.xh, w, steps, Mat::dense(layer.weight(buf), 3, e), true);
+            for i in 0..n {
+                s.xh[i * w..i * w + e].iter_mut().for_each(|v| *v = v.max(0.0));
+            }
+        } else {
+            for i in 0..n {
+                let v = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+                let (a, b) = s.embed.split_at_mut(widest);
+                a[..3].copy_from_slice(v);
+                let mut width = 3;
+                let (mut cur, mut next) = (a, b);
+                for layer in &p.pose {
+                    dense_vec(buf, layer, &cur[..width], true, next);
+                    width = layer.output;
+                    std::mem::swap(&mut cur, &mut next);
+                }
+                s.xh[i * w..i * w + e].copy_from_slice(&cur[..e]);
+            }
         }
         // Gates: [embedding | h] x W + b, gate order i, f, g, o.
         broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
@@ -225,14 +237,19 @@ fn head_block(
             let g = &s.gates[i * g4..(i + 1) * g4];
             let c = &mut s.cell[i * hid..(i + 1) * hid];
             let hrow = &mut s.xh[i * w + e..(i + 1) * w];
-            for j in 0..hid {
-                let ig = sigmoid(g[j]);
-                let fg = sigmoid(g[hid + j]);
-                let gg = tanh(g[2 * hid + j]);
-                let og = sigmoid(g[3 * hid + j]);
-                let cj = fg * c[j] + ig * gg;
-                c[j] = cj;
-                hrow[j] = og * tanh(cj);
+            // Equal-length slices and zips, so the loop has no bounds checks and vectorizes.
+            let (gi, rest) = g.split_at(hid);
+            let (gf, rest) = rest.split_at(hid);
+            let (gg, go) = rest.split_at(hid);
+            let lanes = c.iter_mut().zip(hrow.iter_mut()).zip(gi).zip(gf).zip(gg).zip(go);
+            for (((((cj, hj), &i_in), &f_in), &g_in), &o_in) in lanes {
+                let ig = sigmoid(i_in);
+                let fg = sigmoid(f_in);
+                let gv = tanh(g_in);
+                let og = sigmoid(o_in);
+                let cn = fg * *cj + ig * gv;
+                *cj = cn;
+                *hj = og * tanh(cn);
             }
         }
         // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
