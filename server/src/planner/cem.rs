@@ -3,6 +3,7 @@
 //! covariance fitted to the elites (plus a jitter on the diagonal), samples clipped to the
 //! bounds; the plan is the best sample seen in any round.
 
+use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
@@ -111,18 +112,22 @@ impl Cem {
                         }
                     }
                     Some(g) => {
-                        let mut z = vec![0.0f64; len];
-                        for (kk, seq) in buf.chunks_exact_mut(len).enumerate() {
-                            let base = (kk * len) as u32;
-                            for (i, zi) in z.iter_mut().enumerate() {
-                                *zi = rng::normal(seed, base + i as u32) as f64;
+                        // Counter-based draws: the split over threads changes no number.
+                        const CHUNK: usize = 256;
+                        buf.par_chunks_mut(CHUNK * len).enumerate().for_each(|(chunk, block)| {
+                            let mut z = vec![0.0f64; len];
+                            for (kk, seq) in block.chunks_exact_mut(len).enumerate() {
+                                let base = ((chunk * CHUNK + kk) * len) as u32;
+                                for (i, zi) in z.iter_mut().enumerate() {
+                                    *zi = rng::normal(seed, base + i as u32) as f64;
+                                }
+                                for (i, v) in seq.iter_mut().enumerate() {
+                                    let row = &g.chol[i * len..i * len + i + 1];
+                                    let lz: f64 = row.iter().zip(&z).map(|(l, zj)| l * zj).sum();
+                                    *v = s.clip(i, g.mean[i] + lz as f32);
+                                }
                             }
-                            for (i, v) in seq.iter_mut().enumerate() {
-                                let row = &g.chol[i * len..i * len + i + 1];
-                                let lz: f64 = row.iter().zip(&z).map(|(l, zj)| l * zj).sum();
-                                *v = s.clip(i, g.mean[i] + lz as f32);
-                            }
-                        }
+                        });
                     }
                 }
             }
