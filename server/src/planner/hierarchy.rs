@@ -100,13 +100,7 @@ impl HierarchyBaseline {
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(&seqs)
-            .map(|(r, s)| EvalRequest {
-                embedding: r.embedding,
-                dynamics: r.dynamics,
-                state: r.state,
-                samples: Samples::Actions(s),
-                reward: &none,
-            })
+            .map(|(r, s)| r.eval_request(Samples::Actions(s), &none))
             .collect();
         let mut out = vec![EvalOutput::default(); requests.len()];
         evaluator.evaluate(&batch, &mut out)?;
@@ -166,13 +160,7 @@ impl HierarchyBaseline {
             let batch: Vec<EvalRequest<'_>> = requests
                 .iter()
                 .zip(&poses)
-                .map(|(r, p)| EvalRequest {
-                    embedding: r.embedding,
-                    dynamics: r.dynamics,
-                    state: r.state,
-                    samples: Samples::PoseChanges(p),
-                    reward: r.reward,
-                })
+                .map(|(r, p)| r.eval_request(Samples::PoseChanges(p), r.reward))
                 .collect();
             evaluator.evaluate(&batch, out)
         };

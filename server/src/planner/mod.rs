@@ -159,6 +159,19 @@ pub struct PlanRequest<'a> {
     pub seed: u64,
 }
 
+impl<'a> PlanRequest<'a> {
+    /// This robot's evaluation of `samples` under `reward`.
+    pub fn eval_request(&self, samples: Samples<'a>, reward: &'a Reward) -> EvalRequest<'a> {
+        EvalRequest {
+            embedding: self.embedding,
+            dynamics: self.dynamics,
+            state: self.state,
+            samples,
+            reward,
+        }
+    }
+}
+
 /// A plan.
 #[derive(Clone, Debug, PartialEq)]
 pub struct Plan {
@@ -198,13 +211,7 @@ pub(crate) fn integrated<'o>(
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(samples)
-            .map(|(r, s)| EvalRequest {
-                embedding: r.embedding,
-                dynamics: r.dynamics,
-                state: r.state,
-                samples: Samples::Actions(s),
-                reward: r.reward,
-            })
+            .map(|(r, s)| r.eval_request(Samples::Actions(s), r.reward))
             .collect();
         evaluator.evaluate(&batch, out)
     }
