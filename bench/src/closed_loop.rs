@@ -5,10 +5,11 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Args;
-use hint_server::closed_loop::{LocalPlanner, Scenario, default_reward, run_episode};
+use hint_server::closed_loop::{LocalPlanner, default_reward};
 use hint_server::eval::cpu::CpuEvaluator;
 use hint_server::models::{PlanModels, default_repository};
 use hint_server::planner::{Cem, HierarchyBaseline, Mppi, Planner, PlannerKind};
+use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::{EnvKind, RobotKind};
 use serde_json::json;
 

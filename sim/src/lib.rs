@@ -4,12 +4,14 @@
 //! 54 x 96 RGB images by ray casting ([`camera`]), moves ten kinds of robot whose dynamics the
 //! learner never sees ([`robot`]), collects random-walk data ([`collect`]) and stores it as
 //! chunked Parquet datasets that any robot's converted logs can share ([`dataset`]).
+//! [`closed_loop`] drives a robot with any planner, step by step, to a goal region.
 //!
 //! Frames and units are in [`geometry`]: metres, radians, seconds; a positive yaw rate turns
 //! right.
 
 pub mod bench;
 pub mod camera;
+pub mod closed_loop;
 pub mod collect;
 pub mod dataset;
 pub mod geometry;

@@ -5,12 +5,13 @@
 
 use std::sync::Arc;
 
-use hint_server::closed_loop::{LocalPlanner, Scenario, run_episode};
+use hint_server::closed_loop::LocalPlanner;
 use hint_server::eval::cpu::CpuEvaluator;
 use hint_server::eval::{Evaluator, ImageInput};
 use hint_server::models::{PlanModels, default_repository};
 use hint_server::planner::{HierarchyBaseline, Mppi, PlanRequest, Planner};
 use hint_server::reward::{Reward, RewardKind};
+use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::texture::{Material, Pattern};
 use hint_sim::world::{Obstacle, Shape};
 use hint_sim::{Camera, EnvKind, Pose, RobotKind, Vec2, World};

@@ -1,0 +1,16 @@
+//! `hint-proto`: the generated wire types and gRPC stubs of `hint.planner.v1`
+//! (`proto/planner.proto`), shared by the server and the thin clients. Generated code is fenced
+//! in [`v1`]; nothing here depends on burn or wgpu.
+
+/// `hint.planner.v1`, generated from `planner.proto`.
+#[allow(missing_docs, unused_qualifications, clippy::all, reason = "generated code")]
+pub mod v1 {
+    tonic::include_proto!("hint.planner.v1");
+}
+
+/// The encoded file descriptor set of `planner.proto` (for gRPC reflection).
+pub const FILE_DESCRIPTOR_SET: &[u8] =
+    include_bytes!(concat!(env!("OUT_DIR"), "/planner_descriptor.bin"));
+
+pub use v1::planner_client::PlannerClient;
+pub use v1::planner_server::{Planner, PlannerServer};
