@@ -63,7 +63,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         evaluator: Arc::new(CpuEvaluator::new(models.perception.clone())),
         dynamics: rm.dynamics.clone(),
         planner,
-        reward: default_reward(robot),
+        reward: default_reward(robot.name()),
     };
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {

@@ -3,7 +3,6 @@
 
 use std::sync::Arc;
 
-use hint_sim::RobotKind;
 use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
 
 use crate::eval::{Evaluator, ImageInput, PackedDynamics};
@@ -12,8 +11,8 @@ use crate::reward::{Reward, RewardKind};
 
 /// The reward preset the paper uses for a robot: goal heading for the cars, angle to the goal
 /// (with action magnitude) for the others.
-pub fn default_reward(robot: RobotKind) -> RewardKind {
-    if robot.name().starts_with("car") { RewardKind::GoalHeading } else { RewardKind::GoalAngle }
+pub fn default_reward(robot: &str) -> RewardKind {
+    if robot.starts_with("car") { RewardKind::GoalHeading } else { RewardKind::GoalAngle }
 }
 
 /// Plans in-process with an evaluator, one robot's dynamics model and a planner.

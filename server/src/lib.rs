@@ -5,7 +5,8 @@
 //!   [`planner::HierarchyBaseline`], all stateless (warm start in, plan out);
 //! - [`reward`]: the paper's task rewards;
 //! - [`models`]: a model repository loaded for planning;
-//! - [`closed_loop`]: drives a simulated robot with a planner, episode by episode.
+//! - [`closed_loop`]: in-process planning for the simulator's closed loop;
+//! - [`service`]: the gRPC service (`hint-server`), batching, deadlines, metrics, reload.
 
 pub mod closed_loop;
 pub mod eval;
@@ -13,3 +14,4 @@ pub mod models;
 pub mod planner;
 pub mod reward;
 pub mod rng;
+pub mod service;

@@ -1,0 +1,227 @@
+//! Dynamic batching: admitted requests wait in a bounded queue; one worker thread takes the first,
+//! gathers whoever else arrives within `max_queue_delay` (up to `max_batch`), encodes all their
+//! images in one call and plans every group of requests with the same planner settings in one
+//! evaluator pass — robots of different kinds together, each request with its own dynamics
+//! model. Requests whose deadline has passed are answered DEADLINE_EXCEEDED without running.
+
+use std::panic::AssertUnwindSafe;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::time::Instant;
+
+use arc_swap::ArcSwap;
+use hint_proto::v1 as pb;
+use tokio::sync::oneshot;
+use tonic::Status;
+
+use super::Served;
+use super::convert::{PlannerChoice, ValidRequest};
+use super::metrics as m;
+use crate::eval::ImageInput;
+use crate::planner::{Cem, HierarchyBaseline, Mppi, Plan, PlanRequest, Planner};
+
+/// One admitted request.
+pub struct Job {
+    /// The validated request.
+    pub request: ValidRequest,
+    /// Answer it by then or not at all.
+    pub deadline: Option<Instant>,
+    /// When it was admitted.
+    pub admitted: Instant,
+    /// Where the answer goes.
+    pub reply: oneshot::Sender<Result<pb::PlanResponse, Status>>,
+}
+
+/// Statistics the service reads for admission.
+#[derive(Default)]
+pub struct BatchStats {
+    /// Running mean of a batch's compute time, microseconds.
+    pub compute_us: AtomicU64,
+}
+
+/// Runs until every sender is dropped, then answers what is left and returns.
+pub fn run(
+    rx: Receiver<Job>,
+    served: Arc<ArcSwap<Served>>,
+    max_batch: usize,
+    delay: std::time::Duration,
+    stats: Arc<BatchStats>,
+) {
+    while let Ok(first) = rx.recv() {
+        let mut jobs = vec![first];
+        let until = Instant::now() + delay;
+        while jobs.len() < max_batch {
+            let now = Instant::now();
+            if now >= until {
+                break;
+            }
+            match rx.recv_timeout(until - now) {
+                Ok(j) => jobs.push(j),
+                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+            }
+        }
+        let snapshot = served.load_full();
+        let t0 = Instant::now();
+        run_batch(jobs, &snapshot);
+        let us = t0.elapsed().as_micros() as u64;
+        let old = stats.compute_us.load(Ordering::Relaxed);
+        stats.compute_us.store(if old == 0 { us } else { (old * 7 + us) / 8 }, Ordering::Relaxed);
+    }
+}
+
+fn run_batch(jobs: Vec<Job>, served: &Served) {
+    let now = Instant::now();
+    let (live, late): (Vec<Job>, Vec<Job>) =
+        jobs.into_iter().partition(|j| j.deadline.is_none_or(|d| d > now));
+    for j in late {
+        m::rejected("deadline");
+        let _ = j.reply.send(Err(Status::deadline_exceeded(
+            "the deadline passed while the request was queued",
+        )));
+    }
+    if live.is_empty() {
+        return;
+    }
+    m::batch_size(live.len());
+    let mut jobs = Vec::with_capacity(live.len());
+    for j in live {
+        // The models may have been reloaded since admission.
+        match served.models.robot(&j.request.robot) {
+            Ok(_) => jobs.push(j),
+            Err(e) => {
+                let _ = j.reply.send(Err(Status::not_found(e)));
+            }
+        }
+    }
+    let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_jobs(&jobs, served)));
+    match result {
+        Ok(Ok(responses)) => {
+            for (j, r) in jobs.into_iter().zip(responses) {
+                let _ = j.reply.send(r);
+            }
+        }
+        Ok(Err(status)) => {
+            for j in jobs {
+                let _ = j.reply.send(Err(status.clone()));
+            }
+        }
+        Err(_) => {
+            tracing::error!(
+                "a batch panicked; its requests are answered INTERNAL and the server goes on"
+            );
+            for j in jobs {
+                let _ = j.reply.send(Err(Status::internal("the planner failed on this batch")));
+            }
+        }
+    }
+}
+
+fn plan_jobs(
+    jobs: &[Job],
+    served: &Served,
+) -> Result<Vec<Result<pb::PlanResponse, Status>>, Status> {
+    let models = &served.models;
+    let evaluator = &*served.evaluator;
+    let batch_start = Instant::now();
+    let images: Vec<ImageInput<'_>> = jobs
+        .iter()
+        .map(|j| ImageInput { current: &j.request.image, previous: j.request.previous.as_deref() })
+        .collect();
+    let embeddings =
+        evaluator.encode(&images).map_err(|e| Status::invalid_argument(e.to_string()))?;
+    let encode_us = batch_start.elapsed().as_micros() as u64;
+    let mut out: Vec<Option<Result<pb::PlanResponse, Status>>> =
+        (0..jobs.len()).map(|_| None).collect();
+    // Group requests that share planner settings: each group is one batched plan.
+    let mut groups: Vec<(PlannerChoice, Vec<usize>)> = Vec::new();
+    for (i, j) in jobs.iter().enumerate() {
+        match groups.iter_mut().find(|(p, _)| *p == j.request.planner) {
+            Some((_, members)) => members.push(i),
+            None => groups.push((j.request.planner.clone(), vec![i])),
+        }
+    }
+    for (choice, members) in groups {
+        let planner: Box<dyn Planner> = match &choice {
+            PlannerChoice::Mppi(c) => Box::new(Mppi::new(c.clone())),
+            PlannerChoice::Cem(c) => Box::new(Cem::new(c.clone())),
+            PlannerChoice::Hierarchy(c) => Box::new(HierarchyBaseline::new(Mppi::new(c.clone()))),
+        };
+        let requests: Vec<PlanRequest<'_>> = members
+            .iter()
+            .map(|&i| {
+                let r = &jobs[i].request;
+                PlanRequest {
+                    embedding: &embeddings[i],
+                    dynamics: &models.robots[&r.robot].dynamics,
+                    state: &r.state,
+                    reward: &r.reward,
+                    warm_start: r.warm_start.as_deref(),
+                    seed: r.seed,
+                }
+            })
+            .collect();
+        let t0 = Instant::now();
+        let plans = planner.plan(evaluator, &requests);
+        let rollout_us = t0.elapsed().as_micros() as u64;
+        match plans {
+            Ok(plans) => {
+                for (&i, plan) in members.iter().zip(plans) {
+                    out[i] = Some(Ok(response(
+                        &jobs[i],
+                        plan,
+                        served,
+                        encode_us,
+                        rollout_us,
+                        jobs.len(),
+                    )));
+                }
+            }
+            Err(e) => {
+                for &i in &members {
+                    out[i] = Some(Err(Status::invalid_argument(e.to_string())));
+                }
+            }
+        }
+    }
+    Ok(out
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(Status::internal("request was not planned"))))
+        .collect())
+}
+
+fn response(
+    job: &Job,
+    plan: Plan,
+    served: &Served,
+    encode_us: u64,
+    rollout_us: u64,
+    batch: usize,
+) -> pb::PlanResponse {
+    let r = &job.request;
+    let robot = &served.models.robots[&r.robot];
+    let total = job.admitted.elapsed();
+    let queue_us = (total.as_micros() as u64).saturating_sub(encode_us + rollout_us);
+    m::latency(&r.robot, queue_us, encode_us + rollout_us, total.as_micros() as u64);
+    pb::PlanResponse {
+        first_action: plan.first_action,
+        horizon: served.models.perception.horizon as u32,
+        action_dim: robot.dynamics.action_dim as u32,
+        actions: plan.actions,
+        pose_changes: plan.pose_changes,
+        collision_probabilities: plan.collision,
+        score: plan.score,
+        perception_version: served.models.perception_manifest.version.clone(),
+        dynamics_version: robot.manifest.version.clone(),
+        timings: Some(pb::Timings {
+            queue_us,
+            encode_us,
+            rollout_us,
+            total_us: total.as_micros() as u64,
+        }),
+        backend: served.evaluator.backend(),
+        batch_size: batch as u32,
+        request_id: r.request_id.clone(),
+        samples: plan.samples as u32,
+    }
+}

@@ -1,0 +1,51 @@
+//! Server settings: where the models are, how requests are batched and what a request may ask.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+/// Which evaluator serves plans.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DeviceChoice {
+    /// A hardware GPU when there is one, else the CPU evaluator (today: always the CPU).
+    Auto,
+    /// The fused CPU evaluator.
+    Cpu,
+    /// The GPU evaluator (arrives with issue "Compute-shader evaluator"; refused until then).
+    Gpu,
+}
+
+/// Settings of one server.
+#[derive(Clone, Debug)]
+pub struct ServerConfig {
+    /// Model repository (`perception/`, `dynamics/<robot>/`).
+    pub models: PathBuf,
+    /// Evaluator.
+    pub device: DeviceChoice,
+    /// Most requests evaluated in one pass (1 turns batching off).
+    pub max_batch: usize,
+    /// Longest a request waits for others to join its batch.
+    pub max_queue_delay: Duration,
+    /// Admitted requests waiting for a batch; more are refused with RESOURCE_EXHAUSTED.
+    pub max_queue: usize,
+    /// Most sampled sequences per round a request may ask for.
+    pub max_samples: usize,
+    /// Most MPPI iterations or CEM rounds a request may ask for.
+    pub max_iterations: usize,
+    /// Largest request or response message, bytes.
+    pub max_message_bytes: usize,
+}
+
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            models: crate::models::default_repository(),
+            device: DeviceChoice::Auto,
+            max_batch: 16,
+            max_queue_delay: Duration::from_millis(2),
+            max_queue: 64,
+            max_samples: 16_384,
+            max_iterations: 8,
+            max_message_bytes: 1 << 20,
+        }
+    }
+}

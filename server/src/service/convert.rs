@@ -1,0 +1,265 @@
+//! Wire requests to validated plan jobs, and plans to wire responses: every check of a request
+//! happens here, and each failure names the field (INVALID_ARGUMENT) or the robot (NOT_FOUND).
+
+use hint_proto::v1 as pb;
+use tonic::Status;
+
+use super::config::ServerConfig;
+use crate::closed_loop::default_reward;
+use crate::models::PlanModels;
+use crate::planner::{CemConfig, MppiConfig};
+use crate::reward::{Reward, RewardKind};
+
+/// The planner a request asked for, with its settings.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PlannerChoice {
+    /// HInt with MPPI.
+    Mppi(MppiConfig),
+    /// HInt with CEM.
+    Cem(CemConfig),
+    /// The conventional hierarchy, MPPI in both stages.
+    Hierarchy(MppiConfig),
+}
+
+/// A request that passed every check against the models it was admitted with.
+#[derive(Clone, Debug)]
+pub struct ValidRequest {
+    /// Robot (dynamics model).
+    pub robot: String,
+    /// Current frame, `[54][96][3]`.
+    pub image: Vec<u8>,
+    /// Previous frame (when the perception model stacks frames).
+    pub previous: Option<Vec<u8>>,
+    /// State.
+    pub state: Vec<f32>,
+    /// Reward with the goal filled in.
+    pub reward: Reward,
+    /// Planner.
+    pub planner: PlannerChoice,
+    /// Previous plan.
+    pub warm_start: Option<Vec<f32>>,
+    /// Seed.
+    pub seed: u64,
+    /// Echoed back.
+    pub request_id: String,
+}
+
+fn invalid(msg: impl Into<String>) -> Status {
+    Status::invalid_argument(msg.into())
+}
+
+fn finite(field: &str, values: &[f32]) -> Result<(), Status> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(i) => Err(invalid(format!("{field}[{i}] is not finite"))),
+        None => Ok(()),
+    }
+}
+
+fn image(field: &str, im: Option<pb::Image>) -> Result<Vec<u8>, Status> {
+    let im = im.ok_or_else(|| invalid(format!("{field} is missing")))?;
+    let (h, w, c) = (hint_sim::IMAGE_HEIGHT as u32, hint_sim::IMAGE_WIDTH as u32, 3u32);
+    if (im.height, im.width, im.channels) != (h, w, c) {
+        return Err(invalid(format!(
+            "{field} has shape {}x{}x{}, the perception model takes {h}x{w}x{c}",
+            im.height, im.width, im.channels
+        )));
+    }
+    let want = (h * w * c) as usize;
+    if im.data.len() != want {
+        return Err(invalid(format!(
+            "{field}.data has {} bytes, its shape needs {want}",
+            im.data.len()
+        )));
+    }
+    Ok(im.data)
+}
+
+fn or<T: PartialEq + Default>(v: T, default: T) -> T {
+    if v == T::default() { default } else { v }
+}
+
+/// Checks `r` against `models` and the server's limits.
+///
+/// # Errors
+/// INVALID_ARGUMENT naming the field, NOT_FOUND for an unknown robot.
+pub fn validate(
+    r: pb::PlanRequest,
+    models: &PlanModels,
+    limits: &ServerConfig,
+) -> Result<ValidRequest, Status> {
+    if r.robot.is_empty() {
+        return Err(invalid("robot is missing"));
+    }
+    let robot = models.robot(&r.robot).map_err(Status::not_found)?;
+    let d = &robot.dynamics;
+    let horizon = models.perception.horizon;
+    if r.horizon != 0 && r.horizon as usize != horizon {
+        return Err(invalid(format!(
+            "horizon {} is not served: the models plan {horizon} steps",
+            r.horizon
+        )));
+    }
+    let image_bytes = image("image", r.image)?;
+    let previous = if models.perception.in_channels == 6 {
+        Some(image("previous_image", r.previous_image)?)
+    } else {
+        None
+    };
+    if r.state.len() != d.state_dim {
+        return Err(invalid(format!(
+            "state has {} values, robot '{}' has {} ({:?})",
+            r.state.len(),
+            r.robot,
+            d.state_dim,
+            robot.manifest.state_names
+        )));
+    }
+    finite("state", &r.state)?;
+    let kind = match pb::RewardKind::try_from(r.reward)
+        .map_err(|_| invalid(format!("reward {} is not a RewardKind", r.reward)))?
+    {
+        pb::RewardKind::Unspecified => default_reward(&r.robot),
+        pb::RewardKind::GoalHeading => RewardKind::GoalHeading,
+        pb::RewardKind::GoalAngle => RewardKind::GoalAngle,
+        pb::RewardKind::NoGoal => RewardKind::NoGoal,
+    };
+    let goal = match (r.goal, kind) {
+        (Some(g), _) => {
+            finite("goal", &[g.x, g.y])?;
+            [g.x, g.y]
+        }
+        (None, RewardKind::NoGoal) => [0.0, 0.0],
+        (None, _) => return Err(invalid("goal is missing (needed by the goal rewards)")),
+    };
+    let mut reward = Reward::preset(kind, goal);
+    if let Some(w) = r.weights {
+        let fields = [
+            ("weights.collision", w.collision, &mut reward.collision),
+            ("weights.heading", w.heading, &mut reward.heading),
+            ("weights.angle", w.angle, &mut reward.angle),
+            ("weights.progress", w.progress, &mut reward.progress),
+            ("weights.action", w.action, &mut reward.action),
+            ("weights.pose", w.pose, &mut reward.pose),
+        ];
+        for (name, v, slot) in fields {
+            if let Some(v) = v {
+                if !v.is_finite() {
+                    return Err(invalid(format!("{name} is not finite")));
+                }
+                *slot = v;
+            }
+        }
+    }
+    let seq = horizon * d.action_dim;
+    let warm_start = match r.warm_start.len() {
+        0 => None,
+        n if n == seq => {
+            finite("warm_start", &r.warm_start)?;
+            Some(r.warm_start)
+        }
+        n => {
+            return Err(invalid(format!(
+                "warm_start has {n} values, expected 0 or horizon x action_dim = {seq}"
+            )));
+        }
+    };
+    let kind = pb::PlannerKind::try_from(r.planner)
+        .map_err(|_| invalid(format!("planner {} is not a PlannerKind", r.planner)))?;
+    let mppi = |p: Option<pb::MppiParams>| -> Result<MppiConfig, Status> {
+        let p = p.unwrap_or_default();
+        let d = MppiConfig::default();
+        let c = MppiConfig {
+            samples: or(p.samples as usize, d.samples),
+            noise: or(p.noise, d.noise),
+            temperature: or(p.temperature, d.temperature),
+            smoothing: or(p.smoothing, d.smoothing),
+            iterations: or(p.iterations as usize, d.iterations),
+        };
+        if c.samples > limits.max_samples {
+            return Err(invalid(format!(
+                "mppi.samples {} is above the server's limit {}",
+                c.samples, limits.max_samples
+            )));
+        }
+        if c.iterations > limits.max_iterations {
+            return Err(invalid(format!(
+                "mppi.iterations {} is above the server's limit {}",
+                c.iterations, limits.max_iterations
+            )));
+        }
+        c.check().map_err(invalid)?;
+        Ok(c)
+    };
+    let planner = match kind {
+        pb::PlannerKind::Unspecified | pb::PlannerKind::HintMppi => {
+            PlannerChoice::Mppi(mppi(r.mppi)?)
+        }
+        pb::PlannerKind::Hierarchy => PlannerChoice::Hierarchy(mppi(r.mppi)?),
+        pb::PlannerKind::HintCem => {
+            let p = r.cem.unwrap_or_default();
+            let d = CemConfig::default();
+            let c = CemConfig {
+                first_samples: or(p.first_samples as usize, d.first_samples),
+                samples: or(p.samples as usize, d.samples),
+                elites: or(p.elites as usize, d.elites),
+                rounds: or(p.rounds as usize, d.rounds),
+                jitter: or(p.jitter, d.jitter),
+            };
+            if c.first_samples.max(c.samples) > limits.max_samples {
+                return Err(invalid(format!(
+                    "cem.samples/first_samples {} is above the server's limit {}",
+                    c.first_samples.max(c.samples),
+                    limits.max_samples
+                )));
+            }
+            if c.rounds > limits.max_iterations {
+                return Err(invalid(format!(
+                    "cem.rounds {} is above the server's limit {}",
+                    c.rounds, limits.max_iterations
+                )));
+            }
+            c.check().map_err(invalid)?;
+            PlannerChoice::Cem(c)
+        }
+    };
+    Ok(ValidRequest {
+        robot: r.robot,
+        image: image_bytes,
+        previous,
+        state: r.state,
+        reward,
+        planner,
+        warm_start,
+        seed: r.seed,
+        request_id: r.request_id,
+    })
+}
+
+/// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
+pub fn parse_grpc_timeout(v: &str) -> Option<std::time::Duration> {
+    use std::time::Duration;
+    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    let n: u64 = digits.parse().ok()?;
+    Some(match unit {
+        "H" => Duration::from_secs(n.saturating_mul(3600)),
+        "M" => Duration::from_secs(n.saturating_mul(60)),
+        "S" => Duration::from_secs(n),
+        "m" => Duration::from_millis(n),
+        "u" => Duration::from_micros(n),
+        "n" => Duration::from_nanos(n),
+        _ => return None,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn grpc_timeouts_parse() {
+        assert_eq!(parse_grpc_timeout("250m"), Some(std::time::Duration::from_millis(250)));
+        assert_eq!(parse_grpc_timeout("3S"), Some(std::time::Duration::from_secs(3)));
+        assert_eq!(parse_grpc_timeout("x"), None);
+        assert_eq!(parse_grpc_timeout(""), None);
+    }
+}

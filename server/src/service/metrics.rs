@@ -1,0 +1,44 @@
+//! Prometheus metrics: latency histograms (queue, compute, total) by robot, batch sizes,
+//! rejections by reason and evaluator fallbacks. Recorded with the `metrics` crate; rendered by
+//! the exporter's handle on `GET /metrics` of the metrics listener.
+
+use std::sync::OnceLock;
+
+use metrics_exporter_prometheus::{PrometheusBuilder, PrometheusHandle};
+
+/// The process-wide recorder (installed once; every server of the process shares it).
+pub fn handle() -> &'static PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE.get_or_init(|| {
+        let buckets = [0.0005, 0.001, 0.002, 0.005, 0.01, 0.02, 0.05, 0.1, 0.2, 0.5, 1.0, 2.0];
+        let recorder = PrometheusBuilder::new()
+            .set_buckets(&buckets)
+            .expect("static buckets are valid")
+            .build_recorder();
+        let handle = recorder.handle();
+        // Another recorder may already be installed (an embedding program's); then ours only renders.
+        let _ = metrics::set_global_recorder(recorder);
+        handle
+    })
+}
+
+/// Records one answered request's latencies.
+pub fn latency(robot: &str, queue_us: u64, compute_us: u64, total_us: u64) {
+    let r = robot.to_string();
+    metrics::histogram!("hint_plan_queue_seconds", "robot" => r.clone())
+        .record(queue_us as f64 * 1e-6);
+    metrics::histogram!("hint_plan_compute_seconds", "robot" => r.clone())
+        .record(compute_us as f64 * 1e-6);
+    metrics::histogram!("hint_plan_total_seconds", "robot" => r).record(total_us as f64 * 1e-6);
+    metrics::counter!("hint_plans_total", "robot" => robot.to_string()).increment(1);
+}
+
+/// Records a batch's size.
+pub fn batch_size(n: usize) {
+    metrics::histogram!("hint_batch_size").record(n as f64);
+}
+
+/// Counts a refused request (`overload`, `deadline`, `invalid`, `not_found`).
+pub fn rejected(reason: &'static str) {
+    metrics::counter!("hint_rejections_total", "reason" => reason).increment(1);
+}

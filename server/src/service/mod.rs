@@ -1,0 +1,431 @@
+//! The gRPC planning service (`hint.planner.v1.Planner`), with standard health and reflection,
+//! Prometheus metrics, dynamic batching, deadlines, bounded admission, model reload and graceful
+//! shutdown. [`Server::run`] is what the `hint-server` binary calls and what tests start on
+//! port 0.
+//!
+//! Request path: the handler validates the request against the current models
+//! ([`convert::validate`]), refuses it at once when the queue is full (RESOURCE_EXHAUSTED) or
+//! when its `grpc-timeout` is shorter than a batch takes (DEADLINE_EXCEEDED), and otherwise
+//! queues it for the [`batcher`], which answers through a oneshot channel.
+
+pub mod batcher;
+pub mod config;
+pub mod convert;
+pub mod metrics;
+
+use std::net::SocketAddr;
+use std::pin::Pin;
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{SyncSender, TrySendError, sync_channel};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use arc_swap::ArcSwap;
+use hint_proto::v1 as pb;
+use hint_proto::{Planner, PlannerServer};
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, oneshot};
+use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::{Stream, StreamExt};
+use tonic::{Request, Response, Status, Streaming};
+
+pub use config::{DeviceChoice, ServerConfig};
+
+use crate::eval::Evaluator;
+use crate::eval::cpu::CpuEvaluator;
+use crate::models::{LoadError, PlanModels};
+use batcher::{BatchStats, Job};
+
+/// Models and the evaluator that serves them; swapped whole on reload.
+pub struct Served {
+    /// The repository, packed.
+    pub models: PlanModels,
+    /// The evaluator for its perception model.
+    pub evaluator: Arc<dyn Evaluator>,
+}
+
+/// Starting the server failed.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// The model repository could not be loaded.
+    #[error("loading the model repository: {0}")]
+    Models(#[from] LoadError),
+    /// A setting is unusable.
+    #[error("{0}")]
+    Config(String),
+    /// The transport failed.
+    #[error("serving: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// Reflection could not be set up.
+    #[error("reflection: {0}")]
+    Reflection(#[from] tonic_reflection::server::Error),
+    /// Binding or serving the metrics listener failed.
+    #[error("metrics listener: {0}")]
+    Io(#[from] std::io::Error),
+}
+
+fn load(config: &ServerConfig) -> Result<Served, ServerError> {
+    let models = PlanModels::load(&config.models)?;
+    let evaluator: Arc<dyn Evaluator> = match config.device {
+        DeviceChoice::Auto | DeviceChoice::Cpu => {
+            Arc::new(CpuEvaluator::new(models.perception.clone()))
+        }
+        DeviceChoice::Gpu => {
+            return Err(ServerError::Config("--device gpu: the GPU evaluator is not built yet (issue \"Compute-shader evaluator\"); use auto or cpu".into()));
+        }
+    };
+    Ok(Served { models, evaluator })
+}
+
+/// A loaded server, ready to [`Server::run`].
+pub struct Server {
+    config: ServerConfig,
+    shared: Arc<Shared>,
+    rx: Mutex<Option<std::sync::mpsc::Receiver<Job>>>,
+}
+
+/// State the handlers share.
+struct Shared {
+    config: ServerConfig,
+    served: Arc<ArcSwap<Served>>,
+    queue: Mutex<Option<SyncSender<Job>>>,
+    stats: Arc<BatchStats>,
+    reload_lock: tokio::sync::Mutex<()>,
+}
+
+/// Reloads the models of a running server (SIGHUP does the same).
+#[derive(Clone)]
+pub struct ServerHandle {
+    shared: Arc<Shared>,
+}
+
+impl ServerHandle {
+    /// Loads the repository again and swaps it in; in-flight requests finish on the models they
+    /// started with.
+    ///
+    /// # Errors
+    /// The load error; the old models keep serving.
+    pub async fn reload(&self) -> Result<pb::ReloadResponse, ServerError> {
+        self.shared.reload().await
+    }
+}
+
+impl Shared {
+    async fn reload(&self) -> Result<pb::ReloadResponse, ServerError> {
+        let _one_at_a_time = self.reload_lock.lock().await;
+        let config = self.config.clone();
+        let served = tokio::task::spawn_blocking(move || load(&config))
+            .await
+            .map_err(|e| ServerError::Config(format!("reload task failed: {e}")))?;
+        match served {
+            Ok(s) => {
+                let reply = pb::ReloadResponse {
+                    perception_version: s.models.perception_manifest.version.clone(),
+                    robots: s.models.robots.keys().cloned().collect(),
+                };
+                self.served.store(Arc::new(s));
+                tracing::info!(perception = %reply.perception_version, robots = ?reply.robots, "models reloaded");
+                Ok(reply)
+            }
+            Err(e) => {
+                tracing::warn!("reload refused, the old models keep serving: {e}");
+                Err(e)
+            }
+        }
+    }
+
+    /// Validates, admits and waits for one request.
+    async fn plan(
+        &self,
+        req: pb::PlanRequest,
+        timeout: Option<Duration>,
+    ) -> Result<pb::PlanResponse, Status> {
+        let admitted = Instant::now();
+        let served = self.served.load_full();
+        let request = convert::validate(req, &served.models, &self.config).inspect_err(|s| {
+            metrics::rejected(if s.code() == tonic::Code::NotFound {
+                "not_found"
+            } else {
+                "invalid"
+            });
+        })?;
+        let span =
+            tracing::info_span!("plan", robot = %request.robot, request_id = %request.request_id);
+        let _enter = span.enter();
+        // A deadline that cannot be met is refused without running (a margin before the
+        // transport's own timeout fires).
+        let deadline = timeout.map(|t| admitted + t.saturating_sub(Duration::from_micros(500)));
+        if let Some(t) = timeout {
+            let typical = Duration::from_micros(self.stats.compute_us.load(Ordering::Relaxed));
+            if t < typical {
+                metrics::rejected("deadline");
+                return Err(Status::deadline_exceeded(format!(
+                    "the deadline ({} µs) is shorter than a plan takes here (~{} µs)",
+                    t.as_micros(),
+                    typical.as_micros()
+                )));
+            }
+        }
+        let (tx, rx) = oneshot::channel();
+        let job = Job { request, deadline, admitted, reply: tx };
+        {
+            let queue = self.queue.lock().map_err(|_| Status::internal("queue lock poisoned"))?;
+            let Some(queue) = queue.as_ref() else {
+                return Err(Status::unavailable("the server is shutting down"));
+            };
+            match queue.try_send(job) {
+                Ok(()) => {}
+                Err(TrySendError::Full(_)) => {
+                    metrics::rejected("overload");
+                    return Err(Status::resource_exhausted(format!(
+                        "the planning queue is full ({} requests); try again shortly",
+                        self.config.max_queue
+                    )));
+                }
+                Err(TrySendError::Disconnected(_)) => {
+                    return Err(Status::unavailable("the planner is not running"));
+                }
+            }
+        }
+        drop(_enter);
+        match rx.await {
+            Ok(r) => r,
+            Err(_) => Err(Status::internal("the planner dropped the request")),
+        }
+    }
+}
+
+impl Server {
+    /// Loads the models and checks the settings.
+    ///
+    /// # Errors
+    /// [`ServerError`] naming the model file or setting that is wrong.
+    pub fn new(config: ServerConfig) -> Result<Self, ServerError> {
+        if config.max_batch == 0
+            || config.max_queue == 0
+            || config.max_samples == 0
+            || config.max_iterations == 0
+        {
+            return Err(ServerError::Config(
+                "max_batch, max_queue, max_samples and max_iterations must be at least 1".into(),
+            ));
+        }
+        let served = load(&config)?;
+        metrics::handle();
+        let (tx, rx) = sync_channel(config.max_queue);
+        let shared = Arc::new(Shared {
+            config: config.clone(),
+            served: Arc::new(ArcSwap::from_pointee(served)),
+            queue: Mutex::new(Some(tx)),
+            stats: Arc::new(BatchStats::default()),
+            reload_lock: tokio::sync::Mutex::new(()),
+        });
+        Ok(Self { config, shared, rx: Mutex::new(Some(rx)) })
+    }
+
+    /// A handle for reloading while it runs.
+    pub fn handle(&self) -> ServerHandle {
+        ServerHandle { shared: self.shared.clone() }
+    }
+
+    /// What is served, one line per model (for the start-up message).
+    pub fn describe(&self) -> String {
+        let s = self.shared.served.load();
+        let p = &s.models.perception_manifest;
+        let mut out = format!(
+            "perception {} {} (horizon {}), evaluator {}\n",
+            p.name,
+            p.version,
+            s.models.perception.horizon,
+            s.evaluator.backend()
+        );
+        for (name, r) in &s.models.robots {
+            out.push_str(&format!(
+                "  robot {name}: dynamics {} {}, actions {:?} in {:?}..{:?}\n",
+                r.manifest.name,
+                r.manifest.version,
+                r.manifest.action_names,
+                r.manifest.action_low,
+                r.manifest.action_high
+            ));
+        }
+        out
+    }
+
+    /// Serves on `listener` (and `GET /metrics` on `metrics`, if given) until `shutdown`
+    /// completes; then stops accepting, finishes every admitted request and returns.
+    ///
+    /// # Errors
+    /// [`ServerError`] if serving fails.
+    pub async fn run(
+        self,
+        listener: TcpListener,
+        metrics_listener: Option<TcpListener>,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServerError> {
+        let rx = self
+            .rx
+            .lock()
+            .ok()
+            .and_then(|mut r| r.take())
+            .ok_or_else(|| ServerError::Config("server already ran".into()))?;
+        let shared = self.shared.clone();
+        let batcher = {
+            let (served, stats) = (shared.served.clone(), shared.stats.clone());
+            let (max_batch, delay) = (self.config.max_batch, self.config.max_queue_delay);
+            std::thread::Builder::new()
+                .name("hint-batcher".into())
+                .spawn(move || batcher::run(rx, served, max_batch, delay, stats))?
+        };
+        let (health_reporter, health) = tonic_health::server::health_reporter();
+        health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
+        let reflection = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(hint_proto::FILE_DESCRIPTOR_SET)
+            .build_v1()?;
+        let limit = self.config.max_message_bytes;
+        let planner = PlannerServer::new(PlannerService { shared: shared.clone() })
+            .max_decoding_message_size(limit)
+            .max_encoding_message_size(limit);
+        let metrics_task = match metrics_listener {
+            Some(l) => {
+                let app = axum::Router::new()
+                    .route("/metrics", axum::routing::get(|| async { metrics::handle().render() }));
+                Some(tokio::spawn(async move { axum::serve(l, app).await }))
+            }
+            None => None,
+        };
+        let (stop_tx, stop_rx) = oneshot::channel::<()>();
+        tokio::spawn(async move {
+            shutdown.await;
+            let _ = stop_tx.send(());
+        });
+        let result = tonic::transport::Server::builder()
+            .add_service(health)
+            .add_service(reflection)
+            .add_service(planner)
+            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
+                let _ = stop_rx.await;
+                health_reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
+                tracing::info!("shutting down: no new connections; finishing admitted requests");
+            })
+            .await;
+        // Every handler has returned: close the queue; the batcher answers what is left and ends.
+        if let Ok(mut q) = shared.queue.lock() {
+            q.take();
+        }
+        let _ = tokio::task::spawn_blocking(move || batcher.join()).await;
+        if let Some(t) = metrics_task {
+            t.abort();
+        }
+        result?;
+        Ok(())
+    }
+}
+
+/// The `hint.planner.v1.Planner` implementation.
+struct PlannerService {
+    shared: Arc<Shared>,
+}
+
+fn timeout_of<T>(req: &Request<T>) -> Option<Duration> {
+    req.metadata()
+        .get("grpc-timeout")
+        .and_then(|v| v.to_str().ok())
+        .and_then(convert::parse_grpc_timeout)
+}
+
+type PlanStreamOut = Pin<Box<dyn Stream<Item = Result<pb::PlanResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Planner for PlannerService {
+    async fn plan(
+        &self,
+        request: Request<pb::PlanRequest>,
+    ) -> Result<Response<pb::PlanResponse>, Status> {
+        let timeout = timeout_of(&request);
+        self.shared.plan(request.into_inner(), timeout).await.map(Response::new)
+    }
+
+    type PlanStreamStream = PlanStreamOut;
+
+    async fn plan_stream(
+        &self,
+        request: Request<Streaming<pb::PlanRequest>>,
+    ) -> Result<Response<Self::PlanStreamStream>, Status> {
+        let mut incoming = request.into_inner();
+        let (tx, rx) = mpsc::channel(4);
+        let shared = self.shared.clone();
+        tokio::spawn(async move {
+            while let Some(next) = incoming.next().await {
+                let reply = match next {
+                    Ok(req) => shared.plan(req, None).await,
+                    Err(status) => Err(status),
+                };
+                let failed = reply.is_err();
+                if tx.send(reply).await.is_err() || failed {
+                    break;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+
+    async fn list_robots(
+        &self,
+        _request: Request<pb::ListRobotsRequest>,
+    ) -> Result<Response<pb::ListRobotsResponse>, Status> {
+        let s = self.shared.served.load();
+        let m = &s.models;
+        let p = &m.perception_manifest;
+        let c = &self.shared.config;
+        Ok(Response::new(pb::ListRobotsResponse {
+            perception: Some(pb::PerceptionInfo {
+                name: p.name.clone(),
+                version: p.version.clone(),
+                horizon: m.perception.horizon as u32,
+                image_height: hint_sim::IMAGE_HEIGHT as u32,
+                image_width: hint_sim::IMAGE_WIDTH as u32,
+                image_channels: 3,
+                stack_previous: m.perception.in_channels == 6,
+            }),
+            robots: m
+                .robots
+                .values()
+                .map(|r| pb::RobotInfo {
+                    robot: r.robot.clone(),
+                    version: r.manifest.version.clone(),
+                    horizon: r.dynamics.horizon as u32,
+                    dt: r.manifest.dt.unwrap_or(0.0),
+                    action_names: r.manifest.action_names.clone(),
+                    action_low: r.dynamics.action_low.clone(),
+                    action_high: r.dynamics.action_high.clone(),
+                    state_names: r.manifest.state_names.clone(),
+                })
+                .collect(),
+            limits: Some(pb::Limits {
+                max_samples: c.max_samples as u32,
+                max_iterations: c.max_iterations as u32,
+                max_batch: c.max_batch as u32,
+                max_message_bytes: c.max_message_bytes as u32,
+            }),
+            backend: s.evaluator.backend(),
+        }))
+    }
+
+    async fn reload(
+        &self,
+        _request: Request<pb::ReloadRequest>,
+    ) -> Result<Response<pb::ReloadResponse>, Status> {
+        self.shared.reload().await.map(Response::new).map_err(|e| {
+            Status::failed_precondition(format!("reload refused, the old models keep serving: {e}"))
+        })
+    }
+}
+
+/// Binds `addr` (port 0 picks a free port).
+///
+/// # Errors
+/// The bind error.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
+    TcpListener::bind(addr).await
+}
