@@ -1,0 +1,459 @@
+//! The planning service end to end: a real server on port 0, real gRPC clients.
+
+use std::net::SocketAddr;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::time::Duration;
+
+use hint_client::{Client, ClientConfig, image, pb};
+use hint_server::service::{Server, ServerConfig, ServerHandle, bind};
+use tokio::sync::oneshot;
+use tonic::Code;
+
+struct Running {
+    addr: SocketAddr,
+    url: String,
+    handle: ServerHandle,
+    stop: Option<oneshot::Sender<()>>,
+    done: tokio::task::JoinHandle<()>,
+}
+
+impl Running {
+    async fn stop(mut self) {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        self.done.await.expect("server task");
+    }
+}
+
+async fn start(config: ServerConfig) -> Running {
+    let server = Server::new(config).expect("server loads the shipped models");
+    let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let handle = server.handle();
+    let (tx, rx) = oneshot::channel::<()>();
+    let done = tokio::spawn(async move {
+        server
+            .run(listener, None, async {
+                let _ = rx.await;
+            })
+            .await
+            .expect("serves");
+    });
+    Running { addr, url: format!("http://{addr}"), handle, stop: Some(tx), done }
+}
+
+async fn client(url: &str) -> Client {
+    Client::connect(
+        url,
+        ClientConfig { timeout: Duration::from_secs(20), ..ClientConfig::default() },
+    )
+    .await
+    .expect("connects")
+}
+
+fn frame(seed: u8) -> Vec<u8> {
+    (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 31 + seed as usize * 7) % 256) as u8).collect()
+}
+
+/// A valid request for `robot` with few samples (fast tests).
+fn request(robot: &str, state_dim: usize) -> pb::PlanRequest {
+    pb::PlanRequest {
+        robot: robot.into(),
+        image: Some(image(frame(1))),
+        state: vec![0.1; state_dim],
+        goal: Some(pb::Goal { x: -1.0, y: 5.0 }),
+        mppi: Some(pb::MppiParams { samples: 256, ..Default::default() }),
+        seed: 3,
+        request_id: format!("req-{robot}"),
+        ..Default::default()
+    }
+}
+
+fn code(r: Result<pb::PlanResponse, hint_client::ClientError>) -> (Code, String) {
+    match r {
+        Err(hint_client::ClientError::Status(s)) => (s.code(), s.message().to_string()),
+        other => panic!("expected an error status, got {other:?}"),
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn plan_and_stream_round_trips() {
+    let s = start(ServerConfig::default()).await;
+    let mut c = client(&s.url).await;
+    let info = c.list_robots().await.unwrap();
+    assert!(info.robots.iter().any(|r| r.robot == "jackal-limited" && r.action_names.len() == 2));
+    assert_eq!(info.perception.as_ref().unwrap().horizon, 10);
+    let r = c.plan(request("jackal", 2)).await.unwrap();
+    assert_eq!(
+        (
+            r.actions.len(),
+            r.first_action.len(),
+            r.pose_changes.len(),
+            r.collision_probabilities.len()
+        ),
+        (20, 2, 30, 10)
+    );
+    assert_eq!(r.request_id, "req-jackal");
+    assert_eq!(r.backend, "cpu");
+    assert!(!r.perception_version.is_empty() && !r.dynamics_version.is_empty());
+    let t = r.timings.unwrap();
+    assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
+
+    let (tx, mut responses) = c.stream().await.unwrap();
+    let mut warm = r.actions.clone();
+    for i in 0..3 {
+        let mut req = request("jackal", 2);
+        req.warm_start = warm.clone();
+        req.request_id = format!("stream-{i}");
+        tx.send(req).await.unwrap();
+        let resp = responses.message().await.unwrap().expect("one response per request");
+        assert_eq!(resp.request_id, format!("stream-{i}"));
+        warm = resp.actions;
+    }
+    drop(tx);
+    assert!(
+        responses.message().await.unwrap().is_none(),
+        "the stream ends when the robot stops sending"
+    );
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bad_input_is_answered_with_the_field_named() {
+    let s = start(ServerConfig { max_message_bytes: 200_000, ..ServerConfig::default() }).await;
+    let mut c = client(&s.url).await;
+    let ok = request("jackal", 2);
+    let cases: Vec<(pb::PlanRequest, Code, &str)> = vec![
+        (
+            pb::PlanRequest { image: Some(image(vec![0; 100])), ..ok.clone() },
+            Code::InvalidArgument,
+            "image.data has 100 bytes",
+        ),
+        (
+            pb::PlanRequest {
+                image: Some(pb::Image { height: 96, width: 54, channels: 3, data: frame(0) }),
+                ..ok.clone()
+            },
+            Code::InvalidArgument,
+            "image has shape 96x54x3",
+        ),
+        (pb::PlanRequest { image: None, ..ok.clone() }, Code::InvalidArgument, "image is missing"),
+        (
+            pb::PlanRequest { state: vec![f32::NAN, 0.0], ..ok.clone() },
+            Code::InvalidArgument,
+            "state[0] is not finite",
+        ),
+        (
+            pb::PlanRequest { state: vec![0.0], ..ok.clone() },
+            Code::InvalidArgument,
+            "state has 1 values",
+        ),
+        (
+            pb::PlanRequest { goal: Some(pb::Goal { x: f32::INFINITY, y: 0.0 }), ..ok.clone() },
+            Code::InvalidArgument,
+            "goal[0] is not finite",
+        ),
+        (pb::PlanRequest { goal: None, ..ok.clone() }, Code::InvalidArgument, "goal is missing"),
+        (
+            pb::PlanRequest { robot: String::new(), ..ok.clone() },
+            Code::InvalidArgument,
+            "robot is missing",
+        ),
+        (
+            pb::PlanRequest { robot: "tank".into(), ..ok.clone() },
+            Code::NotFound,
+            "no dynamics model for robot 'tank'",
+        ),
+        (
+            pb::PlanRequest {
+                mppi: Some(pb::MppiParams { samples: 100_000, ..Default::default() }),
+                ..ok.clone()
+            },
+            Code::InvalidArgument,
+            "mppi.samples 100000 is above the server's limit",
+        ),
+        (
+            pb::PlanRequest {
+                mppi: Some(pb::MppiParams {
+                    samples: 64,
+                    temperature: f32::NAN,
+                    ..Default::default()
+                }),
+                ..ok.clone()
+            },
+            Code::InvalidArgument,
+            "mppi.temperature",
+        ),
+        (
+            pb::PlanRequest { horizon: 20, ..ok.clone() },
+            Code::InvalidArgument,
+            "horizon 20 is not served",
+        ),
+        (
+            pb::PlanRequest { warm_start: vec![0.0; 7], ..ok.clone() },
+            Code::InvalidArgument,
+            "warm_start has 7 values",
+        ),
+        (pb::PlanRequest { planner: 42, ..ok.clone() }, Code::InvalidArgument, "planner 42"),
+        (
+            pb::PlanRequest {
+                cem: Some(pb::CemParams { elites: 1, ..Default::default() }),
+                planner: pb::PlannerKind::HintCem as i32,
+                ..ok.clone()
+            },
+            Code::InvalidArgument,
+            "cem.elites",
+        ),
+    ];
+    for (req, want_code, want_msg) in cases {
+        let (got, msg) = code(c.plan(req).await);
+        assert_eq!(got, want_code, "{msg}");
+        assert!(msg.contains(want_msg), "'{msg}' should say '{want_msg}'");
+    }
+    // Oversized: two 100 kB images' worth in one message.
+    let big = pb::PlanRequest { image: Some(image(vec![0; 300_000])), ..ok.clone() };
+    let (got, msg) = code(c.plan(big).await);
+    assert!(matches!(got, Code::ResourceExhausted | Code::OutOfRange), "{got:?}: {msg}");
+    // After all of that the server still plans.
+    assert!(c.plan(ok).await.is_ok());
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
+    let s = start(ServerConfig::default()).await;
+    let mut c = client(&s.url).await;
+    let mut full = request("car", 0);
+    full.mppi = Some(pb::MppiParams { samples: 4096, ..Default::default() });
+    c.plan(full.clone()).await.unwrap(); // the server now knows what a plan costs
+    let mut hurried = Client::connect(
+        &s.url,
+        ClientConfig {
+            timeout: Duration::from_micros(1500),
+            attempts: 1,
+            ..ClientConfig::default()
+        },
+    )
+    .await
+    .unwrap();
+    let (got, msg) = code(hurried.plan(full).await);
+    assert_eq!(got, Code::DeadlineExceeded, "{msg}");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn overload_is_refused_at_once_and_admitted_requests_finish() {
+    let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..ServerConfig::default() }).await;
+    let c = client(&s.url).await;
+    let mut tasks = Vec::new();
+    for i in 0..24 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut req = request("car", 0);
+            req.mppi = Some(pb::MppiParams { samples: 2048, ..Default::default() });
+            req.seed = i;
+            c.plan(req).await
+        }));
+    }
+    let (mut ok, mut exhausted) = (0, 0);
+    for t in tasks {
+        match t.await.unwrap() {
+            Ok(_) => ok += 1,
+            Err(hint_client::ClientError::Status(st)) if st.code() == Code::ResourceExhausted => {
+                exhausted += 1
+            }
+            Err(e) => panic!("unexpected {e}"),
+        }
+    }
+    assert!(exhausted > 0, "some of 24 simultaneous requests are refused with a queue of 2");
+    assert!(ok >= 2, "admitted requests are answered ({ok} ok, {exhausted} refused)");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn health_and_reflection_are_served() {
+    use tonic_health::pb::health_client::HealthClient;
+    use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
+    use tonic_reflection::pb::v1::{
+        ServerReflectionRequest, server_reflection_request::MessageRequest,
+        server_reflection_response::MessageResponse,
+    };
+    let s = start(ServerConfig::default()).await;
+    let channel =
+        tonic::transport::Endpoint::from_shared(s.url.clone()).unwrap().connect().await.unwrap();
+    let mut health = HealthClient::new(channel.clone());
+    let r = health
+        .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    let mut refl = ServerReflectionClient::new(channel);
+    let req = ServerReflectionRequest {
+        host: String::new(),
+        message_request: Some(MessageRequest::ListServices(String::new())),
+    };
+    let mut resp =
+        refl.server_reflection_info(tokio_stream::iter(vec![req])).await.unwrap().into_inner();
+    let msg = resp.message().await.unwrap().unwrap();
+    let Some(MessageResponse::ListServicesResponse(list)) = msg.message_response else {
+        panic!("{msg:?}")
+    };
+    let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
+    assert!(names.contains(&"hint.planner.v1.Planner".to_string()), "{names:?}");
+    s.stop().await;
+}
+
+/// A copy of the shipped repository in a temporary directory.
+fn repo_copy() -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    let src = hint_server::models::default_repository();
+    for sub in ["perception", "dynamics/car", "dynamics/jackal"] {
+        let (from, to) = (src.join(sub), dir.path().join(sub));
+        std::fs::create_dir_all(&to).unwrap();
+        for f in ["manifest.json", "config.json", "weights.safetensors"] {
+            std::fs::copy(from.join(f), to.join(f)).unwrap();
+        }
+    }
+    dir
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused() {
+    let repo = repo_copy();
+    let s =
+        start(ServerConfig { models: repo.path().to_path_buf(), ..ServerConfig::default() }).await;
+    let c = client(&s.url).await;
+    let failures = Arc::new(AtomicUsize::new(0));
+    let done = Arc::new(AtomicUsize::new(0));
+    let mut load = Vec::new();
+    for i in 0..3 {
+        let (mut c, failures, done) = (c.clone(), failures.clone(), done.clone());
+        load.push(tokio::spawn(async move {
+            for k in 0..12 {
+                let mut req = request(
+                    if i % 2 == 0 { "car" } else { "jackal" },
+                    if i % 2 == 0 { 0 } else { 2 },
+                );
+                req.seed = k;
+                if c.plan(req).await.is_err() {
+                    failures.fetch_add(1, Ordering::SeqCst);
+                }
+                done.fetch_add(1, Ordering::SeqCst);
+            }
+        }));
+    }
+    for _ in 0..3 {
+        s.handle.reload().await.expect("reload of a good repository");
+        tokio::time::sleep(Duration::from_millis(30)).await;
+    }
+    // Break the repository: a truncated weights file. Reload is refused, the old models serve on.
+    let w = repo.path().join("dynamics/jackal/weights.safetensors");
+    let bytes = std::fs::read(&w).unwrap();
+    std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
+    let mut rc = c.clone();
+    let err = rc.reload().await.unwrap_err().to_string();
+    assert!(err.contains("FailedPrecondition") || err.contains("reload refused"), "{err}");
+    assert!(err.contains("weights.safetensors"), "names the broken file: {err}");
+    for t in load {
+        t.await.unwrap();
+    }
+    assert_eq!(done.load(Ordering::SeqCst), 36);
+    assert_eq!(failures.load(Ordering::SeqCst), 0, "no request failed across reloads");
+    assert!(rc.plan(request("jackal", 2)).await.is_ok(), "the old models still serve");
+    s.stop().await;
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn shutdown_finishes_admitted_requests() {
+    let s = start(ServerConfig::default()).await;
+    let c = client(&s.url).await;
+    let mut tasks = Vec::new();
+    for i in 0..6 {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move {
+            let mut req = request("car", 0);
+            req.mppi = Some(pb::MppiParams { samples: 4096, ..Default::default() });
+            req.seed = i;
+            c.plan(req).await
+        }));
+    }
+    tokio::time::sleep(Duration::from_millis(15)).await;
+    let addr = s.addr;
+    s.stop().await;
+    for t in tasks {
+        assert!(t.await.unwrap().is_ok(), "a request admitted before shutdown is answered");
+    }
+    assert!(tokio::net::TcpStream::connect(addr).await.is_err(), "the server no longer listens");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
+    use hint_server::eval::cpu::CpuEvaluator;
+    use hint_server::eval::{Evaluator, ImageInput};
+    use hint_server::models::PlanModels;
+    use hint_server::planner::{Mppi, MppiConfig, PlanRequest, Planner};
+    use hint_server::reward::{Reward, RewardKind};
+    let s = start(ServerConfig {
+        max_queue_delay: Duration::from_millis(20),
+        ..ServerConfig::default()
+    })
+    .await;
+    let c = client(&s.url).await;
+    let fleet = [
+        ("car-right-only", 0usize, RewardKind::GoalHeading),
+        ("jackal-limited", 2, RewardKind::GoalAngle),
+        ("drone-fast", 1, RewardKind::GoalAngle),
+        ("car-lag", 3, RewardKind::GoalHeading),
+    ];
+    let mut tasks = Vec::new();
+    for (robot, sd, _) in fleet {
+        let mut c = c.clone();
+        tasks.push(tokio::spawn(async move { c.plan(request(robot, sd)).await.unwrap() }));
+    }
+    let replies: Vec<pb::PlanResponse> = futures_join(tasks).await;
+    assert!(
+        replies.iter().any(|r| r.batch_size > 1),
+        "concurrent robots were batched: {:?}",
+        replies.iter().map(|r| r.batch_size).collect::<Vec<_>>()
+    );
+    // The same plans in-process, robot by robot.
+    let models = PlanModels::load(&hint_server::models::default_repository()).unwrap();
+    let eval = CpuEvaluator::new(models.perception.clone());
+    let img = frame(1);
+    let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    for ((robot, sd, kind), reply) in fleet.iter().zip(&replies) {
+        let rm = models.robot(robot).unwrap();
+        assert_eq!(reply.dynamics_version, rm.manifest.version);
+        assert_eq!(reply.action_dim as usize, rm.dynamics.action_dim);
+        let reward = Reward::preset(*kind, [-1.0, 5.0]);
+        let state = vec![0.1; *sd];
+        let req = PlanRequest {
+            embedding: &emb,
+            dynamics: &rm.dynamics,
+            state: &state,
+            reward: &reward,
+            warm_start: None,
+            seed: 3,
+        };
+        let local = Mppi::new(MppiConfig { samples: 256, ..MppiConfig::default() })
+            .plan(&eval, &[req])
+            .unwrap()
+            .remove(0);
+        assert_eq!(
+            reply.actions, local.actions,
+            "{robot}: the server's plan is the one its own dynamics model gives"
+        );
+    }
+    s.stop().await;
+}
+
+async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.unwrap());
+    }
+    out
+}
