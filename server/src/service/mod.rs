@@ -25,8 +25,9 @@ use hint_proto::v1 as pb;
 use hint_proto::{Planner, PlannerServer};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot};
-use tokio_stream::wrappers::{ReceiverStream, TcpListenerStream};
+use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::{Stream, StreamExt};
+use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status, Streaming};
 
 pub use config::{DeviceChoice, ServerConfig};
@@ -303,11 +304,16 @@ impl Server {
             .add_service(health)
             .add_service(reflection)
             .add_service(planner)
-            .serve_with_incoming_shutdown(TcpListenerStream::new(listener), async {
-                let _ = stop_rx.await;
-                health_reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
-                tracing::info!("shutting down: no new connections; finishing admitted requests");
-            })
+            .serve_with_incoming_shutdown(
+                TcpIncoming::from(listener).with_nodelay(Some(true)),
+                async {
+                    let _ = stop_rx.await;
+                    health_reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
+                    tracing::info!(
+                        "shutting down: no new connections; finishing admitted requests"
+                    );
+                },
+            )
             .await;
         // Every handler has returned: close the queue; the batcher answers what is left and ends.
         if let Ok(mut q) = shared.queue.lock() {

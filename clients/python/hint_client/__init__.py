@@ -1,0 +1,71 @@
+"""Python client of the HInt planning service (hint.planner.v1).
+
+    from hint_client import PlannerClient
+    client = PlannerClient("127.0.0.1:50051")
+    print(client.list_robots())
+    reply = client.plan("jackal", image_bytes, state=[0.0, 0.0], goal=(1.0, 5.0))
+
+Images are 54 x 96 x 3 bytes (row-major, channel-last). Frames: x left, y forward (metres), yaw
+positive to the right. Stubs are generated from proto/planner.proto by generate.sh.
+"""
+import time
+
+import grpc
+
+from . import planner_pb2 as pb
+from . import planner_pb2_grpc as pb_grpc
+
+__all__ = ["PlannerClient", "pb"]
+
+PLANNERS = {
+    "hint-mppi": pb.PLANNER_KIND_HINT_MPPI,
+    "hint-cem": pb.PLANNER_KIND_HINT_CEM,
+    "hierarchy": pb.PLANNER_KIND_HIERARCHY,
+}
+
+
+class PlannerClient:
+    """A connection to a hint-server, with a deadline per call and retries on UNAVAILABLE."""
+
+    def __init__(self, address, timeout_s=2.0, attempts=4, backoff_s=0.05):
+        self.channel = grpc.insecure_channel(address)
+        self.stub = pb_grpc.PlannerStub(self.channel)
+        self.timeout_s = timeout_s
+        self.attempts = attempts
+        self.backoff_s = backoff_s
+
+    def _call(self, method, request):
+        wait = self.backoff_s
+        for attempt in range(1, self.attempts + 1):
+            try:
+                return method(request, timeout=self.timeout_s)
+            except grpc.RpcError as e:
+                if e.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.attempts:
+                    raise
+                time.sleep(wait)
+                wait *= 2
+
+    def list_robots(self):
+        """Robots served, the perception model and the server's limits."""
+        return self._call(self.stub.ListRobots, pb.ListRobotsRequest())
+
+    def plan(self, robot, image, state=(), goal=(0.0, 5.0), planner="hint-mppi", samples=0,
+             warm_start=(), seed=0, previous_image=None, request_id=""):
+        """One plan; returns a PlanResponse (first_action, actions, pose_changes, ...)."""
+        req = pb.PlanRequest(
+            robot=robot,
+            image=pb.Image(height=54, width=96, channels=3, data=bytes(image)),
+            state=list(state),
+            goal=pb.Goal(x=goal[0], y=goal[1]),
+            planner=PLANNERS[planner],
+            mppi=pb.MppiParams(samples=samples),
+            warm_start=list(warm_start),
+            seed=seed,
+            request_id=request_id,
+        )
+        if previous_image is not None:
+            req.previous_image.CopyFrom(pb.Image(height=54, width=96, channels=3, data=bytes(previous_image)))
+        return self._call(self.stub.Plan, req)
+
+    def close(self):
+        self.channel.close()

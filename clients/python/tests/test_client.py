@@ -1,0 +1,48 @@
+#!/usr/bin/env python3
+"""Talks to a real hint-server (address in HINT_SERVER): list, plan, warm start, and the error
+statuses of bad input. Run by the Rust end-to-end test tests/tests/python_client.rs, which starts
+the server."""
+import os
+import sys
+import unittest
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
+import grpc  # noqa: E402
+
+from hint_client import PlannerClient  # noqa: E402
+
+IMAGE = bytes((i * 7) % 256 for i in range(54 * 96 * 3))
+
+
+class ClientTest(unittest.TestCase):
+    @classmethod
+    def setUpClass(cls):
+        cls.client = PlannerClient(os.environ["HINT_SERVER"], timeout_s=20.0)
+
+    def test_list_robots(self):
+        info = self.client.list_robots()
+        names = [r.robot for r in info.robots]
+        self.assertIn("jackal-limited", names)
+        self.assertEqual(info.perception.horizon, 10)
+
+    def test_plan_and_warm_start(self):
+        r = self.client.plan("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, seed=1)
+        self.assertEqual(len(r.actions), 20)
+        self.assertEqual(len(r.collision_probabilities), 10)
+        self.assertTrue(0.0 <= r.first_action[0] <= 1.2)
+        r2 = self.client.plan("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, seed=1,
+                              warm_start=list(r.actions))
+        self.assertEqual(len(r2.actions), 20)
+
+    def test_bad_input_statuses(self):
+        with self.assertRaises(grpc.RpcError) as e:
+            self.client.plan("tank", IMAGE)
+        self.assertEqual(e.exception.code(), grpc.StatusCode.NOT_FOUND)
+        with self.assertRaises(grpc.RpcError) as e:
+            self.client.plan("jackal", IMAGE[:100], state=[0.0, 0.0])
+        self.assertEqual(e.exception.code(), grpc.StatusCode.INVALID_ARGUMENT)
+        self.assertIn("image.data", e.exception.details())
+
+
+if __name__ == "__main__":
+    unittest.main()

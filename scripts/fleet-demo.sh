@@ -1,0 +1,21 @@
+#!/usr/bin/env bash
+# The main job: builds hint-server and hint-robot, starts the server on loopback with the shipped
+# models, drives a mixed fleet through it (a right-turn-only car in a room, a Jackal with 40%
+# steering and a fast drone in the city, all at once), prints per-robot results, stops the server.
+# Extra arguments go to hint-robot (e.g. --episodes 5 --json --png fleet-pngs).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+cargo build --release -q -p hint-server -p hint-robot
+target="${CARGO_TARGET_DIR:-target}/release"
+port="${HINT_PORT:-50151}"
+"$target/hint-server" --listen "127.0.0.1:$port" >"${TMPDIR:-/tmp}/hint-server-demo.log" 2>&1 &
+server=$!
+trap 'kill -TERM $server 2>/dev/null; wait $server 2>/dev/null || true' EXIT
+for _ in $(seq 100); do
+  grep -q "listening on" "${TMPDIR:-/tmp}/hint-server-demo.log" 2>/dev/null && break
+  kill -0 $server 2>/dev/null || { cat "${TMPDIR:-/tmp}/hint-server-demo.log"; exit 1; }
+  sleep 0.1
+done
+head -1 "${TMPDIR:-/tmp}/hint-server-demo.log"
+"$target/hint-robot" --server "http://127.0.0.1:$port" \
+  --fleet car-right-only:room,jackal-limited:urban,drone-fast:urban --episodes 3 "$@"
