@@ -8,6 +8,7 @@
 
 mod closed_loop;
 mod plan;
+mod throughput;
 
 use clap::{Parser, Subcommand};
 
@@ -25,11 +26,14 @@ enum Command {
     Plan(plan::PlanArgs),
     /// Drive simulated robots in-process (no server) from fixed start poses to goal regions.
     ClosedLoop(closed_loop::ClosedLoopArgs),
+    /// Plans per second through a real server, batching off and on, side by side.
+    Throughput(throughput::ThroughputArgs),
 }
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Plan(args) => plan::run(args),
         Command::ClosedLoop(args) => closed_loop::run(args),
+        Command::Throughput(args) => throughput::run(args),
     }
 }

@@ -91,16 +91,17 @@ impl Mppi {
             problems.iter().map(|p| vec![0.0; k * p.space.len()]).collect();
         let mut out = vec![EvalOutput::default(); problems.len()];
         for iteration in 0..c.iterations {
-            for ((p, mean), buf) in problems.iter().zip(&means).zip(&mut samples) {
+            // Problems of a batch in parallel too, so that many small requests fill the cores.
+            problems.par_iter().zip(&means).zip(&mut samples).for_each(|((p, mean), buf)| {
                 sample(c, p, mean, iteration as u32, buf);
-            }
+            });
             let views: Vec<&[f32]> = samples.iter().map(Vec::as_slice).collect();
             objective(&views, &mut out)?;
-            for ((p, mean), (buf, o)) in
-                problems.iter().zip(&mut means).zip(samples.iter().zip(&out))
-            {
-                weighted_mean(c.temperature, p.space.len(), buf, &o.reward, mean);
-            }
+            problems.par_iter().zip(&mut means).zip(samples.par_iter().zip(&out)).for_each(
+                |((p, mean), (buf, o))| {
+                    weighted_mean(c.temperature, p.space.len(), buf, &o.reward, mean);
+                },
+            );
         }
         Ok(means
             .into_iter()

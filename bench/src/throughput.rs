@@ -1,0 +1,141 @@
+//! `hint-bench throughput`: plans per second through a real server (in this process, on a
+//! loopback port) with C clients sending back to back, batching on and off in the same run.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use hint_client::{Client, ClientConfig, image, pb};
+use hint_server::service::{Server, ServerConfig, bind};
+use serde_json::json;
+
+/// Arguments of `hint-bench throughput`.
+#[derive(Args)]
+pub struct ThroughputArgs {
+    /// Concurrent clients (robots), each sending its next request when the last is answered.
+    #[arg(long, default_value_t = 8)]
+    clients: usize,
+    /// Samples per plan.
+    #[arg(long, default_value_t = 1024)]
+    samples: u32,
+    /// Seconds per configuration.
+    #[arg(long, default_value_t = 5.0)]
+    duration: f64,
+    /// Largest batch with batching on.
+    #[arg(long, default_value_t = 16)]
+    max_batch: usize,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+}
+
+async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serde_json::Value> {
+    let server =
+        Server::new(ServerConfig { max_batch, max_queue: 256, ..ServerConfig::default() })?;
+    let listener = bind("127.0.0.1:0".parse()?).await?;
+    let url = format!("http://{}", listener.local_addr()?);
+    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(server.run(listener, None, async {
+        let _ = stop_rx.await;
+    }));
+    let client = Client::connect(
+        &url,
+        ClientConfig { timeout: Duration::from_secs(30), ..ClientConfig::default() },
+    )
+    .await?;
+    let robots = ["car-right-only", "jackal-limited", "drone-fast", "car"];
+    let state_dim = |r: &str| match r {
+        "jackal-limited" => 2,
+        "drone-fast" => 1,
+        _ => 0,
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let t0 = Instant::now();
+    let mut tasks = Vec::new();
+    for i in 0..args.clients {
+        let (mut c, stop, samples) = (client.clone(), stop.clone(), args.samples);
+        let robot = robots[i % robots.len()];
+        tasks.push(tokio::spawn(async move {
+            let img: Vec<u8> =
+                (0..hint_sim::IMAGE_BYTES).map(|k| ((k * 31 + i * 7) % 256) as u8).collect();
+            let mut lat = Vec::new();
+            let mut batches = Vec::new();
+            let mut seed = 0u64;
+            while !stop.load(Ordering::Relaxed) {
+                let req = pb::PlanRequest {
+                    robot: robot.into(),
+                    image: Some(image(img.clone())),
+                    state: vec![0.0; state_dim(robot)],
+                    goal: Some(pb::Goal { x: 0.0, y: 5.0 }),
+                    mppi: Some(pb::MppiParams { samples, ..Default::default() }),
+                    seed,
+                    ..Default::default()
+                };
+                seed += 1;
+                let t = Instant::now();
+                let r = c.plan(req).await?;
+                lat.push(t.elapsed().as_secs_f64() * 1e3);
+                batches.push(r.batch_size as f64);
+            }
+            anyhow::Ok((lat, batches))
+        }));
+    }
+    tokio::time::sleep(Duration::from_secs_f64(args.duration)).await;
+    stop.store(true, Ordering::Relaxed);
+    let (mut lat, mut batches) = (Vec::new(), Vec::new());
+    for t in tasks {
+        let (l, b) = t.await??;
+        lat.extend(l);
+        batches.extend(b);
+    }
+    let elapsed = t0.elapsed().as_secs_f64();
+    let _ = stop_tx.send(());
+    task.await??;
+    lat.sort_by(f64::total_cmp);
+    let pct = |q: f64| lat[((lat.len() - 1) as f64 * q).round() as usize];
+    Ok(json!({
+        "max_batch": max_batch,
+        "plans": lat.len(),
+        "plans_per_s": lat.len() as f64 / elapsed,
+        "mean_batch": batches.iter().sum::<f64>() / batches.len().max(1) as f64,
+        "p50_ms": pct(0.5),
+        "p99_ms": pct(0.99),
+    }))
+}
+
+/// Runs both configurations and prints them with their ratio.
+///
+/// # Errors
+/// Server or client failures.
+pub fn run(args: ThroughputArgs) -> anyhow::Result<()> {
+    if args.clients == 0 || args.duration <= 0.0 {
+        anyhow::bail!("--clients and --duration must be positive");
+    }
+    let rt = tokio::runtime::Runtime::new()?;
+    let off = rt.block_on(measure(&args, 1))?;
+    let on = rt.block_on(measure(&args, args.max_batch))?;
+    let gain =
+        on["plans_per_s"].as_f64().unwrap_or(0.0) / off["plans_per_s"].as_f64().unwrap_or(f64::NAN);
+    let out = json!({ "clients": args.clients, "samples": args.samples, "batching_off": off, "batching_on": on, "throughput_gain": gain });
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        for (name, v) in
+            [("batching off", &out["batching_off"]), ("batching on ", &out["batching_on"])]
+        {
+            println!(
+                "{name}: {:.1} plans/s, mean batch {:.2}, p50 {:.1} ms, p99 {:.1} ms",
+                v["plans_per_s"].as_f64().unwrap_or(0.0),
+                v["mean_batch"].as_f64().unwrap_or(0.0),
+                v["p50_ms"].as_f64().unwrap_or(0.0),
+                v["p99_ms"].as_f64().unwrap_or(0.0)
+            );
+        }
+        println!(
+            "throughput gain from batching: {gain:.2}x ({} clients, K = {})",
+            args.clients, args.samples
+        );
+    }
+    Ok(())
+}
