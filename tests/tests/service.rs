@@ -397,7 +397,8 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     use hint_server::planner::{Mppi, MppiConfig, PlanRequest, Planner};
     use hint_server::reward::{Reward, RewardKind};
     let s = start(ServerConfig {
-        max_queue_delay: Duration::from_millis(20),
+        max_queue_delay: Duration::from_millis(50),
+        batch_gap: Duration::from_millis(50),
         ..ServerConfig::default()
     })
     .await;

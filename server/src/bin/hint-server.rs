@@ -33,6 +33,9 @@ struct Args {
     /// Longest a request waits for others to join its batch, milliseconds.
     #[arg(long, default_value_t = 2.0)]
     max_queue_delay_ms: f64,
+    /// A batch stops gathering once no request arrived for this long, microseconds.
+    #[arg(long, default_value_t = 300)]
+    batch_gap_us: u64,
     /// Admitted requests waiting at most; beyond that RESOURCE_EXHAUSTED.
     #[arg(long, default_value_t = 64)]
     max_queue: usize,
@@ -61,6 +64,7 @@ async fn main() -> anyhow::Result<()> {
         device: a.device,
         max_batch: a.max_batch,
         max_queue_delay: Duration::from_secs_f64(a.max_queue_delay_ms / 1e3),
+        batch_gap: Duration::from_micros(a.batch_gap_us),
         max_queue: a.max_queue,
         max_samples: a.max_samples,
         max_message_bytes: a.max_message_bytes,

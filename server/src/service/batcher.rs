@@ -1,5 +1,6 @@
 //! Dynamic batching: admitted requests wait in a bounded queue; one worker thread takes the first,
-//! gathers whoever else arrives within `max_queue_delay` (up to `max_batch`), encodes all their
+//! gathers whoever else arrives within `max_queue_delay` (up to `max_batch`, and only while
+//! requests keep arriving less than `batch_gap` apart), encodes all their
 //! images in one call and plans every group of requests with the same planner settings in one
 //! evaluator pass — robots of different kinds together, each request with its own dynamics
 //! model. Requests whose deadline has passed are answered DEADLINE_EXCEEDED without running.
@@ -46,6 +47,7 @@ pub fn run(
     served: Arc<ArcSwap<Served>>,
     max_batch: usize,
     delay: std::time::Duration,
+    gap: std::time::Duration,
     stats: Arc<BatchStats>,
 ) {
     while let Ok(first) = rx.recv() {
@@ -56,7 +58,9 @@ pub fn run(
             if now >= until {
                 break;
             }
-            match rx.recv_timeout(until - now) {
+            // Wait for the next request only while requests keep coming: a quiet gap ends the
+            // batch early, so fewer robots than `max_batch` do not pay the whole window.
+            match rx.recv_timeout((until - now).min(gap)) {
                 Ok(j) => jobs.push(j),
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
             }

@@ -25,6 +25,9 @@ pub struct ServerConfig {
     pub max_batch: usize,
     /// Longest a request waits for others to join its batch.
     pub max_queue_delay: Duration,
+    /// A batch stops gathering once no request has arrived for this long, so that fewer robots
+    /// than `max_batch` do not pay the whole `max_queue_delay`.
+    pub batch_gap: Duration,
     /// Admitted requests waiting for a batch; more are refused with RESOURCE_EXHAUSTED.
     pub max_queue: usize,
     /// Most sampled sequences per round a request may ask for.
@@ -42,6 +45,7 @@ impl Default for ServerConfig {
             device: DeviceChoice::Auto,
             max_batch: 16,
             max_queue_delay: Duration::from_millis(2),
+            batch_gap: Duration::from_micros(300),
             max_queue: 64,
             max_samples: 16_384,
             max_iterations: 8,

@@ -273,10 +273,11 @@ impl Server {
         let shared = self.shared.clone();
         let batcher = {
             let (served, stats) = (shared.served.clone(), shared.stats.clone());
-            let (max_batch, delay) = (self.config.max_batch, self.config.max_queue_delay);
+            let (max_batch, delay, gap) =
+                (self.config.max_batch, self.config.max_queue_delay, self.config.batch_gap);
             std::thread::Builder::new()
                 .name("hint-batcher".into())
-                .spawn(move || batcher::run(rx, served, max_batch, delay, stats))?
+                .spawn(move || batcher::run(rx, served, max_batch, delay, gap, stats))?
         };
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
