@@ -14,7 +14,7 @@ use clap::{Parser, Subcommand};
 
 /// Benchmarks of the HInt planner.
 #[derive(Parser)]
-#[command(version, about)]
+#[command(version)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -16,7 +16,7 @@ use serde::Serialize;
 
 /// Drive simulated robots through a hint-server.
 #[derive(Parser, Clone)]
-#[command(version, about, long_about = None)]
+#[command(version)]
 struct Args {
     /// Server URL.
     #[arg(long, default_value = "http://127.0.0.1:50051")]

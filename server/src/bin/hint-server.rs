@@ -13,7 +13,7 @@ use hint_server::service::{DeviceChoice, Server, ServerConfig, bind};
 /// robot's dynamics model. SIGHUP reloads the model repository; SIGTERM or ctrl-c stops accepting,
 /// finishes admitted requests and exits.
 #[derive(Parser)]
-#[command(version, about, long_about = None)]
+#[command(version)]
 struct Args {
     /// Model repository (perception/ and dynamics/<robot>/); default: the shipped one.
     #[arg(long)]

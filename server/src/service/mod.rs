@@ -49,7 +49,7 @@ pub struct Served {
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
     /// The model repository could not be loaded.
-    #[error("loading the model repository: {0}")]
+    #[error("loading the model repository")]
     Models(#[from] LoadError),
     /// A setting is unusable.
     #[error("{0}")]
