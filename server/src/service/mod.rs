@@ -49,8 +49,9 @@ pub struct Served {
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
     /// The model repository could not be loaded.
-    #[error("loading the model repository")]
-    Models(#[from] LoadError),
+    /// (Not a `#[source]`: the message already holds the cause, so it is printed once.)
+    #[error("loading the model repository: {0}")]
+    Models(LoadError),
     /// A setting is unusable.
     #[error("{0}")]
     Config(String),
@@ -63,6 +64,12 @@ pub enum ServerError {
     /// Binding or serving the metrics listener failed.
     #[error("metrics listener: {0}")]
     Io(#[from] std::io::Error),
+}
+
+impl From<LoadError> for ServerError {
+    fn from(e: LoadError) -> Self {
+        Self::Models(e)
+    }
 }
 
 fn load(config: &ServerConfig) -> Result<Served, ServerError> {
