@@ -225,21 +225,26 @@ async fn bad_input_is_answered_with_the_field_named() {
 async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     let s = start(ServerConfig::default()).await;
     let mut c = client(&s.url).await;
+    // A plan of 16384 samples takes tens of milliseconds here; a deadline of 8 ms is far below
+    // that and far above a round trip, so the server's refusal arrives before the client's own
+    // timer would fire.
     let mut full = request("car", 0);
-    full.mppi = Some(pb::MppiParams { samples: 4096, ..Default::default() });
-    c.plan(full.clone()).await.unwrap(); // the server now knows what a plan costs
+    full.mppi = Some(pb::MppiParams { samples: 16_384, ..Default::default() });
+    let first = c.plan(full.clone()).await.unwrap(); // the server now knows what a plan costs
+    let took_us = first.timings.unwrap().rollout_us;
+    assert!(took_us > 8_000, "a 16384-sample plan should take more than 8 ms (took {took_us} µs)");
     let mut hurried = Client::connect(
         &s.url,
-        ClientConfig {
-            timeout: Duration::from_micros(1500),
-            attempts: 1,
-            ..ClientConfig::default()
-        },
+        ClientConfig { timeout: Duration::from_millis(8), attempts: 1, ..ClientConfig::default() },
     )
     .await
     .unwrap();
     let (got, msg) = code(hurried.plan(full).await);
     assert_eq!(got, Code::DeadlineExceeded, "{msg}");
+    assert!(
+        msg.contains("shorter than a plan takes"),
+        "refused by the server without running: {msg}"
+    );
     s.stop().await;
 }
 
@@ -375,12 +380,13 @@ async fn shutdown_finishes_admitted_requests() {
         let mut c = c.clone();
         tasks.push(tokio::spawn(async move {
             let mut req = request("car", 0);
-            req.mppi = Some(pb::MppiParams { samples: 4096, ..Default::default() });
+            req.mppi = Some(pb::MppiParams { samples: 16_384, ..Default::default() });
             req.seed = i;
             c.plan(req).await
         }));
     }
-    tokio::time::sleep(Duration::from_millis(15)).await;
+    // Long plans (16384 samples each, one batch of six): still running when shutdown begins.
+    tokio::time::sleep(Duration::from_millis(50)).await;
     let addr = s.addr;
     s.stop().await;
     for t in tasks {
