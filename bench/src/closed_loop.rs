@@ -13,6 +13,8 @@ use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::{EnvKind, RobotKind};
 use serde_json::json;
 
+use crate::percentile;
+
 /// Arguments of `hint-bench closed-loop`.
 #[derive(Args)]
 pub struct ClosedLoopArgs {
@@ -92,11 +94,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let collisions = episodes.iter().filter(|e| e.collided).count();
     let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.plan_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
-    let pct = |q: f64| {
-        ms.get(((ms.len().saturating_sub(1)) as f64 * q).round() as usize)
-            .copied()
-            .unwrap_or(f64::NAN)
-    };
+    let pct = |q: f64| percentile(&ms, q);
     let out = json!({
         "robot": args.robot, "env": args.env, "planner": kind.name(), "episodes": n,
         "successes": successes, "success_rate": successes as f64 / n.max(1) as f64, "collisions": collisions,

@@ -30,6 +30,14 @@ enum Command {
     Throughput(throughput::ThroughputArgs),
 }
 
+/// The `q` quantile of `sorted` (nearest rank); NaN when empty.
+pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
+}
+
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Plan(args) => plan::run(args),

@@ -14,6 +14,8 @@ use hint_server::reward::{Reward, RewardKind};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use serde_json::json;
 
+use crate::percentile;
+
 /// Arguments of `hint-bench plan`.
 #[derive(Args)]
 pub struct PlanArgs {
@@ -47,11 +49,6 @@ pub struct PlanArgs {
     /// Print JSON only.
     #[arg(long)]
     json: bool,
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    let i = ((sorted.len() - 1) as f64 * q).round() as usize;
-    sorted[i]
 }
 
 /// Multiply-adds x 2 of one plan: the encoder once, the dynamics MLP and the head per sample.
@@ -163,7 +160,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         "gflop_per_plan": flops / 1e9,
         "first_action": first_action,
         "backend": evaluator.backend(),
-        "threads": rayon_threads(),
+        "threads": cores(),
         "sgemm_peak_gflops": sgemm_peak_gflops(),
     });
     if !args.no_torch && kind == PlannerKind::HintMppi {
@@ -217,7 +214,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
 /// over the cores with the same `gemm` kernels the evaluator uses, median of 5.
 fn sgemm_peak_gflops() -> f64 {
     use hint_server::eval::cpu::gemm::{Mat, matmul};
-    let threads = rayon_threads();
+    let threads = cores();
     let (m, k, n) = (2048usize, 512usize, 512usize);
     let lhs: Vec<f32> = (0..m * k).map(|i| (i % 17) as f32 * 0.01).collect();
     let rhs: Vec<f32> = (0..k * n).map(|i| (i % 13) as f32 * 0.01).collect();
@@ -239,7 +236,7 @@ fn sgemm_peak_gflops() -> f64 {
     2.0 * (threads * m * k * n) as f64 / times[times.len() / 2] / 1e9
 }
 
-fn rayon_threads() -> usize {
+fn cores() -> usize {
     std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1)
 }
 

@@ -7,8 +7,10 @@ use std::time::{Duration, Instant};
 
 use clap::Args;
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_server::service::{Server, ServerConfig, bind};
+use hint_server::service::{Server, ServerConfig};
 use serde_json::json;
+
+use crate::percentile;
 
 /// Arguments of `hint-bench throughput`.
 #[derive(Args)]
@@ -33,12 +35,8 @@ pub struct ThroughputArgs {
 async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serde_json::Value> {
     let server =
         Server::new(ServerConfig { max_batch, max_queue: 256, ..ServerConfig::default() })?;
-    let listener = bind("127.0.0.1:0".parse()?).await?;
-    let url = format!("http://{}", listener.local_addr()?);
-    let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(server.run(listener, None, async {
-        let _ = stop_rx.await;
-    }));
+    let running = server.spawn("127.0.0.1:0".parse()?).await?;
+    let url = running.url();
     let client = Client::connect(
         &url,
         ClientConfig { timeout: Duration::from_secs(30), ..ClientConfig::default() },
@@ -90,17 +88,15 @@ async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serd
         batches.extend(b);
     }
     let elapsed = t0.elapsed().as_secs_f64();
-    let _ = stop_tx.send(());
-    task.await??;
+    running.stop().await?;
     lat.sort_by(f64::total_cmp);
-    let pct = |q: f64| lat[((lat.len() - 1) as f64 * q).round() as usize];
     Ok(json!({
         "max_batch": max_batch,
         "plans": lat.len(),
         "plans_per_s": lat.len() as f64 / elapsed,
         "mean_batch": batches.iter().sum::<f64>() / batches.len().max(1) as f64,
-        "p50_ms": pct(0.5),
-        "p99_ms": pct(0.99),
+        "p50_ms": percentile(&lat, 0.5),
+        "p99_ms": percentile(&lat, 0.99),
     }))
 }
 

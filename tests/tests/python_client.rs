@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use hint_server::service::{Server, ServerConfig, bind};
+use hint_server::service::{Server, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn python_client_talks_to_a_real_server() {
@@ -21,17 +21,12 @@ async fn python_client_talks_to_a_real_server() {
         eprintln!("SKIPPED: {python} has no grpcio/protobuf (pip install grpcio protobuf)");
         return;
     }
-    let server = Server::new(ServerConfig::default()).unwrap();
-    let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(async move {
-        server
-            .run(listener, None, async {
-                let _ = rx.await;
-            })
-            .await
-    });
+    let server = Server::new(ServerConfig::default())
+        .unwrap()
+        .spawn("127.0.0.1:0".parse().unwrap())
+        .await
+        .unwrap();
+    let addr = server.addr;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../clients/python/tests/test_client.py");
     let out = tokio::task::spawn_blocking(move || {
         Command::new(&python).arg(script).env("HINT_SERVER", addr.to_string()).output()
@@ -39,8 +34,7 @@ async fn python_client_talks_to_a_real_server() {
     .await
     .unwrap()
     .expect("runs python");
-    let _ = tx.send(());
-    task.await.unwrap().unwrap();
+    server.stop().await.unwrap();
     assert!(
         out.status.success(),
         "python client tests failed:\n{}{}",

@@ -1,47 +1,16 @@
 //! The planning service end to end: a real server on port 0, real gRPC clients.
 
-use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_server::service::{Server, ServerConfig, ServerHandle, bind};
-use tokio::sync::oneshot;
+use hint_server::service::{LocalServer, Server, ServerConfig};
 use tonic::Code;
 
-struct Running {
-    addr: SocketAddr,
-    url: String,
-    handle: ServerHandle,
-    stop: Option<oneshot::Sender<()>>,
-    done: tokio::task::JoinHandle<()>,
-}
-
-impl Running {
-    async fn stop(mut self) {
-        if let Some(s) = self.stop.take() {
-            let _ = s.send(());
-        }
-        self.done.await.expect("server task");
-    }
-}
-
-async fn start(config: ServerConfig) -> Running {
+async fn start(config: ServerConfig) -> LocalServer {
     let server = Server::new(config).expect("server loads the shipped models");
-    let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let addr = listener.local_addr().unwrap();
-    let handle = server.handle();
-    let (tx, rx) = oneshot::channel::<()>();
-    let done = tokio::spawn(async move {
-        server
-            .run(listener, None, async {
-                let _ = rx.await;
-            })
-            .await
-            .expect("serves");
-    });
-    Running { addr, url: format!("http://{addr}"), handle, stop: Some(tx), done }
+    server.spawn("127.0.0.1:0".parse().unwrap()).await.expect("binds a free port")
 }
 
 async fn client(url: &str) -> Client {
@@ -81,7 +50,7 @@ fn code(r: Result<pb::PlanResponse, hint_client::ClientError>) -> (Code, String)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plan_and_stream_round_trips() {
     let s = start(ServerConfig::default()).await;
-    let mut c = client(&s.url).await;
+    let mut c = client(&s.url()).await;
     let info = c.list_robots().await.unwrap();
     assert!(info.robots.iter().any(|r| r.robot == "jackal-limited" && r.action_names.len() == 2));
     assert_eq!(info.perception.as_ref().unwrap().horizon, 10);
@@ -117,13 +86,13 @@ async fn plan_and_stream_round_trips() {
         responses.message().await.unwrap().is_none(),
         "the stream ends when the robot stops sending"
     );
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_answered_with_the_field_named() {
     let s = start(ServerConfig { max_message_bytes: 200_000, ..ServerConfig::default() }).await;
-    let mut c = client(&s.url).await;
+    let mut c = client(&s.url()).await;
     let ok = request("jackal", 2);
     let cases: Vec<(pb::PlanRequest, Code, &str)> = vec![
         (
@@ -218,13 +187,13 @@ async fn bad_input_is_answered_with_the_field_named() {
     assert!(matches!(got, Code::ResourceExhausted | Code::OutOfRange), "{got:?}: {msg}");
     // After all of that the server still plans.
     assert!(c.plan(ok).await.is_ok());
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     let s = start(ServerConfig::default()).await;
-    let mut c = client(&s.url).await;
+    let mut c = client(&s.url()).await;
     // A plan of 16384 samples takes tens of milliseconds here; a deadline of 8 ms is far below
     // that and far above a round trip, so the server's refusal arrives before the client's own
     // timer would fire.
@@ -234,7 +203,7 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     let took_us = first.timings.unwrap().rollout_us;
     assert!(took_us > 8_000, "a 16384-sample plan should take more than 8 ms (took {took_us} µs)");
     let mut hurried = Client::connect(
-        &s.url,
+        &s.url(),
         ClientConfig { timeout: Duration::from_millis(8), attempts: 1, ..ClientConfig::default() },
     )
     .await
@@ -245,13 +214,13 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
         msg.contains("shorter than a plan takes"),
         "refused by the server without running: {msg}"
     );
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_refused_at_once_and_admitted_requests_finish() {
     let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..ServerConfig::default() }).await;
-    let c = client(&s.url).await;
+    let c = client(&s.url()).await;
     let mut tasks = Vec::new();
     for i in 0..24 {
         let mut c = c.clone();
@@ -274,7 +243,7 @@ async fn overload_is_refused_at_once_and_admitted_requests_finish() {
     }
     assert!(exhausted > 0, "some of 24 simultaneous requests are refused with a queue of 2");
     assert!(ok >= 2, "admitted requests are answered ({ok} ok, {exhausted} refused)");
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -287,7 +256,7 @@ async fn health_and_reflection_are_served() {
     };
     let s = start(ServerConfig::default()).await;
     let channel =
-        tonic::transport::Endpoint::from_shared(s.url.clone()).unwrap().connect().await.unwrap();
+        tonic::transport::Endpoint::from_shared(s.url()).unwrap().connect().await.unwrap();
     let mut health = HealthClient::new(channel.clone());
     let r = health
         .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
@@ -308,7 +277,7 @@ async fn health_and_reflection_are_served() {
     };
     let names: Vec<String> = list.service.into_iter().map(|s| s.name).collect();
     assert!(names.contains(&"hint.planner.v1.Planner".to_string()), "{names:?}");
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 /// A copy of the shipped repository in a temporary directory.
@@ -330,7 +299,7 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
     let repo = repo_copy();
     let s =
         start(ServerConfig { models: repo.path().to_path_buf(), ..ServerConfig::default() }).await;
-    let c = client(&s.url).await;
+    let c = client(&s.url()).await;
     let failures = Arc::new(AtomicUsize::new(0));
     let done = Arc::new(AtomicUsize::new(0));
     let mut load = Vec::new();
@@ -368,13 +337,13 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
     assert_eq!(done.load(Ordering::SeqCst), 36);
     assert_eq!(failures.load(Ordering::SeqCst), 0, "no request failed across reloads");
     assert!(rc.plan(request("jackal", 2)).await.is_ok(), "the old models still serve");
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_admitted_requests() {
     let s = start(ServerConfig::default()).await;
-    let c = client(&s.url).await;
+    let c = client(&s.url()).await;
     let mut tasks = Vec::new();
     for i in 0..6 {
         let mut c = c.clone();
@@ -388,7 +357,7 @@ async fn shutdown_finishes_admitted_requests() {
     // Long plans (16384 samples each, one batch of six): still running when shutdown begins.
     tokio::time::sleep(Duration::from_millis(50)).await;
     let addr = s.addr;
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
     for t in tasks {
         assert!(t.await.unwrap().is_ok(), "a request admitted before shutdown is answered");
     }
@@ -408,7 +377,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         ..ServerConfig::default()
     })
     .await;
-    let c = client(&s.url).await;
+    let c = client(&s.url()).await;
     let fleet = [
         ("car-right-only", 0usize, RewardKind::GoalHeading),
         ("jackal-limited", 2, RewardKind::GoalAngle),
@@ -454,7 +423,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
             "{robot}: the server's plan is the one its own dynamics model gives"
         );
     }
-    s.stop().await;
+    s.stop().await.expect("server stops cleanly");
 }
 
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {

@@ -3,21 +3,16 @@
 
 use std::process::Command;
 
-use hint_server::service::{Server, ServerConfig, bind};
+use hint_server::service::{Server, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
-    let server = Server::new(ServerConfig::default()).unwrap();
-    let listener = bind("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let url = format!("http://{}", listener.local_addr().unwrap());
-    let (tx, rx) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(async move {
-        server
-            .run(listener, None, async {
-                let _ = rx.await;
-            })
-            .await
-    });
+    let server = Server::new(ServerConfig::default())
+        .unwrap()
+        .spawn("127.0.0.1:0".parse().unwrap())
+        .await
+        .unwrap();
+    let url = server.url();
     let pngs = tempfile::tempdir().unwrap();
     let (u, p) = (url.clone(), pngs.path().to_path_buf());
     let out = tokio::task::spawn_blocking(move || {
@@ -79,6 +74,5 @@ async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("no dynamics model for 'person'"), "{err}");
-    let _ = tx.send(());
-    task.await.unwrap().unwrap();
+    server.stop().await.unwrap();
 }

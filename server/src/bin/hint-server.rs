@@ -7,7 +7,8 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::Parser;
-use hint_server::service::{DeviceChoice, Server, ServerConfig, bind};
+use hint_server::service::{DeviceChoice, Server, ServerConfig};
+use tokio::net::TcpListener;
 
 /// The HInt planning server: one stateless process holding the shared perception model and every
 /// robot's dynamics model. SIGHUP reloads the model repository; SIGTERM or ctrl-c stops accepting,
@@ -71,9 +72,12 @@ async fn main() -> anyhow::Result<()> {
         ..ServerConfig::default()
     };
     let server = Server::new(config.clone())?;
-    let listener = bind(a.listen).await.with_context(|| format!("binding {}", a.listen))?;
+    let listener =
+        TcpListener::bind(a.listen).await.with_context(|| format!("binding {}", a.listen))?;
     let metrics = match a.metrics {
-        Some(addr) => Some(bind(addr).await.with_context(|| format!("binding --metrics {addr}"))?),
+        Some(addr) => Some(
+            TcpListener::bind(addr).await.with_context(|| format!("binding --metrics {addr}"))?,
+        ),
         None => None,
     };
     println!(

@@ -55,16 +55,6 @@ pub struct EvalRequest<'a> {
     pub reward: &'a Reward,
 }
 
-impl EvalRequest<'_> {
-    /// Number of samples K.
-    pub fn samples_len(&self, horizon: usize) -> usize {
-        match self.samples {
-            Samples::Actions(a) => a.len() / (horizon * self.dynamics.action_dim).max(1),
-            Samples::PoseChanges(p) => p.len() / (horizon * 3),
-        }
-    }
-}
-
 /// Results for one request: per sample, pose changes, collision probabilities and reward.
 #[derive(Clone, Debug, Default)]
 pub struct EvalOutput {

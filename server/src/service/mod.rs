@@ -1,7 +1,7 @@
 //! The gRPC planning service (`hint.planner.v1.Planner`), with standard health and reflection,
 //! Prometheus metrics, dynamic batching, deadlines, bounded admission, model reload and graceful
-//! shutdown. [`Server::run`] is what the `hint-server` binary calls and what tests start on
-//! port 0.
+//! shutdown. [`Server::run`] is what the `hint-server` binary calls; [`Server::spawn`] runs the
+//! same server on a task (tests on port 0, the throughput benchmark).
 //!
 //! Request path: the handler validates the request against the current models
 //! ([`convert::validate`]), refuses it at once when the queue is full (RESOURCE_EXHAUSTED) or
@@ -436,10 +436,46 @@ impl Planner for PlannerService {
     }
 }
 
-/// Binds `addr` (port 0 picks a free port).
-///
-/// # Errors
-/// The bind error.
-pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
-    TcpListener::bind(addr).await
+/// A server running on a task of the current runtime (tests, benchmarks, embedding programs).
+pub struct LocalServer {
+    /// Where it listens.
+    pub addr: SocketAddr,
+    /// Reloads it.
+    pub handle: ServerHandle,
+    stop: oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<Result<(), ServerError>>,
+}
+
+impl LocalServer {
+    /// `http://ADDR`, for clients.
+    pub fn url(&self) -> String {
+        format!("http://{}", self.addr)
+    }
+
+    /// Shuts it down gracefully (admitted requests finish) and waits until it has stopped.
+    ///
+    /// # Errors
+    /// What [`Server::run`] returned.
+    pub async fn stop(self) -> Result<(), ServerError> {
+        let _ = self.stop.send(());
+        self.task.await.map_err(|e| ServerError::Config(format!("server task failed: {e}")))?
+    }
+}
+
+impl Server {
+    /// Binds `addr` (port 0 picks a free port) and runs the server on a task until
+    /// [`LocalServer::stop`].
+    ///
+    /// # Errors
+    /// The bind error.
+    pub async fn spawn(self, addr: SocketAddr) -> Result<LocalServer, ServerError> {
+        let listener = TcpListener::bind(addr).await?;
+        let addr = listener.local_addr()?;
+        let handle = self.handle();
+        let (stop, stopped) = oneshot::channel::<()>();
+        let task = tokio::spawn(self.run(listener, None, async {
+            let _ = stopped.await;
+        }));
+        Ok(LocalServer { addr, handle, stop, task })
+    }
 }
