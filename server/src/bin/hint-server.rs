@@ -25,7 +25,10 @@ struct Args {
     /// Prometheus metrics address (`GET /metrics`); off unless given.
     #[arg(long)]
     metrics: Option<SocketAddr>,
-    /// Evaluator: auto (a hardware GPU if any, else CPU), cpu, or gpu.
+    /// Evaluator: auto (a hardware GPU adapter if there is one, else the CPU evaluator), cpu, or
+    /// gpu (the GPU evaluator on the best adapter, a software one such as llvmpipe included).
+    /// With a GPU, a lost device switches the server to the CPU evaluator (logged, counted in
+    /// hint_gpu_fallbacks_total); requests go on.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
     /// Most requests evaluated together in one pass (1 turns batching off).

@@ -1,14 +1,20 @@
 //! Evaluators score sampled sequences with the integrated model: the image encoder once per
 //! request, then per sample the robot's dynamics model and the perception head, then the task
 //! reward. [`Evaluator`] is the interface the planners use; [`cpu::CpuEvaluator`] is the fused
-//! CPU implementation (the fallback every user can run). Requests in one batch may belong to
+//! CPU implementation (the fallback every user can run), [`gpu::GpuEvaluator`] the WGSL one, and
+//! [`fallback::FallbackEvaluator`] serves on the GPU and switches to the CPU if the GPU fails.
+//! [`device::open_evaluator`] picks one from `--device`. Requests in one batch may belong to
 //! different robots: each carries its own dynamics model.
 
 pub mod cpu;
+pub mod device;
+pub mod fallback;
+pub mod gpu;
 pub mod packed;
 
 pub use packed::{PackError, PackedDynamics, PackedPerception};
 
+use crate::planner::{DevicePlanner, Plan, PlanRequest};
 use crate::reward::Reward;
 
 /// One camera observation as the robot sends it: `[54][96][3]` RGB bytes (row-major, channel
@@ -105,6 +111,49 @@ pub trait Evaluator: Send + Sync {
     /// # Errors
     /// [`EvalError::Invalid`] naming what does not fit (state or sample length, embedding).
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError>;
+
+    /// Runs a whole HInt plan on the device — sampling, rollouts, rewards, the MPPI or CEM
+    /// update of every iteration and the chosen plan's rollout — reading back one result per
+    /// request. `None`: this evaluator cannot, and the planner drives [`Evaluator::evaluate`]
+    /// itself (the CPU evaluator, where that costs nothing extra).
+    fn plan_on_device(
+        &self,
+        _planner: DevicePlanner<'_>,
+        _requests: &[PlanRequest<'_>],
+    ) -> Option<Result<Vec<Plan>, EvalError>> {
+        None
+    }
+}
+
+/// Checks the images of an encode call against the perception model.
+///
+/// # Errors
+/// [`EvalError::Invalid`] naming the image.
+pub fn check_images(p: &PackedPerception, images: &[ImageInput<'_>]) -> Result<(), EvalError> {
+    let frame = hint_sim::IMAGE_BYTES;
+    for (i, im) in images.iter().enumerate() {
+        if im.current.len() != frame {
+            return Err(EvalError::Invalid(format!(
+                "image {i} has {} bytes, expected 54 x 96 x 3 = {frame}",
+                im.current.len()
+            )));
+        }
+        match (p.in_channels == 6, im.previous) {
+            (true, None) => {
+                return Err(EvalError::Invalid(format!(
+                    "image {i}: the perception model stacks frames and needs the previous frame"
+                )));
+            }
+            (true, Some(prev)) if prev.len() != frame => {
+                return Err(EvalError::Invalid(format!(
+                    "previous image {i} has {} bytes, expected {frame}",
+                    prev.len()
+                )));
+            }
+            _ => {}
+        }
+    }
+    Ok(())
 }
 
 /// Checks a request against the models; returns K.

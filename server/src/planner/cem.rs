@@ -7,7 +7,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems,
+    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated,
+    problems,
 };
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
@@ -162,6 +163,7 @@ impl Cem {
 }
 
 /// Mean and Cholesky factor of the elites' covariance (+ jitter, raised until it factors).
+/// Twin of the second half of `shaders/cem_update.wgsl`.
 fn fit(samples: &[f32], len: usize, elites: &[usize], jitter: f64) -> Gaussian {
     let e = elites.len() as f64;
     let mut mean = vec![0.0f64; len];
@@ -217,6 +219,10 @@ impl Planner for Cem {
         evaluator: &dyn Evaluator,
         requests: &[PlanRequest<'_>],
     ) -> Result<Vec<Plan>, EvalError> {
+        self.config.check().map_err(EvalError::Invalid)?;
+        if let Some(plans) = evaluator.plan_on_device(DevicePlanner::Cem(&self.config), requests) {
+            return plans;
+        }
         let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
         finish(evaluator, requests, chosen)
     }

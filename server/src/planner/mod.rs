@@ -142,6 +142,15 @@ impl std::str::FromStr for PlannerKind {
     }
 }
 
+/// A planner an evaluator may run whole on its device ([`Evaluator::plan_on_device`]).
+#[derive(Clone, Copy, Debug)]
+pub enum DevicePlanner<'a> {
+    /// HInt MPPI with these settings.
+    Mppi(&'a MppiConfig),
+    /// HInt CEM with these settings.
+    Cem(&'a CemConfig),
+}
+
 /// One robot's plan request, as the planners see it.
 #[derive(Clone, Copy, Debug)]
 pub struct PlanRequest<'a> {

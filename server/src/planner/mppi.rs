@@ -8,7 +8,8 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated, problems,
+    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated,
+    problems,
 };
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
@@ -99,7 +100,7 @@ impl Mppi {
             objective(&views, &mut out)?;
             problems.par_iter().zip(&mut means).zip(samples.par_iter().zip(&out)).for_each(
                 |((p, mean), (buf, o))| {
-                    weighted_mean(c.temperature, p.space.len(), buf, &o.reward, mean);
+                    mppi_update(c.temperature, p.space.len(), buf, &o.reward, mean);
                 },
             );
         }
@@ -111,6 +112,7 @@ impl Mppi {
 }
 
 /// Draws the smoothed, clipped samples around `mean` into `out` (`[K][H][dim]`).
+/// Twin of `MODE_MPPI` in `make_sequence` of `shaders/rollout.wgsl`.
 fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &mut [f32]) {
     let s = &p.space;
     let (len, dim) = (s.len(), s.dim);
@@ -133,7 +135,8 @@ fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &m
 }
 
 /// `mean = sum_k w_k a_k / sum_k w_k` with `w_k = exp(gamma (R_k - max R))`.
-fn weighted_mean(gamma: f32, len: usize, samples: &[f32], reward: &[f32], mean: &mut [f32]) {
+/// Twin of `shaders/mppi_update.wgsl` (which reduces in f32 over a workgroup).
+fn mppi_update(gamma: f32, len: usize, samples: &[f32], reward: &[f32], mean: &mut [f32]) {
     let best = reward.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     if !best.is_finite() {
         return; // every reward NaN or -inf: keep the previous mean
@@ -163,6 +166,10 @@ impl Planner for Mppi {
         evaluator: &dyn Evaluator,
         requests: &[PlanRequest<'_>],
     ) -> Result<Vec<Plan>, EvalError> {
+        self.config.check().map_err(EvalError::Invalid)?;
+        if let Some(plans) = evaluator.plan_on_device(DevicePlanner::Mppi(&self.config), requests) {
+            return plans;
+        }
         let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
         finish(evaluator, requests, chosen)
     }

@@ -3,16 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-/// Which evaluator serves plans.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum DeviceChoice {
-    /// A hardware GPU when there is one, else the CPU evaluator (today: always the CPU).
-    Auto,
-    /// The fused CPU evaluator.
-    Cpu,
-    /// The GPU evaluator (arrives with issue "Compute-shader evaluator"; refused until then).
-    Gpu,
-}
+pub use crate::eval::device::DeviceChoice;
 
 /// Settings of one server.
 #[derive(Clone, Debug)]

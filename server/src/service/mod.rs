@@ -33,7 +33,8 @@ use tonic::{Request, Response, Status, Streaming};
 pub use config::{DeviceChoice, ServerConfig};
 
 use crate::eval::Evaluator;
-use crate::eval::cpu::CpuEvaluator;
+use crate::eval::device::Device;
+use crate::eval::gpu::GpuContext;
 use crate::models::{LoadError, PlanModels};
 use batcher::{BatchStats, Job};
 
@@ -72,16 +73,9 @@ impl From<LoadError> for ServerError {
     }
 }
 
-fn load(config: &ServerConfig) -> Result<Served, ServerError> {
+fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
-    let evaluator: Arc<dyn Evaluator> = match config.device {
-        DeviceChoice::Auto | DeviceChoice::Cpu => {
-            Arc::new(CpuEvaluator::new(models.perception.clone()))
-        }
-        DeviceChoice::Gpu => {
-            return Err(ServerError::Config("--device gpu: the GPU evaluator is not built yet (issue \"Compute-shader evaluator\"); use auto or cpu".into()));
-        }
-    };
+    let evaluator = device.evaluator(models.perception.clone()).map_err(ServerError::Config)?;
     Ok(Served { models, evaluator })
 }
 
@@ -95,6 +89,7 @@ pub struct Server {
 /// State the handlers share.
 struct Shared {
     config: ServerConfig,
+    device: Device,
     served: Arc<ArcSwap<Served>>,
     queue: Mutex<Option<SyncSender<Job>>>,
     stats: Arc<BatchStats>,
@@ -116,13 +111,24 @@ impl ServerHandle {
     pub async fn reload(&self) -> Result<pb::ReloadResponse, ServerError> {
         self.shared.reload().await
     }
+
+    /// The GPU serving plans, if one does (tests lose it on purpose).
+    pub fn gpu(&self) -> Option<Arc<GpuContext>> {
+        self.shared.device.gpu.clone()
+    }
+
+    /// The backend serving plans now (`cpu`, or `gpu: <adapter>`).
+    pub fn backend(&self) -> String {
+        self.shared.served.load().evaluator.backend()
+    }
 }
 
 impl Shared {
     async fn reload(&self) -> Result<pb::ReloadResponse, ServerError> {
         let _one_at_a_time = self.reload_lock.lock().await;
         let config = self.config.clone();
-        let served = tokio::task::spawn_blocking(move || load(&config))
+        let device = self.device.clone();
+        let served = tokio::task::spawn_blocking(move || load(&config, &device))
             .await
             .map_err(|e| ServerError::Config(format!("reload task failed: {e}")))?;
         match served {
@@ -218,11 +224,14 @@ impl Server {
                 "max_batch, max_queue, max_samples and max_iterations must be at least 1".into(),
             ));
         }
-        let served = load(&config)?;
+        let device = Device::open(config.device).map_err(ServerError::Config)?;
+        tracing::info!(evaluator = %device.reason, "device chosen");
+        let served = load(&config, &device)?;
         metrics::handle();
         let (tx, rx) = sync_channel(config.max_queue);
         let shared = Arc::new(Shared {
             config: config.clone(),
+            device,
             served: Arc::new(ArcSwap::from_pointee(served)),
             queue: Mutex::new(Some(tx)),
             stats: Arc::new(BatchStats::default()),
@@ -241,11 +250,12 @@ impl Server {
         let s = self.shared.served.load();
         let p = &s.models.perception_manifest;
         let mut out = format!(
-            "perception {} {} (horizon {}), evaluator {}\n",
+            "perception {} {} (horizon {}), evaluator {}\n{}\n",
             p.name,
             p.version,
             s.models.perception.horizon,
-            s.evaluator.backend()
+            s.evaluator.backend(),
+            self.shared.device.reason
         );
         for (name, r) in &s.models.robots {
             out.push_str(&format!(

@@ -44,28 +44,7 @@ impl Evaluator for CpuEvaluator {
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         let p = &*self.perception;
         let frame = hint_sim::IMAGE_BYTES;
-        for (i, im) in images.iter().enumerate() {
-            if im.current.len() != frame {
-                return Err(EvalError::Invalid(format!(
-                    "image {i} has {} bytes, expected 54 x 96 x 3 = {frame}",
-                    im.current.len()
-                )));
-            }
-            match (p.in_channels == 6, im.previous) {
-                (true, None) => {
-                    return Err(EvalError::Invalid(format!(
-                        "image {i}: the perception model stacks frames and needs the previous frame"
-                    )));
-                }
-                (true, Some(prev)) if prev.len() != frame => {
-                    return Err(EvalError::Invalid(format!(
-                        "previous image {i} has {} bytes, expected {frame}",
-                        prev.len()
-                    )));
-                }
-                _ => {}
-            }
-        }
+        super::check_images(p, images)?;
         Ok(images
             .par_iter()
             .map_init(

@@ -1,0 +1,322 @@
+//! The GPU evaluator against the CPU evaluator on seeded batches: embeddings, rollouts and
+//! rewards of a mixed batch, and whole MPPI and CEM plans. On any adapter wgpu finds, lavapipe
+//! included (CI installs it); without one each test says so and passes, unless
+//! `HINT_REQUIRE_GPU=1` (set by `.ci/run`) makes a missing adapter a failure.
+
+use std::sync::{Arc, OnceLock};
+
+use rand::{RngExt, SeedableRng};
+use rand_pcg::Pcg64;
+
+use super::{AdapterPolicy, GpuContext, GpuEvaluator};
+use crate::eval::cpu::CpuEvaluator;
+use crate::eval::fallback::FallbackEvaluator;
+use crate::eval::{EvalOutput, EvalRequest, Evaluator, ImageInput, Samples};
+use crate::planner::tests::shipped;
+use crate::planner::{Cem, CemConfig, Mppi, MppiConfig, Plan, PlanRequest, Planner};
+use crate::reward::{Reward, RewardKind};
+
+/// Tolerances: the shaders use the hardware's `tanh`, `exp`, `log`, `cos` and `atan2` and sum
+/// in another order; the CPU uses rational approximations (< 2e-6) and gemm's order.
+const TOL_EMBEDDING: f32 = 1e-3;
+const TOL_ROLLOUT: f32 = 1e-3;
+
+fn context() -> Option<Arc<GpuContext>> {
+    static CTX: OnceLock<Result<Arc<GpuContext>, String>> = OnceLock::new();
+    match CTX.get_or_init(|| GpuContext::open(AdapterPolicy::AllowSoftware)) {
+        Ok(c) => Some(c.clone()),
+        Err(e) => {
+            if std::env::var("HINT_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+                panic!("HINT_REQUIRE_GPU=1 but no adapter: {e}");
+            }
+            eprintln!(
+                "SKIPPED: GPU evaluator test, no adapter ({e}); apt-get install mesa-vulkan-drivers for lavapipe"
+            );
+            None
+        }
+    }
+}
+
+fn evaluators() -> Option<(GpuEvaluator, CpuEvaluator)> {
+    let ctx = context()?;
+    let p = shipped().perception.clone();
+    let gpu = GpuEvaluator::new(ctx, p.clone()).expect("the shaders build");
+    Some((gpu, CpuEvaluator::new(p)))
+}
+
+fn image(seed: u64) -> Vec<u8> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    (0..hint_sim::IMAGE_BYTES).map(|_| rng.random_range(0..=255u8)).collect()
+}
+
+/// Largest |a - b| / max(1, |b|); on failure both vectors go to a file named in the panic.
+fn compare(what: &str, gpu: &[f32], cpu: &[f32], tol: f32) {
+    assert_eq!(gpu.len(), cpu.len(), "{what}: lengths");
+    let (worst, at) = gpu
+        .iter()
+        .zip(cpu)
+        .enumerate()
+        .map(|(i, (g, c))| ((g - c).abs() / c.abs().max(1.0), i))
+        .fold((0.0f32, 0), |a, b| if b.0 > a.0 || b.0.is_nan() { b } else { a });
+    if worst.is_nan() || worst > tol {
+        let path =
+            std::env::temp_dir().join(format!("hint-gpu-vs-cpu-{}.json", what.replace(' ', "-")));
+        let body = format!("{{\"gpu\": {gpu:?}, \"cpu\": {cpu:?}}}").replace("NaN", "null");
+        let _ = std::fs::write(&path, body);
+        panic!(
+            "{what}: GPU and CPU differ by {worst} at {at} (gpu {}, cpu {}), tolerance {tol}; both written to {}",
+            gpu[at],
+            cpu[at],
+            path.display()
+        );
+    }
+}
+
+#[test]
+fn embeddings_agree() {
+    let Some((gpu, cpu)) = evaluators() else { return };
+    let images = [image(1), image(2)];
+    let inputs: Vec<ImageInput<'_>> =
+        images.iter().map(|i| ImageInput { current: i, previous: None }).collect();
+    let g = gpu.encode(&inputs).expect("gpu encodes");
+    let c = cpu.encode(&inputs).expect("cpu encodes");
+    for (i, (g, c)) in g.iter().zip(&c).enumerate() {
+        compare(&format!("embedding {i}"), g, c, TOL_EMBEDDING);
+    }
+    let short = [0u8; 10];
+    let err = gpu.encode(&[ImageInput { current: &short, previous: None }]).unwrap_err();
+    assert!(err.to_string().contains("image 0 has 10 bytes"), "{err}");
+}
+
+#[test]
+fn rollouts_and_rewards_agree_on_a_mixed_batch() {
+    let Some((gpu, cpu)) = evaluators() else { return };
+    let m = shipped();
+    let img = image(3);
+    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    let mut rng = Pcg64::seed_from_u64(4);
+    let robots = ["jackal", "car-lag", "drone-fast"];
+    let rewards = [
+        Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]),
+        Reward::preset(RewardKind::GoalHeading, [3.0, 4.0]),
+        Reward::preset(RewardKind::NoGoal, [0.0, 0.0]),
+    ];
+    let h = m.perception.horizon;
+    let k = [300usize, 130, 65];
+    let mut states = Vec::new();
+    let mut samples = Vec::new();
+    for (r, &n) in robots.iter().zip(&k) {
+        let d = &m.robot(r).unwrap().dynamics;
+        states.push((0..d.state_dim).map(|_| rng.random_range(-0.5..0.5f32)).collect::<Vec<_>>());
+        samples.push(
+            (0..n * h * d.action_dim)
+                .map(|i| {
+                    let j = i % d.action_dim;
+                    rng.random_range(d.action_low[j]..d.action_high[j])
+                })
+                .collect::<Vec<_>>(),
+        );
+    }
+    // Pose changes scored by perception alone with a tracking term (the hierarchy's stages).
+    let poses: Vec<f32> = (0..40 * h * 3).map(|_| rng.random_range(-0.6..0.6f32)).collect();
+    let target: Vec<f32> = (0..h * 3).map(|i| 0.05 * i as f32).collect();
+    let track = Reward { collision: 1.0, track: 0.5, target, ..Reward::default() };
+    let mut batch: Vec<EvalRequest<'_>> = robots
+        .iter()
+        .enumerate()
+        .map(|(i, r)| EvalRequest {
+            embedding: &emb,
+            dynamics: &m.robot(r).unwrap().dynamics,
+            state: &states[i],
+            samples: Samples::Actions(&samples[i]),
+            reward: &rewards[i],
+        })
+        .collect();
+    batch.push(EvalRequest {
+        embedding: &emb,
+        dynamics: &m.robot("jackal").unwrap().dynamics,
+        state: &states[0],
+        samples: Samples::PoseChanges(&poses),
+        reward: &track,
+    });
+    let mut g = vec![EvalOutput::default(); batch.len()];
+    let mut c = vec![EvalOutput::default(); batch.len()];
+    gpu.evaluate(&batch, &mut g).expect("gpu evaluates");
+    cpu.evaluate(&batch, &mut c).expect("cpu evaluates");
+    for (i, (g, c)) in g.iter().zip(&c).enumerate() {
+        compare(
+            &format!("request {i} pose changes"),
+            &g.pose_changes,
+            &c.pose_changes,
+            TOL_ROLLOUT,
+        );
+        compare(&format!("request {i} collision"), &g.collision, &c.collision, TOL_ROLLOUT);
+        compare(&format!("request {i} reward"), &g.reward, &c.reward, TOL_ROLLOUT);
+    }
+    assert!(c[0].collision.iter().any(|&p| p > 0.01), "the comparison sees non-trivial collisions");
+}
+
+fn plan_requests<'a>(
+    emb: &'a [f32],
+    states: &'a [Vec<f32>],
+    reward: &'a Reward,
+    warm: &'a [Vec<f32>],
+) -> Vec<PlanRequest<'a>> {
+    let m = shipped();
+    ["jackal", "car-right-only"]
+        .iter()
+        .enumerate()
+        .map(|(i, r)| PlanRequest {
+            embedding: emb,
+            dynamics: &m.robot(r).unwrap().dynamics,
+            state: &states[i],
+            reward,
+            warm_start: (i == 1).then(|| warm[i].as_slice()),
+            seed: 11 + i as u64,
+        })
+        .collect()
+}
+
+fn check_plans(what: &str, g: &[Plan], c: &[Plan], tol_actions: f32) {
+    for (i, (g, c)) in g.iter().zip(c).enumerate() {
+        compare(&format!("{what} {i} actions"), &g.actions, &c.actions, tol_actions);
+        compare(
+            &format!("{what} {i} plan pose changes"),
+            &g.pose_changes,
+            &c.pose_changes,
+            20.0 * tol_actions,
+        );
+        compare(
+            &format!("{what} {i} plan collision"),
+            &g.collision,
+            &c.collision,
+            20.0 * tol_actions,
+        );
+        compare(&format!("{what} {i} score"), &[g.score], &[c.score], 20.0 * tol_actions);
+        assert_eq!(g.samples, c.samples, "{what} {i}: samples counted alike");
+        assert_eq!(g.first_action, g.actions[..g.first_action.len()]);
+    }
+}
+
+#[test]
+fn mppi_plans_agree() {
+    let Some((gpu, cpu)) = evaluators() else { return };
+    let m = shipped();
+    let img = image(5);
+    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| vec![0.1; m.robot(r).unwrap().dynamics.state_dim])
+        .collect();
+    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| {
+            let d = &m.robot(r).unwrap().dynamics;
+            (0..d.horizon * d.action_dim).map(|i| d.action_high[i % d.action_dim] * 0.5).collect()
+        })
+        .collect();
+    let reward = Reward::preset(RewardKind::GoalAngle, [-3.0, 5.0]);
+    let reqs = plan_requests(&emb, &states, &reward, &warm);
+    // Two iterations, so the second samples around a mean the device computed.
+    let mppi = Mppi::new(MppiConfig { samples: 512, iterations: 2, ..MppiConfig::default() });
+    let g = mppi.plan(&gpu, &reqs).expect("gpu plans");
+    let c = mppi.plan(&cpu, &reqs).expect("cpu plans");
+    check_plans("mppi", &g, &c, 2e-3);
+}
+
+#[test]
+fn cem_plans_agree() {
+    let Some((gpu, cpu)) = evaluators() else { return };
+    let m = shipped();
+    let img = image(6);
+    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| vec![0.0; m.robot(r).unwrap().dynamics.state_dim])
+        .collect();
+    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| {
+            let d = &m.robot(r).unwrap().dynamics;
+            vec![d.action_high[0]; d.horizon * d.action_dim]
+        })
+        .collect();
+    let reward = Reward::preset(RewardKind::GoalHeading, [2.0, 5.0]);
+    let reqs = plan_requests(&emb, &states, &reward, &warm);
+    // One round: the best of the same uniform samples (same bits on both sides).
+    let one = Cem::new(CemConfig {
+        first_samples: 512,
+        samples: 256,
+        elites: 32,
+        rounds: 1,
+        ..CemConfig::default()
+    });
+    check_plans(
+        "cem 1 round",
+        &one.plan(&gpu, &reqs).unwrap(),
+        &one.plan(&cpu, &reqs).unwrap(),
+        1e-5,
+    );
+    // Three rounds: elites, covariance and Cholesky factor on the device. The elite sets can
+    // differ where two rewards tie within float error, so compare the outcome, not the bits.
+    let three = Cem::new(CemConfig {
+        first_samples: 512,
+        samples: 256,
+        elites: 32,
+        rounds: 3,
+        ..CemConfig::default()
+    });
+    let g = three.plan(&gpu, &reqs).unwrap();
+    let c = three.plan(&cpu, &reqs).unwrap();
+    for (i, (g, c)) in g.iter().zip(&c).enumerate() {
+        let d = &reqs[i].dynamics;
+        for (j, a) in g.actions.iter().enumerate() {
+            let b = j % d.action_dim;
+            assert!(*a >= d.action_low[b] && *a <= d.action_high[b], "cem {i}: {a} out of bounds");
+        }
+        let gap = (g.score - c.score).abs() / c.score.abs().max(1.0);
+        assert!(gap < 0.05, "cem {i}: GPU score {} vs CPU {}", g.score, c.score);
+        assert_eq!(g.samples, c.samples);
+    }
+}
+
+#[test]
+fn a_lost_gpu_falls_back_to_the_cpu() {
+    // A context of its own: losing it must not break the other tests.
+    let ctx = match GpuContext::open(AdapterPolicy::AllowSoftware) {
+        Ok(c) => c,
+        Err(e) => {
+            assert!(
+                std::env::var("HINT_REQUIRE_GPU").map_or(true, |v| v != "1"),
+                "no adapter: {e}"
+            );
+            eprintln!("SKIPPED: fallback test, no adapter ({e})");
+            return;
+        }
+    };
+    let m = shipped();
+    let p = m.perception.clone();
+    let eval = FallbackEvaluator::new(GpuEvaluator::new(ctx.clone(), p.clone()).unwrap(), p);
+    assert!(eval.backend().starts_with("gpu: "), "{}", eval.backend());
+    let img = image(7);
+    let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    let d = &m.robot("jackal").unwrap().dynamics;
+    let state = vec![0.0; d.state_dim];
+    let reward = Reward::preset(RewardKind::GoalAngle, [0.0, 5.0]);
+    let req = PlanRequest {
+        embedding: &emb,
+        dynamics: d,
+        state: &state,
+        reward: &reward,
+        warm_start: None,
+        seed: 1,
+    };
+    let mppi = Mppi::new(MppiConfig { samples: 128, ..MppiConfig::default() });
+    let before = mppi.plan(&eval, &[req]).expect("plans on the GPU").remove(0);
+    ctx.lose();
+    let after = mppi.plan(&eval, &[req]).expect("plans on the CPU after the loss").remove(0);
+    assert!(eval.fell_back());
+    assert_eq!(eval.backend(), "cpu");
+    compare("plan before and after the fallback", &after.actions, &before.actions, 2e-3);
+    eval.encode(&[ImageInput { current: &img, previous: None }]).expect("encodes on the CPU");
+}

@@ -1,0 +1,364 @@
+// The fused rollout: one invocation per (sample, request). It makes the sample's sequence
+// (given, or drawn here for MPPI and CEM), rolls it out through the robot's dynamics MLP, runs
+// the perception head over the horizon and computes the task reward — the stages of the CPU
+// twin `server/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_block`, `head_block`,
+// `task_reward`) in the same order, for one sample instead of a block of 128.
+// Needs layout.wgsl, bindings.wgsl and rng.wgsl in front. Dispatch: (ceil(max K / 64), requests, 1).
+
+const MAX_SEQ: u32 = 64u;
+const MAX_WIDTH: u32 = 256u;
+// The perception model's sizes, H, HIDDEN and EMBED, are constants the host puts in front of
+// this file for the model it serves (`GpuEvaluator::new`), so every per-step loop has a fixed
+// trip count and the arrays their exact size.
+
+// Per-invocation arrays live in the entry point (function address space) and are passed to
+// the stages by pointer.
+alias Seq = array<f32, MAX_SEQ>;
+alias Poses = array<f32, H * 3u>;
+alias Steps = array<f32, H>;
+alias Wide = array<f32, MAX_WIDTH>;
+
+// Stage 0: the sequence of sample k into `seq` (and `samples`, where drawn here).
+fn make_sequence(r: Request, k: u32, seq: ptr<function, Seq>, x: ptr<function, Wide>) {
+    let len = r.len;
+    let dim = select(r.action_dim, 3u, r.kind == 1u);
+    let seed_lo = r.seeds[2u * pass_.round];
+    let seed_hi = r.seeds[2u * pass_.round + 1u];
+    let base = k * len;
+    let mode = pass_.mode;
+    if (mode == MODE_MPPI) {
+        // a_i = beta (mean_i + sigma eps_i) + (1 - beta) a_{i - dim}, a_{-1} = mean_0, clipped
+        let beta = r.smoothing;
+        for (var i = 0u; i < len; i++) {
+            let d = i % dim;
+            let low = inputs[r.bounds_off + d];
+            let high = inputs[r.bounds_off + dim + d];
+            let sigma = r.noise * 0.5 * (high - low);
+            let u = plan[r.plan_off + i] + sigma * normal(seed_lo, seed_hi, base + i);
+            var prev = 0.0;
+            if (i < dim) {
+                prev = plan[r.plan_off + d];
+            } else {
+                prev = (*seq)[i - dim];
+            }
+            (*seq)[i] = clamp(beta * u + (1.0 - beta) * prev, low, high);
+        }
+    } else if (mode == MODE_CEM_UNIFORM) {
+        // uniform over the bounds; the warm start (from the host) replaces sample 0
+        for (var i = 0u; i < len; i++) {
+            let d = i % dim;
+            let low = inputs[r.bounds_off + d];
+            let high = inputs[r.bounds_off + dim + d];
+            if (k == 0u && r.has_warm == 1u) {
+                (*seq)[i] = plan[r.plan_off + i];
+            } else {
+                (*seq)[i] = low + (high - low) * uniform01(seed_lo, seed_hi, base + i);
+            }
+        }
+    } else if (mode == MODE_CEM_GAUSSIAN) {
+        // mean + L z, clipped
+        let chol = r.plan_off + 2u * len + 2u + len * len;
+        for (var i = 0u; i < len; i++) {
+            (*x)[i] = normal(seed_lo, seed_hi, base + i);
+        }
+        for (var i = 0u; i < len; i++) {
+            let d = i % dim;
+            var lz = 0.0;
+            for (var j = 0u; j <= i; j++) {
+                lz += plan[chol + i * len + j] * (*x)[j];
+            }
+            let low = inputs[r.bounds_off + d];
+            let high = inputs[r.bounds_off + dim + d];
+            (*seq)[i] = clamp(plan[r.plan_off + i] + lz, low, high);
+        }
+    } else if (mode == MODE_PLAN_MEAN) {
+        for (var i = 0u; i < len; i++) {
+            (*seq)[i] = plan[r.plan_off + i];
+        }
+    } else if (mode == MODE_PLAN_BEST) {
+        for (var i = 0u; i < len; i++) {
+            (*seq)[i] = plan[r.plan_off + len + i];
+        }
+    } else {
+        // MODE_EVALUATE: the host's sequences
+        for (var i = 0u; i < len; i++) {
+            (*seq)[i] = samples[r.sample_off + k * len + i];
+        }
+    }
+    if (mode == MODE_MPPI || mode == MODE_CEM_UNIFORM || mode == MODE_CEM_GAUSSIAN) {
+        for (var i = 0u; i < len; i++) {
+            samples[r.sample_off + k * len + i] = (*seq)[i];
+        }
+    }
+}
+
+// Twin: `dense_vec` — y = b + x W for one vector (ReLU if asked), weights in `dynamics`.
+fn dynamics_layer(l: Dense, base: u32, relu: bool, x: ptr<function, Wide>, y: ptr<function, Wide>) {
+    let quads = l.input / 4u;
+    for (var o = 0u; o < l.output; o++) {
+        var acc = dynamics[base + l.bias + o];
+        // Four inputs per iteration (see LOOP BUDGET in shaders/README.md), then the rest.
+        for (var q = 0u; q < quads; q++) {
+            let i = 4u * q;
+            let w = base + l.weight + i * l.output + o;
+            acc += (*x)[i] * dynamics[w] + (*x)[i + 1u] * dynamics[w + l.output]
+                + (*x)[i + 2u] * dynamics[w + 2u * l.output] + (*x)[i + 3u] * dynamics[w + 3u * l.output];
+        }
+        for (var i = 4u * quads; i < l.input; i++) {
+            acc += (*x)[i] * dynamics[base + l.weight + i * l.output + o];
+        }
+        if (relu) {
+            acc = max(acc, 0.0);
+        }
+        (*y)[o] = acc;
+    }
+    for (var o = 0u; o < l.output; o++) {
+        (*x)[o] = (*y)[o];
+    }
+}
+
+// Stage 1 (twin: `dynamics_block`): [state, a_0 .. a_{H-1}] -> [H][dx, dy, dyaw] into `dp`.
+fn dynamics_mlp(r: Request, seq: ptr<function, Seq>, x: ptr<function, Wide>, y: ptr<function, Wide>, dp: ptr<function, Poses>) {
+    for (var i = 0u; i < r.state_dim; i++) {
+        (*x)[i] = inputs[r.state_off + i];
+    }
+    for (var i = 0u; i < r.len; i++) {
+        (*x)[r.state_dim + i] = (*seq)[i];
+    }
+    for (var l = 0u; l < r.n_dyn; l++) {
+        dynamics_layer(r.dyn_layers[l], r.dyn_base, l + 1u < r.n_dyn, x, y);
+    }
+    for (var i = 0u; i < H * 3u; i++) {
+        (*dp)[i] = (*x)[i];
+    }
+}
+
+fn sigmoid(v: f32) -> f32 {
+    return 0.5 * tanh(0.5 * v) + 0.5;
+}
+
+// Stage 2 (twin: `head_block`): per step, pose embedding -> LSTM gates -> cell -> logit.
+fn head(r: Request, idx: u32, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
+    var h: array<f32, HIDDEN>;
+    var c: array<f32, HIDDEN>;
+    var h_new: array<f32, HIDDEN>;
+    var e: array<f32, EMBED>;
+    var xh: array<f32, XH>;
+    let p = perception_layout;
+    let hid = HIDDEN;
+    let em = EMBED;
+    let g4 = 4u * hid;
+    for (var j = 0u; j < hid; j++) {
+        h[j] = inputs[r.embed_off + j];
+        c[j] = inputs[r.embed_off + hid + j];
+    }
+    for (var t = 0u; t < H; t++) {
+        // Pose embedding: the pose change through the ReLU pose layers.
+        for (var i = 0u; i < 3u; i++) {
+            (*x)[i] = (*dp)[t * 3u + i];
+        }
+        for (var l = 0u; l < p.n_pose; l++) {
+            let layer = p.pose[l];
+            for (var o = 0u; o < layer.output; o++) {
+                var acc = perception[layer.bias + o];
+                for (var i = 0u; i < layer.input; i++) {
+                    acc += (*x)[i] * perception[layer.weight + i * layer.output + o];
+                }
+                (*y)[o] = max(acc, 0.0);
+            }
+            for (var o = 0u; o < layer.output; o++) {
+                (*x)[o] = (*y)[o];
+            }
+        }
+        for (var i = 0u; i < em; i++) {
+            e[i] = (*x)[i];
+        }
+        // Gates [embedding | h] W + b (order i, f, g, o), then the cell update. [e | h] is
+        // one array so that four inputs go per iteration (LOOP BUDGET in shaders/README.md).
+        for (var i = 0u; i < hid; i++) {
+            xh[EMBED + i] = h[i];
+        }
+        for (var i = 0u; i < em; i++) {
+            xh[i] = e[i];
+        }
+        let w = p.lstm.weight;
+        for (var j = 0u; j < hid; j++) {
+            var g = vec4<f32>(
+                perception[p.lstm.bias + j],
+                perception[p.lstm.bias + hid + j],
+                perception[p.lstm.bias + 2u * hid + j],
+                perception[p.lstm.bias + 3u * hid + j],
+            );
+            for (var q = 0u; q < XH / 4u; q++) {
+                let i = 4u * q;
+                let r0 = w + i * g4 + j;
+                let r1 = r0 + g4;
+                let r2 = r1 + g4;
+                let r3 = r2 + g4;
+                g += xh[i] * vec4<f32>(perception[r0], perception[r0 + hid],
+                    perception[r0 + 2u * hid], perception[r0 + 3u * hid]);
+                g += xh[i + 1u] * vec4<f32>(perception[r1], perception[r1 + hid],
+                    perception[r1 + 2u * hid], perception[r1 + 3u * hid]);
+                g += xh[i + 2u] * vec4<f32>(perception[r2], perception[r2 + hid],
+                    perception[r2 + 2u * hid], perception[r2 + 3u * hid]);
+                g += xh[i + 3u] * vec4<f32>(perception[r3], perception[r3 + hid],
+                    perception[r3 + 2u * hid], perception[r3 + 3u * hid]);
+            }
+            for (var i = 4u * (XH / 4u); i < XH; i++) {
+                let row = w + i * g4 + j;
+                g += xh[i] * vec4<f32>(perception[row], perception[row + hid],
+                    perception[row + 2u * hid], perception[row + 3u * hid]);
+            }
+            let cn = sigmoid(g.y) * c[j] + sigmoid(g.x) * tanh(g.z);
+            c[j] = cn;
+            h_new[j] = sigmoid(g.w) * tanh(cn);
+        }
+        for (var j = 0u; j < hid; j++) {
+            h[j] = h_new[j];
+        }
+        // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
+        var logit = perception[p.out2.bias];
+        for (var o = 0u; o < p.out1.output; o++) {
+            var acc = perception[p.out1.bias + o];
+            let stride = p.out1.output;
+            for (var q = 0u; q < HIDDEN / 4u; q++) {
+                let i = 4u * q;
+                let wi = p.out1.weight + i * stride + o;
+                acc += h[i] * perception[wi] + h[i + 1u] * perception[wi + stride]
+                    + h[i + 2u] * perception[wi + 2u * stride] + h[i + 3u] * perception[wi + 3u * stride];
+            }
+            for (var i = 4u * (HIDDEN / 4u); i < HIDDEN; i++) {
+                acc += h[i] * perception[p.out1.weight + i * stride + o];
+            }
+            logit += max(acc, 0.0) * perception[p.out2.weight + o];
+        }
+        (*coll)[t] = sigmoid(logit);
+    }
+}
+
+fn wrap_angle(a: f32) -> f32 {
+    // Rust's f32::round rounds halves away from zero; WGSL's round() to even.
+    let q = a * (1.0 / 6.283185307179586);
+    return a - 6.283185307179586 * (sign(q) * floor(abs(q) + 0.5));
+}
+
+// The yaw that faces (vx, vy) in the robot frame (x left, y forward, yaw positive right).
+fn bearing(vx: f32, vy: f32) -> f32 {
+    return atan2(-vx, vy);
+}
+
+// Stage 3 (twin: `task_reward`; formula in server/src/reward.rs).
+fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, coll: ptr<function, Steps>) -> f32 {
+    let gx = r.goal_x;
+    let gy = r.goal_y;
+    let goal_bearing = bearing(gx, gy);
+    var s_coll = 0.0;
+    var s_heading = 0.0;
+    var s_angle = 0.0;
+    var s_pose = 0.0;
+    var s_track = 0.0;
+    for (var t = 0u; t < H; t++) {
+        let px = (*dp)[t * 3u];
+        let py = (*dp)[t * 3u + 1u];
+        let yaw = (*dp)[t * 3u + 2u];
+        s_coll += (*coll)[t];
+        if (r.w_heading != 0.0) {
+            s_heading += abs(wrap_angle(yaw - goal_bearing));
+        }
+        if (r.w_angle != 0.0) {
+            s_angle += abs(wrap_angle(bearing(gx - px, gy - py) - yaw));
+        }
+        if (r.w_pose != 0.0) {
+            s_pose += abs(px) + abs(py) + abs(yaw);
+        }
+        if (r.w_track != 0.0) {
+            let tg = r.target_off + t * 3u;
+            let ex = px - inputs[tg];
+            let ey = py - inputs[tg + 1u];
+            let eyaw = yaw - inputs[tg + 2u];
+            s_track += ex * ex + ey * ey + eyaw * eyaw;
+        }
+    }
+    var total = -(r.w_collision * s_coll + r.w_heading * s_heading + r.w_angle * s_angle
+        + r.w_pose * s_pose + r.w_track * s_track);
+    if (r.w_progress != 0.0 && H > 0u) {
+        let px = (*dp)[(H - 1u) * 3u];
+        let py = (*dp)[(H - 1u) * 3u + 1u];
+        let now = sqrt(gx * gx + gy * gy);
+        let then = sqrt((gx - px) * (gx - px) + (gy - py) * (gy - py));
+        total += r.w_progress * (now - then);
+    }
+    if (r.w_action != 0.0 && r.kind == 0u) {
+        var s_action = 0.0;
+        for (var i = 0u; i < r.len; i++) {
+            s_action += abs((*seq)[i]);
+        }
+        total -= r.w_action * s_action;
+    }
+    return total;
+}
+
+// The chosen sequence's rollout into the request's result slot (MODE_PLAN_*).
+fn write_plan(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, coll: ptr<function, Steps>, reward: f32) {
+    let res = r.plan_off + 2u * r.len + 2u + 2u * r.len * r.len;
+    for (var i = 0u; i < r.len; i++) {
+        plan[res + i] = (*seq)[i];
+    }
+    for (var i = 0u; i < H * 3u; i++) {
+        plan[res + r.len + i] = (*dp)[i];
+    }
+    for (var t = 0u; t < H; t++) {
+        plan[res + r.len + 3u * H + t] = (*coll)[t];
+    }
+    plan[res + r.len + 4u * H] = reward;
+}
+
+// A sample's results: outputs are [total][H][3] pose changes | [total][H] collision | [total] reward.
+fn write_outputs(idx: u32, dp: ptr<function, Poses>, coll: ptr<function, Steps>, reward: f32) {
+    let total = pass_.total;
+    for (var i = 0u; i < H * 3u; i++) {
+        outputs[idx * H * 3u + i] = (*dp)[i];
+    }
+    for (var t = 0u; t < H; t++) {
+        outputs[total * H * 3u + idx * H + t] = (*coll)[t];
+    }
+    outputs[total * H * 4u + idx] = reward;
+}
+
+@compute @workgroup_size(64)
+fn rollout(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let r = requests[gid.y];
+    let k = gid.x;
+    let count = select(r.k, pass_.count, pass_.count != 0u);
+    let plan_mode = pass_.mode == MODE_PLAN_MEAN || pass_.mode == MODE_PLAN_BEST;
+    if (k >= count || (plan_mode && k > 0u)) {
+        return;
+    }
+    let idx = r.first + k;
+    var seq: Seq;
+    var dp: Poses;
+    var coll: Steps;
+    var x: Wide;
+    var y: Wide;
+    make_sequence(r, k, &seq, &x);
+    if (r.kind == 0u) {
+        dynamics_mlp(r, &seq, &x, &y, &dp);
+    } else {
+        for (var i = 0u; i < H * 3u; i++) {
+            dp[i] = seq[i];
+        }
+    }
+    if (r.needs_perception == 1u) {
+        head(r, idx, &dp, &x, &y, &coll);
+    } else {
+        for (var t = 0u; t < H; t++) {
+            coll[t] = 0.0;
+        }
+    }
+    let reward = task_reward(r, &seq, &dp, &coll);
+    if (plan_mode) {
+        write_plan(r, &seq, &dp, &coll, reward);
+    } else {
+        write_outputs(idx, &dp, &coll, reward);
+    }
+}
