@@ -65,7 +65,7 @@ async fn plan_and_stream_round_trips() {
         (20, 2, 30, 10)
     );
     assert_eq!(r.request_id, "req-jackal");
-    assert_eq!(r.backend, "cpu");
+    assert!(r.backend == "cpu" || r.backend.starts_with("gpu: "), "{}", r.backend);
     assert!(!r.perception_version.is_empty() && !r.dynamics_version.is_empty());
     let t = r.timings.unwrap();
     assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
@@ -432,4 +432,43 @@ async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
         out.push(t.await.unwrap());
     }
     out
+}
+
+/// `--device gpu` (lavapipe in CI): plans come from the GPU evaluator; when the GPU is lost the
+/// server serves the next plans on the CPU, counts the fallback and stays SERVING.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
+    use hint_server::service::DeviceChoice;
+    use tonic_health::pb::health_client::HealthClient;
+    let config = ServerConfig { device: DeviceChoice::Gpu, ..ServerConfig::default() };
+    let server = match Server::new(config) {
+        Ok(s) => s,
+        Err(e) => {
+            assert!(
+                std::env::var("HINT_REQUIRE_GPU").map_or(true, |v| v != "1"),
+                "HINT_REQUIRE_GPU=1 but the GPU server did not start: {e}"
+            );
+            eprintln!("SKIPPED: GPU service test, no adapter ({e})");
+            return;
+        }
+    };
+    let s = server.spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let mut c = client(&s.url()).await;
+    let before = c.plan(request("jackal", 2)).await.unwrap();
+    assert!(before.backend.starts_with("gpu: "), "{}", before.backend);
+    s.handle.gpu().expect("a GPU serves").lose();
+    let after = c.plan(request("jackal", 2)).await.expect("plans go on after the GPU is lost");
+    assert_eq!(after.backend, "cpu");
+    assert_eq!(after.actions.len(), before.actions.len());
+    let metrics = hint_server::service::metrics::handle().render();
+    assert!(metrics.contains("hint_gpu_fallbacks_total"), "{metrics}");
+    let channel =
+        tonic::transport::Endpoint::from_shared(s.url()).unwrap().connect().await.unwrap();
+    let r = HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    s.stop().await.expect("server stops cleanly");
 }
