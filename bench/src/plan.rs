@@ -6,7 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_server::eval::cpu::CpuEvaluator;
+use hint_server::eval::device::{Device, DeviceChoice};
 use hint_server::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
 use hint_server::models::{PlanModels, default_repository};
 use hint_server::planner::{Cem, CemConfig, Mppi, MppiConfig, PlanRequest, Planner, PlannerKind};
@@ -34,9 +34,14 @@ pub struct PlanArgs {
     /// Seed of the plans (and of the rendered scene).
     #[arg(long, default_value_t = 1)]
     seed: u64,
-    /// Evaluator: cpu (the GPU evaluator comes with issue "Compute-shader evaluator").
-    #[arg(long, default_value = "cpu")]
-    device: String,
+    /// Evaluator: cpu, gpu (any adapter, llvmpipe included: then the figures are not
+    /// performance figures), or auto (a hardware GPU if there is one, else cpu).
+    #[arg(long, value_enum, default_value = "cpu")]
+    device: DeviceChoice,
+    /// Also time batched plans: comma-separated batch sizes (requests planned together in one
+    /// evaluator pass, each with its own seed), reported as plans/s per batch size.
+    #[arg(long, value_delimiter = ',')]
+    batches: Vec<usize>,
     /// Timed plans (after 3 warm-up plans).
     #[arg(long, default_value_t = 30)]
     iterations: usize,
@@ -73,9 +78,6 @@ fn plan_flops(p: &PackedPerception, d: &PackedDynamics, samples: usize) -> f64 {
 /// Unknown robot or planner, a horizon the models were not trained for, unreadable models.
 pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let kind: PlannerKind = args.planner.parse().map_err(anyhow::Error::msg)?;
-    if args.device != "cpu" {
-        bail!("--device {}: only the cpu evaluator exists so far", args.device);
-    }
     if args.samples == 0 || args.iterations == 0 {
         bail!("--samples and --iterations must be at least 1");
     }
@@ -114,7 +116,10 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         })),
         PlannerKind::Hierarchy => bail!("--planner: the benchmark times mppi or cem"),
     };
-    let evaluator = CpuEvaluator::new(models.perception.clone());
+    let device = Device::open(args.device).map_err(anyhow::Error::msg)?;
+    let software = device.gpu.as_ref().is_some_and(|g| g.is_software());
+    let evaluator = device.evaluator(models.perception.clone()).map_err(anyhow::Error::msg)?;
+    let evaluator = &*evaluator;
     let mut times = Vec::with_capacity(args.iterations);
     let mut first_action = Vec::new();
     let mut warm: Option<Vec<f32>> = None;
@@ -130,7 +135,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             warm_start: warm.as_deref(),
             seed: args.seed,
         };
-        let plan = planner.plan(&evaluator, &[req])?.remove(0);
+        let plan = planner.plan(evaluator, &[req])?.remove(0);
         let dt = t0.elapsed().as_secs_f64() * 1e3;
         if i == 0 {
             first_action = plan.first_action.clone();
@@ -160,9 +165,27 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         "gflop_per_plan": flops / 1e9,
         "first_action": first_action,
         "backend": evaluator.backend(),
+        "device": device.reason,
+        "software_adapter": software,
         "threads": cores(),
         "sgemm_peak_gflops": sgemm_peak_gflops(),
     });
+    if !args.batches.is_empty() {
+        let mut rows = Vec::new();
+        for &b in &args.batches {
+            rows.push(batched(
+                evaluator,
+                &*planner,
+                &image,
+                &robot.dynamics,
+                &state,
+                &reward,
+                b,
+                args.iterations,
+            )?);
+        }
+        out["batched"] = json!(rows);
+    }
     if !args.no_torch && kind == PlannerKind::HintMppi {
         match torch_plan(
             &dir.join("perception"),
@@ -195,6 +218,16 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
             out["threads"],
             out["sgemm_peak_gflops"].as_f64().unwrap_or(0.0)
         );
+        if let Some(rows) = out["batched"].as_array() {
+            for r in rows {
+                println!(
+                    "batch {:>4}: median {:.2} ms per batch, {:.0} plans/s",
+                    r["batch"],
+                    r["median_ms"].as_f64().unwrap_or(0.0),
+                    r["plans_per_s"].as_f64().unwrap_or(0.0)
+                );
+            }
+        }
         match out.get("torch_median_ms") {
             Some(t) => println!(
                 "PyTorch, same plan: median {:.2} ms -> {:.1}x",
@@ -280,4 +313,53 @@ fn torch_plan(
         bail!("{python} {}: {}", script.display(), err.lines().last().unwrap_or("failed"));
     }
     serde_json::from_slice(&out.stdout).context("reading torch_plan.py's JSON")
+}
+
+/// Plans `batch` requests together (one encode call, one planner call) `iterations` times after
+/// two warm-ups; the median time per batch and the plans per second it gives.
+#[allow(clippy::too_many_arguments)]
+fn batched(
+    evaluator: &dyn Evaluator,
+    planner: &dyn Planner,
+    image: &[u8],
+    dynamics: &PackedDynamics,
+    state: &[f32],
+    reward: &Reward,
+    batch: usize,
+    iterations: usize,
+) -> anyhow::Result<serde_json::Value> {
+    if batch == 0 {
+        bail!("--batches: a batch size must be at least 1");
+    }
+    let images = vec![ImageInput { current: image, previous: None }; batch];
+    let mut times = Vec::with_capacity(iterations);
+    for i in 0..iterations + 2 {
+        let t0 = Instant::now();
+        let embeddings = evaluator.encode(&images)?;
+        let reqs: Vec<PlanRequest<'_>> = embeddings
+            .iter()
+            .enumerate()
+            .map(|(j, e)| PlanRequest {
+                embedding: e,
+                dynamics,
+                state,
+                reward,
+                warm_start: None,
+                seed: j as u64,
+            })
+            .collect();
+        let plans = planner.plan(evaluator, &reqs)?;
+        debug_assert_eq!(plans.len(), batch);
+        if i >= 2 {
+            times.push(t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    let median = percentile(&times, 0.5);
+    Ok(json!({
+        "batch": batch,
+        "median_ms": median,
+        "p99_ms": percentile(&times, 0.99),
+        "plans_per_s": batch as f64 / (median * 1e-3),
+    }))
 }

@@ -103,7 +103,13 @@ impl PlanModels {
     }
 }
 
-/// The shipped default repository (`assets/models/default` in the source tree).
+/// The shipped default repository: `$HINT_MODELS` if set, else `assets/models/default` of the
+/// source tree this was built from, else `assets/models/default` under the working directory
+/// (binaries copied to another machine and run from a checkout).
 pub fn default_repository() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/models/default")
+    if let Some(dir) = std::env::var_os("HINT_MODELS") {
+        return dir.into();
+    }
+    let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/models/default");
+    if built.exists() { built } else { PathBuf::from("assets/models/default") }
 }
