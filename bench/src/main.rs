@@ -4,9 +4,12 @@
 //! dynamics model and the perception head, score, update) on the shipped models with the CPU
 //! evaluator, and runs the same plan in PyTorch with the same weights in the same invocation
 //! (through `$HINT_PYTHON bench/torch_plan.py`, when that interpreter has torch) so the two are
-//! compared side by side.
+//! compared side by side. `paper` reproduces the paper's tables through a real server and
+//! hint-robot clients; `load` measures how large a fleet one server holds.
 
 mod closed_loop;
+mod load;
+mod paper;
 mod plan;
 mod throughput;
 
@@ -28,6 +31,12 @@ enum Command {
     ClosedLoop(closed_loop::ClosedLoopArgs),
     /// Plans per second through a real server, batching off and on, side by side.
     Throughput(throughput::ThroughputArgs),
+    /// The paper's experiments (dynamics variants, new platforms, data sources) through a real
+    /// server and hint-robot clients; tables beside the paper's numbers, median-episode plots.
+    Paper(paper::PaperArgs),
+    /// A fleet of simulated robots sending plans at a fixed rate (open loop) to one server:
+    /// achieved rate, latency percentiles, misses; --search finds the largest fleet under a p99.
+    Load(load::LoadArgs),
 }
 
 /// The `q` quantile of `sorted` (nearest rank); NaN when empty.
@@ -43,5 +52,7 @@ fn main() -> anyhow::Result<()> {
         Command::Plan(args) => plan::run(args),
         Command::ClosedLoop(args) => closed_loop::run(args),
         Command::Throughput(args) => throughput::run(args),
+        Command::Paper(args) => paper::run(args),
+        Command::Load(args) => load::run(args),
     }
 }

@@ -27,9 +27,13 @@ struct Args {
     /// Environment family.
     #[arg(long, default_value = "urban")]
     env: String,
-    /// Episodes per robot (start poses fixed by --world-seed; one trial each).
+    /// Start poses per robot (fixed by --world-seed).
     #[arg(long, default_value_t = 3)]
     episodes: usize,
+    /// Trials from each start pose (trial t plans with seeds offset by 1000 t, and the
+    /// simulator's actuation noise differs too); episodes run = episodes x trials.
+    #[arg(long, default_value_t = 1)]
+    trials: usize,
     /// hint-mppi, hint-cem or hierarchy.
     #[arg(long, default_value = "hint-mppi")]
     planner: String,
@@ -49,6 +53,10 @@ struct Args {
     /// Write a top-down trajectory PNG per episode into this folder.
     #[arg(long)]
     png: Option<PathBuf>,
+    /// With --png: only each robot's median episode (ranked by final distance to the goal,
+    /// then steps), named `<robot>-<env>-<planner>-median.png`.
+    #[arg(long, requires = "png")]
+    png_median: bool,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -123,6 +131,17 @@ impl PlanSource for GrpcPlanner {
     }
 }
 
+/// One episode in the JSON (`robots[].runs`).
+#[derive(Serialize)]
+struct Run {
+    start: usize,
+    trial: usize,
+    success: bool,
+    collided: bool,
+    steps: usize,
+    final_distance: f32,
+}
+
 /// Per-robot results (the JSON's `robots` entries).
 #[derive(Serialize)]
 struct RobotResult {
@@ -136,6 +155,19 @@ struct RobotResult {
     p50_ms: f64,
     p99_ms: f64,
     steps: usize,
+    /// Index into `runs` of the median episode.
+    median_run: usize,
+    runs: Vec<Run>,
+}
+
+/// The median episode: ranked by final distance to the goal, then by steps.
+fn median_episode(episodes: &[Episode]) -> usize {
+    let mut order: Vec<usize> = (0..episodes.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (ea, eb) = (&episodes[a], &episodes[b]);
+        ea.final_distance.total_cmp(&eb.final_distance).then(ea.steps.cmp(&eb.steps))
+    });
+    order.get(order.len() / 2).copied().unwrap_or(0)
 }
 
 fn percentile(sorted: &[f64], q: f64) -> f64 {
@@ -145,7 +177,7 @@ fn percentile(sorted: &[f64], q: f64) -> f64 {
     sorted[((sorted.len() - 1) as f64 * q).round() as usize]
 }
 
-fn summarize(m: &Member, episodes: &[Episode]) -> RobotResult {
+fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotResult {
     let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.plan_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
     let successes = episodes.iter().filter(|e| e.success).count();
@@ -160,13 +192,26 @@ fn summarize(m: &Member, episodes: &[Episode]) -> RobotResult {
         p50_ms: percentile(&ms, 0.5),
         p99_ms: percentile(&ms, 0.99),
         steps: episodes.iter().map(|e| e.steps).sum(),
+        median_run: median_episode(episodes),
+        runs: episodes
+            .iter()
+            .enumerate()
+            .map(|(i, e)| Run {
+                start: i / trials,
+                trial: i % trials,
+                success: e.success,
+                collided: e.collided,
+                steps: e.steps,
+                final_distance: e.final_distance,
+            })
+            .collect(),
     }
 }
 
 fn save_png(
     dir: &std::path::Path,
     m: &Member,
-    i: usize,
+    name: &str,
     s: &Scenario,
     e: &Episode,
 ) -> anyhow::Result<()> {
@@ -190,15 +235,16 @@ fn save_png(
     let colour = if e.success { [30, 120, 255] } else { [230, 40, 40] };
     draw_path(&mut canvas, &proj, &e.path, colour);
     draw_robot(&mut canvas, &proj, &spec, s.start, [255, 200, 0]);
-    let path = dir.join(format!("{}-{}-{}-{i}.png", m.robot.name(), m.env.name(), m.planner_name));
+    let path =
+        dir.join(format!("{}-{}-{}-{name}.png", m.robot.name(), m.env.name(), m.planner_name));
     canvas.save_png(&path)
 }
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let fleet = members(&a)?;
-    if a.episodes == 0 {
-        bail!("--episodes must be at least 1");
+    if a.episodes == 0 || a.trials == 0 {
+        bail!("--episodes and --trials must be at least 1");
     }
     if let Some(dir) = &a.png {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -248,14 +294,24 @@ fn main() -> anyhow::Result<()> {
                     let scenarios = Scenario::fixed(m.env, a.world_seed, m.robot, a.episodes);
                     let mut episodes = Vec::new();
                     for (i, s) in scenarios.iter().enumerate() {
-                        let e =
-                            run_episode(s, &mut source, i as u64).map_err(anyhow::Error::msg)?;
-                        if let Some(dir) = &a.png {
-                            save_png(dir, m, i, s, &e)?;
+                        for t in 0..a.trials {
+                            let seed = (i + 1000 * t) as u64;
+                            let e =
+                                run_episode(s, &mut source, seed).map_err(anyhow::Error::msg)?;
+                            if let (Some(dir), false) = (&a.png, a.png_median) {
+                                let name =
+                                    if a.trials == 1 { i.to_string() } else { format!("{i}-{t}") };
+                                save_png(dir, m, &name, s, &e)?;
+                            }
+                            episodes.push(e);
                         }
-                        episodes.push(e);
                     }
-                    Ok(summarize(m, &episodes))
+                    let result = summarize(m, &episodes, a.trials);
+                    if let (Some(dir), true) = (&a.png, a.png_median) {
+                        let k = result.median_run;
+                        save_png(dir, m, "median", &scenarios[k / a.trials], &episodes[k])?;
+                    }
+                    Ok(result)
                 })
             })
             .collect();

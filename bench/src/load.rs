@@ -1,0 +1,358 @@
+//! `hint-bench load`: how large a fleet one server holds. N simulated robots on loopback send
+//! Plan requests at a fixed rate each, open loop (a late answer does not delay the next request),
+//! each with a deadline of one period, against one server in this process. Reports the achieved
+//! rate, latency percentiles, deadline misses, rejections and the mean batch size; `--search`
+//! finds the largest N whose p99 stays under a bound, for each sample count and with batching
+//! on and off.
+
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use anyhow::bail;
+use clap::Args;
+use hint_client::{Client, ClientConfig, ClientError, image, pb};
+use hint_server::eval::device::DeviceChoice;
+use hint_server::service::{Server, ServerConfig};
+use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
+use rand::SeedableRng;
+use serde_json::{Value, json};
+use tokio::sync::Mutex;
+
+use crate::percentile;
+
+/// Arguments of `hint-bench load`.
+#[derive(Args, Clone)]
+pub struct LoadArgs {
+    /// Simulated robots (a mixed fleet: jackal, car, drone-fast, jackal-limited, ...).
+    #[arg(long, default_value_t = 32)]
+    robots: usize,
+    /// Plan requests per second per robot.
+    #[arg(long, default_value_t = 5.0)]
+    rate: f64,
+    /// Samples per plan (MPPI).
+    #[arg(long, default_value_t = 1024)]
+    samples: u32,
+    /// Seconds of load per measurement (after 1 s of warm-up that is not counted).
+    #[arg(long, default_value_t = 10.0)]
+    duration: f64,
+    /// Largest batch (1 turns batching off).
+    #[arg(long, default_value_t = 16)]
+    max_batch: usize,
+    /// Search the largest N with p99 under --p99-bound-ms for K = 1024 and 4096, batching on
+    /// (max batch 16) and off, instead of one measurement.
+    #[arg(long)]
+    search: bool,
+    /// The p99 bound of the search, milliseconds (failed requests count as over it).
+    #[arg(long, default_value_t = 100.0)]
+    p99_bound_ms: f64,
+    /// Largest N the search tries.
+    #[arg(long, default_value_t = 128)]
+    max_robots: usize,
+    /// Evaluator of the server: auto, cpu or gpu.
+    #[arg(long, value_enum, default_value = "auto")]
+    device: DeviceChoice,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+}
+
+const FLEET: [RobotKind; 4] =
+    [RobotKind::Jackal, RobotKind::Car, RobotKind::DroneFast, RobotKind::JackalLimited];
+
+/// A camera frame and state of robot `i`, from a random free pose in the city.
+fn observation(world: &World, i: usize) -> (RobotKind, Vec<u8>, Vec<f32>) {
+    let robot = FLEET[i % FLEET.len()];
+    let spec = robot.spec();
+    let mut rng = rand_pcg::Pcg64::seed_from_u64(i as u64);
+    let pose = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
+    let sim = RobotSim::new(robot, pose);
+    let mut img = vec![0u8; hint_sim::IMAGE_BYTES];
+    Camera::new(spec.camera).render(world, sim.pose, sim.camera_height(), &mut img);
+    (robot, img, sim.state())
+}
+
+#[derive(Default)]
+struct Tally {
+    latencies_ms: Vec<f64>,
+    batches: Vec<f64>,
+    sent: usize,
+    ok: usize,
+    late: usize,
+    deadline: usize,
+    rejected: usize,
+    other: usize,
+}
+
+/// One measurement: N robots at `rate` Hz with K samples against a fresh server.
+async fn measure(
+    args: &LoadArgs,
+    robots: usize,
+    samples: u32,
+    max_batch: usize,
+) -> anyhow::Result<Value> {
+    let config = ServerConfig {
+        device: args.device,
+        max_batch,
+        max_queue: 4 * robots.max(16),
+        ..ServerConfig::default()
+    };
+    let server = Server::new(config)?;
+    let backend = server.handle().backend();
+    let local = server.spawn("127.0.0.1:0".parse()?).await?;
+    let url = local.url();
+    let world = World::generate(EnvKind::Urban, 1);
+    let period = Duration::from_secs_f64(1.0 / args.rate);
+    let tally = Arc::new(Mutex::new(Tally::default()));
+    let warmup = Duration::from_secs(1);
+    let t0 = Instant::now() + warmup;
+    let end = t0 + Duration::from_secs_f64(args.duration);
+    let mut tasks = Vec::new();
+    for i in 0..robots {
+        let (robot, img, state) = observation(&world, i);
+        // One connection per robot, no retries: a refusal is counted, not hidden.
+        let config = ClientConfig { timeout: period, attempts: 1, ..ClientConfig::default() };
+        let client = Client::connect(&url, config).await?;
+        let tally = tally.clone();
+        tasks.push(tokio::spawn(async move {
+            // Robots start spread over one period, as a real fleet's clocks would be.
+            let offset = period.mul_f64(i as f64 / robots as f64);
+            let mut ticker = tokio::time::interval_at((Instant::now() + offset).into(), period);
+            ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
+            let mut inflight = Vec::new();
+            let mut seed = 0u64;
+            loop {
+                let tick = ticker.tick().await.into_std();
+                if tick >= end {
+                    break;
+                }
+                let req = pb::PlanRequest {
+                    robot: robot.name().into(),
+                    image: Some(image(img.clone())),
+                    state: state.clone(),
+                    goal: Some(pb::Goal { x: 1.0, y: 6.0 }),
+                    mppi: Some(pb::MppiParams { samples, ..Default::default() }),
+                    seed,
+                    ..Default::default()
+                };
+                seed += 1;
+                let (mut c, tally) = (client.clone(), tally.clone());
+                let counted = tick >= t0;
+                // Open loop: each request in its own task, the ticker does not wait for it.
+                inflight.push(tokio::spawn(async move {
+                    let sent = Instant::now();
+                    let r = c.plan(req).await;
+                    let ms = sent.elapsed().as_secs_f64() * 1e3;
+                    if !counted {
+                        return;
+                    }
+                    let mut t = tally.lock().await;
+                    t.sent += 1;
+                    match r {
+                        Ok(resp) => {
+                            t.ok += 1;
+                            t.latencies_ms.push(ms);
+                            t.batches.push(resp.batch_size as f64);
+                            if ms > period.as_secs_f64() * 1e3 {
+                                t.late += 1;
+                            }
+                        }
+                        Err(ClientError::Status(s))
+                            if s.code() == tonic::Code::DeadlineExceeded =>
+                        {
+                            t.deadline += 1
+                        }
+                        Err(ClientError::Status(s))
+                            if s.code() == tonic::Code::ResourceExhausted =>
+                        {
+                            t.rejected += 1
+                        }
+                        Err(_) => t.other += 1,
+                    }
+                }));
+            }
+            for h in inflight {
+                let _ = h.await;
+            }
+        }));
+    }
+    for t in tasks {
+        t.await?;
+    }
+    local.stop().await?;
+    let t = tally.lock().await;
+    let mut lat = t.latencies_ms.clone();
+    lat.sort_by(f64::total_cmp);
+    // p99 over every request sent: a failed one counts as infinitely late.
+    let mut all = lat.clone();
+    all.extend(std::iter::repeat_n(f64::INFINITY, t.sent - t.ok));
+    all.sort_by(f64::total_cmp);
+    let mean_batch = t.batches.iter().sum::<f64>() / t.batches.len().max(1) as f64;
+    Ok(json!({
+        "robots": robots,
+        "rate_hz": args.rate,
+        "samples": samples,
+        "max_batch": max_batch,
+        "batching": max_batch > 1,
+        "duration_s": args.duration,
+        "backend": backend,
+        "sent": t.sent,
+        "answered": t.ok,
+        "achieved_hz": t.ok as f64 / args.duration / robots as f64,
+        "achieved_total_hz": t.ok as f64 / args.duration,
+        "p50_ms": percentile(&lat, 0.5),
+        "p95_ms": percentile(&lat, 0.95),
+        "p99_ms": percentile(&lat, 0.99),
+        "p99_all_ms": finite_or_null(percentile(&all, 0.99)),
+        "deadline_misses": t.deadline + t.late,
+        "rejected": t.rejected,
+        "errors": t.other,
+        "mean_batch": mean_batch,
+    }))
+}
+
+fn finite_or_null(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { Value::Null }
+}
+
+/// Whether a measurement holds the bound: p99 over all sent requests under it.
+fn holds(m: &Value, bound: f64) -> bool {
+    m["p99_all_ms"].as_f64().is_some_and(|p| p < bound) && m["sent"].as_u64().unwrap_or(0) > 0
+}
+
+/// The largest N in [1, max] that holds the bound: doubling, then bisection.
+async fn search(
+    args: &LoadArgs,
+    samples: u32,
+    max_batch: usize,
+    trace: &mut Vec<Value>,
+) -> anyhow::Result<Value> {
+    let probe = |n: usize| {
+        let args = args.clone();
+        async move { measure(&args, n, samples, max_batch).await }
+    };
+    let (mut good, mut bad) = (0usize, args.max_robots + 1);
+    let mut best = Value::Null;
+    let mut n = 4usize.min(args.max_robots);
+    while n < bad {
+        let m = probe(n).await?;
+        report_line(&m, args.json);
+        let ok = holds(&m, args.p99_bound_ms);
+        trace.push(m.clone());
+        if ok {
+            good = n;
+            best = m;
+            if bad > args.max_robots {
+                n = (2 * n).min(args.max_robots);
+                if n == good {
+                    break;
+                }
+                continue;
+            }
+        } else {
+            bad = n;
+        }
+        if bad - good <= 1 {
+            break;
+        }
+        // Bisect to within 2 robots (each probe costs a whole measurement).
+        if bad - good <= 2 {
+            n = good + 1;
+        } else {
+            n = (good + bad) / 2;
+        }
+    }
+    Ok(json!({
+        "samples": samples,
+        "batching": max_batch > 1,
+        "max_batch": max_batch,
+        "largest_robots": good,
+        "at_largest": best,
+    }))
+}
+
+fn report_line(m: &Value, json_only: bool) {
+    if json_only {
+        return;
+    }
+    eprintln!(
+        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}",
+        m["robots"],
+        m["samples"],
+        if m["batching"].as_bool() == Some(true) { "on" } else { "off" },
+        m["achieved_hz"].as_f64().unwrap_or(0.0),
+        m["p50_ms"].as_f64().unwrap_or(f64::NAN),
+        m["p95_ms"].as_f64().unwrap_or(f64::NAN),
+        m["p99_ms"].as_f64().unwrap_or(f64::NAN),
+        m["deadline_misses"],
+        m["rejected"],
+        m["mean_batch"].as_f64().unwrap_or(0.0),
+    );
+}
+
+/// Runs the benchmark.
+///
+/// # Errors
+/// Settings out of range, a server that does not start.
+pub fn run(args: LoadArgs) -> anyhow::Result<()> {
+    if args.robots == 0 || !(args.rate > 0.0) || !(args.duration > 0.0) || args.max_batch == 0 {
+        bail!("--robots, --rate, --duration and --max-batch must be positive");
+    }
+    let runtime = tokio::runtime::Runtime::new()?;
+    let out = runtime.block_on(async {
+        if args.search {
+            let mut trace = Vec::new();
+            let mut results = Vec::new();
+            for samples in [1024u32, 4096] {
+                for max_batch in [16usize, 1] {
+                    results.push(search(&args, samples, max_batch, &mut trace).await?);
+                }
+            }
+            anyhow::Ok(json!({
+                "search": results,
+                "rate_hz": args.rate,
+                "p99_bound_ms": args.p99_bound_ms,
+                "duration_s": args.duration,
+                "criterion": "p99 over every request sent (failed or refused ones count as over the bound)",
+                "measurements": trace,
+                "machine": machine(),
+            }))
+        } else {
+            let m = measure(&args, args.robots, args.samples, args.max_batch).await?;
+            report_line(&m, args.json);
+            anyhow::Ok(m)
+        }
+    })?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else if let Some(rows) = out["search"].as_array() {
+        for r in rows {
+            println!(
+                "K = {:>4}, batching {:>3}: largest fleet at {} Hz with p99 < {} ms: {} robots",
+                r["samples"],
+                if r["batching"].as_bool() == Some(true) { "on" } else { "off" },
+                args.rate,
+                args.p99_bound_ms,
+                r["largest_robots"]
+            );
+        }
+    } else {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    }
+    Ok(())
+}
+
+/// The CPU model and core count, for the report.
+pub(crate) fn machine() -> Value {
+    let cpu = std::fs::read_to_string("/proc/cpuinfo")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("model name"))
+                .map(|l| l.split(':').nth(1).unwrap_or("").trim().to_string())
+        })
+        .unwrap_or_else(|| "unknown".into());
+    json!({
+        "cpu": cpu,
+        "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
+    })
+}

@@ -1,0 +1,370 @@
+//! `hint-bench paper`: the paper's three experiments through the product itself. For each table
+//! a real `hint-server` is started (in this process, on a loopback port, with the model
+//! repository the table needs) and the `hint-robot` binary drives every cell of the table as one
+//! mixed fleet through it, from fixed start poses with fixed seeds (5 start poses x 5 trials by
+//! default). The JSON holds per table a map from method or data mix to robot or environment ->
+//! success rate, the trial count, the paper's numbers beside ours, and where the top-down plot of
+//! each cell's median episode is.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Instant;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use hint_server::eval::device::DeviceChoice;
+use hint_server::models::default_repository;
+use hint_server::service::{Server, ServerConfig};
+use serde_json::{Value, json};
+
+/// Arguments of `hint-bench paper`.
+#[derive(Args)]
+pub struct PaperArgs {
+    /// Tables to run: dynamics-variants, new-platforms, data-sources (comma-separated).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "dynamics-variants,new-platforms,data-sources"
+    )]
+    tables: Vec<String>,
+    /// Start poses per cell (fixed by --world-seed).
+    #[arg(long, default_value_t = 5)]
+    starts: usize,
+    /// Trials per start pose (each with other plan seeds and actuation noise).
+    #[arg(long, default_value_t = 5)]
+    trials: usize,
+    /// World seed of the fixed start poses and goals.
+    #[arg(long, default_value_t = 1)]
+    world_seed: u64,
+    /// Samples per plan (0: the server's default, 4096).
+    #[arg(long, default_value_t = 0)]
+    samples: u32,
+    /// Where paper.json, tables.md and the median-episode PNGs go.
+    #[arg(long, default_value = "docs/results")]
+    out: PathBuf,
+    /// Model repository of the first two tables (default: the shipped one).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Folder of the data-source perception models (default: assets/models/sources).
+    #[arg(long)]
+    sources: Option<PathBuf>,
+    /// The hint-robot binary (default: beside this one).
+    #[arg(long)]
+    robot_bin: Option<PathBuf>,
+    /// Evaluator of the server: auto, cpu or gpu.
+    #[arg(long, value_enum, default_value = "auto")]
+    device: DeviceChoice,
+    /// Print JSON only.
+    #[arg(long)]
+    json: bool,
+}
+
+/// One table cell: who is driven where, by which planner, and under which row and column.
+struct Cell {
+    row: &'static str,
+    column: &'static str,
+    robot: &'static str,
+    env: &'static str,
+    planner: &'static str,
+}
+
+/// One server run: a repository and the cells driven through it as one fleet.
+struct Run {
+    label: String,
+    repository: PathBuf,
+    cells: Vec<Cell>,
+    png_dir: PathBuf,
+}
+
+fn cell(
+    row: &'static str,
+    column: &'static str,
+    robot: &'static str,
+    env: &'static str,
+    planner: &'static str,
+) -> Cell {
+    Cell { row, column, robot, env, planner }
+}
+
+/// The paper's numbers (DESIGN.md, from the paper's tables), in the JSON's shape.
+fn paper_numbers() -> Value {
+    json!({
+        "dynamics_variants": {
+            "hierarchy": {"car": 0.96, "car-limited": 0.68, "car-right-only": 0.0, "car-lag": 0.0},
+            "hint": {"car": 0.96, "car-limited": 0.84, "car-right-only": 0.56, "car-lag": 0.40},
+            "trials": 25
+        },
+        "new_platforms": {
+            "hierarchy": {"jackal": 0.8, "jackal-limited": 0.0, "drone-slow": 1.0, "drone-fast": 0.2},
+            "hint": {"jackal": 0.8, "jackal-limited": 1.0, "drone-slow": 1.0, "drone-fast": 1.0},
+            "trials": 5
+        },
+        "data_sources": {
+            "kobuki": {"urban": 0.0, "industrial": 0.0},
+            "jackal": {"urban": 0.13},
+            "person": {"industrial": 0.0},
+            "kobuki+jackal": {"urban": 1.0, "industrial": 0.33},
+            "kobuki+jackal+person": {"industrial": 0.87},
+            "trials": 15
+        }
+    })
+}
+
+/// A repository with `perception` from `perception` and the jackal's dynamics model of `base`
+/// (symbolic links in a temporary folder).
+fn source_repository(base: &Path, perception: &Path, into: &Path) -> anyhow::Result<PathBuf> {
+    if !perception.join("manifest.json").exists() {
+        bail!(
+            "{} is missing: train the data-source models with `scripts/train-default-models.sh --only sources`",
+            perception.display()
+        );
+    }
+    let dir = into.join(perception.file_name().unwrap_or_default());
+    std::fs::create_dir_all(dir.join("dynamics"))?;
+    let abs = |p: &Path| std::fs::canonicalize(p).with_context(|| format!("{}", p.display()));
+    let link = |from: &Path, to: &Path| -> anyhow::Result<()> {
+        if !to.exists() {
+            std::os::unix::fs::symlink(abs(from)?, to)?;
+        }
+        Ok(())
+    };
+    link(perception, &dir.join("perception"))?;
+    link(&base.join("dynamics/jackal"), &dir.join("dynamics/jackal"))?;
+    Ok(dir)
+}
+
+fn robot_binary(args: &PaperArgs) -> anyhow::Result<PathBuf> {
+    let bin = match &args.robot_bin {
+        Some(b) => b.clone(),
+        None => std::env::current_exe()?.with_file_name("hint-robot"),
+    };
+    if !bin.exists() {
+        bail!(
+            "{} not found: build it with `cargo build --release -p hint-robot` (or pass --robot-bin)",
+            bin.display()
+        );
+    }
+    Ok(bin)
+}
+
+/// Starts a server on `run.repository`, drives the fleet through it with hint-robot, returns
+/// hint-robot's JSON.
+fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<Value> {
+    let runtime = tokio::runtime::Runtime::new()?;
+    let config = ServerConfig {
+        models: run.repository.clone(),
+        device: args.device,
+        max_queue: 256,
+        ..ServerConfig::default()
+    };
+    let server = Server::new(config)
+        .with_context(|| format!("starting a server on {}", run.repository.display()))?;
+    let local = runtime.block_on(server.spawn("127.0.0.1:0".parse()?))?;
+    std::fs::create_dir_all(&run.png_dir)?;
+    let fleet: Vec<String> =
+        run.cells.iter().map(|c| format!("{}:{}:{}", c.robot, c.env, c.planner)).collect();
+    let output = Command::new(bin)
+        .args(["--server", &local.url(), "--fleet", &fleet.join(",")])
+        .args(["--episodes", &args.starts.to_string(), "--trials", &args.trials.to_string()])
+        .args(["--world-seed", &args.world_seed.to_string()])
+        .args(["--samples", &args.samples.to_string(), "--timeout-ms", "30000"])
+        .arg("--png")
+        .arg(&run.png_dir)
+        .args(["--png-median", "--json"])
+        .output()
+        .with_context(|| format!("running {}", bin.display()))?;
+    runtime.block_on(local.stop())?;
+    if !output.status.success() {
+        bail!("hint-robot failed for {}: {}", run.label, String::from_utf8_lossy(&output.stderr));
+    }
+    serde_json::from_slice(&output.stdout).context("hint-robot's JSON")
+}
+
+/// Runs the experiments.
+///
+/// # Errors
+/// A missing binary or model, a server that does not start, a failed fleet run.
+pub fn run(args: PaperArgs) -> anyhow::Result<()> {
+    if args.starts == 0 || args.trials == 0 {
+        bail!("--starts and --trials must be at least 1");
+    }
+    let bin = robot_binary(&args)?;
+    let base = args.models.clone().unwrap_or_else(default_repository);
+    let sources = args.sources.clone().unwrap_or_else(|| base.join("../sources"));
+    let scratch = tempfile::tempdir()?;
+    let mut runs: Vec<(String, Run)> = Vec::new();
+    for table in &args.tables {
+        match table.as_str() {
+            "dynamics-variants" => {
+                let mut cells = Vec::new();
+                for (row, planner) in [("hint", "hint-mppi"), ("hierarchy", "hierarchy")] {
+                    for robot in ["car", "car-limited", "car-right-only", "car-lag"] {
+                        cells.push(cell(row, robot, robot, "room", planner));
+                    }
+                }
+                let png_dir = args.out.join("dynamics_variants");
+                let repository = base.clone();
+                let label = "dynamics_variants".into();
+                runs.push(("dynamics_variants".into(), Run { label, repository, cells, png_dir }));
+            }
+            "new-platforms" => {
+                let mut cells = Vec::new();
+                for (row, planner) in [("hint", "hint-mppi"), ("hierarchy", "hierarchy")] {
+                    for robot in ["jackal", "jackal-limited", "drone-slow", "drone-fast"] {
+                        cells.push(cell(row, robot, robot, "urban", planner));
+                    }
+                }
+                let png_dir = args.out.join("new_platforms");
+                let repository = base.clone();
+                let label = "new_platforms".into();
+                runs.push(("new_platforms".into(), Run { label, repository, cells, png_dir }));
+            }
+            "data-sources" => {
+                // The rows of the paper's table: single sources only where it has them.
+                let mixes: [(&'static str, &[&'static str]); 5] = [
+                    ("kobuki", &["urban", "industrial"]),
+                    ("jackal", &["urban"]),
+                    ("person", &["industrial"]),
+                    ("kobuki+jackal", &["urban", "industrial"]),
+                    ("kobuki+jackal+person", &["industrial"]),
+                ];
+                for (mix, envs) in mixes {
+                    let repository = source_repository(&base, &sources.join(mix), scratch.path())?;
+                    let cells = envs
+                        .iter()
+                        .map(|&env| cell(mix, env, "jackal", env, "hint-mppi"))
+                        .collect();
+                    let png_dir = args.out.join("data_sources").join(mix);
+                    let label = format!("data_sources/{mix}");
+                    runs.push(("data_sources".into(), Run { label, repository, cells, png_dir }));
+                }
+            }
+            other => bail!(
+                "--tables: unknown table '{other}'; valid: dynamics-variants, new-platforms, data-sources"
+            ),
+        }
+    }
+    let mut tables: BTreeMap<String, BTreeMap<String, BTreeMap<String, Value>>> = BTreeMap::new();
+    let mut details: Vec<Value> = Vec::new();
+    for (table, run) in &runs {
+        let t0 = Instant::now();
+        eprintln!(
+            "{}: {} cell(s) x {} episodes through one server ...",
+            run.label,
+            run.cells.len(),
+            args.starts * args.trials
+        );
+        let result = drive(&args, &bin, run)?;
+        eprintln!("{}: done in {:.0} s", run.label, t0.elapsed().as_secs_f64());
+        let robots = result["robots"].as_array().cloned().unwrap_or_default();
+        for (c, r) in run.cells.iter().zip(&robots) {
+            let rate = r["success_rate"].as_f64().unwrap_or(f64::NAN);
+            tables
+                .entry(table.clone())
+                .or_default()
+                .entry(c.row.into())
+                .or_default()
+                .insert(c.column.into(), json!(rate));
+            let png = run.png_dir.join(format!("{}-{}-{}-median.png", c.robot, c.env, c.planner));
+            details.push(json!({
+                "table": table,
+                "row": c.row,
+                "column": c.column,
+                "robot": c.robot,
+                "env": c.env,
+                "planner": c.planner,
+                "success_rate": rate,
+                "successes": r["successes"],
+                "collisions": r["collisions"],
+                "episodes": r["episodes"],
+                "p50_ms": r["p50_ms"],
+                "p99_ms": r["p99_ms"],
+                "median_png": png,
+                "runs": r["runs"],
+            }));
+        }
+    }
+    let trials = args.starts * args.trials;
+    let mut tables_json = serde_json::Map::new();
+    for (name, rows) in &tables {
+        let mut t = serde_json::to_value(rows)?;
+        t["trials"] = json!(trials);
+        tables_json.insert(name.clone(), t);
+    }
+    let out = json!({
+        "tables": tables_json,
+        "paper": paper_numbers(),
+        "trials": trials,
+        "starts": args.starts,
+        "trials_per_start": args.trials,
+        "world_seed": args.world_seed,
+        "planner_hint": "hint-mppi",
+        "cells": details,
+        "command": format!(
+            "hint-bench paper --starts {} --trials {} --world-seed {} --out {}",
+            args.starts, args.trials, args.world_seed, args.out.display()
+        ),
+    });
+    std::fs::create_dir_all(&args.out)?;
+    std::fs::write(args.out.join("paper.json"), serde_json::to_string_pretty(&out)?)?;
+    let md = markdown(&out);
+    std::fs::write(args.out.join("tables.md"), &md)?;
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        print!("{md}");
+        println!("written: {}", args.out.join("paper.json").display());
+    }
+    Ok(())
+}
+
+/// The tables as markdown, ours beside the paper's: `ours (paper)` per cell.
+fn markdown(out: &Value) -> String {
+    let layout: [(&str, &str, &[&str], &[&str]); 3] = [
+        (
+            "dynamics_variants",
+            "Dynamics variants (room, perception shared)",
+            &["hierarchy", "hint"],
+            &["car", "car-limited", "car-right-only", "car-lag"],
+        ),
+        (
+            "new_platforms",
+            "New platforms (urban, perception shared)",
+            &["hierarchy", "hint"],
+            &["jackal", "jackal-limited", "drone-slow", "drone-fast"],
+        ),
+        (
+            "data_sources",
+            "Data sources (jackal deployed, HInt)",
+            &["kobuki", "jackal", "person", "kobuki+jackal", "kobuki+jackal+person"],
+            &["urban", "industrial"],
+        ),
+    ];
+    let pct = |v: &Value| v.as_f64().map(|x| format!("{:.0}%", 100.0 * x));
+    let mut s = String::new();
+    for (key, title, rows, cols) in layout {
+        let Some(ours) = out["tables"].get(key) else { continue };
+        let paper = &out["paper"][key];
+        s.push_str(&format!(
+            "### {title}\n\nsuccess rate, ours over {} episodes (paper's in brackets, over {} trials)\n\n| | {} |\n|---|{}\n",
+            out["trials"],
+            paper["trials"],
+            cols.join(" | "),
+            "---|".repeat(cols.len())
+        ));
+        for row in rows {
+            let cells: Vec<String> = cols
+                .iter()
+                .map(|c| match (pct(&ours[row][c]), pct(&paper[row][c])) {
+                    (Some(o), Some(p)) => format!("{o} ({p})"),
+                    (Some(o), None) => format!("{o} (—)"),
+                    (None, _) => "—".into(),
+                })
+                .collect();
+            s.push_str(&format!("| {row} | {} |\n", cells.join(" | ")));
+        }
+        s.push('\n');
+    }
+    s
+}
