@@ -1,8 +1,8 @@
 // The fused rollout: one invocation per (sample, request). It makes the sample's sequence
 // (given, or drawn here for MPPI and CEM), rolls it out through the robot's dynamics MLP, runs
 // the perception head over the horizon and computes the task reward — the stages of the CPU
-// twin `server/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_block`, `head_block`,
-// `task_reward`) in the same order, for one sample instead of a block of 128.
+// twin `server/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_mlp`, `head`,
+// `task_reward`) under the same names in the same order, for one sample instead of a block of 128.
 // Needs layout.wgsl, bindings.wgsl and rng.wgsl in front. Dispatch: (ceil(max K / 64), requests, 1).
 
 const MAX_SEQ: u32 = 64u;
@@ -117,7 +117,7 @@ fn dynamics_layer(l: Dense, base: u32, relu: bool, x: ptr<function, Wide>, y: pt
     }
 }
 
-// Stage 1 (twin: `dynamics_block`): [state, a_0 .. a_{H-1}] -> [H][dx, dy, dyaw] into `dp`.
+// Stage 1 (twin: `dynamics_mlp`): [state, a_0 .. a_{H-1}] -> [H][dx, dy, dyaw] into `dp`.
 fn dynamics_mlp(r: Request, seq: ptr<function, Seq>, x: ptr<function, Wide>, y: ptr<function, Wide>, dp: ptr<function, Poses>) {
     for (var i = 0u; i < r.state_dim; i++) {
         (*x)[i] = inputs[r.state_off + i];
@@ -137,7 +137,7 @@ fn sigmoid(v: f32) -> f32 {
     return 0.5 * tanh(0.5 * v) + 0.5;
 }
 
-// Stage 2 (twin: `head_block`): per step, pose embedding -> LSTM gates -> cell -> logit.
+// Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
 fn head(r: Request, idx: u32, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
     var h: array<f32, HIDDEN>;
     var c: array<f32, HIDDEN>;

@@ -294,7 +294,8 @@ fn report_line(m: &Value, json_only: bool) {
 /// # Errors
 /// Settings out of range, a server that does not start.
 pub fn run(args: LoadArgs) -> anyhow::Result<()> {
-    if args.robots == 0 || !(args.rate > 0.0) || !(args.duration > 0.0) || args.max_batch == 0 {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    if args.robots == 0 || !positive(args.rate) || !positive(args.duration) || args.max_batch == 0 {
         bail!("--robots, --rate, --duration and --max-batch must be positive");
     }
     let runtime = tokio::runtime::Runtime::new()?;

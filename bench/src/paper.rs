@@ -286,7 +286,25 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         }
     }
     let trials = args.starts * args.trials;
+    // Tables not run this time are kept from an earlier paper.json in --out.
+    let earlier: Option<Value> = std::fs::read(args.out.join("paper.json"))
+        .ok()
+        .and_then(|b| serde_json::from_slice(&b).ok());
     let mut tables_json = serde_json::Map::new();
+    if let Some(e) = &earlier {
+        if let Some(t) = e["tables"].as_object() {
+            for (k, v) in t {
+                if !tables.contains_key(k) {
+                    tables_json.insert(k.clone(), v.clone());
+                }
+            }
+        }
+        if let Some(c) = e["cells"].as_array() {
+            let kept =
+                c.iter().filter(|c| c["table"].as_str().is_some_and(|t| !tables.contains_key(t)));
+            details.splice(0..0, kept.cloned());
+        }
+    }
     for (name, rows) in &tables {
         let mut t = serde_json::to_value(rows)?;
         t["trials"] = json!(trials);

@@ -57,3 +57,77 @@ fn closed_loop_reports_episodes() {
     assert_eq!(v["episodes"], 1);
     assert!(v["success_rate"].as_f64().unwrap() <= 1.0);
 }
+
+#[test]
+fn load_prints_the_documented_json() {
+    let out = bench(&[
+        "load",
+        "--robots",
+        "2",
+        "--rate",
+        "5",
+        "--samples",
+        "128",
+        "--duration",
+        "1.5",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    for key in
+        ["achieved_hz", "p50_ms", "p95_ms", "p99_ms", "deadline_misses", "rejected", "mean_batch"]
+    {
+        assert!(v.get(key).is_some(), "missing {key} in {v}");
+    }
+    let hz = v["achieved_hz"].as_f64().unwrap();
+    assert!(hz > 2.0 && hz <= 5.5, "two robots at 5 Hz achieved {hz} Hz each");
+    assert!(v["p50_ms"].as_f64().unwrap() <= v["p99_ms"].as_f64().unwrap());
+    let out = bench(&["load", "--rate", "0"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--rate"));
+}
+
+#[test]
+fn paper_runs_a_table_through_server_and_robots() {
+    // hint-robot is another package's binary: `cargo test --workspace` builds it beside this one.
+    let robot = std::path::Path::new(env!("CARGO_BIN_EXE_hint-bench")).with_file_name("hint-robot");
+    assert!(
+        robot.exists(),
+        "{} missing: run the workspace's tests (cargo test --workspace)",
+        robot.display()
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let out = bench(&[
+        "paper",
+        "--tables",
+        "new-platforms",
+        "--starts",
+        "1",
+        "--trials",
+        "1",
+        "--samples",
+        "128",
+        "--device",
+        "cpu",
+        "--json",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let t = &v["tables"]["new_platforms"];
+    for row in ["hint", "hierarchy"] {
+        for robot in ["jackal", "jackal-limited", "drone-slow", "drone-fast"] {
+            let rate = t[row][robot].as_f64().unwrap_or_else(|| panic!("no {row}/{robot} in {t}"));
+            assert!((0.0..=1.0).contains(&rate));
+        }
+    }
+    assert_eq!(t["trials"], 1);
+    assert_eq!(v["paper"]["new_platforms"]["hint"]["jackal-limited"], 1.0);
+    let png = dir.path().join("new_platforms/drone-fast-urban-hierarchy-median.png");
+    assert!(png.exists(), "{} written", png.display());
+    assert!(dir.path().join("tables.md").exists());
+    let out = bench(&["paper", "--tables", "nope", "--robot-bin", robot.to_str().unwrap()]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("unknown table 'nope'"));
+}

@@ -5,9 +5,9 @@
 //! compiled for the best instruction set the CPU has (`pulp` dispatch), where the rational
 //! activations of [`super::math`] vectorize.
 //!
-//! Twin of `shaders/rollout.wgsl` (issue "Compute-shader evaluator"): same stages in the same
-//! order — dynamics, then per step pose embedding, gates, cell update, output — so the two can be
-//! read side by side.
+//! Twin of `shaders/rollout.wgsl`: the same stages under the same names in the same order —
+//! `dynamics_mlp`, then `head` (per step pose embedding, gates, cell update, output), then
+//! `task_reward` — for a block of samples here and one sample per invocation there.
 
 use pulp::{Simd, WithSimd};
 
@@ -99,14 +99,14 @@ fn rollout_block(job: BlockJob<'_>) {
     let n = reward.len();
     match r.samples {
         Samples::Actions(actions) => {
-            dynamics_block(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes)
+            dynamics_mlp(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes)
         }
         Samples::PoseChanges(poses) => {
             pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3])
         }
     }
     if r.reward.needs_perception() {
-        head_block(p, r.embedding, pose_changes, n, s, collision);
+        head(p, r.embedding, pose_changes, n, s, collision);
     } else {
         collision.fill(0.0);
     }
@@ -127,13 +127,7 @@ fn rollout_block(job: BlockJob<'_>) {
 
 /// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out`.
 #[inline(always)]
-fn dynamics_block(
-    r: &EvalRequest<'_>,
-    actions: &[f32],
-    n: usize,
-    s: &mut Scratch,
-    out: &mut [f32],
-) {
+fn dynamics_mlp(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch, out: &mut [f32]) {
     let d = r.dynamics;
     let buf = &d.buffer;
     let seq = d.horizon * d.action_dim;
@@ -171,7 +165,7 @@ fn dynamics_block(
 
 /// Perception head for `n` samples: pose changes `[n][H][3]` -> collision probabilities `[n][H]`.
 #[inline(always)]
-fn head_block(
+fn head(
     p: &PackedPerception,
     init: &[f32],
     dp: &[f32],
