@@ -1,9 +1,9 @@
-// The fused rollout: one invocation per (sample, request). It makes the sample's sequence
+// The fused rollout: U = 4 invocations per (sample, request). It makes the sample's sequence
 // (given, or drawn here for MPPI and CEM), rolls it out through the robot's dynamics MLP, runs
 // the perception head over the horizon and computes the task reward — the stages of the CPU
 // twin `server/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_mlp`, `head`,
 // `task_reward`) under the same names in the same order, for one sample instead of a block of 128.
-// Needs layout.wgsl, bindings.wgsl and rng.wgsl in front. Dispatch: (ceil(max K / 64), requests, 1).
+// Needs layout.wgsl, bindings.wgsl and rng.wgsl in front. Dispatch: (ceil(max K / S), requests, 1).
 
 const MAX_SEQ: u32 = 64u;
 const MAX_WIDTH: u32 = 256u;
@@ -138,56 +138,63 @@ fn sigmoid(v: f32) -> f32 {
 }
 
 // Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
-fn head(r: Request, idx: u32, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
-    var h: array<f32, HIDDEN>;
-    var c: array<f32, HIDDEN>;
-    var h_new: array<f32, HIDDEN>;
-    var e: array<f32, EMBED>;
-    var xh: array<f32, XH>;
+// Stage 2 is shared: U invocations work on one sample, each owning the hidden units
+// j = u, u + U, u + 2U, ... of the LSTM; [embedding | h] of the workgroup's S samples lives in
+// workgroup memory. The sample's lead invocation (u = 0) makes the pose embedding and collects
+// the logit. Every invocation of the workgroup reaches every barrier.
+const U: u32 = 4u;
+const S: u32 = 16u; // samples per workgroup: 64 / U
+const UNITS: u32 = HIDDEN / U;
+
+var<workgroup> xh: array<f32, S * XH>;
+var<workgroup> partial: array<f32, 64>;
+
+// Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
+fn head(r: Request, s: u32, u: u32, lead: bool, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
     let p = perception_layout;
-    let hid = HIDDEN;
-    let em = EMBED;
-    let g4 = 4u * hid;
-    for (var j = 0u; j < hid; j++) {
-        h[j] = inputs[r.embed_off + j];
-        c[j] = inputs[r.embed_off + hid + j];
+    let g4 = 4u * HIDDEN;
+    let base = s * XH;
+    var c: array<f32, UNITS>;
+    var h_new: array<f32, UNITS>;
+    for (var m = 0u; m < UNITS; m++) {
+        let j = u + U * m;
+        xh[base + EMBED + j] = inputs[r.embed_off + j];
+        c[m] = inputs[r.embed_off + HIDDEN + j];
     }
     for (var t = 0u; t < H; t++) {
-        // Pose embedding: the pose change through the ReLU pose layers.
-        for (var i = 0u; i < 3u; i++) {
-            (*x)[i] = (*dp)[t * 3u + i];
-        }
-        for (var l = 0u; l < p.n_pose; l++) {
-            let layer = p.pose[l];
-            for (var o = 0u; o < layer.output; o++) {
-                var acc = perception[layer.bias + o];
-                for (var i = 0u; i < layer.input; i++) {
-                    acc += (*x)[i] * perception[layer.weight + i * layer.output + o];
+        // Pose embedding (lead): the pose change through the ReLU pose layers.
+        if (lead) {
+            for (var i = 0u; i < 3u; i++) {
+                (*x)[i] = (*dp)[t * 3u + i];
+            }
+            for (var l = 0u; l < p.n_pose; l++) {
+                let layer = p.pose[l];
+                for (var o = 0u; o < layer.output; o++) {
+                    var acc = perception[layer.bias + o];
+                    for (var i = 0u; i < layer.input; i++) {
+                        acc += (*x)[i] * perception[layer.weight + i * layer.output + o];
+                    }
+                    (*y)[o] = max(acc, 0.0);
                 }
-                (*y)[o] = max(acc, 0.0);
+                for (var o = 0u; o < layer.output; o++) {
+                    (*x)[o] = (*y)[o];
+                }
             }
-            for (var o = 0u; o < layer.output; o++) {
-                (*x)[o] = (*y)[o];
+            for (var i = 0u; i < EMBED; i++) {
+                xh[base + i] = (*x)[i];
             }
         }
-        for (var i = 0u; i < em; i++) {
-            e[i] = (*x)[i];
-        }
-        // Gates [embedding | h] W + b (order i, f, g, o), then the cell update. [e | h] is
-        // one array so that four inputs go per iteration (LOOP BUDGET in shaders/README.md).
-        for (var i = 0u; i < hid; i++) {
-            xh[EMBED + i] = h[i];
-        }
-        for (var i = 0u; i < em; i++) {
-            xh[i] = e[i];
-        }
+        workgroupBarrier();
+        // Gates [embedding | h] W + b (order i, f, g, o) of this invocation's units, then the
+        // cell update; four inputs per iteration (LOOP BUDGET in shaders/README.md).
         let w = p.lstm.weight;
-        for (var j = 0u; j < hid; j++) {
+        for (var m = 0u; m < UNITS; m++) {
+            let j = u + U * m;
             var g = vec4<f32>(
                 perception[p.lstm.bias + j],
-                perception[p.lstm.bias + hid + j],
-                perception[p.lstm.bias + 2u * hid + j],
-                perception[p.lstm.bias + 3u * hid + j],
+                perception[p.lstm.bias + HIDDEN + j],
+                perception[p.lstm.bias + 2u * HIDDEN + j],
+                perception[p.lstm.bias + 3u * HIDDEN + j],
             );
             for (var q = 0u; q < XH / 4u; q++) {
                 let i = 4u * q;
@@ -195,44 +202,58 @@ fn head(r: Request, idx: u32, dp: ptr<function, Poses>, x: ptr<function, Wide>, 
                 let r1 = r0 + g4;
                 let r2 = r1 + g4;
                 let r3 = r2 + g4;
-                g += xh[i] * vec4<f32>(perception[r0], perception[r0 + hid],
-                    perception[r0 + 2u * hid], perception[r0 + 3u * hid]);
-                g += xh[i + 1u] * vec4<f32>(perception[r1], perception[r1 + hid],
-                    perception[r1 + 2u * hid], perception[r1 + 3u * hid]);
-                g += xh[i + 2u] * vec4<f32>(perception[r2], perception[r2 + hid],
-                    perception[r2 + 2u * hid], perception[r2 + 3u * hid]);
-                g += xh[i + 3u] * vec4<f32>(perception[r3], perception[r3 + hid],
-                    perception[r3 + 2u * hid], perception[r3 + 3u * hid]);
+                g += xh[base + i] * vec4<f32>(perception[r0], perception[r0 + HIDDEN],
+                    perception[r0 + 2u * HIDDEN], perception[r0 + 3u * HIDDEN]);
+                g += xh[base + i + 1u] * vec4<f32>(perception[r1], perception[r1 + HIDDEN],
+                    perception[r1 + 2u * HIDDEN], perception[r1 + 3u * HIDDEN]);
+                g += xh[base + i + 2u] * vec4<f32>(perception[r2], perception[r2 + HIDDEN],
+                    perception[r2 + 2u * HIDDEN], perception[r2 + 3u * HIDDEN]);
+                g += xh[base + i + 3u] * vec4<f32>(perception[r3], perception[r3 + HIDDEN],
+                    perception[r3 + 2u * HIDDEN], perception[r3 + 3u * HIDDEN]);
             }
             for (var i = 4u * (XH / 4u); i < XH; i++) {
                 let row = w + i * g4 + j;
-                g += xh[i] * vec4<f32>(perception[row], perception[row + hid],
-                    perception[row + 2u * hid], perception[row + 3u * hid]);
+                g += xh[base + i] * vec4<f32>(perception[row], perception[row + HIDDEN],
+                    perception[row + 2u * HIDDEN], perception[row + 3u * HIDDEN]);
             }
-            let cn = sigmoid(g.y) * c[j] + sigmoid(g.x) * tanh(g.z);
-            c[j] = cn;
-            h_new[j] = sigmoid(g.w) * tanh(cn);
+            let cn = sigmoid(g.y) * c[m] + sigmoid(g.x) * tanh(g.z);
+            c[m] = cn;
+            h_new[m] = sigmoid(g.w) * tanh(cn);
         }
-        for (var j = 0u; j < hid; j++) {
-            h[j] = h_new[j];
+        workgroupBarrier();
+        for (var m = 0u; m < UNITS; m++) {
+            xh[base + EMBED + u + U * m] = h_new[m];
         }
-        // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
-        var logit = perception[p.out2.bias];
-        for (var o = 0u; o < p.out1.output; o++) {
+        workgroupBarrier();
+        // Output MLP relu(h W1 + b1) . w2: this invocation's share of the units, then the lead
+        // adds the U shares and b2 -> probability.
+        var share = 0.0;
+        let stride = p.out1.output;
+        for (var o = u; o < stride; o += U) {
             var acc = perception[p.out1.bias + o];
-            let stride = p.out1.output;
             for (var q = 0u; q < HIDDEN / 4u; q++) {
                 let i = 4u * q;
                 let wi = p.out1.weight + i * stride + o;
-                acc += h[i] * perception[wi] + h[i + 1u] * perception[wi + stride]
-                    + h[i + 2u] * perception[wi + 2u * stride] + h[i + 3u] * perception[wi + 3u * stride];
+                acc += xh[base + EMBED + i] * perception[wi]
+                    + xh[base + EMBED + i + 1u] * perception[wi + stride]
+                    + xh[base + EMBED + i + 2u] * perception[wi + 2u * stride]
+                    + xh[base + EMBED + i + 3u] * perception[wi + 3u * stride];
             }
             for (var i = 4u * (HIDDEN / 4u); i < HIDDEN; i++) {
-                acc += h[i] * perception[p.out1.weight + i * stride + o];
+                acc += xh[base + EMBED + i] * perception[p.out1.weight + i * stride + o];
             }
-            logit += max(acc, 0.0) * perception[p.out2.weight + o];
+            share += max(acc, 0.0) * perception[p.out2.weight + o];
         }
-        (*coll)[t] = sigmoid(logit);
+        partial[s * U + u] = share;
+        workgroupBarrier();
+        if (lead) {
+            var logit = perception[p.out2.bias];
+            for (var v = 0u; v < U; v++) {
+                logit += partial[s * U + v];
+            }
+            (*coll)[t] = sigmoid(logit);
+        }
+        workgroupBarrier();
     }
 }
 
@@ -325,35 +346,42 @@ fn write_outputs(idx: u32, dp: ptr<function, Poses>, coll: ptr<function, Steps>,
     outputs[total * H * 4u + idx] = reward;
 }
 
+// Dispatch: (ceil(max K / S), requests, 1); the lead invocation (u = 0) of each sample does
+// stages 0, 1 and 3, all U invocations of the sample share stage 2.
 @compute @workgroup_size(64)
-fn rollout(@builtin(global_invocation_id) gid: vec3<u32>) {
-    let r = requests[gid.y];
-    let k = gid.x;
+fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
+    let r = requests[wid.y];
     let count = select(r.k, pass_.count, pass_.count != 0u);
     let plan_mode = pass_.mode == MODE_PLAN_MEAN || pass_.mode == MODE_PLAN_BEST;
-    if (k >= count || (plan_mode && k > 0u)) {
+    // Whole workgroups past the request's samples leave together (uniform: no barrier missed).
+    if (wid.x * S >= count || (plan_mode && wid.x > 0u)) {
         return;
     }
+    let s = lid / U;
+    let u = lid % U;
+    let k = wid.x * S + s;
+    let lead = u == 0u && k < count && !(plan_mode && k > 0u);
     let idx = r.first + k;
     var seq: Seq;
     var dp: Poses;
     var coll: Steps;
     var x: Wide;
     var y: Wide;
-    make_sequence(r, k, &seq, &x);
-    if (r.kind == 0u) {
-        dynamics_mlp(r, &seq, &x, &y, &dp);
-    } else {
-        for (var i = 0u; i < H * 3u; i++) {
-            dp[i] = seq[i];
+    if (lead) {
+        make_sequence(r, k, &seq, &x);
+        if (r.kind == 0u) {
+            dynamics_mlp(r, &seq, &x, &y, &dp);
+        } else {
+            for (var i = 0u; i < H * 3u; i++) {
+                dp[i] = seq[i];
+            }
         }
     }
     if (r.needs_perception == 1u) {
-        head(r, idx, &dp, &x, &y, &coll);
-    } else {
-        for (var t = 0u; t < H; t++) {
-            coll[t] = 0.0;
-        }
+        head(r, s, u, lead, &dp, &x, &y, &coll);
+    }
+    if (!lead) {
+        return;
     }
     let reward = task_reward(r, &seq, &dp, &coll);
     if (plan_mode) {

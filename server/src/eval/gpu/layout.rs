@@ -95,6 +95,12 @@ impl PerceptionLayout {
         if p.hidden > MAX_HIDDEN {
             return over("LSTM units", p.hidden, MAX_HIDDEN);
         }
+        if !p.hidden.is_multiple_of(4) {
+            return Err(format!(
+                "the GPU evaluator splits the LSTM over 4 invocations per sample; its {} units are not a multiple of 4",
+                p.hidden
+            ));
+        }
         if p.embed > MAX_EMBED {
             return over("pose-embedding values", p.embed, MAX_EMBED);
         }
@@ -385,6 +391,9 @@ mod tests {
             let decl = format!("const {name}: u32 = {value}u;");
             assert!(rollout.contains(&decl), "rollout.wgsl lacks `{decl}`");
         }
+        let per_group = crate::eval::gpu::SAMPLES_PER_WORKGROUP;
+        assert!(rollout.contains(&format!("const S: u32 = {per_group}u;")));
+        assert!(rollout.contains("const U: u32 = 4u;") && 64 / 4 == per_group);
         let layout = include_str!("../../../../shaders/layout.wgsl");
         assert!(layout.contains(&format!("seeds: array<u32, {}>", 2 * MAX_ROUNDS)));
         assert!(layout.contains(&format!("dyn_layers: array<Dense, {MAX_DYN_LAYERS}>")));

@@ -42,8 +42,10 @@ const MPPI_WGSL: &str = include_str!("../../../../shaders/mppi_update.wgsl");
 const CEM_WGSL: &str = include_str!("../../../../shaders/cem_update.wgsl");
 const ENCODE_WGSL: &str = include_str!("../../../../shaders/encode.wgsl");
 
-/// Workgroup size of the rollout and encode shaders.
+/// Workgroup size of the encode shader.
 const ROLLOUT_WG: u32 = 64;
+/// Samples per rollout workgroup (`S` in rollout.wgsl: 64 invocations, `U` = 4 per sample).
+pub const SAMPLES_PER_WORKGROUP: u32 = 16;
 
 /// Which adapters may serve.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -591,7 +593,7 @@ impl GpuEvaluator {
 
     fn rollout_groups(&self, job: &Job, count: usize) -> [u32; 3] {
         let k = if count == 0 { job.max_k } else { count };
-        [(k as u32).div_ceil(ROLLOUT_WG).max(1), job.requests.len() as u32, 1]
+        [(k as u32).div_ceil(SAMPLES_PER_WORKGROUP).max(1), job.requests.len() as u32, 1]
     }
 
     fn plan_device(
