@@ -106,7 +106,11 @@ impl GpuContext {
             .filter(|a| {
                 a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
             })
-            .min_by_key(|a| adapter_rank(a.get_info().device_type))
+            // GL last among equals: its compute support is the narrowest.
+            .min_by_key(|a| {
+                let i = a.get_info();
+                (adapter_rank(i.device_type), i.backend == wgpu::Backend::Gl)
+            })
             .ok_or_else(|| {
                 let kind = match policy {
                     AdapterPolicy::Hardware => "hardware GPU",
