@@ -328,6 +328,7 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
     std::fs::write(args.out.join("paper.json"), serde_json::to_string_pretty(&out)?)?;
     let md = markdown(&out);
     std::fs::write(args.out.join("tables.md"), &md)?;
+    charts(&out, &args.out)?;
     if args.json {
         println!("{}", serde_json::to_string_pretty(&out)?);
     } else {
@@ -385,4 +386,68 @@ fn markdown(out: &Value) -> String {
         s.push('\n');
     }
     s
+}
+
+/// One bar chart per table, ours beside the paper's: `<table>.png` in `dir`.
+fn charts(out: &Value, dir: &Path) -> anyhow::Result<()> {
+    use hint_models::plot::{BarSeries, grouped_bars};
+    use plotters::style::RGBColor;
+    let rate = |v: &Value| v.as_f64();
+    let (hint, hier) = (RGBColor(30, 110, 230), RGBColor(230, 120, 30));
+    let light = |c: RGBColor| RGBColor(c.0 / 2 + 128, c.1 / 2 + 128, c.2 / 2 + 128);
+    for (key, title, cols) in [
+        (
+            "dynamics_variants",
+            "Dynamics variants (room)",
+            &["car", "car-limited", "car-right-only", "car-lag"],
+        ),
+        (
+            "new_platforms",
+            "New platforms (urban)",
+            &["jackal", "jackal-limited", "drone-slow", "drone-fast"],
+        ),
+    ] {
+        let Some(ours) = out["tables"].get(key) else { continue };
+        let paper = &out["paper"][key];
+        let groups: Vec<String> = cols.iter().map(|c| c.to_string()).collect();
+        let series = |row: &str, src: &Value, name: String, colour| BarSeries {
+            name,
+            colour,
+            values: cols.iter().map(|c| rate(&src[row][c])).collect(),
+        };
+        let bars = [
+            series("hint", ours, "HInt (ours)".into(), hint),
+            series("hint", paper, "HInt (paper)".into(), light(hint)),
+            series("hierarchy", ours, "hierarchy (ours)".into(), hier),
+            series("hierarchy", paper, "hierarchy (paper)".into(), light(hier)),
+        ];
+        grouped_bars(&dir.join(format!("{key}.png")), title, &groups, &bars)?;
+    }
+    if let Some(ours) = out["tables"].get("data_sources") {
+        let paper = &out["paper"]["data_sources"];
+        let cells = [
+            ("kobuki", "urban"),
+            ("jackal", "urban"),
+            ("kobuki+jackal", "urban"),
+            ("kobuki", "industrial"),
+            ("person", "industrial"),
+            ("kobuki+jackal", "industrial"),
+            ("kobuki+jackal+person", "industrial"),
+        ];
+        let groups: Vec<String> = cells.iter().map(|(m, e)| format!("{m} / {e}")).collect();
+        let bars = [
+            BarSeries {
+                name: "ours".into(),
+                colour: hint,
+                values: cells.iter().map(|(m, e)| rate(&ours[m][e])).collect(),
+            },
+            BarSeries {
+                name: "paper".into(),
+                colour: light(hint),
+                values: cells.iter().map(|(m, e)| rate(&paper[m][e])).collect(),
+            },
+        ];
+        grouped_bars(&dir.join("data_sources.png"), "Data sources (jackal, HInt)", &groups, &bars)?;
+    }
+    Ok(())
 }
