@@ -207,21 +207,37 @@ impl GpuContext {
         })
     }
 
-    /// Submits `commands` and reads back `buffer` (its first `floats` values).
-    fn submit_and_read(
-        &self,
-        mut commands: wgpu::CommandEncoder,
-        buffer: &wgpu::Buffer,
-        floats: usize,
-    ) -> Result<Vec<f32>, EvalError> {
-        let bytes = (floats.max(4) * 4) as u64;
-        let staging = self.device.create_buffer(&wgpu::BufferDescriptor {
+    fn readback_buffer(&self, bytes: u64) -> wgpu::Buffer {
+        self.device.create_buffer(&wgpu::BufferDescriptor {
             label: Some("readback"),
             size: bytes,
             usage: wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST,
             mapped_at_creation: false,
-        });
-        commands.copy_buffer_to_buffer(buffer, 0, &staging, 0, bytes);
+        })
+    }
+
+    /// Submits `commands` and reads back `buffer` (its first `floats` values) through a new
+    /// staging buffer.
+    fn submit_and_read(
+        &self,
+        commands: wgpu::CommandEncoder,
+        buffer: &wgpu::Buffer,
+        floats: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let staging = self.readback_buffer((floats.max(4) * 4) as u64);
+        self.submit_and_read_via(commands, buffer, floats, &staging)
+    }
+
+    /// Submits `commands` and reads back `buffer`'s first `floats` values through `staging`.
+    fn submit_and_read_via(
+        &self,
+        mut commands: wgpu::CommandEncoder,
+        buffer: &wgpu::Buffer,
+        floats: usize,
+        staging: &wgpu::Buffer,
+    ) -> Result<Vec<f32>, EvalError> {
+        let bytes = (floats.max(4) * 4) as u64;
+        commands.copy_buffer_to_buffer(buffer, 0, staging, 0, bytes);
         self.check()?;
         self.queue.submit([commands.finish()]);
         let (tx, rx) = std::sync::mpsc::channel();
@@ -249,7 +265,7 @@ impl GpuContext {
         }
         let out = {
             let view = staging
-                .get_mapped_range(..)
+                .get_mapped_range(..bytes)
                 .map_err(|e| EvalError::Backend(format!("GPU {}: {e}", self.info.name)))?;
             bytemuck::cast_slice::<u8, f32>(&view)[..floats].to_vec()
         };
@@ -257,6 +273,49 @@ impl GpuContext {
         Ok(out)
     }
 }
+
+/// The plan pipelines' buffers, kept from call to call and grown (to the next power of two)
+/// when a batch needs more, so that a plan allocates nothing on the device.
+#[derive(Default)]
+struct Pool {
+    /// Pass settings, requests, dynamics, inputs, samples, outputs, plan (bindings 0, 1, 4-8).
+    buffers: [Option<(wgpu::Buffer, u64)>; 7],
+    readback: Option<(wgpu::Buffer, u64)>,
+    group: Option<wgpu::BindGroup>,
+}
+
+impl Pool {
+    /// Buffer `i` of at least `bytes`; a new one (and a new bind group) when it is too small.
+    fn ensure(&mut self, dev: &wgpu::Device, i: usize, bytes: u64, uniform: bool) -> &wgpu::Buffer {
+        let bytes = bytes.max(256);
+        if self.buffers[i].as_ref().is_none_or(|(_, size)| *size < bytes) {
+            let size = bytes.next_power_of_two();
+            let usage = if uniform {
+                wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST
+            } else {
+                wgpu::BufferUsages::STORAGE
+                    | wgpu::BufferUsages::COPY_DST
+                    | wgpu::BufferUsages::COPY_SRC
+            };
+            let buffer = dev.create_buffer(&wgpu::BufferDescriptor {
+                label: Some(POOL_LABELS[i]),
+                size,
+                usage,
+                mapped_at_creation: false,
+            });
+            self.buffers[i] = Some((buffer, size));
+            self.group = None;
+        }
+        &self.buffers[i].as_ref().expect("just made").0
+    }
+
+    fn buffer(&self, i: usize) -> &wgpu::Buffer {
+        &self.buffers[i].as_ref().expect("ensured before use").0
+    }
+}
+
+const POOL_LABELS: [&str; 7] =
+    ["passes", "requests", "dynamics", "inputs", "samples", "outputs", "plan"];
 
 /// The evaluator on the GPU (see the module docs).
 pub struct GpuEvaluator {
@@ -270,8 +329,8 @@ pub struct GpuEvaluator {
     cem_update: wgpu::ComputePipeline,
     encode_bgl: wgpu::BindGroupLayout,
     encode: wgpu::ComputePipeline,
-    /// One job at a time: errors are collected per device, not per call.
-    busy: Mutex<()>,
+    /// One job at a time (errors are collected per device, not per call), and its buffers.
+    busy: Mutex<Pool>,
 }
 
 impl std::fmt::Debug for GpuEvaluator {
@@ -484,7 +543,7 @@ impl GpuEvaluator {
             cem_update,
             encode_bgl,
             encode,
-            busy: Mutex::new(()),
+            busy: Mutex::new(Pool::default()),
         })
     }
 
@@ -512,71 +571,68 @@ impl GpuEvaluator {
     /// either the outputs or the plan slots.
     fn run(
         &self,
+        pool: &mut Pool,
         job: &Job,
         passes: &[(&wgpu::ComputePipeline, Pass, [u32; 3])],
         read_plan: bool,
     ) -> Result<Vec<f32>, EvalError> {
         let ctx = &*self.ctx;
         ctx.check()?;
+        let (dev, queue) = (&ctx.device, &ctx.queue);
         let h = self.perception.horizon;
-        let requests = ctx.storage("requests", bytemuck::cast_slice(&job.requests));
-        let dynamics = ctx.storage("dynamics", bytemuck::cast_slice(&job.dynamics));
-        let inputs = ctx.storage("inputs", bytemuck::cast_slice(&job.inputs));
-        let samples = if job.sample_data.is_empty() {
-            ctx.device.create_buffer(&wgpu::BufferDescriptor {
-                label: Some("samples"),
-                size: (job.samples.max(4) * 4) as u64,
-                usage: wgpu::BufferUsages::STORAGE,
-                mapped_at_creation: false,
-            })
-        } else {
-            ctx.storage("samples", bytemuck::cast_slice(&job.sample_data))
-        };
+        let align = dev.limits().min_uniform_buffer_offset_alignment.max(256) as usize;
+        let mut uniforms = vec![0u8; passes.len().max(1) * align];
+        for (i, (_, pass, _)) in passes.iter().enumerate() {
+            uniforms[i * align..i * align + size_of::<Pass>()]
+                .copy_from_slice(bytemuck::bytes_of(pass));
+        }
         let out_floats = job.total * h * 5;
-        let outputs = ctx.device.create_buffer(&wgpu::BufferDescriptor {
-            label: Some("outputs"),
-            size: (out_floats.max(4) * 4) as u64,
-            usage: wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC,
-            mapped_at_creation: false,
-        });
-        let plan = ctx.storage("plan", bytemuck::cast_slice(&job.plan));
-        let settings: Vec<Pass> = passes.iter().map(|p| p.1).collect();
-        let (uniforms, align) = self.uniform_slots(&settings);
-        let buffers = [
-            &uniforms,
-            &requests,
-            &self.layout_buf,
-            &self.weights,
-            &dynamics,
-            &inputs,
-            &samples,
-            &outputs,
-            &plan,
+        let contents: [(&[u8], u64); 7] = [
+            (&uniforms, uniforms.len() as u64),
+            (bytemuck::cast_slice(&job.requests), size_of_val(job.requests.as_slice()) as u64),
+            (bytemuck::cast_slice(&job.dynamics), (job.dynamics.len() * 4) as u64),
+            (bytemuck::cast_slice(&job.inputs), (job.inputs.len() * 4) as u64),
+            (bytemuck::cast_slice(&job.sample_data), (job.samples * 4) as u64),
+            (&[], (out_floats * 4) as u64),
+            (bytemuck::cast_slice(&job.plan), (job.plan.len() * 4) as u64),
         ];
-        let entries: Vec<wgpu::BindGroupEntry> = buffers
-            .iter()
-            .enumerate()
-            .map(|(i, b)| wgpu::BindGroupEntry {
-                binding: i as u32,
-                resource: if i == 0 {
-                    wgpu::BindingResource::Buffer(wgpu::BufferBinding {
-                        buffer: b,
-                        offset: 0,
-                        size: wgpu::BufferSize::new(size_of::<Pass>() as u64),
-                    })
-                } else {
-                    b.as_entire_binding()
-                },
-            })
-            .collect();
-        let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
-            label: Some("plan"),
-            layout: &self.plan_bgl,
-            entries: &entries,
-        });
-        let mut commands = ctx
-            .device
-            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("plan") });
+        for (i, (data, bytes)) in contents.iter().enumerate() {
+            let buffer = pool.ensure(dev, i, *bytes, i == 0);
+            if !data.is_empty() {
+                queue.write_buffer(buffer, 0, data);
+            }
+        }
+        if pool.group.is_none() {
+            let pool_ref = &*pool;
+            let b = |i: usize| pool_ref.buffer(i);
+            let order = [b(0), b(1), &self.layout_buf, &self.weights, b(2), b(3), b(4), b(5), b(6)];
+            let entries: Vec<wgpu::BindGroupEntry> = order
+                .iter()
+                .enumerate()
+                .map(|(i, buf)| wgpu::BindGroupEntry {
+                    binding: i as u32,
+                    resource: if i == 0 {
+                        wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                            buffer: buf,
+                            offset: 0,
+                            size: wgpu::BufferSize::new(size_of::<Pass>() as u64),
+                        })
+                    } else {
+                        buf.as_entire_binding()
+                    },
+                })
+                .collect();
+            let group = dev.create_bind_group(&wgpu::BindGroupDescriptor {
+                label: Some("plan"),
+                layout: &self.plan_bgl,
+                entries: &entries,
+            });
+            drop(entries);
+            pool.group = Some(group);
+        }
+        let group = pool.group.as_ref().expect("made above");
+        let mut commands =
+            dev.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("plan") });
         {
             let mut cpass = commands.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("plan"),
@@ -584,15 +640,18 @@ impl GpuEvaluator {
             });
             for (i, (pipeline, _, groups)) in passes.iter().enumerate() {
                 cpass.set_pipeline(pipeline);
-                cpass.set_bind_group(0, &group, &[i as u32 * align]);
+                cpass.set_bind_group(0, group, &[(i * align) as u32]);
                 cpass.dispatch_workgroups(groups[0], groups[1], groups[2]);
             }
         }
-        if read_plan {
-            ctx.submit_and_read(commands, &plan, job.plan.len())
-        } else {
-            ctx.submit_and_read(commands, &outputs, out_floats)
+        let (src, floats) = if read_plan { (6, job.plan.len()) } else { (5, out_floats) };
+        let bytes = (floats.max(4) * 4) as u64;
+        if pool.readback.as_ref().is_none_or(|(_, size)| *size < bytes) {
+            let size = bytes.next_power_of_two();
+            pool.readback = Some((ctx.readback_buffer(size), size));
         }
+        let staging = &pool.readback.as_ref().expect("made above").0;
+        ctx.submit_and_read_via(commands, pool.buffer(src), floats, staging)
     }
 
     fn rollout_groups(&self, job: &Job, count: usize) -> [u32; 3] {
@@ -602,6 +661,7 @@ impl GpuEvaluator {
 
     fn plan_device(
         &self,
+        pool: &mut Pool,
         planner: DevicePlanner<'_>,
         requests: &[PlanRequest<'_>],
     ) -> Result<Vec<Plan>, EvalError> {
@@ -691,7 +751,7 @@ impl GpuEvaluator {
                 passes.push((&self.rollout, pass(5, 0, 1), [1, n, 1]));
             }
         }
-        let slots = self.run(&job, &passes, true)?;
+        let slots = self.run(pool, &job, &passes, true)?;
         Ok(requests
             .iter()
             .zip(&job.requests)
@@ -860,7 +920,7 @@ impl Evaluator for GpuEvaluator {
             job.requests.push(info);
             ks.push(k);
         }
-        let _one =
+        let mut pool =
             self.busy.lock().map_err(|_| EvalError::Backend("GPU evaluator poisoned".into()))?;
         let pass = Pass {
             mode: 0,
@@ -871,7 +931,7 @@ impl Evaluator for GpuEvaluator {
             ..Pass::default()
         };
         let groups = self.rollout_groups(&job, 0);
-        let all = self.run(&job, &[(&self.rollout, pass, groups)], false)?;
+        let all = self.run(&mut pool, &job, &[(&self.rollout, pass, groups)], false)?;
         let total = job.total;
         let (poses, rest) = all.split_at(total * h * 3);
         let (coll, rewards) = rest.split_at(total * h);
@@ -894,11 +954,11 @@ impl Evaluator for GpuEvaluator {
         if requests.is_empty() {
             return Some(Ok(Vec::new()));
         }
-        let _one = match self.busy.lock() {
+        let mut pool = match self.busy.lock() {
             Ok(g) => g,
             Err(_) => return Some(Err(EvalError::Backend("GPU evaluator poisoned".into()))),
         };
-        Some(self.plan_device(planner, requests))
+        Some(self.plan_device(&mut pool, planner, requests))
     }
 }
 

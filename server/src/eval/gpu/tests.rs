@@ -154,6 +154,16 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
         compare(&format!("request {i} reward"), &g.reward, &c.reward, TOL_ROLLOUT);
     }
     assert!(c[0].collision.iter().any(|&p| p > 0.01), "the comparison sees non-trivial collisions");
+    // A smaller batch next: the evaluator reuses its (larger) buffers from the first call.
+    let mut again = vec![EvalOutput::default(); 1];
+    gpu.evaluate(&batch[1..2], &mut again).expect("gpu evaluates again");
+    compare("request 1 again, reused buffers", &again[0].reward, &c[1].reward, TOL_ROLLOUT);
+    compare(
+        "request 1 again, pose changes",
+        &again[0].pose_changes,
+        &c[1].pose_changes,
+        TOL_ROLLOUT,
+    );
 }
 
 fn plan_requests<'a>(
