@@ -67,7 +67,9 @@ fi
 
 if [ "$single" = 1 ]; then
   src=assets/models/sources
-  p() { local name=$1; shift; "$train" perception --force --out "$src/$name" --name "perception-$name" --data "$@" --steps 20000 --seed 1; }
+  # 8,000 steps each (about 9 minutes on 2 cores): the single-source jackal model trained for
+  # 20,000 peaked near 10,000 and then overfit; every mix gets the same recipe.
+  p() { local name=$1; shift; "$train" perception --force --out "$src/$name" --name "perception-$name" --data "$@" --steps 8000 --val-every 2000 --seed 1; }
   p jackal "$data/perc-jackal-urban"
   p kobuki "$data/perc-kobuki-office"
   p person "$data/perc-person-industrial"

@@ -235,7 +235,7 @@ async fn search(
     let mut n = 4usize.min(args.max_robots);
     while n < bad {
         let m = probe(n).await?;
-        report_line(&m, args.json);
+        report_line(&m);
         let ok = holds(&m, args.p99_bound_ms);
         trace.push(m.clone());
         if ok {
@@ -270,10 +270,8 @@ async fn search(
     }))
 }
 
-fn report_line(m: &Value, json_only: bool) {
-    if json_only {
-        return;
-    }
+/// One measurement as a line on stderr (progress; stdout keeps the JSON clean).
+fn report_line(m: &Value) {
     eprintln!(
         "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}",
         m["robots"],
@@ -319,7 +317,7 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
             }))
         } else {
             let m = measure(&args, args.robots, args.samples, args.max_batch).await?;
-            report_line(&m, args.json);
+            report_line(&m);
             anyhow::Ok(m)
         }
     })?;

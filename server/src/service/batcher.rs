@@ -3,13 +3,14 @@
 //! requests keep arriving less than `batch_gap` apart), encodes all their
 //! images in one call and plans every group of requests with the same planner settings in one
 //! evaluator pass — robots of different kinds together, each request with its own dynamics
-//! model. Requests whose deadline has passed are answered DEADLINE_EXCEEDED without running.
+//! model. Requests whose deadline passes before a batch could finish are answered
+//! DEADLINE_EXCEEDED without running.
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
-use std::time::Instant;
+use std::time::{Duration, Instant};
 
 use arc_swap::ArcSwap;
 use hint_proto::v1 as pb;
@@ -46,8 +47,8 @@ pub fn run(
     rx: Receiver<Job>,
     served: Arc<ArcSwap<Served>>,
     max_batch: usize,
-    delay: std::time::Duration,
-    gap: std::time::Duration,
+    delay: Duration,
+    gap: Duration,
     stats: Arc<BatchStats>,
 ) {
     while let Ok(first) = rx.recv() {
@@ -67,22 +68,29 @@ pub fn run(
         }
         let snapshot = served.load_full();
         let t0 = Instant::now();
-        run_batch(jobs, &snapshot);
+        let typical = Duration::from_micros(stats.compute_us.load(Ordering::Relaxed));
+        run_batch(jobs, &snapshot, typical);
         let us = t0.elapsed().as_micros() as u64;
         let old = stats.compute_us.load(Ordering::Relaxed);
         stats.compute_us.store(if old == 0 { us } else { (old * 7 + us) / 8 }, Ordering::Relaxed);
     }
 }
 
-fn run_batch(jobs: Vec<Job>, served: &Served) {
+/// Runs a batch; requests that cannot finish before their deadline (it passes within the
+/// `typical` time of a batch) are answered DEADLINE_EXCEEDED without running, so that an
+/// overloaded server spends its time on requests that can still be answered in time instead of
+/// on answers nobody waits for.
+fn run_batch(jobs: Vec<Job>, served: &Served, typical: Duration) {
     let now = Instant::now();
     let (live, late): (Vec<Job>, Vec<Job>) =
-        jobs.into_iter().partition(|j| j.deadline.is_none_or(|d| d > now));
+        jobs.into_iter().partition(|j| j.deadline.is_none_or(|d| d > now + typical));
     for j in late {
         m::rejected("deadline");
-        let _ = j.reply.send(Err(Status::deadline_exceeded(
-            "the deadline passed while the request was queued",
-        )));
+        let waited = now.duration_since(j.admitted).as_millis();
+        let _ = j.reply.send(Err(Status::deadline_exceeded(format!(
+            "the deadline cannot be met: the request waited {waited} ms in the queue and a batch takes ~{} ms",
+            typical.as_millis()
+        ))));
     }
     if live.is_empty() {
         return;
