@@ -55,6 +55,9 @@ pub struct PaperArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
+    /// Only redraw tables.md and the charts from the paper.json already in --out.
+    #[arg(long)]
+    replot: bool,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -188,6 +191,17 @@ fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<Value> {
 pub fn run(args: PaperArgs) -> anyhow::Result<()> {
     if args.starts == 0 || args.trials == 0 {
         bail!("--starts and --trials must be at least 1");
+    }
+    if args.replot {
+        let path = args.out.join("paper.json");
+        let bytes = std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?;
+        let out: Value = serde_json::from_slice(&bytes)
+            .with_context(|| format!("{} is not paper.json", path.display()))?;
+        let md = markdown(&out);
+        std::fs::write(args.out.join("tables.md"), &md)?;
+        charts(&out, &args.out)?;
+        print!("{md}");
+        return Ok(());
     }
     let bin = robot_binary(&args)?;
     let base = args.models.clone().unwrap_or_else(default_repository);
@@ -434,7 +448,11 @@ fn charts(out: &Value, dir: &Path) -> anyhow::Result<()> {
             ("kobuki+jackal", "industrial"),
             ("kobuki+jackal+person", "industrial"),
         ];
-        let groups: Vec<String> = cells.iter().map(|(m, e)| format!("{m} / {e}")).collect();
+        // Initials keep the labels apart: K kobuki, J jackal, P person.
+        let initials =
+            |m: &str| m.split('+').map(|s| s[..1].to_uppercase()).collect::<Vec<_>>().join("+");
+        let groups: Vec<String> =
+            cells.iter().map(|(m, e)| format!("{} / {e}", initials(m))).collect();
         let bars = [
             BarSeries {
                 name: "ours".into(),
@@ -447,7 +465,12 @@ fn charts(out: &Value, dir: &Path) -> anyhow::Result<()> {
                 values: cells.iter().map(|(m, e)| rate(&paper[m][e])).collect(),
             },
         ];
-        grouped_bars(&dir.join("data_sources.png"), "Data sources (jackal, HInt)", &groups, &bars)?;
+        grouped_bars(
+            &dir.join("data_sources.png"),
+            "Data sources (jackal, HInt; K kobuki, J jackal, P person)",
+            &groups,
+            &bars,
+        )?;
     }
     Ok(())
 }
