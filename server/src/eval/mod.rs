@@ -125,6 +125,21 @@ pub trait Evaluator: Send + Sync {
     }
 }
 
+/// Checks that an evaluate call has one output per request.
+///
+/// # Errors
+/// [`EvalError::Invalid`] with both counts.
+pub fn check_outputs(batch: &[EvalRequest<'_>], out: &[EvalOutput]) -> Result<(), EvalError> {
+    if out.len() != batch.len() {
+        return Err(EvalError::Invalid(format!(
+            "{} outputs for {} requests",
+            out.len(),
+            batch.len()
+        )));
+    }
+    Ok(())
+}
+
 /// Checks the images of an encode call against the perception model.
 ///
 /// # Errors

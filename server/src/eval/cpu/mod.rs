@@ -68,13 +68,7 @@ impl Evaluator for CpuEvaluator {
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         let p = &*self.perception;
-        if out.len() != batch.len() {
-            return Err(EvalError::Invalid(format!(
-                "{} outputs for {} requests",
-                out.len(),
-                batch.len()
-            )));
-        }
+        super::check_outputs(batch, out)?;
         let h = p.horizon;
         let mut jobs = Vec::new();
         for (i, (r, o)) in batch.iter().zip(out.iter_mut()).enumerate() {

@@ -894,13 +894,7 @@ impl Evaluator for GpuEvaluator {
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         let p = &*self.perception;
-        if out.len() != batch.len() {
-            return Err(EvalError::Invalid(format!(
-                "{} outputs for {} requests",
-                out.len(),
-                batch.len()
-            )));
-        }
+        super::check_outputs(batch, out)?;
         if batch.is_empty() {
             return Ok(());
         }

@@ -187,6 +187,23 @@ fn plan_requests<'a>(
         .collect()
 }
 
+/// An embedding of image `seed`, the two planning robots' states (all `state`) and warm starts
+/// (`warm(dynamics)`).
+fn fixture(
+    cpu: &CpuEvaluator,
+    seed: u64,
+    state: f32,
+    warm: impl Fn(&crate::eval::PackedDynamics) -> Vec<f32>,
+) -> (Vec<f32>, Vec<Vec<f32>>, Vec<Vec<f32>>) {
+    let m = shipped();
+    let img = image(seed);
+    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+    let robots = ["jackal", "car-right-only"].map(|r| &m.robot(r).unwrap().dynamics);
+    let states = robots.iter().map(|d| vec![state; d.state_dim]).collect();
+    let warms = robots.iter().map(|d| warm(d)).collect();
+    (emb, states, warms)
+}
+
 fn check_plans(what: &str, g: &[Plan], c: &[Plan], tol_actions: f32) {
     for (i, (g, c)) in g.iter().zip(c).enumerate() {
         compare(&format!("{what} {i} actions"), &g.actions, &c.actions, tol_actions);
@@ -211,20 +228,9 @@ fn check_plans(what: &str, g: &[Plan], c: &[Plan], tol_actions: f32) {
 #[test]
 fn mppi_plans_agree() {
     let Some((gpu, cpu)) = evaluators() else { return };
-    let m = shipped();
-    let img = image(5);
-    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
-    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| vec![0.1; m.robot(r).unwrap().dynamics.state_dim])
-        .collect();
-    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| {
-            let d = &m.robot(r).unwrap().dynamics;
-            (0..d.horizon * d.action_dim).map(|i| d.action_high[i % d.action_dim] * 0.5).collect()
-        })
-        .collect();
+    let (emb, states, warm) = fixture(&cpu, 5, 0.1, |d| {
+        (0..d.horizon * d.action_dim).map(|i| d.action_high[i % d.action_dim] * 0.5).collect()
+    });
     let reward = Reward::preset(RewardKind::GoalAngle, [-3.0, 5.0]);
     let reqs = plan_requests(&emb, &states, &reward, &warm);
     // Two iterations, so the second samples around a mean the device computed.
@@ -237,20 +243,8 @@ fn mppi_plans_agree() {
 #[test]
 fn cem_plans_agree() {
     let Some((gpu, cpu)) = evaluators() else { return };
-    let m = shipped();
-    let img = image(6);
-    let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
-    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| vec![0.0; m.robot(r).unwrap().dynamics.state_dim])
-        .collect();
-    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| {
-            let d = &m.robot(r).unwrap().dynamics;
-            vec![d.action_high[0]; d.horizon * d.action_dim]
-        })
-        .collect();
+    let (emb, states, warm) =
+        fixture(&cpu, 6, 0.0, |d| vec![d.action_high[0]; d.horizon * d.action_dim]);
     let reward = Reward::preset(RewardKind::GoalHeading, [2.0, 5.0]);
     let reqs = plan_requests(&emb, &states, &reward, &warm);
     // One round: the best of the same uniform samples (same bits on both sides).
