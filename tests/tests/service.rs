@@ -217,6 +217,45 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     s.stop().await.expect("server stops cleanly");
 }
 
+/// A request queued behind a long plan, whose deadline would pass while its own batch runs, is
+/// refused without running (an overloaded server does not spend its time on late answers).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_queued_request_that_would_finish_too_late_is_not_run() {
+    use hint_server::service::DeviceChoice;
+    let config =
+        ServerConfig { device: DeviceChoice::Cpu, max_batch: 1, ..ServerConfig::default() };
+    let s = start(config).await;
+    let mut c = client(&s.url()).await;
+    let mut slow = request("car", 0);
+    slow.mppi = Some(pb::MppiParams { samples: 16_384, iterations: 4, ..Default::default() });
+    // The server learns what such a plan costs (its running mean), and so does the test.
+    let mut took = Duration::ZERO;
+    for _ in 0..3 {
+        let t = std::time::Instant::now();
+        c.plan(slow.clone()).await.unwrap();
+        took = t.elapsed();
+    }
+    // One plan occupies the worker; the next, queued a tenth of a plan later with a deadline of
+    // 1.5 plans, has about 0.6 of a plan left when its turn comes: less than a plan takes.
+    let mut first = c.clone();
+    let running = tokio::spawn({
+        let req = slow.clone();
+        async move { first.plan(req).await }
+    });
+    tokio::time::sleep(took / 10).await;
+    let mut hurried = Client::connect(
+        &s.url(),
+        ClientConfig { timeout: took.mul_f64(1.5), attempts: 1, ..ClientConfig::default() },
+    )
+    .await
+    .unwrap();
+    let (got, msg) = code(hurried.plan(slow).await);
+    assert_eq!(got, Code::DeadlineExceeded, "{msg}");
+    assert!(msg.contains("cannot be met"), "refused by the batcher without running: {msg}");
+    running.await.unwrap().expect("the plan ahead of it is answered");
+    s.stop().await.expect("server stops cleanly");
+}
+
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_refused_at_once_and_admitted_requests_finish() {
     let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..ServerConfig::default() }).await;
