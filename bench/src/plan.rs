@@ -118,7 +118,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     };
     let device = Device::open(args.device).map_err(anyhow::Error::msg)?;
     let software = device.gpu.as_ref().is_some_and(|g| g.is_software());
-    let evaluator = device.evaluator(models.perception.clone()).map_err(anyhow::Error::msg)?;
+    let evaluator = device.evaluator(models.perception.clone());
     let evaluator = &*evaluator;
     let mut times = Vec::with_capacity(args.iterations);
     let mut first_action = Vec::new();

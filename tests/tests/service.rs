@@ -22,6 +22,21 @@ async fn client(url: &str) -> Client {
     .expect("connects")
 }
 
+/// The server's gRPC health status for the planner service.
+async fn health(url: &str) -> i32 {
+    use tonic_health::pb::health_client::HealthClient;
+    let channel =
+        tonic::transport::Endpoint::from_shared(url.to_string()).unwrap().connect().await.unwrap();
+    HealthClient::new(channel)
+        .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
+        .await
+        .unwrap()
+        .into_inner()
+        .status
+}
+
+const SERVING: i32 = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
+
 fn frame(seed: u8) -> Vec<u8> {
     (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 31 + seed as usize * 7) % 256) as u8).collect()
 }
@@ -287,22 +302,15 @@ async fn overload_is_refused_at_once_and_admitted_requests_finish() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_and_reflection_are_served() {
-    use tonic_health::pb::health_client::HealthClient;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::{
         ServerReflectionRequest, server_reflection_request::MessageRequest,
         server_reflection_response::MessageResponse,
     };
     let s = start(ServerConfig::default()).await;
+    assert_eq!(health(&s.url()).await, SERVING);
     let channel =
         tonic::transport::Endpoint::from_shared(s.url()).unwrap().connect().await.unwrap();
-    let mut health = HealthClient::new(channel.clone());
-    let r = health
-        .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
     let mut refl = ServerReflectionClient::new(channel);
     let req = ServerReflectionRequest {
         host: String::new(),
@@ -478,7 +486,6 @@ async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     use hint_server::service::DeviceChoice;
-    use tonic_health::pb::health_client::HealthClient;
     let config = ServerConfig { device: DeviceChoice::Gpu, ..ServerConfig::default() };
     let server = match Server::new(config) {
         Ok(s) => s,
@@ -501,13 +508,6 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     assert_eq!(after.actions.len(), before.actions.len());
     let metrics = hint_server::service::metrics::handle().render();
     assert!(metrics.contains("hint_gpu_fallbacks_total"), "{metrics}");
-    let channel =
-        tonic::transport::Endpoint::from_shared(s.url()).unwrap().connect().await.unwrap();
-    let r = HealthClient::new(channel)
-        .check(tonic_health::pb::HealthCheckRequest { service: "hint.planner.v1.Planner".into() })
-        .await
-        .unwrap()
-        .into_inner();
-    assert_eq!(r.status, tonic_health::pb::health_check_response::ServingStatus::Serving as i32);
+    assert_eq!(health(&s.url()).await, SERVING);
     s.stop().await.expect("server stops cleanly");
 }

@@ -68,21 +68,18 @@ impl Device {
 
     /// An evaluator of `perception` on this device: the GPU one with the CPU behind it, or the CPU
     /// one (also when the GPU was lost before, or the model does not fit the shaders).
-    pub fn evaluator(
-        &self,
-        perception: Arc<PackedPerception>,
-    ) -> Result<Arc<dyn Evaluator>, String> {
+    pub fn evaluator(&self, perception: Arc<PackedPerception>) -> Arc<dyn Evaluator> {
         match &self.gpu {
             Some(ctx) if !ctx.is_lost() => match GpuEvaluator::new(ctx.clone(), perception.clone())
             {
-                Ok(gpu) => Ok(Arc::new(FallbackEvaluator::new(gpu, perception))),
+                Ok(gpu) => Arc::new(FallbackEvaluator::new(gpu, perception)),
                 Err(e) => {
                     tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
                     metrics::counter!("hint_gpu_fallbacks_total").increment(1);
-                    Ok(Arc::new(CpuEvaluator::new(perception)))
+                    Arc::new(CpuEvaluator::new(perception))
                 }
             },
-            _ => Ok(Arc::new(CpuEvaluator::new(perception))),
+            _ => Arc::new(CpuEvaluator::new(perception)),
         }
     }
 }

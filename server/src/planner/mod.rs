@@ -226,6 +226,21 @@ pub(crate) fn integrated<'o>(
     }
 }
 
+/// A HInt plan: whole on the evaluator's device when it can (`device`), else `optimize` over
+/// the integrated objective and [`finish`].
+pub(crate) fn plan_integrated(
+    evaluator: &dyn Evaluator,
+    requests: &[PlanRequest<'_>],
+    device: DevicePlanner<'_>,
+    optimize: impl FnOnce(&[Problem<'_>], &mut Objective<'_>) -> Result<Vec<Optimized>, EvalError>,
+) -> Result<Vec<Plan>, EvalError> {
+    if let Some(plans) = evaluator.plan_on_device(device, requests) {
+        return plans;
+    }
+    let chosen = optimize(&problems(requests), &mut integrated(evaluator, requests))?;
+    finish(evaluator, requests, chosen)
+}
+
 /// Evaluates each chosen sequence once more with the integrated model and makes the plans.
 pub(crate) fn finish(
     evaluator: &dyn Evaluator,

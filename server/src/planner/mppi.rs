@@ -8,8 +8,7 @@ use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, finish, integrated,
-    problems,
+    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, plan_integrated,
 };
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
@@ -166,11 +165,9 @@ impl Planner for Mppi {
         evaluator: &dyn Evaluator,
         requests: &[PlanRequest<'_>],
     ) -> Result<Vec<Plan>, EvalError> {
+        // Checked here too: the device path does not go through `optimize`.
         self.config.check().map_err(EvalError::Invalid)?;
-        if let Some(plans) = evaluator.plan_on_device(DevicePlanner::Mppi(&self.config), requests) {
-            return plans;
-        }
-        let chosen = self.optimize(&problems(requests), &mut integrated(evaluator, requests))?;
-        finish(evaluator, requests, chosen)
+        let device = DevicePlanner::Mppi(&self.config);
+        plan_integrated(evaluator, requests, device, |p, o| self.optimize(p, o))
     }
 }

@@ -75,7 +75,7 @@ impl From<LoadError> for ServerError {
 
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
-    let evaluator = device.evaluator(models.perception.clone()).map_err(ServerError::Config)?;
+    let evaluator = device.evaluator(models.perception.clone());
     Ok(Served { models, evaluator })
 }
 

@@ -21,6 +21,7 @@ pub mod layout;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
+use bytemuck::Zeroable;
 use wgpu::util::DeviceExt;
 
 use super::{
@@ -475,8 +476,6 @@ impl Job {
     }
 }
 
-use bytemuck::Zeroable;
-
 impl GpuEvaluator {
     /// Uploads `perception` to the context's device and builds the pipelines.
     ///
@@ -677,7 +676,6 @@ impl GpuEvaluator {
                 "the GPU evaluator runs at most {MAX_ROUNDS} iterations or rounds per plan, {rounds} asked"
             )));
         }
-        let mut lens = Vec::new();
         for (i, r) in requests.iter().enumerate() {
             let space = ActionSpace::of(r.dynamics);
             let len = space.len();
@@ -713,7 +711,6 @@ impl GpuEvaluator {
                 }
             }
             job.requests.push(info);
-            lens.push(len);
         }
         let n = job.requests.len() as u32;
         let total = job.total as u32;
@@ -755,8 +752,8 @@ impl GpuEvaluator {
         Ok(requests
             .iter()
             .zip(&job.requests)
-            .zip(lens)
-            .map(|((r, info), len)| {
+            .map(|(r, info)| {
+                let len = info.len as usize;
                 let res = info.plan_off as usize + plan_result_offset(len);
                 let actions = slots[res..res + len].to_vec();
                 let pose = res + len;
