@@ -8,6 +8,10 @@ use hint_client::{Client, ClientConfig, image, pb};
 use hint_server::service::{LocalServer, Server, ServerConfig};
 use tonic::Code;
 
+/// The tests of this file run one at a time: several time plans or load the machine, and
+/// deadline decisions must not depend on what a neighbouring test is doing.
+static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
 async fn start(config: ServerConfig) -> LocalServer {
     let server = Server::new(config).expect("server loads the shipped models");
     server.spawn("127.0.0.1:0".parse().unwrap()).await.expect("binds a free port")
@@ -64,6 +68,7 @@ fn code(r: Result<pb::PlanResponse, hint_client::ClientError>) -> (Code, String)
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plan_and_stream_round_trips() {
+    let _serial = SERIAL.lock().await;
     let s = start(ServerConfig::default()).await;
     let mut c = client(&s.url()).await;
     let info = c.list_robots().await.unwrap();
@@ -106,6 +111,7 @@ async fn plan_and_stream_round_trips() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_answered_with_the_field_named() {
+    let _serial = SERIAL.lock().await;
     let s = start(ServerConfig { max_message_bytes: 200_000, ..ServerConfig::default() }).await;
     let mut c = client(&s.url()).await;
     let ok = request("jackal", 2);
@@ -207,6 +213,7 @@ async fn bad_input_is_answered_with_the_field_named() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
+    let _serial = SERIAL.lock().await;
     let s = start(ServerConfig::default()).await;
     let mut c = client(&s.url()).await;
     // A plan of 16384 samples takes tens of milliseconds here; a deadline of 8 ms is far below
@@ -236,6 +243,7 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
 /// refused without running (an overloaded server does not spend its time on late answers).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_queued_request_that_would_finish_too_late_is_not_run() {
+    let _serial = SERIAL.lock().await;
     use hint_server::service::DeviceChoice;
     let config =
         ServerConfig { device: DeviceChoice::Cpu, max_batch: 1, ..ServerConfig::default() };
@@ -243,27 +251,28 @@ async fn a_queued_request_that_would_finish_too_late_is_not_run() {
     let mut c = client(&s.url()).await;
     let mut slow = request("car", 0);
     slow.mppi = Some(pb::MppiParams { samples: 16_384, iterations: 4, ..Default::default() });
-    // The server learns what such a plan costs (its running mean), and so does the test.
-    let mut took = Duration::ZERO;
+    // The server learns what such a plan costs (its running mean of a batch's compute); the
+    // test reads the same cost off the server's timings.
+    let mut plan = Duration::ZERO;
     for _ in 0..3 {
-        let t = std::time::Instant::now();
-        c.plan(slow.clone()).await.unwrap();
-        took = t.elapsed();
+        let t = c.plan(slow.clone()).await.unwrap().timings.unwrap();
+        plan = Duration::from_micros(t.encode_us + t.rollout_us);
     }
+    let mut hurried = Client::connect(
+        &s.url(),
+        ClientConfig { timeout: plan.mul_f64(1.4), attempts: 1, ..ClientConfig::default() },
+    )
+    .await
+    .unwrap();
     // One plan occupies the worker; the next, queued a tenth of a plan later with a deadline of
-    // 1.5 plans, has about 0.6 of a plan left when its turn comes: less than a plan takes.
+    // 1.4 plans, has about half a plan left when its turn comes: less than a plan takes, and
+    // still before its deadline (the window is half a plan either way).
     let mut first = c.clone();
     let running = tokio::spawn({
         let req = slow.clone();
         async move { first.plan(req).await }
     });
-    tokio::time::sleep(took / 10).await;
-    let mut hurried = Client::connect(
-        &s.url(),
-        ClientConfig { timeout: took.mul_f64(1.5), attempts: 1, ..ClientConfig::default() },
-    )
-    .await
-    .unwrap();
+    tokio::time::sleep(plan / 10).await;
     let (got, msg) = code(hurried.plan(slow).await);
     assert_eq!(got, Code::DeadlineExceeded, "{msg}");
     assert!(msg.contains("cannot be met"), "refused by the batcher without running: {msg}");
@@ -273,6 +282,7 @@ async fn a_queued_request_that_would_finish_too_late_is_not_run() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_refused_at_once_and_admitted_requests_finish() {
+    let _serial = SERIAL.lock().await;
     let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..ServerConfig::default() }).await;
     let c = client(&s.url()).await;
     let mut tasks = Vec::new();
@@ -302,6 +312,7 @@ async fn overload_is_refused_at_once_and_admitted_requests_finish() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_and_reflection_are_served() {
+    let _serial = SERIAL.lock().await;
     use tonic_reflection::pb::v1::server_reflection_client::ServerReflectionClient;
     use tonic_reflection::pb::v1::{
         ServerReflectionRequest, server_reflection_request::MessageRequest,
@@ -343,6 +354,7 @@ fn repo_copy() -> tempfile::TempDir {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused() {
+    let _serial = SERIAL.lock().await;
     let repo = repo_copy();
     let s =
         start(ServerConfig { models: repo.path().to_path_buf(), ..ServerConfig::default() }).await;
@@ -389,6 +401,7 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_admitted_requests() {
+    let _serial = SERIAL.lock().await;
     let s = start(ServerConfig::default()).await;
     let c = client(&s.url()).await;
     let mut tasks = Vec::new();
@@ -413,6 +426,7 @@ async fn shutdown_finishes_admitted_requests() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
+    let _serial = SERIAL.lock().await;
     use hint_server::eval::cpu::CpuEvaluator;
     use hint_server::eval::{Evaluator, ImageInput};
     use hint_server::models::PlanModels;
@@ -485,6 +499,7 @@ async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
 /// server serves the next plans on the CPU, counts the fallback and stays SERVING.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
+    let _serial = SERIAL.lock().await;
     use hint_server::service::DeviceChoice;
     let config = ServerConfig { device: DeviceChoice::Gpu, ..ServerConfig::default() };
     let server = match Server::new(config) {
