@@ -85,7 +85,9 @@ struct Request {
     temperature: f32,
     smoothing: f32,
     jitter: f32,
-    pad_f: array<f32, 3>,
+    // radius of the goal region (0: a point goal; see server/src/reward.rs, arrival)
+    goal_radius: f32,
+    pad_f: array<f32, 2>,
     // per MPPI iteration or CEM round: the request's substream seed, low and high halves
     seeds: array<u32, 32>,
 }

@@ -278,15 +278,22 @@ fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, co
     var s_angle = 0.0;
     var s_pose = 0.0;
     var s_track = 0.0;
+    let r2 = r.goal_radius * r.goal_radius;
+    var arrived = false;
     for (var t = 0u; t < H; t++) {
         let px = (*dp)[t * 3u];
         let py = (*dp)[t * 3u + 1u];
         let yaw = (*dp)[t * 3u + 2u];
-        s_coll += (*coll)[t];
-        if (r.w_heading != 0.0) {
+        let newly = !arrived && r.goal_radius > 0.0
+            && (gx - px) * (gx - px) + (gy - py) * (gy - py) <= r2;
+        if (!arrived) {
+            s_coll += (*coll)[t];
+        }
+        arrived = arrived || newly;
+        if (r.w_heading != 0.0 && !arrived) {
             s_heading += abs(wrap_angle(yaw - goal_bearing));
         }
-        if (r.w_angle != 0.0) {
+        if (r.w_angle != 0.0 && !arrived) {
             s_angle += abs(wrap_angle(bearing(gx - px, gy - py) - yaw));
         }
         if (r.w_pose != 0.0) {
@@ -306,7 +313,10 @@ fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, co
         let px = (*dp)[(H - 1u) * 3u];
         let py = (*dp)[(H - 1u) * 3u + 1u];
         let now = sqrt(gx * gx + gy * gy);
-        let then = sqrt((gx - px) * (gx - px) + (gy - py) * (gy - py));
+        var then = sqrt((gx - px) * (gx - px) + (gy - py) * (gy - py));
+        if (arrived) {
+            then = 0.0;
+        }
         total += r.w_progress * (now - then);
     }
     if (r.w_action != 0.0 && r.kind == 0u) {

@@ -129,7 +129,7 @@ async fn measure(
                     robot: robot.name().into(),
                     image: Some(image(img.clone())),
                     state: state.clone(),
-                    goal: Some(pb::Goal { x: 1.0, y: 6.0 }),
+                    goal: Some(pb::Goal { x: 1.0, y: 6.0, radius: 0.0 }),
                     mppi: Some(pb::MppiParams { samples, ..Default::default() }),
                     seed,
                     ..Default::default()

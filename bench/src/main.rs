@@ -4,11 +4,14 @@
 //! dynamics model and the perception head, score, update) on the shipped models with the CPU
 //! evaluator, and runs the same plan in PyTorch with the same weights in the same invocation
 //! (through `$HINT_PYTHON bench/torch_plan.py`, when that interpreter has torch) so the two are
-//! compared side by side. `paper` reproduces the paper's tables through a real server and
+//! compared side by side. `navigate` is the navigation benchmark on dev or test worlds (with
+//! the oracle decomposition of [`oracle`]); `paper` reproduces the paper's tables through a real server and
 //! hint-robot clients; `load` measures how large a fleet one server holds.
 
 mod closed_loop;
 mod load;
+mod navigate;
+mod oracle;
 mod paper;
 mod plan;
 mod throughput;
@@ -29,6 +32,10 @@ enum Command {
     Plan(plan::PlanArgs),
     /// Drive simulated robots in-process (no server) from fixed start poses to goal regions.
     ClosedLoop(closed_loop::ClosedLoopArgs),
+    /// The navigation benchmark: robots x environments x many dev or test worlds, success with
+    /// its 95% interval, collisions, timeouts, SPL, time to goal, plan latency; --decompose adds
+    /// the oracle rows (ground-truth perception, true dynamics, both).
+    Navigate(navigate::NavigateArgs),
     /// Plans per second through a real server, batching off and on, side by side.
     Throughput(throughput::ThroughputArgs),
     /// The paper's experiments (dynamics variants, new platforms, data sources) through a real
@@ -51,6 +58,7 @@ fn main() -> anyhow::Result<()> {
     match Cli::parse().command {
         Command::Plan(args) => plan::run(args),
         Command::ClosedLoop(args) => closed_loop::run(args),
+        Command::Navigate(args) => navigate::run(args),
         Command::Throughput(args) => throughput::run(args),
         Command::Paper(args) => paper::run(args),
         Command::Load(args) => load::run(args),

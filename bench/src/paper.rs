@@ -1,7 +1,7 @@
 //! `hint-bench paper`: the paper's three experiments through the product itself. For each table
 //! a real `hint-server` is started (in this process, on a loopback port, with the model
 //! repository the table needs) and the `hint-robot` binary drives every cell of the table as one
-//! mixed fleet through it, from fixed start poses with fixed seeds (5 start poses x 5 trials by
+//! mixed fleet through it, from fixed start poses with fixed seeds (5 test worlds x 5 start poses by
 //! default). The JSON holds per table a map from method or data mix to robot or environment ->
 //! success rate, the trial count, the paper's numbers beside ours, and where the top-down plot of
 //! each cell's median episode is.
@@ -28,15 +28,19 @@ pub struct PaperArgs {
         default_value = "dynamics-variants,new-platforms,data-sources"
     )]
     tables: Vec<String>,
-    /// Start poses per cell (fixed by --world-seed).
+    /// Start poses per world and cell (fixed by the world seed).
     #[arg(long, default_value_t = 5)]
     starts: usize,
     /// Trials per start pose (each with other plan seeds and actuation noise).
-    #[arg(long, default_value_t = 5)]
-    trials: usize,
-    /// World seed of the fixed start poses and goals.
     #[arg(long, default_value_t = 1)]
+    trials: usize,
+    /// Seed of the first world (default: the first test world, hint_sim::split; results are
+    /// reported on test worlds, which no dataset and no tuning decision came from).
+    #[arg(long, default_value_t = 2_000_000)]
     world_seed: u64,
+    /// Worlds per cell (seeds WORLD_SEED, WORLD_SEED+1, ...).
+    #[arg(long, default_value_t = 5)]
+    worlds: u64,
     /// Samples per plan (0: the server's default, 4096).
     #[arg(long, default_value_t = 0)]
     samples: u32,
@@ -171,6 +175,7 @@ fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<Value> {
         .args(["--server", &local.url(), "--fleet", &fleet.join(",")])
         .args(["--episodes", &args.starts.to_string(), "--trials", &args.trials.to_string()])
         .args(["--world-seed", &args.world_seed.to_string()])
+        .args(["--worlds", &args.worlds.to_string()])
         .args(["--samples", &args.samples.to_string(), "--timeout-ms", "30000"])
         .arg("--png")
         .arg(&run.png_dir)
@@ -189,8 +194,8 @@ fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<Value> {
 /// # Errors
 /// A missing binary or model, a server that does not start, a failed fleet run.
 pub fn run(args: PaperArgs) -> anyhow::Result<()> {
-    if args.starts == 0 || args.trials == 0 {
-        bail!("--starts and --trials must be at least 1");
+    if args.starts == 0 || args.trials == 0 || args.worlds == 0 {
+        bail!("--starts, --trials and --worlds must be at least 1");
     }
     if args.replot {
         let path = args.out.join("paper.json");
@@ -267,7 +272,7 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
             "{}: {} cell(s) x {} episodes through one server ...",
             run.label,
             run.cells.len(),
-            args.starts * args.trials
+            args.worlds as usize * args.starts * args.trials
         );
         let result = drive(&args, &bin, run)?;
         eprintln!("{}: done in {:.0} s", run.label, t0.elapsed().as_secs_f64());
@@ -299,7 +304,7 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
             }));
         }
     }
-    let trials = args.starts * args.trials;
+    let trials = args.worlds as usize * args.starts * args.trials;
     // Tables not run this time are kept from an earlier paper.json in --out.
     let earlier: Option<Value> = std::fs::read(args.out.join("paper.json"))
         .ok()
@@ -331,11 +336,16 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         "starts": args.starts,
         "trials_per_start": args.trials,
         "world_seed": args.world_seed,
+        "worlds": args.worlds,
         "planner_hint": "hint-mppi",
         "cells": details,
         "command": format!(
-            "hint-bench paper --starts {} --trials {} --world-seed {} --out {}",
-            args.starts, args.trials, args.world_seed, args.out.display()
+            "hint-bench paper --starts {} --trials {} --world-seed {} --worlds {} --out {}",
+            args.starts,
+            args.trials,
+            args.world_seed,
+            args.worlds,
+            args.out.display()
         ),
     });
     std::fs::create_dir_all(&args.out)?;

@@ -65,7 +65,7 @@ async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serd
                     robot: robot.into(),
                     image: Some(image(img.clone())),
                     state: vec![0.0; state_dim(robot)],
-                    goal: Some(pb::Goal { x: 0.0, y: 5.0 }),
+                    goal: Some(pb::Goal { x: 0.0, y: 5.0, radius: 0.0 }),
                     mppi: Some(pb::MppiParams { samples, ..Default::default() }),
                     seed,
                     ..Default::default()

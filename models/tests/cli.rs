@@ -55,6 +55,7 @@ fn train_eval_round_trip_and_refusals() {
             steps,
             seed: 3,
             policy: hint_sim::Policy::Uniform,
+            worlds: 1,
         };
         let out = data.join(robot);
         let mut w =

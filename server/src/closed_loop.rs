@@ -32,7 +32,7 @@ impl PlanSource for LocalPlanner {
         let stacked = self.evaluator.perception().in_channels == 6;
         let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
         let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
-        let reward = Reward::preset(self.reward, obs.goal);
+        let reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
         let req = PlanRequest {
             embedding: &embedding,
             dynamics: &self.dynamics,

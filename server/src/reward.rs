@@ -16,6 +16,14 @@
 //!     - track     * sum_h |dp_h - target_h|^2                  (hierarchy baseline, 2nd stage)
 //! ```
 //!
+//! **Arrival.** With a goal region (`goal_radius > 0`) a sequence whose predicted pose enters
+//! the region at step `h*` has arrived: the episode ends there, so what would come after does
+//! not count. From `h*` on the heading and angle terms are 0, the collision term counts up to
+//! and including `h*` (the probability of having hit something on the way in), and the progress
+//! term counts the whole distance `|g|`. Without this the angle to the goal turns to ~180° once a
+//! sequence passes through the region, and robots that cannot stop (the drones, the cars)
+//! prefer to circle just outside it. Pose, action and track terms are unchanged.
+//!
 //! The paper's robots drive at a set speed, so its rewards need no progress term; ours choose
 //! their speed (Jackal, Kobuki), and a reward that only penalises speed and angle would be best
 //! served by standing still. `progress` is our addition for that, off in the car preset.
@@ -29,6 +37,8 @@ pub struct Reward {
     pub collision: f32,
     /// Goal position in the robot's frame now, `[x (left), y (forward)]` metres.
     pub goal: [f32; 2],
+    /// Radius of the goal region around `goal`, metres; 0 for a point goal (no arrival).
+    pub goal_radius: f32,
     /// Weight of the heading error to the goal's bearing.
     pub heading: f32,
     /// Weight of the angle between the predicted heading and the direction to the goal.
@@ -50,6 +60,7 @@ impl Default for Reward {
         Self {
             collision: 1.0,
             goal: [0.0, 0.0],
+            goal_radius: 0.0,
             heading: 0.0,
             angle: 0.0,
             progress: 0.0,
@@ -97,6 +108,12 @@ impl Reward {
         }
     }
 
+    /// The same reward with a goal region of `radius` metres around the goal.
+    pub fn with_goal_radius(mut self, radius: f32) -> Self {
+        self.goal_radius = radius;
+        self
+    }
+
     /// A tracking objective: only the squared distance to `target` (`[H][3]`).
     pub fn track(target: Vec<f32>) -> Self {
         Self { collision: 0.0, track: 1.0, target, ..Self::default() }
@@ -122,11 +139,15 @@ impl Reward {
             ("track", self.track),
             ("goal.x", self.goal[0]),
             ("goal.y", self.goal[1]),
+            ("goal.radius", self.goal_radius),
         ];
         for (name, v) in fields {
             if !v.is_finite() {
                 return Err(format!("reward.{name} is not finite"));
             }
+        }
+        if self.goal_radius < 0.0 {
+            return Err(format!("reward.goal.radius is {}, must be at least 0", self.goal_radius));
         }
         if self.track != 0.0 && self.target.len() != horizon * 3 {
             return Err(format!(

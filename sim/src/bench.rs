@@ -66,6 +66,7 @@ pub fn run(frames: usize, steps: u64) -> anyhow::Result<BenchReport> {
         steps,
         seed: 3,
         policy: Policy::Correlated,
+        worlds: 1,
     };
     let start = Instant::now();
     let mut writer = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;

@@ -12,7 +12,12 @@ use rand::SeedableRng;
 use rand_pcg::Pcg64;
 use serde::Serialize;
 
+use crate::dataset::Step;
+use crate::nav::DistanceField;
 use crate::{Camera, EnvKind, Pose, RobotKind, RobotSim, Vec2, World};
+
+/// Radius of the goal region of [`Scenario::fixed`], metres.
+pub const GOAL_RADIUS: f32 = 1.0;
 
 /// One episode's setting.
 #[derive(Clone, Debug)]
@@ -29,11 +34,15 @@ pub struct Scenario {
     pub goal_radius: f32,
     /// Control steps before the episode counts as failed.
     pub max_steps: usize,
+    /// Length of the shortest collision-free path from the start to the goal region, metres
+    /// ([`crate::nav::DistanceField`]; the "shortest path" of SPL).
+    pub shortest: f32,
 }
 
 impl Scenario {
     /// `count` fixed scenarios in world `(env, world_seed)`: start poses with clearance, each with
-    /// a free goal 6-10 m away; the same arguments always give the same scenarios.
+    /// a free goal 6-10 m away that a collision-free path reaches; the same arguments always
+    /// give the same scenarios.
     pub fn fixed(env: EnvKind, world_seed: u64, robot: RobotKind, count: usize) -> Vec<Scenario> {
         let world = Arc::new(World::generate(env, world_seed));
         let spec = robot.spec();
@@ -49,6 +58,18 @@ impl Scenario {
             if !(6.0..=10.0).contains(&d) {
                 continue;
             }
+            let field = DistanceField::to_goal(
+                &world,
+                goal,
+                GOAL_RADIUS,
+                spec.footprint_radius,
+                spec.collides_above,
+                0.1,
+            );
+            let shortest = field.at(start.position());
+            if !shortest.is_finite() {
+                continue;
+            }
             // Time to cover the distance at 0.5 m/s on average: the slowest robot (kobuki) tops at 0.5.
             let max_steps = (d / (0.5 * spec.dt)).ceil() as usize;
             out.push(Scenario {
@@ -56,8 +77,9 @@ impl Scenario {
                 robot,
                 start,
                 goal,
-                goal_radius: 1.0,
+                goal_radius: GOAL_RADIUS,
                 max_steps,
+                shortest,
             });
         }
         out
@@ -75,10 +97,15 @@ pub struct Observation<'a> {
     pub state: &'a [f32],
     /// Goal centre in the robot's frame (x left, y forward), metres.
     pub goal: [f32; 2],
+    /// Radius of the goal region, metres.
+    pub goal_radius: f32,
     /// The previous plan, if any.
     pub warm_start: Option<&'a [f32]>,
     /// Seed for this step's plan.
     pub seed: u64,
+    /// Ground-truth pose in the world: privileged, for diagnosis only (the oracle evaluators of
+    /// `hint-bench navigate`); a planner of a real robot never has it.
+    pub pose: Pose,
 }
 
 /// A planner's answer.
@@ -114,8 +141,45 @@ pub struct Episode {
     pub plan_ms: Vec<f64>,
     /// Distance to the goal centre at the end, metres.
     pub final_distance: f32,
+    /// Length of the path driven, metres.
+    pub path_length: f32,
     /// Poses after each step (start included).
     pub path: Vec<Pose>,
+}
+
+/// The median episode of a cell: ranked by final distance to the goal, then by steps.
+pub fn median_episode(episodes: &[Episode]) -> usize {
+    let mut order: Vec<usize> = (0..episodes.len()).collect();
+    order.sort_by(|&a, &b| {
+        let (ea, eb) = (&episodes[a], &episodes[b]);
+        ea.final_distance.total_cmp(&eb.final_distance).then(ea.steps.cmp(&eb.steps))
+    });
+    order.get(order.len() / 2).copied().unwrap_or(0)
+}
+
+/// A top-down picture of an episode: the world, the goal region (green), the path (blue on
+/// success, red on failure) and the robot at its start with its field of view.
+pub fn draw_episode(s: &Scenario, e: &Episode) -> crate::viz::Canvas {
+    use crate::viz::{draw_path, draw_robot, draw_world};
+    let (mut canvas, proj) = draw_world(&s.world, 600);
+    let goal = proj.to_px(s.goal);
+    let r = s.goal_radius * proj.scale;
+    for k in 0..64 {
+        let (a0, a1) = (
+            k as f32 / 64.0 * std::f32::consts::TAU,
+            (k + 1) as f32 / 64.0 * std::f32::consts::TAU,
+        );
+        canvas.line(
+            (goal.0 + r * a0.cos(), goal.1 + r * a0.sin()),
+            (goal.0 + r * a1.cos(), goal.1 + r * a1.sin()),
+            [40, 200, 60],
+            2,
+        );
+    }
+    let colour = if e.success { [30, 120, 255] } else { [230, 40, 40] };
+    draw_path(&mut canvas, &proj, &e.path, colour);
+    draw_robot(&mut canvas, &proj, &s.robot.spec(), s.start, [255, 200, 0]);
+    canvas
 }
 
 /// Runs one episode; `seed` seeds the plans.
@@ -126,6 +190,28 @@ pub fn run_episode(
     s: &Scenario,
     source: &mut dyn PlanSource,
     seed: u64,
+) -> Result<Episode, String> {
+    run_episode_recorded(s, source, seed, 0.0, &mut |_| Ok(()))
+}
+
+/// How an on-policy episode is logged: like a robot's own log, one dataset row per control
+/// step (see [`crate::dataset::Step`]), the executed action and its pose change, the collision
+/// the robot experienced, and a last row (`done`, zero action) when the episode ends.
+pub type Recorder<'a> = dyn FnMut(&Step) -> Result<(), String> + 'a;
+
+/// [`run_episode`] with exploration and logging, for on-policy data: each executed action is
+/// the plan's first action plus Gaussian noise of `explore` x half the action range (clipped to
+/// the bounds), and every step is handed to `record` as a dataset row (episode index 0; the
+/// caller renumbers). The labels are what the robot experienced: nothing privileged.
+///
+/// # Errors
+/// The planner's or the recorder's message.
+pub fn run_episode_recorded(
+    s: &Scenario,
+    source: &mut dyn PlanSource,
+    seed: u64,
+    explore: f32,
+    record: &mut Recorder<'_>,
 ) -> Result<Episode, String> {
     let spec = s.robot.spec();
     let camera = Camera::new(spec.camera);
@@ -143,6 +229,7 @@ pub fn run_episode(
         sim_time_s: 0.0,
         plan_ms: Vec::new(),
         final_distance: 0.0,
+        path_length: 0.0,
         path: vec![sim.pose],
     };
     let reached = |p: Pose| (p.position() - s.goal).norm() <= s.goal_radius;
@@ -154,13 +241,34 @@ pub fn run_episode(
             previous: &previous,
             state: &state,
             goal: [rel.x, rel.y],
+            goal_radius: s.goal_radius,
             warm_start: warm.as_deref(),
             seed: seed.wrapping_add(ep.steps as u64 * 0x9e37),
+            pose: sim.pose,
         };
         let t0 = Instant::now();
         let reply = source.plan(&obs)?;
         ep.plan_ms.push(t0.elapsed().as_secs_f64() * 1e3);
-        let action = spec.clip_action(&reply.first_action);
+        let mut action = spec.clip_action(&reply.first_action);
+        if explore > 0.0 {
+            for (i, a) in action.iter_mut().enumerate() {
+                let half = 0.5 * (spec.action_high[i] - spec.action_low[i]);
+                *a += explore * half * crate::robot::gauss(&mut rng);
+            }
+            action = spec.clip_action(&action);
+        }
+        let before = sim.measured;
+        let mut row = Step {
+            episode: 0,
+            step: ep.steps as u32,
+            image: image.clone(),
+            state: state.clone(),
+            action: action.clone(),
+            pose: before,
+            pose_change: Pose::default(),
+            collision: false,
+            done: false,
+        };
         let path = sim.step(&action, &mut rng);
         ep.steps += 1;
         ep.sim_time_s += spec.dt;
@@ -177,15 +285,30 @@ pub fn run_episode(
             }
         }
         ep.path.push(sim.pose);
+        row.pose_change = before.relative(sim.measured);
+        record(&row)?;
+        std::mem::swap(&mut image, &mut previous);
+        camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
         if ep.collided {
             break;
         }
-        std::mem::swap(&mut image, &mut previous);
-        camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
         warm = Some(reply.plan);
     }
+    // The last row: where the episode ended (in collision, at the goal, or out of time).
+    record(&Step {
+        episode: 0,
+        step: ep.steps as u32,
+        image: image.clone(),
+        state: sim.state(),
+        action: vec![0.0; spec.action_dim()],
+        pose: sim.measured,
+        pose_change: Pose::default(),
+        collision: ep.collided,
+        done: true,
+    })?;
     ep.success = !ep.collided && reached(sim.pose);
     ep.final_distance = (sim.pose.position() - s.goal).norm();
+    ep.path_length = ep.path.windows(2).map(|w| (w[1].position() - w[0].position()).norm()).sum();
     Ok(ep)
 }
 
@@ -211,6 +334,7 @@ mod tests {
             goal,
             goal_radius: 0.5,
             max_steps,
+            shortest: 0.0,
         }
     }
 
@@ -223,6 +347,7 @@ mod tests {
         assert_eq!(ep.steps, 10);
         assert_eq!(ep.plan_ms.len(), 10);
         assert!((ep.sim_time_s - 2.5).abs() < 1e-4);
+        assert!((ep.path_length - 3.75).abs() < 1e-3, "{}", ep.path_length);
     }
 
     #[test]
@@ -232,6 +357,29 @@ mod tests {
         assert!(ep.collided && !ep.success, "{ep:?}");
         let last = *ep.path.last().unwrap();
         assert!(last.y < 3.0 - 0.25 + 1e-3 && last.y > 2.4, "stopped where it touched: {last:?}");
+    }
+
+    #[test]
+    fn a_recorded_episode_is_a_valid_log_of_what_happened() {
+        let s = scenario(World::empty(EnvKind::Room, 3.0), Vec2::new(0.0, 10.0), 40);
+        let mut rows = Vec::new();
+        let ep = run_episode_recorded(&s, &mut Constant(vec![0.0]), 1, 0.3, &mut |r| {
+            rows.push(r.clone());
+            Ok(())
+        })
+        .unwrap();
+        assert!(ep.collided);
+        assert_eq!(rows.len(), ep.steps + 1);
+        let last = rows.last().unwrap();
+        assert!(last.done && last.collision && last.action == vec![0.0]);
+        assert!(rows[..ep.steps].iter().all(|r| !r.done && !r.collision));
+        // Exploration noise moved the executed actions off the plan's 0.
+        assert!(rows[..ep.steps].iter().any(|r| r.action[0] != 0.0));
+        // Pose changes chain the recorded poses.
+        for w in rows.windows(2) {
+            let next = w[0].pose.compose(w[0].pose_change);
+            assert!((next.position() - w[1].pose.position()).norm() < 1e-4);
+        }
     }
 
     #[test]
@@ -250,6 +398,12 @@ mod tests {
             assert_eq!((x.start, x.goal), (y.start, y.goal));
             let d = (x.goal - x.start.position()).norm();
             assert!((6.0..=10.0).contains(&d));
+            // The geodesic is at least the straight line to the region's edge.
+            assert!(
+                x.shortest >= d - x.goal_radius - 0.2 && x.shortest.is_finite(),
+                "{} {d}",
+                x.shortest
+            );
         }
     }
 }

@@ -1,6 +1,8 @@
 //! Data collection: a robot wanders a world under a random-walk policy, the camera records
 //! what it sees, and every step becomes a dataset row. After a collision the episode ends and
-//! the robot is put back at a random free pose.
+//! the robot is put back at a random free pose. A collection may span many worlds
+//! ([`CollectConfig::worlds`]): the steps are shared equally between world seeds `seed,
+//! seed + 1, ..`, and the episode running when a world's share is used up ends there.
 //!
 //! Row `t` holds the image, state and (odometry) pose at `t`, whether the robot is in
 //! collision at `t`, and the action executed from `t` with the pose change it caused. A
@@ -130,10 +132,12 @@ pub struct CollectConfig {
     pub env: EnvKind,
     /// Steps (rows) to record.
     pub steps: u64,
-    /// Seed of the world and of everything random in the collection.
+    /// Seed of the (first) world and of everything random in the collection.
     pub seed: u64,
     /// Action source.
     pub policy: Policy,
+    /// Worlds to spread the steps over (seeds `seed .. seed + worlds`); at least 1.
+    pub worlds: u64,
 }
 
 impl CollectConfig {
@@ -152,6 +156,7 @@ impl CollectConfig {
             state_names: spec.state_names.iter().map(|s| s.to_string()).collect(),
             policy: self.policy.name().to_string(),
             seed: Some(self.seed),
+            worlds: (self.worlds > 1).then_some(self.worlds),
             created_by: format!("hint-sim {}", env!("CARGO_PKG_VERSION")),
         }
     }
@@ -169,6 +174,8 @@ pub struct Collector {
     episode: u32,
     step_in_episode: u32,
     in_collision: bool,
+    /// Index of the current world (`seed + world_index`).
+    world_index: u64,
 }
 
 impl Collector {
@@ -189,7 +196,15 @@ impl Collector {
             episode: 0,
             step_in_episode: 0,
             in_collision: false,
+            world_index: 0,
         }
+    }
+
+    /// Whether the current world's share of the steps is used up (more worlds to come).
+    fn world_done(&self) -> bool {
+        let worlds = self.config.worlds.max(1);
+        self.world_index + 1 < worlds
+            && self.emitted + 1 >= (self.world_index + 1) * self.config.steps / worlds
     }
 
     /// The world being collected in.
@@ -216,7 +231,7 @@ impl Collector {
         step.pose = self.robot.measured;
         step.collision = self.in_collision;
         let a_dim = self.robot.spec().action_dim();
-        if self.in_collision || last_row {
+        if self.in_collision || last_row || self.world_done() {
             step.action = vec![0.0; a_dim];
             step.pose_change = Pose::default();
             step.done = true;
@@ -245,6 +260,10 @@ impl Collector {
     }
 
     fn start_episode(&mut self) {
+        if self.world_done() {
+            self.world_index += 1;
+            self.world = World::generate(self.config.env, self.config.seed + self.world_index);
+        }
         let spec = self.robot.spec().clone();
         let pose =
             self.world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut self.rng);
@@ -269,7 +288,7 @@ mod tests {
     use super::*;
 
     fn config(robot: RobotKind, env: EnvKind, seed: u64) -> CollectConfig {
-        CollectConfig { robot, env, steps: 400, seed, policy: Policy::Correlated }
+        CollectConfig { robot, env, steps: 400, seed, policy: Policy::Correlated, worlds: 1 }
     }
 
     #[test]
@@ -307,11 +326,44 @@ mod tests {
     }
 
     #[test]
+    fn many_worlds_share_the_steps_and_end_episodes_at_each_switch() {
+        let c =
+            CollectConfig { steps: 900, worlds: 3, ..config(RobotKind::Jackal, EnvKind::Urban, 7) };
+        let mut collector = Collector::new(c.clone());
+        let mut seeds = Vec::new();
+        let mut step = Step::default();
+        let mut rows = 0;
+        while collector.next_into(&mut step) {
+            rows += 1;
+            if seeds.last() != Some(&collector.world().seed) {
+                seeds.push(collector.world().seed);
+            }
+            if rows == 300 || rows == 600 {
+                assert!(step.done, "row {rows} ends the episode of its world");
+            }
+        }
+        assert_eq!(rows, 900);
+        assert_eq!(seeds, vec![7, 8, 9]);
+        // One world's share is the same data as a one-world collection of that world up to the
+        // switch.
+        let one: Vec<Step> = Collector::new(config(RobotKind::Jackal, EnvKind::Urban, 7)).collect();
+        let many: Vec<Step> = Collector::new(c).take(250).collect();
+        assert_eq!(one[..250], many[..]);
+    }
+
+    #[test]
     fn actions_within_bounds_for_every_robot() {
         for robot in RobotKind::ALL {
             let spec = robot.spec();
             for policy in [Policy::Correlated, Policy::Uniform] {
-                let c = CollectConfig { robot, env: EnvKind::Office, steps: 200, seed: 2, policy };
+                let c = CollectConfig {
+                    robot,
+                    env: EnvKind::Office,
+                    steps: 200,
+                    seed: 2,
+                    policy,
+                    worlds: 1,
+                };
                 for s in Collector::new(c) {
                     assert_eq!(s.state.len(), spec.state_dim());
                     if s.done {

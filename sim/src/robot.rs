@@ -297,6 +297,16 @@ impl RobotSim {
         Self { spec: kind.spec(), pose, measured: pose, internal: [0.0; 3], bob_phase: 0.0 }
     }
 
+    /// A robot of `kind` at `pose` with internal state `state` (the layout of
+    /// [`RobotSpec::state_names`]; missing values are 0). The oracle dynamics of
+    /// `hint-bench navigate` roll sampled actions out through this.
+    pub fn with_state(kind: RobotKind, pose: Pose, state: &[f32]) -> Self {
+        let mut sim = Self::new(kind, pose);
+        let n = sim.spec.state_dim().min(state.len());
+        sim.internal[..n].copy_from_slice(&state[..n]);
+        sim
+    }
+
     /// The kind's constants.
     pub fn spec(&self) -> &RobotSpec {
         &self.spec
@@ -447,6 +457,22 @@ mod tests {
         (a.x - b.x).abs() < 1e-5
             && (a.y - b.y).abs() < 1e-5
             && wrap_angle(a.yaw - b.yaw).abs() < 1e-5
+    }
+
+    #[test]
+    fn with_state_continues_a_robot_from_its_state() {
+        for kind in [RobotKind::CarLag, RobotKind::Jackal, RobotKind::DroneFast] {
+            let spec = kind.spec();
+            let mut a = RobotSim::new(kind, Pose::default());
+            let action: Vec<f32> = spec.action_high.clone();
+            for _ in 0..3 {
+                a.step(&action, &mut rng());
+            }
+            let mut b = RobotSim::with_state(kind, a.pose, &a.state());
+            assert_eq!(b.state(), a.state());
+            let (pa, pb) = (a.step(&action, &mut rng()), b.step(&action, &mut rng()));
+            assert!(close(*pa.last().unwrap(), *pb.last().unwrap()), "{kind}");
+        }
     }
 
     #[test]

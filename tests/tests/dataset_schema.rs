@@ -21,6 +21,7 @@ fn documented_schema_is_what_is_on_disk() -> anyhow::Result<()> {
         steps: 500,
         seed: 1,
         policy: Policy::Uniform,
+        worlds: 1,
     };
     let mut w = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
     for s in Collector::new(config) {

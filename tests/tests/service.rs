@@ -51,7 +51,7 @@ fn request(robot: &str, state_dim: usize) -> pb::PlanRequest {
         robot: robot.into(),
         image: Some(image(frame(1))),
         state: vec![0.1; state_dim],
-        goal: Some(pb::Goal { x: -1.0, y: 5.0 }),
+        goal: Some(pb::Goal { x: -1.0, y: 5.0, radius: 0.0 }),
         mppi: Some(pb::MppiParams { samples: 256, ..Default::default() }),
         seed: 3,
         request_id: format!("req-{robot}"),
@@ -141,7 +141,10 @@ async fn bad_input_is_answered_with_the_field_named() {
             "state has 1 values",
         ),
         (
-            pb::PlanRequest { goal: Some(pb::Goal { x: f32::INFINITY, y: 0.0 }), ..ok.clone() },
+            pb::PlanRequest {
+                goal: Some(pb::Goal { x: f32::INFINITY, y: 0.0, radius: 0.0 }),
+                ..ok.clone()
+            },
             Code::InvalidArgument,
             "goal[0] is not finite",
         ),

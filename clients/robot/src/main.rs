@@ -2,7 +2,9 @@
 //! whole mixed fleet at once. Each robot renders its camera, sends a Plan request with its own
 //! robot id (so the server uses its dynamics model), executes the first action and repeats, from
 //! fixed start poses to a goal region; per robot it prints success, collisions and plan latency
-//! (round trip, as the robot sees it).
+//! (round trip, as the robot sees it). With `--record DIR` each robot also logs its drive as
+//! a dataset (`DIR/<robot>-<env>`), as a real fleet logs on-policy data for the next round of
+//! training; `--explore` adds exploration noise to the executed actions.
 
 use std::path::PathBuf;
 use std::time::Duration;
@@ -10,8 +12,12 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Parser;
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_sim::closed_loop::{Episode, Observation, PlanReply, PlanSource, Scenario, run_episode};
-use hint_sim::{EnvKind, RobotKind};
+use hint_sim::closed_loop::{
+    Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
+    run_episode_recorded,
+};
+use hint_sim::dataset::{DatasetMeta, DatasetWriter, SCHEMA_VERSION, WriteOptions};
+use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use serde::Serialize;
 
 /// Drive simulated robots through a hint-server.
@@ -27,7 +33,7 @@ struct Args {
     /// Environment family.
     #[arg(long, default_value = "urban")]
     env: String,
-    /// Start poses per robot (fixed by --world-seed).
+    /// Start poses per robot and world (fixed by the world seed).
     #[arg(long, default_value_t = 3)]
     episodes: usize,
     /// Trials from each start pose (trial t plans with seeds offset by 1000 t, and the
@@ -41,9 +47,14 @@ struct Args {
     /// `car-right-only:room,jackal-limited:urban,drone-fast:urban`.
     #[arg(long)]
     fleet: Option<String>,
-    /// World seed of the fixed scenarios.
-    #[arg(long, default_value_t = 1)]
+    /// Seed of the first world of the fixed scenarios. The default is the first test world
+    /// (hint_sim::split: training worlds 0..1e6 hold the datasets, dev worlds 1e6..2e6 are
+    /// for tuning, test worlds 2e6..3e6 for reporting).
+    #[arg(long, default_value_t = 2_000_000)]
     world_seed: u64,
+    /// Worlds to drive in (seeds WORLD_SEED, WORLD_SEED+1, ...), --episodes start poses each.
+    #[arg(long, default_value_t = 1)]
+    worlds: u64,
     /// Samples per plan (0: the server's default, 4096).
     #[arg(long, default_value_t = 0)]
     samples: u32,
@@ -57,6 +68,14 @@ struct Args {
     /// then steps), named `<robot>-<env>-<planner>-median.png`.
     #[arg(long, requires = "png")]
     png_median: bool,
+    /// Log every robot's drive as a dataset in DIR/<robot>-<env> (on-policy training data;
+    /// only in training worlds, seeds below 1,000,000).
+    #[arg(long)]
+    record: Option<PathBuf>,
+    /// Exploration noise added to each executed action, as a fraction of half the action
+    /// range (Gaussian, clipped to the bounds); for --record.
+    #[arg(long, default_value_t = 0.0)]
+    explore: f32,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -116,7 +135,7 @@ impl PlanSource for GrpcPlanner {
             image: Some(image(obs.image.to_vec())),
             previous_image: self.stack_previous.then(|| image(obs.previous.to_vec())),
             state: obs.state.to_vec(),
-            goal: Some(pb::Goal { x: obs.goal[0], y: obs.goal[1] }),
+            goal: Some(pb::Goal { x: obs.goal[0], y: obs.goal[1], radius: obs.goal_radius }),
             planner: self.planner as i32,
             mppi: Some(pb::MppiParams { samples: self.samples, ..Default::default() }),
             warm_start: obs.warm_start.map(<[f32]>::to_vec).unwrap_or_default(),
@@ -160,16 +179,6 @@ struct RobotResult {
     runs: Vec<Run>,
 }
 
-/// The median episode: ranked by final distance to the goal, then by steps.
-fn median_episode(episodes: &[Episode]) -> usize {
-    let mut order: Vec<usize> = (0..episodes.len()).collect();
-    order.sort_by(|&a, &b| {
-        let (ea, eb) = (&episodes[a], &episodes[b]);
-        ea.final_distance.total_cmp(&eb.final_distance).then(ea.steps.cmp(&eb.steps))
-    });
-    order.get(order.len() / 2).copied().unwrap_or(0)
-}
-
 fn percentile(sorted: &[f64], q: f64) -> f64 {
     if sorted.is_empty() {
         return f64::NAN;
@@ -208,6 +217,38 @@ fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotResult {
     }
 }
 
+/// One robot's on-policy log.
+struct Log {
+    writer: DatasetWriter,
+    episode: u32,
+}
+
+impl Log {
+    fn create(dir: &std::path::Path, m: &Member, a: &Args) -> anyhow::Result<Self> {
+        let spec = m.robot.spec();
+        let meta = DatasetMeta {
+            schema_version: SCHEMA_VERSION,
+            robot: m.robot.name().into(),
+            env: m.env.name().into(),
+            dt: spec.dt,
+            image_shape: [hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS],
+            action_names: spec.action_names.iter().map(|s| s.to_string()).collect(),
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+            state_names: spec.state_names.iter().map(|s| s.to_string()).collect(),
+            policy: format!("on-policy {} (explore {})", m.planner_name, a.explore),
+            seed: Some(a.world_seed),
+            worlds: (a.worlds > 1).then_some(a.worlds),
+            created_by: format!("hint-robot {}", env!("CARGO_PKG_VERSION")),
+        };
+        let out = dir.join(format!("{}-{}", m.robot.name(), m.env.name()));
+        let options = WriteOptions { force: true, ..WriteOptions::default() };
+        let writer = DatasetWriter::create(&out, meta, options)
+            .with_context(|| format!("creating the log {}", out.display()))?;
+        Ok(Self { writer, episode: 0 })
+    }
+}
+
 fn save_png(
     dir: &std::path::Path,
     m: &Member,
@@ -215,36 +256,33 @@ fn save_png(
     s: &Scenario,
     e: &Episode,
 ) -> anyhow::Result<()> {
-    use hint_sim::viz::{draw_path, draw_robot, draw_world};
-    let (mut canvas, proj) = draw_world(&s.world, 600);
-    let spec = m.robot.spec();
-    let goal = proj.to_px(s.goal);
-    let r = s.goal_radius * proj.scale;
-    for k in 0..64 {
-        let (a0, a1) = (
-            k as f32 / 64.0 * std::f32::consts::TAU,
-            (k + 1) as f32 / 64.0 * std::f32::consts::TAU,
-        );
-        canvas.line(
-            (goal.0 + r * a0.cos(), goal.1 + r * a0.sin()),
-            (goal.0 + r * a1.cos(), goal.1 + r * a1.sin()),
-            [40, 200, 60],
-            2,
-        );
-    }
-    let colour = if e.success { [30, 120, 255] } else { [230, 40, 40] };
-    draw_path(&mut canvas, &proj, &e.path, colour);
-    draw_robot(&mut canvas, &proj, &spec, s.start, [255, 200, 0]);
     let path =
         dir.join(format!("{}-{}-{}-{name}.png", m.robot.name(), m.env.name(), m.planner_name));
-    canvas.save_png(&path)
+    draw_episode(s, e).save_png(&path)
 }
 
 fn main() -> anyhow::Result<()> {
     let a = Args::parse();
     let fleet = members(&a)?;
-    if a.episodes == 0 || a.trials == 0 {
-        bail!("--episodes and --trials must be at least 1");
+    if a.episodes == 0 || a.trials == 0 || a.worlds == 0 {
+        bail!("--episodes, --trials and --worlds must be at least 1");
+    }
+    if !(a.explore.is_finite() && a.explore >= 0.0) {
+        bail!("--explore must be a non-negative number, got {}", a.explore);
+    }
+    if a.record.is_some() {
+        let train = WorldSplit::Train.range();
+        let last = a.world_seed.saturating_add(a.worlds - 1);
+        if !train.contains(&a.world_seed) || !train.contains(&last) {
+            bail!(
+                "--record logs training data: --world-seed {} --worlds {} must stay in the \
+                 training worlds {}..{} (dev and test worlds are never trained on)",
+                a.world_seed,
+                a.worlds,
+                train.start,
+                train.end
+            );
+        }
     }
     if let Some(dir) = &a.png {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -291,13 +329,40 @@ fn main() -> anyhow::Result<()> {
                         samples: a.samples,
                         stack_previous,
                     };
-                    let scenarios = Scenario::fixed(m.env, a.world_seed, m.robot, a.episodes);
+                    let scenarios: Vec<Scenario> = (0..a.worlds)
+                        .flat_map(|w| Scenario::fixed(m.env, a.world_seed + w, m.robot, a.episodes))
+                        .collect();
                     let mut episodes = Vec::new();
+                    let mut log = match &a.record {
+                        Some(dir) => Some(Log::create(dir, m, a)?),
+                        None => None,
+                    };
                     for (i, s) in scenarios.iter().enumerate() {
                         for t in 0..a.trials {
                             let seed = (i + 1000 * t) as u64;
-                            let e =
-                                run_episode(s, &mut source, seed).map_err(anyhow::Error::msg)?;
+                            let e = match &mut log {
+                                Some(log) => {
+                                    let ep = log.episode;
+                                    let mut rec = |row: &hint_sim::dataset::Step| {
+                                        let row =
+                                            hint_sim::dataset::Step { episode: ep, ..row.clone() };
+                                        log.writer.write(&row).map_err(|e| e.to_string())
+                                    };
+                                    let e = run_episode_recorded(
+                                        s,
+                                        &mut source,
+                                        seed,
+                                        a.explore,
+                                        &mut rec,
+                                    );
+                                    log.episode += 1;
+                                    e
+                                }
+                                None => {
+                                    run_episode_recorded(s, &mut source, seed, 0.0, &mut |_| Ok(()))
+                                }
+                            }
+                            .map_err(anyhow::Error::msg)?;
                             if let (Some(dir), false) = (&a.png, a.png_median) {
                                 let name =
                                     if a.trials == 1 { i.to_string() } else { format!("{i}-{t}") };
@@ -305,6 +370,13 @@ fn main() -> anyhow::Result<()> {
                             }
                             episodes.push(e);
                         }
+                    }
+                    if let Some(log) = log {
+                        let manifest = log.writer.finish()?;
+                        eprintln!(
+                            "recorded {} steps ({} episodes, {} collisions) of {} in {}",
+                            manifest.steps, manifest.episodes, manifest.collisions, m.robot, m.env
+                        );
                     }
                     let result = summarize(m, &episodes, a.trials);
                     if let (Some(dir), true) = (&a.png, a.png_median) {

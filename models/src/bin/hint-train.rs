@@ -588,8 +588,14 @@ fn fresh_source(
     horizon: usize,
 ) -> Result<(tempfile::TempDir, Source)> {
     use hint_sim::dataset::{DatasetWriter, WriteOptions};
-    let config =
-        hint_sim::CollectConfig { robot: robot.parse()?, env: env.parse()?, steps, seed, policy };
+    let config = hint_sim::CollectConfig {
+        robot: robot.parse()?,
+        env: env.parse()?,
+        steps,
+        seed,
+        policy,
+        worlds: 1,
+    };
     let dir = tempfile::tempdir()?;
     let mut w = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
     for s in hint_sim::Collector::new(config) {

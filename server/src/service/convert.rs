@@ -123,15 +123,18 @@ pub fn validate(
         pb::RewardKind::GoalAngle => RewardKind::GoalAngle,
         pb::RewardKind::NoGoal => RewardKind::NoGoal,
     };
-    let goal = match (r.goal, kind) {
+    let (goal, goal_radius) = match (r.goal, kind) {
         (Some(g), _) => {
-            finite("goal", &[g.x, g.y])?;
-            [g.x, g.y]
+            finite("goal", &[g.x, g.y, g.radius])?;
+            if g.radius < 0.0 {
+                return Err(invalid(format!("goal.radius is {}, must be at least 0", g.radius)));
+            }
+            ([g.x, g.y], g.radius)
         }
-        (None, RewardKind::NoGoal) => [0.0, 0.0],
+        (None, RewardKind::NoGoal) => ([0.0, 0.0], 0.0),
         (None, _) => return Err(invalid("goal is missing (needed by the goal rewards)")),
     };
-    let mut reward = Reward::preset(kind, goal);
+    let mut reward = Reward::preset(kind, goal).with_goal_radius(goal_radius);
     if let Some(w) = r.weights {
         let fields = [
             ("weights.collision", w.collision, &mut reward.collision),

@@ -12,6 +12,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::SeedableRng;
 use serde_json::json;
 
+use hint_sim::WorldSplit;
 use hint_sim::camera::{Camera, IMAGE_BYTES};
 use hint_sim::collect::{CollectConfig, Collector, Policy};
 use hint_sim::dataset::reader::read_manifest;
@@ -50,9 +51,14 @@ enum Command {
         /// Number of steps (rows) to record.
         #[arg(long)]
         steps: u64,
-        /// Seed of the world and the collection; the same seed gives the same dataset.
+        /// Seed of the (first) world and the collection; the same seed gives the same dataset.
+        /// Must be a training world (below 1,000,000; dev and test worlds are never collected in).
         #[arg(long, default_value_t = 0)]
         seed: u64,
+        /// Spread the steps over this many worlds (seeds SEED .. SEED+WORLDS), an equal share
+        /// each; a perception model trained on one world has seen one room.
+        #[arg(long, default_value_t = 1)]
+        worlds: u64,
         /// Output directory; must be empty or absent unless --force.
         #[arg(long)]
         out: PathBuf,
@@ -137,8 +143,20 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Collect { robot, env, steps, seed, out, policy, force, chunk_rows, json } => {
-            let config = CollectConfig { robot, env, steps, seed, policy };
+        Command::Collect {
+            robot,
+            env,
+            steps,
+            seed,
+            worlds,
+            out,
+            policy,
+            force,
+            chunk_rows,
+            json,
+        } => {
+            check_training_worlds(seed, worlds)?;
+            let config = CollectConfig { robot, env, steps, seed, policy, worlds };
             let options = WriteOptions { force, chunk_rows, ..WriteOptions::default() };
             let summary = collect(config, &out, options, true)?;
             if json {
@@ -195,6 +213,27 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     pb
 }
 
+/// Refuses collections in dev or test worlds (`hint_sim::split`), naming the ranges.
+fn check_training_worlds(seed: u64, worlds: u64) -> Result<()> {
+    if worlds == 0 {
+        bail!("--worlds must be at least 1");
+    }
+    let train = WorldSplit::Train.range();
+    let last = seed.checked_add(worlds - 1).unwrap_or(u64::MAX);
+    if !train.contains(&seed) || !train.contains(&last) {
+        bail!(
+            "--seed {seed} --worlds {worlds} reaches world {last}, outside the training worlds \
+             {}..{}: dev worlds ({:?}) and test worlds ({:?}) are for tuning and reporting, \
+             never for data",
+            train.start,
+            train.end,
+            WorldSplit::Dev.range(),
+            WorldSplit::Test.range()
+        );
+    }
+    Ok(())
+}
+
 fn collect(
     config: CollectConfig,
     out: &Path,
@@ -203,6 +242,13 @@ fn collect(
 ) -> Result<serde_json::Value> {
     if config.steps == 0 {
         bail!("--steps must be at least 1");
+    }
+    if config.worlds > config.steps {
+        bail!(
+            "--worlds {} is more than --steps {}: each world needs a step",
+            config.worlds,
+            config.steps
+        );
     }
     let start = Instant::now();
     let mut writer = DatasetWriter::create(out, config.meta(), options)?;
@@ -383,8 +429,14 @@ fn demo(out: &Path, steps: u64, json: bool) -> Result<()> {
     for (i, (robot, env)) in sources.into_iter().enumerate() {
         let name = format!("{robot}-{env}");
         let data = out.join("data").join(&name);
-        let config =
-            CollectConfig { robot, env, steps, seed: i as u64, policy: Policy::Correlated };
+        let config = CollectConfig {
+            robot,
+            env,
+            steps,
+            seed: i as u64,
+            policy: Policy::Correlated,
+            worlds: 1,
+        };
         let options = WriteOptions { force: true, ..WriteOptions::default() };
         collect(config, &data, options, true)?;
         let summary = inspect(&data)?;

@@ -95,6 +95,7 @@ mod tests {
 
     fn collect(dir: &std::path::Path, steps: u64, chunk_rows: u64) -> Vec<Step> {
         let config = CollectConfig {
+            worlds: 1,
             robot: RobotKind::Car,
             env: EnvKind::Room,
             steps,
@@ -129,6 +130,7 @@ mod tests {
             state_names: vec!["s".into()],
             policy: "teleop".into(),
             seed: None,
+            worlds: None,
             created_by: "test".into(),
         }
     }

@@ -58,8 +58,12 @@ pub struct DatasetMeta {
     pub state_names: Vec<String>,
     /// Collection policy (`correlated`, `uniform`, or free text for logs).
     pub policy: String,
-    /// Seed of a simulated collection.
+    /// Seed of a simulated collection (its first world's seed).
     pub seed: Option<u64>,
+    /// Worlds of a simulated collection: seeds `seed, seed + 1, ..`, an equal share of the
+    /// steps in each (absent in datasets written before multi-world collection: one world).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub worlds: Option<u64>,
     /// Program that wrote it.
     pub created_by: String,
 }

@@ -273,16 +273,22 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
     let h = collision.len();
     let [gx, gy] = rw.goal;
     let goal_bearing = bearing(gx, gy);
+    let r2 = rw.goal_radius * rw.goal_radius;
     let mut total = 0.0f32;
     let (mut coll, mut heading, mut angle, mut pose, mut track) =
         (0.0f32, 0.0f32, 0.0f32, 0.0f32, 0.0f32);
+    let mut arrived = false;
     for t in 0..h {
         let (x, y, yaw) = (dp[t * 3], dp[t * 3 + 1], dp[t * 3 + 2]);
-        coll += collision[t];
-        if rw.heading != 0.0 {
+        let newly = !arrived && rw.goal_radius > 0.0 && (gx - x).powi(2) + (gy - y).powi(2) <= r2;
+        if !arrived {
+            coll += collision[t];
+        }
+        arrived |= newly;
+        if rw.heading != 0.0 && !arrived {
             heading += wrap(yaw - goal_bearing).abs();
         }
-        if rw.angle != 0.0 {
+        if rw.angle != 0.0 && !arrived {
             angle += wrap(bearing(gx - x, gy - y) - yaw).abs();
         }
         if rw.pose != 0.0 {
@@ -301,7 +307,7 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
     if rw.progress != 0.0 && h > 0 {
         let (x, y) = (dp[(h - 1) * 3], dp[(h - 1) * 3 + 1]);
         let now = (gx * gx + gy * gy).sqrt();
-        let then = ((gx - x).powi(2) + (gy - y).powi(2)).sqrt();
+        let then = if arrived { 0.0 } else { ((gx - x).powi(2) + (gy - y).powi(2)).sqrt() };
         total += rw.progress * (now - then);
     }
     if rw.action != 0.0 {

@@ -213,7 +213,8 @@ pub struct RequestInfo {
     pub temperature: f32,
     pub smoothing: f32,
     pub jitter: f32,
-    pub pad_f: [f32; 3],
+    pub goal_radius: f32,
+    pub pad_f: [f32; 2],
     pub seeds: [u32; 2 * MAX_ROUNDS],
 }
 
@@ -360,6 +361,7 @@ mod tests {
                 temperature,
                 smoothing,
                 jitter,
+                goal_radius,
                 seeds
             ]
         );

@@ -461,6 +461,7 @@ impl Job {
         info.w_collision = rw.collision;
         info.goal_x = rw.goal[0];
         info.goal_y = rw.goal[1];
+        info.goal_radius = rw.goal_radius;
         info.w_heading = rw.heading;
         info.w_angle = rw.angle;
         info.w_progress = rw.progress;

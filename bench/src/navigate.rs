@@ -1,0 +1,451 @@
+//! `hint-bench navigate`: the navigation benchmark, the yardstick of plan quality. A matrix of
+//! cells (robot x environment x planner x oracle mode), each driven over many worlds of one
+//! split ([`WorldSplit`]: tune on `dev`, report on `test`) with the planner code the server runs
+//! (in-process, [`LocalPlanner`]). Per cell: success rate with its 95 % Wilson interval,
+//! collisions, timeouts, SPL (success weighted by path length, Anderson et al. 2018), mean time
+//! to goal over the successes, plan latency p50/p99, and a top-down picture of the median
+//! episode. `--decompose` adds the oracle rows ([`crate::oracle`]): ground-truth perception,
+//! true dynamics, both, to say which part a failure comes from.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::{Context, bail};
+use clap::Args;
+use hint_server::closed_loop::{LocalPlanner, default_reward};
+use hint_server::eval::Evaluator;
+use hint_server::eval::cpu::CpuEvaluator;
+use hint_server::models::{PlanModels, default_repository};
+use hint_server::planner::{
+    Cem, CemConfig, HierarchyBaseline, Mppi, MppiConfig, Planner, PlannerKind,
+};
+use hint_sim::closed_loop::{
+    Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
+    run_episode,
+};
+use hint_sim::{EnvKind, RobotKind, WorldSplit};
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::oracle::{OracleEvaluator, OracleMode};
+use crate::percentile;
+
+/// The cells of the paper's first two tables.
+const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
+jackal:urban,jackal-limited:urban,drone-slow:urban,drone-fast:urban";
+
+/// Arguments of `hint-bench navigate`.
+#[derive(Args)]
+pub struct NavigateArgs {
+    /// Cells as ROBOT:ENV, comma-separated (default: the paper's dynamics-variant and
+    /// new-platform cells).
+    #[arg(long, value_delimiter = ',', default_value = DEFAULT_CELLS)]
+    cells: Vec<String>,
+    /// Planners, comma-separated: hint-mppi, hint-cem, hierarchy.
+    #[arg(long, value_delimiter = ',', default_value = "hint-mppi,hierarchy")]
+    planners: Vec<String>,
+    /// World split: dev (every tuning decision) or test (reported results only).
+    #[arg(long, default_value = "dev")]
+    split: WorldSplit,
+    /// Worlds per cell (the split's first ones after --first-world).
+    #[arg(long, default_value_t = 5)]
+    worlds: u64,
+    /// Index of the first world in the split.
+    #[arg(long, default_value_t = 0)]
+    first_world: u64,
+    /// Start poses (each with its goal) per world.
+    #[arg(long, default_value_t = 5)]
+    starts: usize,
+    /// Trials per start pose (other plan seeds).
+    #[arg(long, default_value_t = 1)]
+    trials: usize,
+    /// Oracle rows as well: learned, oracle perception, oracle dynamics, both (four rows per
+    /// robot, environment and planner). Diagnosis only.
+    #[arg(long)]
+    decompose: bool,
+    /// Oracle modes to run, comma-separated (overridden by --decompose).
+    #[arg(long, value_delimiter = ',', default_value = "learned")]
+    oracle: Vec<OracleMode>,
+    /// Samples per plan (0: the planner's default, 4096 for MPPI).
+    #[arg(long, default_value_t = 0)]
+    samples: usize,
+    /// Model repository (default: the shipped one).
+    #[arg(long)]
+    models: Option<PathBuf>,
+    /// Folder for navigate.json and the median-episode pictures.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Print the JSON on stdout (the table goes to stderr).
+    #[arg(long)]
+    json: bool,
+}
+
+/// One episode, as the JSON lists it.
+#[derive(Clone, Debug, Serialize)]
+pub struct Run {
+    /// World seed.
+    pub world: u64,
+    /// Start index within the world.
+    pub start: usize,
+    /// Trial index.
+    pub trial: usize,
+    /// Reached the goal region without collision.
+    pub success: bool,
+    /// Hit something.
+    pub collided: bool,
+    /// Control steps.
+    pub steps: usize,
+    /// Metres to the goal centre at the end.
+    pub final_distance: f32,
+    /// Metres driven.
+    pub path_length: f32,
+    /// Geodesic metres from the start to the goal region.
+    pub shortest: f32,
+    /// Simulated seconds.
+    pub sim_time_s: f32,
+}
+
+/// One cell's figures.
+#[derive(Clone, Debug, Serialize)]
+pub struct CellResult {
+    /// Robot.
+    pub robot: String,
+    /// Environment family.
+    pub env: String,
+    /// Planner.
+    pub planner: String,
+    /// What was ground truth.
+    pub oracle: OracleMode,
+    /// Episodes run.
+    pub episodes: usize,
+    /// Successful ones.
+    pub successes: usize,
+    /// successes / episodes.
+    pub success_rate: f64,
+    /// 95 % Wilson score interval of the success rate.
+    pub wilson95: [f64; 2],
+    /// Episodes ended by a collision.
+    pub collisions: usize,
+    /// Episodes that ran out of steps.
+    pub timeouts: usize,
+    /// Success weighted by path length: mean of S * shortest / max(shortest, driven).
+    pub spl: f64,
+    /// Mean simulated seconds to the goal over the successes (NaN without one).
+    pub mean_time_to_goal_s: f64,
+    /// Plan latency percentiles, milliseconds.
+    pub plan_p50_ms: f64,
+    /// 99th percentile.
+    pub plan_p99_ms: f64,
+    /// Picture of the median episode, if --out was given.
+    pub median_png: Option<PathBuf>,
+    /// Every episode.
+    pub runs: Vec<Run>,
+}
+
+/// The 95 % Wilson score interval of `k` successes in `n` trials.
+pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
+    if n == 0 {
+        return [0.0, 1.0];
+    }
+    let (z, n, p) = (1.959_964f64, n as f64, k as f64 / n as f64);
+    let denom = 1.0 + z * z / n;
+    let centre = (p + z * z / (2.0 * n)) / denom;
+    let half = z * (p * (1.0 - p) / n + z * z / (4.0 * n * n)).sqrt() / denom;
+    [(centre - half).max(0.0), (centre + half).min(1.0)]
+}
+
+/// SPL of one episode: S * l / max(l, p) (0 on failure).
+pub fn spl(success: bool, shortest: f32, driven: f32) -> f64 {
+    if !success {
+        return 0.0;
+    }
+    let (l, p) = (shortest as f64, driven as f64);
+    if l <= 0.0 { 1.0 } else { l / l.max(p) }
+}
+
+/// Builds the planner of `kind` with `samples` (0: its defaults).
+pub fn make_planner(kind: PlannerKind, samples: usize) -> Arc<dyn Planner> {
+    let mppi = || {
+        let d = MppiConfig::default();
+        Mppi { config: MppiConfig { samples: if samples > 0 { samples } else { d.samples }, ..d } }
+    };
+    match kind {
+        PlannerKind::HintMppi => Arc::new(mppi()),
+        PlannerKind::HintCem => {
+            let d = CemConfig::default();
+            let config = if samples > 0 {
+                CemConfig { first_samples: 2 * samples, samples, elites: (samples / 8).max(1), ..d }
+            } else {
+                d
+            };
+            Arc::new(Cem { config })
+        }
+        PlannerKind::Hierarchy => Arc::new(HierarchyBaseline { optimizer: mppi() }),
+    }
+}
+
+/// Plans in-process and, for an oracle, tells it the robot's true pose first.
+struct Source {
+    local: LocalPlanner,
+    oracle: Option<Arc<OracleEvaluator>>,
+}
+
+impl PlanSource for Source {
+    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
+        if let Some(o) = &self.oracle {
+            o.set_pose(obs.pose);
+        }
+        self.local.plan(obs)
+    }
+}
+
+/// Summarises the episodes of one cell.
+pub fn summarize(
+    (robot, env, planner, oracle): (RobotKind, EnvKind, PlannerKind, OracleMode),
+    scenarios: &[(u64, usize, Scenario)],
+    episodes: &[(usize, usize, Episode)],
+) -> CellResult {
+    let n = episodes.len();
+    let successes = episodes.iter().filter(|e| e.2.success).count();
+    let collisions = episodes.iter().filter(|e| e.2.collided).count();
+    let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.2.plan_ms.iter().copied()).collect();
+    ms.sort_by(f64::total_cmp);
+    let runs: Vec<Run> = episodes
+        .iter()
+        .map(|(si, trial, e)| {
+            let (world, start, s) = &scenarios[*si];
+            Run {
+                world: *world,
+                start: *start,
+                trial: *trial,
+                success: e.success,
+                collided: e.collided,
+                steps: e.steps,
+                final_distance: e.final_distance,
+                path_length: e.path_length,
+                shortest: s.shortest,
+                sim_time_s: e.sim_time_s,
+            }
+        })
+        .collect();
+    let spl_sum: f64 = runs.iter().map(|r| spl(r.success, r.shortest, r.path_length)).sum();
+    let times: Vec<f64> = runs.iter().filter(|r| r.success).map(|r| r.sim_time_s as f64).collect();
+    CellResult {
+        robot: robot.name().into(),
+        env: env.name().into(),
+        planner: planner.name().into(),
+        oracle,
+        episodes: n,
+        successes,
+        success_rate: successes as f64 / n.max(1) as f64,
+        wilson95: wilson95(successes, n),
+        collisions,
+        timeouts: n - successes - collisions,
+        spl: spl_sum / n.max(1) as f64,
+        mean_time_to_goal_s: if times.is_empty() {
+            f64::NAN
+        } else {
+            times.iter().sum::<f64>() / times.len() as f64
+        },
+        plan_p50_ms: percentile(&ms, 0.5),
+        plan_p99_ms: percentile(&ms, 0.99),
+        median_png: None,
+        runs,
+    }
+}
+
+fn parse_cell(c: &str) -> anyhow::Result<(RobotKind, EnvKind)> {
+    let (r, e) = c
+        .split_once(':')
+        .with_context(|| format!("--cells: '{c}' is not ROBOT:ENV (e.g. jackal:urban)"))?;
+    let robot: RobotKind = r.parse().map_err(|e| anyhow::anyhow!("--cells '{c}': {e}"))?;
+    let env: EnvKind = e.parse().map_err(|e| anyhow::anyhow!("--cells '{c}': {e}"))?;
+    Ok((robot, env))
+}
+
+/// Runs the matrix.
+///
+/// # Errors
+/// Unknown names, unreadable models, a robot without a dynamics model, a failing plan.
+pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
+    let cells: Vec<(RobotKind, EnvKind)> =
+        args.cells.iter().map(|c| parse_cell(c)).collect::<anyhow::Result<_>>()?;
+    let planners: Vec<PlannerKind> = args
+        .planners
+        .iter()
+        .map(|p| p.parse().map_err(|e| anyhow::anyhow!("--planners: {e}")))
+        .collect::<anyhow::Result<_>>()?;
+    let modes: Vec<OracleMode> =
+        if args.decompose { OracleMode::ALL.to_vec() } else { args.oracle.clone() };
+    if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
+        bail!("--worlds, --starts and --trials must be at least 1");
+    }
+    let dir = args.models.clone().unwrap_or_else(default_repository);
+    let models =
+        PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
+    for (robot, _) in &cells {
+        models.robot(robot.name()).map_err(anyhow::Error::msg)?;
+    }
+    if let Some(out) = &args.out {
+        std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    }
+    let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+    let worlds: Vec<u64> =
+        (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
+    let per_cell = worlds.len() * args.starts * args.trials;
+    let total = per_cell * cells.len() * planners.len() * modes.len();
+    let bar = ProgressBar::new(total as u64);
+    bar.set_style(
+        ProgressStyle::with_template("{msg:40} [{bar:30}] {pos}/{len} episodes, eta {eta}")
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    eprintln!(
+        "navigate: {} cell(s) x {} planner(s) x {} mode(s), {per_cell} episodes each, {} worlds \
+         {}..={} ({} split), models {}",
+        cells.len(),
+        planners.len(),
+        modes.len(),
+        args.split,
+        worlds[0],
+        worlds[worlds.len() - 1],
+        args.split,
+        dir.display()
+    );
+    let mut results = Vec::new();
+    for &(robot, env) in &cells {
+        let rm = models.robot(robot.name()).map_err(anyhow::Error::msg)?;
+        let scenarios: Vec<(u64, usize, Scenario)> = worlds
+            .iter()
+            .flat_map(|&w| {
+                Scenario::fixed(env, w, robot, args.starts)
+                    .into_iter()
+                    .enumerate()
+                    .map(move |(i, s)| (w, i, s))
+            })
+            .collect();
+        for &planner in &planners {
+            for &mode in &modes {
+                bar.set_message(format!("{robot} {env} {} {}", planner.name(), mode.name()));
+                let mut episodes = Vec::with_capacity(per_cell);
+                for (si, (w, start, s)) in scenarios.iter().enumerate() {
+                    let oracle = (mode != OracleMode::Learned).then(|| {
+                        Arc::new(OracleEvaluator::new(cpu.clone(), s.world.clone(), robot, mode))
+                    });
+                    let evaluator: Arc<dyn Evaluator> = match &oracle {
+                        Some(o) => o.clone(),
+                        None => cpu.clone(),
+                    };
+                    let mut source = Source {
+                        local: LocalPlanner {
+                            evaluator,
+                            dynamics: rm.dynamics.clone(),
+                            planner: make_planner(planner, args.samples),
+                            reward: default_reward(robot.name()),
+                        },
+                        oracle,
+                    };
+                    for t in 0..args.trials {
+                        let seed = w.wrapping_mul(1000).wrapping_add((*start * 10 + t) as u64);
+                        let e = run_episode(s, &mut source, seed).map_err(anyhow::Error::msg)?;
+                        episodes.push((si, t, e));
+                        bar.inc(1);
+                    }
+                }
+                let mut cell = summarize((robot, env, planner, mode), &scenarios, &episodes);
+                if let Some(out) = &args.out {
+                    let k =
+                        median_episode(&episodes.iter().map(|e| e.2.clone()).collect::<Vec<_>>());
+                    let png = out.join(format!(
+                        "{}-{}-{}-{}-median.png",
+                        robot.name(),
+                        env.name(),
+                        planner.name(),
+                        mode.name()
+                    ));
+                    draw_episode(&scenarios[episodes[k].0].2, &episodes[k].2).save_png(&png)?;
+                    cell.median_png = Some(png);
+                }
+                bar.suspend(|| eprintln!("{}", line(&cell)));
+                results.push(cell);
+            }
+        }
+    }
+    bar.finish_and_clear();
+    let out = serde_json::json!({
+        "split": args.split,
+        "worlds": worlds,
+        "starts_per_world": args.starts,
+        "trials": args.trials,
+        "samples": args.samples,
+        "models": dir,
+        "cells": results,
+    });
+    if let Some(dir) = &args.out {
+        let path = dir.join("navigate.json");
+        std::fs::write(&path, serde_json::to_string_pretty(&out)?)
+            .with_context(|| format!("writing {}", path.display()))?;
+        eprintln!("wrote {}", path.display());
+    }
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&out)?);
+    } else {
+        println!("{}", header());
+        for c in &results {
+            println!("{}", line(c));
+        }
+    }
+    Ok(())
+}
+
+fn header() -> String {
+    format!(
+        "{:<15} {:<10} {:<10} {:<17} {:>5} {:>14} {:>5} {:>5} {:>5} {:>7} {:>7}",
+        "robot",
+        "env",
+        "planner",
+        "oracle",
+        "eps",
+        "success (95%)",
+        "coll",
+        "tout",
+        "spl",
+        "p50 ms",
+        "p99 ms"
+    )
+}
+
+fn line(c: &CellResult) -> String {
+    format!(
+        "{:<15} {:<10} {:<10} {:<17} {:>5} {:>4.0}% ({:>2.0}-{:>3.0}) {:>5} {:>5} {:>5.2} {:>7.1} {:>7.1}",
+        c.robot,
+        c.env,
+        c.planner,
+        c.oracle.name(),
+        c.episodes,
+        100.0 * c.success_rate,
+        100.0 * c.wilson95[0],
+        100.0 * c.wilson95[1],
+        c.collisions,
+        c.timeouts,
+        c.spl,
+        c.plan_p50_ms,
+        c.plan_p99_ms
+    )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wilson_interval_matches_the_formula_and_spl_its_definition() {
+        // 17/25: 0.485-0.829 (Wilson, z = 1.96).
+        let [lo, hi] = wilson95(17, 25);
+        assert!((lo - 0.4841).abs() < 1e-3 && (hi - 0.8290).abs() < 1e-3, "{lo} {hi}");
+        let [lo, hi] = wilson95(0, 10);
+        assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3, "{hi}");
+        assert_eq!(spl(false, 5.0, 5.0), 0.0);
+        assert_eq!(spl(true, 5.0, 10.0), 0.5);
+        assert_eq!(spl(true, 5.0, 4.0), 1.0);
+    }
+}

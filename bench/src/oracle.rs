@@ -1,0 +1,251 @@
+//! Privileged evaluators for diagnosis, behind the planners' [`Evaluator`] interface: they
+//! replace the learned perception model by the simulator's ground truth (a predicted pose
+//! sequence "collides" where the robot's footprint, placed along it from the robot's true pose,
+//! overlaps an obstacle of the real world), the learned dynamics model by the true simulator
+//! (pose changes from rolling the sampled actions out through [`RobotSim`] from the robot's real
+//! state), or both. Only `hint-bench navigate` uses them, to say whether a failure is the
+//! perception, the dynamics, or the planner, reward and scenario; a robot never has this
+//! information, and no training label comes from it.
+
+use std::sync::{Arc, Mutex};
+
+use hint_server::eval::cpu::rollout::task_reward;
+use hint_server::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
+    check_outputs, check_request,
+};
+use hint_server::reward::Reward;
+use hint_sim::{Pose, RobotKind, RobotSim, World};
+use rayon::prelude::*;
+use serde::Serialize;
+
+/// Which parts of the integrated model are replaced by ground truth.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum OracleMode {
+    /// Learned perception and learned dynamics: the product as served.
+    Learned,
+    /// Ground-truth collisions, learned dynamics.
+    OraclePerception,
+    /// Learned perception, the true simulator's pose changes.
+    OracleDynamics,
+    /// Ground truth for both.
+    OracleBoth,
+}
+
+impl OracleMode {
+    /// The four rows of the decomposition, in order.
+    pub const ALL: [OracleMode; 4] =
+        [Self::Learned, Self::OraclePerception, Self::OracleDynamics, Self::OracleBoth];
+
+    /// Name on the command line and in the JSON.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Learned => "learned",
+            Self::OraclePerception => "oracle-perception",
+            Self::OracleDynamics => "oracle-dynamics",
+            Self::OracleBoth => "oracle-both",
+        }
+    }
+
+    fn perception(self) -> bool {
+        matches!(self, Self::OraclePerception | Self::OracleBoth)
+    }
+
+    fn dynamics(self) -> bool {
+        matches!(self, Self::OracleDynamics | Self::OracleBoth)
+    }
+}
+
+impl std::str::FromStr for OracleMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+            format!(
+                "unknown oracle mode '{s}'; valid: learned, oracle-perception, oracle-dynamics, \
+                 oracle-both"
+            )
+        })
+    }
+}
+
+/// An evaluator that knows the world: ground truth in place of the learned parts that `mode`
+/// names, the learned `inner` evaluator for the rest. [`OracleEvaluator::set_pose`] must be
+/// called with the robot's true pose before each plan.
+pub struct OracleEvaluator {
+    inner: Arc<dyn Evaluator>,
+    world: Arc<World>,
+    robot: RobotKind,
+    mode: OracleMode,
+    pose: Mutex<Pose>,
+}
+
+impl OracleEvaluator {
+    /// Wraps `inner` for `robot` in `world`.
+    pub fn new(
+        inner: Arc<dyn Evaluator>,
+        world: Arc<World>,
+        robot: RobotKind,
+        mode: OracleMode,
+    ) -> Self {
+        Self { inner, world, robot, mode, pose: Mutex::new(Pose::default()) }
+    }
+
+    /// The robot's true pose now (the frame the predicted pose changes are relative to).
+    pub fn set_pose(&self, pose: Pose) {
+        *self.pose.lock().unwrap_or_else(|p| p.into_inner()) = pose;
+    }
+
+    fn pose(&self) -> Pose {
+        *self.pose.lock().unwrap_or_else(|p| p.into_inner())
+    }
+}
+
+/// Pose changes `[K][H][3]` of rolling `actions` (`[K][H][A]`) out through the true simulator
+/// from `state`, relative to the start (x left, y forward, yaw right, as the models predict).
+pub fn true_pose_changes(
+    robot: RobotKind,
+    state: &[f32],
+    actions: &[f32],
+    horizon: usize,
+) -> Vec<f32> {
+    let a = robot.spec().action_dim();
+    let mut out = vec![0.0f32; actions.len() / a * 3];
+    out.par_chunks_mut(horizon * 3).zip(actions.par_chunks(horizon * a)).for_each(|(dp, seq)| {
+        let mut sim = RobotSim::with_state(robot, Pose::default(), state);
+        // Deterministic robots ignore the generator; the person (not deployable) is not planned for.
+        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(0);
+        for t in 0..horizon {
+            sim.step(&seq[t * a..(t + 1) * a], &mut rng);
+            dp[t * 3..t * 3 + 3].copy_from_slice(&[sim.pose.x, sim.pose.y, sim.pose.yaw]);
+        }
+    });
+    out
+}
+
+/// Cumulative ground-truth collisions `[K][H]` (1 from the first step whose motion touches an
+/// obstacle) of pose-change sequences placed from `pose` in `world`; the footprint is checked
+/// along each step's straight segment every 0.1 m.
+pub fn true_collisions(
+    world: &World,
+    robot: RobotKind,
+    pose: Pose,
+    dp: &[f32],
+    horizon: usize,
+) -> Vec<f32> {
+    let spec = robot.spec();
+    let mut out = vec![0.0f32; dp.len() / 3];
+    out.par_chunks_mut(horizon).zip(dp.par_chunks(horizon * 3)).for_each(|(coll, seq)| {
+        let mut last = pose.position();
+        let mut hit = false;
+        for t in 0..horizon {
+            if !hit {
+                let p = pose.compose(Pose::new(seq[t * 3], seq[t * 3 + 1], seq[t * 3 + 2]));
+                let to = p.position();
+                let n = (((to - last).norm() / 0.1).ceil() as usize).max(1);
+                hit = (1..=n).any(|i| {
+                    let q = last + (to - last) * (i as f32 / n as f32);
+                    world.collides(q, spec.footprint_radius, spec.collides_above)
+                });
+                last = to;
+            }
+            coll[t] = if hit { 1.0 } else { 0.0 };
+        }
+    });
+    out
+}
+
+impl Evaluator for OracleEvaluator {
+    fn backend(&self) -> String {
+        format!("{} ({})", self.inner.backend(), self.mode.name())
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.inner.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        if self.mode == OracleMode::Learned {
+            return self.inner.evaluate(batch, out);
+        }
+        check_outputs(batch, out)?;
+        let h = self.inner.perception().horizon;
+        let pose = self.pose();
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            let k = check_request(self.inner.perception(), r)?;
+            o.resize(k, h);
+            // Pose changes: given, the true simulator's, or the learned model's.
+            let (dp, actions): (Vec<f32>, &[f32]) = match r.samples {
+                Samples::PoseChanges(p) => (p.to_vec(), &[]),
+                Samples::Actions(a) if self.mode.dynamics() => {
+                    (true_pose_changes(self.robot, r.state, a, h), a)
+                }
+                Samples::Actions(a) => {
+                    // Only the pose changes are needed: no perception.
+                    let rw = Reward { collision: 0.0, ..r.reward.clone() };
+                    let mut tmp = [EvalOutput::default()];
+                    self.inner.evaluate(&[EvalRequest { reward: &rw, ..*r }], &mut tmp)?;
+                    (std::mem::take(&mut tmp[0].pose_changes), a)
+                }
+            };
+            let collision = if !r.reward.needs_perception() {
+                vec![0.0; k * h]
+            } else if self.mode.perception() {
+                true_collisions(&self.world, self.robot, pose, &dp, h)
+            } else {
+                // Learned perception of the (true) pose changes.
+                let rw = Reward { collision: 1.0, ..Reward::default() };
+                let mut tmp = [EvalOutput::default()];
+                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &rw, ..*r };
+                self.inner.evaluate(&[req], &mut tmp)?;
+                std::mem::take(&mut tmp[0].collision)
+            };
+            let a = if actions.is_empty() { 0 } else { actions.len() / k };
+            for i in 0..k {
+                let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
+                o.reward[i] = task_reward(
+                    r.reward,
+                    &dp[i * h * 3..(i + 1) * h * 3],
+                    &collision[i * h..(i + 1) * h],
+                    seq,
+                );
+            }
+            o.pose_changes = dp;
+            o.collision = collision;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_sim::world::{Obstacle, Shape};
+    use hint_sim::{EnvKind, Vec2};
+
+    #[test]
+    fn true_pose_changes_match_the_simulator_and_collisions_the_world() {
+        // Straight ahead for 10 steps of the car: 0.375 m a step.
+        let dp = true_pose_changes(RobotKind::Car, &[], &[0.0; 10], 10);
+        assert!((dp[27 + 1] - 3.75).abs() < 1e-4 && dp[27].abs() < 1e-5, "{dp:?}");
+        let mut w = World::empty(EnvKind::Room, 8.0);
+        let wall = w.obstacles[0];
+        w.obstacles.push(Obstacle {
+            shape: Shape::Rect { c: Vec2::new(0.0, 2.0), half: Vec2::new(1.0, 0.1), angle: 0.0 },
+            ..wall
+        });
+        let c = true_collisions(&w, RobotKind::Car, Pose::default(), &dp, 10);
+        // Footprint 0.25-ish: the front touches the wall face at y = 1.9 during step 5.
+        let first = c.iter().position(|&v| v == 1.0).unwrap();
+        assert!((3..=5).contains(&first), "{c:?}");
+        assert!(c[first..].iter().all(|&v| v == 1.0) && c[..first].iter().all(|&v| v == 0.0));
+        // Turned around, the same sequence drives away from the wall.
+        let c =
+            true_collisions(&w, RobotKind::Car, Pose::new(0.0, 0.0, std::f32::consts::PI), &dp, 10);
+        assert!(c.iter().all(|&v| v == 0.0));
+    }
+}

@@ -1,0 +1,107 @@
+//! The three disjoint ranges of world seeds, so that robots are judged on worlds no dataset came
+//! from and no decision is taken on the worlds a result is reported on:
+//!
+//! | split | seeds | used for |
+//! |---|---|---|
+//! | training | `0 .. 1_000_000` | data collection only (every shipped dataset) |
+//! | dev | `1_000_000 .. 2_000_000` | every tuning decision (planner settings, recipes) |
+//! | test | `2_000_000 .. 3_000_000` | reported results, never a decision |
+//!
+//! A world is `(environment family, seed)`; the same seed in two families gives two unrelated
+//! worlds. Seeds at and above 3,000,000 belong to no split: they are for worlds nobody here
+//! has looked at (others' checks).
+
+use std::fmt;
+use std::ops::Range;
+use std::str::FromStr;
+
+use serde::{Deserialize, Serialize};
+
+/// Which range a world seed is drawn from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WorldSplit {
+    /// Worlds that datasets are collected in.
+    Train,
+    /// Worlds that settings are tuned on.
+    Dev,
+    /// Worlds that results are reported on.
+    Test,
+}
+
+impl WorldSplit {
+    /// All splits, in order.
+    pub const ALL: [WorldSplit; 3] = [Self::Train, Self::Dev, Self::Test];
+
+    /// The split's seeds.
+    pub fn range(self) -> Range<u64> {
+        match self {
+            Self::Train => 0..1_000_000,
+            Self::Dev => 1_000_000..2_000_000,
+            Self::Test => 2_000_000..3_000_000,
+        }
+    }
+
+    /// The `i`-th world seed of the split.
+    ///
+    /// # Panics
+    /// When `i` is past the split's end (a million worlds).
+    pub fn seed(self, i: u64) -> u64 {
+        let r = self.range();
+        assert!(i < r.end - r.start, "world {i} is past the end of the {self} split");
+        r.start + i
+    }
+
+    /// The split a seed belongs to, if any.
+    pub fn of(seed: u64) -> Option<Self> {
+        Self::ALL.into_iter().find(|s| s.range().contains(&seed))
+    }
+
+    /// Name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Train => "train",
+            Self::Dev => "dev",
+            Self::Test => "test",
+        }
+    }
+}
+
+impl fmt::Display for WorldSplit {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for WorldSplit {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "train" => Ok(Self::Train),
+            "dev" => Ok(Self::Dev),
+            "test" => Ok(Self::Test),
+            _ => Err(format!("unknown world split '{s}'; valid: train, dev, test")),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn splits_are_disjoint_and_seeds_land_in_their_split() {
+        for a in WorldSplit::ALL {
+            for b in WorldSplit::ALL {
+                if a != b {
+                    let (ra, rb) = (a.range(), b.range());
+                    assert!(ra.end <= rb.start || rb.end <= ra.start, "{a} overlaps {b}");
+                }
+            }
+            assert_eq!(WorldSplit::of(a.seed(0)), Some(a));
+            assert_eq!(WorldSplit::of(a.seed(999_999)), Some(a));
+            assert_eq!(a.name().parse::<WorldSplit>().unwrap(), a);
+        }
+        assert_eq!(WorldSplit::of(3_000_000), None);
+    }
+}
