@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # The main job: builds hint-server and hint-robot, starts the server on loopback with the shipped
 # models, drives a mixed fleet through it (a right-turn-only car in a room, a Jackal with 40%
-# steering and a fast drone in the city, all at once), prints per-robot results, stops the server.
-# Extra arguments go to hint-robot (e.g. --episodes 5 --json --png fleet-pngs).
+# steering and a fast drone in the city, all at once, in the first test world of each
+# environment: worlds no dataset or tuning decision came from), prints per-robot results, stops
+# the server. Extra arguments go to hint-robot (e.g. --episodes 5 --json --png fleet-pngs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-cargo build --release -q -p hint-server -p hint-robot
+echo "building hint-server and hint-robot (about 20 minutes on 2 cores from a cold cache; seconds when built)" >&2
+cargo build --release -p hint-server -p hint-robot
 target="${CARGO_TARGET_DIR:-target}/release"
 port="${HINT_PORT:-50151}"
 "$target/hint-server" --listen "127.0.0.1:$port" >"${TMPDIR:-/tmp}/hint-server-demo.log" 2>&1 &

@@ -8,8 +8,9 @@
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
-# machines because of threading). Takes about 65 minutes on a 2-core machine for the defaults
-# (perception 37 + 17 min, dynamics 9 x 13 s plus collection).
+# machines because of threading). Takes about two and a half hours on a 2-core machine for the
+# defaults (perception stages 37 + 17 + 2 x ~8-14 min, an on-policy round ~13 min, dynamics
+# 9 x 13 s plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -44,13 +45,63 @@ if [ "$only" = sources ]; then single=1; fi
 
 if [ "$only" = all ] || [ "$only" = perception ]; then
   perc=("$data/perc-car-room" "$data/perc-kobuki-office" "$data/perc-jackal-urban" "$data/perc-person-industrial")
-  # Stage 1: 40k steps with equal source ratios. Stage 2: 24k more from stage 1's weights with
-  # car/room sampled twice as often, since it was the one source still under AUC 0.90.
+  # Stages 1-2 (the first shipped model): 40k steps with equal source ratios, then 24k more with
+  # car/room sampled twice as often. One world per source.
   "$train" perception --force --out "$data/perception-stage1" --name perception-shared \
     --data "${perc[@]}" --steps 40000 --val-every 2000 --seed 1
-  "$train" perception --force --out "$out/perception" --name perception-shared \
+  "$train" perception --force --out "$data/perception-stage2" --name perception-shared \
     --init "$data/perception-stage1" --data "${perc[@]}" --env-ratio 2 1 1 1 \
     --steps 24000 --val-every 2000 --seed 2
+
+  # Many worlds: the same four sources over hundreds of training worlds (hint_sim::split:
+  # seeds below 1,000,000), car/room at 300k steps.
+  "$sim" collect --robot car --env room --steps 300000 --seed 10000 --worlds 300 --out "$data/mw-car-room" --force
+  "$sim" collect --robot kobuki --env office --steps 60000 --seed 20000 --worlds 100 --out "$data/mw-kobuki-office" --force
+  "$sim" collect --robot jackal --env urban --steps 80000 --seed 30000 --worlds 100 --out "$data/mw-jackal-urban" --force
+  "$sim" collect --robot person --env industrial --steps 60000 --seed 40000 --worlds 100 --out "$data/mw-person-industrial" --force
+
+  # On-policy rounds: the fleet drives to goals through a server (default rewards) with
+  # exploration noise (0.3 of half the action range) in training worlds, and logs what it
+  # experienced (hint-robot --record); the labels are the robots' own collisions.
+  cargo build --release -p hint-server -p hint-robot
+  fleet=car:room,car-right-only:room,car-lag:room,car-limited:room,jackal:urban,jackal-limited:urban,kobuki:office
+  on_policy() { # perception-model first-world worlds out
+    local repo="$data/repo-$(basename "$1")"
+    rm -rf "$repo" && mkdir -p "$repo"
+    ln -s "$(realpath "$1")" "$repo/perception"
+    ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
+    target/release/hint-server --device cpu --models "$repo" --listen 127.0.0.1:50061 &
+    local server=$!
+    sleep 3
+    target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
+      --worlds "$3" --episodes 3 --samples 1024 --record "$data/$4" --explore 0.3 --timeout-ms 30000
+    kill $server; wait $server 2>/dev/null || true
+  }
+  # Round 1 with the stage-2 model, 200 worlds per robot. (The shipped model's round ran before
+  # the server's tuned default weights existed, with the presets' collision weight 1.)
+  on_policy "$data/perception-stage2" 60000 40 op1
+  on_policy "$data/perception-stage2" 60040 160 op1b
+
+  # Random walks in many worlds (car 2 : kobuki 1 : jackal 1 : person 1) plus the on-policy logs
+  # (car variants 2, jackal and kobuki 1 in all, per round).
+  mw=("$data/mw-car-room" "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial")
+  ratios=(2 1 1 1)
+  add_round() {
+    for d in car-room car-right-only-room car-lag-room car-limited-room; do mw+=("$data/$1/$d"); ratios+=(0.25); done
+    for d in jackal-urban jackal-limited-urban kobuki-office; do mw+=("$data/$1/$d"); ratios+=(0.1667); done
+  }
+  add_round op1; add_round op1b
+  # Stage 3: from stage 2's weights, two segments of 8,000 steps; the second is shipped.
+  # (A second on-policy round with this model and 8,000 more steps on everything scored lower
+  # on dev worlds, so it is not part of the recipe; docs/RESULTS.md.)
+  prev="$data/perception-stage2"
+  for seg in 1 2; do
+    dest="$data/perception-stage3-$seg"; [ "$seg" = 2 ] && dest="$out/perception"
+    "$train" perception --force --out "$dest" --name perception-shared \
+      --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
+      --seed $((10 + seg))
+    prev="$dest"
+  done
 fi
 
 if [ "$only" = all ] || [ "$only" = dynamics ]; then

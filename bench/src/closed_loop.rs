@@ -5,7 +5,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Args;
-use hint_server::closed_loop::{LocalPlanner, default_reward};
+use hint_server::closed_loop::{LocalPlanner, default_reward, default_weights};
 use hint_server::eval::cpu::CpuEvaluator;
 use hint_server::models::{PlanModels, default_repository};
 use hint_server::planner::{Cem, HierarchyBaseline, Mppi, Planner, PlannerKind};
@@ -66,6 +66,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         dynamics: rm.dynamics.clone(),
         planner,
         reward: default_reward(robot.name()),
+        weights: default_weights(robot.name()),
     };
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {

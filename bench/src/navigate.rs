@@ -12,7 +12,7 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_server::closed_loop::{LocalPlanner, default_reward};
+use hint_server::closed_loop::{LocalPlanner, default_reward, default_weights};
 use hint_server::eval::Evaluator;
 use hint_server::eval::cpu::CpuEvaluator;
 use hint_server::models::{PlanModels, default_repository};
@@ -66,9 +66,18 @@ pub struct NavigateArgs {
     /// Oracle modes to run, comma-separated (overridden by --decompose).
     #[arg(long, value_delimiter = ',', default_value = "learned")]
     oracle: Vec<OracleMode>,
+    /// Plan for a point goal (goal radius 0 in the reward): the reward before arrival was
+    /// added, for comparison. The episode's goal region is unchanged.
+    #[arg(long)]
+    no_arrival: bool,
     /// Samples per plan (0: the planner's default, 4096 for MPPI).
     #[arg(long, default_value_t = 0)]
     samples: usize,
+    /// Reward weight replacing the robot's default (its preset with the served default weights,
+    /// `hint_server::closed_loop::default_weights`), NAME=VALUE (collision, heading, angle,
+    /// progress, action, pose); repeatable. For tuning on dev worlds.
+    #[arg(long = "weight", value_name = "NAME=VALUE")]
+    weights: Vec<String>,
     /// Model repository (default: the shipped one).
     #[arg(long)]
     models: Option<PathBuf>,
@@ -188,12 +197,16 @@ pub fn make_planner(kind: PlannerKind, samples: usize) -> Arc<dyn Planner> {
 struct Source {
     local: LocalPlanner,
     oracle: Option<Arc<OracleEvaluator>>,
+    no_arrival: bool,
 }
 
 impl PlanSource for Source {
     fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
         if let Some(o) = &self.oracle {
             o.set_pose(obs.pose);
+        }
+        if self.no_arrival {
+            return self.local.plan(&Observation { goal_radius: 0.0, ..*obs });
         }
         self.local.plan(obs)
     }
@@ -280,6 +293,20 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
         bail!("--worlds, --starts and --trials must be at least 1");
     }
+    let weights: Vec<(String, f32)> = args
+        .weights
+        .iter()
+        .map(|w| {
+            let (name, v) = w
+                .split_once('=')
+                .with_context(|| format!("--weight '{w}' is not NAME=VALUE (e.g. collision=2)"))?;
+            let v: f32 = v.parse().with_context(|| format!("--weight '{w}': not a number"))?;
+            hint_server::reward::Reward::default()
+                .set_weight(name, v)
+                .map_err(|e| anyhow::anyhow!("--weight '{w}': {e}"))?;
+            Ok((name.to_string(), v))
+        })
+        .collect::<anyhow::Result<_>>()?;
     let dir = args.models.clone().unwrap_or_else(default_repository);
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
@@ -341,8 +368,13 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             dynamics: rm.dynamics.clone(),
                             planner: make_planner(planner, args.samples),
                             reward: default_reward(robot.name()),
+                            weights: default_weights(robot.name())
+                                .into_iter()
+                                .chain(weights.iter().cloned())
+                                .collect(),
                         },
                         oracle,
+                        no_arrival: args.no_arrival,
                     };
                     for t in 0..args.trials {
                         let seed = w.wrapping_mul(1000).wrapping_add((*start * 10 + t) as u64);
@@ -377,6 +409,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "starts_per_world": args.starts,
         "trials": args.trials,
         "samples": args.samples,
+        "arrival": !args.no_arrival,
+        "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "models": dir,
         "cells": results,
     });
@@ -439,9 +473,9 @@ mod tests {
 
     #[test]
     fn wilson_interval_matches_the_formula_and_spl_its_definition() {
-        // 17/25: 0.485-0.829 (Wilson, z = 1.96).
+        // 17/25: 0.484-0.828 (Wilson, z = 1.96).
         let [lo, hi] = wilson95(17, 25);
-        assert!((lo - 0.4841).abs() < 1e-3 && (hi - 0.8290).abs() < 1e-3, "{lo} {hi}");
+        assert!((lo - 0.4841).abs() < 1e-3 && (hi - 0.8279).abs() < 1e-3, "{lo} {hi}");
         let [lo, hi] = wilson95(0, 10);
         assert!(lo == 0.0 && (hi - 0.2775).abs() < 1e-3, "{hi}");
         assert_eq!(spl(false, 5.0, 5.0), 0.0);

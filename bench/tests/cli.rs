@@ -89,6 +89,57 @@ fn load_prints_the_documented_json() {
 }
 
 #[test]
+fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = bench(&[
+        "navigate",
+        "--cells",
+        "car:room,drone-fast:urban",
+        "--planners",
+        "hint-mppi",
+        "--oracle",
+        "learned,oracle-both",
+        "--worlds",
+        "1",
+        "--starts",
+        "2",
+        "--samples",
+        "128",
+        "--json",
+        "--out",
+        dir.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["split"], "dev");
+    assert_eq!(v["worlds"][0], 1_000_000, "the first dev world");
+    let cells = v["cells"].as_array().unwrap();
+    assert_eq!(cells.len(), 4, "2 cells x 1 planner x 2 oracle modes");
+    for c in cells {
+        assert_eq!(c["episodes"], 2);
+        let (k, n) = (c["successes"].as_u64().unwrap(), c["episodes"].as_u64().unwrap());
+        assert_eq!(k + c["collisions"].as_u64().unwrap() + c["timeouts"].as_u64().unwrap(), n);
+        let [lo, hi] = [c["wilson95"][0].as_f64().unwrap(), c["wilson95"][1].as_f64().unwrap()];
+        let rate = c["success_rate"].as_f64().unwrap();
+        assert!(lo <= rate && rate <= hi && lo >= 0.0 && hi <= 1.0, "{c}");
+        let spl = c["spl"].as_f64().unwrap();
+        assert!((0.0..=rate + 1e-9).contains(&spl), "SPL at most the success rate: {c}");
+        for r in c["runs"].as_array().unwrap() {
+            assert!(r["shortest"].as_f64().unwrap() > 4.0, "goals are 6-10 m away: {r}");
+        }
+        assert!(std::path::Path::new(c["median_png"].as_str().unwrap()).exists());
+    }
+    assert_eq!(cells[1]["oracle"], "oracle-both");
+    assert!(dir.path().join("navigate.json").exists());
+    let out = bench(&["navigate", "--cells", "tank:room"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("tank"));
+    let out = bench(&["navigate", "--split", "holdout"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("valid: train, dev, test"));
+    let out = bench(&["navigate", "--oracle", "magic"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("oracle-perception"));
+}
+
+#[test]
 fn paper_runs_a_table_through_server_and_robots() {
     // hint-robot is another package's binary: `cargo test --workspace` builds it beside this one.
     let robot = std::path::Path::new(env!("CARGO_BIN_EXE_hint-bench")).with_file_name("hint-robot");
@@ -105,6 +156,8 @@ fn paper_runs_a_table_through_server_and_robots() {
         "--starts",
         "1",
         "--trials",
+        "1",
+        "--worlds",
         "1",
         "--samples",
         "128",

@@ -15,6 +15,29 @@ pub fn default_reward(robot: &str) -> RewardKind {
     if robot.starts_with("car") { RewardKind::GoalHeading } else { RewardKind::GoalAngle }
 }
 
+/// Weight of the collision term the server plans with by default (a request that leaves the
+/// reward kind unspecified), in place of the paper's 1.0. Chosen on dev worlds with
+/// `hint-bench navigate --weight collision=W` (docs/RESULTS.md): 3 raised success on every
+/// cell over 1; 8 made the cars too timid to arrive in time.
+pub const DEFAULT_COLLISION_WEIGHT: f32 = 3.0;
+
+/// Weight of the progress term for robots that choose their own speed (the differential
+/// drives), in place of the preset's 1.0: with 1 the Jackals often stalled until the step limit;
+/// 2 and 3 did equally well on dev worlds, 2 is the smaller change. The drones fly at a set
+/// speed and did no better with 2.
+pub const DEFAULT_PROGRESS_WEIGHT: f32 = 2.0;
+
+/// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the
+/// server plans with when a request leaves the reward kind unspecified. A request that names a
+/// kind gets the paper's preset; its `RewardWeights` override either.
+pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
+    let mut w = vec![("collision".to_string(), DEFAULT_COLLISION_WEIGHT)];
+    if matches!(robot, "jackal" | "jackal-limited" | "kobuki") {
+        w.push(("progress".to_string(), DEFAULT_PROGRESS_WEIGHT));
+    }
+    w
+}
+
 /// Plans in-process with an evaluator, one robot's dynamics model and a planner.
 pub struct LocalPlanner {
     /// Scores samples.
@@ -25,6 +48,8 @@ pub struct LocalPlanner {
     pub planner: Arc<dyn Planner>,
     /// Reward preset (the goal comes from each observation).
     pub reward: RewardKind,
+    /// Weights that replace the preset's (`Reward::set_weight` names), e.g. for tuning.
+    pub weights: Vec<(String, f32)>,
 }
 
 impl PlanSource for LocalPlanner {
@@ -32,7 +57,10 @@ impl PlanSource for LocalPlanner {
         let stacked = self.evaluator.perception().in_channels == 6;
         let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
         let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
-        let reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
+        let mut reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
+        for (name, v) in &self.weights {
+            reward.set_weight(name, *v)?;
+        }
         let req = PlanRequest {
             embedding: &embedding,
             dynamics: &self.dynamics,
@@ -44,5 +72,22 @@ impl PlanSource for LocalPlanner {
         let plan =
             self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
         Ok(PlanReply { first_action: plan.first_action, plan: plan.actions })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn default_weights_are_the_tuned_ones_and_apply_to_the_preset() {
+        let mut r = Reward::preset(default_reward("jackal"), [0.0, 5.0]);
+        for (name, v) in default_weights("jackal") {
+            r.set_weight(&name, v).unwrap();
+        }
+        assert_eq!((r.collision, r.progress, r.angle), (3.0, 2.0, 0.3));
+        let drone: Vec<String> = default_weights("drone-fast").into_iter().map(|w| w.0).collect();
+        assert_eq!(drone, ["collision"], "the drones keep the preset's progress weight");
+        assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
     }
 }

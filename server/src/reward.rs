@@ -108,6 +108,33 @@ impl Reward {
         }
     }
 
+    /// Sets the weight called `name` (`collision`, `heading`, `angle`, `progress`, `action`,
+    /// `pose`), as `RewardWeights` on the wire and `--weight` on the command line do.
+    ///
+    /// # Errors
+    /// An unknown name or a non-finite value, named.
+    pub fn set_weight(&mut self, name: &str, value: f32) -> Result<(), String> {
+        let slot = match name {
+            "collision" => &mut self.collision,
+            "heading" => &mut self.heading,
+            "angle" => &mut self.angle,
+            "progress" => &mut self.progress,
+            "action" => &mut self.action,
+            "pose" => &mut self.pose,
+            _ => {
+                return Err(format!(
+                    "unknown reward weight '{name}'; valid: collision, heading, angle, progress, \
+                     action, pose"
+                ));
+            }
+        };
+        if !value.is_finite() {
+            return Err(format!("weights.{name} is not finite"));
+        }
+        *slot = value;
+        Ok(())
+    }
+
     /// The same reward with a goal region of `radius` metres around the goal.
     pub fn with_goal_radius(mut self, radius: f32) -> Self {
         self.goal_radius = radius;
@@ -160,5 +187,51 @@ impl Reward {
             return Err("reward.target has a non-finite value".into());
         }
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::cpu::rollout::task_reward;
+
+    /// Straight ahead at 1 m a step for `h` steps.
+    fn straight(h: usize) -> Vec<f32> {
+        (0..h).flat_map(|t| [0.0, (t + 1) as f32, 0.0]).collect()
+    }
+
+    #[test]
+    fn arrival_ends_the_angle_collision_and_progress_accounting() {
+        let h = 6;
+        let dp = straight(h);
+        // The goal 3 m ahead: the sequence drives through it, then away from it.
+        let point = Reward::preset(RewardKind::GoalAngle, [0.0, 3.0]);
+        let region = point.clone().with_goal_radius(0.5);
+        let collision = [0.0, 0.0, 0.1, 0.2, 0.9, 0.9];
+        let actions = [0.0; 12];
+        let r_point = task_reward(&point, &dp, &collision, &actions);
+        let r_region = task_reward(&region, &dp, &collision, &actions);
+        // Point goal: after passing it the angle to it is ~180 degrees for three steps, the
+        // progress is 3 - 3 = 0, and every collision probability counts.
+        let angle_after = 3.0 * std::f32::consts::PI;
+        let expected_point = -(0.1 + 0.2 + 0.9 + 0.9) - 0.3 * angle_after + 1.0 * (3.0 - 3.0);
+        assert!((r_point - expected_point).abs() < 1e-3, "{r_point} vs {expected_point}");
+        // Region: arrived at step 3 (index 2): collisions up to it, no angle after it, full
+        // progress.
+        let expected_region = -(0.1) + 1.0 * 3.0;
+        assert!((r_region - expected_region).abs() < 1e-4, "{r_region} vs {expected_region}");
+        // A sequence that stops short of the region is scored as before.
+        let short: Vec<f32> = straight(h).iter().map(|v| v * 0.3).collect();
+        assert_eq!(
+            task_reward(&point, &short, &collision, &actions),
+            task_reward(&region, &short, &collision, &actions)
+        );
+    }
+
+    #[test]
+    fn a_negative_or_infinite_radius_is_refused() {
+        let r = Reward::preset(RewardKind::GoalAngle, [0.0, 3.0]);
+        assert!(r.clone().with_goal_radius(-1.0).check(4).unwrap_err().contains("goal.radius"));
+        assert!(r.with_goal_radius(f32::NAN).check(4).unwrap_err().contains("goal.radius"));
     }
 }

@@ -19,6 +19,9 @@ use crate::{Camera, EnvKind, Pose, RobotKind, RobotSim, Vec2, World};
 /// Radius of the goal region of [`Scenario::fixed`], metres.
 pub const GOAL_RADIUS: f32 = 1.0;
 
+/// Free straight run ahead of every start pose of [`Scenario::fixed`], metres.
+pub const START_CLEAR_AHEAD: f32 = 2.0;
+
 /// One episode's setting.
 #[derive(Clone, Debug)]
 pub struct Scenario {
@@ -40,9 +43,9 @@ pub struct Scenario {
 }
 
 impl Scenario {
-    /// `count` fixed scenarios in world `(env, world_seed)`: start poses with clearance, each with
-    /// a free goal 6-10 m away that a collision-free path reaches; the same arguments always
-    /// give the same scenarios.
+    /// `count` fixed scenarios in world `(env, world_seed)`: start poses with clearance and
+    /// [`START_CLEAR_AHEAD`] metres free straight ahead, each with a free goal 6-10 m away that a
+    /// collision-free path reaches; the same arguments always give the same scenarios.
     pub fn fixed(env: EnvKind, world_seed: u64, robot: RobotKind, count: usize) -> Vec<Scenario> {
         let world = Arc::new(World::generate(env, world_seed));
         let spec = robot.spec();
@@ -56,6 +59,17 @@ impl Scenario {
                 .position();
             let d = (goal - start.position()).norm();
             if !(6.0..=10.0).contains(&d) {
+                continue;
+            }
+            // Room to react: constant-speed robots (the cars, the drones) cannot stop, and the
+            // lagged car drives its first 1.1 m on the zero actions in its buffer, so a start
+            // facing an obstacle closer than that is lost whatever the planner does.
+            let ahead = Vec2::heading(start.yaw);
+            let blocked = (1..=(START_CLEAR_AHEAD / 0.1) as usize).any(|i| {
+                let p = start.position() + ahead * (i as f32 * 0.1);
+                world.collides(p, spec.footprint_radius, spec.collides_above)
+            });
+            if blocked {
                 continue;
             }
             let field = DistanceField::to_goal(

@@ -468,7 +468,11 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         let rm = models.robot(robot).unwrap();
         assert_eq!(reply.dynamics_version, rm.manifest.version);
         assert_eq!(reply.action_dim as usize, rm.dynamics.action_dim);
-        let reward = Reward::preset(*kind, [-1.0, 5.0]);
+        // The request leaves the reward kind unspecified: the robot's default weights apply.
+        let mut reward = Reward::preset(*kind, [-1.0, 5.0]);
+        for (name, v) in hint_server::closed_loop::default_weights(robot) {
+            reward.set_weight(&name, v).unwrap();
+        }
         let state = vec![0.1; *sd];
         let req = PlanRequest {
             embedding: &emb,

@@ -50,13 +50,16 @@ class PlannerClient:
         return self._call(self.stub.ListRobots, pb.ListRobotsRequest())
 
     def plan(self, robot, image, state=(), goal=(0.0, 5.0), planner="hint-mppi", samples=0,
-             warm_start=(), seed=0, previous_image=None, request_id=""):
-        """One plan; returns a PlanResponse (first_action, actions, pose_changes, ...)."""
+             warm_start=(), seed=0, previous_image=None, request_id="", goal_radius=0.0):
+        """One plan; returns a PlanResponse (first_action, actions, pose_changes, ...).
+
+        goal_radius: radius of the goal region in metres; a predicted pose inside it counts as
+        arrived (0: a point goal)."""
         req = pb.PlanRequest(
             robot=robot,
             image=pb.Image(height=54, width=96, channels=3, data=bytes(image)),
             state=list(state),
-            goal=pb.Goal(x=goal[0], y=goal[1]),
+            goal=pb.Goal(x=goal[0], y=goal[1], radius=goal_radius),
             planner=PLANNERS[planner],
             mppi=pb.MppiParams(samples=samples),
             warm_start=list(warm_start),

@@ -1,17 +1,15 @@
 //! `hint-robot` end to end against a real server on port 0: the documented JSON, a mixed fleet,
-//! trajectory PNGs, and a clear error for a robot the server does not serve.
+//! trajectory PNGs, a clear error for a robot the server does not serve, and on-policy logs.
 
 use std::process::Command;
 
+use hint_server::eval::device::DeviceChoice;
 use hint_server::service::{Server, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
-    let server = Server::new(ServerConfig::default())
-        .unwrap()
-        .spawn("127.0.0.1:0".parse().unwrap())
-        .await
-        .unwrap();
+    let config = ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() };
+    let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let url = server.url();
     let pngs = tempfile::tempdir().unwrap();
     let (u, p) = (url.clone(), pngs.path().to_path_buf());
@@ -74,5 +72,37 @@ async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
     assert!(!bad.status.success());
     let err = String::from_utf8_lossy(&bad.stderr);
     assert!(err.contains("no dynamics model for 'person'"), "{err}");
+
+    // On-policy logging: two training worlds, one episode each, a dataset any trainer reads.
+    let logs = tempfile::tempdir().unwrap();
+    let (u, l) = (url.clone(), logs.path().to_path_buf());
+    let out = tokio::task::spawn_blocking(move || {
+        Command::new(env!("CARGO_BIN_EXE_hint-robot"))
+            .args(["--server", &u, "--robot", "car", "--env", "room", "--episodes", "1"])
+            .args(["--world-seed", "60000", "--worlds", "2", "--samples", "128"])
+            .args(["--explore", "0.3", "--record"])
+            .arg(&l)
+            .output()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let log = hint_sim::dataset::Dataset::load(&logs.path().join("car-room")).expect("a dataset");
+    assert_eq!(log.manifest.episodes, 2);
+    assert!(log.meta().policy.starts_with("on-policy hint-mppi"), "{}", log.meta().policy);
+    let (u, l) = (url.clone(), logs.path().to_path_buf());
+    let refused = tokio::task::spawn_blocking(move || {
+        Command::new(env!("CARGO_BIN_EXE_hint-robot"))
+            .args(["--server", &u, "--robot", "car", "--env", "room", "--record"])
+            .arg(&l)
+            .output()
+    })
+    .await
+    .unwrap()
+    .unwrap();
+    assert!(!refused.status.success());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(err.contains("training worlds"), "a test world is never logged for training: {err}");
     server.stop().await.unwrap();
 }

@@ -5,7 +5,7 @@ use hint_proto::v1 as pb;
 use tonic::Status;
 
 use super::config::ServerConfig;
-use crate::closed_loop::default_reward;
+use crate::closed_loop::{default_reward, default_weights};
 use crate::models::PlanModels;
 use crate::planner::{CemConfig, MppiConfig};
 use crate::reward::{Reward, RewardKind};
@@ -115,9 +115,9 @@ pub fn validate(
         )));
     }
     finite("state", &r.state)?;
-    let kind = match pb::RewardKind::try_from(r.reward)
-        .map_err(|_| invalid(format!("reward {} is not a RewardKind", r.reward)))?
-    {
+    let wire_kind = pb::RewardKind::try_from(r.reward)
+        .map_err(|_| invalid(format!("reward {} is not a RewardKind", r.reward)))?;
+    let kind = match wire_kind {
         pb::RewardKind::Unspecified => default_reward(&r.robot),
         pb::RewardKind::GoalHeading => RewardKind::GoalHeading,
         pb::RewardKind::GoalAngle => RewardKind::GoalAngle,
@@ -135,21 +135,23 @@ pub fn validate(
         (None, _) => return Err(invalid("goal is missing (needed by the goal rewards)")),
     };
     let mut reward = Reward::preset(kind, goal).with_goal_radius(goal_radius);
+    if wire_kind == pb::RewardKind::Unspecified {
+        for (name, v) in default_weights(&r.robot) {
+            reward.set_weight(&name, v).map_err(invalid)?;
+        }
+    }
     if let Some(w) = r.weights {
         let fields = [
-            ("weights.collision", w.collision, &mut reward.collision),
-            ("weights.heading", w.heading, &mut reward.heading),
-            ("weights.angle", w.angle, &mut reward.angle),
-            ("weights.progress", w.progress, &mut reward.progress),
-            ("weights.action", w.action, &mut reward.action),
-            ("weights.pose", w.pose, &mut reward.pose),
+            ("collision", w.collision),
+            ("heading", w.heading),
+            ("angle", w.angle),
+            ("progress", w.progress),
+            ("action", w.action),
+            ("pose", w.pose),
         ];
-        for (name, v, slot) in fields {
+        for (name, v) in fields {
             if let Some(v) = v {
-                if !v.is_finite() {
-                    return Err(invalid(format!("{name} is not finite")));
-                }
-                *slot = v;
+                reward.set_weight(name, v).map_err(invalid)?;
             }
         }
     }

@@ -219,7 +219,7 @@ fn check_training_worlds(seed: u64, worlds: u64) -> Result<()> {
         bail!("--worlds must be at least 1");
     }
     let train = WorldSplit::Train.range();
-    let last = seed.checked_add(worlds - 1).unwrap_or(u64::MAX);
+    let last = seed.saturating_add(worlds - 1);
     if !train.contains(&seed) || !train.contains(&last) {
         bail!(
             "--seed {seed} --worlds {worlds} reaches world {last}, outside the training worlds \

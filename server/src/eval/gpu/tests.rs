@@ -97,8 +97,9 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
     let mut rng = Pcg64::seed_from_u64(4);
     let robots = ["jackal", "car-lag", "drone-fast"];
     let rewards = [
-        Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]),
-        Reward::preset(RewardKind::GoalHeading, [3.0, 4.0]),
+        // Goal regions that some samples reach and others do not (the arrival branch).
+        Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(3.0),
+        Reward::preset(RewardKind::GoalHeading, [3.0, 4.0]).with_goal_radius(1.5),
         Reward::preset(RewardKind::NoGoal, [0.0, 0.0]),
     ];
     let h = m.perception.horizon;
