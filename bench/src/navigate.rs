@@ -385,8 +385,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 }
                 let mut cell = summarize((robot, env, planner, mode), &scenarios, &episodes);
                 if let Some(out) = &args.out {
-                    let k =
-                        median_episode(&episodes.iter().map(|e| e.2.clone()).collect::<Vec<_>>());
+                    let k = median_episode(episodes.iter().map(|e| &e.2));
                     let png = out.join(format!(
                         "{}-{}-{}-{}-median.png",
                         robot.name(),

@@ -162,13 +162,11 @@ pub struct Episode {
 }
 
 /// The median episode of a cell: ranked by final distance to the goal, then by steps.
-pub fn median_episode(episodes: &[Episode]) -> usize {
-    let mut order: Vec<usize> = (0..episodes.len()).collect();
-    order.sort_by(|&a, &b| {
-        let (ea, eb) = (&episodes[a], &episodes[b]);
-        ea.final_distance.total_cmp(&eb.final_distance).then(ea.steps.cmp(&eb.steps))
-    });
-    order.get(order.len() / 2).copied().unwrap_or(0)
+pub fn median_episode<'a>(episodes: impl IntoIterator<Item = &'a Episode>) -> usize {
+    let mut order: Vec<(f32, usize, usize)> =
+        episodes.into_iter().enumerate().map(|(i, e)| (e.final_distance, e.steps, i)).collect();
+    order.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+    order.get(order.len() / 2).map_or(0, |o| o.2)
 }
 
 /// A top-down picture of an episode: the world, the goal region (green), the path (blue on
@@ -205,18 +203,18 @@ pub fn run_episode(
     source: &mut dyn PlanSource,
     seed: u64,
 ) -> Result<Episode, String> {
-    run_episode_recorded(s, source, seed, 0.0, &mut |_| Ok(()))
+    run_episode_recorded(s, source, seed, 0.0, None)
 }
 
 /// How an on-policy episode is logged: like a robot's own log, one dataset row per control
 /// step (see [`crate::dataset::Step`]), the executed action and its pose change, the collision
 /// the robot experienced, and a last row (`done`, zero action) when the episode ends.
-pub type Recorder<'a> = dyn FnMut(&Step) -> Result<(), String> + 'a;
+pub type Recorder<'a> = dyn FnMut(Step) -> Result<(), String> + 'a;
 
 /// [`run_episode`] with exploration and logging, for on-policy data: each executed action is
 /// the plan's first action plus Gaussian noise of `explore` x half the action range (clipped to
-/// the bounds), and every step is handed to `record` as a dataset row (episode index 0; the
-/// caller renumbers). The labels are what the robot experienced: nothing privileged.
+/// the bounds), and every step is handed to `record`, if any, as a dataset row (episode index 0;
+/// the caller renumbers). The labels are what the robot experienced: nothing privileged.
 ///
 /// # Errors
 /// The planner's or the recorder's message.
@@ -225,7 +223,7 @@ pub fn run_episode_recorded(
     source: &mut dyn PlanSource,
     seed: u64,
     explore: f32,
-    record: &mut Recorder<'_>,
+    mut record: Option<&mut Recorder<'_>>,
 ) -> Result<Episode, String> {
     let spec = s.robot.spec();
     let camera = Camera::new(spec.camera);
@@ -272,17 +270,6 @@ pub fn run_episode_recorded(
             action = spec.clip_action(&action);
         }
         let before = sim.measured;
-        let mut row = Step {
-            episode: 0,
-            step: ep.steps as u32,
-            image: image.clone(),
-            state: state.clone(),
-            action: action.clone(),
-            pose: before,
-            pose_change: Pose::default(),
-            collision: false,
-            done: false,
-        };
         let path = sim.step(&action, &mut rng);
         ep.steps += 1;
         ep.sim_time_s += spec.dt;
@@ -299,8 +286,20 @@ pub fn run_episode_recorded(
             }
         }
         ep.path.push(sim.pose);
-        row.pose_change = before.relative(sim.measured);
-        record(&row)?;
+        if let Some(record) = record.as_mut() {
+            // `image` is still the frame the plan saw.
+            record(Step {
+                episode: 0,
+                step: ep.steps as u32 - 1,
+                image: image.clone(),
+                state,
+                action,
+                pose: before,
+                pose_change: before.relative(sim.measured),
+                collision: false,
+                done: false,
+            })?;
+        }
         std::mem::swap(&mut image, &mut previous);
         camera.render(&s.world, sim.pose, sim.camera_height(), &mut image);
         if ep.collided {
@@ -309,17 +308,19 @@ pub fn run_episode_recorded(
         warm = Some(reply.plan);
     }
     // The last row: where the episode ended (in collision, at the goal, or out of time).
-    record(&Step {
-        episode: 0,
-        step: ep.steps as u32,
-        image: image.clone(),
-        state: sim.state(),
-        action: vec![0.0; spec.action_dim()],
-        pose: sim.measured,
-        pose_change: Pose::default(),
-        collision: ep.collided,
-        done: true,
-    })?;
+    if let Some(record) = record {
+        record(Step {
+            episode: 0,
+            step: ep.steps as u32,
+            image,
+            state: sim.state(),
+            action: vec![0.0; spec.action_dim()],
+            pose: sim.measured,
+            pose_change: Pose::default(),
+            collision: ep.collided,
+            done: true,
+        })?;
+    }
     ep.success = !ep.collided && reached(sim.pose);
     ep.final_distance = (sim.pose.position() - s.goal).norm();
     ep.path_length = ep.path.windows(2).map(|w| (w[1].position() - w[0].position()).norm()).sum();
@@ -377,11 +378,12 @@ mod tests {
     fn a_recorded_episode_is_a_valid_log_of_what_happened() {
         let s = scenario(World::empty(EnvKind::Room, 3.0), Vec2::new(0.0, 10.0), 40);
         let mut rows = Vec::new();
-        let ep = run_episode_recorded(&s, &mut Constant(vec![0.0]), 1, 0.3, &mut |r| {
-            rows.push(r.clone());
+        let mut rec = |r: Step| {
+            rows.push(r);
             Ok(())
-        })
-        .unwrap();
+        };
+        let ep =
+            run_episode_recorded(&s, &mut Constant(vec![0.0]), 1, 0.3, Some(&mut rec)).unwrap();
         assert!(ep.collided);
         assert_eq!(rows.len(), ep.steps + 1);
         let last = rows.last().unwrap();

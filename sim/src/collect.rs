@@ -14,8 +14,8 @@ use std::str::FromStr;
 use rand::{RngExt, SeedableRng};
 use serde::{Deserialize, Serialize};
 
-use crate::camera::{Camera, IMAGE_BYTES, IMAGE_CHANNELS, IMAGE_HEIGHT, IMAGE_WIDTH};
-use crate::dataset::{DatasetMeta, SCHEMA_VERSION, Step};
+use crate::camera::{Camera, IMAGE_BYTES};
+use crate::dataset::{DatasetMeta, Step};
 use crate::geometry::Pose;
 use crate::robot::{RobotKind, RobotSim, gauss};
 use crate::world::{EnvKind, World};
@@ -143,22 +143,13 @@ pub struct CollectConfig {
 impl CollectConfig {
     /// The dataset metadata this collection writes.
     pub fn meta(&self) -> DatasetMeta {
-        let spec = self.robot.spec();
-        DatasetMeta {
-            schema_version: SCHEMA_VERSION,
-            robot: self.robot.name().to_string(),
-            env: self.env.name().to_string(),
-            dt: spec.dt,
-            image_shape: [IMAGE_HEIGHT, IMAGE_WIDTH, IMAGE_CHANNELS],
-            action_names: spec.action_names.iter().map(|s| s.to_string()).collect(),
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-            state_names: spec.state_names.iter().map(|s| s.to_string()).collect(),
-            policy: self.policy.name().to_string(),
-            seed: Some(self.seed),
-            worlds: (self.worlds > 1).then_some(self.worlds),
-            created_by: format!("hint-sim {}", env!("CARGO_PKG_VERSION")),
-        }
+        DatasetMeta::simulated(
+            self.robot,
+            self.env,
+            self.policy.name(),
+            (self.seed, self.worlds),
+            &format!("hint-sim {}", env!("CARGO_PKG_VERSION")),
+        )
     }
 }
 

@@ -52,6 +52,31 @@ impl WorldSplit {
         r.start + i
     }
 
+    /// Checks that the worlds `seed .. seed + worlds` are all training worlds (the only ones data
+    /// may come from).
+    ///
+    /// # Errors
+    /// A message naming the seeds and every split's range.
+    pub fn check_training(seed: u64, worlds: u64) -> Result<(), String> {
+        if worlds == 0 {
+            return Err("--worlds must be at least 1".into());
+        }
+        let train = Self::Train.range();
+        let last = seed.saturating_add(worlds - 1);
+        if train.contains(&seed) && train.contains(&last) {
+            return Ok(());
+        }
+        Err(format!(
+            "--seed {seed} --worlds {worlds} reaches world {last}, outside the training worlds \
+             {}..{}: dev worlds ({:?}) and test worlds ({:?}) are for tuning and reporting, \
+             never for data",
+            train.start,
+            train.end,
+            Self::Dev.range(),
+            Self::Test.range()
+        ))
+    }
+
     /// The split a seed belongs to, if any.
     pub fn of(seed: u64) -> Option<Self> {
         Self::ALL.into_iter().find(|s| s.range().contains(&seed))
@@ -103,5 +128,7 @@ mod tests {
             assert_eq!(a.name().parse::<WorldSplit>().unwrap(), a);
         }
         assert_eq!(WorldSplit::of(3_000_000), None);
+        assert!(WorldSplit::check_training(999_999, 1).is_ok());
+        assert!(WorldSplit::check_training(999_999, 2).unwrap_err().contains("1000000"));
     }
 }

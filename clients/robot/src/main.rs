@@ -16,7 +16,7 @@ use hint_sim::closed_loop::{
     Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
     run_episode_recorded,
 };
-use hint_sim::dataset::{DatasetMeta, DatasetWriter, SCHEMA_VERSION, WriteOptions};
+use hint_sim::dataset::{DatasetMeta, DatasetWriter, Step, WriteOptions};
 use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use serde::Serialize;
 
@@ -225,22 +225,13 @@ struct Log {
 
 impl Log {
     fn create(dir: &std::path::Path, m: &Member, a: &Args) -> anyhow::Result<Self> {
-        let spec = m.robot.spec();
-        let meta = DatasetMeta {
-            schema_version: SCHEMA_VERSION,
-            robot: m.robot.name().into(),
-            env: m.env.name().into(),
-            dt: spec.dt,
-            image_shape: [hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS],
-            action_names: spec.action_names.iter().map(|s| s.to_string()).collect(),
-            action_low: spec.action_low.clone(),
-            action_high: spec.action_high.clone(),
-            state_names: spec.state_names.iter().map(|s| s.to_string()).collect(),
-            policy: format!("on-policy {} (explore {})", m.planner_name, a.explore),
-            seed: Some(a.world_seed),
-            worlds: (a.worlds > 1).then_some(a.worlds),
-            created_by: format!("hint-robot {}", env!("CARGO_PKG_VERSION")),
-        };
+        let meta = DatasetMeta::simulated(
+            m.robot,
+            m.env,
+            &format!("on-policy {} (explore {})", m.planner_name, a.explore),
+            (a.world_seed, a.worlds),
+            &format!("hint-robot {}", env!("CARGO_PKG_VERSION")),
+        );
         let out = dir.join(format!("{}-{}", m.robot.name(), m.env.name()));
         let options = WriteOptions { force: true, ..WriteOptions::default() };
         let writer = DatasetWriter::create(&out, meta, options)
@@ -271,18 +262,8 @@ fn main() -> anyhow::Result<()> {
         bail!("--explore must be a non-negative number, got {}", a.explore);
     }
     if a.record.is_some() {
-        let train = WorldSplit::Train.range();
-        let last = a.world_seed.saturating_add(a.worlds - 1);
-        if !train.contains(&a.world_seed) || !train.contains(&last) {
-            bail!(
-                "--record logs training data: --world-seed {} --worlds {} must stay in the \
-                 training worlds {}..{} (dev and test worlds are never trained on)",
-                a.world_seed,
-                a.worlds,
-                train.start,
-                train.end
-            );
-        }
+        WorldSplit::check_training(a.world_seed, a.worlds)
+            .map_err(|e| anyhow::anyhow!("--record logs training data: {e}"))?;
     }
     if let Some(dir) = &a.png {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -343,9 +324,8 @@ fn main() -> anyhow::Result<()> {
                             let e = match &mut log {
                                 Some(log) => {
                                     let ep = log.episode;
-                                    let mut rec = |row: &hint_sim::dataset::Step| {
-                                        let row =
-                                            hint_sim::dataset::Step { episode: ep, ..row.clone() };
+                                    let mut rec = |row: Step| {
+                                        let row = Step { episode: ep, ..row };
                                         log.writer.write(&row).map_err(|e| e.to_string())
                                     };
                                     let e = run_episode_recorded(
@@ -353,14 +333,12 @@ fn main() -> anyhow::Result<()> {
                                         &mut source,
                                         seed,
                                         a.explore,
-                                        &mut rec,
+                                        Some(&mut rec),
                                     );
                                     log.episode += 1;
                                     e
                                 }
-                                None => {
-                                    run_episode_recorded(s, &mut source, seed, 0.0, &mut |_| Ok(()))
-                                }
+                                None => run_episode_recorded(s, &mut source, seed, 0.0, None),
                             }
                             .map_err(anyhow::Error::msg)?;
                             if let (Some(dir), false) = (&a.png, a.png_median) {

@@ -155,7 +155,7 @@ fn run(cli: Cli) -> Result<()> {
             chunk_rows,
             json,
         } => {
-            check_training_worlds(seed, worlds)?;
+            WorldSplit::check_training(seed, worlds).map_err(anyhow::Error::msg)?;
             let config = CollectConfig { robot, env, steps, seed, policy, worlds };
             let options = WriteOptions { force, chunk_rows, ..WriteOptions::default() };
             let summary = collect(config, &out, options, true)?;
@@ -211,27 +211,6 @@ fn bar(len: u64, what: &str) -> ProgressBar {
     );
     pb.set_message(what.to_string());
     pb
-}
-
-/// Refuses collections in dev or test worlds (`hint_sim::split`), naming the ranges.
-fn check_training_worlds(seed: u64, worlds: u64) -> Result<()> {
-    if worlds == 0 {
-        bail!("--worlds must be at least 1");
-    }
-    let train = WorldSplit::Train.range();
-    let last = seed.saturating_add(worlds - 1);
-    if !train.contains(&seed) || !train.contains(&last) {
-        bail!(
-            "--seed {seed} --worlds {worlds} reaches world {last}, outside the training worlds \
-             {}..{}: dev worlds ({:?}) and test worlds ({:?}) are for tuning and reporting, \
-             never for data",
-            train.start,
-            train.end,
-            WorldSplit::Dev.range(),
-            WorldSplit::Test.range()
-        );
-    }
-    Ok(())
 }
 
 fn collect(

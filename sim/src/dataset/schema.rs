@@ -69,6 +69,34 @@ pub struct DatasetMeta {
 }
 
 impl DatasetMeta {
+    /// The metadata of data a simulated robot of `robot` recorded in `env` under `policy`, in
+    /// the worlds `seed .. seed + worlds` (`(seed, worlds)`), written by `created_by`.
+    pub fn simulated(
+        robot: crate::RobotKind,
+        env: crate::EnvKind,
+        policy: &str,
+        (seed, worlds): (u64, u64),
+        created_by: &str,
+    ) -> Self {
+        let spec = robot.spec();
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect();
+        Self {
+            schema_version: SCHEMA_VERSION,
+            robot: robot.name().to_string(),
+            env: env.name().to_string(),
+            dt: spec.dt,
+            image_shape: [crate::IMAGE_HEIGHT, crate::IMAGE_WIDTH, crate::IMAGE_CHANNELS],
+            action_names: names(spec.action_names),
+            action_low: spec.action_low.clone(),
+            action_high: spec.action_high.clone(),
+            state_names: names(spec.state_names),
+            policy: policy.to_string(),
+            seed: Some(seed),
+            worlds: (worlds > 1).then_some(worlds),
+            created_by: created_by.to_string(),
+        }
+    }
+
     /// Bytes of one image.
     pub fn image_bytes(&self) -> usize {
         self.image_shape.iter().product()
