@@ -5,10 +5,11 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Args;
-use hint_server::closed_loop::{LocalPlanner, default_reward, default_weights};
-use hint_server::eval::cpu::CpuEvaluator;
-use hint_server::models::{PlanModels, default_repository};
-use hint_server::planner::{Cem, HierarchyBaseline, Mppi, Planner, PlannerKind};
+use hint_bench::local::LocalPlanner;
+use hint_engine::defaults::{default_reward, default_weights};
+use hint_engine::eval::cpu::CpuEvaluator;
+use hint_engine::models::{PlanModels, default_repository};
+use hint_engine::planner::{Cem, HierarchyBaseline, Mppi, Planner, PlannerKind};
 use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::{EnvKind, RobotKind};
 use serde_json::json;

@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::bail;
 use clap::Args;
 use hint_client::{Client, ClientConfig, ClientError, image, pb};
-use hint_server::eval::device::DeviceChoice;
+use hint_engine::eval::device::DeviceChoice;
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use rand::SeedableRng;

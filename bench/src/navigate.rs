@@ -12,11 +12,12 @@ use std::sync::Arc;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_server::closed_loop::{LocalPlanner, default_reward, default_weights};
-use hint_server::eval::Evaluator;
-use hint_server::eval::cpu::CpuEvaluator;
-use hint_server::models::{PlanModels, default_repository};
-use hint_server::planner::{
+use hint_bench::local::LocalPlanner;
+use hint_engine::defaults::{default_reward, default_weights};
+use hint_engine::eval::Evaluator;
+use hint_engine::eval::cpu::CpuEvaluator;
+use hint_engine::models::{PlanModels, default_repository};
+use hint_engine::planner::{
     Cem, CemConfig, HierarchyBaseline, Mppi, MppiConfig, Planner, PlannerKind,
 };
 use hint_sim::closed_loop::{
@@ -74,7 +75,7 @@ pub struct NavigateArgs {
     #[arg(long, default_value_t = 0)]
     samples: usize,
     /// Reward weight replacing the robot's default (its preset with the served default weights,
-    /// `hint_server::closed_loop::default_weights`), NAME=VALUE (collision, heading, angle,
+    /// `hint_engine::defaults::default_weights`), NAME=VALUE (collision, heading, angle,
     /// progress, action, pose); repeatable. For tuning on dev worlds.
     #[arg(long = "weight", value_name = "NAME=VALUE")]
     weights: Vec<String>,
@@ -301,7 +302,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 .split_once('=')
                 .with_context(|| format!("--weight '{w}' is not NAME=VALUE (e.g. collision=2)"))?;
             let v: f32 = v.parse().with_context(|| format!("--weight '{w}': not a number"))?;
-            hint_server::reward::Reward::default()
+            hint_engine::reward::Reward::default()
                 .set_weight(name, v)
                 .map_err(|e| anyhow::anyhow!("--weight '{w}': {e}"))?;
             Ok((name.to_string(), v))

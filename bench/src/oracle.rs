@@ -9,12 +9,12 @@
 
 use std::sync::{Arc, Mutex};
 
-use hint_server::eval::cpu::rollout::task_reward;
-use hint_server::eval::{
+use hint_engine::eval::cpu::rollout::task_reward;
+use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
     check_outputs, check_request,
 };
-use hint_server::reward::Reward;
+use hint_engine::reward::Reward;
 use hint_sim::{Pose, RobotKind, RobotSim, World};
 use rayon::prelude::*;
 use serde::Serialize;

@@ -13,8 +13,8 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_server::eval::device::DeviceChoice;
-use hint_server::models::default_repository;
+use hint_engine::eval::device::DeviceChoice;
+use hint_engine::models::default_repository;
 use hint_server::service::{Server, ServerConfig};
 use serde_json::{Value, json};
 

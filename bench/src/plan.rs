@@ -6,11 +6,11 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_server::eval::device::{Device, DeviceChoice};
-use hint_server::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
-use hint_server::models::{PlanModels, default_repository};
-use hint_server::planner::{Cem, CemConfig, Mppi, MppiConfig, PlanRequest, Planner, PlannerKind};
-use hint_server::reward::{Reward, RewardKind};
+use hint_engine::eval::device::{Device, DeviceChoice};
+use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
+use hint_engine::models::{PlanModels, default_repository};
+use hint_engine::planner::{Cem, CemConfig, Mppi, MppiConfig, PlanRequest, Planner, PlannerKind};
+use hint_engine::reward::{Reward, RewardKind};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use serde_json::json;
 
@@ -246,7 +246,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
 /// The machine's fp32 matrix-product roofline here: a large product (2 x 2048 x 512 x 512) split
 /// over the cores with the same `gemm` kernels the evaluator uses, median of 5.
 fn sgemm_peak_gflops() -> f64 {
-    use hint_server::eval::cpu::gemm::{Mat, matmul};
+    use hint_engine::eval::cpu::gemm::{Mat, matmul};
     let threads = cores();
     let (m, k, n) = (2048usize, 512usize, 512usize);
     let lhs: Vec<f32> = (0..m * k).map(|i| (i % 17) as f32 * 0.01).collect();

@@ -11,144 +11,53 @@
 //! Normalisation is part of the model: actions are mapped to `[-1, 1]` by the robot's bounds and
 //! outputs are multiplied by `output_scale`, so callers pass raw actions and get metres/radians.
 
-use burn::config::Config;
 use burn::module::Module;
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
 use burn::tensor::activation::relu;
-use serde::{Deserialize, Serialize};
 
 use crate::lstm::LstmCell;
 
-/// Dynamics network family.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum DynamicsArch {
-    /// MLP over the flattened state and action sequence.
-    Mlp,
-    /// LSTM over the actions, initial state from the robot state.
-    Lstm,
-}
+pub use hint_format::config::{DynamicsArch, DynamicsConfig};
 
-impl std::str::FromStr for DynamicsArch {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "mlp" => Ok(Self::Mlp),
-            "lstm" => Ok(Self::Lstm),
-            _ => Err(format!("unknown dynamics architecture '{s}'; valid: mlp, lstm")),
-        }
-    }
-}
-
-/// Sizes and normalisation of a dynamics model. Saved as `config.json` beside the weights.
-#[derive(Config, Debug, PartialEq)]
-pub struct DynamicsConfig {
-    /// Horizon H.
-    pub horizon: usize,
-    /// Length of the state vector (0 for the cars).
-    pub state_dim: usize,
-    /// Length of one action.
-    pub action_dim: usize,
-    /// Lower action bounds (for normalisation).
-    pub action_low: Vec<f32>,
-    /// Upper action bounds.
-    pub action_high: Vec<f32>,
-    /// Architecture.
-    #[config(default = "DynamicsArch::Mlp")]
-    pub arch: DynamicsArch,
-    /// Hidden widths (MLP), or `[hidden]` (LSTM).
-    #[config(default = "vec![128, 128]")]
-    pub hidden: Vec<usize>,
-    /// State components are divided by these.
-    #[config(default = "Vec::new()")]
-    pub state_scale: Vec<f32>,
-    /// Network outputs are multiplied by these (dx, dy, dyaw).
-    #[config(default = "[1.0, 1.0, 1.0]")]
-    pub output_scale: [f32; 3],
-}
-
-impl DynamicsConfig {
-    /// Input width of the MLP.
-    pub fn mlp_input(&self) -> usize {
-        self.state_dim + self.horizon * self.action_dim
-    }
-
-    /// Checks the sizes fit together.
-    ///
-    /// # Errors
-    /// A message naming the field that is off.
-    pub fn check(&self) -> Result<(), String> {
-        if self.horizon == 0 || self.action_dim == 0 {
-            return Err("horizon and action_dim must be at least 1".into());
-        }
-        if self.action_low.len() != self.action_dim || self.action_high.len() != self.action_dim {
-            return Err(format!(
-                "action_low and action_high must have action_dim ({}) entries",
-                self.action_dim
-            ));
-        }
-        if self
-            .action_low
-            .iter()
-            .zip(&self.action_high)
-            .any(|(l, h)| l.is_nan() || h.is_nan() || h <= l)
-        {
-            return Err("every action_high must exceed its action_low".into());
-        }
-        if self.state_scale.len() != self.state_dim {
-            return Err(format!(
-                "state_scale has {} entries, state_dim is {}",
-                self.state_scale.len(),
-                self.state_dim
-            ));
-        }
-        if self.hidden.is_empty() || (self.arch == DynamicsArch::Lstm && self.hidden.len() != 1) {
-            return Err("hidden must have one width per layer (exactly one for lstm)".into());
-        }
-        if !self.output_scale.iter().chain(&self.state_scale).all(|s| s.is_finite() && *s > 0.0) {
-            return Err("output_scale and state_scale must be positive".into());
-        }
-        Ok(())
-    }
-
+impl DynamicsModel {
     /// A freshly initialised model.
     ///
     /// # Panics
     /// When [`DynamicsConfig::check`] fails.
-    pub fn init(&self, device: &Device) -> DynamicsModel {
-        if let Err(e) = self.check() {
+    pub fn init(config: &DynamicsConfig, device: &Device) -> DynamicsModel {
+        if let Err(e) = config.check() {
             panic!("invalid dynamics config: {e}");
         }
-        let (mid, half): (Vec<f32>, Vec<f32>) = self
+        let (mid, half): (Vec<f32>, Vec<f32>) = config
             .action_low
             .iter()
-            .zip(&self.action_high)
+            .zip(&config.action_high)
             .map(|(l, h)| (0.5 * (l + h), 0.5 * (h - l)))
             .unzip();
         let norm = Normalisation {
             action_mid: mid,
             action_half: half,
-            state_scale: self.state_scale.clone(),
-            output_scale: self.output_scale.to_vec(),
+            state_scale: config.state_scale.clone(),
+            output_scale: config.output_scale.to_vec(),
         };
-        match self.arch {
+        match config.arch {
             DynamicsArch::Mlp => {
                 let mut layers = Vec::new();
-                let mut width = self.mlp_input();
-                for &h in &self.hidden {
+                let mut width = config.mlp_input();
+                for &h in &config.hidden {
                     layers.push(LinearConfig::new(width, h).init(device));
                     width = h;
                 }
-                layers.push(LinearConfig::new(width, self.horizon * 3).init(device));
+                layers.push(LinearConfig::new(width, config.horizon * 3).init(device));
                 DynamicsModel { layers, lstm: None, init: None, norm: norm.tensors(device) }
             }
             DynamicsArch::Lstm => {
-                let h = self.hidden[0];
+                let h = config.hidden[0];
                 DynamicsModel {
                     layers: vec![LinearConfig::new(h, 3).init(device)],
-                    lstm: Some(LstmCell::new(self.action_dim, h, device)),
-                    init: Some(LinearConfig::new(self.state_dim.max(1), 2 * h).init(device)),
+                    lstm: Some(LstmCell::new(config.action_dim, h, device)),
+                    init: Some(LinearConfig::new(config.state_dim.max(1), 2 * h).init(device)),
                     norm: norm.tensors(device),
                 }
             }

@@ -4,7 +4,6 @@
 //! image into the LSTM's initial state; [`PerceptionHead`] is the per-sample part (pose-change
 //! branch, LSTM, output MLP) that the planners evaluate K times.
 
-use burn::config::Config;
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};
@@ -13,122 +12,46 @@ use burn::tensor::activation::relu;
 
 use crate::lstm::LstmCell;
 
-/// Sizes of the perception network. Saved as `config.json` beside the weights.
-#[derive(Config, Debug, PartialEq)]
-pub struct PerceptionConfig {
-    /// Prediction horizon H (steps).
-    #[config(default = 10)]
-    pub horizon: usize,
-    /// Stack the previous frame with the current one (6 input channels instead of 3).
-    #[config(default = false)]
-    pub stack_previous: bool,
-    /// Output channels of the three convolutions (5x5/2, 3x3/2, 3x3/2, valid padding).
-    #[config(default = "vec![32, 64, 64]")]
-    pub conv_channels: Vec<usize>,
-    /// Widths of the dense layers after the convolutions; the last one is split into the LSTM's
-    /// initial `(h, c)` and must be twice `lstm_hidden`.
-    #[config(default = "vec![256, 128, 128, 128]")]
-    pub dense: Vec<usize>,
-    /// LSTM hidden size.
-    #[config(default = 64)]
-    pub lstm_hidden: usize,
-    /// Widths of the pose-change branch (ReLU after the first only).
-    #[config(default = "vec![16, 16]")]
-    pub pose_embed: Vec<usize>,
-    /// Width of the hidden layer of the per-step output MLP.
-    #[config(default = 32)]
-    pub head_hidden: usize,
-    /// Pose changes are divided by these (dx, dy, dyaw) before entering the network; set from
-    /// the training data so that every source's motion is in range.
-    #[config(default = "[1.0, 1.0, 1.0]")]
-    pub pose_scale: [f32; 3],
-}
+pub use hint_format::config::PerceptionConfig;
 
-/// Image rows, columns.
-pub const IMAGE_HW: [usize; 2] = [hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH];
-
-impl PerceptionConfig {
-    /// Input channels (3, or 6 with the previous frame).
-    pub fn in_channels(&self) -> usize {
-        if self.stack_previous { 6 } else { 3 }
-    }
-
-    /// Spatial size after the convolutions, `[rows, cols]`.
-    pub fn conv_output_hw(&self) -> [usize; 2] {
-        let mut hw = IMAGE_HW;
-        for k in [5, 3, 3] {
-            hw = hw.map(|n| (n - k) / 2 + 1);
-        }
-        hw
-    }
-
-    /// Checks the sizes fit together.
-    ///
-    /// # Errors
-    /// A message naming the field that is off.
-    pub fn check(&self) -> Result<(), String> {
-        if self.horizon == 0 {
-            return Err("horizon must be at least 1".into());
-        }
-        if self.conv_channels.len() != 3 {
-            return Err(format!(
-                "conv_channels must have 3 entries, has {}",
-                self.conv_channels.len()
-            ));
-        }
-        if self.dense.is_empty() || *self.dense.last().expect("non-empty") != 2 * self.lstm_hidden {
-            return Err(format!(
-                "the last of dense {:?} must be 2 * lstm_hidden ({})",
-                self.dense,
-                2 * self.lstm_hidden
-            ));
-        }
-        if self.pose_embed.is_empty() {
-            return Err("pose_embed must have at least one layer".into());
-        }
-        if !self.pose_scale.iter().all(|s| s.is_finite() && *s > 0.0) {
-            return Err(format!("pose_scale {:?} must be positive", self.pose_scale));
-        }
-        Ok(())
-    }
-
-    /// A freshly initialised model.
+impl PerceptionModel {
+    /// A freshly initialised model of `config`'s sizes.
     ///
     /// # Panics
     /// When [`PerceptionConfig::check`] fails.
-    pub fn init(&self, device: &Device) -> PerceptionModel {
-        if let Err(e) = self.check() {
+    pub fn init(config: &PerceptionConfig, device: &Device) -> PerceptionModel {
+        if let Err(e) = config.check() {
             panic!("invalid perception config: {e}");
         }
-        let c = &self.conv_channels;
+        let c = &config.conv_channels;
         let conv = |i: usize, o: usize, k: usize| {
             Conv2dConfig::new([i, o], [k, k]).with_stride([2, 2]).init(device)
         };
-        let [h, w] = self.conv_output_hw();
+        let [h, w] = config.conv_output_hw();
         let mut dense = Vec::new();
         let mut width = c[2] * h * w;
-        for &d in &self.dense {
+        for &d in &config.dense {
             dense.push(LinearConfig::new(width, d).init(device));
             width = d;
         }
         let mut pose = Vec::new();
         let mut width = 3;
-        for &d in &self.pose_embed {
+        for &d in &config.pose_embed {
             pose.push(LinearConfig::new(width, d).init(device));
             width = d;
         }
         PerceptionModel {
             encoder: ImageEncoder {
-                conv1: conv(self.in_channels(), c[0], 5),
+                conv1: conv(config.in_channels(), c[0], 5),
                 conv2: conv(c[0], c[1], 3),
                 conv3: conv(c[1], c[2], 3),
                 dense,
             },
             head: PerceptionHead {
                 pose,
-                lstm: LstmCell::new(width, self.lstm_hidden, device),
-                out1: LinearConfig::new(self.lstm_hidden, self.head_hidden).init(device),
-                out2: LinearConfig::new(self.head_hidden, 1).init(device),
+                lstm: LstmCell::new(width, config.lstm_hidden, device),
+                out1: LinearConfig::new(config.lstm_hidden, config.head_hidden).init(device),
+                out2: LinearConfig::new(config.head_hidden, 1).init(device),
             },
         }
     }
@@ -216,16 +139,21 @@ pub struct PerceptionModel {
 }
 
 impl PerceptionModel {
-    /// `images` `[B, C, 54, 96]`, `pose_changes` `[B, H, 3]` (scaled) -> logits `[B, H]`.
+    /// `images` `[B, C, rows, cols]`, `pose_changes` `[B, H, 3]` (scaled) -> logits `[B, H]`.
     pub fn forward(&self, images: Tensor<4>, pose_changes: Tensor<3>) -> Tensor<2> {
         self.head.forward(self.encoder.forward(images), pose_changes)
     }
 }
 
-/// Converts `u8` RGB images (`[54][96][3]` each, `count` of them back to back, optionally each
-/// followed by its previous frame) into the `[count, C, 54, 96]` layout in `[-1, 1]`.
-pub fn images_to_chw(frames: &[&[u8]], channels_per_frame: usize, out: &mut Vec<f32>) {
-    let [h, w] = IMAGE_HW;
+/// Converts `u8` RGB images (`[rows][cols][3]` each, `count` of them back to back, optionally
+/// each followed by its previous frame) into the `[count, C, rows, cols]` layout in `[-1, 1]`.
+pub fn images_to_chw(
+    frames: &[&[u8]],
+    image_hw: [usize; 2],
+    channels_per_frame: usize,
+    out: &mut Vec<f32>,
+) {
+    let [h, w] = image_hw;
     let plane = h * w;
     let frames_per_item = channels_per_frame / 3;
     out.clear();

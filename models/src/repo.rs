@@ -1,275 +1,20 @@
-//! The model repository: one directory per model, and a repository directory holding
-//! `perception/` and `dynamics/<robot>/`.
-//!
-//! A model directory holds
-//! - `manifest.json` ([`ModelManifest`]): name, version, kind, horizon, action and state layout,
-//!   bounds, dt, the datasets and commit it was trained from, validation metrics, and the name
-//!   and shape of every tensor;
-//! - `config.json`: the burn config ([`PerceptionConfig`] or [`DynamicsConfig`]);
-//! - `weights.safetensors`: float32 tensors in PyTorch's layouts (see [`crate::weights`]), so
-//!   `safetensors.torch.load_file` reads them and the plan-time evaluators pack them.
-//!
-//! Loading checks everything (format version, kind, config against manifest, every tensor's
-//! presence, dtype, shape and finiteness, no unexpected tensors) and names what is wrong.
+//! Model directories with their burn modules. [`hint_format::repo`] reads and checks the files
+//! (everything a directory must pass); this builds the networks from the checked tensors, for
+//! training's `--init`, `hint-train eval` and the equivalence tests.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use burn::config::Config;
 use burn::prelude::*;
-use serde::{Deserialize, Serialize};
+pub use hint_format::repo::{
+    CONFIG, DatasetRef, FORMAT, FORMAT_VERSION, MANIFEST, ModelError, ModelKind, ModelManifest,
+    TrainingSummary, WEIGHTS, read_manifest, save_model,
+};
+use hint_format::repo::{DynamicsFiles, ModelFiles, PerceptionFiles, RepositoryFiles};
 
 use crate::dynamics::{DynamicsConfig, DynamicsModel};
 use crate::perception::{PerceptionConfig, PerceptionModel};
-use crate::weights::{self, NamedTensor, TensorMap};
-
-/// `format` field of every manifest.
-pub const FORMAT: &str = "hint-model";
-/// Version of the model directory layout this build reads and writes.
-pub const FORMAT_VERSION: u32 = 1;
-/// File names inside a model directory.
-pub const MANIFEST: &str = "manifest.json";
-/// The burn config.
-pub const CONFIG: &str = "config.json";
-/// The weights.
-pub const WEIGHTS: &str = "weights.safetensors";
-
-/// What a model is.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum ModelKind {
-    /// Shared perception model.
-    Perception,
-    /// One robot's dynamics model.
-    Dynamics,
-}
-
-/// A dataset a model was trained on.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct DatasetRef {
-    /// Directory as given on the command line.
-    pub dir: String,
-    /// Its source robot.
-    pub robot: String,
-    /// Its environment.
-    pub env: String,
-    /// Its steps.
-    pub steps: u64,
-    /// Its collection seed.
-    pub seed: Option<u64>,
-}
-
-/// How a model was trained.
-#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
-pub struct TrainingSummary {
-    /// Optimiser steps.
-    pub steps: usize,
-    /// Windows per batch.
-    pub batch_size: usize,
-    /// Adam learning rate.
-    pub learning_rate: f64,
-    /// Adam (L2) weight decay.
-    pub weight_decay: f64,
-    /// Gradient-norm clip.
-    pub grad_clip: f64,
-    /// Seed.
-    pub seed: u64,
-    /// Wall-clock seconds.
-    pub seconds: f64,
-    /// Training windows per second.
-    pub samples_per_s: f64,
-    /// `cpu (flex)` or the wgpu adapter.
-    pub device: String,
-    /// Source sampling ratios (perception).
-    pub env_ratios: Vec<f32>,
-    /// Fraction of each batch drawn from windows that hold a collision (perception).
-    pub collision_fraction: f32,
-}
-
-/// `manifest.json` of a model directory.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-pub struct ModelManifest {
-    /// Always [`FORMAT`].
-    pub format: String,
-    /// Layout version, [`FORMAT_VERSION`].
-    pub format_version: u32,
-    /// Model name (e.g. `perception-shared`, `dynamics-car`).
-    pub name: String,
-    /// Model version; planners report it with every plan.
-    pub version: String,
-    /// Perception or dynamics.
-    pub kind: ModelKind,
-    /// Horizon H.
-    pub horizon: usize,
-    /// The robot (dynamics models).
-    pub robot: Option<String>,
-    /// Control period of the robot, seconds (dynamics models).
-    pub dt: Option<f32>,
-    /// Action layout (dynamics models).
-    pub action_names: Vec<String>,
-    /// Lower action bounds (dynamics models).
-    pub action_low: Vec<f32>,
-    /// Upper action bounds (dynamics models).
-    pub action_high: Vec<f32>,
-    /// State layout (dynamics models).
-    pub state_names: Vec<String>,
-    /// Pose-change layout, `dx, dy, dyaw` (robot frame at t; dx left, dyaw positive right).
-    pub pose_names: Vec<String>,
-    /// Image shape `[rows, cols, channels per frame]` (perception models).
-    pub image_shape: Option<[usize; 3]>,
-    /// Whether the previous frame is stacked (perception models).
-    pub stack_previous: Option<bool>,
-    /// Training data.
-    pub datasets: Vec<DatasetRef>,
-    /// Git commit of the code that trained it.
-    pub commit: Option<String>,
-    /// Unix time of training.
-    pub created_unix: u64,
-    /// Training settings and speed.
-    pub training: TrainingSummary,
-    /// Held-out metrics at the end of training.
-    pub metrics: serde_json::Value,
-    /// Tensor name -> shape.
-    pub tensors: BTreeMap<String, Vec<usize>>,
-}
-
-impl ModelManifest {
-    /// A manifest of this build's format with empty layouts, data and metrics; callers fill in
-    /// what their kind of model has.
-    pub fn new(name: String, version: String, kind: ModelKind, horizon: usize) -> Self {
-        Self {
-            format: FORMAT.into(),
-            format_version: FORMAT_VERSION,
-            name,
-            version,
-            kind,
-            horizon,
-            robot: None,
-            dt: None,
-            action_names: vec![],
-            action_low: vec![],
-            action_high: vec![],
-            state_names: vec![],
-            pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
-            image_shape: None,
-            stack_previous: None,
-            datasets: vec![],
-            commit: None,
-            created_unix: 0,
-            training: TrainingSummary::default(),
-            metrics: serde_json::Value::Null,
-            tensors: BTreeMap::new(),
-        }
-    }
-}
-
-/// Everything that goes wrong loading a model; every variant names the file.
-#[derive(Debug, thiserror::Error)]
-pub enum ModelError {
-    /// Filesystem error.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
-    /// The file's content is wrong; the message names the field or tensor.
-    #[error("{path}: {message}")]
-    Invalid {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        message: String,
-    },
-}
-
-impl ModelError {
-    fn invalid(path: &Path, message: impl Into<String>) -> Self {
-        Self::Invalid { path: path.to_path_buf(), message: message.into() }
-    }
-}
-
-fn read(path: &Path) -> Result<Vec<u8>, ModelError> {
-    std::fs::read(path).map_err(|e| ModelError::Io { path: path.to_path_buf(), source: e })
-}
-
-fn write(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
-    let tmp = path.with_extension("partial");
-    std::fs::write(&tmp, bytes).map_err(|e| ModelError::Io { path: tmp.clone(), source: e })?;
-    std::fs::rename(&tmp, path).map_err(|e| ModelError::Io { path: path.to_path_buf(), source: e })
-}
-
-/// Reads and checks `DIR/manifest.json`.
-///
-/// # Errors
-/// [`ModelError`] naming the file and field.
-pub fn read_manifest(dir: &Path) -> Result<ModelManifest, ModelError> {
-    let path = dir.join(MANIFEST);
-    let bytes = read(&path)?;
-    let m: ModelManifest = serde_json::from_slice(&bytes).map_err(|e| {
-        ModelError::invalid(&path, format!("does not parse as a model manifest: {e}"))
-    })?;
-    if m.format != FORMAT {
-        return Err(ModelError::invalid(
-            &path,
-            format!("format is '{}', expected '{FORMAT}'", m.format),
-        ));
-    }
-    if m.format_version != FORMAT_VERSION {
-        return Err(ModelError::invalid(
-            &path,
-            format!(
-                "format_version {} is not supported (this build reads {FORMAT_VERSION})",
-                m.format_version
-            ),
-        ));
-    }
-    if m.pose_names != ["dx", "dy", "dyaw"] {
-        return Err(ModelError::invalid(
-            &path,
-            format!("pose_names {:?} must be [dx, dy, dyaw]", m.pose_names),
-        ));
-    }
-    if m.kind == ModelKind::Dynamics {
-        let n = m.action_names.len();
-        if m.robot.is_none()
-            || m.dt.is_none()
-            || n == 0
-            || m.action_low.len() != n
-            || m.action_high.len() != n
-        {
-            return Err(ModelError::invalid(
-                &path,
-                "a dynamics manifest needs robot, dt, and one bound per action",
-            ));
-        }
-    }
-    Ok(m)
-}
-
-fn read_config<C: Config>(dir: &Path) -> Result<C, ModelError> {
-    let path = dir.join(CONFIG);
-    let bytes = read(&path)?;
-    let text = String::from_utf8(bytes).map_err(|_| ModelError::invalid(&path, "is not UTF-8"))?;
-    C::load_binary(text.as_bytes())
-        .map_err(|e| ModelError::invalid(&path, format!("does not parse: {e}")))
-}
-
-fn read_weights(dir: &Path, manifest: &ModelManifest) -> Result<TensorMap, ModelError> {
-    let path = dir.join(WEIGHTS);
-    let bytes = read(&path)?;
-    let tensors = weights::decode(&bytes).map_err(|m| ModelError::invalid(&path, m))?;
-    let shapes: BTreeMap<String, Vec<usize>> =
-        tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
-    if shapes != manifest.tensors {
-        return Err(ModelError::invalid(
-            &path,
-            "tensor names or shapes differ from manifest.json's tensors",
-        ));
-    }
-    Ok(tensors)
-}
+use crate::weights::{self, TensorMap};
 
 /// A loaded perception model with what it was loaded from.
 #[derive(Debug)]
@@ -280,7 +25,7 @@ pub struct LoadedPerception {
     pub manifest: ModelManifest,
     /// Its config.
     pub config: PerceptionConfig,
-    /// Raw tensors in the documented layout (for the plan-time evaluators).
+    /// Raw tensors in the documented layout.
     pub tensors: TensorMap,
     /// The burn module.
     pub model: PerceptionModel,
@@ -310,14 +55,40 @@ pub enum LoadedModel {
     Dynamics(Box<LoadedDynamics>),
 }
 
+fn build_perception(f: PerceptionFiles, device: &Device) -> Result<LoadedPerception, ModelError> {
+    let model = weights::perception_from(&f.config, &f.tensors, device)
+        .map_err(|m| ModelError::invalid(&f.dir.join(WEIGHTS), m))?;
+    Ok(LoadedPerception {
+        dir: f.dir,
+        manifest: f.manifest,
+        config: f.config,
+        tensors: f.tensors,
+        model,
+    })
+}
+
+fn build_dynamics(f: DynamicsFiles, device: &Device) -> Result<LoadedDynamics, ModelError> {
+    let model = weights::dynamics_from(&f.config, &f.tensors, device)
+        .map_err(|m| ModelError::invalid(&f.dir.join(WEIGHTS), m))?;
+    Ok(LoadedDynamics {
+        dir: f.dir,
+        manifest: f.manifest,
+        config: f.config,
+        tensors: f.tensors,
+        model,
+    })
+}
+
 /// Loads whichever kind of model `dir` holds.
 ///
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel, ModelError> {
-    Ok(match read_manifest(dir)?.kind {
-        ModelKind::Perception => LoadedModel::Perception(Box::new(load_perception(dir, device)?)),
-        ModelKind::Dynamics => LoadedModel::Dynamics(Box::new(load_dynamics(dir, device)?)),
+    Ok(match hint_format::repo::read_model(dir)? {
+        ModelFiles::Perception(f) => {
+            LoadedModel::Perception(Box::new(build_perception(*f, device)?))
+        }
+        ModelFiles::Dynamics(f) => LoadedModel::Dynamics(Box::new(build_dynamics(*f, device)?)),
     })
 }
 
@@ -326,35 +97,7 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel, ModelError
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn load_perception(dir: &Path, device: &Device) -> Result<LoadedPerception, ModelError> {
-    let manifest = read_manifest(dir)?;
-    let mpath = dir.join(MANIFEST);
-    if manifest.kind != ModelKind::Perception {
-        return Err(ModelError::invalid(
-            &mpath,
-            format!("kind is {:?}, expected perception", manifest.kind),
-        ));
-    }
-    let config: PerceptionConfig = read_config(dir)?;
-    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
-    if config.horizon != manifest.horizon || Some(config.stack_previous) != manifest.stack_previous
-    {
-        return Err(ModelError::invalid(
-            &mpath,
-            "horizon or stack_previous differs from config.json",
-        ));
-    }
-    if manifest.image_shape
-        != Some([hint_sim::IMAGE_HEIGHT, hint_sim::IMAGE_WIDTH, hint_sim::IMAGE_CHANNELS])
-    {
-        return Err(ModelError::invalid(
-            &mpath,
-            format!("image_shape {:?} must be [54, 96, 3]", manifest.image_shape),
-        ));
-    }
-    let tensors = read_weights(dir, &manifest)?;
-    let model = weights::perception_from(&config, &tensors, device)
-        .map_err(|m| ModelError::invalid(&dir.join(WEIGHTS), m))?;
-    Ok(LoadedPerception { dir: dir.to_path_buf(), manifest, config, tensors, model })
+    build_perception(hint_format::repo::read_perception(dir)?, device)
 }
 
 /// Loads a dynamics model.
@@ -362,58 +105,11 @@ pub fn load_perception(dir: &Path, device: &Device) -> Result<LoadedPerception, 
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn load_dynamics(dir: &Path, device: &Device) -> Result<LoadedDynamics, ModelError> {
-    let manifest = read_manifest(dir)?;
-    let mpath = dir.join(MANIFEST);
-    if manifest.kind != ModelKind::Dynamics {
-        return Err(ModelError::invalid(
-            &mpath,
-            format!("kind is {:?}, expected dynamics", manifest.kind),
-        ));
-    }
-    let config: DynamicsConfig = read_config(dir)?;
-    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
-    if config.horizon != manifest.horizon
-        || config.action_dim != manifest.action_names.len()
-        || config.state_dim != manifest.state_names.len()
-        || config.action_low != manifest.action_low
-        || config.action_high != manifest.action_high
-    {
-        return Err(ModelError::invalid(
-            &mpath,
-            "horizon, action or state layout differs from config.json",
-        ));
-    }
-    let tensors = read_weights(dir, &manifest)?;
-    let model = weights::dynamics_from(&config, &tensors, device)
-        .map_err(|m| ModelError::invalid(&dir.join(WEIGHTS), m))?;
-    Ok(LoadedDynamics { dir: dir.to_path_buf(), manifest, config, tensors, model })
+    build_dynamics(hint_format::repo::read_dynamics(dir)?, device)
 }
 
-/// Writes a model directory (manifest, config, weights). The manifest's `tensors` field is
-/// filled from `tensors`.
-///
-/// # Errors
-/// I/O errors naming the file.
-pub fn save_model<C: Config>(
-    dir: &Path,
-    mut manifest: ModelManifest,
-    config: &C,
-    tensors: &[NamedTensor],
-) -> Result<ModelManifest, ModelError> {
-    std::fs::create_dir_all(dir)
-        .map_err(|e| ModelError::Io { path: dir.to_path_buf(), source: e })?;
-    manifest.tensors = tensors.iter().map(|t| (t.name.clone(), t.shape.clone())).collect();
-    let mut info = std::collections::HashMap::new();
-    info.insert("format".to_string(), FORMAT.to_string());
-    info.insert("kind".to_string(), format!("{:?}", manifest.kind).to_lowercase());
-    write(&dir.join(WEIGHTS), &weights::encode(tensors, info))?;
-    write(&dir.join(CONFIG), &serde_json::to_vec_pretty(config).expect("config serializes"))?;
-    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
-    write(&dir.join(MANIFEST), &json)?;
-    Ok(manifest)
-}
-
-/// A repository: the shared perception model and every robot's dynamics model.
+/// A repository with its burn modules: the shared perception model and every robot's dynamics
+/// model.
 #[derive(Debug)]
 pub struct ModelRepository {
     /// Where it was loaded from.
@@ -430,33 +126,14 @@ impl ModelRepository {
     /// # Errors
     /// [`ModelError`] naming the first file that is wrong; nothing is partially loaded.
     pub fn load(dir: &Path, device: &Device) -> Result<Self, ModelError> {
-        let perception = load_perception(&dir.join("perception"), device)?;
-        let ddir = dir.join("dynamics");
-        let entries = std::fs::read_dir(&ddir)
-            .map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
-        let mut dynamics = BTreeMap::new();
-        let mut names: Vec<PathBuf> =
-            entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
-        names.sort();
-        for path in names {
-            let robot =
-                path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-            let m = load_dynamics(&path, device)?;
-            if m.manifest.robot.as_deref() != Some(robot.as_str()) {
-                return Err(ModelError::invalid(
-                    &path.join(MANIFEST),
-                    format!(
-                        "robot is {:?} but the directory is dynamics/{robot}",
-                        m.manifest.robot
-                    ),
-                ));
-            }
-            dynamics.insert(robot, m);
-        }
-        if dynamics.is_empty() {
-            return Err(ModelError::invalid(&ddir, "holds no dynamics model"));
-        }
-        Ok(Self { dir: dir.to_path_buf(), perception, dynamics })
+        let files = RepositoryFiles::read(dir)?;
+        let perception = build_perception(files.perception, device)?;
+        let dynamics = files
+            .dynamics
+            .into_iter()
+            .map(|(robot, f)| Ok((robot, build_dynamics(f, device)?)))
+            .collect::<Result<_, ModelError>>()?;
+        Ok(Self { dir: files.dir, perception, dynamics })
     }
 }
 
@@ -508,7 +185,7 @@ mod tests {
         let device = Device::flex();
         for stack in [false, true] {
             let config = PerceptionConfig::new().with_horizon(5).with_stack_previous(stack);
-            let model = config.init(&device);
+            let model = PerceptionModel::init(&config, &device);
             let path = dir.path().join(format!("p{stack}"));
             save_model(&path, perception_manifest(&config), &config, &perception_tensors(&model))
                 .unwrap();
@@ -530,7 +207,7 @@ mod tests {
             let config = config.clone().with_arch(arch).with_hidden(
                 if arch == crate::dynamics::DynamicsArch::Mlp { vec![16, 16] } else { vec![8] },
             );
-            let model = config.init(&device);
+            let model = DynamicsModel::init(&config, &device);
             let path = dir.path().join(format!("{arch:?}"));
             save_model(&path, manifest.clone(), &config, &dynamics_tensors(&model)).unwrap();
             let loaded = load_dynamics(&path, &device).unwrap();
@@ -550,96 +227,5 @@ mod tests {
                 values(loaded.model.forward(s, a))
             );
         }
-    }
-
-    #[test]
-    fn broken_or_mismatched_models_are_refused_with_the_reason() {
-        let dir = tempfile::tempdir().unwrap();
-        let device = Device::flex();
-        let (config, manifest) = dynamics_parts();
-        let model = config.init(&device);
-        let good = dir.path().join("good");
-        save_model(&good, manifest.clone(), &config, &dynamics_tensors(&model)).unwrap();
-        let copy = |name: &str| {
-            let d = dir.path().join(name);
-            std::fs::create_dir_all(&d).unwrap();
-            for f in [MANIFEST, CONFIG, WEIGHTS] {
-                std::fs::copy(good.join(f), d.join(f)).unwrap();
-            }
-            d
-        };
-        let err = |d: &Path| load_dynamics(d, &device).unwrap_err().to_string();
-
-        // Truncated weights.
-        let d = copy("truncated");
-        let bytes = std::fs::read(d.join(WEIGHTS)).unwrap();
-        std::fs::write(d.join(WEIGHTS), &bytes[..bytes.len() - 10]).unwrap();
-        assert!(err(&d).contains("weights.safetensors"), "{}", err(&d));
-
-        // A weight with the wrong shape (another model's file with other sizes).
-        let d = copy("shape");
-        let other = config.clone().with_hidden(vec![32, 128]);
-        let mut tensors = dynamics_tensors(&other.init(&device));
-        save_model(&d.join("x"), manifest.clone(), &other, &tensors).unwrap();
-        std::fs::copy(d.join("x").join(WEIGHTS), d.join(WEIGHTS)).unwrap();
-        let e = err(&d);
-        assert!(e.contains("weights.safetensors") && e.contains("differ"), "{e}");
-        // ... and with the manifest agreeing, the loader names the tensor.
-        std::fs::copy(d.join("x").join(MANIFEST), d.join(MANIFEST)).unwrap();
-        let e = err(&d);
-        assert!(e.contains("dynamics.layers.0.weight") && e.contains("shape"), "{e}");
-
-        // A non-finite value.
-        let d = copy("nan");
-        tensors = dynamics_tensors(&model);
-        tensors[0].data[3] = f32::NAN;
-        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
-        assert!(err(&d).contains("non-finite"), "{}", err(&d));
-
-        // A missing tensor.
-        let d = copy("missing");
-        tensors = dynamics_tensors(&model);
-        tensors.pop();
-        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
-        assert!(err(&d).contains("missing"), "{}", err(&d));
-
-        // Wrong kind, unsupported version, bad JSON, missing file.
-        let d = copy("kind");
-        assert!(
-            load_perception(&d, &device).unwrap_err().to_string().contains("expected perception")
-        );
-        let text = std::fs::read_to_string(d.join(MANIFEST)).unwrap();
-        std::fs::write(
-            d.join(MANIFEST),
-            text.replace("\"format_version\": 1", "\"format_version\": 7"),
-        )
-        .unwrap();
-        assert!(err(&d).contains("format_version 7"), "{}", err(&d));
-        std::fs::write(d.join(MANIFEST), "[").unwrap();
-        assert!(err(&d).contains("manifest.json"));
-        std::fs::remove_file(d.join(CONFIG)).unwrap();
-        let d2 = copy("noconfig");
-        std::fs::remove_file(d2.join(CONFIG)).unwrap();
-        assert!(err(&d2).contains("config.json"), "{}", err(&d2));
-
-        // The repository refuses a dynamics model filed under another robot's name.
-        let repo = dir.path().join("repo");
-        let pconfig = PerceptionConfig::new().with_horizon(4);
-        save_model(
-            &repo.join("perception"),
-            perception_manifest(&pconfig),
-            &pconfig,
-            &perception_tensors(&pconfig.init(&device)),
-        )
-        .unwrap();
-        save_model(
-            &repo.join("dynamics").join("kobuki"),
-            manifest,
-            &config,
-            &dynamics_tensors(&model),
-        )
-        .unwrap();
-        let e = ModelRepository::load(&repo, &device).unwrap_err().to_string();
-        assert!(e.contains("dynamics/kobuki"), "{e}");
     }
 }

@@ -162,8 +162,8 @@ pub fn perception_batch(
         mask.extend_from_slice(&w.mask);
     }
     let mut pixels = Vec::new();
-    images_to_chw(&frames, config.in_channels(), &mut pixels);
-    let [ih, iw] = crate::perception::IMAGE_HW;
+    images_to_chw(&frames, config.image_hw, config.in_channels(), &mut pixels);
+    let [ih, iw] = config.image_hw;
     PerceptionBatch {
         images: Tensor::from_data(
             TensorData::new(pixels, [b, config.in_channels(), ih, iw]),
@@ -255,7 +255,7 @@ pub fn train_perception(
         Some(t) => {
             crate::weights::perception_from(config, t, &train_device).map_err(anyhow::Error::msg)?
         }
-        None => config.init(&train_device),
+        None => PerceptionModel::init(config, &train_device),
     };
     let mut optim = adam(o);
     let mut curve = Vec::new();
@@ -467,7 +467,7 @@ pub fn train_dynamics(
         Some(t) => {
             crate::weights::dynamics_from(config, t, &train_device).map_err(anyhow::Error::msg)?
         }
-        None => config.init(&train_device),
+        None => DynamicsModel::init(config, &train_device),
     };
     let mut optim = adam(o);
     let val: Vec<Vec<usize>> =
@@ -551,7 +551,7 @@ mod tests {
         let mut config = PerceptionConfig::new().with_horizon(horizon);
         config.pose_scale = pose_change_std(&sources, horizon, 500);
         let device = Device::flex();
-        let model = config.init(&device);
+        let model = PerceptionModel::init(&config, &device);
         let (_, before) = evaluate_perception(&model, &config, &sources, 300, true, &device);
         let (_, report) = train_perception(
             &config,
@@ -593,7 +593,13 @@ mod tests {
                 500,
             ));
             let device = Device::flex();
-            let before = evaluate_dynamics(&config.init(&device), &config, &src, &src.val, &device);
+            let before = evaluate_dynamics(
+                &DynamicsModel::init(&config, &device),
+                &config,
+                &src,
+                &src.val,
+                &device,
+            );
             let (_, report) = train_dynamics(
                 &config,
                 std::slice::from_ref(&src),

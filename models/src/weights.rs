@@ -1,92 +1,16 @@
-//! The weight layout shared by training, `weights.safetensors`, PyTorch and the plan-time
-//! evaluators. All tensors are float32, little-endian, in PyTorch's layouts:
-//!
-//! | tensor | shape | meaning |
-//! |---|---|---|
-//! | `encoder.conv{1,2,3}.weight` | `[out, in, k, k]` | convolutions (stride 2, valid) |
-//! | `encoder.conv{1,2,3}.bias` | `[out]` | |
-//! | `encoder.dense.{i}.weight` | `[out, in]` | dense layer i (`y = W x + b`); input of `dense.0` is the conv output flattened in `[C][H][W]` order |
-//! | `encoder.dense.{i}.bias` | `[out]` | |
-//! | `head.pose.{i}.weight`, `.bias` | `[out, in]`, `[out]` | pose-change branch |
-//! | `head.lstm.weight_ih` | `[4h, in]` | LSTM input weights, gate order i, f, g, o (as `torch.nn.LSTMCell`) |
-//! | `head.lstm.weight_hh` | `[4h, h]` | LSTM recurrent weights |
-//! | `head.lstm.bias` | `[4h]` | LSTM bias (`bias_ih`; PyTorch's `bias_hh` is zero) |
-//! | `head.out1.weight`, `.bias` | `[32, h]`, `[32]` | output MLP hidden layer |
-//! | `head.out2.weight`, `.bias` | `[1, 32]`, `[1]` | collision logit |
-//! | `dynamics.layers.{i}.weight`, `.bias` | `[out, in]`, `[out]` | dynamics MLP; input `[s / state_scale, (a - mid) / half ...]`, output `* output_scale` |
-//! | `dynamics.lstm.*`, `dynamics.init.*` | as above | LSTM dynamics only |
-//!
-//! Activations: ReLU after every convolution, after encoder dense layers 0 and 2 (BADGR's
-//! `256 ReLU, 128, 128 ReLU, 128`), after every pose-branch layer but the last, after `out1`,
-//! and between dynamics MLP layers. The encoder's last dense output is `h0 ++ c0`.
-
-use std::collections::{BTreeMap, HashMap};
+//! Burn modules to and from the tensor layout of [`hint_format::weights`] (PyTorch's layouts,
+//! the table there): [`perception_tensors`] / [`dynamics_tensors`] export a trained module,
+//! [`perception_from`] / [`dynamics_from`] build one from a checked tensor map.
 
 use burn::module::Param;
 use burn::nn::Linear;
 use burn::nn::conv::Conv2d;
 use burn::prelude::*;
-use safetensors::{Dtype, SafeTensors, tensor::TensorView};
+pub use hint_format::weights::{NamedTensor, TensorMap, decode, encode};
 
 use crate::dynamics::{DynamicsArch, DynamicsConfig, DynamicsModel};
 use crate::lstm::LstmCell;
 use crate::perception::{PerceptionConfig, PerceptionModel};
-
-/// A tensor with its name, as stored.
-#[derive(Clone, Debug, PartialEq)]
-pub struct NamedTensor {
-    /// Name in the table above.
-    pub name: String,
-    /// Shape.
-    pub shape: Vec<usize>,
-    /// Row-major values.
-    pub data: Vec<f32>,
-}
-
-/// Tensors by name.
-pub type TensorMap = BTreeMap<String, NamedTensor>;
-
-/// Serializes tensors to safetensors bytes.
-pub fn encode(tensors: &[NamedTensor], info: HashMap<String, String>) -> Vec<u8> {
-    let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
-        .iter()
-        .map(|t| {
-            (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())
-        })
-        .collect();
-    let views: Vec<(String, TensorView<'_>)> = bytes
-        .iter()
-        .map(|(n, s, b)| {
-            (n.clone(), TensorView::new(Dtype::F32, s.clone(), b).expect("sizes match"))
-        })
-        .collect();
-    safetensors::serialize(views, Some(info)).expect("tensors serialize")
-}
-
-/// Parses safetensors bytes; every tensor must be finite float32.
-///
-/// # Errors
-/// A message naming the tensor that is wrong.
-pub fn decode(bytes: &[u8]) -> Result<TensorMap, String> {
-    let st = SafeTensors::deserialize(bytes)
-        .map_err(|e| format!("not a readable safetensors file: {e}"))?;
-    let mut out = TensorMap::new();
-    for (name, view) in st.tensors() {
-        if view.dtype() != Dtype::F32 {
-            return Err(format!("tensor '{name}' is {:?}, expected F32", view.dtype()));
-        }
-        let data: Vec<f32> = view
-            .data()
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        if let Some(i) = data.iter().position(|v| !v.is_finite()) {
-            return Err(format!("tensor '{name}' has a non-finite value at index {i}"));
-        }
-        out.insert(name.clone(), NamedTensor { name, shape: view.shape().to_vec(), data });
-    }
-    Ok(out)
-}
 
 /// A float tensor's values, row-major.
 pub fn values<const D: usize>(t: Tensor<D>) -> Vec<f32> {
@@ -256,7 +180,7 @@ pub fn perception_from(
     tensors: &TensorMap,
     device: &Device,
 ) -> Result<PerceptionModel, String> {
-    let mut m = config.init(device);
+    let mut m = PerceptionModel::init(config, device);
     let mut im = Importer { map: tensors, used: Default::default(), device };
     m.encoder.conv1 = im.conv("encoder.conv1", m.encoder.conv1)?;
     m.encoder.conv2 = im.conv("encoder.conv2", m.encoder.conv2)?;
@@ -287,7 +211,7 @@ pub fn dynamics_from(
     tensors: &TensorMap,
     device: &Device,
 ) -> Result<DynamicsModel, String> {
-    let mut m = config.init(device);
+    let mut m = DynamicsModel::init(config, device);
     let mut im = Importer { map: tensors, used: Default::default(), device };
     m.layers = std::mem::take(&mut m.layers)
         .into_iter()

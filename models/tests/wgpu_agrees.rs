@@ -3,8 +3,8 @@
 
 use burn::prelude::*;
 use burn::tensor::DeviceKind;
-use hint_models::dynamics::DynamicsConfig;
-use hint_models::perception::PerceptionConfig;
+use hint_models::dynamics::{DynamicsConfig, DynamicsModel};
+use hint_models::perception::{PerceptionConfig, PerceptionModel};
 use hint_models::weights::{self, values};
 
 /// The wgpu device, or `None` (with the reason printed) when no adapter can run a kernel.
@@ -32,14 +32,14 @@ fn cpu_and_wgpu_forwards_agree() {
     let cpu = Device::flex();
 
     let pconfig = PerceptionConfig::new().with_horizon(6);
-    let pmodel = pconfig.init(&cpu);
+    let pmodel = PerceptionModel::init(&pconfig, &cpu);
     let tensors =
         weights::perception_tensors(&pmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
     let gmodel = weights::perception_from(&pconfig, &tensors, &gpu).unwrap();
     let img: Vec<f32> =
         (0..3 * 3 * 54 * 96).map(|i| ((i * 7919) % 255) as f32 / 127.5 - 1.0).collect();
     let dp: Vec<f32> = (0..3 * 6 * 3).map(|i| (i as f32 * 0.37).sin()).collect();
-    let run = |m: &hint_models::perception::PerceptionModel, d: &Device| {
+    let run = |m: &PerceptionModel, d: &Device| {
         let i = Tensor::<4>::from_data(TensorData::new(img.clone(), [3, 3, 54, 96]), d);
         let p = Tensor::<3>::from_data(TensorData::new(dp.clone(), [3, 6, 3]), d);
         values(m.forward(i, p))
@@ -50,13 +50,13 @@ fn cpu_and_wgpu_forwards_agree() {
 
     let dconfig =
         DynamicsConfig::new(6, 3, 1, vec![-2.0], vec![2.0]).with_state_scale(vec![1.0; 3]);
-    let dmodel = dconfig.init(&cpu);
+    let dmodel = DynamicsModel::init(&dconfig, &cpu);
     let tensors =
         weights::dynamics_tensors(&dmodel).into_iter().map(|t| (t.name.clone(), t)).collect();
     let gd = weights::dynamics_from(&dconfig, &tensors, &gpu).unwrap();
     let s: Vec<f32> = vec![0.1, -0.5, 1.0, 0.3, 0.2, -0.1];
     let act: Vec<f32> = (0..12).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();
-    let run = |m: &hint_models::dynamics::DynamicsModel, d: &Device| {
+    let run = |m: &DynamicsModel, d: &Device| {
         let st = Tensor::<2>::from_data(TensorData::new(s.clone(), [2, 3]), d);
         let ac = Tensor::<3>::from_data(TensorData::new(act.clone(), [2, 6, 1]), d);
         values(m.forward(st, ac))

@@ -204,18 +204,6 @@ impl Camera {
     }
 }
 
-/// Stacks the previous frame after the current one along the channel axis, giving a
-/// 54 x 96 x 6 image (the paper's sim observation).
-pub fn stack_frames(current: &[u8], previous: &[u8], out: &mut [u8]) {
-    assert_eq!(current.len(), IMAGE_BYTES);
-    assert_eq!(previous.len(), IMAGE_BYTES);
-    assert_eq!(out.len(), 2 * IMAGE_BYTES);
-    for (i, (c, p)) in current.chunks_exact(3).zip(previous.chunks_exact(3)).enumerate() {
-        out[i * 6..i * 6 + 3].copy_from_slice(c);
-        out[i * 6 + 3..i * 6 + 6].copy_from_slice(p);
-    }
-}
-
 #[inline]
 fn fog_factor(x: f32) -> f32 {
     // 1 - exp(-x) without the libm call: a rational fit that is within 2% on [0, inf).
@@ -335,14 +323,5 @@ mod tests {
                 );
             }
         }
-    }
-
-    #[test]
-    fn stacking_interleaves_channels() {
-        let cur = vec![1u8; IMAGE_BYTES];
-        let prev = vec![2u8; IMAGE_BYTES];
-        let mut out = vec![0u8; 2 * IMAGE_BYTES];
-        stack_frames(&cur, &prev, &mut out);
-        assert_eq!(&out[..6], &[1, 1, 1, 2, 2, 2]);
     }
 }

@@ -1,7 +1,7 @@
 //! Closed-loop episodes: a simulated robot is driven step by step (render, plan, act) from a start
 //! pose towards a goal region, and the episode reports success (goal region reached without
 //! collision within the step limit), collision and time. The planner is behind [`PlanSource`], so
-//! the same loop runs in-process (`hint_server::closed_loop::LocalPlanner`) or through the server
+//! the same loop runs in-process (`hint_bench::local::LocalPlanner`) or through the server
 //! (`hint-robot`, over gRPC). It lives in the simulator so that the robot client needs no model
 //! code.
 

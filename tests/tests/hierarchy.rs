@@ -5,12 +5,12 @@
 
 use std::sync::Arc;
 
-use hint_server::closed_loop::LocalPlanner;
-use hint_server::eval::cpu::CpuEvaluator;
-use hint_server::eval::{Evaluator, ImageInput};
-use hint_server::models::{PlanModels, default_repository};
-use hint_server::planner::{HierarchyBaseline, Mppi, PlanRequest, Planner};
-use hint_server::reward::{Reward, RewardKind};
+use hint_bench::local::LocalPlanner;
+use hint_engine::eval::cpu::CpuEvaluator;
+use hint_engine::eval::{Evaluator, ImageInput};
+use hint_engine::models::{PlanModels, default_repository};
+use hint_engine::planner::{HierarchyBaseline, Mppi, PlanRequest, Planner};
+use hint_engine::reward::{Reward, RewardKind};
 use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::texture::{Material, Pattern};
 use hint_sim::world::{Obstacle, Shape};
@@ -50,7 +50,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     let emb = eval.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
     // The reward the server plans with for this robot: its preset with the default weights.
     let mut reward = Reward::preset(RewardKind::GoalHeading, [0.0, 6.0]);
-    for (name, v) in hint_server::closed_loop::default_weights("car-right-only") {
+    for (name, v) in hint_engine::defaults::default_weights("car-right-only") {
         reward.set_weight(&name, v).unwrap();
     }
     let req = PlanRequest {
@@ -109,7 +109,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             dynamics: robot.dynamics.clone(),
             planner,
             reward: RewardKind::GoalHeading,
-            weights: hint_server::closed_loop::default_weights("car-right-only"),
+            weights: hint_engine::defaults::default_weights("car-right-only"),
         };
         run_episode(&scenario, &mut local, 1).unwrap()
     };

@@ -344,7 +344,7 @@ async fn health_and_reflection_are_served() {
 /// A copy of the shipped repository in a temporary directory.
 fn repo_copy() -> tempfile::TempDir {
     let dir = tempfile::tempdir().unwrap();
-    let src = hint_server::models::default_repository();
+    let src = hint_engine::models::default_repository();
     for sub in ["perception", "dynamics/car", "dynamics/jackal"] {
         let (from, to) = (src.join(sub), dir.path().join(sub));
         std::fs::create_dir_all(&to).unwrap();
@@ -430,11 +430,11 @@ async fn shutdown_finishes_admitted_requests() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let _serial = SERIAL.lock().await;
-    use hint_server::eval::cpu::CpuEvaluator;
-    use hint_server::eval::{Evaluator, ImageInput};
-    use hint_server::models::PlanModels;
-    use hint_server::planner::{Mppi, MppiConfig, PlanRequest, Planner};
-    use hint_server::reward::{Reward, RewardKind};
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::eval::{Evaluator, ImageInput};
+    use hint_engine::models::PlanModels;
+    use hint_engine::planner::{Mppi, MppiConfig, PlanRequest, Planner};
+    use hint_engine::reward::{Reward, RewardKind};
     let s = start(ServerConfig {
         max_queue_delay: Duration::from_millis(50),
         batch_gap: Duration::from_millis(50),
@@ -460,7 +460,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         replies.iter().map(|r| r.batch_size).collect::<Vec<_>>()
     );
     // The same plans in-process, robot by robot.
-    let models = PlanModels::load(&hint_server::models::default_repository()).unwrap();
+    let models = PlanModels::load(&hint_engine::models::default_repository()).unwrap();
     let eval = CpuEvaluator::new(models.perception.clone());
     let img = frame(1);
     let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
@@ -470,7 +470,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         assert_eq!(reply.action_dim as usize, rm.dynamics.action_dim);
         // The request leaves the reward kind unspecified: the robot's default weights apply.
         let mut reward = Reward::preset(*kind, [-1.0, 5.0]);
-        for (name, v) in hint_server::closed_loop::default_weights(robot) {
+        for (name, v) in hint_engine::defaults::default_weights(robot) {
             reward.set_weight(&name, v).unwrap();
         }
         let state = vec![0.1; *sd];

@@ -3,7 +3,7 @@
 
 use std::process::Command;
 
-use hint_server::eval::device::DeviceChoice;
+use hint_server::service::DeviceChoice;
 use hint_server::service::{Server, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

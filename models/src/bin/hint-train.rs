@@ -277,6 +277,21 @@ fn perception(
         );
     }
     let mut o = options(c, 20_000, 32, 1e-4, 1e-4);
+    // Every dataset's camera must be the same: the model's input size comes from them.
+    let shape = sources[0].data.meta().image_shape;
+    if let Some(s) = sources.iter().find(|s| s.data.meta().image_shape != shape) {
+        bail!(
+            "dataset {} has images of {:?} but {} has {shape:?}; a perception model takes one \
+             image size",
+            s.name,
+            s.data.meta().image_shape,
+            sources[0].name
+        );
+    }
+    if shape[2] != 3 {
+        bail!("dataset {} has {} channels per image, expected RGB (3)", sources[0].name, shape[2]);
+    }
+    let image_hw = [shape[0], shape[1]];
     let config = match &c.init {
         Some(dir) => {
             let init = repo::load_perception(dir, &Device::flex())?;
@@ -289,12 +304,22 @@ fn perception(
                     c.horizon
                 );
             }
+            if init.config.image_hw != image_hw {
+                bail!(
+                    "--init {}: it takes images of {:?}, the datasets have {image_hw:?}",
+                    dir.display(),
+                    init.config.image_hw
+                );
+            }
             o.init = Some(init.tensors);
             init.config
         }
         None => {
-            let mut config =
-                PerceptionConfig::new().with_horizon(c.horizon).with_stack_previous(stack);
+            let mut config = PerceptionConfig::new()
+                .with_horizon(c.horizon)
+                .with_stack_previous(stack)
+                .with_image_hw(image_hw);
+            config.check().map_err(anyhow::Error::msg)?;
             config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
             config
         }
@@ -316,11 +341,7 @@ fn perception(
         )
     });
     let manifest = ModelManifest {
-        image_shape: Some([
-            hint_sim::IMAGE_HEIGHT,
-            hint_sim::IMAGE_WIDTH,
-            hint_sim::IMAGE_CHANNELS,
-        ]),
+        image_shape: Some([image_hw[0], image_hw[1], 3]),
         stack_previous: Some(stack),
         ..new_manifest(
             c,

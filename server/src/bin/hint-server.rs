@@ -64,7 +64,7 @@ async fn main() -> anyhow::Result<()> {
         anyhow::bail!("--max-queue-delay-ms must be a non-negative number");
     }
     let config = ServerConfig {
-        models: a.models.unwrap_or_else(hint_server::models::default_repository),
+        models: a.models.unwrap_or_else(hint_engine::models::default_repository),
         device: a.device,
         max_batch: a.max_batch,
         max_queue_delay: Duration::from_secs_f64(a.max_queue_delay_ms / 1e3),

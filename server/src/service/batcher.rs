@@ -4,7 +4,9 @@
 //! images in one call and plans every group of requests with the same planner settings in one
 //! evaluator pass — robots of different kinds together, each request with its own dynamics
 //! model. Requests whose deadline passes before a batch could finish are answered
-//! DEADLINE_EXCEEDED without running.
+//! DEADLINE_EXCEEDED without running. Each request is planned with the model snapshot it was
+//! validated against (a reload meanwhile splits the batch by snapshot); a backend failure is
+//! logged once per batch and answered UNAVAILABLE or INTERNAL ([`convert::backend_status`]).
 
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
@@ -12,16 +14,14 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
-use arc_swap::ArcSwap;
+use hint_engine::eval::ImageInput;
+use hint_engine::planner::{Cem, HierarchyBaseline, Mppi, PlanRequest, Planner};
 use hint_proto::v1 as pb;
 use tokio::sync::oneshot;
 use tonic::Status;
 
-use super::Served;
-use super::convert::{PlannerChoice, ValidRequest};
+use super::convert::{self, PlannerChoice, Timings, ValidRequest};
 use super::metrics as m;
-use crate::eval::ImageInput;
-use crate::planner::{Cem, HierarchyBaseline, Mppi, Plan, PlanRequest, Planner};
 
 /// One admitted request.
 pub struct Job {
@@ -45,7 +45,6 @@ pub struct BatchStats {
 /// Runs until every sender is dropped, then answers what is left and returns.
 pub fn run(
     rx: Receiver<Job>,
-    served: Arc<ArcSwap<Served>>,
     max_batch: usize,
     delay: Duration,
     gap: Duration,
@@ -66,10 +65,9 @@ pub fn run(
                 Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
             }
         }
-        let snapshot = served.load_full();
         let t0 = Instant::now();
         let typical = Duration::from_micros(stats.compute_us.load(Ordering::Relaxed));
-        run_batch(jobs, &snapshot, typical);
+        run_batch(jobs, typical);
         let us = t0.elapsed().as_micros() as u64;
         let old = stats.compute_us.load(Ordering::Relaxed);
         stats.compute_us.store(if old == 0 { us } else { (old * 7 + us) / 8 }, Ordering::Relaxed);
@@ -80,7 +78,7 @@ pub fn run(
 /// `typical` time of a batch) are answered DEADLINE_EXCEEDED without running, so that an
 /// overloaded server spends its time on requests that can still be answered in time instead of
 /// on answers nobody waits for.
-fn run_batch(jobs: Vec<Job>, served: &Served, typical: Duration) {
+fn run_batch(jobs: Vec<Job>, typical: Duration) {
     let now = Instant::now();
     let (live, late): (Vec<Job>, Vec<Job>) =
         jobs.into_iter().partition(|j| j.deadline.is_none_or(|d| d > now + typical));
@@ -96,52 +94,48 @@ fn run_batch(jobs: Vec<Job>, served: &Served, typical: Duration) {
         return;
     }
     m::batch_size(live.len());
-    let mut jobs = Vec::with_capacity(live.len());
+    let batch = live.len();
+    // Requests validated against different snapshots (a reload in between) are planned apart.
+    let mut snapshots: Vec<Vec<Job>> = Vec::new();
     for j in live {
-        // The models may have been reloaded since admission.
-        match served.models.robot(&j.request.robot) {
-            Ok(_) => jobs.push(j),
-            Err(e) => {
-                let _ = j.reply.send(Err(Status::not_found(e)));
-            }
+        match snapshots.iter_mut().find(|g| Arc::ptr_eq(&g[0].request.served, &j.request.served)) {
+            Some(g) => g.push(j),
+            None => snapshots.push(vec![j]),
         }
     }
-    let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_jobs(&jobs, served)));
-    match result {
-        Ok(Ok(responses)) => {
-            for (j, r) in jobs.into_iter().zip(responses) {
-                let _ = j.reply.send(r);
+    for jobs in snapshots {
+        let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_jobs(&jobs, batch)));
+        let replies = match result {
+            Ok(replies) => replies,
+            Err(_) => {
+                tracing::error!(
+                    requests = jobs.len(),
+                    "a batch panicked; its requests are answered INTERNAL and the server goes on"
+                );
+                vec![Err(Status::internal("the planner failed on this batch")); jobs.len()]
             }
-        }
-        Ok(Err(status)) => {
-            for j in jobs {
-                let _ = j.reply.send(Err(status.clone()));
-            }
-        }
-        Err(_) => {
-            tracing::error!(
-                "a batch panicked; its requests are answered INTERNAL and the server goes on"
-            );
-            for j in jobs {
-                let _ = j.reply.send(Err(Status::internal("the planner failed on this batch")));
-            }
+        };
+        for (j, r) in jobs.into_iter().zip(replies) {
+            let _ = j.reply.send(r);
         }
     }
 }
 
-fn plan_jobs(
-    jobs: &[Job],
-    served: &Served,
-) -> Result<Vec<Result<pb::PlanResponse, Status>>, Status> {
-    let models = &served.models;
-    let evaluator = &*served.evaluator;
+/// Plans jobs of one snapshot: one encode call, one batched plan per group of equal settings.
+fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>> {
+    let evaluator = &*jobs[0].request.served.evaluator;
     let batch_start = Instant::now();
     let images: Vec<ImageInput<'_>> = jobs
         .iter()
         .map(|j| ImageInput { current: &j.request.image, previous: j.request.previous.as_deref() })
         .collect();
-    let embeddings =
-        evaluator.encode(&images).map_err(|e| Status::invalid_argument(e.to_string()))?;
+    let embeddings = match evaluator.encode(&images) {
+        Ok(e) => e,
+        Err(e) => {
+            tracing::error!(error = %e, requests = jobs.len(), "encoding a batch failed");
+            return vec![Err(convert::backend_status(&e)); jobs.len()];
+        }
+    };
     let encode_us = batch_start.elapsed().as_micros() as u64;
     let mut out: Vec<Option<Result<pb::PlanResponse, Status>>> =
         (0..jobs.len()).map(|_| None).collect();
@@ -165,7 +159,7 @@ fn plan_jobs(
                 let r = &jobs[i].request;
                 PlanRequest {
                     embedding: &embeddings[i],
-                    dynamics: &models.robots[&r.robot].dynamics,
+                    dynamics: &r.robot.dynamics,
                     state: &r.state,
                     reward: &r.reward,
                     warm_start: r.warm_start.as_deref(),
@@ -175,65 +169,25 @@ fn plan_jobs(
             .collect();
         let t0 = Instant::now();
         let plans = planner.plan(evaluator, &requests);
-        let rollout_us = t0.elapsed().as_micros() as u64;
+        let timings = Timings { encode_us, rollout_us: t0.elapsed().as_micros() as u64 };
         match plans {
             Ok(plans) => {
                 for (&i, plan) in members.iter().zip(plans) {
-                    out[i] = Some(Ok(response(
-                        &jobs[i],
-                        plan,
-                        served,
-                        encode_us,
-                        rollout_us,
-                        jobs.len(),
-                    )));
+                    let j = &jobs[i];
+                    out[i] =
+                        Some(Ok(convert::response(&j.request, plan, j.admitted, timings, batch)));
                 }
             }
             Err(e) => {
+                tracing::error!(error = %e, requests = members.len(), "planning a group failed");
+                let status = convert::backend_status(&e);
                 for &i in &members {
-                    out[i] = Some(Err(Status::invalid_argument(e.to_string())));
+                    out[i] = Some(Err(status.clone()));
                 }
             }
         }
     }
-    Ok(out
-        .into_iter()
+    out.into_iter()
         .map(|r| r.unwrap_or_else(|| Err(Status::internal("request was not planned"))))
-        .collect())
-}
-
-fn response(
-    job: &Job,
-    plan: Plan,
-    served: &Served,
-    encode_us: u64,
-    rollout_us: u64,
-    batch: usize,
-) -> pb::PlanResponse {
-    let r = &job.request;
-    let robot = &served.models.robots[&r.robot];
-    let total = job.admitted.elapsed();
-    let queue_us = (total.as_micros() as u64).saturating_sub(encode_us + rollout_us);
-    m::latency(&r.robot, queue_us, encode_us + rollout_us, total.as_micros() as u64);
-    pb::PlanResponse {
-        first_action: plan.first_action,
-        horizon: served.models.perception.horizon as u32,
-        action_dim: robot.dynamics.action_dim as u32,
-        actions: plan.actions,
-        pose_changes: plan.pose_changes,
-        collision_probabilities: plan.collision,
-        score: plan.score,
-        perception_version: served.models.perception_manifest.version.clone(),
-        dynamics_version: robot.manifest.version.clone(),
-        timings: Some(pb::Timings {
-            queue_us,
-            encode_us,
-            rollout_us,
-            total_us: total.as_micros() as u64,
-        }),
-        backend: served.evaluator.backend(),
-        batch_size: batch as u32,
-        request_id: r.request_id.clone(),
-        samples: plan.samples as u32,
-    }
+        .collect()
 }

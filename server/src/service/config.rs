@@ -3,7 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-pub use crate::eval::device::DeviceChoice;
+pub use hint_engine::eval::device::DeviceChoice;
 
 /// Settings of one server.
 #[derive(Clone, Debug)]
@@ -32,7 +32,7 @@ pub struct ServerConfig {
 impl Default for ServerConfig {
     fn default() -> Self {
         Self {
-            models: crate::models::default_repository(),
+            models: hint_engine::models::default_repository(),
             device: DeviceChoice::Auto,
             max_batch: 16,
             max_queue_delay: Duration::from_millis(2),

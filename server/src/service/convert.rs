@@ -1,14 +1,23 @@
-//! Wire requests to validated plan jobs, and plans to wire responses: every check of a request
-//! happens here, and each failure names the field (INVALID_ARGUMENT) or the robot (NOT_FOUND).
+//! Wire requests to validated plan jobs, and plans to wire responses. Every check of a request
+//! happens here, once, against the model snapshot it is admitted with; each failure names the
+//! field (INVALID_ARGUMENT) or the robot (NOT_FOUND). What passes is a [`ValidRequest`] that
+//! holds the snapshot and the robot's model, so nothing downstream looks a name up again or
+//! checks again; [`response`] is the one conversion back to the wire.
 
+use std::sync::Arc;
+use std::time::Instant;
+
+use hint_engine::defaults::{default_reward, default_weights};
+use hint_engine::eval::EvalError;
+use hint_engine::models::RobotModel;
+use hint_engine::plan::Plan;
+use hint_engine::planner::{CemConfig, MppiConfig};
+use hint_engine::reward::{Reward, RewardKind};
 use hint_proto::v1 as pb;
 use tonic::Status;
 
+use super::Served;
 use super::config::ServerConfig;
-use crate::closed_loop::{default_reward, default_weights};
-use crate::models::PlanModels;
-use crate::planner::{CemConfig, MppiConfig};
-use crate::reward::{Reward, RewardKind};
 
 /// The planner a request asked for, with its settings.
 #[derive(Clone, Debug, PartialEq)]
@@ -22,11 +31,14 @@ pub enum PlannerChoice {
 }
 
 /// A request that passed every check against the models it was admitted with.
-#[derive(Clone, Debug)]
+#[derive(Clone)]
 pub struct ValidRequest {
-    /// Robot (dynamics model).
-    pub robot: String,
-    /// Current frame, `[54][96][3]`.
+    /// The models and evaluator it was checked against; it is planned with them, even when a
+    /// reload swaps others in meanwhile.
+    pub served: Arc<Served>,
+    /// The robot's model in that snapshot.
+    pub robot: Arc<RobotModel>,
+    /// Current frame, `[rows][cols][3]` of the perception model.
     pub image: Vec<u8>,
     /// Previous frame (when the perception model stacks frames).
     pub previous: Option<Vec<u8>>,
@@ -55,9 +67,9 @@ fn finite(field: &str, values: &[f32]) -> Result<(), Status> {
     }
 }
 
-fn image(field: &str, im: Option<pb::Image>) -> Result<Vec<u8>, Status> {
+fn image(field: &str, im: Option<pb::Image>, hw: [usize; 2]) -> Result<Vec<u8>, Status> {
     let im = im.ok_or_else(|| invalid(format!("{field} is missing")))?;
-    let (h, w, c) = (hint_sim::IMAGE_HEIGHT as u32, hint_sim::IMAGE_WIDTH as u32, 3u32);
+    let (h, w, c) = (hw[0] as u32, hw[1] as u32, 3u32);
     if (im.height, im.width, im.channels) != (h, w, c) {
         return Err(invalid(format!(
             "{field} has shape {}x{}x{}, the perception model takes {h}x{w}x{c}",
@@ -78,19 +90,20 @@ fn or<T: PartialEq + Default>(v: T, default: T) -> T {
     if v == T::default() { default } else { v }
 }
 
-/// Checks `r` against `models` and the server's limits.
+/// Checks `r` against the models of `served` and the server's limits.
 ///
 /// # Errors
 /// INVALID_ARGUMENT naming the field, NOT_FOUND for an unknown robot.
 pub fn validate(
     r: pb::PlanRequest,
-    models: &PlanModels,
+    served: &Arc<Served>,
     limits: &ServerConfig,
 ) -> Result<ValidRequest, Status> {
     if r.robot.is_empty() {
         return Err(invalid("robot is missing"));
     }
-    let robot = models.robot(&r.robot).map_err(Status::not_found)?;
+    let models = &served.models;
+    let robot = models.robot(&r.robot).map_err(Status::not_found)?.clone();
     let d = &robot.dynamics;
     let horizon = models.perception.horizon;
     if r.horizon != 0 && r.horizon as usize != horizon {
@@ -99,9 +112,10 @@ pub fn validate(
             r.horizon
         )));
     }
-    let image_bytes = image("image", r.image)?;
+    let hw = models.perception.image_hw;
+    let image_bytes = image("image", r.image, hw)?;
     let previous = if models.perception.in_channels == 6 {
-        Some(image("previous_image", r.previous_image)?)
+        Some(image("previous_image", r.previous_image, hw)?)
     } else {
         None
     };
@@ -228,7 +242,8 @@ pub fn validate(
         }
     };
     Ok(ValidRequest {
-        robot: r.robot,
+        served: served.clone(),
+        robot,
         image: image_bytes,
         previous,
         state: r.state,
@@ -238,6 +253,62 @@ pub fn validate(
         seed: r.seed,
         request_id: r.request_id,
     })
+}
+
+/// A backend failure as the client sees it: UNAVAILABLE when the backend failed (a lost GPU; the
+/// server falls back to the CPU, so a retry is served), INTERNAL otherwise (a request that passed
+/// validation and still does not fit is the server's fault, never the client's).
+pub fn backend_status(e: &EvalError) -> Status {
+    match e {
+        EvalError::Backend(m) => Status::unavailable(format!("the evaluator failed: {m}; retry")),
+        EvalError::Invalid(m) => {
+            Status::internal(format!("the evaluator refused a checked request: {m}"))
+        }
+    }
+}
+
+/// Timings of one request, microseconds.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Timings {
+    /// Encoding the batch's images.
+    pub encode_us: u64,
+    /// Planning the request's group.
+    pub rollout_us: u64,
+}
+
+/// The response to `r`, planned as `plan` in a batch of `batch` requests.
+pub fn response(
+    r: &ValidRequest,
+    plan: Plan,
+    admitted: Instant,
+    t: Timings,
+    batch: usize,
+) -> pb::PlanResponse {
+    let served = &r.served;
+    let total = admitted.elapsed().as_micros() as u64;
+    let queue_us = total.saturating_sub(t.encode_us + t.rollout_us);
+    super::metrics::latency(&r.robot.robot, queue_us, t.encode_us + t.rollout_us, total);
+    pb::PlanResponse {
+        first_action: plan.first_action,
+        horizon: served.models.perception.horizon as u32,
+        action_dim: r.robot.dynamics.action_dim as u32,
+        actions: plan.actions,
+        pose_changes: plan.pose_changes,
+        collision_probabilities: plan.collision,
+        score: plan.score,
+        perception_version: served.models.perception_manifest.version.clone(),
+        dynamics_version: r.robot.manifest.version.clone(),
+        timings: Some(pb::Timings {
+            queue_us,
+            encode_us: t.encode_us,
+            rollout_us: t.rollout_us,
+            total_us: total,
+        }),
+        backend: served.evaluator.backend(),
+        batch_size: batch as u32,
+        request_id: r.request_id.clone(),
+        samples: plan.samples as u32,
+    }
 }
 
 /// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).

@@ -32,11 +32,11 @@ use tonic::{Request, Response, Status, Streaming};
 
 pub use config::{DeviceChoice, ServerConfig};
 
-use crate::eval::Evaluator;
-use crate::eval::device::Device;
-use crate::eval::gpu::GpuContext;
-use crate::models::{LoadError, PlanModels};
 use batcher::{BatchStats, Job};
+use hint_engine::eval::Evaluator;
+use hint_engine::eval::device::Device;
+use hint_engine::eval::gpu::GpuContext;
+use hint_engine::models::{LoadError, PlanModels};
 
 /// Models and the evaluator that serves them; swapped whole on reload.
 pub struct Served {
@@ -156,15 +156,14 @@ impl Shared {
     ) -> Result<pb::PlanResponse, Status> {
         let admitted = Instant::now();
         let served = self.served.load_full();
-        let request = convert::validate(req, &served.models, &self.config).inspect_err(|s| {
+        let request = convert::validate(req, &served, &self.config).inspect_err(|s| {
             metrics::rejected(if s.code() == tonic::Code::NotFound {
                 "not_found"
             } else {
                 "invalid"
             });
         })?;
-        let span =
-            tracing::info_span!("plan", robot = %request.robot, request_id = %request.request_id);
+        let span = tracing::info_span!("plan", robot = %request.robot.robot, request_id = %request.request_id);
         let _enter = span.enter();
         // A deadline that cannot be met is refused without running (a margin before the
         // transport's own timeout fires).
@@ -289,12 +288,12 @@ impl Server {
             .ok_or_else(|| ServerError::Config("server already ran".into()))?;
         let shared = self.shared.clone();
         let batcher = {
-            let (served, stats) = (shared.served.clone(), shared.stats.clone());
+            let stats = shared.stats.clone();
             let (max_batch, delay, gap) =
                 (self.config.max_batch, self.config.max_queue_delay, self.config.batch_gap);
             std::thread::Builder::new()
                 .name("hint-batcher".into())
-                .spawn(move || batcher::run(rx, served, max_batch, delay, gap, stats))?
+                .spawn(move || batcher::run(rx, max_batch, delay, gap, stats))?
         };
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
@@ -407,8 +406,8 @@ impl Planner for PlannerService {
                 name: p.name.clone(),
                 version: p.version.clone(),
                 horizon: m.perception.horizon as u32,
-                image_height: hint_sim::IMAGE_HEIGHT as u32,
-                image_width: hint_sim::IMAGE_WIDTH as u32,
+                image_height: m.perception.image_hw[0] as u32,
+                image_width: m.perception.image_hw[1] as u32,
                 image_channels: 3,
                 stack_previous: m.perception.in_channels == 6,
             }),

@@ -1,13 +1,8 @@
-//! In-process planning for the closed loop of [`hint_sim::closed_loop`]: [`LocalPlanner`] answers
-//! the loop's observations with an evaluator and a planner, without the network.
+//! Each robot's served default reward: the paper's preset for its kind plus the weights tuned on
+//! dev worlds. The service plans with it when a request leaves the reward kind unspecified, and
+//! the benchmarks use it so that they measure what the service does.
 
-use std::sync::Arc;
-
-use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
-
-use crate::eval::{Evaluator, ImageInput, PackedDynamics};
-use crate::planner::{PlanRequest, Planner};
-use crate::reward::{Reward, RewardKind};
+use crate::reward::RewardKind;
 
 /// The reward preset the paper uses for a robot: goal heading for the cars, angle to the goal
 /// (with action magnitude) for the others.
@@ -38,46 +33,10 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
     w
 }
 
-/// Plans in-process with an evaluator, one robot's dynamics model and a planner.
-pub struct LocalPlanner {
-    /// Scores samples.
-    pub evaluator: Arc<dyn Evaluator>,
-    /// The robot's dynamics model.
-    pub dynamics: Arc<PackedDynamics>,
-    /// HInt (MPPI or CEM) or the hierarchy.
-    pub planner: Arc<dyn Planner>,
-    /// Reward preset (the goal comes from each observation).
-    pub reward: RewardKind,
-    /// Weights that replace the preset's (`Reward::set_weight` names), e.g. for tuning.
-    pub weights: Vec<(String, f32)>,
-}
-
-impl PlanSource for LocalPlanner {
-    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
-        let stacked = self.evaluator.perception().in_channels == 6;
-        let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
-        let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
-        let mut reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
-        for (name, v) in &self.weights {
-            reward.set_weight(name, *v)?;
-        }
-        let req = PlanRequest {
-            embedding: &embedding,
-            dynamics: &self.dynamics,
-            state: obs.state,
-            reward: &reward,
-            warm_start: obs.warm_start,
-            seed: obs.seed,
-        };
-        let plan =
-            self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
-        Ok(PlanReply { first_action: plan.first_action, plan: plan.actions })
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::reward::Reward;
 
     #[test]
     fn default_weights_are_the_tuned_ones_and_apply_to_the_preset() {

@@ -4,57 +4,13 @@
 //! bounds; the plan is the best sample seen in any round.
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use super::{
-    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, plan_integrated,
+    CemConfig, DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem,
+    plan_integrated,
 };
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
-
-/// CEM settings; the defaults are LaND's.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct CemConfig {
-    /// Samples of the first (uniform) round.
-    pub first_samples: usize,
-    /// Samples of every later round.
-    pub samples: usize,
-    /// Elites kept per round.
-    pub elites: usize,
-    /// Rounds in all.
-    pub rounds: usize,
-    /// Added to the covariance's diagonal (in squared action units).
-    pub jitter: f32,
-}
-
-impl Default for CemConfig {
-    fn default() -> Self {
-        Self { first_samples: 8192, samples: 4096, elites: 512, rounds: 3, jitter: 1e-3 }
-    }
-}
-
-impl CemConfig {
-    /// Checks the settings.
-    ///
-    /// # Errors
-    /// A message naming the field.
-    pub fn check(&self) -> Result<(), String> {
-        if self.rounds == 0 || self.first_samples == 0 || (self.rounds > 1 && self.samples == 0) {
-            return Err("cem.rounds, cem.first_samples and cem.samples must be at least 1".into());
-        }
-        if self.elites < 2
-            || self.elites
-                > self.first_samples.min(if self.rounds > 1 { self.samples } else { usize::MAX })
-        {
-            return Err("cem.elites must be at least 2 and at most the samples of a round".into());
-        }
-        if !(self.jitter.is_finite() && self.jitter >= 0.0) {
-            return Err("cem.jitter must be finite and non-negative".into());
-        }
-        Ok(())
-    }
-}
 
 /// HInt planning with CEM.
 #[derive(Clone, Debug, Default, PartialEq)]

@@ -28,7 +28,7 @@ use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
     check_request,
 };
-use crate::planner::{ActionSpace, DevicePlanner, Plan, PlanRequest};
+use crate::plan::{ActionSpace, DevicePlanner, Plan, PlanRequest};
 use crate::rng;
 use layout::{
     EncodePass, MAX_ROUNDS, Pass, PerceptionLayout, RequestInfo, check_dynamics,
@@ -801,14 +801,14 @@ impl Evaluator for GpuEvaluator {
             .max()
             .unwrap_or(image);
         let stride = 2 * widest;
-        let frame = hint_sim::IMAGE_BYTES;
+        let frame = p.frame_bytes();
         let mut act = vec![0.0f32; stride * images.len()];
         let mut stacked = Vec::new();
         for (i, im) in images.iter().enumerate() {
             let bytes: &[u8] = match (p.in_channels == 6, im.previous) {
                 (true, Some(prev)) => {
                     stacked.resize(2 * frame, 0);
-                    hint_sim::camera::stack_frames(im.current, prev, &mut stacked);
+                    hint_format::image::stack_frames(im.current, prev, &mut stacked);
                     &stacked
                 }
                 _ => im.current,

@@ -13,75 +13,15 @@ pub mod cem;
 pub mod hierarchy;
 pub mod mppi;
 
-pub use cem::{Cem, CemConfig};
+pub use cem::Cem;
 pub use hierarchy::{HierarchyBaseline, KinematicPrior};
-pub use mppi::{Mppi, MppiConfig};
+pub use mppi::Mppi;
 
-use serde::{Deserialize, Serialize};
+pub use crate::plan::{
+    ActionSpace, CemConfig, DevicePlanner, MppiConfig, Plan, PlanRequest, PlannerKind,
+};
 
-use crate::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, PackedDynamics, Samples};
-use crate::reward::Reward;
-
-/// A box of action sequences: `horizon` steps of `dim` values within `[low, high]`.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ActionSpace {
-    /// Steps H.
-    pub horizon: usize,
-    /// Values per step.
-    pub dim: usize,
-    /// Lower bound per value.
-    pub low: Vec<f32>,
-    /// Upper bound per value.
-    pub high: Vec<f32>,
-}
-
-impl ActionSpace {
-    /// The action space of a dynamics model.
-    pub fn of(dynamics: &PackedDynamics) -> Self {
-        Self {
-            horizon: dynamics.horizon,
-            dim: dynamics.action_dim,
-            low: dynamics.action_low.clone(),
-            high: dynamics.action_high.clone(),
-        }
-    }
-
-    /// Values in a sequence, `H * dim`.
-    pub fn len(&self) -> usize {
-        self.horizon * self.dim
-    }
-
-    /// Whether the space is empty.
-    pub fn is_empty(&self) -> bool {
-        self.len() == 0
-    }
-
-    /// `v` clipped to the bounds of value `i % dim`.
-    #[inline(always)]
-    pub fn clip(&self, i: usize, v: f32) -> f32 {
-        let d = i % self.dim;
-        v.clamp(self.low[d], self.high[d])
-    }
-
-    /// The middle of the box, as a sequence.
-    pub fn middle(&self) -> Vec<f32> {
-        (0..self.len()).map(|i| 0.5 * (self.low[i % self.dim] + self.high[i % self.dim])).collect()
-    }
-
-    /// The previous plan shifted one step earlier (last step repeated) and clipped; the middle
-    /// of the box when there is none or it does not fit.
-    pub fn warm_start(&self, previous: Option<&[f32]>) -> Vec<f32> {
-        match previous {
-            Some(p) if p.len() == self.len() && self.horizon > 0 => {
-                let mut out: Vec<f32> = p[self.dim..].to_vec();
-                out.extend_from_slice(&p[self.len() - self.dim..]);
-                out.iter_mut().enumerate().for_each(|(i, v)| *v = self.clip(i, *v));
-                out
-            }
-            _ => self.middle(),
-        }
-    }
-}
+use crate::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, Samples};
 
 /// One optimisation problem of a batch.
 #[derive(Clone, Debug)]
@@ -104,97 +44,6 @@ pub struct Optimized {
     /// The chosen sequence `[H][dim]`.
     pub sequence: Vec<f32>,
     /// Sequences evaluated for it.
-    pub samples: usize,
-}
-
-/// The planner to run (wire and CLI names: `hint-mppi`, `hint-cem`, `hierarchy`).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum PlannerKind {
-    /// HInt with MPPI.
-    HintMppi,
-    /// HInt with CEM.
-    HintCem,
-    /// The conventional hierarchy (MPPI in both stages).
-    Hierarchy,
-}
-
-impl PlannerKind {
-    /// Name as used on the wire and on the command line.
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::HintMppi => "hint-mppi",
-            Self::HintCem => "hint-cem",
-            Self::Hierarchy => "hierarchy",
-        }
-    }
-}
-
-impl std::str::FromStr for PlannerKind {
-    type Err = String;
-    fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "hint-mppi" | "mppi" => Ok(Self::HintMppi),
-            "hint-cem" | "cem" => Ok(Self::HintCem),
-            "hierarchy" => Ok(Self::Hierarchy),
-            _ => Err(format!("unknown planner '{s}'; valid: hint-mppi, hint-cem, hierarchy")),
-        }
-    }
-}
-
-/// A planner an evaluator may run whole on its device ([`Evaluator::plan_on_device`]).
-#[derive(Clone, Copy, Debug)]
-pub enum DevicePlanner<'a> {
-    /// HInt MPPI with these settings.
-    Mppi(&'a MppiConfig),
-    /// HInt CEM with these settings.
-    Cem(&'a CemConfig),
-}
-
-/// One robot's plan request, as the planners see it.
-#[derive(Clone, Copy, Debug)]
-pub struct PlanRequest<'a> {
-    /// Image embedding (from [`Evaluator::encode`]).
-    pub embedding: &'a [f32],
-    /// The robot's dynamics model.
-    pub dynamics: &'a PackedDynamics,
-    /// The robot's state.
-    pub state: &'a [f32],
-    /// Task reward.
-    pub reward: &'a Reward,
-    /// The previous plan (`[H][A]`), if any.
-    pub warm_start: Option<&'a [f32]>,
-    /// Seed.
-    pub seed: u64,
-}
-
-impl<'a> PlanRequest<'a> {
-    /// This robot's evaluation of `samples` under `reward`.
-    pub fn eval_request(&self, samples: Samples<'a>, reward: &'a Reward) -> EvalRequest<'a> {
-        EvalRequest {
-            embedding: self.embedding,
-            dynamics: self.dynamics,
-            state: self.state,
-            samples,
-            reward,
-        }
-    }
-}
-
-/// A plan.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Plan {
-    /// The action to execute now.
-    pub first_action: Vec<f32>,
-    /// The planned sequence `[H][A]` (send it back as the next warm start).
-    pub actions: Vec<f32>,
-    /// Predicted pose changes of the plan `[H][3]`.
-    pub pose_changes: Vec<f32>,
-    /// Predicted collision probabilities of the plan `[H]`.
-    pub collision: Vec<f32>,
-    /// The plan's reward under the request's reward function.
-    pub score: f32,
-    /// Sequences evaluated to find it.
     pub samples: usize,
 }
 
@@ -283,6 +132,7 @@ pub(crate) mod tests {
     use super::*;
     use crate::eval::cpu::CpuEvaluator;
     use crate::models::{PlanModels, default_repository};
+    use crate::reward::Reward;
     use std::sync::OnceLock;
 
     /// The shipped repository, loaded once for all tests of this crate.
@@ -422,7 +272,8 @@ pub(crate) mod tests {
         let m = shipped();
         let eval = CpuEvaluator::new(m.perception.clone());
         let rm = m.robot(robot).unwrap();
-        let img: Vec<u8> = (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 7 + 3) % 251) as u8).collect();
+        let img: Vec<u8> =
+            (0..m.perception.frame_bytes()).map(|i| ((i * 7 + 3) % 251) as u8).collect();
         let emb = eval
             .encode(&[crate::eval::ImageInput { current: &img, previous: None }])
             .unwrap()
@@ -483,7 +334,8 @@ pub(crate) mod tests {
         let m = shipped();
         let eval = CpuEvaluator::new(m.perception.clone());
         let mppi = Mppi::new(MppiConfig { samples: 300, ..MppiConfig::default() });
-        let img: Vec<u8> = (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 13) % 256) as u8).collect();
+        let img: Vec<u8> =
+            (0..m.perception.frame_bytes()).map(|i| ((i * 13) % 256) as u8).collect();
         let emb = eval
             .encode(&[crate::eval::ImageInput { current: &img, previous: None }])
             .unwrap()

@@ -46,7 +46,7 @@ fn evaluators() -> Option<(GpuEvaluator, CpuEvaluator)> {
 
 fn image(seed: u64) -> Vec<u8> {
     let mut rng = Pcg64::seed_from_u64(seed);
-    (0..hint_sim::IMAGE_BYTES).map(|_| rng.random_range(0..=255u8)).collect()
+    (0..shipped().perception.frame_bytes()).map(|_| rng.random_range(0..=255u8)).collect()
 }
 
 /// Largest |a - b| / max(1, |b|); on failure both vectors go to a file named in the panic.

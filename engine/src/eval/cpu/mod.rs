@@ -43,7 +43,7 @@ impl Evaluator for CpuEvaluator {
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         let p = &*self.perception;
-        let frame = hint_sim::IMAGE_BYTES;
+        let frame = p.frame_bytes();
         super::check_images(p, images)?;
         Ok(images
             .par_iter()
@@ -53,7 +53,7 @@ impl Evaluator for CpuEvaluator {
                     let bytes: &[u8] = match (p.in_channels == 6, im.previous) {
                         (true, Some(prev)) => {
                             stacked.resize(2 * frame, 0);
-                            hint_sim::camera::stack_frames(im.current, prev, stacked);
+                            hint_format::image::stack_frames(im.current, prev, stacked);
                             stacked
                         }
                         _ => im.current,
@@ -120,7 +120,7 @@ mod tests {
     use rand::{RngExt, SeedableRng};
     use rand_pcg::Pcg64;
 
-    fn map(tensors: Vec<hint_models::weights::NamedTensor>) -> TensorMap {
+    fn map(tensors: Vec<hint_format::weights::NamedTensor>) -> TensorMap {
         tensors.into_iter().map(|t| (t.name.clone(), t)).collect()
     }
 
@@ -145,7 +145,7 @@ mod tests {
         let dyn_packed = PackedDynamics::pack("d", dc, dtensors).expect("packs");
         let eval = CpuEvaluator::new(packed);
         let mut rng = Pcg64::seed_from_u64(3);
-        let frame = hint_sim::IMAGE_BYTES;
+        let frame = pc.frame_bytes();
         let img: Vec<u8> = (0..frame).map(|_| rng.random_range(0..=255u8)).collect();
         let prev: Vec<u8> = (0..frame).map(|_| rng.random_range(0..=255u8)).collect();
         let input =
@@ -154,9 +154,11 @@ mod tests {
 
         let frames: Vec<&[u8]> = if pc.stack_previous { vec![&img, &prev] } else { vec![&img] };
         let mut chw = Vec::new();
-        images_to_chw(&frames, pc.in_channels(), &mut chw);
-        let images =
-            Tensor::<4>::from_data(TensorData::new(chw, [1, pc.in_channels(), 54, 96]), &device);
+        images_to_chw(&frames, pc.image_hw, pc.in_channels(), &mut chw);
+        let images = Tensor::<4>::from_data(
+            TensorData::new(chw, [1, pc.in_channels(), pc.image_hw[0], pc.image_hw[1]]),
+            &device,
+        );
         let burn_emb = values(pm.encoder.forward(images));
         let d_emb = max_diff(&emb, &burn_emb);
         assert!(d_emb < tol, "embedding differs by {d_emb}");
@@ -222,11 +224,11 @@ mod tests {
             .with_horizon(4)
             .with_pose_embed(vec![8, 12, 6])
             .with_pose_scale([0.5, 2.0, 0.7]);
-        let pm = pc.init(&device);
+        let pm = PerceptionModel::init(&pc, &device);
         let dc = DynamicsConfig::new(4, 0, 1, vec![-2.0], vec![1.0])
             .with_hidden(vec![32])
             .with_output_scale([0.3, 1.5, 0.8]);
-        let dm = dc.init(&device);
+        let dm = DynamicsModel::init(&dc, &device);
         compare(
             &pc,
             &pm,
@@ -237,11 +239,14 @@ mod tests {
             130,
             1e-4,
         );
-        let pc1 = PerceptionConfig::new().with_horizon(3).with_pose_embed(vec![16]);
-        let pm1 = pc1.init(&device);
+        let pc1 = PerceptionConfig::new()
+            .with_horizon(3)
+            .with_pose_embed(vec![16])
+            .with_image_hw([40, 72]);
+        let pm1 = PerceptionModel::init(&pc1, &device);
         let dc1 = DynamicsConfig::new(3, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
             .with_state_scale(vec![0.5, 2.0]);
-        let dm1 = dc1.init(&device);
+        let dm1 = DynamicsModel::init(&dc1, &device);
         compare(
             &pc1,
             &pm1,
@@ -258,9 +263,9 @@ mod tests {
     fn refuses_requests_that_do_not_fit() {
         let device = Device::flex();
         let pc = PerceptionConfig::new().with_horizon(2);
-        let pm = pc.init(&device);
+        let pm = PerceptionModel::init(&pc, &device);
         let dc = DynamicsConfig::new(2, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]);
-        let dm = dc.init(&device);
+        let dm = DynamicsModel::init(&dc, &device);
         let eval = CpuEvaluator::new(Arc::new(
             PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap(),
         ));

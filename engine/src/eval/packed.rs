@@ -1,6 +1,6 @@
 //! The packed weight layout the plan-time evaluators read: one contiguous `f32` buffer per model,
 //! built deterministically from a model directory's `weights.safetensors` and `config.json`
-//! (the PyTorch-layout tensors documented in `hint_models::weights`). The GPU evaluator uploads
+//! (the PyTorch-layout tensors documented in `hint_format::weights`). The GPU evaluator uploads
 //! the same buffer as one storage buffer, so the offsets below are the whole interface.
 //!
 //! Every dense layer is stored as its weight **transposed to `[in][out]`** (row-major, so a block
@@ -26,9 +26,8 @@
 //! are folded into layer 0) and the output is the raw `[H][dx, dy, dyaw]` (the output scale is
 //! folded into the last layer).
 
-use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
-use hint_models::perception::{IMAGE_HW, PerceptionConfig};
-use hint_models::weights::TensorMap;
+use hint_format::config::{DynamicsArch, DynamicsConfig, PerceptionConfig};
+use hint_format::weights::{NamedTensor, TensorMap};
 
 /// Where one dense layer lives in a packed buffer.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -109,7 +108,7 @@ impl Builder<'_> {
         Ok((rows, b.data.iter().map(|&v| v as f64).collect()))
     }
 
-    fn tensor(&self, name: &str) -> Result<&hint_models::weights::NamedTensor, PackError> {
+    fn tensor(&self, name: &str) -> Result<&NamedTensor, PackError> {
         self.tensors.get(name).ok_or_else(|| self.err(format!("tensor '{name}' is missing")))
     }
 
@@ -135,6 +134,8 @@ pub struct PackedPerception {
     pub buffer: Vec<f32>,
     /// Horizon H the head was trained for.
     pub horizon: usize,
+    /// Camera image `[rows, cols]` (3 bytes a pixel), from the model's config.
+    pub image_hw: [usize; 2],
     /// Input channels: 3, or 6 with the previous frame (current frame's channels first).
     pub in_channels: usize,
     /// The three convolutions.
@@ -169,7 +170,7 @@ impl PackedPerception {
         config.check().map_err(|e| b.err(e))?;
         let in_channels = config.in_channels();
         let mut conv = Vec::new();
-        let mut hw = IMAGE_HW;
+        let mut hw = config.image_hw;
         let mut channels = in_channels;
         for (i, kernel) in [5usize, 3, 3].into_iter().enumerate() {
             let name = format!("encoder.conv{}", i + 1);
@@ -324,6 +325,7 @@ impl PackedPerception {
         Ok(Self {
             buffer: b.buffer,
             horizon: config.horizon,
+            image_hw: config.image_hw,
             in_channels,
             conv,
             dense,
@@ -336,9 +338,14 @@ impl PackedPerception {
         })
     }
 
-    /// Bytes of one input image (`54 * 96 * 3`), times two when frames are stacked.
+    /// Bytes of one camera frame (`rows * cols * 3`).
+    pub fn frame_bytes(&self) -> usize {
+        self.image_hw[0] * self.image_hw[1] * 3
+    }
+
+    /// Values of one network input (`rows * cols * in_channels`): a frame, or two stacked.
     pub fn image_floats(&self) -> usize {
-        IMAGE_HW[0] * IMAGE_HW[1] * self.in_channels
+        self.image_hw[0] * self.image_hw[1] * self.in_channels
     }
 
     /// Length of an image embedding (`h0 ++ c0`).

@@ -5,8 +5,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use hint_models::device::DeviceChoice;
-use hint_models::repo::{ModelManifest, ModelRepository};
+use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
 use crate::eval::{PackError, PackedDynamics, PackedPerception};
 
@@ -31,7 +30,7 @@ pub struct PlanModels {
     /// Packed perception model.
     pub perception: Arc<PackedPerception>,
     /// Dynamics models by robot name.
-    pub robots: BTreeMap<String, RobotModel>,
+    pub robots: BTreeMap<String, Arc<RobotModel>>,
 }
 
 /// Loading a repository for planning failed.
@@ -39,7 +38,7 @@ pub struct PlanModels {
 pub enum LoadError {
     /// A model file is missing or wrong.
     #[error(transparent)]
-    Model(#[from] hint_models::repo::ModelError),
+    Model(#[from] ModelError),
     /// A model does not fit the packed layout.
     #[error(transparent)]
     Pack(#[from] PackError),
@@ -54,15 +53,14 @@ impl PlanModels {
     /// # Errors
     /// [`LoadError`] naming the file or model that is wrong; nothing is half loaded.
     pub fn load(dir: &Path) -> Result<Self, LoadError> {
-        let repo = ModelRepository::load(dir, &DeviceChoice::Cpu.device())?;
-        Self::from_repository(repo)
+        Self::from_files(RepositoryFiles::read(dir)?)
     }
 
-    /// Packs an already loaded repository.
+    /// Packs a repository already read and checked.
     ///
     /// # Errors
     /// [`LoadError`] naming the model that does not fit.
-    pub fn from_repository(repo: ModelRepository) -> Result<Self, LoadError> {
+    pub fn from_files(repo: RepositoryFiles) -> Result<Self, LoadError> {
         let pname = repo.perception.dir.display().to_string();
         let perception =
             PackedPerception::pack(&pname, &repo.perception.config, &repo.perception.tensors)?;
@@ -78,7 +76,7 @@ impl PlanModels {
             }
             robots.insert(
                 robot.clone(),
-                RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) },
+                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) }),
             );
         }
         Ok(Self {
@@ -93,7 +91,7 @@ impl PlanModels {
     ///
     /// # Errors
     /// A message listing the robots served.
-    pub fn robot(&self, robot: &str) -> Result<&RobotModel, String> {
+    pub fn robot(&self, robot: &str) -> Result<&Arc<RobotModel>, String> {
         self.robots.get(robot).ok_or_else(|| {
             format!(
                 "no dynamics model for robot '{robot}'; served: {}",

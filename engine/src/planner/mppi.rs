@@ -5,60 +5,13 @@
 //! The plan is the new mean.
 
 use rayon::prelude::*;
-use serde::{Deserialize, Serialize};
 
 use super::{
-    DevicePlanner, Objective, Optimized, Plan, PlanRequest, Planner, Problem, plan_integrated,
+    DevicePlanner, MppiConfig, Objective, Optimized, Plan, PlanRequest, Planner, Problem,
+    plan_integrated,
 };
 use crate::eval::{EvalError, EvalOutput, Evaluator};
 use crate::rng;
-
-/// MPPI settings; the defaults are BADGR's.
-#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
-#[serde(default)]
-pub struct MppiConfig {
-    /// Sampled sequences per iteration.
-    pub samples: usize,
-    /// Noise standard deviation as a fraction of half the action range.
-    pub noise: f32,
-    /// Temperature gamma of the exponential weights.
-    pub temperature: f32,
-    /// Smoothing beta (1 = no smoothing).
-    pub smoothing: f32,
-    /// Iterations per plan.
-    pub iterations: usize,
-}
-
-impl Default for MppiConfig {
-    fn default() -> Self {
-        Self { samples: 4096, noise: 1.0, temperature: 50.0, smoothing: 0.6, iterations: 1 }
-    }
-}
-
-impl MppiConfig {
-    /// Checks the settings.
-    ///
-    /// # Errors
-    /// A message naming the field.
-    pub fn check(&self) -> Result<(), String> {
-        if self.samples == 0 {
-            return Err("mppi.samples must be at least 1".into());
-        }
-        if self.iterations == 0 {
-            return Err("mppi.iterations must be at least 1".into());
-        }
-        if !(self.noise.is_finite() && self.noise >= 0.0) {
-            return Err("mppi.noise must be finite and non-negative".into());
-        }
-        if !(self.temperature.is_finite() && self.temperature > 0.0) {
-            return Err("mppi.temperature must be finite and positive".into());
-        }
-        if !(self.smoothing > 0.0 && self.smoothing <= 1.0) {
-            return Err("mppi.smoothing must be in (0, 1]".into());
-        }
-        Ok(())
-    }
-}
 
 /// HInt planning with MPPI.
 #[derive(Clone, Debug, Default, PartialEq)]

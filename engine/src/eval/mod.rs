@@ -14,7 +14,7 @@ pub mod packed;
 
 pub use packed::{PackError, PackedDynamics, PackedPerception};
 
-use crate::planner::{DevicePlanner, Plan, PlanRequest};
+use crate::plan::{DevicePlanner, Plan, PlanRequest};
 use crate::reward::Reward;
 
 /// One camera observation as the robot sends it: `[54][96][3]` RGB bytes (row-major, channel
@@ -145,11 +145,13 @@ pub fn check_outputs(batch: &[EvalRequest<'_>], out: &[EvalOutput]) -> Result<()
 /// # Errors
 /// [`EvalError::Invalid`] naming the image.
 pub fn check_images(p: &PackedPerception, images: &[ImageInput<'_>]) -> Result<(), EvalError> {
-    let frame = hint_sim::IMAGE_BYTES;
+    let frame = p.frame_bytes();
+    let [rows, cols] = p.image_hw;
     for (i, im) in images.iter().enumerate() {
         if im.current.len() != frame {
             return Err(EvalError::Invalid(format!(
-                "image {i} has {} bytes, expected 54 x 96 x 3 = {frame}",
+                "image {i} has {} bytes, expected {rows} x {cols} x 3 = {frame} (the perception \
+                 model's image size)",
                 im.current.len()
             )));
         }

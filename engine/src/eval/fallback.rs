@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use super::cpu::CpuEvaluator;
 use super::gpu::GpuEvaluator;
 use super::{EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception};
-use crate::planner::{DevicePlanner, Plan, PlanRequest};
+use crate::plan::{DevicePlanner, Plan, PlanRequest};
 
 /// The GPU evaluator with the CPU evaluator behind it (see the module docs).
 #[derive(Debug)]

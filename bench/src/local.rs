@@ -1,0 +1,47 @@
+//! In-process planning for the simulator's closed loop ([`hint_sim::closed_loop`]):
+//! [`LocalPlanner`] answers the loop's observations with the engine's evaluator and planner, the
+//! code the service runs, without the network.
+
+use std::sync::Arc;
+
+use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics};
+use hint_engine::planner::{PlanRequest, Planner};
+use hint_engine::reward::{Reward, RewardKind};
+use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
+
+/// Plans in-process with an evaluator, one robot's dynamics model and a planner.
+pub struct LocalPlanner {
+    /// Scores samples.
+    pub evaluator: Arc<dyn Evaluator>,
+    /// The robot's dynamics model.
+    pub dynamics: Arc<PackedDynamics>,
+    /// HInt (MPPI or CEM) or the hierarchy.
+    pub planner: Arc<dyn Planner>,
+    /// Reward preset (the goal comes from each observation).
+    pub reward: RewardKind,
+    /// Weights that replace the preset's (`Reward::set_weight` names), e.g. for tuning.
+    pub weights: Vec<(String, f32)>,
+}
+
+impl PlanSource for LocalPlanner {
+    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
+        let stacked = self.evaluator.perception().in_channels == 6;
+        let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
+        let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
+        let mut reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
+        for (name, v) in &self.weights {
+            reward.set_weight(name, *v)?;
+        }
+        let req = PlanRequest {
+            embedding: &embedding,
+            dynamics: &self.dynamics,
+            state: obs.state,
+            reward: &reward,
+            warm_start: obs.warm_start,
+            seed: obs.seed,
+        };
+        let plan =
+            self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);
+        Ok(PlanReply { first_action: plan.first_action, plan: plan.actions })
+    }
+}

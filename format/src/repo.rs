@@ -1,0 +1,642 @@
+//! A model directory and a model repository, read and checked without building any network.
+//!
+//! A model directory holds
+//! - `manifest.json` ([`ModelManifest`]): name, version, kind, horizon, action and state layout,
+//!   bounds, dt, image shape, the datasets and commit it was trained from, validation metrics,
+//!   and the name and shape of every tensor;
+//! - `config.json`: the network sizes ([`PerceptionConfig`] or [`DynamicsConfig`]);
+//! - `weights.safetensors`: float32 tensors in PyTorch's layouts ([`crate::weights`]), so
+//!   `safetensors.torch.load_file` reads them, burn builds its modules from them and the
+//!   plan-time evaluators pack them.
+//!
+//! Reading checks everything: format version, kind, config against manifest, every tensor's
+//! presence, dtype, shape (against what the config's sizes imply) and finiteness, no unexpected
+//! tensors; the error names the file and what is wrong. A repository is `perception/` plus
+//! `dynamics/<robot>/`, each robot's directory named as its manifest says.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::de::DeserializeOwned;
+use serde::{Deserialize, Serialize};
+
+use crate::config::{DynamicsConfig, PerceptionConfig};
+use crate::weights::{self, NamedTensor, TensorMap};
+
+/// `format` field of every manifest.
+pub const FORMAT: &str = "hint-model";
+/// Version of the model directory layout this build reads and writes.
+pub const FORMAT_VERSION: u32 = 1;
+/// File names inside a model directory.
+pub const MANIFEST: &str = "manifest.json";
+/// The network sizes ([`PerceptionConfig`] or [`DynamicsConfig`]).
+pub const CONFIG: &str = "config.json";
+/// The weights.
+pub const WEIGHTS: &str = "weights.safetensors";
+
+/// What a model is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ModelKind {
+    /// Shared perception model.
+    Perception,
+    /// One robot's dynamics model.
+    Dynamics,
+}
+
+/// A dataset a model was trained on.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct DatasetRef {
+    /// Directory as given on the command line.
+    pub dir: String,
+    /// Its source robot.
+    pub robot: String,
+    /// Its environment.
+    pub env: String,
+    /// Its steps.
+    pub steps: u64,
+    /// Its collection seed.
+    pub seed: Option<u64>,
+}
+
+/// How a model was trained.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct TrainingSummary {
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Windows per batch.
+    pub batch_size: usize,
+    /// Adam learning rate.
+    pub learning_rate: f64,
+    /// Adam (L2) weight decay.
+    pub weight_decay: f64,
+    /// Gradient-norm clip.
+    pub grad_clip: f64,
+    /// Seed.
+    pub seed: u64,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+    /// Training windows per second.
+    pub samples_per_s: f64,
+    /// `cpu (flex)` or the wgpu adapter.
+    pub device: String,
+    /// Source sampling ratios (perception).
+    pub env_ratios: Vec<f32>,
+    /// Fraction of each batch drawn from windows that hold a collision (perception).
+    pub collision_fraction: f32,
+}
+
+/// `manifest.json` of a model directory.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct ModelManifest {
+    /// Always [`FORMAT`].
+    pub format: String,
+    /// Layout version, [`FORMAT_VERSION`].
+    pub format_version: u32,
+    /// Model name (e.g. `perception-shared`, `dynamics-car`).
+    pub name: String,
+    /// Model version; planners report it with every plan.
+    pub version: String,
+    /// Perception or dynamics.
+    pub kind: ModelKind,
+    /// Horizon H.
+    pub horizon: usize,
+    /// The robot (dynamics models).
+    pub robot: Option<String>,
+    /// Control period of the robot, seconds (dynamics models).
+    pub dt: Option<f32>,
+    /// Action layout (dynamics models).
+    pub action_names: Vec<String>,
+    /// Lower action bounds (dynamics models).
+    pub action_low: Vec<f32>,
+    /// Upper action bounds (dynamics models).
+    pub action_high: Vec<f32>,
+    /// State layout (dynamics models).
+    pub state_names: Vec<String>,
+    /// Pose-change layout, `dx, dy, dyaw` (robot frame at t; dx left, dyaw positive right).
+    pub pose_names: Vec<String>,
+    /// Image shape `[rows, cols, channels per frame]` (perception models).
+    pub image_shape: Option<[usize; 3]>,
+    /// Whether the previous frame is stacked (perception models).
+    pub stack_previous: Option<bool>,
+    /// Training data.
+    pub datasets: Vec<DatasetRef>,
+    /// Git commit of the code that trained it.
+    pub commit: Option<String>,
+    /// Unix time of training.
+    pub created_unix: u64,
+    /// Training settings and speed.
+    pub training: TrainingSummary,
+    /// Held-out metrics at the end of training.
+    pub metrics: serde_json::Value,
+    /// Tensor name -> shape.
+    pub tensors: BTreeMap<String, Vec<usize>>,
+}
+
+impl ModelManifest {
+    /// A manifest of this build's format with empty layouts, data and metrics; callers fill in
+    /// what their kind of model has.
+    pub fn new(name: String, version: String, kind: ModelKind, horizon: usize) -> Self {
+        Self {
+            format: FORMAT.into(),
+            format_version: FORMAT_VERSION,
+            name,
+            version,
+            kind,
+            horizon,
+            robot: None,
+            dt: None,
+            action_names: vec![],
+            action_low: vec![],
+            action_high: vec![],
+            state_names: vec![],
+            pose_names: vec!["dx".into(), "dy".into(), "dyaw".into()],
+            image_shape: None,
+            stack_previous: None,
+            datasets: vec![],
+            commit: None,
+            created_unix: 0,
+            training: TrainingSummary::default(),
+            metrics: serde_json::Value::Null,
+            tensors: BTreeMap::new(),
+        }
+    }
+}
+
+/// Everything that goes wrong loading a model; every variant names the file.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// Filesystem error.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// The error.
+        source: std::io::Error,
+    },
+    /// The file's content is wrong; the message names the field or tensor.
+    #[error("{path}: {message}")]
+    Invalid {
+        /// The file.
+        path: PathBuf,
+        /// What is wrong.
+        message: String,
+    },
+}
+
+impl ModelError {
+    /// A content error of `path`.
+    pub fn invalid(path: &Path, message: impl Into<String>) -> Self {
+        Self::Invalid { path: path.to_path_buf(), message: message.into() }
+    }
+}
+
+fn read(path: &Path) -> Result<Vec<u8>, ModelError> {
+    std::fs::read(path).map_err(|e| ModelError::Io { path: path.to_path_buf(), source: e })
+}
+
+fn write(path: &Path, bytes: &[u8]) -> Result<(), ModelError> {
+    let tmp = path.with_extension("partial");
+    std::fs::write(&tmp, bytes).map_err(|e| ModelError::Io { path: tmp.clone(), source: e })?;
+    std::fs::rename(&tmp, path).map_err(|e| ModelError::Io { path: path.to_path_buf(), source: e })
+}
+
+/// Reads and checks `DIR/manifest.json`.
+///
+/// # Errors
+/// [`ModelError`] naming the file and field.
+pub fn read_manifest(dir: &Path) -> Result<ModelManifest, ModelError> {
+    let path = dir.join(MANIFEST);
+    let bytes = read(&path)?;
+    let m: ModelManifest = serde_json::from_slice(&bytes).map_err(|e| {
+        ModelError::invalid(&path, format!("does not parse as a model manifest: {e}"))
+    })?;
+    if m.format != FORMAT {
+        return Err(ModelError::invalid(
+            &path,
+            format!("format is '{}', expected '{FORMAT}'", m.format),
+        ));
+    }
+    if m.format_version != FORMAT_VERSION {
+        return Err(ModelError::invalid(
+            &path,
+            format!(
+                "format_version {} is not supported (this build reads {FORMAT_VERSION})",
+                m.format_version
+            ),
+        ));
+    }
+    if m.pose_names != ["dx", "dy", "dyaw"] {
+        return Err(ModelError::invalid(
+            &path,
+            format!("pose_names {:?} must be [dx, dy, dyaw]", m.pose_names),
+        ));
+    }
+    if m.kind == ModelKind::Dynamics {
+        let n = m.action_names.len();
+        if m.robot.is_none()
+            || m.dt.is_none()
+            || n == 0
+            || m.action_low.len() != n
+            || m.action_high.len() != n
+        {
+            return Err(ModelError::invalid(
+                &path,
+                "a dynamics manifest needs robot, dt, and one bound per action",
+            ));
+        }
+    }
+    Ok(m)
+}
+
+fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, ModelError> {
+    let path = dir.join(CONFIG);
+    let bytes = read(&path)?;
+    serde_json::from_slice(&bytes)
+        .map_err(|e| ModelError::invalid(&path, format!("does not parse: {e}")))
+}
+
+/// Reads `weights.safetensors` and checks it holds exactly `expected` (from the config's
+/// sizes) and what the manifest lists.
+fn read_weights(
+    dir: &Path,
+    manifest: &ModelManifest,
+    expected: &BTreeMap<String, Vec<usize>>,
+) -> Result<TensorMap, ModelError> {
+    let path = dir.join(WEIGHTS);
+    let bytes = read(&path)?;
+    let tensors = weights::decode(&bytes).map_err(|m| ModelError::invalid(&path, m))?;
+    let shapes: BTreeMap<String, Vec<usize>> =
+        tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
+    if shapes != manifest.tensors {
+        return Err(ModelError::invalid(
+            &path,
+            "tensor names or shapes differ from manifest.json's tensors",
+        ));
+    }
+    for (name, shape) in expected {
+        match shapes.get(name) {
+            None => return Err(ModelError::invalid(&path, format!("tensor '{name}' is missing"))),
+            Some(s) if s != shape => {
+                return Err(ModelError::invalid(
+                    &path,
+                    format!("tensor '{name}' has shape {s:?}, expected {shape:?} (config.json)"),
+                ));
+            }
+            Some(_) => {}
+        }
+    }
+    let extra: Vec<&String> = shapes.keys().filter(|k| !expected.contains_key(*k)).collect();
+    if !extra.is_empty() {
+        return Err(ModelError::invalid(
+            &path,
+            format!("unexpected tensors {extra:?} (config.json does not have them)"),
+        ));
+    }
+    Ok(tensors)
+}
+
+/// A perception model directory, read and checked.
+#[derive(Clone, Debug)]
+pub struct PerceptionFiles {
+    /// The directory.
+    pub dir: PathBuf,
+    /// Its manifest.
+    pub manifest: ModelManifest,
+    /// Its sizes.
+    pub config: PerceptionConfig,
+    /// Its tensors, each of the shape the config implies.
+    pub tensors: TensorMap,
+}
+
+/// A dynamics model directory, read and checked.
+#[derive(Clone, Debug)]
+pub struct DynamicsFiles {
+    /// The directory.
+    pub dir: PathBuf,
+    /// Its manifest.
+    pub manifest: ModelManifest,
+    /// Its sizes and normalisation.
+    pub config: DynamicsConfig,
+    /// Its tensors.
+    pub tensors: TensorMap,
+}
+
+/// Either kind of model directory.
+#[derive(Clone, Debug)]
+pub enum ModelFiles {
+    /// A perception model.
+    Perception(Box<PerceptionFiles>),
+    /// A dynamics model.
+    Dynamics(Box<DynamicsFiles>),
+}
+
+/// Reads whichever kind of model `dir` holds.
+///
+/// # Errors
+/// [`ModelError`] naming the file and what is wrong.
+pub fn read_model(dir: &Path) -> Result<ModelFiles, ModelError> {
+    Ok(match read_manifest(dir)?.kind {
+        ModelKind::Perception => ModelFiles::Perception(Box::new(read_perception(dir)?)),
+        ModelKind::Dynamics => ModelFiles::Dynamics(Box::new(read_dynamics(dir)?)),
+    })
+}
+
+/// Reads a perception model directory.
+///
+/// # Errors
+/// [`ModelError`] naming the file and what is wrong.
+pub fn read_perception(dir: &Path) -> Result<PerceptionFiles, ModelError> {
+    let manifest = read_manifest(dir)?;
+    let mpath = dir.join(MANIFEST);
+    if manifest.kind != ModelKind::Perception {
+        return Err(ModelError::invalid(
+            &mpath,
+            format!("kind is {:?}, expected perception", manifest.kind),
+        ));
+    }
+    let config: PerceptionConfig = read_config(dir)?;
+    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
+    if config.horizon != manifest.horizon || Some(config.stack_previous) != manifest.stack_previous
+    {
+        return Err(ModelError::invalid(
+            &mpath,
+            "horizon or stack_previous differs from config.json",
+        ));
+    }
+    let [rows, cols] = config.image_hw;
+    if manifest.image_shape != Some([rows, cols, 3]) {
+        return Err(ModelError::invalid(
+            &mpath,
+            format!(
+                "image_shape {:?} differs from config.json's image_hw [{rows}, {cols}] x 3 channels",
+                manifest.image_shape
+            ),
+        ));
+    }
+    let tensors = read_weights(dir, &manifest, &config.tensor_shapes())?;
+    Ok(PerceptionFiles { dir: dir.to_path_buf(), manifest, config, tensors })
+}
+
+/// Reads a dynamics model directory.
+///
+/// # Errors
+/// [`ModelError`] naming the file and what is wrong.
+pub fn read_dynamics(dir: &Path) -> Result<DynamicsFiles, ModelError> {
+    let manifest = read_manifest(dir)?;
+    let mpath = dir.join(MANIFEST);
+    if manifest.kind != ModelKind::Dynamics {
+        return Err(ModelError::invalid(
+            &mpath,
+            format!("kind is {:?}, expected dynamics", manifest.kind),
+        ));
+    }
+    let config: DynamicsConfig = read_config(dir)?;
+    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
+    if config.horizon != manifest.horizon
+        || config.action_dim != manifest.action_names.len()
+        || config.state_dim != manifest.state_names.len()
+        || config.action_low != manifest.action_low
+        || config.action_high != manifest.action_high
+    {
+        return Err(ModelError::invalid(
+            &mpath,
+            "horizon, action or state layout differs from config.json",
+        ));
+    }
+    let tensors = read_weights(dir, &manifest, &config.tensor_shapes())?;
+    Ok(DynamicsFiles { dir: dir.to_path_buf(), manifest, config, tensors })
+}
+
+/// Writes a model directory (manifest, config, weights), each file replaced whole (written
+/// beside it, then renamed). The manifest's `tensors` field is filled from `tensors`.
+///
+/// # Errors
+/// I/O errors naming the file.
+pub fn save_model<C: Serialize>(
+    dir: &Path,
+    mut manifest: ModelManifest,
+    config: &C,
+    tensors: &[NamedTensor],
+) -> Result<ModelManifest, ModelError> {
+    std::fs::create_dir_all(dir)
+        .map_err(|e| ModelError::Io { path: dir.to_path_buf(), source: e })?;
+    manifest.tensors = tensors.iter().map(|t| (t.name.clone(), t.shape.clone())).collect();
+    let mut info = std::collections::HashMap::new();
+    info.insert("format".to_string(), FORMAT.to_string());
+    info.insert("kind".to_string(), format!("{:?}", manifest.kind).to_lowercase());
+    write(&dir.join(WEIGHTS), &weights::encode(tensors, info))?;
+    write(&dir.join(CONFIG), &serde_json::to_vec_pretty(config).expect("config serializes"))?;
+    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
+    write(&dir.join(MANIFEST), &json)?;
+    Ok(manifest)
+}
+
+/// A repository read and checked: the shared perception model and every robot's dynamics model.
+#[derive(Clone, Debug)]
+pub struct RepositoryFiles {
+    /// Where it was read from.
+    pub dir: PathBuf,
+    /// `perception/`.
+    pub perception: PerceptionFiles,
+    /// `dynamics/<robot>/`, by robot name.
+    pub dynamics: BTreeMap<String, DynamicsFiles>,
+}
+
+impl RepositoryFiles {
+    /// Reads and checks every model of the repository in `dir`.
+    ///
+    /// # Errors
+    /// [`ModelError`] naming the first file that is wrong; nothing is partially read.
+    pub fn read(dir: &Path) -> Result<Self, ModelError> {
+        let perception = read_perception(&dir.join("perception"))?;
+        let ddir = dir.join("dynamics");
+        let entries = std::fs::read_dir(&ddir)
+            .map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
+        let mut dynamics = BTreeMap::new();
+        let mut names: Vec<PathBuf> =
+            entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+        names.sort();
+        for path in names {
+            let robot =
+                path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            let m = read_dynamics(&path)?;
+            if m.manifest.robot.as_deref() != Some(robot.as_str()) {
+                return Err(ModelError::invalid(
+                    &path.join(MANIFEST),
+                    format!(
+                        "robot is {:?} but the directory is dynamics/{robot}",
+                        m.manifest.robot
+                    ),
+                ));
+            }
+            if m.manifest.horizon != perception.manifest.horizon {
+                return Err(ModelError::invalid(
+                    &path.join(MANIFEST),
+                    format!(
+                        "horizon {} differs from the perception model's {}",
+                        m.manifest.horizon, perception.manifest.horizon
+                    ),
+                ));
+            }
+            dynamics.insert(robot, m);
+        }
+        if dynamics.is_empty() {
+            return Err(ModelError::invalid(&ddir, "holds no dynamics model"));
+        }
+        Ok(Self { dir: dir.to_path_buf(), perception, dynamics })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tensors of the given shapes with small deterministic values.
+    fn tensors_of(shapes: &BTreeMap<String, Vec<usize>>) -> Vec<NamedTensor> {
+        shapes
+            .iter()
+            .map(|(name, shape)| {
+                let n: usize = shape.iter().product();
+                let data = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
+                NamedTensor { name: name.clone(), shape: shape.clone(), data }
+            })
+            .collect()
+    }
+
+    fn perception_manifest(config: &PerceptionConfig) -> ModelManifest {
+        ModelManifest {
+            image_shape: Some([config.image_hw[0], config.image_hw[1], 3]),
+            stack_previous: Some(config.stack_previous),
+            ..ModelManifest::new("test".into(), "1".into(), ModelKind::Perception, config.horizon)
+        }
+    }
+
+    fn dynamics_parts() -> (DynamicsConfig, ModelManifest) {
+        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
+            .with_state_scale(vec![1.0, 2.0]);
+        let manifest = ModelManifest {
+            kind: ModelKind::Dynamics,
+            horizon: 4,
+            robot: Some("jackal".into()),
+            dt: Some(0.25),
+            action_names: vec!["v".into(), "w".into()],
+            action_low: vec![0.0, -1.0],
+            action_high: vec![1.0, 1.0],
+            state_names: vec!["v".into(), "w".into()],
+            image_shape: None,
+            stack_previous: None,
+            ..perception_manifest(&PerceptionConfig::new())
+        };
+        (config, manifest)
+    }
+
+    #[test]
+    fn a_perception_model_of_another_camera_size_reads_and_its_manifest_must_agree() {
+        let dir = tempfile::tempdir().unwrap();
+        let config = PerceptionConfig::new().with_horizon(4).with_image_hw([40, 64]);
+        let path = dir.path().join("p");
+        save_model(
+            &path,
+            perception_manifest(&config),
+            &config,
+            &tensors_of(&config.tensor_shapes()),
+        )
+        .unwrap();
+        let read = read_perception(&path).unwrap();
+        assert_eq!(read.config.image_hw, [40, 64]);
+        assert_eq!(read.tensors["encoder.dense.0.weight"].shape, [256, 64 * 3 * 6]);
+        let wrong =
+            ModelManifest { image_shape: Some([54, 96, 3]), ..perception_manifest(&config) };
+        save_model(&path, wrong, &config, &tensors_of(&config.tensor_shapes())).unwrap();
+        let e = read_perception(&path).unwrap_err().to_string();
+        assert!(e.contains("image_shape") && e.contains("manifest.json"), "{e}");
+    }
+
+    #[test]
+    fn broken_or_mismatched_models_are_refused_with_the_reason() {
+        let dir = tempfile::tempdir().unwrap();
+        let (config, manifest) = dynamics_parts();
+        let good = dir.path().join("good");
+        save_model(&good, manifest.clone(), &config, &tensors_of(&config.tensor_shapes())).unwrap();
+        let copy = |name: &str| {
+            let d = dir.path().join(name);
+            std::fs::create_dir_all(&d).unwrap();
+            for f in [MANIFEST, CONFIG, WEIGHTS] {
+                std::fs::copy(good.join(f), d.join(f)).unwrap();
+            }
+            d
+        };
+        let err = |d: &Path| read_dynamics(d).unwrap_err().to_string();
+
+        // Truncated weights.
+        let d = copy("truncated");
+        let bytes = std::fs::read(d.join(WEIGHTS)).unwrap();
+        std::fs::write(d.join(WEIGHTS), &bytes[..bytes.len() - 10]).unwrap();
+        assert!(err(&d).contains("weights.safetensors"), "{}", err(&d));
+
+        // A weight with the wrong shape (another model's file with other sizes).
+        let d = copy("shape");
+        let other = config.clone().with_hidden(vec![32, 128]);
+        let mut tensors = tensors_of(&other.tensor_shapes());
+        save_model(&d.join("x"), manifest.clone(), &other, &tensors).unwrap();
+        std::fs::copy(d.join("x").join(WEIGHTS), d.join(WEIGHTS)).unwrap();
+        let e = err(&d);
+        assert!(e.contains("weights.safetensors") && e.contains("differ"), "{e}");
+        // ... and with the manifest agreeing, the loader names the tensor.
+        std::fs::copy(d.join("x").join(MANIFEST), d.join(MANIFEST)).unwrap();
+        let e = err(&d);
+        assert!(e.contains("dynamics.layers.0.") && e.contains("shape"), "{e}");
+
+        // A non-finite value.
+        let d = copy("nan");
+        tensors = tensors_of(&config.tensor_shapes());
+        tensors[0].data[3] = f32::NAN;
+        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
+        assert!(err(&d).contains("non-finite"), "{}", err(&d));
+
+        // A missing tensor.
+        let d = copy("missing");
+        tensors = tensors_of(&config.tensor_shapes());
+        tensors.pop();
+        save_model(&d, manifest.clone(), &config, &tensors).unwrap();
+        assert!(err(&d).contains("missing"), "{}", err(&d));
+
+        // Wrong kind, unsupported version, bad JSON, missing file.
+        let d = copy("kind");
+        assert!(read_perception(&d).unwrap_err().to_string().contains("expected perception"));
+        let text = std::fs::read_to_string(d.join(MANIFEST)).unwrap();
+        std::fs::write(
+            d.join(MANIFEST),
+            text.replace("\"format_version\": 1", "\"format_version\": 7"),
+        )
+        .unwrap();
+        assert!(err(&d).contains("format_version 7"), "{}", err(&d));
+        std::fs::write(d.join(MANIFEST), "[").unwrap();
+        assert!(err(&d).contains("manifest.json"));
+        std::fs::remove_file(d.join(CONFIG)).unwrap();
+        let d2 = copy("noconfig");
+        std::fs::remove_file(d2.join(CONFIG)).unwrap();
+        assert!(err(&d2).contains("config.json"), "{}", err(&d2));
+
+        // The repository refuses a dynamics model filed under another robot's name.
+        let repo = dir.path().join("repo");
+        let pconfig = PerceptionConfig::new().with_horizon(4);
+        save_model(
+            &repo.join("perception"),
+            perception_manifest(&pconfig),
+            &pconfig,
+            &tensors_of(&pconfig.tensor_shapes()),
+        )
+        .unwrap();
+        save_model(
+            &repo.join("dynamics").join("kobuki"),
+            manifest,
+            &config,
+            &tensors_of(&config.tensor_shapes()),
+        )
+        .unwrap();
+        let e = RepositoryFiles::read(&repo).unwrap_err().to_string();
+        assert!(e.contains("dynamics/kobuki"), "{e}");
+    }
+}
