@@ -29,7 +29,7 @@ fn encode(@builtin(global_invocation_id) gid: vec3<u32>) {
     let base = gid.y * enc.stride;
     let o = gid.x;
     var acc = 0.0;
-    if (enc.kind == 0u) {
+    if (enc.kind == ENCODE_CONV) {
         let cv = perception_layout.conv[enc.layer];
         if (o >= cv.out_h * cv.out_w * cv.out_c) {
             return;

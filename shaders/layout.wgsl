@@ -113,3 +113,6 @@ const MODE_CEM_UNIFORM: u32 = 2u;  // uniform over the bounds (warm start as sam
 const MODE_CEM_GAUSSIAN: u32 = 3u; // mean + L z
 const MODE_PLAN_MEAN: u32 = 4u;    // evaluate the MPPI mean into the result slot
 const MODE_PLAN_BEST: u32 = 5u;    // evaluate the CEM best sequence into the result slot
+
+const ENCODE_CONV: u32 = 0u;       // EncodePass.kind: a convolution layer
+const ENCODE_DENSE: u32 = 1u;      // EncodePass.kind: a dense layer

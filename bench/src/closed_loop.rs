@@ -9,7 +9,7 @@ use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::cpu::CpuEvaluator;
 use hint_engine::models::{PlanModels, default_repository};
-use hint_engine::planner::{Cem, HierarchyBaseline, Mppi, Planner, PlannerKind};
+use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::{EnvKind, RobotKind};
 use serde_json::json;
@@ -57,11 +57,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
     let rm = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
-    let planner: Arc<dyn Planner> = match kind {
-        PlannerKind::HintMppi => Arc::new(Mppi::default()),
-        PlannerKind::HintCem => Arc::new(Cem::default()),
-        PlannerKind::Hierarchy => Arc::new(HierarchyBaseline::default()),
-    };
+    let planner = planner::build(&PlannerSettings::of(kind, 0));
     let mut local = LocalPlanner {
         evaluator: Arc::new(CpuEvaluator::new(models.perception.clone())),
         dynamics: rm.dynamics.clone(),

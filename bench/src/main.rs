@@ -46,13 +46,7 @@ enum Command {
     Load(load::LoadArgs),
 }
 
-/// The `q` quantile of `sorted` (nearest rank); NaN when empty.
-pub(crate) fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}
+pub(crate) use hint_sim::report::percentile;
 
 fn main() -> anyhow::Result<()> {
     match Cli::parse().command {

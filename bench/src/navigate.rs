@@ -17,9 +17,7 @@ use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::Evaluator;
 use hint_engine::eval::cpu::CpuEvaluator;
 use hint_engine::models::{PlanModels, default_repository};
-use hint_engine::planner::{
-    Cem, CemConfig, HierarchyBaseline, Mppi, MppiConfig, Planner, PlannerKind,
-};
+use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{
     Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
     run_episode,
@@ -79,6 +77,11 @@ pub struct NavigateArgs {
     /// progress, action, pose); repeatable. For tuning on dev worlds.
     #[arg(long = "weight", value_name = "NAME=VALUE")]
     weights: Vec<String>,
+    /// MPPI setting replacing its default (BADGR's), NAME=VALUE (samples, iterations, noise,
+    /// temperature, smoothing); repeatable; applies to hint-mppi and to both stages of the
+    /// hierarchy. For tuning on dev worlds.
+    #[arg(long = "mppi", value_name = "NAME=VALUE")]
+    mppi: Vec<String>,
     /// Model repository (default: the shipped one).
     #[arg(long)]
     models: Option<PathBuf>,
@@ -171,27 +174,6 @@ pub fn spl(success: bool, shortest: f32, driven: f32) -> f64 {
     }
     let (l, p) = (shortest as f64, driven as f64);
     if l <= 0.0 { 1.0 } else { l / l.max(p) }
-}
-
-/// Builds the planner of `kind` with `samples` (0: its defaults).
-pub fn make_planner(kind: PlannerKind, samples: usize) -> Arc<dyn Planner> {
-    let mppi = || {
-        let d = MppiConfig::default();
-        Mppi { config: MppiConfig { samples: if samples > 0 { samples } else { d.samples }, ..d } }
-    };
-    match kind {
-        PlannerKind::HintMppi => Arc::new(mppi()),
-        PlannerKind::HintCem => {
-            let d = CemConfig::default();
-            let config = if samples > 0 {
-                CemConfig { first_samples: 2 * samples, samples, elites: (samples / 8).max(1), ..d }
-            } else {
-                d
-            };
-            Arc::new(Cem { config })
-        }
-        PlannerKind::Hierarchy => Arc::new(HierarchyBaseline { optimizer: mppi() }),
-    }
 }
 
 /// Plans in-process and, for an oracle, tells it the robot's true pose first.
@@ -308,6 +290,26 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             Ok((name.to_string(), v))
         })
         .collect::<anyhow::Result<_>>()?;
+    let mut mppi_overrides = Vec::new();
+    for m in &args.mppi {
+        let (name, v) = m
+            .split_once('=')
+            .with_context(|| format!("--mppi '{m}' is not NAME=VALUE (e.g. iterations=2)"))?;
+        let v: f32 = v.parse().with_context(|| format!("--mppi '{m}': not a number"))?;
+        let mut probe = planner::MppiConfig::default();
+        probe.set(name, v).map_err(|e| anyhow::anyhow!("--mppi '{m}': {e}"))?;
+        probe.check().map_err(|e| anyhow::anyhow!("--mppi '{m}': {e}"))?;
+        mppi_overrides.push((name.to_string(), v));
+    }
+    let settings_of = |kind: PlannerKind| -> PlannerSettings {
+        let mut s = PlannerSettings::of(kind, args.samples);
+        if let PlannerSettings::Mppi(c) | PlannerSettings::Hierarchy(c) = &mut s {
+            for (name, v) in &mppi_overrides {
+                c.set(name, *v).expect("checked above");
+            }
+        }
+        s
+    };
     let dir = args.models.clone().unwrap_or_else(default_repository);
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
@@ -367,7 +369,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         local: LocalPlanner {
                             evaluator,
                             dynamics: rm.dynamics.clone(),
-                            planner: make_planner(planner, args.samples),
+                            planner: planner::build(&settings_of(planner)),
                             reward: default_reward(robot.name()),
                             weights: default_weights(robot.name())
                                 .into_iter()
@@ -409,6 +411,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "starts_per_world": args.starts,
         "trials": args.trials,
         "samples": args.samples,
+        "mppi": mppi_overrides.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
         "arrival": !args.no_arrival,
         "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "models": dir,

@@ -16,6 +16,7 @@ use clap::Args;
 use hint_engine::eval::device::DeviceChoice;
 use hint_engine::models::default_repository;
 use hint_server::service::{Server, ServerConfig};
+use hint_sim::report::FleetReport;
 use serde_json::{Value, json};
 
 /// Arguments of `hint-bench paper`.
@@ -157,7 +158,7 @@ fn robot_binary(args: &PaperArgs) -> anyhow::Result<PathBuf> {
 
 /// Starts a server on `run.repository`, drives the fleet through it with hint-robot, returns
 /// hint-robot's JSON.
-fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<Value> {
+fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<FleetReport> {
     let runtime = tokio::runtime::Runtime::new()?;
     let config = ServerConfig {
         models: run.repository.clone(),
@@ -276,9 +277,16 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         );
         let result = drive(&args, &bin, run)?;
         eprintln!("{}: done in {:.0} s", run.label, t0.elapsed().as_secs_f64());
-        let robots = result["robots"].as_array().cloned().unwrap_or_default();
-        for (c, r) in run.cells.iter().zip(&robots) {
-            let rate = r["success_rate"].as_f64().unwrap_or(f64::NAN);
+        if result.robots.len() != run.cells.len() {
+            bail!(
+                "hint-robot reported {} robots for {} cells of {}",
+                result.robots.len(),
+                run.cells.len(),
+                run.label
+            );
+        }
+        for (c, r) in run.cells.iter().zip(&result.robots) {
+            let rate = r.success_rate;
             tables
                 .entry(table.clone())
                 .or_default()
@@ -294,13 +302,13 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
                 "env": c.env,
                 "planner": c.planner,
                 "success_rate": rate,
-                "successes": r["successes"],
-                "collisions": r["collisions"],
-                "episodes": r["episodes"],
-                "p50_ms": r["p50_ms"],
-                "p99_ms": r["p99_ms"],
+                "successes": r.successes,
+                "collisions": r.collisions,
+                "episodes": r.episodes,
+                "p50_ms": r.p50_ms,
+                "p99_ms": r.p99_ms,
                 "median_png": png,
-                "runs": r["runs"],
+                "runs": r.runs,
             }));
         }
     }

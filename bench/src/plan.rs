@@ -9,7 +9,7 @@ use clap::Args;
 use hint_engine::eval::device::{Device, DeviceChoice};
 use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
 use hint_engine::models::{PlanModels, default_repository};
-use hint_engine::planner::{Cem, CemConfig, Mppi, MppiConfig, PlanRequest, Planner, PlannerKind};
+use hint_engine::planner::{self, PlanRequest, Planner, PlannerKind, PlannerSettings};
 use hint_engine::reward::{Reward, RewardKind};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use serde_json::json;
@@ -104,18 +104,11 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     Camera::new(spec.camera).render(&world, sim.pose, sim.camera_height(), &mut image);
     let state = sim.state();
     let reward = Reward::preset(RewardKind::GoalAngle, [2.0, 8.0]);
-    let planner: Box<dyn Planner> = match kind {
-        PlannerKind::HintMppi => {
-            Box::new(Mppi::new(MppiConfig { samples: args.samples, ..MppiConfig::default() }))
-        }
-        PlannerKind::HintCem => Box::new(Cem::new(CemConfig {
-            samples: args.samples,
-            first_samples: 2 * args.samples,
-            elites: (args.samples / 8).max(2),
-            ..CemConfig::default()
-        })),
-        PlannerKind::Hierarchy => bail!("--planner: the benchmark times mppi or cem"),
-    };
+    if kind == PlannerKind::Hierarchy {
+        bail!("--planner: the benchmark times mppi or cem");
+    }
+    let settings = PlannerSettings::of(kind, args.samples);
+    let planner = planner::build(&settings);
     let device = Device::open(args.device).map_err(anyhow::Error::msg)?;
     let software = device.gpu.as_ref().is_some_and(|g| g.is_software());
     let evaluator = device.evaluator(models.perception.clone());
@@ -147,10 +140,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     }
     times.sort_by(f64::total_cmp);
     let median = percentile(&times, 0.5);
-    let samples_per_plan = match kind {
-        PlannerKind::HintCem => 2 * args.samples + 2 * args.samples,
-        _ => args.samples,
-    } + 1;
+    let samples_per_plan = settings.samples_per_plan();
     let flops = plan_flops(&models.perception, &robot.dynamics, samples_per_plan);
     let mut out = json!({
         "planner": kind.name(),

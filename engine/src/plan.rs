@@ -105,6 +105,56 @@ impl std::str::FromStr for PlannerKind {
     }
 }
 
+/// A planner with its settings: what a plan request asks for.
+#[derive(Clone, Debug, PartialEq)]
+pub enum PlannerSettings {
+    /// HInt with MPPI.
+    Mppi(MppiConfig),
+    /// HInt with CEM.
+    Cem(CemConfig),
+    /// The conventional hierarchy, MPPI in both stages.
+    Hierarchy(MppiConfig),
+}
+
+impl PlannerSettings {
+    /// The defaults of `kind`; with `samples > 0`, that many samples per round (CEM: twice as
+    /// many in the first, uniform round, and an eighth of them as elites).
+    pub fn of(kind: PlannerKind, samples: usize) -> Self {
+        let mppi = || {
+            let d = MppiConfig::default();
+            MppiConfig { samples: if samples > 0 { samples } else { d.samples }, ..d }
+        };
+        match kind {
+            PlannerKind::HintMppi => Self::Mppi(mppi()),
+            PlannerKind::Hierarchy => Self::Hierarchy(mppi()),
+            PlannerKind::HintCem if samples > 0 => Self::Cem(CemConfig {
+                first_samples: 2 * samples,
+                samples,
+                elites: (samples / 8).max(2),
+                ..CemConfig::default()
+            }),
+            PlannerKind::HintCem => Self::Cem(CemConfig::default()),
+        }
+    }
+
+    /// Which planner.
+    pub fn kind(&self) -> PlannerKind {
+        match self {
+            Self::Mppi(_) => PlannerKind::HintMppi,
+            Self::Cem(_) => PlannerKind::HintCem,
+            Self::Hierarchy(_) => PlannerKind::Hierarchy,
+        }
+    }
+
+    /// Sequences evaluated per plan (the chosen one's final evaluation included).
+    pub fn samples_per_plan(&self) -> usize {
+        1 + match self {
+            Self::Mppi(c) | Self::Hierarchy(c) => c.samples * c.iterations,
+            Self::Cem(c) => c.first_samples + c.samples * c.rounds.saturating_sub(1),
+        }
+    }
+}
+
 /// A planner an evaluator may run whole on its device ([`Evaluator::plan_on_device`]).
 #[derive(Clone, Copy, Debug)]
 pub enum DevicePlanner<'a> {
@@ -184,6 +234,36 @@ impl Default for MppiConfig {
 }
 
 impl MppiConfig {
+    /// Sets the setting called `name` (`samples`, `iterations`, `noise`, `temperature`,
+    /// `smoothing`) from `value`, as `--mppi NAME=VALUE` does; [`MppiConfig::check`] still
+    /// applies.
+    ///
+    /// # Errors
+    /// An unknown name, or a count that is not a whole non-negative number.
+    pub fn set(&mut self, name: &str, value: f32) -> Result<(), String> {
+        let count = || {
+            if value >= 0.0 && value.fract() == 0.0 && value <= u32::MAX as f32 {
+                Ok(value as usize)
+            } else {
+                Err(format!("mppi.{name} must be a whole number, is {value}"))
+            }
+        };
+        match name {
+            "samples" => self.samples = count()?,
+            "iterations" => self.iterations = count()?,
+            "noise" => self.noise = value,
+            "temperature" => self.temperature = value,
+            "smoothing" => self.smoothing = value,
+            _ => {
+                return Err(format!(
+                    "unknown MPPI setting '{name}'; valid: samples, iterations, noise, \
+                     temperature, smoothing"
+                ));
+            }
+        }
+        Ok(())
+    }
+
     /// Checks the settings.
     ///
     /// # Errors

@@ -1,4 +1,5 @@
-//! Choosing burn's device from a command-line flag.
+//! Choosing burn's device for training from a command-line flag ([`TrainDevice`]; the planning
+//! engine has its own `DeviceChoice` for serving).
 
 use burn::prelude::*;
 use burn::tensor::DeviceKind;
@@ -8,14 +9,14 @@ use burn::tensor::DeviceKind;
     Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize,
 )]
 #[serde(rename_all = "kebab-case")]
-pub enum DeviceChoice {
+pub enum TrainDevice {
     /// burn's flex backend on the CPU (all cores).
     Cpu,
     /// burn-wgpu on the best adapter wgpu finds (a software adapter such as llvmpipe counts).
     Gpu,
 }
 
-impl DeviceChoice {
+impl TrainDevice {
     /// The burn device.
     pub fn device(self) -> Device {
         match self {

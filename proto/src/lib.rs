@@ -13,4 +13,6 @@ pub const FILE_DESCRIPTOR_SET: &[u8] =
     include_bytes!(concat!(env!("OUT_DIR"), "/planner_descriptor.bin"));
 
 pub use v1::planner_client::PlannerClient;
-pub use v1::planner_server::{Planner, PlannerServer};
+/// The service trait tonic generates for `hint.planner.v1.Planner`, named apart from the
+/// planning engine's `Planner` (an optimiser): this one is the RPC surface.
+pub use v1::planner_server::{Planner as PlannerRpc, PlannerServer};

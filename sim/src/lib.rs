@@ -4,7 +4,8 @@
 //! 54 x 96 RGB images by ray casting ([`camera`]), moves ten kinds of robot whose dynamics the
 //! learner never sees ([`robot`]), collects random-walk data ([`collect`]) and stores it as
 //! chunked Parquet datasets that any robot's converted logs can share ([`dataset`]).
-//! [`closed_loop`] drives a robot with any planner, step by step, to a goal region; [`split`]
+//! [`closed_loop`] drives a robot with any planner, step by step, to a goal region ([`report`]:
+//! what a fleet run reports); [`split`]
 //! keeps the worlds that data come from apart from those that robots are tuned and judged on.
 //!
 //! Frames and units are in [`geometry`]: metres, radians, seconds; a positive yaw rate turns
@@ -17,6 +18,7 @@ pub mod collect;
 pub mod dataset;
 pub mod geometry;
 pub mod nav;
+pub mod report;
 pub mod robot;
 pub mod split;
 pub mod texture;

@@ -16,20 +16,29 @@ use hint_sim::texture::{Material, Pattern};
 use hint_sim::world::{Obstacle, Shape};
 use hint_sim::{Camera, EnvKind, Pose, RobotKind, Vec2, World};
 
-/// An empty room with a wall 2.3 m ahead that reaches from far right (-x) to 0.5 m left (+x).
+/// An empty room with a barrier 2.3 m ahead that reaches from far right (-x) to 0.5 m left
+/// (+x): a row of touching boxes, textured like a room's obstacles (a long plain wall is not
+/// something the perception model saw in any room).
 fn wall_world() -> World {
     let mut w = World::empty(EnvKind::Room, 8.0);
-    let material = Material {
-        base: [0.8, 0.2, 0.1],
-        alt: [0.95, 0.9, 0.2],
-        pattern: Pattern::StripesV { period: 0.4 },
-        seed: 3,
-    };
-    w.obstacles.push(Obstacle {
-        shape: Shape::Rect { c: Vec2::new(-3.0, 2.6), half: Vec2::new(3.5, 0.3), angle: 0.0 },
-        height: 1.5,
-        material,
-    });
+    let colours = [
+        ([0.8, 0.2, 0.1], [0.95, 0.9, 0.2]),
+        ([0.2, 0.4, 0.8], [0.9, 0.9, 0.9]),
+        ([0.2, 0.7, 0.3], [0.1, 0.2, 0.1]),
+    ];
+    for (i, x) in [-6.0f32, -5.0, -4.0, -3.0, -2.0, -1.0, 0.0].into_iter().enumerate() {
+        let (base, alt) = colours[i % colours.len()];
+        w.obstacles.push(Obstacle {
+            shape: Shape::Rect { c: Vec2::new(x, 2.6), half: Vec2::new(0.5, 0.3), angle: 0.0 },
+            height: 1.2,
+            material: Material {
+                base,
+                alt,
+                pattern: Pattern::Checker { size: 0.2 },
+                seed: i as u32,
+            },
+        });
+    }
     w
 }
 
@@ -122,3 +131,4 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     assert!(base_ep.collided, "the hierarchy drives into the wall");
     assert!(!hint_ep.collided, "HInt avoids it");
 }
+

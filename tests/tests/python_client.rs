@@ -4,28 +4,37 @@
 
 use std::process::Command;
 
-use hint_server::service::{Server, ServerConfig};
+use hint_server::service::{DeviceChoice, Server, ServerConfig};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn python_client_talks_to_a_real_server() {
     let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has_grpc = Command::new(&python)
-        .args(["-c", "import grpc, google.protobuf"])
-        .status()
-        .is_ok_and(|s| s.success());
-    if !has_grpc {
+    // The import's own error, if any, is the reason given; no traceback is printed.
+    let missing = match Command::new(&python).args(["-c", "import grpc, google.protobuf"]).output()
+    {
+        Ok(o) if o.status.success() => None,
+        Ok(o) => Some(
+            String::from_utf8_lossy(&o.stderr)
+                .lines()
+                .last()
+                .unwrap_or("the import failed")
+                .to_string(),
+        ),
+        Err(e) => Some(format!("cannot run it: {e}")),
+    };
+    if let Some(why) = missing {
         assert!(
             std::env::var("HINT_REQUIRE_PYTHON").is_err(),
-            "HINT_REQUIRE_PYTHON is set but {python} has no grpcio/protobuf"
+            "HINT_REQUIRE_PYTHON is set but {python} has no grpcio/protobuf: {why}"
         );
-        eprintln!("SKIPPED: {python} has no grpcio/protobuf (pip install grpcio protobuf)");
+        eprintln!(
+            "SKIPPED: python_client_talks_to_a_real_server: {python} has no grpcio/protobuf \
+             ({why}); pip install -r clients/python/requirements.txt, or set HINT_PYTHON"
+        );
         return;
     }
-    let server = Server::new(ServerConfig::default())
-        .unwrap()
-        .spawn("127.0.0.1:0".parse().unwrap())
-        .await
-        .unwrap();
+    let config = ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() };
+    let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
     let addr = server.addr;
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../clients/python/tests/test_client.py");
     let out = tokio::task::spawn_blocking(move || {

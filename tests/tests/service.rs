@@ -5,12 +5,19 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_server::service::{LocalServer, Server, ServerConfig};
+use hint_server::service::{DeviceChoice, LocalServer, Server, ServerConfig};
 use tonic::Code;
 
 /// The tests of this file run one at a time: several time plans or load the machine, and
 /// deadline decisions must not depend on what a neighbouring test is doing.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
+
+/// The settings every test but the GPU one starts from: the CPU evaluator, whatever adapters
+/// the machine has (`--device auto` would pick a real GPU where there is one, and the timings
+/// and exact plan comparisons below are about the CPU).
+fn cpu() -> ServerConfig {
+    ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() }
+}
 
 async fn start(config: ServerConfig) -> LocalServer {
     let server = Server::new(config).expect("server loads the shipped models");
@@ -42,7 +49,7 @@ async fn health(url: &str) -> i32 {
 const SERVING: i32 = tonic_health::pb::health_check_response::ServingStatus::Serving as i32;
 
 fn frame(seed: u8) -> Vec<u8> {
-    (0..hint_sim::IMAGE_BYTES).map(|i| ((i * 31 + seed as usize * 7) % 256) as u8).collect()
+    (0..54 * 96 * 3).map(|i| ((i * 31 + seed as usize * 7) % 256) as u8).collect()
 }
 
 /// A valid request for `robot` with few samples (fast tests).
@@ -69,7 +76,7 @@ fn code(r: Result<pb::PlanResponse, hint_client::ClientError>) -> (Code, String)
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn plan_and_stream_round_trips() {
     let _serial = SERIAL.lock().await;
-    let s = start(ServerConfig::default()).await;
+    let s = start(cpu()).await;
     let mut c = client(&s.url()).await;
     let info = c.list_robots().await.unwrap();
     assert!(info.robots.iter().any(|r| r.robot == "jackal-limited" && r.action_names.len() == 2));
@@ -112,7 +119,7 @@ async fn plan_and_stream_round_trips() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn bad_input_is_answered_with_the_field_named() {
     let _serial = SERIAL.lock().await;
-    let s = start(ServerConfig { max_message_bytes: 200_000, ..ServerConfig::default() }).await;
+    let s = start(ServerConfig { max_message_bytes: 200_000, ..cpu() }).await;
     let mut c = client(&s.url()).await;
     let ok = request("jackal", 2);
     let cases: Vec<(pb::PlanRequest, Code, &str)> = vec![
@@ -217,19 +224,29 @@ async fn bad_input_is_answered_with_the_field_named() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     let _serial = SERIAL.lock().await;
-    let s = start(ServerConfig::default()).await;
+    let s = start(cpu()).await;
     let mut c = client(&s.url()).await;
-    // A plan of 16384 samples takes tens of milliseconds here; a deadline of 8 ms is far below
-    // that and far above a round trip, so the server's refusal arrives before the client's own
-    // timer would fire.
+    // A plan large enough to take at least 20 ms on this machine (doubling the samples until it
+    // does); a deadline of a third of what it took is far below its cost and far above a
+    // loopback round trip, so the server's refusal arrives before the client's own timer fires.
     let mut full = request("car", 0);
-    full.mppi = Some(pb::MppiParams { samples: 16_384, ..Default::default() });
-    let first = c.plan(full.clone()).await.unwrap(); // the server now knows what a plan costs
-    let took_us = first.timings.unwrap().rollout_us;
-    assert!(took_us > 8_000, "a 16384-sample plan should take more than 8 ms (took {took_us} µs)");
+    let mut samples = 4096;
+    let took = loop {
+        full.mppi = Some(pb::MppiParams { samples, ..Default::default() });
+        let t = c.plan(full.clone()).await.unwrap().timings.unwrap();
+        let took = Duration::from_micros(t.encode_us + t.rollout_us);
+        if took >= Duration::from_millis(20) || samples >= 65_536 {
+            break took;
+        }
+        samples *= 2;
+    };
+    // The server's running mean of a batch's cost settles on this plan's.
+    for _ in 0..3 {
+        c.plan(full.clone()).await.unwrap();
+    }
     let mut hurried = Client::connect(
         &s.url(),
-        ClientConfig { timeout: Duration::from_millis(8), attempts: 1, ..ClientConfig::default() },
+        ClientConfig { timeout: took / 3, attempts: 1, ..ClientConfig::default() },
     )
     .await
     .unwrap();
@@ -247,9 +264,7 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_queued_request_that_would_finish_too_late_is_not_run() {
     let _serial = SERIAL.lock().await;
-    use hint_server::service::DeviceChoice;
-    let config =
-        ServerConfig { device: DeviceChoice::Cpu, max_batch: 1, ..ServerConfig::default() };
+    let config = ServerConfig { max_batch: 1, ..cpu() };
     let s = start(config).await;
     let mut c = client(&s.url()).await;
     let mut slow = request("car", 0);
@@ -286,7 +301,7 @@ async fn a_queued_request_that_would_finish_too_late_is_not_run() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn overload_is_refused_at_once_and_admitted_requests_finish() {
     let _serial = SERIAL.lock().await;
-    let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..ServerConfig::default() }).await;
+    let s = start(ServerConfig { max_queue: 2, max_batch: 1, ..cpu() }).await;
     let c = client(&s.url()).await;
     let mut tasks = Vec::new();
     for i in 0..24 {
@@ -321,7 +336,7 @@ async fn health_and_reflection_are_served() {
         ServerReflectionRequest, server_reflection_request::MessageRequest,
         server_reflection_response::MessageResponse,
     };
-    let s = start(ServerConfig::default()).await;
+    let s = start(cpu()).await;
     assert_eq!(health(&s.url()).await, SERVING);
     let channel =
         tonic::transport::Endpoint::from_shared(s.url()).unwrap().connect().await.unwrap();
@@ -359,8 +374,7 @@ fn repo_copy() -> tempfile::TempDir {
 async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused() {
     let _serial = SERIAL.lock().await;
     let repo = repo_copy();
-    let s =
-        start(ServerConfig { models: repo.path().to_path_buf(), ..ServerConfig::default() }).await;
+    let s = start(ServerConfig { models: repo.path().to_path_buf(), ..cpu() }).await;
     let c = client(&s.url()).await;
     let failures = Arc::new(AtomicUsize::new(0));
     let done = Arc::new(AtomicUsize::new(0));
@@ -405,7 +419,7 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_admitted_requests() {
     let _serial = SERIAL.lock().await;
-    let s = start(ServerConfig::default()).await;
+    let s = start(cpu()).await;
     let c = client(&s.url()).await;
     let mut tasks = Vec::new();
     for i in 0..6 {
@@ -417,8 +431,12 @@ async fn shutdown_finishes_admitted_requests() {
             c.plan(req).await
         }));
     }
-    // Long plans (16384 samples each, one batch of six): still running when shutdown begins.
-    tokio::time::sleep(Duration::from_millis(50)).await;
+    // Long plans (16384 samples each): shutdown begins once all six are admitted, while they run.
+    let waited = std::time::Instant::now();
+    while s.handle.admitted() < 6 {
+        assert!(waited.elapsed() < Duration::from_secs(60), "six requests are admitted");
+        tokio::time::sleep(Duration::from_millis(2)).await;
+    }
     let addr = s.addr;
     s.stop().await.expect("server stops cleanly");
     for t in tasks {
@@ -438,7 +456,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let s = start(ServerConfig {
         max_queue_delay: Duration::from_millis(50),
         batch_gap: Duration::from_millis(50),
-        ..ServerConfig::default()
+        ..cpu()
     })
     .await;
     let c = client(&s.url()).await;
@@ -507,7 +525,6 @@ async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     let _serial = SERIAL.lock().await;
-    use hint_server::service::DeviceChoice;
     let config = ServerConfig { device: DeviceChoice::Gpu, ..ServerConfig::default() };
     let server = match Server::new(config) {
         Ok(s) => s,
@@ -521,7 +538,13 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
         }
     };
     let s = server.spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let mut c = client(&s.url()).await;
+    // The first plan on a software adapter compiles the shaders: it gets minutes, not seconds.
+    let mut c = Client::connect(
+        &s.url(),
+        ClientConfig { timeout: Duration::from_secs(300), attempts: 1, ..ClientConfig::default() },
+    )
+    .await
+    .expect("connects");
     let before = c.plan(request("jackal", 2)).await.unwrap();
     assert!(before.backend.starts_with("gpu: "), "{}", before.backend);
     s.handle.gpu().expect("a GPU serves").lose();
@@ -531,5 +554,53 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     let metrics = hint_server::service::metrics::handle().render();
     assert!(metrics.contains("hint_gpu_fallbacks_total"), "{metrics}");
     assert_eq!(health(&s.url()).await, SERVING);
+    s.stop().await.expect("server stops cleanly");
+}
+
+/// A repository whose perception model takes another camera size serves that size without any
+/// code change: ListRobots reports it, plans take it, and the simulator's size is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_repository_of_another_camera_size_serves_that_size() {
+    let _serial = SERIAL.lock().await;
+    use hint_format::config::PerceptionConfig;
+    use hint_format::repo::{ModelKind, ModelManifest, save_model};
+    use hint_format::weights::NamedTensor;
+    let dir = tempfile::tempdir().unwrap();
+    let config = PerceptionConfig::new().with_image_hw([40, 64]);
+    let tensors: Vec<NamedTensor> = config
+        .tensor_shapes()
+        .into_iter()
+        .map(|(name, shape)| {
+            let n: usize = shape.iter().product();
+            let data = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
+            NamedTensor { name, shape, data }
+        })
+        .collect();
+    let manifest = ModelManifest {
+        image_shape: Some([40, 64, 3]),
+        stack_previous: Some(false),
+        ..ModelManifest::new("small-camera".into(), "7".into(), ModelKind::Perception, 10)
+    };
+    save_model(&dir.path().join("perception"), manifest, &config, &tensors).unwrap();
+    let (from, to) = (
+        hint_engine::models::default_repository().join("dynamics/jackal"),
+        dir.path().join("dynamics/jackal"),
+    );
+    std::fs::create_dir_all(&to).unwrap();
+    for f in ["manifest.json", "config.json", "weights.safetensors"] {
+        std::fs::copy(from.join(f), to.join(f)).unwrap();
+    }
+    let s = start(ServerConfig { models: dir.path().to_path_buf(), ..cpu() }).await;
+    let mut c = client(&s.url()).await;
+    let p = c.list_robots().await.unwrap().perception.unwrap();
+    assert_eq!((p.image_height, p.image_width, p.version.as_str()), (40, 64, "7"));
+    let mut req = request("jackal", 2);
+    req.image = Some(pb::Image { height: 40, width: 64, channels: 3, data: vec![90; 40 * 64 * 3] });
+    let reply = c.plan(req).await.expect("plans with the model's own image size");
+    assert_eq!(reply.perception_version, "7");
+    assert_eq!(reply.first_action.len(), 2);
+    let (got, msg) = code(c.plan(request("jackal", 2)).await);
+    assert_eq!(got, Code::InvalidArgument, "{msg}");
+    assert!(msg.contains("40x64x3"), "names the size the model takes: {msg}");
     s.stop().await.expect("server stops cleanly");
 }

@@ -17,8 +17,8 @@ use hint_sim::closed_loop::{
     run_episode_recorded,
 };
 use hint_sim::dataset::{DatasetMeta, DatasetWriter, Step, WriteOptions};
+use hint_sim::report::{FleetReport, RobotReport, RunReport, percentile};
 use hint_sim::{EnvKind, RobotKind, WorldSplit};
-use serde::Serialize;
 
 /// Drive simulated robots through a hint-server.
 #[derive(Parser, Clone)]
@@ -150,47 +150,11 @@ impl PlanSource for GrpcPlanner {
     }
 }
 
-/// One episode in the JSON (`robots[].runs`).
-#[derive(Serialize)]
-struct Run {
-    start: usize,
-    trial: usize,
-    success: bool,
-    collided: bool,
-    steps: usize,
-    final_distance: f32,
-}
-
-/// Per-robot results (the JSON's `robots` entries).
-#[derive(Serialize)]
-struct RobotResult {
-    robot: String,
-    env: String,
-    planner: String,
-    episodes: usize,
-    successes: usize,
-    success_rate: f64,
-    collisions: usize,
-    p50_ms: f64,
-    p99_ms: f64,
-    steps: usize,
-    /// Index into `runs` of the median episode.
-    median_run: usize,
-    runs: Vec<Run>,
-}
-
-fn percentile(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    sorted[((sorted.len() - 1) as f64 * q).round() as usize]
-}
-
-fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotResult {
+fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotReport {
     let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.plan_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
     let successes = episodes.iter().filter(|e| e.success).count();
-    RobotResult {
+    RobotReport {
         robot: m.robot.name().into(),
         env: m.env.name().into(),
         planner: m.planner_name.clone(),
@@ -205,7 +169,7 @@ fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotResult {
         runs: episodes
             .iter()
             .enumerate()
-            .map(|(i, e)| Run {
+            .map(|(i, e)| RunReport {
                 start: i / trials,
                 trial: i % trials,
                 success: e.success,
@@ -296,12 +260,12 @@ fn main() -> anyhow::Result<()> {
         );
     }
     // Every robot runs in its own thread; all of them plan through the same server at once.
-    let results: Vec<anyhow::Result<RobotResult>> = std::thread::scope(|scope| {
+    let results: Vec<anyhow::Result<RobotReport>> = std::thread::scope(|scope| {
         let handles: Vec<_> = fleet
             .iter()
             .map(|m| {
                 let (client, handle, a) = (client.clone(), runtime.handle().clone(), &a);
-                scope.spawn(move || -> anyhow::Result<RobotResult> {
+                scope.spawn(move || -> anyhow::Result<RobotReport> {
                     let mut source = GrpcPlanner {
                         client,
                         runtime: handle,
@@ -370,13 +334,15 @@ fn main() -> anyhow::Result<()> {
             .map(|h| h.join().unwrap_or_else(|_| Err(anyhow::anyhow!("a robot thread panicked"))))
             .collect()
     });
-    let results: Vec<RobotResult> = results.into_iter().collect::<anyhow::Result<_>>()?;
+    let results: Vec<RobotReport> = results.into_iter().collect::<anyhow::Result<_>>()?;
     if a.json {
         println!(
             "{}",
-            serde_json::to_string_pretty(
-                &serde_json::json!({ "server": a.server, "backend": info.backend, "robots": results })
-            )?
+            serde_json::to_string_pretty(&FleetReport {
+                server: a.server.clone(),
+                backend: info.backend.clone(),
+                robots: results.clone(),
+            })?
         );
     } else {
         println!(

@@ -196,4 +196,51 @@ mod tests {
         );
         assert!(cholesky(&[-1.0], 1, 0.0).is_none());
     }
+
+    /// The elites' mean, covariance and Cholesky factor of a realistic plan (H = 10, two action
+    /// values: 20 x 20) against nalgebra's.
+    #[test]
+    fn fit_agrees_with_nalgebra_on_a_20_by_20_covariance() {
+        use nalgebra::{DMatrix, DVector};
+        let (len, k) = (20, 400);
+        let mut rng = 12345u64;
+        let mut next = || {
+            rng = rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((rng >> 33) as f64 / (1u64 << 31) as f64) - 0.5
+        };
+        // Correlated samples: a random mixing of independent noise, as smoothed sequences are.
+        let mix: Vec<f64> = (0..len * len).map(|_| next()).collect();
+        let samples: Vec<f32> = (0..k)
+            .flat_map(|_| {
+                let z: Vec<f64> = (0..len).map(|_| next()).collect();
+                (0..len)
+                    .map(|a| (0..len).map(|b| mix[a * len + b] * z[b]).sum::<f64>() as f32)
+                    .collect::<Vec<f32>>()
+            })
+            .collect();
+        let elites: Vec<usize> = (0..k).step_by(3).collect();
+        let jitter = 1e-3;
+        let g = fit(&samples, len, &elites, jitter);
+
+        let x = DMatrix::from_fn(elites.len(), len, |r, c| samples[elites[r] * len + c] as f64);
+        let mean = DVector::from_fn(len, |c, _| x.column(c).mean());
+        let centred = DMatrix::from_fn(elites.len(), len, |r, c| x[(r, c)] - mean[c]);
+        let cov = centred.transpose() * &centred / elites.len() as f64
+            + DMatrix::identity(len, len) * jitter;
+        let l = cov.clone().cholesky().expect("positive definite").l();
+        for c in 0..len {
+            assert!((g.mean[c] as f64 - mean[c]).abs() < 1e-6, "mean[{c}]");
+            for r in 0..len {
+                let ours = if c <= r { g.chol[r * len + c] } else { 0.0 };
+                assert!(
+                    (ours - l[(r, c)]).abs() < 1e-9 * (1.0 + l[(r, c)].abs()),
+                    "L[{r}][{c}]: {ours} vs nalgebra {}",
+                    l[(r, c)]
+                );
+            }
+        }
+        // L L^T gives the covariance back.
+        let ll = &l * l.transpose();
+        assert!((ll - cov).abs().max() < 1e-12);
+    }
 }

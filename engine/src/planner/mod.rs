@@ -19,6 +19,7 @@ pub use mppi::Mppi;
 
 pub use crate::plan::{
     ActionSpace, CemConfig, DevicePlanner, MppiConfig, Plan, PlanRequest, PlannerKind,
+    PlannerSettings,
 };
 
 use crate::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, Samples};
@@ -58,6 +59,17 @@ pub trait Planner: Send + Sync {
         evaluator: &dyn Evaluator,
         requests: &[PlanRequest<'_>],
     ) -> Result<Vec<Plan>, EvalError>;
+}
+
+/// The planner `settings` describe.
+pub fn build(settings: &PlannerSettings) -> std::sync::Arc<dyn Planner> {
+    match settings {
+        PlannerSettings::Mppi(c) => std::sync::Arc::new(Mppi::new(c.clone())),
+        PlannerSettings::Cem(c) => std::sync::Arc::new(Cem::new(c.clone())),
+        PlannerSettings::Hierarchy(c) => {
+            std::sync::Arc::new(HierarchyBaseline::new(Mppi::new(c.clone())))
+        }
+    }
 }
 
 /// Scores action sequences with the integrated model (HInt's objective).

@@ -9,7 +9,7 @@ use serde_json::json;
 
 use burn::prelude::Device;
 use hint_models::data::{Source, pose_change_std};
-use hint_models::device::DeviceChoice;
+use hint_models::device::TrainDevice;
 use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
 use hint_models::perception::PerceptionConfig;
 use hint_models::repo::{self, DatasetRef, LoadedModel, ModelKind, ModelManifest, TrainingSummary};
@@ -40,7 +40,7 @@ struct Common {
     out: PathBuf,
     /// Where to train: cpu (burn flex) or gpu (burn wgpu).
     #[arg(long, value_enum, default_value = "cpu")]
-    device: DeviceChoice,
+    device: TrainDevice,
     /// Optimiser steps [default: perception 20000, dynamics 4000].
     #[arg(long)]
     steps: Option<usize>,
@@ -146,7 +146,7 @@ enum Command {
         max_windows: usize,
         /// cpu or gpu.
         #[arg(long, value_enum, default_value = "cpu")]
-        device: DeviceChoice,
+        device: TrainDevice,
         /// Print one JSON object on stdout.
         #[arg(long)]
         json: bool,
@@ -531,7 +531,7 @@ fn eval(
     data: &[PathBuf],
     holdout: bool,
     max_windows: usize,
-    device: DeviceChoice,
+    device: TrainDevice,
     json_out: bool,
 ) -> Result<()> {
     let device = device.device();

@@ -15,12 +15,12 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
 use hint_engine::eval::ImageInput;
-use hint_engine::planner::{Cem, HierarchyBaseline, Mppi, PlanRequest, Planner};
+use hint_engine::planner::{self, PlanRequest, PlannerSettings};
 use hint_proto::v1 as pb;
 use tokio::sync::oneshot;
 use tonic::Status;
 
-use super::convert::{self, PlannerChoice, Timings, ValidRequest};
+use super::convert::{self, Timings, ValidRequest};
 use super::metrics as m;
 
 /// One admitted request.
@@ -40,6 +40,8 @@ pub struct Job {
 pub struct BatchStats {
     /// Running mean of a batch's compute time, microseconds.
     pub compute_us: AtomicU64,
+    /// Requests admitted to the queue since the server started.
+    pub admitted: AtomicU64,
 }
 
 /// Runs until every sender is dropped, then answers what is left and returns.
@@ -140,19 +142,15 @@ fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>
     let mut out: Vec<Option<Result<pb::PlanResponse, Status>>> =
         (0..jobs.len()).map(|_| None).collect();
     // Group requests that share planner settings: each group is one batched plan.
-    let mut groups: Vec<(PlannerChoice, Vec<usize>)> = Vec::new();
+    let mut groups: Vec<(PlannerSettings, Vec<usize>)> = Vec::new();
     for (i, j) in jobs.iter().enumerate() {
         match groups.iter_mut().find(|(p, _)| *p == j.request.planner) {
             Some((_, members)) => members.push(i),
             None => groups.push((j.request.planner.clone(), vec![i])),
         }
     }
-    for (choice, members) in groups {
-        let planner: Box<dyn Planner> = match &choice {
-            PlannerChoice::Mppi(c) => Box::new(Mppi::new(c.clone())),
-            PlannerChoice::Cem(c) => Box::new(Cem::new(c.clone())),
-            PlannerChoice::Hierarchy(c) => Box::new(HierarchyBaseline::new(Mppi::new(c.clone()))),
-        };
+    for (settings, members) in groups {
+        let planner = planner::build(&settings);
         let requests: Vec<PlanRequest<'_>> = members
             .iter()
             .map(|&i| {

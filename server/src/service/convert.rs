@@ -11,24 +11,13 @@ use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::EvalError;
 use hint_engine::models::RobotModel;
 use hint_engine::plan::Plan;
-use hint_engine::planner::{CemConfig, MppiConfig};
+use hint_engine::planner::{CemConfig, MppiConfig, PlannerSettings};
 use hint_engine::reward::{Reward, RewardKind};
 use hint_proto::v1 as pb;
 use tonic::Status;
 
 use super::Served;
 use super::config::ServerConfig;
-
-/// The planner a request asked for, with its settings.
-#[derive(Clone, Debug, PartialEq)]
-pub enum PlannerChoice {
-    /// HInt with MPPI.
-    Mppi(MppiConfig),
-    /// HInt with CEM.
-    Cem(CemConfig),
-    /// The conventional hierarchy, MPPI in both stages.
-    Hierarchy(MppiConfig),
-}
 
 /// A request that passed every check against the models it was admitted with.
 #[derive(Clone)]
@@ -47,7 +36,7 @@ pub struct ValidRequest {
     /// Reward with the goal filled in.
     pub reward: Reward,
     /// Planner.
-    pub planner: PlannerChoice,
+    pub planner: PlannerSettings,
     /// Previous plan.
     pub warm_start: Option<Vec<f32>>,
     /// Seed.
@@ -211,9 +200,9 @@ pub fn validate(
     };
     let planner = match kind {
         pb::PlannerKind::Unspecified | pb::PlannerKind::HintMppi => {
-            PlannerChoice::Mppi(mppi(r.mppi)?)
+            PlannerSettings::Mppi(mppi(r.mppi)?)
         }
-        pb::PlannerKind::Hierarchy => PlannerChoice::Hierarchy(mppi(r.mppi)?),
+        pb::PlannerKind::Hierarchy => PlannerSettings::Hierarchy(mppi(r.mppi)?),
         pb::PlannerKind::HintCem => {
             let p = r.cem.unwrap_or_default();
             let d = CemConfig::default();
@@ -238,7 +227,7 @@ pub fn validate(
                 )));
             }
             c.check().map_err(invalid)?;
-            PlannerChoice::Cem(c)
+            PlannerSettings::Cem(c)
         }
     };
     Ok(ValidRequest {

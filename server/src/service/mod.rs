@@ -22,7 +22,7 @@ use std::time::{Duration, Instant};
 
 use arc_swap::ArcSwap;
 use hint_proto::v1 as pb;
-use hint_proto::{Planner, PlannerServer};
+use hint_proto::{PlannerRpc, PlannerServer};
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot};
 use tokio_stream::wrappers::ReceiverStream;
@@ -117,6 +117,12 @@ impl ServerHandle {
         self.shared.device.gpu.clone()
     }
 
+    /// Requests admitted to the planning queue since the server started (refused ones do not
+    /// count).
+    pub fn admitted(&self) -> u64 {
+        self.shared.stats.admitted.load(Ordering::Relaxed)
+    }
+
     /// The backend serving plans now (`cpu`, or `gpu: <adapter>`).
     pub fn backend(&self) -> String {
         self.shared.served.load().evaluator.backend()
@@ -187,7 +193,9 @@ impl Shared {
                 return Err(Status::unavailable("the server is shutting down"));
             };
             match queue.try_send(job) {
-                Ok(()) => {}
+                Ok(()) => {
+                    self.stats.admitted.fetch_add(1, Ordering::Relaxed);
+                }
                 Err(TrySendError::Full(_)) => {
                     metrics::rejected("overload");
                     return Err(Status::resource_exhausted(format!(
@@ -360,7 +368,7 @@ fn timeout_of<T>(req: &Request<T>) -> Option<Duration> {
 type PlanStreamOut = Pin<Box<dyn Stream<Item = Result<pb::PlanResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
-impl Planner for PlannerService {
+impl PlannerRpc for PlannerService {
     async fn plan(
         &self,
         request: Request<pb::PlanRequest>,

@@ -20,6 +20,24 @@ pub const MAX_EMBED: usize = 64;
 pub const MAX_H: usize = 64;
 /// Most MPPI iterations or CEM rounds in one device plan (`seeds` holds two words per round).
 pub const MAX_ROUNDS: usize = 16;
+
+/// `Pass.mode` values, named as in `shaders/layout.wgsl` (checked by a test).
+/// Sequences given in `samples`.
+pub const MODE_EVALUATE: u32 = 0;
+/// Draw smoothed Gaussian noise around the MPPI mean.
+pub const MODE_MPPI: u32 = 1;
+/// CEM's first round: uniform over the bounds (warm start as sample 0).
+pub const MODE_CEM_UNIFORM: u32 = 2;
+/// CEM's later rounds: mean + L z.
+pub const MODE_CEM_GAUSSIAN: u32 = 3;
+/// Evaluate the MPPI mean into the result slot.
+pub const MODE_PLAN_MEAN: u32 = 4;
+/// Evaluate the CEM best sequence into the result slot.
+pub const MODE_PLAN_BEST: u32 = 5;
+/// `EncodePass.kind`: a convolution layer.
+pub const ENCODE_CONV: u32 = 0;
+/// `EncodePass.kind`: a dense layer.
+pub const ENCODE_DENSE: u32 = 1;
 /// Most dynamics layers.
 pub const MAX_DYN_LAYERS: usize = 4;
 
@@ -399,5 +417,18 @@ mod tests {
         let layout = include_str!("../../../../shaders/layout.wgsl");
         assert!(layout.contains(&format!("seeds: array<u32, {}>", 2 * MAX_ROUNDS)));
         assert!(layout.contains(&format!("dyn_layers: array<Dense, {MAX_DYN_LAYERS}>")));
+        for (name, value) in [
+            ("MODE_EVALUATE", MODE_EVALUATE),
+            ("MODE_MPPI", MODE_MPPI),
+            ("MODE_CEM_UNIFORM", MODE_CEM_UNIFORM),
+            ("MODE_CEM_GAUSSIAN", MODE_CEM_GAUSSIAN),
+            ("MODE_PLAN_MEAN", MODE_PLAN_MEAN),
+            ("MODE_PLAN_BEST", MODE_PLAN_BEST),
+            ("ENCODE_CONV", ENCODE_CONV),
+            ("ENCODE_DENSE", ENCODE_DENSE),
+        ] {
+            let decl = format!("const {name}: u32 = {value}u;");
+            assert!(layout.contains(&decl), "layout.wgsl lacks `{decl}`");
+        }
     }
 }

@@ -1,0 +1,122 @@
+//! The image encoder on the device (`shaders/encode.wgsl`): the frames of a batch as
+//! activations in `[-1, 1]`, then one dispatch per convolution and dense layer for all images.
+
+use super::layout::{ENCODE_CONV, ENCODE_DENSE, EncodePass};
+use super::{ENCODE_WG, GpuEvaluator};
+use crate::eval::{EvalError, ImageInput, check_images};
+
+impl GpuEvaluator {
+    /// Encodes a batch of images: one dispatch per encoder layer for all of them.
+    pub(super) fn encode_images(
+        &self,
+        images: &[ImageInput<'_>],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        let p = &*self.perception;
+        check_images(p, images)?;
+        if images.is_empty() {
+            return Ok(Vec::new());
+        }
+        let _one =
+            self.busy.lock().map_err(|_| EvalError::Backend("GPU evaluator poisoned".into()))?;
+        let ctx = &*self.ctx;
+        ctx.check()?;
+        // Each image gets two regions of the largest activation (the image itself included).
+        let image = p.image_floats();
+        let widest = p
+            .conv
+            .iter()
+            .map(|c| c.out_hw[0] * c.out_hw[1] * c.dense.output)
+            .chain(p.dense.iter().map(|d| d.output))
+            .chain([image])
+            .max()
+            .unwrap_or(image);
+        let stride = 2 * widest;
+        let frame = p.frame_bytes();
+        let mut act = vec![0.0f32; stride * images.len()];
+        let mut stacked = Vec::new();
+        for (i, im) in images.iter().enumerate() {
+            let bytes: &[u8] = match (p.in_channels == 6, im.previous) {
+                (true, Some(prev)) => {
+                    stacked.resize(2 * frame, 0);
+                    hint_format::image::stack_frames(im.current, prev, &mut stacked);
+                    &stacked
+                }
+                _ => im.current,
+            };
+            for (dst, &b) in act[i * stride..i * stride + bytes.len()].iter_mut().zip(bytes) {
+                *dst = b as f32 * (2.0 / 255.0) - 1.0;
+            }
+        }
+        let act_buf = ctx.storage("activations", bytemuck::cast_slice(&act));
+        let mut passes = Vec::new();
+        let mut src = 0u32;
+        let mut groups = Vec::new();
+        for (i, c) in p.conv.iter().enumerate() {
+            let dst = if src == 0 { widest as u32 } else { 0 };
+            passes.push(EncodePass {
+                kind: ENCODE_CONV,
+                layer: i as u32,
+                src,
+                dst,
+                stride: stride as u32,
+                relu: 1,
+                ..EncodePass::default()
+            });
+            groups.push((c.out_hw[0] * c.out_hw[1] * c.dense.output) as u32);
+            src = dst;
+        }
+        let n = p.dense.len();
+        for (i, d) in p.dense.iter().enumerate() {
+            let dst = if src == 0 { widest as u32 } else { 0 };
+            let relu = (i % 2 == 0 && i + 1 < n) as u32;
+            passes.push(EncodePass {
+                kind: ENCODE_DENSE,
+                layer: i as u32,
+                src,
+                dst,
+                stride: stride as u32,
+                relu,
+                ..EncodePass::default()
+            });
+            groups.push(d.output as u32);
+            src = dst;
+        }
+        let (uniforms, align) = self.uniform_slots(&passes);
+        let group = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
+            label: Some("encode"),
+            layout: &self.encode_bgl,
+            entries: &[
+                wgpu::BindGroupEntry {
+                    binding: 0,
+                    resource: wgpu::BindingResource::Buffer(wgpu::BufferBinding {
+                        buffer: &uniforms,
+                        offset: 0,
+                        size: wgpu::BufferSize::new(size_of::<EncodePass>() as u64),
+                    }),
+                },
+                wgpu::BindGroupEntry { binding: 1, resource: self.layout_buf.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 2, resource: self.weights.as_entire_binding() },
+                wgpu::BindGroupEntry { binding: 3, resource: act_buf.as_entire_binding() },
+            ],
+        });
+        let mut commands = ctx
+            .device
+            .create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("encode") });
+        {
+            let mut cpass = commands.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("encode"),
+                timestamp_writes: None,
+            });
+            cpass.set_pipeline(&self.encode);
+            for (i, outputs) in groups.iter().enumerate() {
+                cpass.set_bind_group(0, &group, &[i as u32 * align]);
+                cpass.dispatch_workgroups(outputs.div_ceil(ENCODE_WG), images.len() as u32, 1);
+            }
+        }
+        let all = ctx.submit_and_read(commands, &act_buf, act.len())?;
+        let e = p.embedding_len();
+        Ok((0..images.len())
+            .map(|i| all[i * stride + src as usize..i * stride + src as usize + e].to_vec())
+            .collect())
+    }
+}
