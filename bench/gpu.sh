@@ -24,18 +24,18 @@ bundle() {
   export CARGO_TERM_COLOR=never
   cargo build --release --locked -p hint-bench
   local tests
-  tests=$(cargo test --release --locked -p hint-server --lib --no-run --message-format=json \
+  tests=$(cargo test --release --locked -p hint-engine --lib --no-run --message-format=json \
     | python3 -c 'import json,sys
 for line in sys.stdin:
     m = json.loads(line)
-    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "hint_server":
+    if m.get("reason") == "compiler-artifact" and m.get("executable") and m["target"]["name"] == "hint_engine":
         print(m["executable"])' | tail -1)
-  [ -n "$tests" ] || { echo "gpu.sh: could not find the hint-server test binary" >&2; exit 1; }
+  [ -n "$tests" ] || { echo "gpu.sh: could not find the hint-engine test binary" >&2; exit 1; }
   local target="${CARGO_TARGET_DIR:-target}"
   mkdir -p .gpu
   strip -o .gpu/hint-bench "$target/release/hint-bench"
-  strip -o .gpu/hint-server-tests "$tests"
-  xz -T0 -f .gpu/hint-bench .gpu/hint-server-tests
+  strip -o .gpu/hint-engine-tests "$tests"
+  xz -T0 -f .gpu/hint-bench .gpu/hint-engine-tests
   # The Vulkan loader, for machines that have the NVIDIA driver but no libvulkan.
   if command -v apt-get >/dev/null; then
     (cd .gpu && apt-get download libvulkan1 >/dev/null 2>&1) || echo "gpu.sh: no libvulkan1 .deb packed (apt-get download failed)"
@@ -54,13 +54,13 @@ run() {
   local icd=/usr/local/nvidia/share/vulkan/icd.d/nvidia_icd.json
   if [ -z "${VK_DRIVER_FILES:-}" ] && [ -f "$icd" ]; then export VK_DRIVER_FILES="$icd"; fi
   xz -dc .gpu/hint-bench.xz >"$bin/hint-bench"
-  xz -dc .gpu/hint-server-tests.xz >"$bin/hint-server-tests"
+  xz -dc .gpu/hint-engine-tests.xz >"$bin/hint-engine-tests"
   chmod +x "$bin"/*
   nvidia-smi --query-gpu=name,driver_version --format=csv,noheader >"$out/gpu-adapter.txt" 2>&1 || true
   local t1 status=0
   t1=$(date +%s)
   # Every GPU test, on the best adapter (a discrete GPU before llvmpipe); a missing adapter fails.
-  HINT_REQUIRE_GPU=1 "$bin/hint-server-tests" --test-threads 1 eval::gpu:: 2>&1 | tee "$out/gpu-tests.log" || status=$?
+  HINT_REQUIRE_GPU=1 "$bin/hint-engine-tests" --test-threads 1 eval::gpu:: 2>&1 | tee "$out/gpu-tests.log" || status=$?
   local t2
   t2=$(date +%s)
   "$bin/hint-bench" plan --device gpu --samples "${GPU_BENCH_SAMPLES:-4096}" --horizon 10 \

@@ -1,5 +1,5 @@
 // Bindings of the plan pipelines (rollout, mppi_update, cem_update); layout.wgsl goes first.
-// Keep in sync with `PLAN_BINDINGS` in `server/src/eval/gpu/mod.rs`.
+// Keep in sync with `PLAN_BINDINGS` in `engine/src/eval/gpu/buffers.rs`.
 
 @group(0) @binding(0) var<uniform> pass_: Pass;
 @group(0) @binding(1) var<storage, read> requests: array<Request>;

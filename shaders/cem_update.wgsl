@@ -3,7 +3,7 @@
 // patterns), keeps the best sequence seen so far, and fits mean, covariance (+ jitter, raised
 // until it factors) and its Cholesky factor into the request's plan slot, which the next
 // round's MODE_CEM_GAUSSIAN pass samples from.
-// Twin: `cem_update` (selection, best) and `fit` / `cholesky` in server/src/planner/cem.rs.
+// Twin: `cem_update` (selection, best) and `fit` / `cholesky` in engine/src/planner/cem.rs.
 // Needs layout.wgsl and bindings.wgsl in front. Dispatch: (requests, 1, 1).
 
 const WG: u32 = 256u;

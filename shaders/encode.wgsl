@@ -3,7 +3,7 @@
 // channel-last with weights [(ky, kx, c)][out_c]; dense layers [in][out]. Activations ping-pong
 // between two regions of each image's slice of `act`; the host writes the image (scaled to
 // [-1, 1]) into region 0 and reads the embedding `h0 ++ c0` back from the last layer's region.
-// Twin: `encode_image` in server/src/eval/cpu/encode.rs (im2col + gemm there, same sums).
+// Twin: `encode_image` in engine/src/eval/cpu/encode.rs (im2col + gemm there, same sums).
 // Needs layout.wgsl in front.
 
 struct EncodePass {

@@ -1,5 +1,5 @@
 // The structs the host fills, shared by every plan-time shader. Keep in sync with
-// `server/src/eval/gpu/layout.rs`: a test there checks every size and offset against this file.
+// `engine/src/eval/gpu/layout.rs`: a test there checks every size and offset against this file.
 
 // One dense layer in a packed buffer: weight [input][output] at `weight`, bias [output] at `bias`.
 struct Dense {
@@ -85,7 +85,7 @@ struct Request {
     temperature: f32,
     smoothing: f32,
     jitter: f32,
-    // radius of the goal region (0: a point goal; see server/src/reward.rs, arrival)
+    // radius of the goal region (0: a point goal; see engine/src/reward.rs, arrival)
     goal_radius: f32,
     pad_f: array<f32, 2>,
     // per MPPI iteration or CEM round: the request's substream seed, low and high halves

@@ -1,7 +1,7 @@
 // MPPI's update on the device: one workgroup per request computes
 // mean = sum_k w_k a_k / sum_k w_k with w_k = exp(gamma (R_k - max R)) into the request's mean
 // slot, so the next iteration (or the plan pass) samples around it without a readback.
-// Twin: `mppi_update` in server/src/planner/mppi.rs (same reduction, f64 there, f32 here).
+// Twin: `mppi_update` in engine/src/planner/mppi.rs (same reduction, f64 there, f32 here).
 // Needs layout.wgsl and bindings.wgsl in front. Dispatch: (requests, 1, 1).
 
 const WG: u32 = 256u;

@@ -1,4 +1,4 @@
-// Counter-based random numbers. Twin of `server/src/rng.rs`: the same hash over the same
+// Counter-based random numbers. Twin of `engine/src/rng.rs`: the same hash over the same
 // counters, so the CPU and the GPU draw the same samples from one seed (up to the last bits of
 // `log` and `cos`).
 

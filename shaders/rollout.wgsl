@@ -1,7 +1,7 @@
 // The fused rollout: U = 4 invocations per (sample, request). It makes the sample's sequence
 // (given, or drawn here for MPPI and CEM), rolls it out through the robot's dynamics MLP, runs
 // the perception head over the horizon and computes the task reward — the stages of the CPU
-// twin `server/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_mlp`, `head`,
+// twin `engine/src/eval/cpu/rollout.rs` (`rollout_block`: `dynamics_mlp`, `head`,
 // `task_reward`) under the same names in the same order, for one sample instead of a block of 128.
 // Needs layout.wgsl, bindings.wgsl and rng.wgsl in front. Dispatch: (ceil(max K / S), requests, 1).
 
@@ -268,7 +268,7 @@ fn bearing(vx: f32, vy: f32) -> f32 {
     return atan2(-vx, vy);
 }
 
-// Stage 3 (twin: `task_reward`; formula in server/src/reward.rs).
+// Stage 3 (twin: `task_reward`; formula in engine/src/reward.rs).
 fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, coll: ptr<function, Steps>) -> f32 {
     let gx = r.goal_x;
     let gy = r.goal_y;

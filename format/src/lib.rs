@@ -6,7 +6,8 @@
 //! - [`weights`]: float32 tensors in PyTorch's layouts in `weights.safetensors`;
 //! - [`repo`]: a model directory (`manifest.json`, `config.json`, `weights.safetensors`) and a
 //!   repository (`perception/`, `dynamics/<robot>/`): validating readers and the writer;
-//! - [`image`]: the camera image a perception model takes (shape, frame stacking).
+//! - [`image`]: the camera image a perception model takes (shape, frame stacking);
+//! - [`testkit`]: small valid models for other crates' tests.
 //!
 //! `hint-models` (training, burn) builds its modules from these types; `hint-engine` packs the
 //! same tensors for the plan-time evaluators. Both therefore refuse the same broken files with
@@ -15,4 +16,5 @@
 pub mod config;
 pub mod image;
 pub mod repo;
+pub mod testkit;
 pub mod weights;

@@ -491,45 +491,7 @@ impl RepositoryFiles {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Tensors of the given shapes with small deterministic values.
-    fn tensors_of(shapes: &BTreeMap<String, Vec<usize>>) -> Vec<NamedTensor> {
-        shapes
-            .iter()
-            .map(|(name, shape)| {
-                let n: usize = shape.iter().product();
-                let data = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
-                NamedTensor { name: name.clone(), shape: shape.clone(), data }
-            })
-            .collect()
-    }
-
-    fn perception_manifest(config: &PerceptionConfig) -> ModelManifest {
-        ModelManifest {
-            image_shape: Some([config.image_hw[0], config.image_hw[1], 3]),
-            stack_previous: Some(config.stack_previous),
-            ..ModelManifest::new("test".into(), "1".into(), ModelKind::Perception, config.horizon)
-        }
-    }
-
-    fn dynamics_parts() -> (DynamicsConfig, ModelManifest) {
-        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
-            .with_state_scale(vec![1.0, 2.0]);
-        let manifest = ModelManifest {
-            kind: ModelKind::Dynamics,
-            horizon: 4,
-            robot: Some("jackal".into()),
-            dt: Some(0.25),
-            action_names: vec!["v".into(), "w".into()],
-            action_low: vec![0.0, -1.0],
-            action_high: vec![1.0, 1.0],
-            state_names: vec!["v".into(), "w".into()],
-            image_shape: None,
-            stack_previous: None,
-            ..perception_manifest(&PerceptionConfig::new())
-        };
-        (config, manifest)
-    }
+    use crate::testkit::{dynamics_parts, perception_manifest, tensors_of};
 
     #[test]
     fn a_perception_model_of_another_camera_size_reads_and_its_manifest_must_agree() {

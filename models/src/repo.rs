@@ -141,33 +141,7 @@ impl ModelRepository {
 mod tests {
     use super::*;
     use crate::weights::{dynamics_tensors, perception_tensors, values};
-
-    fn perception_manifest(config: &PerceptionConfig) -> ModelManifest {
-        ModelManifest {
-            image_shape: Some([54, 96, 3]),
-            stack_previous: Some(config.stack_previous),
-            ..ModelManifest::new("test".into(), "1".into(), ModelKind::Perception, config.horizon)
-        }
-    }
-
-    fn dynamics_parts() -> (DynamicsConfig, ModelManifest) {
-        let config = DynamicsConfig::new(4, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0])
-            .with_state_scale(vec![1.0, 2.0]);
-        let manifest = ModelManifest {
-            kind: ModelKind::Dynamics,
-            horizon: 4,
-            robot: Some("jackal".into()),
-            dt: Some(0.25),
-            action_names: vec!["v".into(), "w".into()],
-            action_low: vec![0.0, -1.0],
-            action_high: vec![1.0, 1.0],
-            state_names: vec!["v".into(), "w".into()],
-            image_shape: None,
-            stack_previous: None,
-            ..perception_manifest(&PerceptionConfig::new())
-        };
-        (config, manifest)
-    }
+    use hint_format::testkit::{dynamics_parts, perception_manifest};
 
     fn inputs(device: &Device, horizon: usize, channels: usize) -> (Tensor<4>, Tensor<3>) {
         let n = 2 * channels * 54 * 96;

@@ -134,8 +134,7 @@ pub struct PerceptionBatch {
     pub pose_changes: Tensor<3>,
     /// `[B, H]` cumulative collision labels.
     pub labels: Tensor<2>,
-    /// `[B, H]` which steps count: those within the episode, and every step after a collision
-    /// (label 1: a collision is absorbing).
+    /// `[B, H]` validity: the steps within the episode (a collision step is the last).
     pub mask: Tensor<2>,
 }
 
@@ -160,13 +159,10 @@ pub fn perception_batch(
             dp.push(v / config.pose_scale[k % 3]);
         }
         labels.extend_from_slice(&w.collisions);
-        // A collision is absorbing: the steps of the horizon after it (beyond the episode's end,
-        // so masked in the window) count with label 1, the pose held where it happened. Masking
-        // them instead trains the head on the collision step alone, and its predictions fall
-        // back towards 0 a step or two later: the probability of "collided by step h" then
-        // stops rising with h, and a plan that meets an obstacle at step 5 scores as safe at
-        // steps 6-10 (seen on the shipped model before this: P 0.99 at step 3, 0.06 at step 10).
-        mask.extend(w.mask.iter().zip(&w.collisions).map(|(m, c)| m.max(*c)));
+        // Steps after a collision lie beyond the episode's end and stay masked. Counting them
+        // (label 1: a collision is absorbing) makes the predictions rise with h, but a model
+        // fine-tuned that way for 8,000 steps did worse on dev worlds (docs/RESULTS.md).
+        mask.extend_from_slice(&w.mask);
     }
     let mut pixels = Vec::new();
     images_to_chw(&frames, config.image_hw, config.in_channels(), &mut pixels);
@@ -547,31 +543,6 @@ mod tests {
             collision_fraction: 0.5,
             init: None,
         }
-    }
-
-    #[test]
-    fn the_steps_after_a_collision_count_with_label_one() {
-        let dir = tempfile::tempdir().unwrap();
-        collect(dir.path(), RobotKind::Car, EnvKind::Room, 1500, Policy::Correlated);
-        let horizon = 6;
-        let src = Source::load(dir.path(), horizon).unwrap();
-        let config = PerceptionConfig::new().with_horizon(horizon);
-        // A window whose collision falls before its last step.
-        let t = (0..src.data.len())
-            .find(|&t| {
-                let w = src.data.window(t, horizon);
-                w.mask[0] > 0.0 && w.mask[horizon - 1] == 0.0 && w.collisions[horizon - 1] > 0.0
-            })
-            .expect("a random walk in a room collides");
-        let w = src.data.window(t, horizon);
-        let k = w.mask.iter().rposition(|&m| m > 0.0).unwrap();
-        let b = perception_batch(&config, &[(&src, t)], &Device::flex());
-        let (labels, mask) = (values(b.labels), values(b.mask));
-        assert_eq!(labels[k], 1.0, "the collision step");
-        for h in k + 1..horizon {
-            assert_eq!((labels[h], mask[h]), (1.0, 1.0), "step {h} after the collision counts");
-        }
-        assert!(mask[..=k].iter().all(|&m| m == 1.0) && labels[..k].iter().all(|&l| l == 0.0));
     }
 
     #[test]

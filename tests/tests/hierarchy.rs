@@ -43,10 +43,10 @@ fn wall_world() -> World {
 }
 
 #[test]
-#[ignore = "the many-world perception model (shipped 2026-12-15) predicts little collision for \
-            this hand-built wall of an otherwise empty room (sum 0.13 straight at it), so the \
-            kinematic stage has nothing to swerve from; a regression of the model on long walls, \
-            open in issue 12's note. Run with --ignored to see it."]
+#[ignore = "the shipped perception model sees this barrier too late: straight at it from 2 m \
+            it predicts P < 0.05 at every step (0.99 at steps 3-4 from 0.8 m), so the kinematic \
+            stage has nothing to swerve from; perception's short range is open in issue 12's \
+            note. Run with --ignored to see it."]
 fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     let models = PlanModels::load(&default_repository()).expect("shipped models");
     let robot = models.robot("car-right-only").expect("served");
@@ -131,4 +131,3 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     assert!(base_ep.collided, "the hierarchy drives into the wall");
     assert!(!hint_ep.collided, "HInt avoids it");
 }
-

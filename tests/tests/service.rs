@@ -282,15 +282,22 @@ async fn a_queued_request_that_would_finish_too_late_is_not_run() {
     )
     .await
     .unwrap();
-    // One plan occupies the worker; the next, queued a tenth of a plan later with a deadline of
-    // 1.4 plans, has about half a plan left when its turn comes: less than a plan takes, and
-    // still before its deadline (the window is half a plan either way).
+    // One plan occupies the worker; the next, queued just after it with a deadline of 1.4 plans,
+    // has about 0.4 plans left when its turn comes: less than a plan takes, and still before its
+    // deadline (the window is 0.4-0.6 plans either way).
     let mut first = c.clone();
+    let before = s.handle.admitted();
     let running = tokio::spawn({
         let req = slow.clone();
         async move { first.plan(req).await }
     });
-    tokio::time::sleep(plan / 10).await;
+    // The hurried request goes in only once the first is admitted (on a loaded machine the
+    // spawned task may take a while to send it; a fixed sleep let the hurried one go first).
+    let waited = std::time::Instant::now();
+    while s.handle.admitted() == before {
+        assert!(waited.elapsed() < Duration::from_secs(60), "the first request is admitted");
+        tokio::time::sleep(Duration::from_millis(1)).await;
+    }
     let (got, msg) = code(hurried.plan(slow).await);
     assert_eq!(got, Code::DeadlineExceeded, "{msg}");
     assert!(msg.contains("cannot be met"), "refused by the batcher without running: {msg}");
@@ -563,25 +570,18 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
 async fn a_repository_of_another_camera_size_serves_that_size() {
     let _serial = SERIAL.lock().await;
     use hint_format::config::PerceptionConfig;
-    use hint_format::repo::{ModelKind, ModelManifest, save_model};
-    use hint_format::weights::NamedTensor;
+    use hint_format::repo::{ModelManifest, save_model};
+    use hint_format::testkit::{perception_manifest, tensors_of};
     let dir = tempfile::tempdir().unwrap();
     let config = PerceptionConfig::new().with_image_hw([40, 64]);
-    let tensors: Vec<NamedTensor> = config
-        .tensor_shapes()
-        .into_iter()
-        .map(|(name, shape)| {
-            let n: usize = shape.iter().product();
-            let data = (0..n).map(|i| ((i * 37 % 101) as f32 - 50.0) * 1e-3).collect();
-            NamedTensor { name, shape, data }
-        })
-        .collect();
-    let manifest = ModelManifest {
-        image_shape: Some([40, 64, 3]),
-        stack_previous: Some(false),
-        ..ModelManifest::new("small-camera".into(), "7".into(), ModelKind::Perception, 10)
-    };
-    save_model(&dir.path().join("perception"), manifest, &config, &tensors).unwrap();
+    let manifest = ModelManifest { version: "7".into(), ..perception_manifest(&config) };
+    save_model(
+        &dir.path().join("perception"),
+        manifest,
+        &config,
+        &tensors_of(&config.tensor_shapes()),
+    )
+    .unwrap();
     let (from, to) = (
         hint_engine::models::default_repository().join("dynamics/jackal"),
         dir.path().join("dynamics/jackal"),

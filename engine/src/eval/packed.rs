@@ -79,6 +79,15 @@ pub struct PackError {
     pub message: String,
 }
 
+/// `v` as f32, with subnormal values flushed to zero. Weight decay leaves many weights of a
+/// long-trained model at subnormal magnitudes (a fifth of one fine-tuned perception model's);
+/// they change no sum by anything a float can hold, but every product with one takes the slow
+/// path on x86 and made whole plans six times slower.
+fn flush(v: f64) -> f32 {
+    let f = v as f32;
+    if f.abs() < f32::MIN_POSITIVE { 0.0 } else { f }
+}
+
 struct Builder<'a> {
     model: &'a str,
     tensors: &'a TensorMap,
@@ -118,11 +127,11 @@ impl Builder<'_> {
         let weight = self.buffer.len();
         for i in 0..input {
             for row in w {
-                self.buffer.push(row[i] as f32);
+                self.buffer.push(flush(row[i]));
             }
         }
         let bias = self.buffer.len();
-        self.buffer.extend(b.iter().map(|&v| v as f32));
+        self.buffer.extend(b.iter().map(|&v| flush(v)));
         DenseRef { input, output, weight, bias }
     }
 }
@@ -454,5 +463,35 @@ impl PackedDynamics {
     /// Input width of the first layer: `state_dim + horizon * action_dim`.
     pub fn input_len(&self) -> usize {
         self.state_dim + self.horizon * self.action_dim
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Tensors of `shapes` with every third value `fill`.
+    fn tensors(shapes: hint_format::config::Shapes, fill: f32) -> TensorMap {
+        hint_format::testkit::tensors_of(&shapes)
+            .into_iter()
+            .map(|mut t| {
+                t.data.iter_mut().step_by(3).for_each(|v| *v = fill);
+                (t.name.clone(), t)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn subnormal_weights_are_packed_as_zero() {
+        let tiny = f32::MIN_POSITIVE / 8.0;
+        assert!(tiny > 0.0 && tiny.is_subnormal());
+        let pc = PerceptionConfig::new().with_horizon(3);
+        let p = PackedPerception::pack("p", &pc, &tensors(pc.tensor_shapes(), tiny)).unwrap();
+        let dc = DynamicsConfig::new(3, 0, 1, vec![-1.0], vec![1.0]).with_hidden(vec![8]);
+        let d = PackedDynamics::pack("d", &dc, &tensors(dc.tensor_shapes(), tiny)).unwrap();
+        for (what, buffer) in [("perception", &p.buffer), ("dynamics", &d.buffer)] {
+            assert!(!buffer.iter().any(|v| v.is_subnormal()), "{what} keeps a subnormal weight");
+            assert!(buffer.contains(&0.0), "{what}: the tiny weights became zeros");
+        }
     }
 }
