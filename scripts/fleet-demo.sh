@@ -6,7 +6,7 @@
 # the server. Extra arguments go to hint-robot (e.g. --episodes 5 --json --png fleet-pngs).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-echo "building hint-server and hint-robot (about 20 minutes on 2 cores from a cold cache; seconds when built)" >&2
+echo "building hint-server and hint-robot (about 9 minutes on 2 cores from a cold cache, no burn in either; seconds when built)" >&2
 cargo build --release -p hint-server -p hint-robot
 target="${CARGO_TARGET_DIR:-target}/release"
 port="${HINT_PORT:-50151}"
@@ -18,6 +18,6 @@ for _ in $(seq 100); do
   kill -0 $server 2>/dev/null || { cat "${TMPDIR:-/tmp}/hint-server-demo.log"; exit 1; }
   sleep 0.1
 done
-head -1 "${TMPDIR:-/tmp}/hint-server-demo.log"
+grep -m1 "listening on" "${TMPDIR:-/tmp}/hint-server-demo.log"
 "$target/hint-robot" --server "http://127.0.0.1:$port" \
   --fleet car-right-only:room,jackal-limited:urban,drone-fast:urban --episodes 3 "$@"

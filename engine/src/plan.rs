@@ -155,7 +155,7 @@ impl PlannerSettings {
     }
 }
 
-/// A planner an evaluator may run whole on its device ([`Evaluator::plan_on_device`]).
+/// A planner an evaluator may run whole on its device ([`crate::eval::Evaluator::plan_on_device`]).
 #[derive(Clone, Copy, Debug)]
 pub enum DevicePlanner<'a> {
     /// HInt MPPI with these settings.
@@ -167,7 +167,7 @@ pub enum DevicePlanner<'a> {
 /// One robot's plan request, as the planners see it.
 #[derive(Clone, Copy, Debug)]
 pub struct PlanRequest<'a> {
-    /// Image embedding (from [`Evaluator::encode`]).
+    /// Image embedding (from [`crate::eval::Evaluator::encode`]).
     pub embedding: &'a [f32],
     /// The robot's dynamics model.
     pub dynamics: &'a PackedDynamics,

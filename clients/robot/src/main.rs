@@ -68,7 +68,7 @@ struct Args {
     /// then steps), named `<robot>-<env>-<planner>-median.png`.
     #[arg(long, requires = "png")]
     png_median: bool,
-    /// Log every robot's drive as a dataset in DIR/<robot>-<env> (on-policy training data;
+    /// Log every robot's drive as a dataset in DIR/ROBOT-ENV (on-policy training data;
     /// only in training worlds, seeds below 1,000,000).
     #[arg(long)]
     record: Option<PathBuf>,

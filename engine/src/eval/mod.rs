@@ -3,7 +3,7 @@
 //! reward. [`Evaluator`] is the interface the planners use; [`cpu::CpuEvaluator`] is the fused
 //! CPU implementation (the fallback every user can run), [`gpu::GpuEvaluator`] the WGSL one, and
 //! [`fallback::FallbackEvaluator`] serves on the GPU and switches to the CPU if the GPU fails.
-//! [`device::open_evaluator`] picks one from `--device`. Requests in one batch may belong to
+//! [`device::Device::open`] picks one from `--device` and [`device::Device::evaluator`] builds it. Requests in one batch may belong to
 //! different robots: each carries its own dynamics model.
 
 pub mod cpu;

@@ -117,7 +117,7 @@ enum Command {
     /// Load a whole model repository (checking every model) and measure it on fresh data from
     /// worlds it never saw: perception AUC per training source, dynamics RMSE per robot.
     Check {
-        /// Repository directory (perception/, dynamics/<robot>/).
+        /// Repository directory (perception/, dynamics/ROBOT/).
         #[arg(long, default_value = "assets/models/default")]
         repo: PathBuf,
         /// Steps collected per source and per robot.

@@ -7,8 +7,8 @@
 //! | `episode` | uint32 | episode index; an episode ends at a collision or at the end of the data |
 //! | `step` | uint32 | index of the step inside its episode |
 //! | `image` | fixed_size_binary(H*W*C) | camera image at `t`, RGB bytes, row-major `[H][W][C]` |
-//! | `state` | list<float32> | robot state `s_t` (layout `state_names`, may be empty) |
-//! | `action` | list<float32> | action `a_t` executed from `t` to `t+1` (zeros where `done`) |
+//! | `state` | `list<float32>` | robot state `s_t` (layout `state_names`, may be empty) |
+//! | `action` | `list<float32>` | action `a_t` executed from `t` to `t+1` (zeros where `done`) |
 //! | `x`, `y`, `yaw` | float32 | pose at `t` in the world (odometry) frame, metres / radians |
 //! | `dx`, `dy`, `dyaw` | float32 | pose at `t+1` in the robot frame at `t` (zeros where `done`) |
 //! | `collision` | bool | the robot is in collision at `t` (reward `r_t = -1`) |
