@@ -42,9 +42,6 @@ pub enum LoadError {
     /// A model does not fit the packed layout.
     #[error(transparent)]
     Pack(#[from] PackError),
-    /// The models do not fit together.
-    #[error("{0}")]
-    Mismatch(String),
 }
 
 impl PlanModels {
@@ -56,7 +53,8 @@ impl PlanModels {
         Self::from_files(RepositoryFiles::read(dir)?)
     }
 
-    /// Packs a repository already read and checked.
+    /// Packs a repository already read and checked ([`RepositoryFiles::read`] has checked,
+    /// among the rest, that every model plans the perception model's horizon).
     ///
     /// # Errors
     /// [`LoadError`] naming the model that does not fit.
@@ -68,12 +66,6 @@ impl PlanModels {
         for (robot, m) in repo.dynamics {
             let name = m.dir.display().to_string();
             let dynamics = PackedDynamics::pack(&name, &m.config, &m.tensors)?;
-            if dynamics.horizon != perception.horizon {
-                return Err(LoadError::Mismatch(format!(
-                    "{name}: horizon {} differs from the perception model's {}",
-                    dynamics.horizon, perception.horizon
-                )));
-            }
             robots.insert(
                 robot.clone(),
                 Arc::new(RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) }),

@@ -342,21 +342,33 @@ pub fn read_model(dir: &Path) -> Result<ModelFiles, ModelError> {
     })
 }
 
+/// The manifest (of kind `kind`) and the checked config of the model in `dir`.
+fn read_parts<C: DeserializeOwned>(
+    dir: &Path,
+    kind: ModelKind,
+    kind_name: &str,
+    check: impl Fn(&C) -> Result<(), String>,
+) -> Result<(ModelManifest, C), ModelError> {
+    let manifest = read_manifest(dir)?;
+    if manifest.kind != kind {
+        return Err(ModelError::invalid(
+            &dir.join(MANIFEST),
+            format!("kind is {:?}, expected {kind_name}", manifest.kind),
+        ));
+    }
+    let config: C = read_config(dir)?;
+    check(&config).map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
+    Ok((manifest, config))
+}
+
 /// Reads a perception model directory.
 ///
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn read_perception(dir: &Path) -> Result<PerceptionFiles, ModelError> {
-    let manifest = read_manifest(dir)?;
+    let (manifest, config) =
+        read_parts(dir, ModelKind::Perception, "perception", PerceptionConfig::check)?;
     let mpath = dir.join(MANIFEST);
-    if manifest.kind != ModelKind::Perception {
-        return Err(ModelError::invalid(
-            &mpath,
-            format!("kind is {:?}, expected perception", manifest.kind),
-        ));
-    }
-    let config: PerceptionConfig = read_config(dir)?;
-    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
     if config.horizon != manifest.horizon || Some(config.stack_previous) != manifest.stack_previous
     {
         return Err(ModelError::invalid(
@@ -383,16 +395,9 @@ pub fn read_perception(dir: &Path) -> Result<PerceptionFiles, ModelError> {
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn read_dynamics(dir: &Path) -> Result<DynamicsFiles, ModelError> {
-    let manifest = read_manifest(dir)?;
+    let (manifest, config) =
+        read_parts(dir, ModelKind::Dynamics, "dynamics", DynamicsConfig::check)?;
     let mpath = dir.join(MANIFEST);
-    if manifest.kind != ModelKind::Dynamics {
-        return Err(ModelError::invalid(
-            &mpath,
-            format!("kind is {:?}, expected dynamics", manifest.kind),
-        ));
-    }
-    let config: DynamicsConfig = read_config(dir)?;
-    config.check().map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
     if config.horizon != manifest.horizon
         || config.action_dim != manifest.action_names.len()
         || config.state_dim != manifest.state_names.len()
