@@ -84,6 +84,16 @@ pub struct TrainingSummary {
     pub env_ratios: Vec<f32>,
     /// Fraction of each batch drawn from windows that hold a collision (perception).
     pub collision_fraction: f32,
+    /// Largest time-stretch stride (perception; 1 or absent: none).
+    #[serde(default = "one")]
+    pub time_stretch: usize,
+    /// Fraction of windows time-stretched (perception).
+    #[serde(default)]
+    pub stretch_fraction: f32,
+}
+
+fn one() -> usize {
+    1
 }
 
 /// `manifest.json` of a model directory.

@@ -15,6 +15,7 @@ use burn::optim::{AdamConfig, GradientsParams};
 use burn::prelude::*;
 use burn::tensor::activation::sigmoid;
 use indicatif::ProgressBar;
+use rand::RngExt;
 use rand::SeedableRng;
 use serde::{Deserialize, Serialize};
 
@@ -50,6 +51,12 @@ pub struct TrainOptions {
     pub env_ratios: Option<Vec<f32>>,
     /// Fraction of each batch from windows that hold a collision (perception).
     pub collision_fraction: f32,
+    /// Time-stretch augmentation (perception): the largest stride `s` at which a window's
+    /// path is resampled ([`hint_sim::dataset::Dataset::path`]: the same path driven `s` times
+    /// as fast, with the collisions the robot experienced on it). 1 turns it off.
+    pub time_stretch: usize,
+    /// Fraction of the windows resampled at a stride drawn uniformly from `2..=time_stretch`.
+    pub stretch_fraction: f32,
     /// Start from these weights (a saved model of the same config) instead of a fresh
     /// initialisation: continued training.
     #[serde(skip)]
@@ -138,10 +145,11 @@ pub struct PerceptionBatch {
     pub mask: Tensor<2>,
 }
 
-/// Builds a batch from `(source, window start)` pairs.
+/// Builds a batch from `(source, window start, stride)` triples (stride 1: the window as
+/// driven; see [`TrainOptions::time_stretch`]).
 pub fn perception_batch(
     config: &PerceptionConfig,
-    items: &[(&Source, usize)],
+    items: &[(&Source, usize, usize)],
     device: &Device,
 ) -> PerceptionBatch {
     let h = config.horizon;
@@ -149,20 +157,29 @@ pub fn perception_batch(
     let mut frames = Vec::with_capacity(b * 2);
     let (mut dp, mut labels, mut mask) =
         (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
-    for (src, t) in items {
-        let w = src.data.window(*t, h);
+    for &(src, t, stride) in items {
+        let w = src.data.window(t, h);
         frames.push(w.image);
         if config.stack_previous {
             frames.push(w.prev_image);
         }
-        for (k, v) in w.pose_changes.iter().enumerate() {
+        let path = if stride == 1 {
+            hint_sim::dataset::Path {
+                pose_changes: w.pose_changes,
+                collisions: w.collisions,
+                mask: w.mask,
+            }
+        } else {
+            src.data.path(t, h, stride)
+        };
+        for (k, v) in path.pose_changes.iter().enumerate() {
             dp.push(v / config.pose_scale[k % 3]);
         }
-        labels.extend_from_slice(&w.collisions);
+        labels.extend_from_slice(&path.collisions);
         // Steps after a collision lie beyond the episode's end and stay masked. Counting them
         // (label 1: a collision is absorbing) makes the predictions rise with h, but a model
         // fine-tuned that way for 8,000 steps did worse on dev worlds (docs/RESULTS.md).
-        mask.extend_from_slice(&w.mask);
+        mask.extend_from_slice(&path.mask);
     }
     let mut pixels = Vec::new();
     images_to_chw(&frames, config.image_hw, config.in_channels(), &mut pixels);
@@ -195,7 +212,7 @@ pub fn predict_collisions(
 ) -> (Vec<f32>, Vec<bool>) {
     let (mut probs, mut labels) = (Vec::new(), Vec::new());
     for chunk in starts.chunks(128) {
-        let items: Vec<(&Source, usize)> = chunk.iter().map(|&t| (src, t)).collect();
+        let items: Vec<(&Source, usize, usize)> = chunk.iter().map(|&t| (src, t, 1)).collect();
         let batch = perception_batch(config, &items, device);
         let p = values(sigmoid(model.forward(batch.images, batch.pose_changes)));
 
@@ -266,10 +283,16 @@ pub fn train_perception(
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let items: Vec<(&Source, usize)> = (0..o.batch_size)
+        let items: Vec<(&Source, usize, usize)> = (0..o.batch_size)
             .map(|_| {
                 let s = &sources[sampler.sample(&mut rng)];
-                (s, s.sample_train(o.collision_fraction, &mut rng))
+                let t = s.sample_train(o.collision_fraction, &mut rng);
+                let stride = if o.time_stretch > 1 && rng.random::<f32>() < o.stretch_fraction {
+                    rng.random_range(2..=o.time_stretch)
+                } else {
+                    1
+                };
+                (s, t, stride)
             })
             .collect();
         let batch = perception_batch(config, &items, &train_device);
@@ -480,9 +503,8 @@ pub fn train_dynamics(
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let picks: Vec<(usize, usize)> = (0..o.batch_size)
-            .map(|_| train[rand::RngExt::random_range(&mut rng, 0..train.len())])
-            .collect();
+        let picks: Vec<(usize, usize)> =
+            (0..o.batch_size).map(|_| train[rng.random_range(0..train.len())]).collect();
         let b = dynamics_batch(config, sources, &picks, &train_device);
         let pred = model.forward(b.state, b.actions);
         let loss = masked_pose_mse(pred, b.targets, b.mask, config.output_scale);
@@ -541,6 +563,8 @@ mod tests {
             final_val_windows: 300,
             env_ratios: None,
             collision_fraction: 0.5,
+            time_stretch: 1,
+            stretch_fraction: 0.0,
             init: None,
         }
     }

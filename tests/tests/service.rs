@@ -381,8 +381,29 @@ fn repo_copy() -> tempfile::TempDir {
 async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused() {
     let _serial = SERIAL.lock().await;
     let repo = repo_copy();
-    let s = start(ServerConfig { models: repo.path().to_path_buf(), ..cpu() }).await;
-    let c = client(&s.url()).await;
+    // Reload over gRPC needs the admin scope: a credentials file with one operator.
+    let tokens = repo.path().join("tokens.toml");
+    std::fs::write(
+        &tokens,
+        format!(
+            "[[identity]]\nname = \"ops\"\nscopes = [\"plan\", \"admin\"]\ntoken_sha256 = \"{}\"\n",
+            hint_server::service::auth::token_hash("ops-token")
+        ),
+    )
+    .unwrap();
+    let s =
+        start(ServerConfig { models: repo.path().to_path_buf(), tokens: Some(tokens), ..cpu() })
+            .await;
+    let c = Client::connect(
+        &s.url(),
+        ClientConfig {
+            timeout: Duration::from_secs(20),
+            token: Some("ops-token".into()),
+            ..ClientConfig::default()
+        },
+    )
+    .await
+    .expect("connects");
     let failures = Arc::new(AtomicUsize::new(0));
     let done = Arc::new(AtomicUsize::new(0));
     let mut load = Vec::new();

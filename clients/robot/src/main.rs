@@ -11,7 +11,7 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use hint_client::{Client, ClientConfig, image, pb};
+use hint_client::{Client, ClientConfig, TlsOptions, image, pb, read_token};
 use hint_sim::closed_loop::{
     Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
     run_episode_recorded,
@@ -24,9 +24,25 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 #[derive(Parser, Clone)]
 #[command(version)]
 struct Args {
-    /// Server URL.
-    #[arg(long, default_value = "http://127.0.0.1:50051")]
-    server: String,
+    /// Server URL (https:// with --ca for TLS); several replicas comma-separated or repeated:
+    /// plans go round-robin over the healthy ones and fail over when one stops.
+    #[arg(long, value_delimiter = ',', default_value = "http://127.0.0.1:50051")]
+    server: Vec<String>,
+    /// CA certificate (PEM) that signed the server's certificate (for https:// URLs).
+    #[arg(long)]
+    ca: Option<PathBuf>,
+    /// Client certificate (PEM) for mutual TLS.
+    #[arg(long, requires = "key", requires = "ca")]
+    cert: Option<PathBuf>,
+    /// Client key (PEM) for mutual TLS.
+    #[arg(long, requires = "cert")]
+    key: Option<PathBuf>,
+    /// Name to check the server's certificate against (default: the URL's host).
+    #[arg(long, requires = "ca")]
+    tls_domain: Option<String>,
+    /// File holding this robot's bearer token (`hint-server token --token-out`).
+    #[arg(long)]
+    token_file: Option<PathBuf>,
     /// Robot (when no --fleet is given).
     #[arg(long, default_value = "jackal")]
     robot: String,
@@ -233,10 +249,18 @@ fn main() -> anyhow::Result<()> {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     }
     let runtime = tokio::runtime::Runtime::new()?;
-    let config =
-        ClientConfig { timeout: Duration::from_millis(a.timeout_ms), ..ClientConfig::default() };
+    let config = ClientConfig {
+        timeout: Duration::from_millis(a.timeout_ms),
+        tls: a.ca.clone().map(|ca| TlsOptions {
+            ca,
+            identity: a.cert.clone().zip(a.key.clone()),
+            domain: a.tls_domain.clone(),
+        }),
+        token: a.token_file.as_deref().map(read_token).transpose()?,
+        ..ClientConfig::default()
+    };
     let mut client = runtime
-        .block_on(Client::connect(&a.server, config))
+        .block_on(Client::connect_many(&a.server, config))
         .with_context(|| "is hint-server running? start it with `hint-server`")?;
     let info = runtime.block_on(client.list_robots())?;
     let served: Vec<String> = info.robots.iter().map(|r| r.robot.clone()).collect();
@@ -254,7 +278,7 @@ fn main() -> anyhow::Result<()> {
         println!(
             "driving {} robot(s) through {} ({} backend), {} episode(s) each",
             fleet.len(),
-            a.server,
+            a.server.join(", "),
             info.backend,
             a.episodes
         );
@@ -339,7 +363,7 @@ fn main() -> anyhow::Result<()> {
         println!(
             "{}",
             serde_json::to_string_pretty(&FleetReport {
-                server: a.server.clone(),
+                server: a.server.join(","),
                 backend: info.backend.clone(),
                 robots: results.clone(),
             })?

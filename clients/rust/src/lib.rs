@@ -1,24 +1,48 @@
-//! `hint-client`: the thin client robots link. It connects to a `hint-server`, sends plan
-//! requests with a deadline, retries the ones that failed with UNAVAILABLE (server restarting,
-//! connection dropped) with exponential backoff, and opens a plan stream for high-rate control.
-//! It depends on the generated wire types only: no burn, no wgpu.
+//! `hint-client`: the thin client robots link. It connects to one `hint-server` or to several
+//! replicas, over TLS (mutual TLS with a client certificate) with a bearer token when given,
+//! sends plan requests with a deadline, and opens a plan stream for high-rate control. It
+//! depends on the generated wire types only: no burn, no wgpu.
+//!
+//! **Replicas.** With several URLs, requests go round-robin over the replicas that are healthy:
+//! each replica's gRPC health is watched (`grpc.health.v1.Health/Watch` on the planner service)
+//! on its own connection, so a replica that stops or dies drops out within moments and comes back
+//! when it serves again. A plan that fails with UNAVAILABLE (server stopping, connection lost, or the connection dropping under the request) is
+//! retried at once on the next replica, and with exponential backoff once every replica has
+//! failed, until the call's deadline. Plans are pure functions of the request, so retrying one
+//! is always safe. (tonic's `balance_channel` balances too, but it cannot say which replica
+//! failed a request, which retrying elsewhere needs.)
+//!
+//! **TLS.** An `https://` URL needs [`TlsOptions`] (the CA to trust); TLS options with an
+//! `http://` URL are refused, because tonic would quietly connect in plaintext.
 
-use std::time::Duration;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
-use tonic::transport::{Channel, Endpoint};
+use tonic::metadata::MetadataValue;
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::{Code, Request, Status, Streaming};
+use tonic_health::pb::health_check_response::ServingStatus;
+use tonic_health::pb::{HealthCheckRequest, health_client::HealthClient};
 
 use hint_proto::PlannerClient;
 pub use hint_proto::v1 as pb;
 
+/// The service name replicas report health for.
+const SERVICE: &str = "hint.planner.v1.Planner";
+
 /// What went wrong talking to the server.
 #[derive(Debug, thiserror::Error)]
 pub enum ClientError {
-    /// The address is not a valid URL.
+    /// The address is not a valid URL, or does not fit the TLS settings.
     #[error("bad server address '{0}': {1}")]
     Address(String, String),
+    /// A TLS or token setting is unusable (names the file).
+    #[error("{0}")]
+    Config(String),
     /// Could not connect.
     #[error("cannot connect to {0}: {1}")]
     Connect(String, tonic::transport::Error),
@@ -27,44 +51,200 @@ pub enum ClientError {
     Status(#[from] Status),
 }
 
-/// Retry and deadline settings.
+/// TLS settings: the CA that signed the server's certificate, and for mutual TLS the client's
+/// own certificate and key (PEM files).
+#[derive(Clone, Debug, Default)]
+pub struct TlsOptions {
+    /// CA certificate to trust.
+    pub ca: PathBuf,
+    /// Client certificate and key for mutual TLS.
+    pub identity: Option<(PathBuf, PathBuf)>,
+    /// Name to check the server's certificate against (default: the URL's host).
+    pub domain: Option<String>,
+}
+
+/// Retry, deadline and security settings.
 #[derive(Clone, Debug)]
 pub struct ClientConfig {
-    /// Deadline of each attempt (sent as `grpc-timeout`).
+    /// Deadline of a call, retries included (each attempt is sent the time left as
+    /// `grpc-timeout`).
     pub timeout: Duration,
-    /// Attempts in all for a request that fails with UNAVAILABLE.
+    /// Attempts in all for a request that fails with UNAVAILABLE (at least one per replica
+    /// and one more).
     pub attempts: u32,
-    /// Wait before the first retry; doubled each time.
+    /// Wait before retrying once every replica has failed; doubled each time.
     pub backoff: Duration,
+    /// TLS (required for `https://` URLs).
+    pub tls: Option<TlsOptions>,
+    /// Bearer token sent as `authorization` metadata.
+    pub token: Option<String>,
 }
 
 impl Default for ClientConfig {
     fn default() -> Self {
-        Self { timeout: Duration::from_secs(1), attempts: 4, backoff: Duration::from_millis(50) }
+        Self {
+            timeout: Duration::from_secs(1),
+            attempts: 4,
+            backoff: Duration::from_millis(50),
+            tls: None,
+            token: None,
+        }
     }
 }
 
-/// A connection to a `hint-server`.
-#[derive(Clone, Debug)]
+struct Replica {
+    url: String,
+    planner: PlannerClient<Channel>,
+    healthy: Arc<AtomicBool>,
+}
+
+/// Aborts the health watches when the last clone of a client goes.
+struct Watches(Vec<tokio::task::JoinHandle<()>>);
+
+impl Drop for Watches {
+    fn drop(&mut self) {
+        for w in &self.0 {
+            w.abort();
+        }
+    }
+}
+
+/// A connection to one `hint-server` or to several replicas.
+#[derive(Clone)]
 pub struct Client {
-    inner: PlannerClient<Channel>,
+    replicas: Arc<Vec<Replica>>,
+    next: Arc<AtomicUsize>,
+    token: Option<MetadataValue<tonic::metadata::Ascii>>,
     config: ClientConfig,
+    _watches: Arc<Watches>,
+}
+
+impl std::fmt::Debug for Client {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let urls: Vec<&str> = self.replicas.iter().map(|r| r.url.as_str()).collect();
+        f.debug_struct("Client").field("replicas", &urls).finish_non_exhaustive()
+    }
+}
+
+fn read(what: &str, path: &std::path::Path) -> Result<Vec<u8>, ClientError> {
+    std::fs::read(path).map_err(|e| ClientError::Config(format!("{what} {}: {e}", path.display())))
+}
+
+fn endpoint(url: &str, config: &ClientConfig) -> Result<Endpoint, ClientError> {
+    let bad = |m: &str| ClientError::Address(url.into(), m.into());
+    let https = url.starts_with("https://");
+    if !https && !url.starts_with("http://") {
+        return Err(bad("use http://HOST:PORT or https://HOST:PORT"));
+    }
+    let mut e = Endpoint::from_shared(url.to_string()).map_err(|e| bad(&e.to_string()))?;
+    match (&config.tls, https) {
+        (Some(_), false) => {
+            return Err(bad(
+                "TLS settings were given but the URL is http://, which would connect in \
+                 plaintext; use https://",
+            ));
+        }
+        (None, true) => {
+            return Err(bad("an https:// URL needs the CA to trust (--ca)"));
+        }
+        (Some(t), true) => {
+            let mut tls =
+                ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read("--ca", &t.ca)?));
+            if let Some((cert, key)) = &t.identity {
+                tls = tls.identity(Identity::from_pem(read("--cert", cert)?, read("--key", key)?));
+            }
+            if let Some(d) = &t.domain {
+                tls = tls.domain_name(d.clone());
+            }
+            e = e
+                .tls_config(tls)
+                .map_err(|e| ClientError::Config(format!("TLS for {url}: {e}")))?;
+        }
+        (None, false) => {}
+    }
+    Ok(e.connect_timeout(Duration::from_secs(5)).tcp_nodelay(true))
+}
+
+/// Watches one replica's health on its channel until aborted; `healthy` follows it.
+async fn watch(channel: Channel, healthy: Arc<AtomicBool>) {
+    loop {
+        let mut health = HealthClient::new(channel.clone());
+        let req = HealthCheckRequest { service: SERVICE.into() };
+        if let Ok(stream) = health.watch(req).await {
+            let mut stream = stream.into_inner();
+            while let Ok(Some(m)) = stream.message().await {
+                healthy.store(m.status == ServingStatus::Serving as i32, Ordering::Relaxed);
+            }
+        }
+        healthy.store(false, Ordering::Relaxed);
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+}
+
+/// UNAVAILABLE, or the connection failing under a request already sent (tonic reports that
+/// as UNKNOWN "transport error"): the replica went away, so another may answer.
+fn retryable(s: &Status) -> bool {
+    s.code() == Code::Unavailable
+        || (s.code() == Code::Unknown && s.message().starts_with("transport error"))
 }
 
 impl Client {
-    /// Connects to `url` (e.g. `http://127.0.0.1:50051`).
+    /// Connects to `url` (e.g. `https://robots.example:50051`, or `http://127.0.0.1:50051`
+    /// for a plaintext server).
     ///
     /// # Errors
-    /// [`ClientError::Address`] or [`ClientError::Connect`].
+    /// [`ClientError::Address`], [`ClientError::Config`] or [`ClientError::Connect`].
     pub async fn connect(url: &str, config: ClientConfig) -> Result<Self, ClientError> {
-        let endpoint = Endpoint::from_shared(url.to_string())
-            .map_err(|e| ClientError::Address(url.into(), e.to_string()))?;
-        let channel = endpoint
-            .connect_timeout(Duration::from_secs(5))
-            .connect()
-            .await
-            .map_err(|e| ClientError::Connect(url.into(), e))?;
-        Ok(Self { inner: PlannerClient::new(channel).max_decoding_message_size(16 << 20), config })
+        Self::connect_many(&[url.to_string()], config).await
+    }
+
+    /// Connects to every replica of `urls`. One URL: the connection must succeed now. Several:
+    /// at least one must; the others join when they come up.
+    ///
+    /// # Errors
+    /// As [`Client::connect`]; [`ClientError::Connect`] of the first URL when none connects.
+    pub async fn connect_many(urls: &[String], config: ClientConfig) -> Result<Self, ClientError> {
+        if urls.is_empty() {
+            return Err(ClientError::Address(String::new(), "no server URL given".into()));
+        }
+        let token = match &config.token {
+            Some(t) => Some(format!("Bearer {}", t.trim()).parse().map_err(|_| {
+                ClientError::Config("the token holds characters a header cannot carry".into())
+            })?),
+            None => None,
+        };
+        let mut replicas = Vec::new();
+        let mut watches = Vec::new();
+        let mut first_error = None;
+        for url in urls {
+            let e = endpoint(url, &config)?;
+            let (channel, up) = match e.connect().await {
+                Ok(c) => (c, true),
+                Err(err) if urls.len() == 1 => return Err(ClientError::Connect(url.clone(), err)),
+                Err(err) => {
+                    first_error.get_or_insert(ClientError::Connect(url.clone(), err));
+                    (e.connect_lazy(), false)
+                }
+            };
+            let healthy = Arc::new(AtomicBool::new(up));
+            if urls.len() > 1 {
+                watches.push(tokio::spawn(watch(channel.clone(), healthy.clone())));
+            }
+            let planner = PlannerClient::new(channel).max_decoding_message_size(16 << 20);
+            replicas.push(Replica { url: url.clone(), planner, healthy });
+        }
+        if !replicas.iter().any(|r| r.healthy.load(Ordering::Relaxed))
+            && let Some(e) = first_error
+        {
+            return Err(e);
+        }
+        Ok(Self {
+            replicas: Arc::new(replicas),
+            next: Arc::new(AtomicUsize::new(0)),
+            token,
+            config,
+            _watches: Arc::new(Watches(watches)),
+        })
     }
 
     /// The settings.
@@ -72,24 +252,68 @@ impl Client {
         &self.config
     }
 
-    /// One plan, with the configured deadline, retried on UNAVAILABLE.
+    /// How many replicas are healthy now (as their health watches last said).
+    pub fn healthy_replicas(&self) -> usize {
+        self.replicas.iter().filter(|r| r.healthy.load(Ordering::Relaxed)).count()
+    }
+
+    /// The next replica to try: round-robin over the healthy ones, over all when none is.
+    fn pick(&self) -> usize {
+        let n = self.replicas.len();
+        let start = self.next.fetch_add(1, Ordering::Relaxed);
+        (0..n)
+            .map(|k| (start + k) % n)
+            .find(|&i| self.replicas[i].healthy.load(Ordering::Relaxed))
+            .unwrap_or(start % n)
+    }
+
+    fn request<T>(&self, msg: T, timeout: Duration) -> Request<T> {
+        let mut req = Request::new(msg);
+        req.set_timeout(timeout);
+        if let Some(t) = &self.token {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        req
+    }
+
+    /// One plan within the configured deadline, retried on UNAVAILABLE (on another replica
+    /// first).
     ///
     /// # Errors
-    /// [`ClientError::Status`] with the server's status (after the last attempt for UNAVAILABLE).
+    /// [`ClientError::Status`] with the server's status (the last one for UNAVAILABLE).
     pub async fn plan(
         &mut self,
         request: pb::PlanRequest,
     ) -> Result<pb::PlanResponse, ClientError> {
+        let start = Instant::now();
+        let n = self.replicas.len();
+        let attempts = self.config.attempts.max(n as u32 + 1);
         let mut wait = self.config.backoff;
+        let mut failed_in_row = 0;
         let mut attempt = 1;
         loop {
-            let mut req = Request::new(request.clone());
-            req.set_timeout(self.config.timeout);
-            match self.inner.plan(req).await {
+            let left = self.config.timeout.saturating_sub(start.elapsed());
+            let i = self.pick();
+            let replica = &self.replicas[i];
+            let reply = replica.planner.clone().plan(self.request(request.clone(), left)).await;
+            match reply {
                 Ok(r) => return Ok(r.into_inner()),
-                Err(s) if s.code() == Code::Unavailable && attempt < self.config.attempts => {
-                    tokio::time::sleep(wait).await;
-                    wait *= 2;
+                Err(s) if retryable(&s) && attempt < attempts => {
+                    if n > 1 {
+                        replica.healthy.store(false, Ordering::Relaxed);
+                    }
+                    failed_in_row += 1;
+                    if failed_in_row >= n {
+                        // Every replica failed in turn: back off before the next round.
+                        if start.elapsed() + wait >= self.config.timeout {
+                            return Err(s.into());
+                        }
+                        tokio::time::sleep(wait).await;
+                        wait *= 2;
+                        failed_in_row = 0;
+                    } else if start.elapsed() >= self.config.timeout {
+                        return Err(s.into());
+                    }
                     attempt += 1;
                 }
                 Err(s) => return Err(s.into()),
@@ -102,21 +326,25 @@ impl Client {
     /// # Errors
     /// The server's status.
     pub async fn list_robots(&mut self) -> Result<pb::ListRobotsResponse, ClientError> {
-        let mut req = Request::new(pb::ListRobotsRequest {});
-        req.set_timeout(self.config.timeout);
-        Ok(self.inner.list_robots(req).await?.into_inner())
+        let i = self.pick();
+        let req = self.request(pb::ListRobotsRequest {}, self.config.timeout);
+        Ok(self.replicas[i].planner.clone().list_robots(req).await?.into_inner())
     }
 
-    /// Asks the server to reload its model repository.
+    /// Asks the server (the first replica) to reload its model repository and credentials;
+    /// needs a token with the `admin` scope.
     ///
     /// # Errors
-    /// FAILED_PRECONDITION with the reason when the new repository is broken.
+    /// FAILED_PRECONDITION with the reason when the new repository is broken; UNAUTHENTICATED
+    /// or PERMISSION_DENIED without an admin token.
     pub async fn reload(&mut self) -> Result<pb::ReloadResponse, ClientError> {
-        Ok(self.inner.reload(pb::ReloadRequest {}).await?.into_inner())
+        let req =
+            self.request(pb::ReloadRequest {}, self.config.timeout.max(Duration::from_secs(60)));
+        Ok(self.replicas[0].planner.clone().reload(req).await?.into_inner())
     }
 
-    /// Opens a plan stream: send requests on the returned sender, read one response per request,
-    /// in order, from the returned stream.
+    /// Opens a plan stream on one replica: send requests on the returned sender, read one
+    /// response per request, in order, from the returned stream.
     ///
     /// # Errors
     /// The server's status when the stream cannot be opened.
@@ -124,9 +352,28 @@ impl Client {
         &mut self,
     ) -> Result<(mpsc::Sender<pb::PlanRequest>, Streaming<pb::PlanResponse>), ClientError> {
         let (tx, rx) = mpsc::channel(4);
-        let responses = self.inner.plan_stream(ReceiverStream::new(rx)).await?.into_inner();
+        let mut req = Request::new(ReceiverStream::new(rx));
+        if let Some(t) = &self.token {
+            req.metadata_mut().insert("authorization", t.clone());
+        }
+        let i = self.pick();
+        let responses = self.replicas[i].planner.clone().plan_stream(req).await?.into_inner();
         Ok((tx, responses))
     }
+}
+
+/// Reads a token file (one line; surrounding white space ignored).
+///
+/// # Errors
+/// [`ClientError::Config`] naming the file.
+pub fn read_token(path: &std::path::Path) -> Result<String, ClientError> {
+    let t = std::fs::read_to_string(path)
+        .map_err(|e| ClientError::Config(format!("--token-file {}: {e}", path.display())))?;
+    let t = t.trim().to_string();
+    if t.is_empty() {
+        return Err(ClientError::Config(format!("--token-file {}: empty", path.display())));
+    }
+    Ok(t)
 }
 
 /// An image message for `data` (`[54][96][3]` bytes).

@@ -100,6 +100,15 @@ enum Command {
         /// Stack the previous frame with the current one (6 channels).
         #[arg(long)]
         stack_previous: bool,
+        /// Time-stretch augmentation: resample a fraction of the windows' paths at a stride of
+        /// up to S steps (the same path driven up to S times as fast, with the collisions the
+        /// robot had on it), so the model learns collisions farther along the horizon than
+        /// the data's robots drive in H steps. 1: off.
+        #[arg(long, default_value_t = 1, value_name = "S")]
+        time_stretch: usize,
+        /// Fraction of the windows resampled when --time-stretch is above 1.
+        #[arg(long, default_value_t = 0.5)]
+        stretch_fraction: f32,
         #[command(flatten)]
         common: Common,
     },
@@ -162,9 +171,22 @@ fn main() {
 
 fn run(cli: Cli) -> Result<()> {
     match cli.command {
-        Command::Perception { data, env_ratio, collision_fraction, stack_previous, common } => {
-            perception(&data, env_ratio, collision_fraction, stack_previous, &common)
-        }
+        Command::Perception {
+            data,
+            env_ratio,
+            collision_fraction,
+            stack_previous,
+            time_stretch,
+            stretch_fraction,
+            common,
+        } => perception(
+            &data,
+            env_ratio,
+            collision_fraction,
+            (time_stretch, stretch_fraction),
+            stack_previous,
+            &common,
+        ),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
         Command::Eval { model, data, holdout, max_windows, device, json } => {
@@ -231,6 +253,8 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         final_val_windows: 20_000,
         env_ratios: None,
         collision_fraction: 0.5,
+        time_stretch: 1,
+        stretch_fraction: 0.0,
         init: None,
     }
 }
@@ -248,6 +272,8 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         device: c.device.describe(),
         env_ratios: o.env_ratios.clone().unwrap_or_default(),
         collision_fraction: o.collision_fraction,
+        time_stretch: o.time_stretch,
+        stretch_fraction: o.stretch_fraction,
     }
 }
 
@@ -255,6 +281,7 @@ fn perception(
     data: &[PathBuf],
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
+    (time_stretch, stretch_fraction): (usize, f32),
     stack: bool,
     c: &Common,
 ) -> Result<()> {
@@ -263,6 +290,12 @@ fn perception(
     }
     if !(0.0..=1.0).contains(&collision_fraction) {
         bail!("--collision-fraction must be in [0, 1], got {collision_fraction}");
+    }
+    if time_stretch == 0 {
+        bail!("--time-stretch must be at least 1 (1: off)");
+    }
+    if !(0.0..=1.0).contains(&stretch_fraction) {
+        bail!("--stretch-fraction must be in [0, 1], got {stretch_fraction}");
     }
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
@@ -326,6 +359,8 @@ fn perception(
     };
     o.env_ratios = env_ratio;
     o.collision_fraction = collision_fraction;
+    o.time_stretch = time_stretch;
+    o.stretch_fraction = if time_stretch > 1 { stretch_fraction } else { 0.0 };
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;

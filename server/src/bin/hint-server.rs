@@ -1,20 +1,74 @@
 //! `hint-server`: serves plans for a fleet of robots over gRPC (`hint.planner.v1.Planner`), with
-//! gRPC health and reflection, and Prometheus metrics on `--metrics`.
+//! gRPC health and reflection, Prometheus metrics on `--metrics`, TLS and bearer tokens;
+//! `hint-server certs` and `hint-server token` make the files a secure deployment needs.
 
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use clap::Parser;
-use hint_server::service::{DeviceChoice, Server, ServerConfig};
+use clap::{Parser, Subcommand};
+use hint_server::service::auth::token_hash;
+use hint_server::service::{DeviceChoice, Listeners, Server, ServerConfig, TlsFiles};
 use tokio::net::TcpListener;
 
 /// The HInt planning server: one stateless process holding the shared perception model and every
-/// robot's dynamics model. SIGHUP reloads the model repository; SIGTERM or ctrl-c stops accepting,
-/// finishes admitted requests and exits.
+/// robot's dynamics model. SIGHUP reloads the model repository and the credentials file; SIGTERM
+/// or ctrl-c stops accepting, finishes admitted requests and exits.
+///
+/// It serves TLS (`--tls-cert`, `--tls-key`; mutual TLS with `--client-ca`) or, only when asked
+/// with `--insecure`, plaintext. `--tokens` turns on bearer-token credentials with the scopes
+/// `plan` and `admin`. A secure start on one machine:
+///
+///   hint-server certs --out certs && hint-server token --name robot-1 --tokens tokens.toml
+///   hint-server --tls-cert certs/server.pem --tls-key certs/server-key.pem --tokens tokens.toml
 #[derive(Parser)]
-#[command(version)]
+#[command(version, args_conflicts_with_subcommands = true)]
+struct Cli {
+    #[command(subcommand)]
+    command: Option<Command>,
+    #[command(flatten)]
+    serve: Args,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Make a private CA, a server certificate and client certificates for local use (PEM files
+    /// in OUT: ca.pem, server.pem, server-key.pem, client-NAME.pem, client-NAME-key.pem).
+    Certs {
+        /// Folder to write into.
+        #[arg(long)]
+        out: PathBuf,
+        /// Names and addresses the server certificate is valid for.
+        #[arg(long = "host", default_values = ["localhost", "127.0.0.1", "::1"])]
+        hosts: Vec<String>,
+        /// A client certificate for mutual TLS per name (repeatable).
+        #[arg(long = "client")]
+        clients: Vec<String>,
+        /// Replace certificates already in OUT.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Make a new random bearer token for an identity and add its hashed entry to a credentials
+    /// file (created if missing); prints the token once (store it on the robot, e.g. in a file
+    /// given to `hint-robot --token-file`).
+    Token {
+        /// Identity the token stands for (shown in logs and metrics; fairness counts by it).
+        #[arg(long)]
+        name: String,
+        /// Scopes: plan (Plan, PlanStream, ListRobots), admin (Reload).
+        #[arg(long, value_delimiter = ',', default_value = "plan")]
+        scopes: Vec<String>,
+        /// Credentials file to add the entry to.
+        #[arg(long)]
+        tokens: PathBuf,
+        /// Also write the token itself to this file (mode 600).
+        #[arg(long)]
+        token_out: Option<PathBuf>,
+    },
+}
+
+#[derive(clap::Args)]
 struct Args {
     /// Model repository (perception/ and dynamics/<robot>/); default: the shipped one.
     #[arg(long)]
@@ -49,6 +103,89 @@ struct Args {
     /// Largest message, bytes.
     #[arg(long, default_value_t = 1 << 20)]
     max_message_bytes: usize,
+    /// Most requests one identity (token, or connection without tokens) may hold in the queue;
+    /// beyond that its requests get RESOURCE_EXHAUSTED while other robots go on.
+    #[arg(long, default_value_t = 8)]
+    max_queued_per_identity: usize,
+    /// Server certificate chain (PEM) for TLS.
+    #[arg(long, requires = "tls_key")]
+    tls_cert: Option<PathBuf>,
+    /// Server private key (PEM) for TLS.
+    #[arg(long, requires = "tls_cert")]
+    tls_key: Option<PathBuf>,
+    /// CA (PEM) whose client certificates are required: mutual TLS.
+    #[arg(long, requires = "tls_cert")]
+    client_ca: Option<PathBuf>,
+    /// Serve plaintext (no TLS): only on a network you trust; logged as a warning.
+    #[arg(long, conflicts_with = "tls_cert")]
+    insecure: bool,
+    /// Credentials file (TOML; `hint-server token` writes entries): turns on bearer tokens with
+    /// scopes. Without it planning is open to anyone and Reload over gRPC is refused.
+    #[arg(long)]
+    tokens: Option<PathBuf>,
+    /// Plaintext port serving gRPC health only (Kubernetes' gRPC probe cannot do TLS).
+    #[arg(long)]
+    health_listen: Option<SocketAddr>,
+}
+
+fn random_token() -> anyhow::Result<String> {
+    use std::io::Read;
+    let mut bytes = [0u8; 32];
+    std::fs::File::open("/dev/urandom")
+        .and_then(|mut f| f.read_exact(&mut bytes))
+        .context("reading /dev/urandom")?;
+    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+}
+
+fn add_token(
+    name: &str,
+    scopes: &[String],
+    tokens: &std::path::Path,
+    token_out: Option<&std::path::Path>,
+) -> anyhow::Result<()> {
+    for s in scopes {
+        if s != "plan" && s != "admin" {
+            anyhow::bail!("--scopes: unknown scope '{s}' (valid: plan, admin)");
+        }
+    }
+    if name.is_empty() || name.contains(['"', '\\', '\n']) {
+        anyhow::bail!("--name must be non-empty, without quotes, backslashes or newlines");
+    }
+    let token = random_token()?;
+    let mut text = match std::fs::read_to_string(tokens) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+            "# hint-server credentials: one [[identity]] per robot or operator (hashed tokens).\n"
+                .to_string()
+        }
+        Err(e) => return Err(e).with_context(|| format!("reading {}", tokens.display())),
+    };
+    if !text.ends_with('\n') {
+        text.push('\n');
+    }
+    let scope_list: Vec<String> = scopes.iter().map(|s| format!("\"{s}\"")).collect();
+    text.push_str(&format!(
+        "\n[[identity]]\nname = \"{name}\"\nscopes = [{}]\ntoken_sha256 = \"{}\"\n",
+        scope_list.join(", "),
+        token_hash(&token)
+    ));
+    // Written beside and renamed, so a crash never leaves half a file; and checked before.
+    let tmp = tokens.with_extension("toml.tmp");
+    std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;
+    if let Err(e) = hint_server::service::auth::Credentials::load(&tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        anyhow::bail!("the credentials file would not load after adding the entry: {e}");
+    }
+    std::fs::rename(&tmp, tokens).with_context(|| format!("writing {}", tokens.display()))?;
+    if let Some(out) = token_out {
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::write(out, format!("{token}\n"))
+            .with_context(|| format!("writing {}", out.display()))?;
+        std::fs::set_permissions(out, std::fs::Permissions::from_mode(0o600))?;
+    }
+    eprintln!("added identity '{name}' ({}) to {}", scopes.join(", "), tokens.display());
+    println!("{token}");
+    Ok(())
 }
 
 #[tokio::main]
@@ -59,7 +196,38 @@ async fn main() -> anyhow::Result<()> {
         )
         .with_writer(std::io::stderr)
         .init();
-    let a = Args::parse();
+    let cli = Cli::parse();
+    match cli.command {
+        Some(Command::Certs { out, hosts, clients, force }) => {
+            let f = hint_server::certs::make(&out, &hosts, &clients, force)
+                .map_err(anyhow::Error::msg)?;
+            println!("CA (give to clients): {}", f.ca.display());
+            println!(
+                "server: --tls-cert {} --tls-key {} (valid for {})",
+                f.server_cert.display(),
+                f.server_key.display(),
+                hosts.join(", ")
+            );
+            for (name, c, k) in &f.clients {
+                println!("client {name}: --cert {} --key {}", c.display(), k.display());
+            }
+            if !f.clients.is_empty() {
+                println!("mutual TLS: add --client-ca {} to the server", f.ca.display());
+            }
+            return Ok(());
+        }
+        Some(Command::Token { name, scopes, tokens, token_out }) => {
+            return add_token(&name, &scopes, &tokens, token_out.as_deref());
+        }
+        None => {}
+    }
+    let a = cli.serve;
+    if a.tls_cert.is_none() && !a.insecure {
+        anyhow::bail!(
+            "no TLS: give --tls-cert and --tls-key (`hint-server certs --out DIR` makes a set for \
+             local use), or --insecure to serve plaintext on a network you trust"
+        );
+    }
     if !(a.max_queue_delay_ms.is_finite() && a.max_queue_delay_ms >= 0.0) {
         anyhow::bail!("--max-queue-delay-ms must be a non-negative number");
     }
@@ -72,6 +240,13 @@ async fn main() -> anyhow::Result<()> {
         max_queue: a.max_queue,
         max_samples: a.max_samples,
         max_message_bytes: a.max_message_bytes,
+        max_queued_per_identity: a.max_queued_per_identity,
+        tls: a.tls_cert.zip(a.tls_key).map(|(cert, key)| TlsFiles {
+            cert,
+            key,
+            client_ca: a.client_ca,
+        }),
+        tokens: a.tokens,
         ..ServerConfig::default()
     };
     let server = Server::new(config.clone())?;
@@ -83,11 +258,30 @@ async fn main() -> anyhow::Result<()> {
         ),
         None => None,
     };
+    let health = match a.health_listen {
+        Some(addr) => Some(
+            TcpListener::bind(addr)
+                .await
+                .with_context(|| format!("binding --health-listen {addr}"))?,
+        ),
+        None => None,
+    };
     println!(
-        "hint-server listening on {} (models {})",
+        "hint-server listening on {} ({}, models {})",
         listener.local_addr()?,
+        match (&config.tls, &config.tokens) {
+            (Some(t), Some(_)) if t.client_ca.is_some() => "mutual TLS, tokens",
+            (Some(t), None) if t.client_ca.is_some() => "mutual TLS",
+            (Some(_), Some(_)) => "TLS, tokens",
+            (Some(_), None) => "TLS",
+            (None, Some(_)) => "PLAINTEXT, tokens",
+            (None, None) => "PLAINTEXT",
+        },
         config.models.display()
     );
+    if let Some(h) = &health {
+        println!("health (plaintext, health only) on {}", h.local_addr()?);
+    }
     if let Some(m) = &metrics {
         println!("metrics on http://{}/metrics", m.local_addr()?);
     }
@@ -112,7 +306,7 @@ async fn main() -> anyhow::Result<()> {
             _ = term.recv() => {},
         }
     };
-    server.run(listener, metrics, shutdown).await?;
+    server.run_with(Listeners { grpc: listener, metrics, health }, shutdown).await?;
     println!("hint-server stopped");
     Ok(())
 }

@@ -27,6 +27,26 @@ pub struct ServerConfig {
     pub max_iterations: usize,
     /// Largest request or response message, bytes.
     pub max_message_bytes: usize,
+    /// Serve TLS with these files; `None` serves plaintext (the binary asks for `--insecure`).
+    pub tls: Option<TlsFiles>,
+    /// Credentials file ([`crate::service::auth`]); `None`: planning open to anyone, Reload
+    /// over gRPC refused. Re-read on every reload.
+    pub tokens: Option<PathBuf>,
+    /// Most requests one identity may hold in the queue (admitted, not yet answered); more
+    /// are refused with RESOURCE_EXHAUSTED while other identities go on.
+    pub max_queued_per_identity: usize,
+}
+
+/// PEM files of the server's TLS identity.
+#[derive(Clone, Debug)]
+pub struct TlsFiles {
+    /// Certificate chain.
+    pub cert: PathBuf,
+    /// Private key.
+    pub key: PathBuf,
+    /// CA whose certificates clients must present (mutual TLS); `None`: no client
+    /// certificates asked for.
+    pub client_ca: Option<PathBuf>,
 }
 
 impl Default for ServerConfig {
@@ -41,6 +61,9 @@ impl Default for ServerConfig {
             max_samples: 16_384,
             max_iterations: 8,
             max_message_bytes: 1 << 20,
+            tls: None,
+            tokens: None,
+            max_queued_per_identity: 8,
         }
     }
 }

@@ -1,5 +1,5 @@
 //! Prometheus metrics: latency histograms (queue, compute, total) by robot, batch sizes,
-//! rejections by reason and evaluator fallbacks. Recorded with the `metrics` crate; rendered by
+//! rejections by reason, requests by identity and status code, and evaluator fallbacks. Recorded with the `metrics` crate; rendered by
 //! the exporter's handle on `GET /metrics` of the metrics listener.
 
 use std::sync::OnceLock;
@@ -38,7 +38,18 @@ pub fn batch_size(n: usize) {
     metrics::histogram!("hint_batch_size").record(n as f64);
 }
 
-/// Counts a refused request (`overload`, `deadline`, `invalid`, `not_found`).
+/// Counts a refused request (`overload`, `identity_overload`, `deadline`, `invalid`,
+/// `not_found`, `unauthenticated`, `permission_denied`).
 pub fn rejected(reason: &'static str) {
     metrics::counter!("hint_rejections_total", "reason" => reason).increment(1);
+}
+
+/// Counts one planning request of `identity` by its answer's status code.
+pub fn request(identity: &str, code: tonic::Code) {
+    metrics::counter!(
+        "hint_requests_total",
+        "identity" => identity.to_string(),
+        "code" => format!("{code:?}")
+    )
+    .increment(1);
 }

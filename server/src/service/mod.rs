@@ -8,6 +8,7 @@
 //! when its `grpc-timeout` is shorter than a batch takes (DEADLINE_EXCEEDED), and otherwise
 //! queues it for the [`batcher`], which answers through a oneshot channel.
 
+pub mod auth;
 pub mod batcher;
 pub mod config;
 pub mod convert;
@@ -30,7 +31,9 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status, Streaming};
 
-pub use config::{DeviceChoice, ServerConfig};
+pub use config::{DeviceChoice, ServerConfig, TlsFiles};
+
+use auth::{Credentials, Identity, QueueShares, Scope};
 
 use batcher::{BatchStats, Job};
 use hint_engine::eval::Evaluator;
@@ -73,6 +76,45 @@ impl From<LoadError> for ServerError {
     }
 }
 
+fn load_credentials(config: &ServerConfig) -> Result<Credentials, ServerError> {
+    match &config.tokens {
+        Some(p) => Credentials::load(p).map_err(ServerError::Config),
+        None => Ok(Credentials::open()),
+    }
+}
+
+fn read_pem(what: &str, path: &std::path::Path) -> Result<Vec<u8>, ServerError> {
+    let pem = std::fs::read(path)
+        .map_err(|e| ServerError::Config(format!("{what} {}: {e}", path.display())))?;
+    if !pem.windows(11).any(|w| w == b"-----BEGIN ") {
+        return Err(ServerError::Config(format!("{what} {}: not a PEM file", path.display())));
+    }
+    Ok(pem)
+}
+
+fn server_tls(
+    config: &ServerConfig,
+) -> Result<Option<tonic::transport::ServerTlsConfig>, ServerError> {
+    use tonic::transport::{Certificate, Identity as TlsIdentity, ServerTlsConfig};
+    let Some(files) = &config.tls else { return Ok(None) };
+    let cert = read_pem("--tls-cert", &files.cert)?;
+    let key = read_pem("--tls-key", &files.key)?;
+    let mut tls = ServerTlsConfig::new().identity(TlsIdentity::from_pem(cert, key));
+    if let Some(ca) = &files.client_ca {
+        tls = tls.client_ca_root(Certificate::from_pem(read_pem("--client-ca", ca)?));
+    }
+    // Building it once here turns a certificate that does not match its key into a start-up
+    // error naming the files, not a failure on the first connection.
+    tonic::transport::Server::builder().tls_config(tls.clone()).map_err(|e| {
+        ServerError::Config(format!(
+            "TLS with --tls-cert {} and --tls-key {}: {e}",
+            files.cert.display(),
+            files.key.display()
+        ))
+    })?;
+    Ok(Some(tls))
+}
+
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
     let evaluator = device.evaluator(models.perception.clone());
@@ -83,6 +125,7 @@ fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
 pub struct Server {
     config: ServerConfig,
     shared: Arc<Shared>,
+    tls: Option<tonic::transport::ServerTlsConfig>,
     rx: Mutex<Option<std::sync::mpsc::Receiver<Job>>>,
 }
 
@@ -91,6 +134,8 @@ struct Shared {
     config: ServerConfig,
     device: Device,
     served: Arc<ArcSwap<Served>>,
+    credentials: ArcSwap<Credentials>,
+    shares: Arc<QueueShares>,
     queue: Mutex<Option<SyncSender<Job>>>,
     stats: Arc<BatchStats>,
     reload_lock: tokio::sync::Mutex<()>,
@@ -134,11 +179,15 @@ impl Shared {
         let _one_at_a_time = self.reload_lock.lock().await;
         let config = self.config.clone();
         let device = self.device.clone();
-        let served = tokio::task::spawn_blocking(move || load(&config, &device))
-            .await
-            .map_err(|e| ServerError::Config(format!("reload task failed: {e}")))?;
+        let served = tokio::task::spawn_blocking(move || {
+            let credentials = load_credentials(&config)?;
+            Ok::<_, ServerError>((load(&config, &device)?, credentials))
+        })
+        .await
+        .map_err(|e| ServerError::Config(format!("reload task failed: {e}")))?;
         match served {
-            Ok(s) => {
+            Ok((s, credentials)) => {
+                self.credentials.store(Arc::new(credentials));
                 let reply = pb::ReloadResponse {
                     perception_version: s.models.perception_manifest.version.clone(),
                     robots: s.models.robots.keys().cloned().collect(),
@@ -154,9 +203,38 @@ impl Shared {
         }
     }
 
-    /// Validates, admits and waits for one request.
+    /// Checks a request's credentials against `scope`.
+    fn authorize<T>(&self, request: &Request<T>, scope: Scope) -> Result<Identity, Status> {
+        self.credentials
+            .load()
+            .authorize(request.metadata(), scope, request.remote_addr())
+            .inspect_err(|s| {
+                metrics::rejected(if s.code() == tonic::Code::Unauthenticated {
+                    "unauthenticated"
+                } else {
+                    "permission_denied"
+                });
+            })
+    }
+
+    /// Validates, admits and waits for one request of `identity`.
     async fn plan(
         &self,
+        identity: &Identity,
+        req: pb::PlanRequest,
+        timeout: Option<Duration>,
+    ) -> Result<pb::PlanResponse, Status> {
+        let reply = self.plan_inner(identity, req, timeout).await;
+        metrics::request(
+            &identity.name,
+            reply.as_ref().map_or_else(Status::code, |_| tonic::Code::Ok),
+        );
+        reply
+    }
+
+    async fn plan_inner(
+        &self,
+        identity: &Identity,
         req: pb::PlanRequest,
         timeout: Option<Duration>,
     ) -> Result<pb::PlanResponse, Status> {
@@ -185,6 +263,16 @@ impl Shared {
                 )));
             }
         }
+        // This identity's share of the queue, held until the answer (or the caller) is gone.
+        let max_own = self.config.max_queued_per_identity;
+        let Some(_share) = self.shares.try_take(&identity.key, max_own) else {
+            metrics::rejected("identity_overload");
+            return Err(Status::resource_exhausted(format!(
+                "'{}' already has {max_own} requests waiting (--max-queued-per-identity); \
+                 wait for their answers",
+                identity.name
+            )));
+        };
         let (tx, rx) = oneshot::channel();
         let job = Job { request, deadline, admitted, reply: tx };
         {
@@ -224,27 +312,34 @@ impl Server {
     pub fn new(config: ServerConfig) -> Result<Self, ServerError> {
         if config.max_batch == 0
             || config.max_queue == 0
+            || config.max_queued_per_identity == 0
             || config.max_samples == 0
             || config.max_iterations == 0
         {
             return Err(ServerError::Config(
-                "max_batch, max_queue, max_samples and max_iterations must be at least 1".into(),
+                "max_batch, max_queue, max_queued_per_identity, max_samples and max_iterations \
+                 must be at least 1"
+                    .into(),
             ));
         }
         let device = Device::open(config.device).map_err(ServerError::Config)?;
         tracing::info!(evaluator = %device.reason, "device chosen");
         let served = load(&config, &device)?;
+        let credentials = load_credentials(&config)?;
+        let tls = server_tls(&config)?;
         metrics::handle();
         let (tx, rx) = sync_channel(config.max_queue);
         let shared = Arc::new(Shared {
             config: config.clone(),
             device,
             served: Arc::new(ArcSwap::from_pointee(served)),
+            credentials: ArcSwap::from_pointee(credentials),
+            shares: Arc::new(QueueShares::default()),
             queue: Mutex::new(Some(tx)),
             stats: Arc::new(BatchStats::default()),
             reload_lock: tokio::sync::Mutex::new(()),
         });
-        Ok(Self { config, shared, rx: Mutex::new(Some(rx)) })
+        Ok(Self { config, shared, tls, rx: Mutex::new(Some(rx)) })
     }
 
     /// A handle for reloading while it runs.
@@ -288,6 +383,24 @@ impl Server {
         metrics_listener: Option<TcpListener>,
         shutdown: impl Future<Output = ()> + Send + 'static,
     ) -> Result<(), ServerError> {
+        self.run_with(
+            Listeners { grpc: listener, metrics: metrics_listener, health: None },
+            shutdown,
+        )
+        .await
+    }
+
+    /// [`Server::run`] with every listener: the service (TLS when configured), metrics, and a
+    /// plaintext port serving gRPC health alone (for orchestrators' probes, which cannot do
+    /// TLS; it answers nothing else).
+    ///
+    /// # Errors
+    /// [`ServerError`] if serving fails.
+    pub async fn run_with(
+        self,
+        listeners: Listeners,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> Result<(), ServerError> {
         let rx = self
             .rx
             .lock()
@@ -305,14 +418,19 @@ impl Server {
         };
         let (health_reporter, health) = tonic_health::server::health_reporter();
         health_reporter.set_serving::<PlannerServer<PlannerService>>().await;
+        // Both reflection versions: grpcurl speaks v1, grpcio-reflection, grpcui and older
+        // grpcurl v1alpha.
         let reflection = tonic_reflection::server::Builder::configure()
             .register_encoded_file_descriptor_set(hint_proto::FILE_DESCRIPTOR_SET)
             .build_v1()?;
+        let reflection_alpha = tonic_reflection::server::Builder::configure()
+            .register_encoded_file_descriptor_set(hint_proto::FILE_DESCRIPTOR_SET)
+            .build_v1alpha()?;
         let limit = self.config.max_message_bytes;
         let planner = PlannerServer::new(PlannerService { shared: shared.clone() })
             .max_decoding_message_size(limit)
             .max_encoding_message_size(limit);
-        let metrics_task = match metrics_listener {
+        let metrics_task = match listeners.metrics {
             Some(l) => {
                 let app = axum::Router::new()
                     .route("/metrics", axum::routing::get(|| async { metrics::handle().render() }));
@@ -320,19 +438,46 @@ impl Server {
             }
             None => None,
         };
-        let (stop_tx, stop_rx) = oneshot::channel::<()>();
+        let (stop_tx, mut stop_rx) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
             shutdown.await;
-            let _ = stop_tx.send(());
+            let _ = stop_tx.send(true);
         });
-        let result = tonic::transport::Server::builder()
+        let health_task = listeners.health.map(|l| {
+            let health = health.clone();
+            let mut stop = stop_rx.clone();
+            tokio::spawn(async move {
+                tonic::transport::Server::builder()
+                    .add_service(health)
+                    .serve_with_incoming_shutdown(TcpIncoming::from(l), async move {
+                        let _ = stop.wait_for(|s| *s).await;
+                    })
+                    .await
+            })
+        });
+        let mut builder = tonic::transport::Server::builder();
+        match &self.tls {
+            Some(tls) => builder = builder.tls_config(tls.clone())?,
+            None => tracing::warn!(
+                "serving plaintext: anyone on the network can read and forge plans; give \
+                 --tls-cert and --tls-key"
+            ),
+        }
+        if shared.credentials.load().is_empty() {
+            tracing::warn!(
+                "no credentials file (--tokens): anyone who reaches the port may plan; Reload \
+                 over gRPC is refused (SIGHUP reloads)"
+            );
+        }
+        let result = builder
             .add_service(health)
             .add_service(reflection)
+            .add_service(reflection_alpha)
             .add_service(planner)
             .serve_with_incoming_shutdown(
-                TcpIncoming::from(listener).with_nodelay(Some(true)),
+                TcpIncoming::from(listeners.grpc).with_nodelay(Some(true)),
                 async {
-                    let _ = stop_rx.await;
+                    let _ = stop_rx.wait_for(|s| *s).await;
                     health_reporter.set_not_serving::<PlannerServer<PlannerService>>().await;
                     tracing::info!(
                         "shutting down: no new connections; finishing admitted requests"
@@ -348,9 +493,22 @@ impl Server {
         if let Some(t) = metrics_task {
             t.abort();
         }
+        if let Some(t) = health_task {
+            let _ = t.await;
+        }
         result?;
         Ok(())
     }
+}
+
+/// The sockets [`Server::run_with`] serves.
+pub struct Listeners {
+    /// The planning service (and health, reflection).
+    pub grpc: TcpListener,
+    /// `GET /metrics`.
+    pub metrics: Option<TcpListener>,
+    /// Plaintext gRPC health only.
+    pub health: Option<TcpListener>,
 }
 
 /// The `hint.planner.v1.Planner` implementation.
@@ -373,8 +531,9 @@ impl PlannerRpc for PlannerService {
         &self,
         request: Request<pb::PlanRequest>,
     ) -> Result<Response<pb::PlanResponse>, Status> {
+        let identity = self.shared.authorize(&request, Scope::Plan)?;
         let timeout = timeout_of(&request);
-        self.shared.plan(request.into_inner(), timeout).await.map(Response::new)
+        self.shared.plan(&identity, request.into_inner(), timeout).await.map(Response::new)
     }
 
     type PlanStreamStream = PlanStreamOut;
@@ -383,13 +542,14 @@ impl PlannerRpc for PlannerService {
         &self,
         request: Request<Streaming<pb::PlanRequest>>,
     ) -> Result<Response<Self::PlanStreamStream>, Status> {
+        let identity = self.shared.authorize(&request, Scope::Plan)?;
         let mut incoming = request.into_inner();
         let (tx, rx) = mpsc::channel(4);
         let shared = self.shared.clone();
         tokio::spawn(async move {
             while let Some(next) = incoming.next().await {
                 let reply = match next {
-                    Ok(req) => shared.plan(req, None).await,
+                    Ok(req) => shared.plan(&identity, req, None).await,
                     Err(status) => Err(status),
                 };
                 let failed = reply.is_err();
@@ -403,8 +563,9 @@ impl PlannerRpc for PlannerService {
 
     async fn list_robots(
         &self,
-        _request: Request<pb::ListRobotsRequest>,
+        request: Request<pb::ListRobotsRequest>,
     ) -> Result<Response<pb::ListRobotsResponse>, Status> {
+        self.shared.authorize(&request, Scope::Plan)?;
         let s = self.shared.served.load();
         let m = &s.models;
         let p = &m.perception_manifest;
@@ -445,8 +606,10 @@ impl PlannerRpc for PlannerService {
 
     async fn reload(
         &self,
-        _request: Request<pb::ReloadRequest>,
+        request: Request<pb::ReloadRequest>,
     ) -> Result<Response<pb::ReloadResponse>, Status> {
+        let who = self.shared.authorize(&request, Scope::Admin)?;
+        tracing::info!(identity = %who.name, "reload requested over gRPC");
         self.shared.reload().await.map(Response::new).map_err(|e| {
             Status::failed_precondition(format!("reload refused, the old models keep serving: {e}"))
         })
@@ -459,14 +622,20 @@ pub struct LocalServer {
     pub addr: SocketAddr,
     /// Reloads it.
     pub handle: ServerHandle,
+    tls: bool,
     stop: oneshot::Sender<()>,
     task: tokio::task::JoinHandle<Result<(), ServerError>>,
 }
 
 impl LocalServer {
-    /// `http://ADDR`, for clients.
+    /// `http://ADDR`, or `https://localhost:PORT` when it serves TLS (certificates name
+    /// hosts, not loopback addresses), for clients.
     pub fn url(&self) -> String {
-        format!("http://{}", self.addr)
+        if self.tls {
+            format!("https://localhost:{}", self.addr.port())
+        } else {
+            format!("http://{}", self.addr)
+        }
     }
 
     /// Shuts it down gracefully (admitted requests finish) and waits until it has stopped.
@@ -489,10 +658,11 @@ impl Server {
         let listener = TcpListener::bind(addr).await?;
         let addr = listener.local_addr()?;
         let handle = self.handle();
+        let tls = self.tls.is_some();
         let (stop, stopped) = oneshot::channel::<()>();
         let task = tokio::spawn(self.run(listener, None, async {
             let _ = stopped.await;
         }));
-        Ok(LocalServer { addr, handle, stop, task })
+        Ok(LocalServer { addr, handle, tls, stop, task })
     }
 }

@@ -17,7 +17,7 @@ pub mod writer;
 
 pub use reader::{Dataset, StepReader};
 pub use schema::{DatasetMeta, Manifest, SCHEMA_VERSION, Step};
-pub use window::Window;
+pub use window::{Path, Window};
 pub use writer::{DatasetWriter, WriteOptions};
 
 use std::path::PathBuf;
@@ -221,6 +221,50 @@ mod tests {
         assert_eq!(w.collisions, vec![0.0; 4]);
         assert!(!w.has_collision() && !d.window_has_collision(4, 4));
         assert_eq!(w.prev_image, &steps[3].image[..]);
+    }
+
+    #[test]
+    fn strided_paths_are_the_same_path_driven_faster() {
+        let dir = tempfile::tempdir().unwrap();
+        synthetic(dir.path());
+        let d = Dataset::load(dir.path()).unwrap();
+        // Episode 0 collides at its second step: the first block of two ends there.
+        let p = d.path(0, 3, 2);
+        assert_eq!(p.mask, vec![1.0, 0.0, 0.0]);
+        assert_eq!(p.collisions, vec![1.0, 1.0, 1.0]);
+        assert_eq!(p.pose_changes[..3], d.window(0, 2).pose_changes[3..6]);
+        // Episode 1 ends without a collision after three steps: the cut block is masked.
+        let p = d.path(3, 3, 2);
+        assert_eq!(p.mask, vec![1.0, 0.0, 0.0]);
+        assert_eq!(p.collisions, vec![0.0; 3]);
+
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), 600, 10_000);
+        let d = Dataset::load(dir.path()).unwrap();
+        for t in d.window_starts() {
+            let w = d.window(t, 12);
+            let one = d.path(t, 12, 1);
+            assert_eq!(
+                (&one.pose_changes, &one.collisions, &one.mask),
+                (&w.pose_changes, &w.collisions, &w.mask)
+            );
+            let three = d.path(t, 4, 3);
+            for h in 0..4 {
+                let k = 3 * h + 2;
+                if w.mask[k] > 0.0 {
+                    assert_eq!(three.mask[h], 1.0);
+                    assert_eq!(
+                        three.pose_changes[h * 3..h * 3 + 3],
+                        w.pose_changes[k * 3..k * 3 + 3]
+                    );
+                    assert_eq!(three.collisions[h], w.collisions[k]);
+                } else if three.mask[h] > 0.0 {
+                    // Only a collision inside the block keeps a cut block.
+                    assert_eq!(three.collisions[h], 1.0);
+                    assert!(w.has_collision());
+                }
+            }
+        }
     }
 
     #[test]

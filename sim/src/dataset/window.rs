@@ -69,36 +69,87 @@ impl Dataset {
     pub fn window(&self, t: usize, horizon: usize) -> Window<'_> {
         assert!(self.is_start(t), "step {t} cannot start a window");
         let a_dim = self.meta().action_names.len();
-        let origin = self.poses[t];
         let prev = if t > 0 && self.episodes[t - 1] == self.episodes[t] { t - 1 } else { t };
-        let mut w = Window {
+        let path = self.path(t, horizon, 1);
+        let mut actions = vec![0.0; horizon * a_dim];
+        for h in 0..horizon {
+            if path.mask[h] > 0.0 {
+                actions[h * a_dim..(h + 1) * a_dim].copy_from_slice(self.action(t + h));
+            }
+        }
+        Window {
             t,
             image: self.image(t),
             prev_image: self.image(prev),
             state: self.state(t),
-            actions: vec![0.0; horizon * a_dim],
+            actions,
+            pose_changes: path.pose_changes,
+            collisions: path.collisions,
+            mask: path.mask,
+        }
+    }
+
+    /// The path the robot drove from `t`, sampled every `stride` steps: `horizon` poses (in
+    /// the robot frame at `t`), cumulative collision labels and the mask, laid out as in a
+    /// [`Window`]. With `stride` 1 these are the window's own; with `stride` `s > 1` pose `h`
+    /// is the one at `t + (h + 1) s`, the same path driven `s` times as fast. Whether a path
+    /// through a static world collides does not depend on how fast it is driven, so these are
+    /// labels the robot experienced, only for a faster robot (time-stretch augmentation for
+    /// perception, whose input is the pose changes alone). When the episode ends at a
+    /// collision inside a block of `s` steps, that block's pose is the collision pose (label
+    /// 1, the last valid step); when it ends without one, the block is masked.
+    ///
+    /// # Panics
+    /// When `t` is not one of [`Dataset::window_starts`] or `stride` is 0.
+    pub fn path(&self, t: usize, horizon: usize, stride: usize) -> Path {
+        assert!(self.is_start(t), "step {t} cannot start a window");
+        assert!(stride > 0, "stride must be positive");
+        let origin = self.poses[t];
+        // The original steps 1..=n that belong to the episode: pose and collided-by-then.
+        let mut steps: Vec<([f32; 3], bool)> = Vec::with_capacity(horizon * stride);
+        let (mut yaw, mut collided) = (0.0f32, false);
+        for k in 0..horizon * stride {
+            let next = t + k + 1;
+            if !(next < self.len() && self.episodes[next] == self.episodes[t] && !self.done[t + k])
+            {
+                break;
+            }
+            let d = origin.relative(self.poses[next]);
+            yaw += wrap_angle(self.poses[next].yaw - self.poses[next - 1].yaw);
+            collided |= self.collisions[next];
+            steps.push(([d.x, d.y, yaw], collided));
+        }
+        let n = steps.len();
+        let mut p = Path {
             pose_changes: vec![0.0; horizon * 3],
             collisions: vec![0.0; horizon],
             mask: vec![0.0; horizon],
         };
-        let mut collided = false;
-        let mut last = [0.0f32; 3];
-        let mut yaw = 0.0f32;
         for h in 0..horizon {
-            let next = t + h + 1;
-            let valid =
-                next < self.len() && self.episodes[next] == self.episodes[t] && !self.done[t + h];
-            if valid {
-                w.actions[h * a_dim..(h + 1) * a_dim].copy_from_slice(self.action(t + h));
-                let d = origin.relative(self.poses[next]);
-                yaw += wrap_angle(self.poses[next].yaw - self.poses[next - 1].yaw);
-                last = [d.x, d.y, yaw];
-                collided |= self.collisions[next];
-                w.mask[h] = 1.0;
-            }
-            w.pose_changes[h * 3..h * 3 + 3].copy_from_slice(&last);
-            w.collisions[h] = if collided { 1.0 } else { 0.0 };
+            let k = (h + 1) * stride;
+            let (valid, (pose, c)) = if k <= n {
+                (true, steps[k - 1])
+            } else {
+                let last = steps.last().copied().unwrap_or(([0.0; 3], false));
+                // Cut short by the episode's end: kept only when that end was a collision
+                // inside this block (the pose is then where the robot hit).
+                (last.1 && n > h * stride, last)
+            };
+            p.pose_changes[h * 3..h * 3 + 3].copy_from_slice(&pose);
+            p.collisions[h] = if c { 1.0 } else { 0.0 };
+            p.mask[h] = if valid { 1.0 } else { 0.0 };
         }
-        w
+        p
     }
+}
+
+/// A window's path: pose changes, cumulative collision labels and mask (see [`Dataset::path`]).
+#[derive(Clone, Debug, PartialEq)]
+pub struct Path {
+    /// `H * 3` pose changes.
+    pub pose_changes: Vec<f32>,
+    /// Cumulative collision labels, `H`.
+    pub collisions: Vec<f32>,
+    /// Validity mask, `H`.
+    pub mask: Vec<f32>,
 }
