@@ -3,7 +3,10 @@
 //! each with a deadline of one period, against one server in this process. Reports the achieved
 //! rate, latency percentiles, deadline misses, rejections and the mean batch size; `--search`
 //! finds the largest N whose p99 stays under a bound, for each sample count and with batching
-//! on and off.
+//! on and off. `--flood F` adds one robot sending F times the rate beside the fleet and measures
+//! the fleet with and without it (fairness: the server caps each identity's queue share);
+//! long runs (`--duration 600`, a soak) report p99 per window of time, errors by status code,
+//! and the process's resident memory and open file descriptors at start and end.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -51,6 +54,17 @@ pub struct LoadArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
+    /// Add one flooding robot sending this many times --rate (its own connection, so its
+    /// own identity), and measure the fleet with and without it.
+    #[arg(long)]
+    flood: Option<f64>,
+    /// Most requests one identity may hold in the server's queue (the server's
+    /// --max-queued-per-identity).
+    #[arg(long, default_value_t = 8)]
+    max_queued_per_identity: usize,
+    /// Width of the p99-over-time windows, seconds.
+    #[arg(long, default_value_t = 30.0)]
+    window_s: f64,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -73,6 +87,9 @@ fn observation(world: &World, i: usize) -> (RobotKind, Vec<u8>, Vec<f32>) {
 
 #[derive(Default)]
 struct Tally {
+    /// (seconds since the counted start, latency ms or infinity when it failed)
+    series: Vec<(f64, f64)>,
+    codes: std::collections::BTreeMap<String, usize>,
     latencies_ms: Vec<f64>,
     batches: Vec<f64>,
     sent: usize,
@@ -90,10 +107,74 @@ async fn measure(
     samples: u32,
     max_batch: usize,
 ) -> anyhow::Result<Value> {
+    measure_with(args, robots, samples, max_batch, None).await
+}
+
+/// Resident memory (MiB) and open file descriptors of this process (server and clients).
+fn process_usage() -> (f64, usize) {
+    let rss_kb = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| {
+            s.lines()
+                .find(|l| l.starts_with("VmRSS:"))
+                .and_then(|l| l.split_whitespace().nth(1).and_then(|v| v.parse::<f64>().ok()))
+        })
+        .unwrap_or(f64::NAN);
+    let fds = std::fs::read_dir("/proc/self/fd").map(|d| d.count()).unwrap_or(0);
+    (rss_kb / 1024.0, fds)
+}
+
+fn summary(t: &Tally, duration: f64, robots: usize) -> Value {
+    let mut lat = t.latencies_ms.clone();
+    lat.sort_by(f64::total_cmp);
+    let mut all = lat.clone();
+    all.extend(std::iter::repeat_n(f64::INFINITY, t.sent - t.ok));
+    all.sort_by(f64::total_cmp);
+    json!({
+        "sent": t.sent,
+        "answered": t.ok,
+        "success_rate": t.ok as f64 / t.sent.max(1) as f64,
+        "achieved_hz": t.ok as f64 / duration / robots.max(1) as f64,
+        "p50_ms": percentile(&lat, 0.5),
+        "p99_ms": percentile(&lat, 0.99),
+        "p99_all_ms": finite_or_null(percentile(&all, 0.99)),
+        "by_code": t.codes,
+    })
+}
+
+/// p99 (over every request sent in the window, failures as infinite) per window of `w` seconds.
+fn windows(series: &[(f64, f64)], w: f64, duration: f64) -> Vec<Value> {
+    let n = (duration / w).ceil().max(1.0) as usize;
+    (0..n)
+        .map(|k| {
+            let (a, b) = (k as f64 * w, (k + 1) as f64 * w);
+            let mut v: Vec<f64> =
+                series.iter().filter(|(t, _)| *t >= a && *t < b).map(|(_, ms)| *ms).collect();
+            v.sort_by(f64::total_cmp);
+            json!({
+                "from_s": a,
+                "sent": v.len(),
+                "failed": v.iter().filter(|x| !x.is_finite()).count(),
+                "p50_ms": finite_or_null(percentile(&v, 0.5)),
+                "p99_ms": finite_or_null(percentile(&v, 0.99)),
+            })
+        })
+        .collect()
+}
+
+/// One measurement, with a flooding robot at `flood` times the rate when given.
+async fn measure_with(
+    args: &LoadArgs,
+    robots: usize,
+    samples: u32,
+    max_batch: usize,
+    flood: Option<f64>,
+) -> anyhow::Result<Value> {
     let config = ServerConfig {
         device: args.device,
         max_batch,
         max_queue: 4 * robots.max(16),
+        max_queued_per_identity: args.max_queued_per_identity,
         ..ServerConfig::default()
     };
     let server = Server::new(config)?;
@@ -103,16 +184,23 @@ async fn measure(
     let world = World::generate(EnvKind::Urban, 1);
     let period = Duration::from_secs_f64(1.0 / args.rate);
     let tally = Arc::new(Mutex::new(Tally::default()));
+    let flood_tally = Arc::new(Mutex::new(Tally::default()));
     let warmup = Duration::from_secs(1);
     let t0 = Instant::now() + warmup;
     let end = t0 + Duration::from_secs_f64(args.duration);
+    let usage_start = process_usage();
     let mut tasks = Vec::new();
-    for i in 0..robots {
+    for i in 0..robots + usize::from(flood.is_some()) {
+        let flooder = i == robots;
         let (robot, img, state) = observation(&world, i);
+        let period = match flood {
+            Some(f) if flooder => period.div_f64(f),
+            _ => period,
+        };
+        let tally = if flooder { flood_tally.clone() } else { tally.clone() };
         // One connection per robot, no retries: a refusal is counted, not hidden.
         let config = ClientConfig { timeout: period, attempts: 1, ..ClientConfig::default() };
         let client = Client::connect(&url, config).await?;
-        let tally = tally.clone();
         tasks.push(tokio::spawn(async move {
             // Robots start spread over one period, as a real fleet's clocks would be.
             let offset = period.mul_f64(i as f64 / robots as f64);
@@ -147,6 +235,14 @@ async fn measure(
                     }
                     let mut t = tally.lock().await;
                     t.sent += 1;
+                    let at = sent.duration_since(t0).as_secs_f64();
+                    let code = match &r {
+                        Ok(_) => "Ok".to_string(),
+                        Err(ClientError::Status(s)) => format!("{:?}", s.code()),
+                        Err(e) => format!("client: {e}"),
+                    };
+                    *t.codes.entry(code).or_default() += 1;
+                    t.series.push((at, if r.is_ok() { ms } else { f64::INFINITY }));
                     match r {
                         Ok(resp) => {
                             t.ok += 1;
@@ -179,7 +275,15 @@ async fn measure(
         t.await?;
     }
     local.stop().await?;
+    let usage_end = process_usage();
     let t = tally.lock().await;
+    let flooder = match flood {
+        Some(f) => {
+            let ft = flood_tally.lock().await;
+            json!({ "rate_factor": f, "result": summary(&ft, args.duration, 1) })
+        }
+        None => Value::Null,
+    };
     let mut lat = t.latencies_ms.clone();
     lat.sort_by(f64::total_cmp);
     // p99 over every request sent: a failed one counts as infinitely late.
@@ -199,6 +303,7 @@ async fn measure(
         "answered": t.ok,
         "achieved_hz": t.ok as f64 / args.duration / robots as f64,
         "achieved_total_hz": t.ok as f64 / args.duration,
+        "success_rate": t.ok as f64 / t.sent.max(1) as f64,
         "p50_ms": percentile(&lat, 0.5),
         "p95_ms": percentile(&lat, 0.95),
         "p99_ms": percentile(&lat, 0.99),
@@ -207,6 +312,11 @@ async fn measure(
         "rejected": t.rejected,
         "errors": t.other,
         "mean_batch": mean_batch,
+        "by_code": t.codes,
+        "flooder": flooder,
+        "windows": windows(&t.series, args.window_s, args.duration),
+        "rss_mib": [usage_start.0, usage_end.0],
+        "open_fds": [usage_start.1, usage_end.1],
     }))
 }
 
@@ -313,6 +423,31 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
                 "duration_s": args.duration,
                 "criterion": "p99 over every request sent (failed or refused ones count as over the bound)",
                 "measurements": trace,
+                "machine": machine(),
+            }))
+        } else if let Some(f) = args.flood {
+            let calm = measure(&args, args.robots, args.samples, args.max_batch).await?;
+            report_line(&calm);
+            let flooded = measure_with(&args, args.robots, args.samples, args.max_batch, Some(f)).await?;
+            report_line(&flooded);
+            let ratio = |k: &str| {
+                flooded[k].as_f64().zip(calm[k].as_f64()).map(|(a, b)| a / b)
+            };
+            let (p99, ok) = (ratio("p99_ms"), ratio("success_rate"));
+            eprintln!(
+                "fairness: the {} well-behaved robots' p99 x{:.2} and success x{:.3} beside one robot at {f}x their rate (it was answered {} of {} times: {:?})",
+                args.robots,
+                p99.unwrap_or(f64::NAN),
+                ok.unwrap_or(f64::NAN),
+                flooded["flooder"]["result"]["answered"],
+                flooded["flooder"]["result"]["sent"],
+                flooded["flooder"]["result"]["by_code"],
+            );
+            anyhow::Ok(json!({
+                "without_flooder": calm,
+                "with_flooder": flooded,
+                "p99_ratio": p99,
+                "success_ratio": ok,
                 "machine": machine(),
             }))
         } else {

@@ -1,10 +1,11 @@
-//! The Python client (clients/python) against a real server on port 0. Needs an interpreter with
+//! The Python client (clients/python) against a real server on port 0, over TLS with a token.
+//! Needs an interpreter with
 //! `grpcio` and `protobuf` (`$HINT_PYTHON`, default `python3`); where it has none the test says so
 //! and passes, unless `HINT_REQUIRE_PYTHON=1` (CI sets it), where it fails.
 
 use std::process::Command;
 
-use hint_server::service::{DeviceChoice, Server, ServerConfig};
+use hint_server::service::{DeviceChoice, Server, ServerConfig, TlsFiles};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn python_client_talks_to_a_real_server() {
@@ -33,12 +34,34 @@ async fn python_client_talks_to_a_real_server() {
         );
         return;
     }
-    let config = ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() };
+    let dir = tempfile::tempdir().unwrap();
+    let certs = hint_server::certs::make(dir.path(), &["localhost".into()], &[], false).unwrap();
+    let tokens = dir.path().join("tokens.toml");
+    std::fs::write(
+        &tokens,
+        format!(
+            "[[identity]]\nname = \"py\"\nscopes = [\"plan\"]\ntoken_sha256 = \"{}\"\n",
+            hint_server::service::auth::token_hash("python-token")
+        ),
+    )
+    .unwrap();
+    let config = ServerConfig {
+        device: DeviceChoice::Cpu,
+        tls: Some(TlsFiles { cert: certs.server_cert, key: certs.server_key, client_ca: None }),
+        tokens: Some(tokens),
+        ..ServerConfig::default()
+    };
     let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
-    let addr = server.addr;
+    let addr = format!("localhost:{}", server.addr.port());
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/../clients/python/tests/test_client.py");
+    let ca = certs.ca.clone();
     let out = tokio::task::spawn_blocking(move || {
-        Command::new(&python).arg(script).env("HINT_SERVER", addr.to_string()).output()
+        Command::new(&python)
+            .arg(script)
+            .env("HINT_SERVER", addr)
+            .env("HINT_CA", ca)
+            .env("HINT_TOKEN", "python-token")
+            .output()
     })
     .await
     .unwrap()

@@ -1,8 +1,11 @@
 """Python client of the HInt planning service (hint.planner.v1).
 
     from hint_client import PlannerClient
-    client = PlannerClient("127.0.0.1:50051")
+    client = PlannerClient("localhost:50051", ca="certs/ca.pem", token=open("robot.token").read())
     print(client.list_robots())
+
+With ca= the channel is TLS (add cert= and key= for mutual TLS); without it plaintext, for a
+server started with --insecure. token= is sent as `authorization: Bearer TOKEN` on every call.
     reply = client.plan("jackal", image_bytes, state=[0.0, 0.0], goal=(1.0, 5.0))
 
 Images are 54 x 96 x 3 bytes (row-major, channel-last). Frames: x left, y forward (metres), yaw
@@ -27,8 +30,26 @@ PLANNERS = {
 class PlannerClient:
     """A connection to a hint-server, with a deadline per call and retries on UNAVAILABLE."""
 
-    def __init__(self, address, timeout_s=2.0, attempts=4, backoff_s=0.05):
-        self.channel = grpc.insecure_channel(address)
+    def __init__(self, address, timeout_s=2.0, attempts=4, backoff_s=0.05, ca=None, cert=None,
+                 key=None, token=None, domain=None):
+        if (cert is None) != (key is None):
+            raise ValueError("mutual TLS needs both cert= and key=")
+        if ca is not None:
+            def read(path):
+                with open(path, "rb") as f:
+                    return f.read()
+            creds = grpc.ssl_channel_credentials(
+                root_certificates=read(ca),
+                private_key=read(key) if key else None,
+                certificate_chain=read(cert) if cert else None,
+            )
+            options = [("grpc.ssl_target_name_override", domain)] if domain else []
+            self.channel = grpc.secure_channel(address, creds, options=options)
+        elif cert is not None:
+            raise ValueError("cert= and key= need ca= (TLS)")
+        else:
+            self.channel = grpc.insecure_channel(address)
+        self.metadata = [("authorization", "Bearer " + token.strip())] if token else None
         self.stub = pb_grpc.PlannerStub(self.channel)
         self.timeout_s = timeout_s
         self.attempts = attempts
@@ -38,7 +59,7 @@ class PlannerClient:
         wait = self.backoff_s
         for attempt in range(1, self.attempts + 1):
             try:
-                return method(request, timeout=self.timeout_s)
+                return method(request, timeout=self.timeout_s, metadata=self.metadata)
             except grpc.RpcError as e:
                 if e.code() != grpc.StatusCode.UNAVAILABLE or attempt == self.attempts:
                     raise

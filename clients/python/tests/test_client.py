@@ -1,6 +1,7 @@
 #!/usr/bin/env python3
-"""Talks to a real hint-server (address in HINT_SERVER): list, plan, warm start, and the error
-statuses of bad input. Run by the Rust end-to-end test tests/tests/python_client.rs, which starts
+"""Talks to a real hint-server (address in HINT_SERVER; TLS with the CA in HINT_CA and the token
+in HINT_TOKEN when set): list, plan, warm start, the error statuses of bad input, and a missing
+token. Run by the Rust end-to-end test tests/tests/python_client.rs, which starts
 the server."""
 import os
 import sys
@@ -17,7 +18,8 @@ IMAGE = bytes((i * 7) % 256 for i in range(54 * 96 * 3))
 class ClientTest(unittest.TestCase):
     @classmethod
     def setUpClass(cls):
-        cls.client = PlannerClient(os.environ["HINT_SERVER"], timeout_s=20.0)
+        cls.client = PlannerClient(os.environ["HINT_SERVER"], timeout_s=20.0,
+                                   ca=os.environ.get("HINT_CA"), token=os.environ.get("HINT_TOKEN"))
 
     def test_list_robots(self):
         info = self.client.list_robots()
@@ -42,6 +44,13 @@ class ClientTest(unittest.TestCase):
             self.client.plan("jackal", IMAGE[:100], state=[0.0, 0.0])
         self.assertEqual(e.exception.code(), grpc.StatusCode.INVALID_ARGUMENT)
         self.assertIn("image.data", e.exception.details())
+
+    @unittest.skipUnless(os.environ.get("HINT_TOKEN"), "the server has no tokens")
+    def test_no_token_is_unauthenticated(self):
+        anonymous = PlannerClient(os.environ["HINT_SERVER"], timeout_s=20.0, ca=os.environ.get("HINT_CA"))
+        with self.assertRaises(grpc.RpcError) as e:
+            anonymous.list_robots()
+        self.assertEqual(e.exception.code(), grpc.StatusCode.UNAUTHENTICATED)
 
 
 if __name__ == "__main__":

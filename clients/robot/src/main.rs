@@ -43,6 +43,10 @@ struct Args {
     /// File holding this robot's bearer token (`hint-server token --token-out`).
     #[arg(long)]
     token_file: Option<PathBuf>,
+    /// Make every address a --server name resolves to a replica (a Kubernetes headless
+    /// Service's name resolves to all its pods).
+    #[arg(long)]
+    resolve_all: bool,
     /// Robot (when no --fleet is given).
     #[arg(long, default_value = "jackal")]
     robot: String,
@@ -257,6 +261,7 @@ fn main() -> anyhow::Result<()> {
             domain: a.tls_domain.clone(),
         }),
         token: a.token_file.as_deref().map(read_token).transpose()?,
+        resolve_all: a.resolve_all,
         ..ClientConfig::default()
     };
     let mut client = runtime

@@ -78,6 +78,10 @@ pub struct ClientConfig {
     pub tls: Option<TlsOptions>,
     /// Bearer token sent as `authorization` metadata.
     pub token: Option<String>,
+    /// Resolve each URL's host name now and make every address it resolves to a replica (a
+    /// Kubernetes headless Service names all its pods this way); TLS still checks the
+    /// certificate against the name. Resolved once, at connect.
+    pub resolve_all: bool,
 }
 
 impl Default for ClientConfig {
@@ -88,6 +92,7 @@ impl Default for ClientConfig {
             backoff: Duration::from_millis(50),
             tls: None,
             token: None,
+            resolve_all: false,
         }
     }
 }
@@ -130,7 +135,35 @@ fn read(what: &str, path: &std::path::Path) -> Result<Vec<u8>, ClientError> {
     std::fs::read(path).map_err(|e| ClientError::Config(format!("{what} {}: {e}", path.display())))
 }
 
-fn endpoint(url: &str, config: &ClientConfig) -> Result<Endpoint, ClientError> {
+/// `urls` with every host name replaced by each address it resolves to, paired with the name
+/// (for TLS); names that resolve to one address stay as they are.
+async fn resolve(urls: &[String]) -> Result<Vec<(String, Option<String>)>, ClientError> {
+    let mut out = Vec::new();
+    for url in urls {
+        let uri: tonic::codegen::http::Uri =
+            url.parse().map_err(|e| ClientError::Address(url.clone(), format!("{e}")))?;
+        let (Some(scheme), Some(host)) = (uri.scheme_str(), uri.host()) else {
+            return Err(ClientError::Address(url.clone(), "no scheme or host".into()));
+        };
+        let port = uri.port_u16().unwrap_or(if scheme == "https" { 443 } else { 80 });
+        let mut addrs: Vec<std::net::SocketAddr> = tokio::net::lookup_host((host, port))
+            .await
+            .map_err(|e| ClientError::Address(url.clone(), format!("resolving {host}: {e}")))?
+            .collect();
+        addrs.sort();
+        addrs.dedup();
+        if addrs.len() <= 1 {
+            out.push((url.clone(), None));
+        } else {
+            for a in addrs {
+                out.push((format!("{scheme}://{a}"), Some(host.to_string())));
+            }
+        }
+    }
+    Ok(out)
+}
+
+fn endpoint(url: &str, config: &ClientConfig, name: Option<&str>) -> Result<Endpoint, ClientError> {
     let bad = |m: &str| ClientError::Address(url.into(), m.into());
     let https = url.starts_with("https://");
     if !https && !url.starts_with("http://") {
@@ -153,8 +186,8 @@ fn endpoint(url: &str, config: &ClientConfig) -> Result<Endpoint, ClientError> {
             if let Some((cert, key)) = &t.identity {
                 tls = tls.identity(Identity::from_pem(read("--cert", cert)?, read("--key", key)?));
             }
-            if let Some(d) = &t.domain {
-                tls = tls.domain_name(d.clone());
+            if let Some(d) = t.domain.as_deref().or(name) {
+                tls = tls.domain_name(d.to_string());
             }
             e = e
                 .tls_config(tls)
@@ -213,11 +246,17 @@ impl Client {
             })?),
             None => None,
         };
+        let targets: Vec<(String, Option<String>)> = if config.resolve_all {
+            resolve(urls).await?
+        } else {
+            urls.iter().map(|u| (u.clone(), None)).collect()
+        };
+        let urls: Vec<String> = targets.iter().map(|(u, _)| u.clone()).collect();
         let mut replicas = Vec::new();
         let mut watches = Vec::new();
         let mut first_error = None;
-        for url in urls {
-            let e = endpoint(url, &config)?;
+        for (url, name) in &targets {
+            let e = endpoint(url, &config, name.as_deref())?;
             let (channel, up) = match e.connect().await {
                 Ok(c) => (c, true),
                 Err(err) if urls.len() == 1 => return Err(ClientError::Connect(url.clone(), err)),

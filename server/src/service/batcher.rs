@@ -106,7 +106,9 @@ fn run_batch(jobs: Vec<Job>, typical: Duration) {
         }
     }
     for jobs in snapshots {
-        let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_jobs(&jobs, batch)));
+        let requests: Vec<(&ValidRequest, Instant)> =
+            jobs.iter().map(|j| (&j.request, j.admitted)).collect();
+        let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_batch(&requests, batch)));
         let replies = match result {
             Ok(replies) => replies,
             Err(_) => {
@@ -123,13 +125,26 @@ fn run_batch(jobs: Vec<Job>, typical: Duration) {
     }
 }
 
-/// Plans jobs of one snapshot: one encode call, one batched plan per group of equal settings.
-fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>> {
-    let evaluator = &*jobs[0].request.served.evaluator;
+/// Plans validated requests of one snapshot (each with the instant it was admitted), as the
+/// batcher does: one encode call, one batched plan per group of equal settings; `batch` is
+/// the size reported back. Public for the fuzz tests, which drive decode, validation and
+/// planning without a socket.
+///
+/// # Panics
+/// When `jobs` is empty or mixes snapshots (the batcher never does either).
+pub fn plan_batch(
+    jobs: &[(&ValidRequest, Instant)],
+    batch: usize,
+) -> Vec<Result<pb::PlanResponse, Status>> {
+    assert!(
+        jobs.iter().all(|(r, _)| Arc::ptr_eq(&r.served, &jobs[0].0.served)),
+        "one snapshot per call"
+    );
+    let evaluator = &*jobs[0].0.served.evaluator;
     let batch_start = Instant::now();
     let images: Vec<ImageInput<'_>> = jobs
         .iter()
-        .map(|j| ImageInput { current: &j.request.image, previous: j.request.previous.as_deref() })
+        .map(|(r, _)| ImageInput { current: &r.image, previous: r.previous.as_deref() })
         .collect();
     let embeddings = match evaluator.encode(&images) {
         Ok(e) => e,
@@ -143,10 +158,10 @@ fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>
         (0..jobs.len()).map(|_| None).collect();
     // Group requests that share planner settings: each group is one batched plan.
     let mut groups: Vec<(PlannerSettings, Vec<usize>)> = Vec::new();
-    for (i, j) in jobs.iter().enumerate() {
-        match groups.iter_mut().find(|(p, _)| *p == j.request.planner) {
+    for (i, (r, _)) in jobs.iter().enumerate() {
+        match groups.iter_mut().find(|(p, _)| *p == r.planner) {
             Some((_, members)) => members.push(i),
-            None => groups.push((j.request.planner.clone(), vec![i])),
+            None => groups.push((r.planner.clone(), vec![i])),
         }
     }
     for (settings, members) in groups {
@@ -154,7 +169,7 @@ fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>
         let requests: Vec<PlanRequest<'_>> = members
             .iter()
             .map(|&i| {
-                let r = &jobs[i].request;
+                let r = jobs[i].0;
                 PlanRequest {
                     embedding: &embeddings[i],
                     dynamics: &r.robot.dynamics,
@@ -171,9 +186,8 @@ fn plan_jobs(jobs: &[Job], batch: usize) -> Vec<Result<pb::PlanResponse, Status>
         match plans {
             Ok(plans) => {
                 for (&i, plan) in members.iter().zip(plans) {
-                    let j = &jobs[i];
-                    out[i] =
-                        Some(Ok(convert::response(&j.request, plan, j.admitted, timings, batch)));
+                    let (r, admitted) = jobs[i];
+                    out[i] = Some(Ok(convert::response(r, plan, admitted, timings, batch)));
                 }
             }
             Err(e) => {

@@ -49,10 +49,21 @@ fn invalid(msg: impl Into<String>) -> Status {
     Status::invalid_argument(msg.into())
 }
 
+/// Largest magnitude a state, goal or warm-start value may have. Anything beyond is no robot's
+/// state or goal in metres and radians, and overflows the models to infinities (the fuzz tests
+/// found `state = [3.4e38, 0]` making the hierarchy fail INTERNAL).
+pub const MAX_MAGNITUDE: f32 = 1e6;
+
 fn finite(field: &str, values: &[f32]) -> Result<(), Status> {
     match values.iter().position(|v| !v.is_finite()) {
         Some(i) => Err(invalid(format!("{field}[{i}] is not finite"))),
-        None => Ok(()),
+        None => match values.iter().position(|v| v.abs() > MAX_MAGNITUDE) {
+            Some(i) => Err(invalid(format!(
+                "{field}[{i}] is {:e}, outside +-{MAX_MAGNITUDE:e}",
+                values[i]
+            ))),
+            None => Ok(()),
+        },
     }
 }
 
