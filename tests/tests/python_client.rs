@@ -11,7 +11,9 @@ use hint_server::service::{DeviceChoice, Server, ServerConfig, TlsFiles};
 async fn python_client_talks_to_a_real_server() {
     let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
     // The import's own error, if any, is the reason given; no traceback is printed.
-    let missing = match Command::new(&python).args(["-c", "import grpc, google.protobuf"]).output()
+    let missing = match Command::new(&python)
+        .args(["-c", "import grpc, google.protobuf, grpc_reflection"])
+        .output()
     {
         Ok(o) if o.status.success() => None,
         Ok(o) => Some(
@@ -26,10 +28,10 @@ async fn python_client_talks_to_a_real_server() {
     if let Some(why) = missing {
         assert!(
             std::env::var("HINT_REQUIRE_PYTHON").is_err(),
-            "HINT_REQUIRE_PYTHON is set but {python} has no grpcio/protobuf: {why}"
+            "HINT_REQUIRE_PYTHON is set but {python} has no grpcio/protobuf/grpcio-reflection: {why}"
         );
         eprintln!(
-            "SKIPPED: python_client_talks_to_a_real_server: {python} has no grpcio/protobuf \
+            "SKIPPED: python_client_talks_to_a_real_server: {python} has no grpcio/protobuf/grpcio-reflection \
              ({why}); pip install -r clients/python/requirements.txt, or set HINT_PYTHON"
         );
         return;

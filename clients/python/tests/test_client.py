@@ -45,6 +45,16 @@ class ClientTest(unittest.TestCase):
         self.assertEqual(e.exception.code(), grpc.StatusCode.INVALID_ARGUMENT)
         self.assertIn("image.data", e.exception.details())
 
+    def test_reflection_v1alpha(self):
+        """grpcio-reflection's descriptor database speaks grpc.reflection.v1alpha."""
+        from grpc_reflection.v1alpha.proto_reflection_descriptor_database import (
+            ProtoReflectionDescriptorDatabase,
+        )
+        db = ProtoReflectionDescriptorDatabase(self.client.channel)
+        self.assertIn("hint.planner.v1.Planner", list(db.get_services()))
+        fd = db.FindFileContainingSymbol("hint.planner.v1.Planner")
+        self.assertIn("PlanRequest", [m.name for m in fd.message_type])
+
     @unittest.skipUnless(os.environ.get("HINT_TOKEN"), "the server has no tokens")
     def test_no_token_is_unauthenticated(self):
         anonymous = PlannerClient(os.environ["HINT_SERVER"], timeout_s=20.0, ca=os.environ.get("HINT_CA"))
