@@ -1,6 +1,9 @@
 //! Dynamic batching: admitted requests wait in a bounded queue; one worker thread takes the first,
 //! gathers whoever else arrives within `max_queue_delay` (up to `max_batch`, and only while
-//! requests keep arriving less than `batch_gap` apart), encodes all their
+//! requests keep arriving less than `batch_gap` apart), and fills the batch **round-robin over
+//! identities** (one request of each robot identity in turn, oldest first), so a robot that
+//! floods the queue waits behind its own requests, not in front of everyone else's. It encodes
+//! all their
 //! images in one call and plans every group of requests with the same planner settings in one
 //! evaluator pass — robots of different kinds together, each request with its own dynamics
 //! model. Requests whose deadline passes before a batch could finish are answered
@@ -31,6 +34,8 @@ pub struct Job {
     pub deadline: Option<Instant>,
     /// When it was admitted.
     pub admitted: Instant,
+    /// Whose it is (the fairness key of [`super::auth::Identity`]).
+    pub owner: String,
     /// Where the answer goes.
     pub reply: oneshot::Sender<Result<pb::PlanResponse, Status>>,
 }
@@ -42,6 +47,60 @@ pub struct BatchStats {
     pub compute_us: AtomicU64,
     /// Requests admitted to the queue since the server started.
     pub admitted: AtomicU64,
+    /// Requests admitted and not yet taken into a batch (admission refuses beyond
+    /// `max_queue`).
+    pub waiting: std::sync::atomic::AtomicUsize,
+}
+
+/// Admitted requests by owner, served round-robin.
+struct Fair<T> {
+    queues: std::collections::HashMap<String, std::collections::VecDeque<T>>,
+    /// Owners with waiting requests, next first.
+    order: std::collections::VecDeque<String>,
+    len: usize,
+}
+
+impl<T> Default for Fair<T> {
+    fn default() -> Self {
+        Self { queues: Default::default(), order: Default::default(), len: 0 }
+    }
+}
+
+impl Fair<Job> {
+    fn push(&mut self, j: Job) {
+        let owner = j.owner.clone();
+        self.push_for(owner, j);
+    }
+}
+
+impl<T> Fair<T> {
+    fn push_for(&mut self, owner: String, j: T) {
+        let q = self.queues.entry(owner.clone()).or_default();
+        if q.is_empty() {
+            self.order.push_back(owner);
+        }
+        q.push_back(j);
+        self.len += 1;
+    }
+
+    /// Up to `n` requests, one per owner in turn.
+    fn take(&mut self, n: usize) -> Vec<T> {
+        let mut out = Vec::new();
+        while out.len() < n {
+            let Some(owner) = self.order.pop_front() else { break };
+            let Some(q) = self.queues.get_mut(&owner) else { continue };
+            if let Some(j) = q.pop_front() {
+                out.push(j);
+                self.len -= 1;
+            }
+            if q.is_empty() {
+                self.queues.remove(&owner);
+            } else {
+                self.order.push_back(owner);
+            }
+        }
+        out
+    }
 }
 
 /// Runs until every sender is dropped, then answers what is left and returns.
@@ -52,10 +111,25 @@ pub fn run(
     gap: Duration,
     stats: Arc<BatchStats>,
 ) {
-    while let Ok(first) = rx.recv() {
-        let mut jobs = vec![first];
+    let mut fair = Fair::default();
+    let mut open = true;
+    loop {
+        if fair.len == 0 {
+            match rx.recv() {
+                Ok(j) => fair.push(j),
+                Err(_) => break,
+            }
+        }
         let until = Instant::now() + delay;
-        while jobs.len() < max_batch {
+        // Everything already queued, then whoever arrives within the window.
+        while open {
+            match rx.try_recv() {
+                Ok(j) => fair.push(j),
+                Err(std::sync::mpsc::TryRecvError::Empty) => break,
+                Err(std::sync::mpsc::TryRecvError::Disconnected) => open = false,
+            }
+        }
+        while open && fair.len < max_batch {
             let now = Instant::now();
             if now >= until {
                 break;
@@ -63,16 +137,22 @@ pub fn run(
             // Wait for the next request only while requests keep coming: a quiet gap ends the
             // batch early, so fewer robots than `max_batch` do not pay the whole window.
             match rx.recv_timeout((until - now).min(gap)) {
-                Ok(j) => jobs.push(j),
-                Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+                Ok(j) => fair.push(j),
+                Err(RecvTimeoutError::Timeout) => break,
+                Err(RecvTimeoutError::Disconnected) => open = false,
             }
         }
+        let jobs = fair.take(max_batch);
+        stats.waiting.fetch_sub(jobs.len(), Ordering::Relaxed);
         let t0 = Instant::now();
         let typical = Duration::from_micros(stats.compute_us.load(Ordering::Relaxed));
         run_batch(jobs, typical);
         let us = t0.elapsed().as_micros() as u64;
         let old = stats.compute_us.load(Ordering::Relaxed);
         stats.compute_us.store(if old == 0 { us } else { (old * 7 + us) / 8 }, Ordering::Relaxed);
+        if !open && fair.len == 0 {
+            break;
+        }
     }
 }
 
@@ -202,4 +282,25 @@ pub fn plan_batch(
     out.into_iter()
         .map(|r| r.unwrap_or_else(|| Err(Status::internal("request was not planned"))))
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Fair;
+
+    #[test]
+    fn batches_take_one_request_per_owner_in_turn() {
+        let mut f = Fair::default();
+        for k in 0..6 {
+            f.push_for("flooder".into(), format!("f{k}"));
+        }
+        f.push_for("robot-a".into(), "a0".to_string());
+        f.push_for("robot-b".into(), "b0".to_string());
+        assert_eq!(f.take(3), ["f0", "a0", "b0"], "the flooder's backlog does not go first");
+        f.push_for("robot-a".into(), "a1".to_string());
+        assert_eq!(f.take(2), ["f1", "a1"]);
+        assert_eq!(f.take(10), ["f2", "f3", "f4", "f5"]);
+        assert_eq!(f.len, 0);
+        assert!(f.take(1).is_empty());
+    }
 }

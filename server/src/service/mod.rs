@@ -274,13 +274,24 @@ impl Shared {
             )));
         };
         let (tx, rx) = oneshot::channel();
-        let job = Job { request, deadline, admitted, reply: tx };
+        let job = Job { request, deadline, admitted, owner: identity.key.clone(), reply: tx };
         {
             let queue = self.queue.lock().map_err(|_| Status::internal("queue lock poisoned"))?;
             let Some(queue) = queue.as_ref() else {
                 return Err(Status::unavailable("the server is shutting down"));
             };
-            match queue.try_send(job) {
+            // The batcher drains the channel into its fair queue, so the channel alone does not
+            // bound what waits: count it.
+            let waiting = self.stats.waiting.fetch_add(1, Ordering::Relaxed);
+            let sent = if waiting >= self.config.max_queue {
+                Err(TrySendError::Full(job))
+            } else {
+                queue.try_send(job)
+            };
+            if sent.is_err() {
+                self.stats.waiting.fetch_sub(1, Ordering::Relaxed);
+            }
+            match sent {
                 Ok(()) => {
                     self.stats.admitted.fetch_add(1, Ordering::Relaxed);
                 }
