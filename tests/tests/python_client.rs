@@ -41,10 +41,7 @@ async fn python_client_talks_to_a_real_server() {
     let tokens = dir.path().join("tokens.toml");
     std::fs::write(
         &tokens,
-        format!(
-            "[[identity]]\nname = \"py\"\nscopes = [\"plan\"]\ntoken_sha256 = \"{}\"\n",
-            hint_server::service::auth::token_hash("python-token")
-        ),
+        hint_server::service::auth::credentials_entry("py", &["plan"], "python-token"),
     )
     .unwrap();
     let config = ServerConfig {

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, ClientError, TlsOptions, image, pb};
 use hint_server::certs::{CertFiles, make};
-use hint_server::service::auth::token_hash;
+use hint_server::service::auth::credentials_entry;
 use hint_server::service::{DeviceChoice, Listeners, LocalServer, Server, ServerConfig, TlsFiles};
 use tonic::Code;
 
@@ -24,17 +24,11 @@ fn secrets(dir: &Path) -> (CertFiles, PathBuf) {
     let hosts = vec!["localhost".to_string(), "127.0.0.1".to_string()];
     let certs = make(&dir.join("certs"), &hosts, &["robot-1".into()], false).unwrap();
     let tokens = dir.join("tokens.toml");
-    let entry = |name: &str, scopes: &str, token: &str| {
-        format!(
-            "[[identity]]\nname = \"{name}\"\nscopes = [{scopes}]\ntoken_sha256 = \"{}\"\n",
-            token_hash(token)
-        )
-    };
     std::fs::write(
         &tokens,
-        entry("robot-1", "\"plan\"", PLAN_TOKEN)
-            + &entry("ops", "\"plan\", \"admin\"", ADMIN_TOKEN)
-            + &entry("flooder", "\"plan\"", FLOOD_TOKEN),
+        credentials_entry("robot-1", &["plan"], PLAN_TOKEN)
+            + &credentials_entry("ops", &["plan", "admin"], ADMIN_TOKEN)
+            + &credentials_entry("flooder", &["plan"], FLOOD_TOKEN),
     )
     .unwrap();
     (certs, tokens)
@@ -170,10 +164,7 @@ async fn credentials_reload_with_the_models_and_a_broken_file_keeps_the_old_ones
     let mut c = Client::connect(&s.url(), config(Some(&certs), Some("new-robot"))).await.unwrap();
     assert_eq!(status(c.plan(request(1, 256)).await).0, Code::Unauthenticated);
     let mut text = std::fs::read_to_string(&tokens).unwrap();
-    text += &format!(
-        "[[identity]]\nname = \"new\"\nscopes = [\"plan\"]\ntoken_sha256 = \"{}\"\n",
-        token_hash("new-robot")
-    );
+    text += &credentials_entry("new", &["plan"], "new-robot");
     std::fs::write(&tokens, &text).unwrap();
     s.handle.reload().await.expect("reload (what SIGHUP does)");
     assert!(c.plan(request(1, 256)).await.is_ok(), "the new token works after a reload");

@@ -385,10 +385,7 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
     let tokens = repo.path().join("tokens.toml");
     std::fs::write(
         &tokens,
-        format!(
-            "[[identity]]\nname = \"ops\"\nscopes = [\"plan\", \"admin\"]\ntoken_sha256 = \"{}\"\n",
-            hint_server::service::auth::token_hash("ops-token")
-        ),
+        hint_server::service::auth::credentials_entry("ops", &["plan", "admin"], "ops-token"),
     )
     .unwrap();
     let s =

@@ -8,7 +8,7 @@ use std::time::Duration;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use hint_server::service::auth::token_hash;
+use hint_server::service::auth::credentials_entry;
 use hint_server::service::{DeviceChoice, Listeners, Server, ServerConfig, TlsFiles};
 use tokio::net::TcpListener;
 
@@ -163,12 +163,9 @@ fn add_token(
     if !text.ends_with('\n') {
         text.push('\n');
     }
-    let scope_list: Vec<String> = scopes.iter().map(|s| format!("\"{s}\"")).collect();
-    text.push_str(&format!(
-        "\n[[identity]]\nname = \"{name}\"\nscopes = [{}]\ntoken_sha256 = \"{}\"\n",
-        scope_list.join(", "),
-        token_hash(&token)
-    ));
+    let scopes: Vec<&str> = scopes.iter().map(String::as_str).collect();
+    text.push('\n');
+    text.push_str(&credentials_entry(name, &scopes, &token));
     // Written beside and renamed, so a crash never leaves half a file; and checked before.
     let tmp = tokens.with_extension("toml.tmp");
     std::fs::write(&tmp, &text).with_context(|| format!("writing {}", tmp.display()))?;

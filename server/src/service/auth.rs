@@ -91,6 +91,16 @@ pub fn token_hash(token: &str) -> String {
     Sha256::digest(token.as_bytes()).iter().map(|b| format!("{b:02x}")).collect()
 }
 
+/// One `[[identity]]` entry of a credentials file for `token` (stored hashed).
+pub fn credentials_entry(name: &str, scopes: &[&str], token: &str) -> String {
+    let scopes: Vec<String> = scopes.iter().map(|s| format!("\"{s}\"")).collect();
+    format!(
+        "[[identity]]\nname = \"{name}\"\nscopes = [{}]\ntoken_sha256 = \"{}\"\n",
+        scopes.join(", "),
+        token_hash(token)
+    )
+}
+
 fn parse_hex32(s: &str) -> Option<[u8; 32]> {
     if s.len() != 64 || !s.is_ascii() {
         return None;
