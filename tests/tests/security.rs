@@ -375,10 +375,20 @@ impl hint_sim::closed_loop::PlanSource for GrpcPlanner {
 }
 
 /// How far a fleet run is.
-#[derive(Default)]
 struct Progress {
     plans: Arc<AtomicUsize>,
     robots_done: AtomicUsize,
+    healthy_at_end: AtomicUsize,
+}
+
+impl Default for Progress {
+    fn default() -> Self {
+        Self {
+            plans: Arc::default(),
+            robots_done: AtomicUsize::new(0),
+            healthy_at_end: AtomicUsize::new(usize::MAX),
+        }
+    }
 }
 
 impl Progress {
@@ -396,8 +406,12 @@ impl Progress {
 
 const ROBOTS: usize = 4;
 
-/// Four cars drive two episodes each through the replicas; `during` runs beside them.
-fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> Vec<Result<(bool, usize), String>> {
+/// Four cars drive two episodes each through the replicas; `during` runs beside them. Returns
+/// the episodes and the fewest healthy replicas a robot's client saw at the end.
+fn drive(
+    urls: &[String],
+    during: impl FnOnce(&Progress),
+) -> (Vec<Result<(bool, usize), String>>, usize) {
     use hint_sim::closed_loop::{Scenario, run_episode};
     let scenarios =
         Scenario::fixed(hint_sim::EnvKind::Room, 2_000_000, hint_sim::RobotKind::Car, ROBOTS);
@@ -421,12 +435,23 @@ fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> Vec<Result<(bool, u
                         .map(|e| run_episode(s, &mut planner, e).map(|ep| (ep.success, ep.steps)))
                         .collect();
                     progress.robots_done.fetch_add(1, Ordering::SeqCst);
+                    // A replica that came back joins again: every health watch sees it.
+                    let until = std::time::Instant::now() + Duration::from_secs(5);
+                    while planner.client.healthy_replicas() < urls.len()
+                        && std::time::Instant::now() < until
+                    {
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                    progress
+                        .healthy_at_end
+                        .fetch_min(planner.client.healthy_replicas(), Ordering::SeqCst);
                     out
                 })
             })
             .collect();
         during(&progress);
-        robots.into_iter().flat_map(|r| r.join().unwrap()).collect()
+        let episodes = robots.into_iter().flat_map(|r| r.join().unwrap()).collect();
+        (episodes, progress.healthy_at_end.load(Ordering::SeqCst))
     })
 }
 
@@ -436,13 +461,13 @@ fn a_fleet_drives_on_while_a_replica_dies_and_returns() {
     let mut replicas: Vec<Replica> = (0..3).map(|_| Replica::start(0)).collect();
     let urls: Vec<String> =
         replicas.iter().map(|r| format!("http://127.0.0.1:{}", r.port)).collect();
-    let calm = drive(&urls, |_| {});
+    let (calm, _) = drive(&urls, |_| {});
     assert!(calm.iter().all(Result::is_ok), "{calm:?}");
     let total: usize = calm.iter().map(|r| r.as_ref().map_or(0, |(_, steps)| *steps)).sum();
     let port = replicas[1].port;
     let mut victim = Some(replicas.remove(1));
     let (mut killed_at, mut revived_at) = (None, None);
-    let stormy = drive(&urls, |p| {
+    let (stormy, healthy) = drive(&urls, |p| {
         if p.wait_plans(total / 5, ROBOTS) {
             victim.take().unwrap().kill();
             killed_at = Some(p.plans.load(Ordering::SeqCst));
@@ -456,4 +481,5 @@ fn a_fleet_drives_on_while_a_replica_dies_and_returns() {
     assert!(killed_at.is_some() && revived_at.is_some(), "the fleet finished before the storm");
     assert!(stormy.iter().all(Result::is_ok), "no episode lost a plan: {stormy:?}");
     assert_eq!(calm, stormy, "every episode drove exactly as without the failure");
+    assert_eq!(healthy, 3, "the restarted replica is back in every robot's rotation");
 }
