@@ -18,12 +18,17 @@ use tokio::net::TcpListener;
 ///
 /// It serves TLS (`--tls-cert`, `--tls-key`; mutual TLS with `--client-ca`) or, only when asked
 /// with `--insecure`, plaintext. `--tokens` turns on bearer-token credentials with the scopes
-/// `plan` and `admin`. A secure start on one machine:
-///
-///   hint-server certs --out certs && hint-server token --name robot-1 --tokens tokens.toml
-///   hint-server --tls-cert certs/server.pem --tls-key certs/server-key.pem --tokens tokens.toml
+/// `plan` and `admin`.
 #[derive(Parser)]
-#[command(version, args_conflicts_with_subcommands = true)]
+#[command(
+    version,
+    args_conflicts_with_subcommands = true,
+    after_help = "A secure start on one machine:\n  \
+      hint-server certs --out certs\n  \
+      hint-server token --name robot-1 --tokens tokens.toml --token-out robot-1.token\n  \
+      hint-server --tls-cert certs/server.pem --tls-key certs/server-key.pem --tokens tokens.toml\n  \
+      hint-robot --server https://localhost:50051 --ca certs/ca.pem --token-file robot-1.token"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Option<Command>,
