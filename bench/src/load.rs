@@ -188,7 +188,15 @@ async fn measure_with(
     let warmup = Duration::from_secs(1);
     let t0 = Instant::now() + warmup;
     let end = t0 + Duration::from_secs_f64(args.duration);
-    let usage_start = process_usage();
+    // Usage once the fleet is connected and warm, and again as the load ends (still connected).
+    let usage_start = tokio::spawn(async move {
+        tokio::time::sleep_until(t0.into()).await;
+        process_usage()
+    });
+    let usage_end = tokio::spawn(async move {
+        tokio::time::sleep_until(end.into()).await;
+        process_usage()
+    });
     let mut tasks = Vec::new();
     for i in 0..robots + usize::from(flood.is_some()) {
         let flooder = i == robots;
@@ -274,8 +282,8 @@ async fn measure_with(
     for t in tasks {
         t.await?;
     }
+    let (usage_start, usage_end) = (usage_start.await?, usage_end.await?);
     local.stop().await?;
-    let usage_end = process_usage();
     let t = tally.lock().await;
     let flooder = match flood {
         Some(f) => {
@@ -315,8 +323,8 @@ async fn measure_with(
         "by_code": t.codes,
         "flooder": flooder,
         "windows": windows(&t.series, args.window_s, args.duration),
-        "rss_mib": [usage_start.0, usage_end.0],
-        "open_fds": [usage_start.1, usage_end.1],
+        "rss_mib_after_warmup_and_at_end": [usage_start.0, usage_end.0],
+        "open_fds_after_warmup_and_at_end": [usage_start.1, usage_end.1],
     }))
 }
 
