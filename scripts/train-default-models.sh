@@ -9,7 +9,7 @@
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
 # machines because of threading). Takes about two and a half hours on a 2-core machine for the
-# defaults (perception stages 37 + 17 + 2 x ~8-14 min, an on-policy round ~13 min, dynamics
+# defaults (perception stages 37 + 17 + 2 x ~8-14 min + 26 min, an on-policy round ~13 min, dynamics
 # 9 x 13 s plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -91,17 +91,24 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     for d in jackal-urban jackal-limited-urban kobuki-office; do mw+=("$data/$1/$d"); ratios+=(0.1667); done
   }
   add_round op1; add_round op1b
-  # Stage 3: from stage 2's weights, two segments of 8,000 steps; the second is shipped.
+  # Stage 3: from stage 2's weights, two segments of 8,000 steps.
   # (A second on-policy round with this model and 8,000 more steps on everything scored lower
   # on dev worlds, so it is not part of the recipe; docs/RESULTS.md.)
   prev="$data/perception-stage2"
   for seg in 1 2; do
-    dest="$data/perception-stage3-$seg"; [ "$seg" = 2 ] && dest="$out/perception"
+    dest="$data/perception-stage3-$seg"
     "$train" perception --force --out "$dest" --name perception-shared \
       --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
       --seed $((10 + seg))
     prev="$dest"
   done
+  # Stage 4 (shipped): 8,000 steps more on the same data with time-stretch augmentation: half
+  # the windows' paths resampled at 2x or 3x (the same path driven faster, with the collisions
+  # the robot had on it), so collisions farther along the horizon are learned. Chosen on dev
+  # worlds (+2.5 points mean over 800 paired episodes; a further 4x segment did not help).
+  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 2 \
+    --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
+    --seed 21 --time-stretch 3 --stretch-fraction 0.5
 fi
 
 if [ "$only" = all ] || [ "$only" = dynamics ]; then
