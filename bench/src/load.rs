@@ -62,6 +62,9 @@ pub struct LoadArgs {
     /// --max-queued-per-identity).
     #[arg(long, default_value_t = 8)]
     max_queued_per_identity: usize,
+    /// The server's --max-rate-per-identity (plans per second; 0: no limit).
+    #[arg(long, default_value_t = 0.0)]
+    max_rate_per_identity: f64,
     /// Width of the p99-over-time windows, seconds.
     #[arg(long, default_value_t = 30.0)]
     window_s: f64,
@@ -175,6 +178,7 @@ async fn measure_with(
         max_batch,
         max_queue: 4 * robots.max(16),
         max_queued_per_identity: args.max_queued_per_identity,
+        max_rate_per_identity: args.max_rate_per_identity,
         ..ServerConfig::default()
     };
     let server = Server::new(config)?;

@@ -483,3 +483,30 @@ fn a_fleet_drives_on_while_a_replica_dies_and_returns() {
     assert_eq!(calm, stormy, "every episode drove exactly as without the failure");
     assert_eq!(healthy, 3, "the restarted replica is back in every robot's rotation");
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_rate_limit_refuses_the_excess_of_one_identity_only() {
+    let _serial = SERIAL.lock().await;
+    let dir = tempfile::tempdir().unwrap();
+    let (certs, tokens) = secrets(dir.path());
+    let s =
+        start(ServerConfig { max_rate_per_identity: 3.0, ..secure(&certs, &tokens, false) }).await;
+    let mut flooder =
+        Client::connect(&s.url(), config(Some(&certs), Some(FLOOD_TOKEN))).await.unwrap();
+    let mut refused = 0;
+    for k in 0..8 {
+        match flooder.plan(request(k, 64)).await {
+            Ok(_) => {}
+            Err(ClientError::Status(st)) if st.code() == Code::ResourceExhausted => {
+                assert!(st.message().contains("flooder") && st.message().contains("per second"));
+                refused += 1;
+            }
+            Err(e) => panic!("unexpected {e}"),
+        }
+    }
+    assert!(refused >= 4, "a burst of 3 then refusals: {refused} of 8 refused");
+    let mut robot =
+        Client::connect(&s.url(), config(Some(&certs), Some(PLAN_TOKEN))).await.unwrap();
+    assert!(robot.plan(request(1, 64)).await.is_ok(), "another identity is served");
+    s.stop().await.unwrap();
+}

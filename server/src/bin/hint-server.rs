@@ -112,6 +112,10 @@ struct Args {
     /// beyond that its requests get RESOURCE_EXHAUSTED while other robots go on.
     #[arg(long, default_value_t = 8)]
     max_queued_per_identity: usize,
+    /// Most plans per second one identity may ask for on average (bursts of one second's
+    /// worth); the excess gets RESOURCE_EXHAUSTED before it costs compute. 0: no limit.
+    #[arg(long, default_value_t = 0.0)]
+    max_rate_per_identity: f64,
     /// Server certificate chain (PEM) for TLS.
     #[arg(long, requires = "tls_key")]
     tls_cert: Option<PathBuf>,
@@ -243,6 +247,7 @@ async fn main() -> anyhow::Result<()> {
         max_samples: a.max_samples,
         max_message_bytes: a.max_message_bytes,
         max_queued_per_identity: a.max_queued_per_identity,
+        max_rate_per_identity: a.max_rate_per_identity,
         tls: a.tls_cert.zip(a.tls_key).map(|(cert, key)| TlsFiles {
             cert,
             key,

@@ -261,6 +261,37 @@ impl Drop for Share {
     }
 }
 
+/// Per-identity token buckets: at most `rate` plans per second on average, bursts of up to one
+/// second's worth. A robot that floods gets RESOURCE_EXHAUSTED for the excess before any of it
+/// costs compute (a queue share alone bounds what waits, not what runs).
+#[derive(Default)]
+pub struct RateLimits {
+    buckets: Mutex<HashMap<String, (f64, std::time::Instant)>>,
+}
+
+impl RateLimits {
+    /// Takes one token of `key`'s bucket (refilled at `rate` per second, holding at most
+    /// `max(rate, 1)`); false when it is empty.
+    pub fn try_take(&self, key: &str, rate: f64) -> bool {
+        let now = std::time::Instant::now();
+        let cap = rate.max(1.0);
+        let Ok(mut b) = self.buckets.lock() else { return true };
+        if b.len() > 4096 {
+            // Forget identities idle for a minute (anonymous callers come and go by address).
+            b.retain(|_, (_, t)| now.duration_since(*t).as_secs() < 60);
+        }
+        let (tokens, last) = b.entry(key.to_string()).or_insert((cap, now));
+        *tokens = (*tokens + now.duration_since(*last).as_secs_f64() * rate).min(cap);
+        *last = now;
+        if *tokens >= 1.0 {
+            *tokens -= 1.0;
+            true
+        } else {
+            false
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -348,6 +379,17 @@ mod tests {
         }
         let e = Credentials::load(Path::new("/nonexistent/tokens.toml")).err().unwrap();
         assert!(e.contains("/nonexistent/tokens.toml"), "{e}");
+    }
+
+    #[test]
+    fn rates_are_limited_per_key() {
+        let r = RateLimits::default();
+        let taken = (0..20).filter(|_| r.try_take("flooder", 5.0)).count();
+        assert_eq!(taken, 5, "a burst of one second's worth");
+        assert!(r.try_take("robot-2", 5.0), "another identity is unaffected");
+        std::thread::sleep(std::time::Duration::from_millis(450));
+        let again = (0..20).filter(|_| r.try_take("flooder", 5.0)).count();
+        assert!((2..=3).contains(&again), "refilled at 5 per second: {again}");
     }
 
     #[test]

@@ -35,6 +35,9 @@ pub struct ServerConfig {
     /// Most requests one identity may hold in the queue (admitted, not yet answered); more
     /// are refused with RESOURCE_EXHAUSTED while other identities go on.
     pub max_queued_per_identity: usize,
+    /// Most plans per second one identity may ask for on average (bursts of one second's
+    /// worth); beyond that RESOURCE_EXHAUSTED before any compute. 0: no limit.
+    pub max_rate_per_identity: f64,
 }
 
 /// PEM files of the server's TLS identity.
@@ -64,6 +67,7 @@ impl Default for ServerConfig {
             tls: None,
             tokens: None,
             max_queued_per_identity: 8,
+            max_rate_per_identity: 0.0,
         }
     }
 }

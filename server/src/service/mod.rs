@@ -33,7 +33,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 pub use config::{DeviceChoice, ServerConfig, TlsFiles};
 
-use auth::{Credentials, Identity, QueueShares, Scope};
+use auth::{Credentials, Identity, QueueShares, RateLimits, Scope};
 
 use batcher::{BatchStats, Job};
 use hint_engine::eval::Evaluator;
@@ -136,6 +136,7 @@ struct Shared {
     served: Arc<ArcSwap<Served>>,
     credentials: ArcSwap<Credentials>,
     shares: Arc<QueueShares>,
+    rates: RateLimits,
     queue: Mutex<Option<SyncSender<Job>>>,
     stats: Arc<BatchStats>,
     reload_lock: tokio::sync::Mutex<()>,
@@ -263,6 +264,14 @@ impl Shared {
                 )));
             }
         }
+        let rate = self.config.max_rate_per_identity;
+        if rate > 0.0 && !self.rates.try_take(&identity.key, rate) {
+            metrics::rejected("identity_rate");
+            return Err(Status::resource_exhausted(format!(
+                "'{}' asks for more than {rate} plans per second (--max-rate-per-identity)",
+                identity.name
+            )));
+        }
         // This identity's share of the queue, held until the answer (or the caller) is gone.
         let max_own = self.config.max_queued_per_identity;
         let Some(_share) = self.shares.try_take(&identity.key, max_own) else {
@@ -321,6 +330,9 @@ impl Server {
     /// # Errors
     /// [`ServerError`] naming the model file or setting that is wrong.
     pub fn new(config: ServerConfig) -> Result<Self, ServerError> {
+        if !(config.max_rate_per_identity.is_finite() && config.max_rate_per_identity >= 0.0) {
+            return Err(ServerError::Config("max_rate_per_identity must be 0 or more".into()));
+        }
         if config.max_batch == 0
             || config.max_queue == 0
             || config.max_queued_per_identity == 0
@@ -346,6 +358,7 @@ impl Server {
             served: Arc::new(ArcSwap::from_pointee(served)),
             credentials: ArcSwap::from_pointee(credentials),
             shares: Arc::new(QueueShares::default()),
+            rates: RateLimits::default(),
             queue: Mutex::new(Some(tx)),
             stats: Arc::new(BatchStats::default()),
             reload_lock: tokio::sync::Mutex::new(()),
