@@ -218,7 +218,9 @@ async fn measure_with(
             let offset = period.mul_f64(i as f64 / robots as f64);
             let mut ticker = tokio::time::interval_at((Instant::now() + offset).into(), period);
             ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Burst);
-            let mut inflight = Vec::new();
+            // Finished requests are reaped every tick: a task's memory lives until its handle
+            // is joined, and holding 3,000 handles per robot grew a 10-minute soak by 0.9 GiB.
+            let mut inflight = tokio::task::JoinSet::new();
             let mut seed = 0u64;
             loop {
                 let tick = ticker.tick().await.into_std();
@@ -238,7 +240,8 @@ async fn measure_with(
                 let (mut c, tally) = (client.clone(), tally.clone());
                 let counted = tick >= t0;
                 // Open loop: each request in its own task, the ticker does not wait for it.
-                inflight.push(tokio::spawn(async move {
+                while inflight.try_join_next().is_some() {}
+                inflight.spawn(async move {
                     let sent = Instant::now();
                     let r = c.plan(req).await;
                     let ms = sent.elapsed().as_secs_f64() * 1e3;
@@ -276,11 +279,9 @@ async fn measure_with(
                         }
                         Err(_) => t.other += 1,
                     }
-                }));
+                });
             }
-            for h in inflight {
-                let _ = h.await;
-            }
+            while inflight.join_next().await.is_some() {}
         }));
     }
     for t in tasks {
