@@ -3,10 +3,13 @@
 //! shutdown. [`Server::run`] is what the `hint-server` binary calls; [`Server::spawn`] runs the
 //! same server on a task (tests on port 0, the throughput benchmark).
 //!
-//! Request path: the handler validates the request against the current models
-//! ([`convert::validate`]), refuses it at once when the queue is full (RESOURCE_EXHAUSTED) or
-//! when its `grpc-timeout` is shorter than a batch takes (DEADLINE_EXCEEDED), and otherwise
-//! queues it for the [`batcher`], which answers through a oneshot channel.
+//! Request path: the handler checks the caller's credentials against the method's scope
+//! ([`auth`]: UNAUTHENTICATED / PERMISSION_DENIED), validates the request against the current
+//! models ([`convert::validate`]), refuses it at once when the queue is full, when its identity
+//! is over its rate or already holds its share of the queue (RESOURCE_EXHAUSTED), or when its
+//! `grpc-timeout` is shorter than a batch takes (DEADLINE_EXCEEDED), and otherwise queues it for
+//! the [`batcher`], which fills batches round-robin over identities and answers through a
+//! oneshot channel. The transport is TLS (mutual TLS with a client CA) when configured.
 
 pub mod auth;
 pub mod batcher;
