@@ -406,12 +406,12 @@ impl Progress {
 
 const ROBOTS: usize = 4;
 
+/// An episode's success and steps, or the plan error that ended it.
+type EpisodeResult = Result<(bool, usize), String>;
+
 /// Four cars drive two episodes each through the replicas; `during` runs beside them. Returns
 /// the episodes and the fewest healthy replicas a robot's client saw at the end.
-fn drive(
-    urls: &[String],
-    during: impl FnOnce(&Progress),
-) -> (Vec<Result<(bool, usize), String>>, usize) {
+fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> (Vec<EpisodeResult>, usize) {
     use hint_sim::closed_loop::{Scenario, run_episode};
     let scenarios =
         Scenario::fixed(hint_sim::EnvKind::Room, 2_000_000, hint_sim::RobotKind::Car, ROBOTS);
