@@ -70,7 +70,8 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     rm -rf "$repo" && mkdir -p "$repo"
     ln -s "$(realpath "$1")" "$repo/perception"
     ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
-    target/release/hint-server --device cpu --models "$repo" --listen 127.0.0.1:50061 &
+    # Plaintext on loopback, for this script's own robots only.
+    target/release/hint-server --device cpu --models "$repo" --listen 127.0.0.1:50061 --insecure &
     local server=$!
     sleep 3
     target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
