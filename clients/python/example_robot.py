@@ -3,7 +3,9 @@
 back as the warm start, repeat. A real robot would grab its camera frame and odometry here; this
 example sends a synthetic image so it runs anywhere.
 
-    python3 clients/python/example_robot.py --server 127.0.0.1:50051 --robot jackal --steps 5
+    python3 clients/python/example_robot.py --server localhost:50051 --ca certs/ca.pem \
+        --token-file robot-1.token --robot jackal --steps 5
+    python3 clients/python/example_robot.py --server 127.0.0.1:50051   # a server run --insecure
 """
 import argparse
 import os
@@ -18,8 +20,16 @@ def main():
     ap.add_argument("--server", default="127.0.0.1:50051")
     ap.add_argument("--robot", default="jackal")
     ap.add_argument("--steps", type=int, default=5)
+    ap.add_argument("--ca", help="CA certificate (PEM) of the server's TLS certificate")
+    ap.add_argument("--cert", help="client certificate (PEM) for mutual TLS")
+    ap.add_argument("--key", help="client key (PEM) for mutual TLS")
+    ap.add_argument("--token-file", help="file holding this robot's bearer token")
     args = ap.parse_args()
-    client = PlannerClient(args.server)
+    token = None
+    if args.token_file:
+        with open(args.token_file) as f:
+            token = f.read().strip()
+    client = PlannerClient(args.server, ca=args.ca, cert=args.cert, key=args.key, token=token)
     info = client.list_robots()
     robot = next(r for r in info.robots if r.robot == args.robot)
     image = bytes((i * 31) % 256 for i in range(54 * 96 * 3))
