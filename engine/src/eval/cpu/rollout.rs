@@ -29,6 +29,7 @@ pub struct Scratch {
     xh: Vec<f32>,
     cell: Vec<f32>,
     gates: Vec<f32>,
+    gates0: Vec<f32>,
     out1: Vec<f32>,
     embed: Vec<f32>,
 }
@@ -218,14 +219,21 @@ fn head(
             }
         }
         // Gates: [embedding | h] x W + b, gate order i, f, g, o.
-        broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
-        matmul(
-            &mut s.gates,
-            g4,
-            Mat::dense(&s.xh, n, w),
-            Mat::dense(p.lstm.weight(buf), w, g4),
-            true,
-        );
+        let weight = p.lstm.weight(buf);
+        if t == 0 {
+            // Every sample starts from the same h0 (the image's), so its share of the gates,
+            // b + h0 x W_hh, is one row's product instead of n; only the embeddings differ.
+            s.gates0.clear();
+            s.gates0.extend_from_slice(p.lstm.bias(buf));
+            let h0 = Mat::dense(&init[..hid], 1, hid);
+            matmul(&mut s.gates0, g4, h0, Mat::dense(&weight[e * g4..], hid, g4), true);
+            broadcast_bias(&mut s.gates, &s.gates0, n);
+            let emb = Mat { data: &s.xh, rows: n, cols: e, stride: w };
+            matmul(&mut s.gates, g4, emb, Mat::dense(&weight[..e * g4], e, g4), true);
+        } else {
+            broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
+            matmul(&mut s.gates, g4, Mat::dense(&s.xh, n, w), Mat::dense(weight, w, g4), true);
+        }
         // Cell update; the new h goes straight back into the [embedding | h] rows.
         for i in 0..n {
             let g = &s.gates[i * g4..(i + 1) * g4];
