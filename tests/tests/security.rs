@@ -437,10 +437,13 @@ fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> (Vec<EpisodeResult>
                     progress.robots_done.fetch_add(1, Ordering::SeqCst);
                     // A replica that came back joins again: every health watch sees it.
                     let until = std::time::Instant::now() + Duration::from_secs(5);
+                    // (The health watches are tasks of this thread's runtime: drive it.)
                     while planner.client.healthy_replicas() < urls.len()
                         && std::time::Instant::now() < until
                     {
-                        std::thread::sleep(Duration::from_millis(20));
+                        planner.runtime.block_on(async {
+                            tokio::time::sleep(Duration::from_millis(20)).await
+                        });
                     }
                     progress
                         .healthy_at_end

@@ -101,6 +101,10 @@ struct Replica {
     url: String,
     planner: PlannerClient<Channel>,
     healthy: Arc<AtomicBool>,
+    /// Wakes the replica's health watch to subscribe again after a plan failed there: a
+    /// watch only reports changes, so without this a replica marked down by a failed plan
+    /// while its watch still said SERVING would stay down.
+    recheck: Arc<tokio::sync::Notify>,
 }
 
 /// Aborts the health watches when the last clone of a client goes.
@@ -198,20 +202,41 @@ fn endpoint(url: &str, config: &ClientConfig, name: Option<&str>) -> Result<Endp
     Ok(e.connect_timeout(Duration::from_secs(5)).tcp_nodelay(true))
 }
 
-/// Watches one replica's health on its channel until aborted; `healthy` follows it.
-async fn watch(channel: Channel, healthy: Arc<AtomicBool>) {
+/// Watches one replica's health on its channel until aborted; `healthy` follows it. A watch
+/// sends the current status first, then changes; `recheck` makes it subscribe again (and so
+/// hear the current status) at once.
+async fn watch(channel: Channel, healthy: Arc<AtomicBool>, recheck: Arc<tokio::sync::Notify>) {
     loop {
         let mut health = HealthClient::new(channel.clone());
         let req = HealthCheckRequest { service: SERVICE.into() };
         if let Ok(stream) = health.watch(req).await {
             let mut stream = stream.into_inner();
-            while let Ok(Some(m)) = stream.message().await {
-                healthy.store(m.status == ServingStatus::Serving as i32, Ordering::Relaxed);
+            loop {
+                tokio::select! {
+                    m = stream.message() => match m {
+                        Ok(Some(m)) => healthy
+                            .store(m.status == ServingStatus::Serving as i32, Ordering::Relaxed),
+                        _ => break,
+                    },
+                    () = recheck.notified() => break,
+                }
             }
         }
-        healthy.store(false, Ordering::Relaxed);
-        tokio::time::sleep(Duration::from_millis(200)).await;
+        if healthy.load(Ordering::Relaxed) && channel_ready(&channel).await {
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        } else {
+            healthy.store(false, Ordering::Relaxed);
+            tokio::time::sleep(Duration::from_millis(200)).await;
+        }
     }
+}
+
+/// Whether a health check on `channel` answers SERVING now.
+async fn channel_ready(channel: &Channel) -> bool {
+    let mut health = HealthClient::new(channel.clone());
+    let mut req = Request::new(HealthCheckRequest { service: SERVICE.into() });
+    req.set_timeout(Duration::from_secs(1));
+    matches!(health.check(req).await, Ok(r) if r.get_ref().status == ServingStatus::Serving as i32)
 }
 
 /// UNAVAILABLE, or the connection failing under a request already sent (tonic reports that
@@ -266,11 +291,16 @@ impl Client {
                 }
             };
             let healthy = Arc::new(AtomicBool::new(up));
+            let recheck = Arc::new(tokio::sync::Notify::new());
             if urls.len() > 1 {
-                watches.push(tokio::spawn(watch(channel.clone(), healthy.clone())));
+                watches.push(tokio::spawn(watch(
+                    channel.clone(),
+                    healthy.clone(),
+                    recheck.clone(),
+                )));
             }
             let planner = PlannerClient::new(channel).max_decoding_message_size(16 << 20);
-            replicas.push(Replica { url: url.clone(), planner, healthy });
+            replicas.push(Replica { url: url.clone(), planner, healthy, recheck });
         }
         if !replicas.iter().any(|r| r.healthy.load(Ordering::Relaxed))
             && let Some(e) = first_error
@@ -340,6 +370,7 @@ impl Client {
                 Err(s) if retryable(&s) && attempt < attempts => {
                     if n > 1 {
                         replica.healthy.store(false, Ordering::Relaxed);
+                        replica.recheck.notify_one();
                     }
                     failed_in_row += 1;
                     if failed_in_row >= n {
