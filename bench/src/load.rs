@@ -127,6 +127,7 @@ fn process_usage() -> (f64, usize) {
     (rss_kb / 1024.0, fds)
 }
 
+/// Counts, success and latency percentiles of one tally (`robots` divides the rate).
 fn summary(t: &Tally, duration: f64, robots: usize) -> Value {
     let mut lat = t.latencies_ms.clone();
     lat.sort_by(f64::total_cmp);
@@ -139,7 +140,9 @@ fn summary(t: &Tally, duration: f64, robots: usize) -> Value {
         "success_rate": t.ok as f64 / t.sent.max(1) as f64,
         "achieved_hz": t.ok as f64 / duration / robots.max(1) as f64,
         "p50_ms": percentile(&lat, 0.5),
+        "p95_ms": percentile(&lat, 0.95),
         "p99_ms": percentile(&lat, 0.99),
+        // p99 over every request sent: a failed one counts as infinitely late.
         "p99_all_ms": finite_or_null(percentile(&all, 0.99)),
         "by_code": t.codes,
     })
@@ -297,14 +300,9 @@ async fn measure_with(
         }
         None => Value::Null,
     };
-    let mut lat = t.latencies_ms.clone();
-    lat.sort_by(f64::total_cmp);
-    // p99 over every request sent: a failed one counts as infinitely late.
-    let mut all = lat.clone();
-    all.extend(std::iter::repeat_n(f64::INFINITY, t.sent - t.ok));
-    all.sort_by(f64::total_cmp);
     let mean_batch = t.batches.iter().sum::<f64>() / t.batches.len().max(1) as f64;
-    Ok(json!({
+    let mut out = summary(&t, args.duration, robots);
+    let extra = json!({
         "robots": robots,
         "rate_hz": args.rate,
         "samples": samples,
@@ -312,25 +310,20 @@ async fn measure_with(
         "batching": max_batch > 1,
         "duration_s": args.duration,
         "backend": backend,
-        "sent": t.sent,
-        "answered": t.ok,
-        "achieved_hz": t.ok as f64 / args.duration / robots as f64,
         "achieved_total_hz": t.ok as f64 / args.duration,
-        "success_rate": t.ok as f64 / t.sent.max(1) as f64,
-        "p50_ms": percentile(&lat, 0.5),
-        "p95_ms": percentile(&lat, 0.95),
-        "p99_ms": percentile(&lat, 0.99),
-        "p99_all_ms": finite_or_null(percentile(&all, 0.99)),
         "deadline_misses": t.deadline + t.late,
         "rejected": t.rejected,
         "errors": t.other,
         "mean_batch": mean_batch,
-        "by_code": t.codes,
         "flooder": flooder,
         "windows": windows(&t.series, args.window_s, args.duration),
         "rss_mib_after_warmup_and_at_end": [usage_start.0, usage_end.0],
         "open_fds_after_warmup_and_at_end": [usage_start.1, usage_end.1],
-    }))
+    });
+    if let (Some(o), Value::Object(e)) = (out.as_object_mut(), extra) {
+        o.extend(e);
+    }
+    Ok(out)
 }
 
 fn finite_or_null(v: f64) -> Value {
