@@ -6,6 +6,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
+use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::{Device, DeviceChoice};
 use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
 use hint_engine::models::{PlanModels, default_repository};
@@ -38,6 +39,10 @@ pub struct PlanArgs {
     /// performance figures), or auto (a hardware GPU if there is one, else cpu).
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceChoice,
+    /// The CPU evaluator's head arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16 where
+    /// the CPU has it). The PyTorch comparison is float32 either way.
+    #[arg(long, value_enum, default_value = "fp32")]
+    precision: Precision,
     /// Also time batched plans: comma-separated batch sizes (requests planned together in one
     /// evaluator pass, each with its own seed), reported as plans/s per batch size.
     #[arg(long, value_delimiter = ',')]
@@ -109,7 +114,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     }
     let settings = PlannerSettings::of(kind, args.samples);
     let planner = planner::build(&settings);
-    let device = Device::open(args.device).map_err(anyhow::Error::msg)?;
+    let device = Device::open_with(args.device, args.precision).map_err(anyhow::Error::msg)?;
     let software = device.gpu.as_ref().is_some_and(|g| g.is_software());
     let evaluator = device.evaluator(models.perception.clone());
     let evaluator = &*evaluator;
@@ -155,6 +160,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         "gflop_per_plan": flops / 1e9,
         "first_action": first_action,
         "backend": evaluator.backend(),
+        "precision": device.precision.name(),
         "device": device.reason,
         "software_adapter": software,
         "threads": cores(),

@@ -1,10 +1,11 @@
 //! Choosing the evaluator from `--device`: `auto` takes a hardware GPU adapter when there is one
 //! and the CPU evaluator otherwise; `gpu` insists on a GPU and accepts a software adapter
-//! (llvmpipe) when that is all there is; `cpu` is the fused CPU evaluator.
+//! (llvmpipe) when that is all there is; `cpu` is the fused CPU evaluator. The CPU evaluator's
+//! arithmetic comes from `--precision` ([`Precision`]), resolved here once.
 
 use std::sync::Arc;
 
-use super::cpu::CpuEvaluator;
+use super::cpu::{CpuEvaluator, Precision};
 use super::fallback::FallbackEvaluator;
 use super::gpu::{AdapterPolicy, GpuContext, GpuEvaluator};
 use super::{Evaluator, PackedPerception};
@@ -28,17 +29,39 @@ pub struct Device {
     pub gpu: Option<Arc<GpuContext>>,
     /// What was chosen and why, for the start-up log.
     pub reason: String,
+    /// The CPU evaluator's arithmetic, resolved ([`Precision::Fp32`] or [`Precision::Bf16`]).
+    pub precision: Precision,
 }
 
 impl Device {
-    /// Resolves `choice`.
+    /// Resolves `choice`, with the CPU evaluator in float32.
     ///
     /// # Errors
     /// `--device gpu` with no usable adapter: the message says what wgpu found.
     pub fn open(choice: DeviceChoice) -> Result<Self, String> {
+        Self::open_with(choice, Precision::Fp32)
+    }
+
+    /// Resolves `choice` and the CPU evaluator's `precision`.
+    ///
+    /// # Errors
+    /// `--device gpu` with no usable adapter (the message says what wgpu found), or
+    /// `--precision bf16` on a CPU without `avx512_bf16`.
+    pub fn open_with(choice: DeviceChoice, precision: Precision) -> Result<Self, String> {
+        let precision = precision.resolve()?;
+        let mut device = Self::open_device(choice)?;
+        device.precision = precision;
+        if device.gpu.is_none() || precision == Precision::Bf16 {
+            device.reason.push_str(&format!(", {} head products", precision.name()));
+        }
+        Ok(device)
+    }
+
+    fn open_device(choice: DeviceChoice) -> Result<Self, String> {
+        let precision = Precision::Fp32;
         match choice {
             DeviceChoice::Cpu => {
-                Ok(Self { gpu: None, reason: "cpu evaluator (--device cpu)".into() })
+                Ok(Self { gpu: None, reason: "cpu evaluator (--device cpu)".into(), precision })
             }
             DeviceChoice::Gpu => {
                 let gpu = GpuContext::open(AdapterPolicy::AllowSoftware)
@@ -52,16 +75,18 @@ impl Device {
                         ""
                     }
                 );
-                Ok(Self { gpu: Some(gpu), reason })
+                Ok(Self { gpu: Some(gpu), reason, precision })
             }
             DeviceChoice::Auto => match GpuContext::open(AdapterPolicy::Hardware) {
                 Ok(gpu) => {
                     let reason = format!("gpu evaluator on {} (--device auto)", gpu.name());
-                    Ok(Self { gpu: Some(gpu), reason })
+                    Ok(Self { gpu: Some(gpu), reason, precision })
                 }
-                Err(why) => {
-                    Ok(Self { gpu: None, reason: format!("cpu evaluator (--device auto: {why})") })
-                }
+                Err(why) => Ok(Self {
+                    gpu: None,
+                    reason: format!("cpu evaluator (--device auto: {why})"),
+                    precision,
+                }),
             },
         }
     }
@@ -72,14 +97,21 @@ impl Device {
         match &self.gpu {
             Some(ctx) if !ctx.is_lost() => match GpuEvaluator::new(ctx.clone(), perception.clone())
             {
-                Ok(gpu) => Arc::new(FallbackEvaluator::new(gpu, perception)),
+                Ok(gpu) => Arc::new(FallbackEvaluator::with_cpu(gpu, self.cpu(perception))),
                 Err(e) => {
                     tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
                     metrics::counter!("hint_gpu_fallbacks_total").increment(1);
-                    Arc::new(CpuEvaluator::new(perception))
+                    Arc::new(self.cpu(perception))
                 }
             },
-            _ => Arc::new(CpuEvaluator::new(perception)),
+            _ => Arc::new(self.cpu(perception)),
         }
+    }
+
+    /// The CPU evaluator at this device's precision.
+    pub fn cpu(&self, perception: Arc<PackedPerception>) -> CpuEvaluator {
+        // `precision` was resolved on this CPU in `open_with`, so this cannot fail.
+        CpuEvaluator::with_precision(perception.clone(), self.precision)
+            .unwrap_or_else(|_| CpuEvaluator::new(perception))
     }
 }

@@ -20,9 +20,14 @@ pub struct FallbackEvaluator {
 }
 
 impl FallbackEvaluator {
-    /// Serves on `gpu`, falling back to a CPU evaluator of the same perception model.
+    /// Serves on `gpu`, falling back to a float32 CPU evaluator of the same perception model.
     pub fn new(gpu: GpuEvaluator, perception: Arc<PackedPerception>) -> Self {
-        Self { gpu, cpu: CpuEvaluator::new(perception), failed: AtomicBool::new(false) }
+        Self::with_cpu(gpu, CpuEvaluator::new(perception))
+    }
+
+    /// Serves on `gpu`, falling back to `cpu` (which must hold the same perception model).
+    pub fn with_cpu(gpu: GpuEvaluator, cpu: CpuEvaluator) -> Self {
+        Self { gpu, cpu, failed: AtomicBool::new(false) }
     }
 
     /// Whether the GPU has failed and the CPU serves.

@@ -380,9 +380,27 @@ pub struct PackedDynamics {
     pub action_high: Vec<f32>,
     /// MLP layers, ReLU between.
     pub layers: Vec<DenseRef>,
+    /// The layers' weights in bf16 for the CPU evaluator's bf16 path, packed on first use.
+    bf16: std::sync::OnceLock<Vec<crate::eval::cpu::bf16::PackedBf16>>,
 }
 
 impl PackedDynamics {
+    /// The layers' weights rounded to bf16 and packed (once, on the first call).
+    pub fn bf16_layers(&self) -> &[crate::eval::cpu::bf16::PackedBf16] {
+        self.bf16.get_or_init(|| {
+            self.layers
+                .iter()
+                .map(|l| {
+                    crate::eval::cpu::bf16::PackedBf16::pack(
+                        l.weight(&self.buffer),
+                        l.input,
+                        l.output,
+                    )
+                })
+                .collect()
+        })
+    }
+
     /// Packs an MLP dynamics model.
     ///
     /// # Errors
@@ -457,6 +475,7 @@ impl PackedDynamics {
             action_low: config.action_low.clone(),
             action_high: config.action_high.clone(),
             layers,
+            bf16: std::sync::OnceLock::new(),
         })
     }
 

@@ -9,7 +9,7 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use hint_server::service::auth::credentials_entry;
-use hint_server::service::{DeviceChoice, Listeners, Server, ServerConfig, TlsFiles};
+use hint_server::service::{DeviceChoice, Listeners, Precision, Server, ServerConfig, TlsFiles};
 use tokio::net::TcpListener;
 
 /// The HInt planning server: one stateless process holding the shared perception model and every
@@ -90,6 +90,12 @@ struct Args {
     /// hint_gpu_fallbacks_total); requests go on.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
+    /// Arithmetic of the CPU evaluator's perception head (and of the GPU's fallback): fp32 (the
+    /// reference), bf16 (bf16 weights and activations, float32 sums; needs a CPU with
+    /// avx512_bf16, about 1.5x faster plans), or auto (bf16 where the CPU has it). Reported in
+    /// every response's `backend` (`cpu-bf16`) and in /metrics (hint_evaluator_info).
+    #[arg(long, value_enum, default_value = "auto")]
+    precision: Precision,
     /// Most requests evaluated together in one pass (1 turns batching off).
     #[arg(long, default_value_t = 16)]
     max_batch: usize,
@@ -240,6 +246,7 @@ async fn main() -> anyhow::Result<()> {
     let config = ServerConfig {
         models: a.models.unwrap_or_else(hint_engine::models::default_repository),
         device: a.device,
+        precision: a.precision,
         max_batch: a.max_batch,
         max_queue_delay: Duration::from_secs_f64(a.max_queue_delay_ms / 1e3),
         batch_gap: Duration::from_micros(a.batch_gap_us),

@@ -3,6 +3,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+pub use hint_engine::eval::cpu::Precision;
 pub use hint_engine::eval::device::DeviceChoice;
 
 /// Settings of one server.
@@ -12,6 +13,8 @@ pub struct ServerConfig {
     pub models: PathBuf,
     /// Evaluator.
     pub device: DeviceChoice,
+    /// The CPU evaluator's arithmetic (also the GPU's fallback).
+    pub precision: Precision,
     /// Most requests evaluated in one pass (1 turns batching off).
     pub max_batch: usize,
     /// Longest a request waits for others to join its batch.
@@ -57,6 +60,7 @@ impl Default for ServerConfig {
         Self {
             models: hint_engine::models::default_repository(),
             device: DeviceChoice::Auto,
+            precision: Precision::Auto,
             max_batch: 16,
             max_queue_delay: Duration::from_millis(2),
             batch_gap: Duration::from_micros(300),

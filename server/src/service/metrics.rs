@@ -1,5 +1,5 @@
 //! Prometheus metrics: latency histograms (queue, compute, total) by robot, batch sizes,
-//! rejections by reason, requests by identity and status code, and evaluator fallbacks. Recorded with the `metrics` crate; rendered by
+//! rejections by reason, requests by identity and status code, evaluator fallbacks and which evaluator serves (`hint_evaluator_info`). Recorded with the `metrics` crate; rendered by
 //! the exporter's handle on `GET /metrics` of the metrics listener.
 
 use std::sync::OnceLock;
@@ -31,6 +31,21 @@ pub fn latency(robot: &str, queue_us: u64, compute_us: u64, total_us: u64) {
         .record(compute_us as f64 * 1e-6);
     metrics::histogram!("hint_plan_total_seconds", "robot" => r).record(total_us as f64 * 1e-6);
     metrics::counter!("hint_plans_total", "robot" => robot.to_string()).increment(1);
+}
+
+/// Publishes which evaluator serves: `hint_evaluator_info{backend, precision}` is 1 for the one
+/// serving now and 0 for one that served before a reload (a GPU fallback is counted in
+/// `hint_gpu_fallbacks_total`; the responses' `backend` says it).
+pub fn evaluator(backend: &str, precision: &str) {
+    static LAST: std::sync::Mutex<Option<(String, String)>> = std::sync::Mutex::new(None);
+    let mut last = LAST.lock().unwrap_or_else(|e| e.into_inner());
+    let now = (backend.to_string(), precision.to_string());
+    if let Some((b, p)) = last.take().filter(|old| *old != now) {
+        metrics::gauge!("hint_evaluator_info", "backend" => b, "precision" => p).set(0.0);
+    }
+    metrics::gauge!("hint_evaluator_info", "backend" => now.0.clone(), "precision" => now.1.clone())
+        .set(1.0);
+    *last = Some(now);
 }
 
 /// Records a batch's size.

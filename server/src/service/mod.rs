@@ -34,7 +34,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status, Streaming};
 
-pub use config::{DeviceChoice, ServerConfig, TlsFiles};
+pub use config::{DeviceChoice, Precision, ServerConfig, TlsFiles};
 
 use auth::{Credentials, Identity, QueueShares, RateLimits, Scope};
 
@@ -121,6 +121,7 @@ fn server_tls(
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
     let evaluator = device.evaluator(models.perception.clone());
+    metrics::evaluator(&evaluator.backend(), device.precision.name());
     Ok(Served { models, evaluator })
 }
 
@@ -348,7 +349,8 @@ impl Server {
                     .into(),
             ));
         }
-        let device = Device::open(config.device).map_err(ServerError::Config)?;
+        let device =
+            Device::open_with(config.device, config.precision).map_err(ServerError::Config)?;
         tracing::info!(evaluator = %device.reason, "device chosen");
         let served = load(&config, &device)?;
         let credentials = load_credentials(&config)?;

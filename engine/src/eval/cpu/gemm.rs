@@ -23,7 +23,8 @@ impl<'a> Mat<'a> {
         Self { data, rows, cols, stride: cols }
     }
 
-    fn check(&self, what: &str) {
+    /// Panics unless every element of the view lies inside `data`.
+    pub(crate) fn check(&self, what: &str) {
         assert!(
             self.cols <= self.stride,
             "{what}: {} columns exceed stride {}",

@@ -3,7 +3,13 @@
 //! [`rollout::BLOCK`] and the blocks of the whole batch are spread over the cores with rayon,
 //! each block running the fused dynamics -> perception head -> reward kernel in its thread's
 //! reusable buffers.
+//!
+//! [`Precision`] picks the head's matrix products: float32 (the reference, equal to burn's
+//! forward pass) or bf16 weights and activations with float32 sums ([`bf16`]), on CPUs with
+//! `avx512_bf16`.
 
+pub mod bf16;
+pub mod cell;
 pub mod encode;
 pub mod gemm;
 pub mod math;
@@ -17,24 +23,86 @@ use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request,
 };
 use encode::{EncodeScratch, encode_image};
-use rollout::{BLOCK, BlockJob, Scratch, run_block};
+use rollout::{BLOCK, BlockJob, HeadBf16, Scratch, run_block};
+
+/// Arithmetic of the perception head's matrix products (`--precision`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Precision {
+    /// bf16 where the CPU has `avx512_bf16`, float32 elsewhere.
+    #[default]
+    Auto,
+    /// float32 throughout: the reference, equal to burn's forward pass.
+    Fp32,
+    /// bf16 weights and activations with float32 sums in the head's products (LSTM gates and
+    /// output layer); needs `avx512_bf16`.
+    Bf16,
+}
+
+impl Precision {
+    /// What `self` means on this CPU: [`Precision::Fp32`] or [`Precision::Bf16`].
+    ///
+    /// # Errors
+    /// `bf16` on a CPU without `avx512_bf16`.
+    pub fn resolve(self) -> Result<Precision, String> {
+        match self {
+            Precision::Fp32 => Ok(Precision::Fp32),
+            Precision::Auto if bf16::available() => Ok(Precision::Bf16),
+            Precision::Auto => Ok(Precision::Fp32),
+            Precision::Bf16 if bf16::available() => Ok(Precision::Bf16),
+            Precision::Bf16 => Err(
+                "--precision bf16: this CPU lacks avx512_bf16 (see /proc/cpuinfo); use fp32 or auto"
+                    .into(),
+            ),
+        }
+    }
+
+    /// `fp32`, `bf16` or `auto`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::Auto => "auto",
+            Precision::Fp32 => "fp32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
 
 /// The fused CPU evaluator (see the module docs).
 #[derive(Clone, Debug)]
 pub struct CpuEvaluator {
     perception: Arc<PackedPerception>,
+    bf16: Option<Arc<HeadBf16>>,
 }
 
 impl CpuEvaluator {
-    /// An evaluator for `perception`; dynamics models come with each request.
+    /// A float32 evaluator for `perception`; dynamics models come with each request.
     pub fn new(perception: Arc<PackedPerception>) -> Self {
-        Self { perception }
+        Self { perception, bf16: None }
+    }
+
+    /// An evaluator at `precision` (resolved on this CPU; bf16 packs the head's weights now).
+    ///
+    /// # Errors
+    /// `bf16` on a CPU without `avx512_bf16`.
+    pub fn with_precision(
+        perception: Arc<PackedPerception>,
+        precision: Precision,
+    ) -> Result<Self, String> {
+        let bf16 = match precision.resolve()? {
+            Precision::Bf16 => Some(Arc::new(HeadBf16::pack(&perception))),
+            _ => None,
+        };
+        Ok(Self { perception, bf16 })
+    }
+
+    /// [`Precision::Fp32`] or [`Precision::Bf16`].
+    pub fn precision(&self) -> Precision {
+        if self.bf16.is_some() { Precision::Bf16 } else { Precision::Fp32 }
     }
 }
 
 impl Evaluator for CpuEvaluator {
     fn backend(&self) -> String {
-        "cpu".into()
+        if self.bf16.is_some() { "cpu-bf16".into() } else { "cpu".into() }
     }
 
     fn perception(&self) -> &PackedPerception {
@@ -87,6 +155,7 @@ impl Evaluator for CpuEvaluator {
                 jobs.push((r, b * BLOCK, pose_changes, collision, reward));
             }
         }
+        let half = self.bf16.as_deref();
         jobs.into_par_iter().for_each_init(
             Scratch::default,
             |scratch, (request, start, pose_changes, collision, reward)| {
@@ -98,6 +167,7 @@ impl Evaluator for CpuEvaluator {
                     collision,
                     reward,
                     scratch,
+                    bf16: half,
                 });
             },
         );
@@ -257,6 +327,86 @@ mod tests {
             5,
             1e-4,
         );
+    }
+
+    /// The bf16 evaluator against the float32 one on the shipped models: pose changes,
+    /// collision probabilities and rewards close. Runs the AVX-512 BF16
+    /// kernel where the CPU has it and the portable loop elsewhere.
+    #[test]
+    fn bf16_head_stays_near_fp32_on_the_shipped_models() {
+        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
+            .expect("shipped repository loads");
+        let p = Arc::new(
+            PackedPerception::pack("p", &repo.perception.config, &repo.perception.tensors)
+                .expect("packs"),
+        );
+        let fp32 = CpuEvaluator::new(p.clone());
+        let half = CpuEvaluator { perception: p.clone(), bf16: Some(Arc::new(HeadBf16::pack(&p))) };
+        assert_eq!(half.backend(), "cpu-bf16");
+        let d = &repo.dynamics["car"];
+        let dyn_packed = PackedDynamics::pack("d", &d.config, &d.tensors).expect("packs");
+        let mut rng = Pcg64::seed_from_u64(9);
+        let (h, k) = (p.horizon, 300);
+        let mut worst_p = 0.0f32;
+        let mut worst_r = 0.0f32;
+        let mut mean_p = 0.0f32;
+        let mut worst_dp = 0.0f32;
+        for _ in 0..3 {
+            let img: Vec<u8> = (0..p.frame_bytes()).map(|_| rng.random_range(0..=255u8)).collect();
+            let emb =
+                fp32.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
+            let c = &d.config;
+            let actions: Vec<f32> = (0..k * h * c.action_dim)
+                .map(|i| {
+                    rng.random_range(
+                        c.action_low[i % c.action_dim]..c.action_high[i % c.action_dim],
+                    )
+                })
+                .collect();
+            let state = vec![0.5; c.state_dim];
+            let reward = Reward::default();
+            let req = EvalRequest {
+                embedding: &emb,
+                dynamics: &dyn_packed,
+                state: &state,
+                samples: Samples::Actions(&actions),
+                reward: &reward,
+            };
+            let (mut a, mut b) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
+            fp32.evaluate(&[req], &mut a).unwrap();
+            half.evaluate(&[req], &mut b).unwrap();
+            worst_dp = worst_dp.max(max_diff(&a[0].pose_changes, &b[0].pose_changes));
+            worst_p = worst_p.max(max_diff(&a[0].collision, &b[0].collision));
+            let n = a[0].collision.len() as f32;
+            mean_p +=
+                a[0].collision.iter().zip(&b[0].collision).map(|(x, y)| (x - y).abs()).sum::<f32>()
+                    / n
+                    / 3.0;
+            worst_r = worst_r.max(max_diff(&a[0].reward, &b[0].reward));
+        }
+        eprintln!(
+            "bf16 vs fp32: pose changes differ by at most {worst_dp}; collision probabilities by \
+             {mean_p} on average, at most {worst_p}; rewards by at most {worst_r}"
+        );
+        assert!(worst_dp < 0.02, "pose changes differ by {worst_dp}");
+        assert!(mean_p < 0.01, "collision probabilities differ by {mean_p} on average");
+        assert!(worst_p < 0.1, "collision probabilities differ by {worst_p}");
+        assert!(worst_p > 0.0, "the bf16 head computed exactly the float32 result");
+        assert!(worst_r < 0.1 * h as f32, "rewards differ by {worst_r}");
+    }
+
+    #[test]
+    fn precision_resolves_on_this_cpu() {
+        assert_eq!(Precision::Fp32.resolve(), Ok(Precision::Fp32));
+        let auto = Precision::Auto.resolve().unwrap();
+        if bf16::available() {
+            assert_eq!(auto, Precision::Bf16);
+            assert_eq!(Precision::Bf16.resolve(), Ok(Precision::Bf16));
+        } else {
+            assert_eq!(auto, Precision::Fp32);
+            let e = Precision::Bf16.resolve().unwrap_err();
+            assert!(e.contains("avx512_bf16"), "{e}");
+        }
     }
 
     #[test]

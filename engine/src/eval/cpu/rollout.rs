@@ -11,8 +11,10 @@
 
 use pulp::{Simd, WithSimd};
 
+use super::bf16::{self, Bf16Scratch, PackedBf16};
+use super::cell::{CellShape, logits, lstm_cell};
 use super::gemm::{Mat, matmul};
-use super::math::{atan2, sigmoid, tanh, wrap};
+use super::math::{atan2, wrap};
 use crate::eval::packed::{DenseRef, PackedPerception};
 use crate::eval::{EvalRequest, Samples};
 use crate::reward::Reward;
@@ -32,6 +34,33 @@ pub struct Scratch {
     gates0: Vec<f32>,
     out1: Vec<f32>,
     embed: Vec<f32>,
+    bf16: Bf16Scratch,
+}
+
+/// The perception head's large weights in bf16 (packed once per evaluator): the LSTM's
+/// `[embedding | h] x W`, its embedding rows alone (the first step, where `h0 x W_hh` is
+/// shared), and the output layer. With it the dynamics MLP's products run in bf16 too (its
+/// weights packed once per model, [`crate::eval::PackedDynamics::bf16_layers`]). The pose
+/// embedding, the shared first-step `h0 x W_hh`, biases and element-wise work stay float32.
+#[derive(Clone, Debug)]
+pub struct HeadBf16 {
+    lstm: PackedBf16,
+    lstm_embed: PackedBf16,
+    out1: PackedBf16,
+}
+
+impl HeadBf16 {
+    /// Rounds and packs `p`'s head weights.
+    pub fn pack(p: &PackedPerception) -> Self {
+        let buf = &p.buffer;
+        let (e, hid) = (p.embed, p.hidden);
+        let w = p.lstm.weight(buf);
+        Self {
+            lstm: PackedBf16::pack(w, e + hid, 4 * hid),
+            lstm_embed: PackedBf16::pack(&w[..e * 4 * hid], e, 4 * hid),
+            out1: PackedBf16::pack(p.out1.weight(buf), hid, p.out1.output),
+        }
+    }
 }
 
 /// One block of one request, with the output slices it fills.
@@ -50,6 +79,8 @@ pub struct BlockJob<'a> {
     pub reward: &'a mut [f32],
     /// Buffers.
     pub scratch: &'a mut Scratch,
+    /// The head's bf16 weights when the evaluator runs in bf16, else float32 throughout.
+    pub bf16: Option<&'a HeadBf16>,
 }
 
 impl WithSimd for BlockJob<'_> {
@@ -94,20 +125,33 @@ fn dense_vec(buffer: &[f32], layer: &DenseRef, x: &[f32], relu: bool, out: &mut 
 
 #[inline(always)]
 fn rollout_block(job: BlockJob<'_>) {
-    let BlockJob { perception: p, request: r, start, pose_changes, collision, reward, scratch: s } =
-        job;
+    let BlockJob {
+        perception: p,
+        request: r,
+        start,
+        pose_changes,
+        collision,
+        reward,
+        scratch: s,
+        bf16: half,
+    } = job;
     let h = p.horizon;
     let n = reward.len();
     match r.samples {
-        Samples::Actions(actions) => {
-            dynamics_mlp(r, &actions[start * h * r.dynamics.action_dim..], n, s, pose_changes)
-        }
+        Samples::Actions(actions) => dynamics_mlp(
+            r,
+            &actions[start * h * r.dynamics.action_dim..],
+            n,
+            s,
+            half.is_some(),
+            pose_changes,
+        ),
         Samples::PoseChanges(poses) => {
             pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3])
         }
     }
     if r.reward.needs_perception() {
-        head(p, r.embedding, pose_changes, n, s, collision);
+        head(p, half, r.embedding, pose_changes, n, s, collision);
     } else {
         collision.fill(0.0);
     }
@@ -126,9 +170,17 @@ fn rollout_block(job: BlockJob<'_>) {
     }
 }
 
-/// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out`.
+/// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out` (products in bf16
+/// with `half`).
 #[inline(always)]
-fn dynamics_mlp(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch, out: &mut [f32]) {
+fn dynamics_mlp(
+    r: &EvalRequest<'_>,
+    actions: &[f32],
+    n: usize,
+    s: &mut Scratch,
+    half: bool,
+    out: &mut [f32],
+) {
     let d = r.dynamics;
     let buf = &d.buffer;
     let seq = d.horizon * d.action_dim;
@@ -149,14 +201,14 @@ fn dynamics_mlp(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch,
             s.y.resize(n * o_w, 0.0);
             &mut s.y[..]
         };
-        broadcast_bias(dst, layer.bias(buf), n);
-        matmul(
-            dst,
-            o_w,
-            Mat::dense(&s.x[..n * i_w], n, i_w),
-            Mat::dense(layer.weight(buf), i_w, o_w),
-            true,
-        );
+        let x = Mat::dense(&s.x[..n * i_w], n, i_w);
+        if half {
+            let packed = &d.bf16_layers()[li];
+            bf16::matmul_bias(dst, o_w, x, packed, layer.bias(buf), &mut s.bf16);
+        } else {
+            broadcast_bias(dst, layer.bias(buf), n);
+            matmul(dst, o_w, x, Mat::dense(layer.weight(buf), i_w, o_w), true);
+        }
         if !last {
             dst.iter_mut().for_each(|v| *v = v.max(0.0));
             std::mem::swap(&mut s.x, &mut s.y);
@@ -168,6 +220,7 @@ fn dynamics_mlp(r: &EvalRequest<'_>, actions: &[f32], n: usize, s: &mut Scratch,
 #[inline(always)]
 fn head(
     p: &PackedPerception,
+    half: Option<&HeadBf16>,
     init: &[f32],
     dp: &[f32],
     n: usize,
@@ -194,14 +247,18 @@ fn head(
     for t in 0..h {
         // Pose embedding into the first `e` columns.
         if let [layer] = p.pose.as_slice() {
-            // One layer (the usual case): a strided product straight from the pose changes.
+            // One layer (the usual case): three multiply-adds per output, straight from the
+            // pose changes (a product with an inner dimension of 3 is all overhead in gemm).
+            let (wt, bias) = (layer.weight(buf), layer.bias(buf));
+            let (row0, rest) = wt.split_at(e);
+            let (row1, row2) = rest.split_at(e);
             for i in 0..n {
-                s.xh[i * w..i * w + e].copy_from_slice(layer.bias(buf));
-            }
-            let steps = Mat { data: &dp[t * 3..], rows: n, cols: 3, stride: h * 3 };
-            matmul(&mut s.xh, w, steps, Mat::dense(layer.weight(buf), 3, e), true);
-            for i in 0..n {
-                s.xh[i * w..i * w + e].iter_mut().for_each(|v| *v = v.max(0.0));
+                let v = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+                let out = &mut s.xh[i * w..i * w + e];
+                let lanes = out.iter_mut().zip(bias).zip(row0).zip(row1).zip(row2);
+                for ((((o, &b), &a0), &a1), &a2) in lanes {
+                    *o = (b + v[0] * a0 + v[1] * a1 + v[2] * a2).max(0.0);
+                }
             }
         } else {
             for i in 0..n {
@@ -227,45 +284,41 @@ fn head(
             s.gates0.extend_from_slice(p.lstm.bias(buf));
             let h0 = Mat::dense(&init[..hid], 1, hid);
             matmul(&mut s.gates0, g4, h0, Mat::dense(&weight[e * g4..], hid, g4), true);
-            broadcast_bias(&mut s.gates, &s.gates0, n);
             let emb = Mat { data: &s.xh, rows: n, cols: e, stride: w };
-            matmul(&mut s.gates, g4, emb, Mat::dense(&weight[..e * g4], e, g4), true);
+            match half {
+                Some(hb) => {
+                    bf16::matmul_bias(&mut s.gates, g4, emb, &hb.lstm_embed, &s.gates0, &mut s.bf16)
+                }
+                None => {
+                    broadcast_bias(&mut s.gates, &s.gates0, n);
+                    matmul(&mut s.gates, g4, emb, Mat::dense(&weight[..e * g4], e, g4), true)
+                }
+            }
         } else {
-            broadcast_bias(&mut s.gates, p.lstm.bias(buf), n);
-            matmul(&mut s.gates, g4, Mat::dense(&s.xh, n, w), Mat::dense(weight, w, g4), true);
+            let xh = Mat::dense(&s.xh, n, w);
+            let bias = p.lstm.bias(buf);
+            match half {
+                Some(hb) => bf16::matmul_bias(&mut s.gates, g4, xh, &hb.lstm, bias, &mut s.bf16),
+                None => {
+                    broadcast_bias(&mut s.gates, bias, n);
+                    matmul(&mut s.gates, g4, xh, Mat::dense(weight, w, g4), true)
+                }
+            }
         }
         // Cell update; the new h goes straight back into the [embedding | h] rows.
-        for i in 0..n {
-            let g = &s.gates[i * g4..(i + 1) * g4];
-            let c = &mut s.cell[i * hid..(i + 1) * hid];
-            let hrow = &mut s.xh[i * w + e..(i + 1) * w];
-            // Equal-length slices and zips, so the loop has no bounds checks and vectorizes.
-            let (gi, rest) = g.split_at(hid);
-            let (gf, rest) = rest.split_at(hid);
-            let (gg, go) = rest.split_at(hid);
-            let lanes = c.iter_mut().zip(hrow.iter_mut()).zip(gi).zip(gf).zip(gg).zip(go);
-            for (((((cj, hj), &i_in), &f_in), &g_in), &o_in) in lanes {
-                let ig = sigmoid(i_in);
-                let fg = sigmoid(f_in);
-                let gv = tanh(g_in);
-                let og = sigmoid(o_in);
-                let cn = fg * *cj + ig * gv;
-                *cj = cn;
-                *hj = og * tanh(cn);
-            }
-        }
+        let shape = CellShape { n, hidden: hid, row: w, embed: e };
+        lstm_cell(&s.gates, &mut s.cell, &mut s.xh, shape);
         // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
-        broadcast_bias(&mut s.out1, p.out1.bias(buf), n);
         let hview = Mat { data: &s.xh[e..], rows: n, cols: hid, stride: w };
-        matmul(&mut s.out1, o1, hview, Mat::dense(p.out1.weight(buf), hid, o1), true);
-        for i in 0..n {
-            let row = &s.out1[i * o1..(i + 1) * o1];
-            let mut logit = b2;
-            for (v, wk) in row.iter().zip(w2) {
-                logit += v.max(0.0) * wk;
+        let b1 = p.out1.bias(buf);
+        match half {
+            Some(hb) => bf16::matmul_bias(&mut s.out1, o1, hview, &hb.out1, b1, &mut s.bf16),
+            None => {
+                broadcast_bias(&mut s.out1, b1, n);
+                matmul(&mut s.out1, o1, hview, Mat::dense(p.out1.weight(buf), hid, o1), true)
             }
-            collision[i * h + t] = sigmoid(logit);
         }
+        logits(&s.out1, w2, b2, n, &mut collision[t..], h);
     }
 }
 

@@ -1,0 +1,227 @@
+//! The head's element-wise work for a block of samples: the LSTM cell update (four gate
+//! activations, the new cell and hidden state) and the output logits. Written twice: plain loops
+//! over [`super::math`] (any CPU; the compiler vectorizes them but keeps every division and
+//! cannot fuse multiply-adds), and explicit AVX-512 with fused multiply-adds and the division
+//! replaced by `rcp14` plus one Newton step (relative error about 2^-28, below float32's
+//! rounding of the rational itself). Both compute the same functions; the AVX-512 one is taken
+//! where the CPU has it.
+#![allow(
+    unsafe_code,
+    reason = "the AVX-512 kernels use std::arch intrinsics behind a runtime feature check"
+)]
+
+use super::math::{sigmoid, tanh};
+
+/// Shapes of one block's head state.
+#[derive(Clone, Copy, Debug)]
+pub struct CellShape {
+    /// Samples in the block.
+    pub n: usize,
+    /// LSTM hidden size.
+    pub hidden: usize,
+    /// Width of a `[embedding | h]` row; `h` starts at column `embed`.
+    pub row: usize,
+    /// Columns before `h` in a row.
+    pub embed: usize,
+}
+
+/// Whether the AVX-512 kernels run here.
+fn avx512() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx512f")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// For every sample `i`: gates `g[i] = [i | f | g | o]` (each `hidden` wide) update the cell
+/// `c[i]` and write the new `h` into `xh[i][embed..]`.
+pub fn lstm_cell(gates: &[f32], cell: &mut [f32], xh: &mut [f32], s: CellShape) {
+    let hid = s.hidden;
+    assert!(gates.len() >= s.n * 4 * hid && cell.len() >= s.n * hid, "cell buffers too short");
+    assert!(s.embed + hid <= s.row && xh.len() >= s.n * s.row, "[embedding | h] rows too short");
+    #[cfg(target_arch = "x86_64")]
+    if avx512() && hid.is_multiple_of(16) {
+        // SAFETY: the CPU has avx512f; the slices were checked to hold the extents above.
+        unsafe { x86::lstm_cell(gates, cell, xh, s) };
+        return;
+    }
+    lstm_cell_portable(gates, cell, xh, s);
+}
+
+fn lstm_cell_portable(gates: &[f32], cell: &mut [f32], xh: &mut [f32], s: CellShape) {
+    let (hid, g4, w) = (s.hidden, 4 * s.hidden, s.row);
+    for i in 0..s.n {
+        let g = &gates[i * g4..(i + 1) * g4];
+        let c = &mut cell[i * hid..(i + 1) * hid];
+        let hrow = &mut xh[i * w + s.embed..i * w + s.embed + hid];
+        let (gi, rest) = g.split_at(hid);
+        let (gf, rest) = rest.split_at(hid);
+        let (gg, go) = rest.split_at(hid);
+        let lanes = c.iter_mut().zip(hrow.iter_mut()).zip(gi).zip(gf).zip(gg).zip(go);
+        for (((((cj, hj), &i_in), &f_in), &g_in), &o_in) in lanes {
+            let cn = sigmoid(f_in) * *cj + sigmoid(i_in) * tanh(g_in);
+            *cj = cn;
+            *hj = sigmoid(o_in) * tanh(cn);
+        }
+    }
+}
+
+/// `out[i * stride] = sigmoid(b2 + relu(hidden[i]) . w2)` for the `n` rows of `hidden`
+/// (`w2.len()` wide): the head's output layer to a collision probability.
+pub fn logits(hidden: &[f32], w2: &[f32], b2: f32, n: usize, out: &mut [f32], stride: usize) {
+    let o = w2.len();
+    assert!(hidden.len() >= n * o, "output rows too short");
+    assert!(n == 0 || out.len() > (n - 1) * stride, "probabilities too short");
+    #[cfg(target_arch = "x86_64")]
+    if avx512() && o.is_multiple_of(16) {
+        // SAFETY: the CPU has avx512f; extents checked above.
+        unsafe { x86::logits(hidden, w2, b2, n, out, stride) };
+        return;
+    }
+    for i in 0..n {
+        let row = &hidden[i * o..(i + 1) * o];
+        let mut logit = b2;
+        for (v, wk) in row.iter().zip(w2) {
+            logit += v.max(0.0) * wk;
+        }
+        out[i * stride] = sigmoid(logit);
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod x86 {
+    use std::arch::x86_64::*;
+
+    use super::CellShape;
+
+    /// [`super::super::math::tanh`]'s rational, 16 lanes, with the division as `rcp14` and a
+    /// Newton step. NaN propagates (`max`/`min` return their second operand on NaN).
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn tanh16(x: __m512) -> __m512 {
+        let clamp = _mm512_set1_ps(7.905_311);
+        let x = _mm512_min_ps(clamp, _mm512_max_ps(_mm512_sub_ps(_mm512_setzero_ps(), clamp), x));
+        let x2 = _mm512_mul_ps(x, x);
+        let c = _mm512_set1_ps;
+        let p = _mm512_fmadd_ps(x2, c(-2.760_768_5e-16), c(2.000_188e-13));
+        let p = _mm512_fmadd_ps(x2, p, c(-8.604_672e-11));
+        let p = _mm512_fmadd_ps(x2, p, c(5.122_297e-8));
+        let p = _mm512_fmadd_ps(x2, p, c(1.485_722_4e-5));
+        let p = _mm512_fmadd_ps(x2, p, c(6.372_619_3e-4));
+        let p = _mm512_fmadd_ps(x2, p, c(4.893_524_6e-3));
+        let p = _mm512_mul_ps(x, p);
+        let q = _mm512_fmadd_ps(x2, c(1.198_258_4e-6), c(1.185_347_1e-4));
+        let q = _mm512_fmadd_ps(x2, q, c(2.268_434_6e-3));
+        let q = _mm512_fmadd_ps(x2, q, c(4.893_525e-3));
+        // q >= 4.89e-3 > 0: rcp14 is within 2^-14, one Newton step squares that.
+        let r = _mm512_rcp14_ps(q);
+        let r = _mm512_mul_ps(r, _mm512_fnmadd_ps(q, r, c(2.0)));
+        _mm512_mul_ps(p, r)
+    }
+
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn sigmoid16(x: __m512) -> __m512 {
+        let half = _mm512_set1_ps(0.5);
+        _mm512_fmadd_ps(half, tanh16(_mm512_mul_ps(half, x)), half)
+    }
+
+    /// # Safety
+    /// avx512f present; extents as checked by [`super::lstm_cell`]; `hidden % 16 == 0`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn lstm_cell(gates: &[f32], cell: &mut [f32], xh: &mut [f32], s: CellShape) {
+        let (hid, g4, w) = (s.hidden, 4 * s.hidden, s.row);
+        for i in 0..s.n {
+            let g = unsafe { gates.as_ptr().add(i * g4) };
+            let c = unsafe { cell.as_mut_ptr().add(i * hid) };
+            let h = unsafe { xh.as_mut_ptr().add(i * w + s.embed) };
+            for j in (0..hid).step_by(16) {
+                // SAFETY: j + 16 <= hid, so every load and store lies in sample i's rows.
+                unsafe {
+                    let ig = sigmoid16(_mm512_loadu_ps(g.add(j)));
+                    let fg = sigmoid16(_mm512_loadu_ps(g.add(hid + j)));
+                    let gv = tanh16(_mm512_loadu_ps(g.add(2 * hid + j)));
+                    let og = sigmoid16(_mm512_loadu_ps(g.add(3 * hid + j)));
+                    let cn = _mm512_fmadd_ps(fg, _mm512_loadu_ps(c.add(j)), _mm512_mul_ps(ig, gv));
+                    _mm512_storeu_ps(c.add(j), cn);
+                    _mm512_storeu_ps(h.add(j), _mm512_mul_ps(og, tanh16(cn)));
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// avx512f present; extents as checked by [`super::logits`]; `w2.len() % 16 == 0`.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn logits(
+        hidden: &[f32],
+        w2: &[f32],
+        b2: f32,
+        n: usize,
+        out: &mut [f32],
+        stride: usize,
+    ) {
+        let o = w2.len();
+        let zero = _mm512_setzero_ps();
+        for i in 0..n {
+            let mut acc = zero;
+            for j in (0..o).step_by(16) {
+                // SAFETY: row i holds o values; j + 16 <= o.
+                unsafe {
+                    let v = _mm512_max_ps(_mm512_loadu_ps(hidden.as_ptr().add(i * o + j)), zero);
+                    acc = _mm512_fmadd_ps(v, _mm512_loadu_ps(w2.as_ptr().add(j)), acc);
+                }
+            }
+            let logit = b2 + _mm512_reduce_add_ps(acc);
+            out[i * stride] = super::sigmoid(logit);
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn simd_and_portable_cells_agree() {
+        let s = CellShape { n: 5, hidden: 32, row: 40, embed: 8 };
+        let gates: Vec<f32> =
+            (0..s.n * 4 * s.hidden).map(|i| (i as f32 * 0.173).sin() * 9.0).collect();
+        let cell0: Vec<f32> = (0..s.n * s.hidden).map(|i| (i as f32 * 0.311).cos() * 2.0).collect();
+        let (mut c1, mut c2) = (cell0.clone(), cell0);
+        let (mut x1, mut x2) = (vec![7.0f32; s.n * s.row], vec![7.0f32; s.n * s.row]);
+        lstm_cell(&gates, &mut c1, &mut x1, s);
+        lstm_cell_portable(&gates, &mut c2, &mut x2, s);
+        let worst = |a: &[f32], b: &[f32]| {
+            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+        };
+        assert!(worst(&c1, &c2) < 1e-6, "cells differ by {}", worst(&c1, &c2));
+        assert!(worst(&x1, &x2) < 1e-6, "hidden states differ by {}", worst(&x1, &x2));
+        for i in 0..s.n {
+            assert!(x1[i * s.row..i * s.row + s.embed].iter().all(|&v| v == 7.0), "embedding kept");
+        }
+    }
+
+    #[test]
+    fn logits_match_the_formula() {
+        let (n, o) = (3, 32);
+        let hidden: Vec<f32> = (0..n * o).map(|i| (i as f32 * 0.41).sin()).collect();
+        let w2: Vec<f32> = (0..o).map(|i| (i as f32 * 0.7).cos()).collect();
+        let mut out = vec![0.0f32; 2 * n];
+        logits(&hidden, &w2, 0.3, n, &mut out, 2);
+        for i in 0..n {
+            let logit: f32 = 0.3
+                + hidden[i * o..(i + 1) * o]
+                    .iter()
+                    .zip(&w2)
+                    .map(|(v, w)| v.max(0.0) * w)
+                    .sum::<f32>();
+            assert!((out[2 * i] - sigmoid(logit)).abs() < 1e-6);
+            assert_eq!(out[2 * i + 1], 0.0);
+        }
+    }
+}
