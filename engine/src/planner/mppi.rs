@@ -73,12 +73,14 @@ fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &m
     let beta = c.smoothing;
     // Counter-based draws: the split over threads does not change a single number.
     const CHUNK: usize = 256;
-    out.par_chunks_mut(CHUNK * len).enumerate().for_each(|(chunk, block)| {
+    out.par_chunks_mut(CHUNK * len).enumerate().for_each_init(Vec::new, |z, (chunk, block)| {
+        z.resize(len, 0.0);
         for (kk, seq) in block.chunks_exact_mut(len).enumerate() {
             let base = ((chunk * CHUNK + kk) * len) as u32;
+            rng::normals(seed, base, z);
             for i in 0..len {
                 let d = i % dim;
-                let u = mean[i] + sigma[d] * rng::normal(seed, base + i as u32);
+                let u = mean[i] + sigma[d] * z[i];
                 let prev = if i < dim { mean[d] } else { seq[i - dim] };
                 seq[i] = s.clip(i, beta * u + (1.0 - beta) * prev);
             }
