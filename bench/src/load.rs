@@ -14,6 +14,7 @@ use std::time::{Duration, Instant};
 use anyhow::bail;
 use clap::Args;
 use hint_client::{Client, ClientConfig, ClientError, image, pb};
+use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::DeviceChoice;
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
@@ -54,6 +55,10 @@ pub struct LoadArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
+    /// The server's CPU evaluator arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16
+    /// where the CPU has it, as hint-server).
+    #[arg(long, value_enum, default_value = "auto")]
+    precision: Precision,
     /// Add one flooding robot sending this many times --rate (its own connection, so its
     /// own identity), and measure the fleet with and without it.
     #[arg(long)]
@@ -178,6 +183,7 @@ async fn measure_with(
 ) -> anyhow::Result<Value> {
     let config = ServerConfig {
         device: args.device,
+        precision: args.precision,
         max_batch,
         max_queue: 4 * robots.max(16),
         max_queued_per_identity: args.max_queued_per_identity,

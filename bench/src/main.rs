@@ -6,7 +6,8 @@
 //! (through `$HINT_PYTHON bench/torch_plan.py`, when that interpreter has torch) so the two are
 //! compared side by side. `navigate` is the navigation benchmark on dev or test worlds (with
 //! the oracle decomposition of [`oracle`]); `paper` reproduces the paper's tables through a real server and
-//! hint-robot clients; `load` measures how large a fleet one server holds.
+//! hint-robot clients; `load` measures how large a fleet one server holds; `precision` compares
+//! the bf16 evaluator's plans with the float32 ones.
 
 mod closed_loop;
 mod load;
@@ -14,6 +15,7 @@ mod navigate;
 mod oracle;
 mod paper;
 mod plan;
+mod precision;
 mod throughput;
 
 use clap::{Parser, Subcommand};
@@ -44,6 +46,9 @@ enum Command {
     /// A fleet of simulated robots sending plans at a fixed rate (open loop) to one server:
     /// achieved rate, latency percentiles, misses; --search finds the largest fleet under a p99.
     Load(load::LoadArgs),
+    /// The bf16 evaluator's first actions against float32's on many observations (same seeds),
+    /// as a distribution, with the float32 plan's own spread across seeds beside it.
+    Precision(precision::PrecisionArgs),
 }
 
 pub(crate) use hint_sim::report::percentile;
@@ -56,5 +61,6 @@ fn main() -> anyhow::Result<()> {
         Command::Throughput(args) => throughput::run(args),
         Command::Paper(args) => paper::run(args),
         Command::Load(args) => load::run(args),
+        Command::Precision(args) => precision::run(args),
     }
 }

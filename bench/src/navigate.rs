@@ -15,7 +15,7 @@ use clap::Args;
 use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::Evaluator;
-use hint_engine::eval::cpu::CpuEvaluator;
+use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{
@@ -85,6 +85,10 @@ pub struct NavigateArgs {
     /// Model repository (default: the shipped one).
     #[arg(long)]
     models: Option<PathBuf>,
+    /// The CPU evaluator's arithmetic: fp32 (the reference), bf16 (needs avx512_bf16) or auto.
+    /// Episodes are seeded, so two runs that differ only here are paired episode by episode.
+    #[arg(long, value_enum, default_value = "fp32")]
+    precision: Precision,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -319,7 +323,10 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
-    let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+    let cpu: Arc<dyn Evaluator> = Arc::new(
+        CpuEvaluator::with_precision(models.perception.clone(), args.precision)
+            .map_err(anyhow::Error::msg)?,
+    );
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -415,6 +422,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "arrival": !args.no_arrival,
         "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "models": dir,
+        "backend": cpu.backend(),
         "cells": results,
     });
     if let Some(dir) = &args.out {
