@@ -13,6 +13,7 @@ use std::time::Instant;
 
 use anyhow::{Context, bail};
 use clap::Args;
+use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::DeviceChoice;
 use hint_engine::models::default_repository;
 use hint_server::service::{Server, ServerConfig};
@@ -60,6 +61,10 @@ pub struct PaperArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
+    /// The server's CPU evaluator arithmetic: fp32, bf16 or auto (bf16 where the CPU has it,
+    /// as hint-server).
+    #[arg(long, value_enum, default_value = "auto")]
+    precision: Precision,
     /// Only redraw tables.md and the charts from the paper.json already in --out.
     #[arg(long)]
     replot: bool,
@@ -163,6 +168,7 @@ fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<FleetReport>
     let config = ServerConfig {
         models: run.repository.clone(),
         device: args.device,
+        precision: args.precision,
         max_queue: 256,
         ..ServerConfig::default()
     };

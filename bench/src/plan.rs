@@ -1,4 +1,4 @@
-//! `hint-bench plan`: latency of one full plan, and the same plan in PyTorch.
+//! `hint-bench plan`: latency of one full plan, and the same plan in PyTorch and in JAX.
 
 use std::path::PathBuf;
 use std::process::Command;
@@ -40,7 +40,7 @@ pub struct PlanArgs {
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceChoice,
     /// The CPU evaluator's head arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16 where
-    /// the CPU has it). The PyTorch comparison is float32 either way.
+    /// the CPU has it). The PyTorch and JAX comparisons are float32 either way.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: Precision,
     /// Also time batched plans: comma-separated batch sizes (requests planned together in one
@@ -53,7 +53,7 @@ pub struct PlanArgs {
     /// Model repository.
     #[arg(long)]
     models: Option<PathBuf>,
-    /// Skip the PyTorch comparison.
+    /// Skip the PyTorch and JAX comparisons.
     #[arg(long)]
     no_torch: bool,
     /// Print JSON only.
@@ -183,20 +183,24 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         out["batched"] = json!(rows);
     }
     if !args.no_torch && kind == PlannerKind::HintMppi {
-        match torch_plan(
-            &dir.join("perception"),
-            &dir.join("dynamics").join(&args.robot),
-            &image,
-            &state,
-            &args,
-        ) {
-            Ok(t) => {
-                let tm = t["median_ms"].as_f64().unwrap_or(f64::NAN);
-                out["torch_median_ms"] = json!(tm);
-                out["speedup_vs_torch"] = json!(tm / median);
-                out["torch"] = t;
+        // The same plan in PyTorch and in JAX (jit), each when $HINT_PYTHON has it.
+        for (name, script) in [("torch", "torch_plan.py"), ("jax", "jax_plan.py")] {
+            match python_plan(
+                script,
+                &dir.join("perception"),
+                &dir.join("dynamics").join(&args.robot),
+                &image,
+                &state,
+                &args,
+            ) {
+                Ok(t) => {
+                    let tm = t["median_ms"].as_f64().unwrap_or(f64::NAN);
+                    out[format!("{name}_median_ms")] = json!(tm);
+                    out[format!("speedup_vs_{name}")] = json!(tm / median);
+                    out[name] = t;
+                }
+                Err(e) => out[name] = json!(format!("not run: {e:#}")),
             }
-            Err(e) => out["torch"] = json!(format!("not run: {e:#}")),
         }
     }
     if args.json {
@@ -224,16 +228,18 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
                 );
             }
         }
-        match out.get("torch_median_ms") {
-            Some(t) => println!(
-                "PyTorch, same plan: median {:.2} ms -> {:.1}x",
-                t.as_f64().unwrap_or(0.0),
-                out["speedup_vs_torch"].as_f64().unwrap_or(0.0)
-            ),
-            None => println!(
-                "PyTorch: {}",
-                out.get("torch").map(|t| t.to_string()).unwrap_or_else(|| "not run".into())
-            ),
+        for (name, label) in [("torch", "PyTorch"), ("jax", "JAX (jit)")] {
+            match out.get(format!("{name}_median_ms")) {
+                Some(t) => println!(
+                    "{label}, same plan: median {:.2} ms -> {:.1}x",
+                    t.as_f64().unwrap_or(0.0),
+                    out[format!("speedup_vs_{name}")].as_f64().unwrap_or(0.0)
+                ),
+                None => println!(
+                    "{label}: {}",
+                    out.get(name).map(|t| t.to_string()).unwrap_or_else(|| "not run".into())
+                ),
+            }
         }
     }
     Ok(())
@@ -274,8 +280,16 @@ fn rand_seed(seed: u64) -> impl rand::Rng {
     rand_pcg::Pcg64::seed_from_u64(seed)
 }
 
-/// Runs `bench/torch_plan.py` with `$HINT_PYTHON` (default `python3`).
-fn torch_plan(
+/// `bench/<name>`: beside the working directory's checkout if there is one (a binary built
+/// elsewhere), else where this crate was built.
+fn bench_script(name: &str) -> PathBuf {
+    let here = PathBuf::from("bench").join(name);
+    if here.is_file() { here } else { PathBuf::from(env!("CARGO_MANIFEST_DIR")).join(name) }
+}
+
+/// Runs `bench/<script>` (torch_plan.py or jax_plan.py) with `$HINT_PYTHON` (default `python3`).
+fn python_plan(
+    script: &str,
     perception: &std::path::Path,
     dynamics: &std::path::Path,
     image: &[u8],
@@ -283,7 +297,7 @@ fn torch_plan(
     args: &PlanArgs,
 ) -> anyhow::Result<serde_json::Value> {
     let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
-    let script = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("torch_plan.py");
+    let script = bench_script(script);
     let tmp = tempfile::tempdir()?;
     let image_path = tmp.path().join("image.bin");
     std::fs::write(&image_path, image)?;
@@ -302,13 +316,14 @@ fn torch_plan(
         .args(["--seed", &args.seed.to_string()])
         .output()
         .with_context(|| {
-            format!("running {python} (set HINT_PYTHON to an interpreter with torch)")
+            format!("running {python} (set HINT_PYTHON to an interpreter with torch or jax)")
         })?;
     if !out.status.success() {
         let err = String::from_utf8_lossy(&out.stderr);
         bail!("{python} {}: {}", script.display(), err.lines().last().unwrap_or("failed"));
     }
-    serde_json::from_slice(&out.stdout).context("reading torch_plan.py's JSON")
+    serde_json::from_slice(&out.stdout)
+        .with_context(|| format!("reading {}'s JSON", script.display()))
 }
 
 /// Plans `batch` requests together (one encode call, one planner call) `iterations` times after

@@ -5,18 +5,23 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_server::service::{DeviceChoice, LocalServer, Server, ServerConfig};
+use hint_server::service::{DeviceChoice, LocalServer, Precision, Server, ServerConfig};
 use tonic::Code;
 
 /// The tests of this file run one at a time: several time plans or load the machine, and
 /// deadline decisions must not depend on what a neighbouring test is doing.
 static SERIAL: tokio::sync::Mutex<()> = tokio::sync::Mutex::const_new(());
 
-/// The settings every test but the GPU one starts from: the CPU evaluator, whatever adapters
-/// the machine has (`--device auto` would pick a real GPU where there is one, and the timings
-/// and exact plan comparisons below are about the CPU).
+/// The settings every test but the GPU one starts from: the float32 CPU evaluator, whatever
+/// adapters the machine has (`--device auto` would pick a real GPU where there is one, `auto`
+/// precision bf16 where the CPU has it, and the timings and exact plan comparisons below are
+/// about the float32 CPU evaluator).
 fn cpu() -> ServerConfig {
-    ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() }
+    ServerConfig {
+        device: DeviceChoice::Cpu,
+        precision: Precision::Fp32,
+        ..ServerConfig::default()
+    }
 }
 
 async fn start(config: ServerConfig) -> LocalServer {
@@ -537,6 +542,44 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     s.stop().await.expect("server stops cleanly");
 }
 
+/// `precision: bf16` where the CPU has a bf16 kernel: responses say `cpu-bf16`, /metrics says
+/// which evaluator serves, and the plan stays near the float32 server's. Where the CPU has no
+/// bf16 kernel the server refuses to start, naming the missing instructions.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
+    let _serial = SERIAL.lock().await;
+    let bf16 = ServerConfig { precision: Precision::Bf16, ..cpu() };
+    if !hint_engine::eval::cpu::bf16::available() {
+        let e = Server::new(bf16).err().expect("bf16 refused without avx512_bf16").to_string();
+        assert!(e.contains("avx512_bf16"), "{e}");
+        return;
+    }
+    let (half, full) = (start(bf16).await, start(cpu()).await);
+    let a = client(&half.url()).await.plan(request("jackal", 2)).await.unwrap();
+    let b = client(&full.url()).await.plan(request("jackal", 2)).await.unwrap();
+    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu-bf16", "cpu"));
+    // Same seed, same samples: the first actions agree to a few percent of the range
+    // (jackal: 1.2 m/s and 3.2 rad/s wide).
+    let range = [1.2f32, 3.2];
+    for ((x, y), r) in a.first_action.iter().zip(&b.first_action).zip(range) {
+        assert!(
+            (x - y).abs() < 0.05 * r,
+            "first actions {:?} vs {:?}",
+            a.first_action,
+            b.first_action
+        );
+    }
+    let metrics = hint_server::service::metrics::handle().render();
+    assert!(
+        metrics.lines().any(|l| l.starts_with("hint_evaluator_info{")
+            && l.contains("precision=\"bf16\"")
+            && l.contains("cpu-bf16")),
+        "{metrics}"
+    );
+    half.stop().await.expect("server stops cleanly");
+    full.stop().await.expect("server stops cleanly");
+}
+
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
     let mut out = Vec::new();
     for t in tasks {
@@ -550,7 +593,11 @@ async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     let _serial = SERIAL.lock().await;
-    let config = ServerConfig { device: DeviceChoice::Gpu, ..ServerConfig::default() };
+    let config = ServerConfig {
+        device: DeviceChoice::Gpu,
+        precision: Precision::Fp32,
+        ..ServerConfig::default()
+    };
     let server = match Server::new(config) {
         Ok(s) => s,
         Err(e) => {
