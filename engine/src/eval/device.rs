@@ -51,8 +51,12 @@ impl Device {
         let precision = precision.resolve()?;
         let mut device = Self::open_device(choice)?;
         device.precision = precision;
-        if device.gpu.is_none() || precision == Precision::Bf16 {
-            device.reason.push_str(&format!(", {} head products", precision.name()));
+        match precision {
+            Precision::Bf16 => device.reason.push_str(&format!(
+                ", CPU products in bf16 ({} kernel)",
+                super::cpu::bf16::kernel().name()
+            )),
+            _ => device.reason.push_str(", CPU products in fp32"),
         }
         Ok(device)
     }

@@ -90,10 +90,11 @@ struct Args {
     /// hint_gpu_fallbacks_total); requests go on.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
-    /// Arithmetic of the CPU evaluator's perception head (and of the GPU's fallback): fp32 (the
-    /// reference), bf16 (bf16 weights and activations, float32 sums; needs a CPU with
-    /// avx512_bf16, about 1.5x faster plans), or auto (bf16 where the CPU has it). Reported in
-    /// every response's `backend` (`cpu-bf16`) and in /metrics (hint_evaluator_info).
+    /// Arithmetic of the CPU evaluator's matrix products (also the GPU's fallback): fp32 (the
+    /// reference), bf16 (bf16 weights and activations, float32 sums, on AMX or avx512_bf16; the
+    /// server refuses to start without them), or auto (bf16 where the CPU has it, else fp32).
+    /// Reported in every response's `backend` (`cpu-bf16`) and in /metrics
+    /// (hint_evaluator_info).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
     /// Most requests evaluated together in one pass (1 turns batching off).

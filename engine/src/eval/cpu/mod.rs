@@ -4,9 +4,10 @@
 //! each block running the fused dynamics -> perception head -> reward kernel in its thread's
 //! reusable buffers.
 //!
-//! [`Precision`] picks the head's matrix products: float32 (the reference, equal to burn's
-//! forward pass) or bf16 weights and activations with float32 sums ([`bf16`]), on CPUs with
-//! `avx512_bf16`.
+//! [`Precision`] picks the arithmetic of the rollout's matrix products (dynamics MLP, LSTM
+//! gates, output layer): float32 (the reference, equal to burn's forward pass) or bf16 weights
+//! and activations with float32 sums ([`bf16`]: AMX tiles or `vdpbf16ps`), on CPUs with
+//! `avx512_bf16`. The image encoder and all element-wise work stay float32.
 
 pub mod bf16;
 pub mod cell;
@@ -25,7 +26,7 @@ use super::{
 use encode::{EncodeScratch, encode_image};
 use rollout::{BLOCK, BlockJob, HeadBf16, Scratch, run_block};
 
-/// Arithmetic of the perception head's matrix products (`--precision`).
+/// Arithmetic of the rollout's matrix products (`--precision`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Precision {
     /// bf16 where the CPU has `avx512_bf16`, float32 elsewhere.
@@ -33,8 +34,8 @@ pub enum Precision {
     Auto,
     /// float32 throughout: the reference, equal to burn's forward pass.
     Fp32,
-    /// bf16 weights and activations with float32 sums in the head's products (LSTM gates and
-    /// output layer); needs `avx512_bf16`.
+    /// bf16 weights and activations with float32 sums in the rollout's products (dynamics MLP,
+    /// LSTM gates, output layer); needs `avx512_bf16`.
     Bf16,
 }
 
@@ -79,7 +80,8 @@ impl CpuEvaluator {
         Self { perception, bf16: None }
     }
 
-    /// An evaluator at `precision` (resolved on this CPU; bf16 packs the head's weights now).
+    /// An evaluator at `precision` (resolved on this CPU; bf16 packs the head's weights now, each
+    /// dynamics model's on its first use).
     ///
     /// # Errors
     /// `bf16` on a CPU without `avx512_bf16`.
