@@ -131,6 +131,10 @@ def main():
     ap.add_argument("--iterations", type=int, default=30)
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
+    # Subnormal weights (weight decay leaves many: 22 % of perception version 2's) take x86's slow
+    # path in every product; hint's packer flushes them to zero, XLA runs flush-to-zero, so
+    # PyTorch does too here. No result changes by anything a float32 holds above 1.2e-38.
+    torch.set_flush_denormal(True)
     pcfg, pw = load(args.perception)
     dcfg, dw = load(args.dynamics)
     pw["lstm_cell"] = lstm_cell(pw, pcfg)
