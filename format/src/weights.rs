@@ -38,12 +38,16 @@ pub struct NamedTensor {
 /// Tensors by name.
 pub type TensorMap = BTreeMap<String, NamedTensor>;
 
-/// Serializes tensors to safetensors bytes.
+/// Serializes tensors to safetensors bytes. Subnormal values (below 1.2e-38: weight decay leaves
+/// many, and every product with one takes the CPU's slow path in any framework that reads the
+/// file) are written as zero of the same sign.
 pub fn encode(tensors: &[NamedTensor], info: HashMap<String, String>) -> Vec<u8> {
+    let flush = |v: f32| if v.is_subnormal() { 0.0f32.copysign(v) } else { v };
     let bytes: Vec<(String, Vec<usize>, Vec<u8>)> = tensors
         .iter()
         .map(|t| {
-            (t.name.clone(), t.shape.clone(), t.data.iter().flat_map(|v| v.to_le_bytes()).collect())
+            let data = t.data.iter().flat_map(|&v| flush(v).to_le_bytes()).collect();
+            (t.name.clone(), t.shape.clone(), data)
         })
         .collect();
     let views: Vec<(String, TensorView<'_>)> = bytes
@@ -93,5 +97,18 @@ mod tests {
         let e = decode(&encode(&[bad], HashMap::new())).unwrap_err();
         assert!(e.contains("a.weight") && e.contains("non-finite"), "{e}");
         assert!(decode(&bytes[..bytes.len() - 3]).is_err());
+    }
+
+    #[test]
+    fn subnormal_weights_are_written_as_zero() {
+        let tiny = f32::MIN_POSITIVE / 4.0;
+        let t = NamedTensor {
+            name: "w".into(),
+            shape: vec![4],
+            data: vec![tiny, -tiny, f32::MIN_POSITIVE, 0.25],
+        };
+        let back = &decode(&encode(&[t], HashMap::new())).unwrap()["w"].data;
+        assert_eq!(back, &[0.0, -0.0, f32::MIN_POSITIVE, 0.25]);
+        assert!(back[1].is_sign_negative(), "the sign is kept");
     }
 }
