@@ -7,16 +7,16 @@ horizon), score them with the goal-angle reward, take the MPPI weighted mean. Th
 one `jax.jit` function, compiled before timing (XLA fuses the element-wise work). Prints JSON with
 median_ms. Called by `hint-bench plan` through $HINT_PYTHON when that interpreter has jax.
 """
-import argparse
 import json
 import math
-import statistics
 import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 from safetensors.numpy import load_file
+
+import plan_cli
 
 
 def load(d):
@@ -128,15 +128,7 @@ def make_plan(pw, pcfg, dw, dcfg, k, goal):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--perception", required=True)
-    ap.add_argument("--dynamics", required=True)
-    ap.add_argument("--image", required=True)
-    ap.add_argument("--state", default="")
-    ap.add_argument("--samples", type=int, default=4096)
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args()
+    args = plan_cli.parse_args(__doc__)
     pcfg, pw = load(args.perception)
     dcfg, dw = load(args.dynamics)
     raw = np.frombuffer(open(args.image, "rb").read(), dtype=np.uint8)
@@ -156,14 +148,7 @@ def main():
             first = np.asarray(new_mean[0]).tolist()
         if i >= 3:  # the first call compiles
             times.append(dt)
-    times.sort()
-    print(json.dumps({
-        "median_ms": statistics.median(times),
-        "p99_ms": times[min(len(times) - 1, round((len(times) - 1) * 0.99))],
-        "first_action": first,
-        "jax": jax.__version__,
-        "devices": [str(d) for d in jax.devices()],
-    }))
+    plan_cli.report(times, first, jax=jax.__version__, devices=[str(d) for d in jax.devices()])
 
 
 if __name__ == "__main__":

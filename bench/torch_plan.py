@@ -7,15 +7,15 @@ times whole plans: encode the image, sample K smoothed action sequences, roll th
 dynamics MLP and the perception head, score them with the goal-angle reward, and take the MPPI
 weighted mean. Prints JSON with median_ms. Called by `hint-bench plan` through $HINT_PYTHON.
 """
-import argparse
 import json
 import math
-import statistics
 import time
 
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file
+
+import plan_cli
 
 
 def load(d):
@@ -122,15 +122,7 @@ def plan(pw, pcfg, dw, dcfg, img, state, mean, k, goal, gen):
 
 
 def main():
-    ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--perception", required=True)
-    ap.add_argument("--dynamics", required=True)
-    ap.add_argument("--image", required=True)
-    ap.add_argument("--state", default="")
-    ap.add_argument("--samples", type=int, default=4096)
-    ap.add_argument("--iterations", type=int, default=30)
-    ap.add_argument("--seed", type=int, default=1)
-    args = ap.parse_args()
+    args = plan_cli.parse_args(__doc__)
     # Subnormal weights (weight decay leaves many: 22 % of perception version 2's) take x86's slow
     # path in every product; hint's packer flushes them to zero, XLA runs flush-to-zero, so
     # PyTorch does too here. No result changes by anything a float32 holds above 1.2e-38.
@@ -154,14 +146,7 @@ def main():
                 first = new_mean[0].tolist()
             if i >= 3:
                 times.append(dt)
-    times.sort()
-    print(json.dumps({
-        "median_ms": statistics.median(times),
-        "p99_ms": times[min(len(times) - 1, round((len(times) - 1) * 0.99))],
-        "first_action": first,
-        "torch": torch.__version__,
-        "threads": torch.get_num_threads(),
-    }))
+    plan_cli.report(times, first, torch=torch.__version__, threads=torch.get_num_threads())
 
 
 if __name__ == "__main__":
