@@ -56,7 +56,7 @@ pub struct LoadArgs {
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
     /// The server's CPU evaluator arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16
-    /// where the CPU has it, as hint-server).
+    /// where the CPU has AMX, as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
     /// Add one flooding robot sending this many times --rate (its own connection, so its

@@ -61,7 +61,7 @@ pub struct PaperArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
-    /// The server's CPU evaluator arithmetic: fp32, bf16 or auto (bf16 where the CPU has it,
+    /// The server's CPU evaluator arithmetic: fp32, bf16 or auto (bf16 where the CPU has AMX,
     /// as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
