@@ -76,24 +76,35 @@ impl Kernel {
     }
 }
 
-/// The fastest kernel this CPU (and OS) runs, detected once.
+/// The fastest kernel this CPU (and OS) runs, detected once. `HINT_BF16_KERNEL=avx512-bf16`
+/// (or `portable`) picks a slower one that the CPU also runs, for comparing kernels; a kernel
+/// the CPU lacks is never taken.
 pub fn kernel() -> Kernel {
     static KERNEL: std::sync::OnceLock<Kernel> = std::sync::OnceLock::new();
     *KERNEL.get_or_init(|| {
-        #[cfg(target_arch = "x86_64")]
-        {
-            let bf16 = std::arch::is_x86_feature_detected!("avx512f")
-                && std::arch::is_x86_feature_detected!("avx512bw")
-                && std::arch::is_x86_feature_detected!("avx512bf16");
-            if bf16 && x86::amx_usable() {
-                return Kernel::Amx;
-            }
-            if bf16 {
-                return Kernel::Avx512;
-            }
+        let best = detect();
+        match std::env::var("HINT_BF16_KERNEL").as_deref() {
+            Ok("portable") => Kernel::Portable,
+            Ok("avx512-bf16") if best != Kernel::Portable => Kernel::Avx512,
+            _ => best,
         }
-        Kernel::Portable
     })
+}
+
+fn detect() -> Kernel {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let bf16 = std::arch::is_x86_feature_detected!("avx512f")
+            && std::arch::is_x86_feature_detected!("avx512bw")
+            && std::arch::is_x86_feature_detected!("avx512bf16");
+        if bf16 && x86::amx_usable() {
+            return Kernel::Amx;
+        }
+        if bf16 {
+            return Kernel::Avx512;
+        }
+    }
+    Kernel::Portable
 }
 
 /// Whether this CPU has a bf16 kernel (AMX or AVX-512 BF16).
