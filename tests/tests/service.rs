@@ -274,13 +274,15 @@ async fn a_queued_request_that_would_finish_too_late_is_not_run() {
     let mut c = client(&s.url()).await;
     let mut slow = request("car", 0);
     slow.mppi = Some(pb::MppiParams { samples: 16_384, iterations: 4, ..Default::default() });
-    // The server learns what such a plan costs (its running mean of a batch's compute); the
-    // test reads the same cost off the server's timings.
-    let mut plan = Duration::ZERO;
+    // The server learns what such a plan costs (its running mean of a batch's compute, which
+    // the deadline checks use); the test takes the same figure from the server (a response's own
+    // timings can be well below the mean after a slow first plan, and the hurried request was
+    // then refused at admission instead).
     for _ in 0..3 {
-        let t = c.plan(slow.clone()).await.unwrap().timings.unwrap();
-        plan = Duration::from_micros(t.encode_us + t.rollout_us);
+        c.plan(slow.clone()).await.unwrap();
     }
+    let plan = s.handle.typical_batch();
+    assert!(plan > Duration::ZERO, "the server has timed its batches");
     let mut hurried = Client::connect(
         &s.url(),
         ClientConfig { timeout: plan.mul_f64(1.4), attempts: 1, ..ClientConfig::default() },

@@ -173,6 +173,12 @@ impl ServerHandle {
         self.shared.stats.admitted.load(Ordering::Relaxed)
     }
 
+    /// What the server expects a batch to take (its running mean of batch compute), the time
+    /// deadlines are checked against; zero before the first batch.
+    pub fn typical_batch(&self) -> Duration {
+        Duration::from_micros(self.shared.stats.compute_us.load(Ordering::Relaxed))
+    }
+
     /// The backend serving plans now (`cpu`, or `gpu: <adapter>`).
     pub fn backend(&self) -> String {
         self.shared.served.load().evaluator.backend()
