@@ -87,10 +87,11 @@ pub fn run(args: PrecisionArgs) -> anyhow::Result<()> {
         let goal = [rng.random_range(-4.0..4.0f32), rng.random_range(2.0..8.0f32)];
         let reward = Reward::preset(RewardKind::GoalAngle, goal);
         let state = sim.state();
+        // The encoder is float32 under either precision: one embedding serves all three plans.
+        let embedding = fp32.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
         let first_action = |eval: &dyn Evaluator, seed: u64| -> anyhow::Result<Vec<f32>> {
-            let embedding = eval.encode(&[ImageInput { current: &image, previous: None }])?;
             let req = PlanRequest {
-                embedding: &embedding[0],
+                embedding: &embedding,
                 dynamics: &robot.dynamics,
                 state: &state,
                 reward: &reward,

@@ -49,24 +49,21 @@ impl Device {
     /// `--precision bf16` on a CPU without `avx512_bf16`.
     pub fn open_with(choice: DeviceChoice, precision: Precision) -> Result<Self, String> {
         let precision = precision.resolve()?;
-        let mut device = Self::open_device(choice)?;
-        device.precision = precision;
+        let (gpu, mut reason) = Self::open_device(choice)?;
         match precision {
-            Precision::Bf16 => device.reason.push_str(&format!(
+            Precision::Bf16 => reason.push_str(&format!(
                 ", CPU products in bf16 ({} kernel)",
                 super::cpu::bf16::kernel().name()
             )),
-            _ => device.reason.push_str(", CPU products in fp32"),
+            _ => reason.push_str(", CPU products in fp32"),
         }
-        Ok(device)
+        Ok(Self { gpu, reason, precision })
     }
 
-    fn open_device(choice: DeviceChoice) -> Result<Self, String> {
-        let precision = Precision::Fp32;
+    /// The GPU `choice` resolves to (none for the CPU) and why.
+    fn open_device(choice: DeviceChoice) -> Result<(Option<Arc<GpuContext>>, String), String> {
         match choice {
-            DeviceChoice::Cpu => {
-                Ok(Self { gpu: None, reason: "cpu evaluator (--device cpu)".into(), precision })
-            }
+            DeviceChoice::Cpu => Ok((None, "cpu evaluator (--device cpu)".into())),
             DeviceChoice::Gpu => {
                 let gpu = GpuContext::open(AdapterPolicy::AllowSoftware)
                     .map_err(|e| format!("--device gpu: {e}"))?;
@@ -79,18 +76,14 @@ impl Device {
                         ""
                     }
                 );
-                Ok(Self { gpu: Some(gpu), reason, precision })
+                Ok((Some(gpu), reason))
             }
             DeviceChoice::Auto => match GpuContext::open(AdapterPolicy::Hardware) {
                 Ok(gpu) => {
                     let reason = format!("gpu evaluator on {} (--device auto)", gpu.name());
-                    Ok(Self { gpu: Some(gpu), reason, precision })
+                    Ok((Some(gpu), reason))
                 }
-                Err(why) => Ok(Self {
-                    gpu: None,
-                    reason: format!("cpu evaluator (--device auto: {why})"),
-                    precision,
-                }),
+                Err(why) => Ok((None, format!("cpu evaluator (--device auto: {why})"))),
             },
         }
     }

@@ -74,10 +74,11 @@ fn sample(c: &MppiConfig, p: &Problem<'_>, mean: &[f32], iteration: u32, out: &m
     // Counter-based draws: the split over threads does not change a single number.
     const CHUNK: usize = 256;
     out.par_chunks_mut(CHUNK * len).enumerate().for_each_init(Vec::new, |z, (chunk, block)| {
-        z.resize(len, 0.0);
-        for (kk, seq) in block.chunks_exact_mut(len).enumerate() {
-            let base = ((chunk * CHUNK + kk) * len) as u32;
-            rng::normals(seed, base, z);
+        // Sample k's draw i has counter k * len + i: a block's counters are contiguous, so one
+        // batched draw covers it.
+        z.resize(block.len(), 0.0);
+        rng::normals(seed, (chunk * CHUNK * len) as u32, z);
+        for (seq, z) in block.chunks_exact_mut(len).zip(z.chunks_exact(len)) {
             for i in 0..len {
                 let d = i % dim;
                 let u = mean[i] + sigma[d] * z[i];

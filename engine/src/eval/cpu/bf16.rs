@@ -182,7 +182,8 @@ pub struct Bf16Scratch {
 /// Where the sums of a product start.
 #[derive(Clone, Copy, Debug)]
 enum Init<'a> {
-    /// From zero.
+    /// From zero (the tests' non-accumulating products; the evaluator always has a bias).
+    #[cfg_attr(not(test), expect(dead_code, reason = "constructed by the tests only"))]
     Zero,
     /// From `dst`'s contents.
     Dst,
@@ -192,10 +193,12 @@ enum Init<'a> {
 
 /// `dst[m x n] (row stride dst_stride) = bias + bf16(lhs[m x k]) * rhs` with `bias` (`n` values)
 /// in every row: the dense layer's product. On AMX the bias is loaded straight into the tiles of
-/// sums (no broadcast copy through memory).
+/// sums (no broadcast copy through memory). Float32 sums, single-threaded, with this CPU's
+/// [`kernel`].
 ///
 /// # Panics
-/// As [`matmul`], or if `bias` is not `rhs.cols()` long.
+/// If an extent does not fit its slice, `lhs.cols != rhs.rows()` or `bias` is not `rhs.cols()`
+/// long: a bug in the caller.
 pub fn matmul_bias(
     dst: &mut [f32],
     dst_stride: usize,
@@ -208,22 +211,9 @@ pub fn matmul_bias(
     product(dst, dst_stride, lhs, rhs, Init::Bias(bias), scratch, kernel());
 }
 
-/// `dst[m x n] (row stride dst_stride) = (accumulate ? dst : 0) + bf16(lhs[m x k]) * rhs`, float32
-/// sums, single-threaded, with this CPU's [`kernel`].
-///
-/// # Panics
-/// If an extent does not fit its slice or `lhs.cols != rhs.rows()`: a bug in the caller.
-pub fn matmul(
-    dst: &mut [f32],
-    dst_stride: usize,
-    lhs: Mat<'_>,
-    rhs: &PackedBf16,
-    accumulate: bool,
-    scratch: &mut Bf16Scratch,
-) {
-    matmul_with(dst, dst_stride, lhs, rhs, accumulate, scratch, kernel());
-}
-
+/// `dst = (accumulate ? dst : 0) + bf16(lhs) * rhs` with a given kernel (the tests compare
+/// kernels through it).
+#[cfg(test)]
 fn matmul_with(
     dst: &mut [f32],
     dst_stride: usize,

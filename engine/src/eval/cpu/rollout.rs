@@ -106,6 +106,27 @@ fn broadcast_bias(dst: &mut [f32], bias: &[f32], rows: usize) {
     }
 }
 
+/// `dst = bias + x * W` for the rows of `x`: in bf16 when the evaluator has `W` packed so
+/// (`half`), in float32 from `weight` otherwise.
+#[inline(always)]
+fn dense_block(
+    dst: &mut [f32],
+    stride: usize,
+    x: Mat<'_>,
+    weight: &[f32],
+    half: Option<&PackedBf16>,
+    bias: &[f32],
+    scratch: &mut Bf16Scratch,
+) {
+    match half {
+        Some(packed) => bf16::matmul_bias(dst, stride, x, packed, bias, scratch),
+        None => {
+            broadcast_bias(dst, bias, x.rows);
+            matmul(dst, stride, x, Mat::dense(weight, x.cols, bias.len()), true);
+        }
+    }
+}
+
 /// `out[k] = relu?(b[k] + sum_j x[j] W[j][k])` for one small input vector.
 #[inline(always)]
 fn dense_vec(buffer: &[f32], layer: &DenseRef, x: &[f32], relu: bool, out: &mut [f32]) {
@@ -202,13 +223,8 @@ fn dynamics_mlp(
             &mut s.y[..]
         };
         let x = Mat::dense(&s.x[..n * i_w], n, i_w);
-        if half {
-            let packed = &d.bf16_layers()[li];
-            bf16::matmul_bias(dst, o_w, x, packed, layer.bias(buf), &mut s.bf16);
-        } else {
-            broadcast_bias(dst, layer.bias(buf), n);
-            matmul(dst, o_w, x, Mat::dense(layer.weight(buf), i_w, o_w), true);
-        }
+        let packed = half.then(|| &d.bf16_layers()[li]);
+        dense_block(dst, o_w, x, layer.weight(buf), packed, layer.bias(buf), &mut s.bf16);
         if !last {
             dst.iter_mut().for_each(|v| *v = v.max(0.0));
             std::mem::swap(&mut s.x, &mut s.y);
@@ -285,39 +301,20 @@ fn head(
             let h0 = Mat::dense(&init[..hid], 1, hid);
             matmul(&mut s.gates0, g4, h0, Mat::dense(&weight[e * g4..], hid, g4), true);
             let emb = Mat { data: &s.xh, rows: n, cols: e, stride: w };
-            match half {
-                Some(hb) => {
-                    bf16::matmul_bias(&mut s.gates, g4, emb, &hb.lstm_embed, &s.gates0, &mut s.bf16)
-                }
-                None => {
-                    broadcast_bias(&mut s.gates, &s.gates0, n);
-                    matmul(&mut s.gates, g4, emb, Mat::dense(&weight[..e * g4], e, g4), true)
-                }
-            }
+            let packed = half.map(|hb| &hb.lstm_embed);
+            dense_block(&mut s.gates, g4, emb, &weight[..e * g4], packed, &s.gates0, &mut s.bf16);
         } else {
             let xh = Mat::dense(&s.xh, n, w);
-            let bias = p.lstm.bias(buf);
-            match half {
-                Some(hb) => bf16::matmul_bias(&mut s.gates, g4, xh, &hb.lstm, bias, &mut s.bf16),
-                None => {
-                    broadcast_bias(&mut s.gates, bias, n);
-                    matmul(&mut s.gates, g4, xh, Mat::dense(weight, w, g4), true)
-                }
-            }
+            let packed = half.map(|hb| &hb.lstm);
+            dense_block(&mut s.gates, g4, xh, weight, packed, p.lstm.bias(buf), &mut s.bf16);
         }
         // Cell update; the new h goes straight back into the [embedding | h] rows.
         let shape = CellShape { n, hidden: hid, row: w, embed: e };
         lstm_cell(&s.gates, &mut s.cell, &mut s.xh, shape);
         // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
         let hview = Mat { data: &s.xh[e..], rows: n, cols: hid, stride: w };
-        let b1 = p.out1.bias(buf);
-        match half {
-            Some(hb) => bf16::matmul_bias(&mut s.out1, o1, hview, &hb.out1, b1, &mut s.bf16),
-            None => {
-                broadcast_bias(&mut s.out1, b1, n);
-                matmul(&mut s.out1, o1, hview, Mat::dense(p.out1.weight(buf), hid, o1), true)
-            }
-        }
+        let (w1, b1) = (p.out1.weight(buf), p.out1.bias(buf));
+        dense_block(&mut s.out1, o1, hview, w1, half.map(|hb| &hb.out1), b1, &mut s.bf16);
         logits(&s.out1, w2, b2, n, &mut collision[t..], h);
     }
 }
