@@ -90,6 +90,13 @@ pub struct TrainingSummary {
     /// Fraction of windows time-stretched (perception).
     #[serde(default)]
     pub stretch_fraction: f32,
+    /// Extra loss weight of the last horizon step (perception; 0 or absent: every step alike).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub far_weight: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
 }
 
 fn one() -> usize {

@@ -46,6 +46,11 @@ pub struct CollisionMetrics {
     pub positives: usize,
     /// Mean masked sigmoid cross-entropy.
     pub loss: f64,
+    /// ROC AUC of `P(collision by step h)` among the windows still driving at step `h`
+    /// (positives: the first collision is at `h`), per horizon step: how far ahead the model
+    /// sees. Empty when the steps were not given ([`CollisionMetrics::compute`]).
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub auc_by_step: Vec<Option<f64>>,
 }
 
 impl CollisionMetrics {
@@ -67,7 +72,32 @@ impl CollisionMetrics {
             steps: probs.len(),
             positives: labels.iter().filter(|l| **l).count(),
             loss: loss / n,
+            auc_by_step: Vec::new(),
         }
+    }
+
+    /// [`CollisionMetrics::compute`] plus [`CollisionMetrics::auc_by_step`]: `steps[i]` is the
+    /// horizon step (0-based, below `horizon`) of `probs[i]`.
+    pub fn compute_by_step(
+        probs: &[f32],
+        labels: &[bool],
+        steps: &[usize],
+        horizon: usize,
+    ) -> Self {
+        let mut m = Self::compute(probs, labels);
+        m.auc_by_step = (0..horizon)
+            .map(|h| {
+                let (p, l): (Vec<f32>, Vec<bool>) = probs
+                    .iter()
+                    .zip(labels)
+                    .zip(steps)
+                    .filter(|(_, s)| **s == h)
+                    .map(|((p, l), _)| (*p, *l))
+                    .unzip();
+                roc_auc(&p, &l)
+            })
+            .collect();
+        m
     }
 }
 
@@ -105,5 +135,15 @@ mod tests {
         let m = CollisionMetrics::compute(&[0.9, 0.1, 0.6, 0.4], &[true, false, false, false]);
         assert!((m.collision_accuracy - 0.75).abs() < 1e-12);
         assert_eq!((m.steps, m.positives), (4, 1));
+    }
+
+    #[test]
+    fn auc_by_step_ranks_within_each_step() {
+        // Step 0 ranks perfectly; step 1 inverted; step 2 has no positive.
+        let probs = [0.9, 0.1, 0.2, 0.8, 0.5];
+        let labels = [true, false, true, false, false];
+        let m = CollisionMetrics::compute_by_step(&probs, &labels, &[0, 0, 1, 1, 2], 3);
+        assert_eq!(m.auc_by_step, [Some(1.0), Some(0.0), None]);
+        assert_eq!(m.collision_auc, roc_auc(&probs, &labels));
     }
 }

@@ -57,6 +57,11 @@ pub struct TrainOptions {
     pub time_stretch: usize,
     /// Fraction of the windows resampled at a stride drawn uniformly from `2..=time_stretch`.
     pub stretch_fraction: f32,
+    /// Extra loss weight of far horizon steps (perception): step `h` of `H` weighs
+    /// `1 + far_weight * h / (H - 1)`, so the last step counts `1 + far_weight` times the first.
+    /// 0: every step alike.
+    #[serde(default)]
+    pub far_weight: f32,
     /// Start from these weights (a saved model of the same config) instead of a fresh
     /// initialisation: continued training.
     #[serde(skip)]
@@ -124,6 +129,14 @@ fn adam(o: &TrainOptions) -> burn::optim::ModuleOptimizer {
 
 fn scalar(t: Tensor<1>) -> f64 {
     values(t)[0] as f64
+}
+
+/// Loss weight per horizon step for [`TrainOptions::far_weight`]; `None` when it is 0.
+pub fn far_step_weights(horizon: usize, far_weight: f32) -> Option<Vec<f32>> {
+    (far_weight != 0.0).then(|| {
+        let last = horizon.saturating_sub(1).max(1) as f32;
+        (0..horizon).map(|h| 1.0 + far_weight * h as f32 / last).collect()
+    })
 }
 
 /// Masked mean sigmoid cross-entropy of `logits` against `labels`.
@@ -202,15 +215,16 @@ fn evenly(starts: &[usize], n: usize) -> Vec<usize> {
     (0..n).map(|i| starts[i * starts.len() / n]).collect()
 }
 
-/// Collision probabilities and labels of every masked step of the windows `starts` of `src`.
+/// Collision probabilities, labels and horizon steps of every masked step of the windows
+/// `starts` of `src`.
 pub fn predict_collisions(
     model: &PerceptionModel,
     config: &PerceptionConfig,
     src: &Source,
     starts: &[usize],
     device: &Device,
-) -> (Vec<f32>, Vec<bool>) {
-    let (mut probs, mut labels) = (Vec::new(), Vec::new());
+) -> (Vec<f32>, Vec<bool>, Vec<usize>) {
+    let (mut probs, mut labels, mut steps) = (Vec::new(), Vec::new(), Vec::new());
     for chunk in starts.chunks(128) {
         let items: Vec<(&Source, usize, usize)> = chunk.iter().map(|&t| (src, t, 1)).collect();
         let batch = perception_batch(config, &items, device);
@@ -222,10 +236,11 @@ pub fn predict_collisions(
             if m[i] > 0.0 {
                 probs.push(p[i]);
                 labels.push(l[i] > 0.5);
+                steps.push(i % config.horizon);
             }
         }
     }
-    (probs, labels)
+    (probs, labels, steps)
 }
 
 /// Held-out collision metrics of `model` per source and overall, on up to `cap` validation
@@ -239,15 +254,17 @@ pub fn evaluate_perception(
     device: &Device,
 ) -> (BTreeMap<String, CollisionMetrics>, CollisionMetrics) {
     let mut per = BTreeMap::new();
-    let (mut all_p, mut all_l) = (Vec::new(), Vec::new());
+    let (mut all_p, mut all_l, mut all_s) = (Vec::new(), Vec::new(), Vec::new());
+    let h = config.horizon;
     for s in sources {
         let starts = if use_validation_split { s.val.clone() } else { s.data.window_starts() };
-        let (p, l) = predict_collisions(model, config, s, &evenly(&starts, cap), device);
-        per.insert(s.name.clone(), CollisionMetrics::compute(&p, &l));
+        let (p, l, st) = predict_collisions(model, config, s, &evenly(&starts, cap), device);
+        per.insert(s.name.clone(), CollisionMetrics::compute_by_step(&p, &l, &st, h));
         all_p.extend(p);
         all_l.extend(l);
+        all_s.extend(st);
     }
-    (per, CollisionMetrics::compute(&all_p, &all_l))
+    (per, CollisionMetrics::compute_by_step(&all_p, &all_l, &all_s, h))
 }
 
 /// Trains a perception model on `sources`.
@@ -278,6 +295,10 @@ pub fn train_perception(
         None => PerceptionModel::init(config, &train_device),
     };
     let mut optim = adam(o);
+    let step_weights = far_step_weights(config.horizon, o.far_weight).map(|w| {
+        Tensor::<1>::from_data(TensorData::new(w, [config.horizon]), &train_device)
+            .unsqueeze_dim::<2>(0)
+    });
     let mut curve = Vec::new();
     let (mut loss_sum, mut loss_n) = (0.0, 0usize);
     let start = Instant::now();
@@ -297,7 +318,11 @@ pub fn train_perception(
             .collect();
         let batch = perception_batch(config, &items, &train_device);
         let logits = model.forward(batch.images, batch.pose_changes);
-        let loss = masked_bce(logits, batch.labels, batch.mask);
+        let mask = match &step_weights {
+            Some(w) => batch.mask * w.clone(),
+            None => batch.mask,
+        };
+        let loss = masked_bce(logits, batch.labels, mask);
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(o.learning_rate, model, grads);
         loss_sum += scalar(loss);
@@ -565,6 +590,7 @@ mod tests {
             collision_fraction: 0.5,
             time_stretch: 1,
             stretch_fraction: 0.0,
+            far_weight: 0.0,
             init: None,
         }
     }

@@ -109,6 +109,11 @@ enum Command {
         /// Fraction of the windows resampled when --time-stretch is above 1.
         #[arg(long, default_value_t = 0.5)]
         stretch_fraction: f32,
+        /// Extra loss weight of far horizon steps: step h of H weighs 1 + W h / (H - 1), so
+        /// the last step counts 1 + W times the first (far collisions are what the model
+        /// predicts worst; `hint-train eval` prints the AUC per step). 0: every step alike.
+        #[arg(long, default_value_t = 0.0, value_name = "W")]
+        far_weight: f32,
         #[command(flatten)]
         common: Common,
     },
@@ -178,12 +183,13 @@ fn run(cli: Cli) -> Result<()> {
             stack_previous,
             time_stretch,
             stretch_fraction,
+            far_weight,
             common,
         } => perception(
             &data,
             env_ratio,
             collision_fraction,
-            (time_stretch, stretch_fraction),
+            (time_stretch, stretch_fraction, far_weight),
             stack_previous,
             &common,
         ),
@@ -255,6 +261,7 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         collision_fraction: 0.5,
         time_stretch: 1,
         stretch_fraction: 0.0,
+        far_weight: 0.0,
         init: None,
     }
 }
@@ -274,6 +281,7 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         collision_fraction: o.collision_fraction,
         time_stretch: o.time_stretch,
         stretch_fraction: o.stretch_fraction,
+        far_weight: o.far_weight,
     }
 }
 
@@ -281,7 +289,7 @@ fn perception(
     data: &[PathBuf],
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
-    (time_stretch, stretch_fraction): (usize, f32),
+    (time_stretch, stretch_fraction, far_weight): (usize, f32, f32),
     stack: bool,
     c: &Common,
 ) -> Result<()> {
@@ -296,6 +304,9 @@ fn perception(
     }
     if !(0.0..=1.0).contains(&stretch_fraction) {
         bail!("--stretch-fraction must be in [0, 1], got {stretch_fraction}");
+    }
+    if !(far_weight.is_finite() && far_weight >= 0.0) {
+        bail!("--far-weight must be a finite number >= 0, got {far_weight}");
     }
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
@@ -361,6 +372,7 @@ fn perception(
     o.collision_fraction = collision_fraction;
     o.time_stretch = time_stretch;
     o.stretch_fraction = if time_stretch > 1 { stretch_fraction } else { 0.0 };
+    o.far_weight = far_weight;
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
@@ -589,13 +601,14 @@ fn eval(
             );
             let per_json: serde_json::Map<String, serde_json::Value> = per
                 .iter()
-                .map(|(k, m)| (k.clone(), json!({ "collision_accuracy": m.collision_accuracy, "collision_auc": m.collision_auc, "steps": m.steps, "positives": m.positives })))
+                .map(|(k, m)| (k.clone(), json!({ "collision_accuracy": m.collision_accuracy, "collision_auc": m.collision_auc, "steps": m.steps, "positives": m.positives, "auc_by_step": m.auc_by_step })))
                 .collect();
             json!({
                 "kind": "perception",
                 "model": p.manifest.name,
                 "collision_accuracy": overall.collision_accuracy,
                 "collision_auc": overall.collision_auc,
+                "auc_by_step": overall.auc_by_step,
                 "steps": overall.steps,
                 "per_dataset": per_json,
             })
