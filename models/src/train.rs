@@ -596,6 +596,14 @@ mod tests {
     }
 
     #[test]
+    fn far_weight_rises_linearly_to_the_last_step() {
+        assert_eq!(far_step_weights(10, 0.0), None);
+        let w = far_step_weights(5, 2.0).unwrap();
+        assert_eq!(w, [1.0, 1.5, 2.0, 2.5, 3.0]);
+        assert_eq!(far_step_weights(1, 2.0).unwrap(), [1.0]);
+    }
+
+    #[test]
     fn perception_loss_falls_on_a_small_dataset() {
         let dir = tempfile::tempdir().unwrap();
         collect(dir.path(), RobotKind::Car, EnvKind::Room, 1500, Policy::Correlated);
@@ -614,6 +622,7 @@ mod tests {
             &ProgressBar::hidden(),
         )
         .unwrap();
+        assert_eq!(report.overall.auc_by_step.len(), horizon);
         assert!(
             report.overall.loss < 0.9 * before.loss,
             "held-out loss {:.4} did not fall below 90% of the untrained {:.4}",
