@@ -247,10 +247,12 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
                 runs.push(("new_platforms".into(), Run { label, repository, cells, png_dir }));
             }
             "data-sources" => {
-                // The rows of the paper's table: single sources only where it has them.
+                // The rows of the paper's table (single sources only where it has them), plus
+                // jackal-only in industrial: the environment the jackal never drove in, against
+                // which the mixes are judged (not a cell of the paper's table).
                 let mixes: [(&'static str, &[&'static str]); 5] = [
                     ("kobuki", &["urban", "industrial"]),
-                    ("jackal", &["urban"]),
+                    ("jackal", &["urban", "industrial"]),
                     ("person", &["industrial"]),
                     ("kobuki+jackal", &["urban", "industrial"]),
                     ("kobuki+jackal+person", &["industrial"]),
@@ -468,6 +470,7 @@ fn charts(out: &Value, dir: &Path) -> anyhow::Result<()> {
             ("jackal", "urban"),
             ("kobuki+jackal", "urban"),
             ("kobuki", "industrial"),
+            ("jackal", "industrial"),
             ("person", "industrial"),
             ("kobuki+jackal", "industrial"),
             ("kobuki+jackal+person", "industrial"),
