@@ -92,6 +92,10 @@ pub struct NavigateArgs {
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// With --out, also draw every failed episode (ROBOT-ENV-PLANNER-MODE-fail-wWORLD-sSTART-tTRIAL.png),
+    /// for diagnosis.
+    #[arg(long, requires = "out")]
+    failures: bool,
     /// Print the JSON on stdout (the table goes to stderr).
     #[arg(long)]
     json: bool,
@@ -405,6 +409,24 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     ));
                     draw_episode(&scenarios[episodes[k].0].2, &episodes[k].2).save_png(&png)?;
                     cell.median_png = Some(png);
+                    if args.failures {
+                        for (run, (si, _, e)) in cell.runs.iter().zip(&episodes) {
+                            if run.success {
+                                continue;
+                            }
+                            let png = out.join(format!(
+                                "{}-{}-{}-{}-fail-w{}-s{}-t{}.png",
+                                robot.name(),
+                                env.name(),
+                                planner.name(),
+                                mode.name(),
+                                run.world,
+                                run.start,
+                                run.trial
+                            ));
+                            draw_episode(&scenarios[*si].2, e).save_png(&png)?;
+                        }
+                    }
                 }
                 bar.suspend(|| eprintln!("{}", line(&cell)));
                 results.push(cell);
