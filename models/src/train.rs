@@ -174,7 +174,9 @@ pub fn perception_batch(
         let w = src.data.window(t, h);
         frames.push(w.image);
         if config.stack_previous {
-            frames.push(w.prev_image);
+            // A time-stretched window drives `stride` data steps per control step, so its
+            // previous frame is `stride` steps back.
+            frames.push(if stride == 1 { w.prev_image } else { src.data.image_before(t, stride) });
         }
         let path = if stride == 1 {
             hint_sim::dataset::Path {

@@ -171,6 +171,31 @@ impl Importer<'_> {
     }
 }
 
+/// Widens a single-frame perception model's tensors to two stacked frames: `encoder.conv1`'s
+/// input channels go from 3 to 6, the previous frame's (channels 3-5, see
+/// [`crate::perception::images_to_chw`]) at zero, so the widened model computes what the
+/// original did until training teaches it to use the previous frame.
+///
+/// # Errors
+/// When `encoder.conv1.weight` is missing or not `[out, 3, k, k]`.
+pub fn widen_to_stacked(tensors: &mut TensorMap) -> anyhow::Result<()> {
+    let w = tensors
+        .get_mut("encoder.conv1.weight")
+        .ok_or_else(|| anyhow::anyhow!("no tensor encoder.conv1.weight"))?;
+    let &[out, 3, kh, kw] = w.shape.as_slice() else {
+        anyhow::bail!("encoder.conv1.weight is {:?}, expected [out, 3, k, k]", w.shape);
+    };
+    let per_out = 3 * kh * kw;
+    let mut data = Vec::with_capacity(2 * w.data.len());
+    for o in 0..out {
+        data.extend_from_slice(&w.data[o * per_out..(o + 1) * per_out]);
+        data.extend(std::iter::repeat_n(0.0, per_out));
+    }
+    w.data = data;
+    w.shape = vec![out, 6, kh, kw];
+    Ok(())
+}
+
 /// Builds a perception model of `config` from `tensors`.
 ///
 /// # Errors
@@ -224,4 +249,41 @@ pub fn dynamics_from(
     }
     im.finish()?;
     Ok(m)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_widened_model_ignores_the_previous_frame_until_trained() {
+        let device = Device::flex();
+        let config = PerceptionConfig::new().with_horizon(3);
+        let model = PerceptionModel::init(&config, &device);
+        let mut tensors: TensorMap =
+            perception_tensors(&model).into_iter().map(|t| (t.name.clone(), t)).collect();
+        widen_to_stacked(&mut tensors).unwrap();
+        let stacked = config.clone().with_stack_previous(true);
+        let wide = perception_from(&stacked, &tensors, &device).unwrap();
+
+        let [h, w] = config.image_hw;
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let other: Vec<u8> = (0..h * w * 3).map(|i| (i * 13 % 241) as u8).collect();
+        let (mut one, mut two) = (Vec::new(), Vec::new());
+        crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut one);
+        crate::perception::images_to_chw(&[&frame, &other], config.image_hw, 6, &mut two);
+        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.1).collect();
+        let run = |m: &PerceptionModel, pixels: Vec<f32>, c: usize| {
+            values(m.forward(
+                Tensor::from_data(TensorData::new(pixels, [1, c, h, w]), &device),
+                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
+            ))
+        };
+        let (a, b) = (run(&model, one, 3), run(&wide, two, 6));
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+        // Widening twice, or a tensor of another shape, is refused by name.
+        assert!(widen_to_stacked(&mut tensors).unwrap_err().to_string().contains("conv1"));
+    }
 }

@@ -338,7 +338,18 @@ fn perception(
     let image_hw = [shape[0], shape[1]];
     let config = match &c.init {
         Some(dir) => {
-            let init = repo::load_perception(dir, &Device::flex())?;
+            let mut init = repo::load_perception(dir, &Device::flex())?;
+            if stack && !init.config.stack_previous {
+                // Widening a single-frame model to two frames: the previous frame's input
+                // weights start at zero, so training starts from the same function.
+                hint_models::weights::widen_to_stacked(&mut init.tensors)
+                    .with_context(|| format!("--init {}: widening to two frames", dir.display()))?;
+                init.config.stack_previous = true;
+                eprintln!(
+                    "--init {}: a single-frame model, widened to two frames (the previous frame's weights start at zero)",
+                    dir.display()
+                );
+            }
             if init.config.horizon != c.horizon || init.config.stack_previous != stack {
                 bail!(
                     "--init {}: its horizon {} / stack_previous {} differ from --horizon {} / --stack-previous {stack}",

@@ -221,6 +221,11 @@ mod tests {
         assert_eq!(w.collisions, vec![0.0; 4]);
         assert!(!w.has_collision() && !d.window_has_collision(4, 4));
         assert_eq!(w.prev_image, &steps[3].image[..]);
+        // Frames further back stay inside the episode (episode 1 starts at step 3).
+        assert_eq!(d.image_before(4, 1), &steps[3].image[..]);
+        assert_eq!(d.image_before(4, 3), &steps[3].image[..]);
+        assert_eq!(d.image_before(5, 2), &steps[3].image[..]);
+        assert_eq!(d.image_before(5, 0), &steps[5].image[..]);
     }
 
     #[test]

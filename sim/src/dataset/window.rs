@@ -62,6 +62,17 @@ impl Dataset {
             .any(|k| self.collisions[t + k])
     }
 
+    /// The camera frame `back` steps before step `t` in `t`'s episode (its first frame if the
+    /// episode began later): the previous frame of a window time-stretched by `back`
+    /// ([`Dataset::path`]), where one control step covers `back` of the data's.
+    pub fn image_before(&self, t: usize, back: usize) -> &[u8] {
+        let mut i = t;
+        while i > 0 && t - i < back && self.episodes[i - 1] == self.episodes[t] {
+            i -= 1;
+        }
+        self.image(i)
+    }
+
     /// The window starting at `t` with horizon `horizon`.
     ///
     /// # Panics
