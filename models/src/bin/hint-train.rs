@@ -342,7 +342,7 @@ fn perception(
             if stack && !init.config.stack_previous {
                 // Widening a single-frame model to two frames: the previous frame's input
                 // weights start at zero, so training starts from the same function.
-                hint_models::weights::widen_to_stacked(&mut init.tensors)
+                weights::widen_to_stacked(&mut init.tensors)
                     .with_context(|| format!("--init {}: widening to two frames", dir.display()))?;
                 init.config.stack_previous = true;
                 eprintln!(
