@@ -17,10 +17,12 @@ pub fn default_reward(robot: &str) -> RewardKind {
 pub const DEFAULT_COLLISION_WEIGHT: f32 = 3.0;
 
 /// Weight of the progress term for robots that choose their own speed (the differential
-/// drives), in place of the preset's 1.0: with 1 the Jackals often stalled until the step limit;
-/// 2 and 3 did equally well on dev worlds, 2 is the smaller change. The drones fly at a set
-/// speed and did no better with 2.
-pub const DEFAULT_PROGRESS_WEIGHT: f32 = 2.0;
+/// drives), in place of the preset's 1.0: with 1 the Jackals often stalled until the step limit.
+/// At collision weight 1, 2 and 3 did equally well on dev worlds; at the served collision weight
+/// 3, 3 beat 2 on both dev halves for both Jackals (jackal 80 / 86 -> 84 / 94 %, jackal-limited
+/// 74 / 84 -> 84 / 88 %, 400 paired episodes; 4 collided more) and lifted the Kobuki (25 -> 36 %).
+/// The drones fly at a set speed and did no better with 2.
+pub const DEFAULT_PROGRESS_WEIGHT: f32 = 3.0;
 
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the
 /// server plans with when a request leaves the reward kind unspecified. A request that names a
@@ -44,7 +46,7 @@ mod tests {
         for (name, v) in default_weights("jackal") {
             r.set_weight(&name, v).unwrap();
         }
-        assert_eq!((r.collision, r.progress, r.angle), (3.0, 2.0, 0.3));
+        assert_eq!((r.collision, r.progress, r.angle), (3.0, 3.0, 0.3));
         let drone: Vec<String> = default_weights("drone-fast").into_iter().map(|w| w.0).collect();
         assert_eq!(drone, ["collision"], "the drones keep the preset's progress weight");
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
