@@ -97,7 +97,9 @@ enum Command {
         /// Fraction of each batch drawn from windows that hold a collision.
         #[arg(long, default_value_t = 0.5)]
         collision_fraction: f32,
-        /// Stack the previous frame with the current one (6 channels).
+        /// Stack the previous frame with the current one (6 channels). With --init of a
+        /// single-frame model, that model is widened: the previous frame's first-layer weights
+        /// start at zero, so training starts from what it computed.
         #[arg(long)]
         stack_previous: bool,
         /// Time-stretch augmentation: resample a fraction of the windows' paths at a stride of
