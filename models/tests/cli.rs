@@ -141,4 +141,40 @@ fn train_eval_round_trip_and_refusals() {
             && v["per_dataset"]["kobuki-urban"]["collision_auc"].is_number(),
         "{v}"
     );
+    assert_eq!(v["auc_by_step"].as_array().map(Vec::len), Some(4), "{v}");
+
+    // A single-frame model continued with --stack-previous is widened to two frames.
+    let wide = dir.path().join("wide");
+    let w = wide.to_str().unwrap();
+    let continued = |extra: &[&str]| {
+        let mut args =
+            vec!["perception", "--data", j, "--out", w, "--steps", "2", "--batch-size", "4"];
+        args.extend_from_slice(&["--horizon", "4", "--init", p, "--force"]);
+        args.extend_from_slice(extra);
+        hint_train(&args)
+    };
+    let out = continued(&["--stack-previous", "--far-weight", "2"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("widened to two frames"));
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(wide.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["stack_previous"], true);
+    // A two-frame model is not continued as a single-frame one; a negative weight is refused.
+    let out = hint_train(&[
+        "perception",
+        "--data",
+        j,
+        "--out",
+        p,
+        "--steps",
+        "2",
+        "--horizon",
+        "4",
+        "--init",
+        w,
+        "--force",
+    ]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("stack_previous true"));
+    let out = continued(&["--far-weight=-1"]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--far-weight"));
 }
