@@ -399,31 +399,22 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 }
                 let mut cell = summarize((robot, env, planner, mode), &scenarios, &episodes);
                 if let Some(out) = &args.out {
-                    let k = median_episode(episodes.iter().map(|e| &e.2));
-                    let png = out.join(format!(
-                        "{}-{}-{}-{}-median.png",
+                    let stem = format!(
+                        "{}-{}-{}-{}",
                         robot.name(),
                         env.name(),
                         planner.name(),
                         mode.name()
-                    ));
+                    );
+                    let k = median_episode(episodes.iter().map(|e| &e.2));
+                    let png = out.join(format!("{stem}-median.png"));
                     draw_episode(&scenarios[episodes[k].0].2, &episodes[k].2).save_png(&png)?;
                     cell.median_png = Some(png);
                     if args.failures {
-                        for (run, (si, _, e)) in cell.runs.iter().zip(&episodes) {
-                            if run.success {
-                                continue;
-                            }
-                            let png = out.join(format!(
-                                "{}-{}-{}-{}-fail-w{}-s{}-t{}.png",
-                                robot.name(),
-                                env.name(),
-                                planner.name(),
-                                mode.name(),
-                                run.world,
-                                run.start,
-                                run.trial
-                            ));
+                        let failed = cell.runs.iter().zip(&episodes).filter(|(r, _)| !r.success);
+                        for (run, (si, _, e)) in failed {
+                            let (w, st, t) = (run.world, run.start, run.trial);
+                            let png = out.join(format!("{stem}-fail-w{w}-s{st}-t{t}.png"));
                             draw_episode(&scenarios[*si].2, e).save_png(&png)?;
                         }
                     }

@@ -39,8 +39,8 @@ pub struct PlanArgs {
     /// performance figures), or auto (a hardware GPU if there is one, else cpu).
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceChoice,
-    /// The CPU evaluator's matrix-product arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16 where
-    /// the CPU has AMX). The PyTorch and JAX comparisons are float32 either way.
+    /// The CPU evaluator's matrix-product arithmetic: fp32, bf16 (needs avx512_bf16) or auto
+    /// (bf16 where the CPU has AMX). The PyTorch and JAX comparisons are float32 either way.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: Precision,
     /// Also time batched plans: comma-separated batch sizes (requests planned together in one

@@ -85,18 +85,12 @@ impl CollisionMetrics {
         horizon: usize,
     ) -> Self {
         let mut m = Self::compute(probs, labels);
-        m.auc_by_step = (0..horizon)
-            .map(|h| {
-                let (p, l): (Vec<f32>, Vec<bool>) = probs
-                    .iter()
-                    .zip(labels)
-                    .zip(steps)
-                    .filter(|(_, s)| **s == h)
-                    .map(|((p, l), _)| (*p, *l))
-                    .unzip();
-                roc_auc(&p, &l)
-            })
-            .collect();
+        let mut by_step = vec![(Vec::new(), Vec::new()); horizon];
+        for ((&p, &l), &s) in probs.iter().zip(labels).zip(steps) {
+            by_step[s].0.push(p);
+            by_step[s].1.push(l);
+        }
+        m.auc_by_step = by_step.iter().map(|(p, l)| roc_auc(p, l)).collect();
         m
     }
 }
