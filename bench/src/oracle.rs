@@ -160,6 +160,10 @@ impl Evaluator for OracleEvaluator {
         format!("{} ({})", self.inner.backend(), self.mode.name())
     }
 
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
     fn perception(&self) -> &PackedPerception {
         self.inner.perception()
     }
@@ -176,7 +180,7 @@ impl Evaluator for OracleEvaluator {
         let h = self.inner.perception().horizon;
         let pose = self.pose();
         for (r, o) in batch.iter().zip(out.iter_mut()) {
-            let k = check_request(self.inner.perception(), r)?;
+            let k = check_request(self.inner.perception(), self.inner.embedding_len(), r)?;
             o.resize(k, h);
             // Pose changes: given, the true simulator's, or the learned model's.
             let (dp, actions): (Vec<f32>, &[f32]) = match r.samples {

@@ -140,6 +140,31 @@ fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
 }
 
 #[test]
+fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
+    let out = bench(&[
+        "navigate",
+        "--mirror",
+        "--cells",
+        "car:room",
+        "--planners",
+        "hint-mppi",
+        "--oracle",
+        "learned,oracle-dynamics",
+        "--worlds",
+        "1",
+        "--starts",
+        "1",
+        "--samples",
+        "128",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["backend"], "cpu+mirror");
+    assert_eq!(v["cells"].as_array().unwrap().len(), 2);
+}
+
+#[test]
 fn paper_runs_a_table_through_server_and_robots() {
     // hint-robot is another package's binary: `cargo test --workspace` builds it beside this one.
     let robot = std::path::Path::new(env!("CARGO_BIN_EXE_hint-bench")).with_file_name("hint-robot");

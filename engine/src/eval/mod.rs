@@ -100,6 +100,12 @@ pub trait Evaluator: Send + Sync {
     /// The perception model this evaluator runs.
     fn perception(&self) -> &PackedPerception;
 
+    /// Values of one request's image embedding as [`Evaluator::encode`] returns it (`h0 ++ c0`,
+    /// `2 * hidden`; twice that for a mirror ensemble, [`cpu::CpuEvaluator::with_mirror`]).
+    fn embedding_len(&self) -> usize {
+        self.perception().embedding_len()
+    }
+
     /// Encodes one image per request into `h0 ++ c0` (`2 * hidden` floats each).
     ///
     /// # Errors
@@ -173,19 +179,23 @@ pub fn check_images(p: &PackedPerception, images: &[ImageInput<'_>]) -> Result<(
     Ok(())
 }
 
-/// Checks a request against the models; returns K.
+/// Checks a request against the models (an embedding of `embedding_len` values,
+/// [`Evaluator::embedding_len`]); returns K.
 ///
 /// # Errors
 /// [`EvalError::Invalid`] naming the field.
-pub fn check_request(p: &PackedPerception, r: &EvalRequest<'_>) -> Result<usize, EvalError> {
+pub fn check_request(
+    p: &PackedPerception,
+    embedding_len: usize,
+    r: &EvalRequest<'_>,
+) -> Result<usize, EvalError> {
     let h = p.horizon;
     let d = r.dynamics;
     let invalid = |m: String| Err(EvalError::Invalid(m));
-    if r.reward.needs_perception() && r.embedding.len() != p.embedding_len() {
+    if r.reward.needs_perception() && r.embedding.len() != embedding_len {
         return invalid(format!(
-            "embedding has {} values, expected {}",
+            "embedding has {} values, expected {embedding_len}",
             r.embedding.len(),
-            p.embedding_len()
         ));
     }
     r.reward.check(h).map_err(EvalError::Invalid)?;

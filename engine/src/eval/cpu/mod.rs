@@ -8,6 +8,13 @@
 //! gates, output layer): float32 (the reference, equal to burn's forward pass) or bf16 weights
 //! and activations with float32 sums ([`bf16`]: AMX tiles or `vdpbf16ps`), on CPUs with
 //! `avx512_bf16`. The image encoder and all element-wise work stay float32.
+//!
+//! [`CpuEvaluator::with_mirror`] turns on a test-time **mirror ensemble**: each image is also
+//! encoded mirrored left-right, each sample's pose changes are mirrored too (x and yaw negated),
+//! and the collision probability of a step is the larger of the two heads' (a static world
+//! mirrored is as plausible a world, so where the two disagree the model is guessing). Twice the
+//! head's work; opt-in, for experiments (`hint-bench navigate --mirror`); not served
+//! (docs/RESULTS.md, section 2).
 
 pub mod bf16;
 pub mod cell;
@@ -74,12 +81,13 @@ impl Precision {
 pub struct CpuEvaluator {
     perception: Arc<PackedPerception>,
     bf16: Option<Arc<HeadBf16>>,
+    mirror: bool,
 }
 
 impl CpuEvaluator {
     /// A float32 evaluator for `perception`; dynamics models come with each request.
     pub fn new(perception: Arc<PackedPerception>) -> Self {
-        Self { perception, bf16: None }
+        Self { perception, bf16: None, mirror: false }
     }
 
     /// An evaluator at `precision` (resolved on this CPU; bf16 packs the head's weights now, each
@@ -95,7 +103,18 @@ impl CpuEvaluator {
             Precision::Bf16 => Some(Arc::new(HeadBf16::pack(&perception))),
             _ => None,
         };
-        Ok(Self { perception, bf16 })
+        Ok(Self { perception, bf16, mirror: false })
+    }
+
+    /// The same evaluator with the mirror ensemble (module docs) on or off.
+    pub fn with_mirror(mut self, on: bool) -> Self {
+        self.mirror = on;
+        self
+    }
+
+    /// Whether the mirror ensemble is on.
+    pub fn mirror(&self) -> bool {
+        self.mirror
     }
 
     /// [`Precision::Fp32`] or [`Precision::Bf16`].
@@ -106,11 +125,16 @@ impl CpuEvaluator {
 
 impl Evaluator for CpuEvaluator {
     fn backend(&self) -> String {
-        if self.bf16.is_some() { "cpu-bf16".into() } else { "cpu".into() }
+        let name = if self.bf16.is_some() { "cpu-bf16" } else { "cpu" };
+        if self.mirror { format!("{name}+mirror") } else { name.into() }
     }
 
     fn perception(&self) -> &PackedPerception {
         &self.perception
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.perception.embedding_len() * if self.mirror { 2 } else { 1 }
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
@@ -120,18 +144,24 @@ impl Evaluator for CpuEvaluator {
         Ok(images
             .par_iter()
             .map_init(
-                || (EncodeScratch::default(), Vec::new()),
-                |(scratch, stacked), im| {
-                    let bytes: &[u8] = match (p.in_channels == 6, im.previous) {
-                        (true, Some(prev)) => {
-                            stacked.resize(2 * frame, 0);
-                            hint_format::image::stack_frames(im.current, prev, stacked);
-                            stacked
-                        }
-                        _ => im.current,
-                    };
-                    let mut out = Vec::with_capacity(p.embedding_len());
+                || (EncodeScratch::default(), Vec::new(), Vec::new()),
+                |(scratch, stacked, mirrored), im| {
+                    let mut out = Vec::with_capacity(self.embedding_len());
+                    let bytes = network_input(p, im.current, im.previous, stacked);
                     encode_image(p, bytes, scratch, &mut out);
+                    if self.mirror {
+                        let [rows, cols] = p.image_hw;
+                        mirrored.resize(2 * frame, 0);
+                        let (cur, prev) = mirrored.split_at_mut(frame);
+                        mirror_frame(im.current, rows, cols, cur);
+                        let prev = im.previous.map(|f| {
+                            mirror_frame(f, rows, cols, prev);
+                            &prev[..]
+                        });
+                        let mut view = Vec::with_capacity(p.embedding_len());
+                        encode_image(p, network_input(p, cur, prev, stacked), scratch, &mut view);
+                        out.extend_from_slice(&view);
+                    }
                     out
                 },
             )
@@ -144,7 +174,7 @@ impl Evaluator for CpuEvaluator {
         let h = p.horizon;
         let mut jobs = Vec::new();
         for (i, (r, o)) in batch.iter().zip(out.iter_mut()).enumerate() {
-            let k = check_request(p, r).map_err(|e| match e {
+            let k = check_request(p, self.embedding_len(), r).map_err(|e| match e {
                 EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
                 other => other,
             })?;
@@ -172,10 +202,39 @@ impl Evaluator for CpuEvaluator {
                     reward,
                     scratch,
                     bf16: half,
+                    mirror: self.mirror,
                 });
             },
         );
         Ok(())
+    }
+}
+
+/// The encoder's input bytes: the current frame, or both frames stacked (in `stacked`) when the
+/// model takes two.
+fn network_input<'b>(
+    p: &PackedPerception,
+    current: &'b [u8],
+    previous: Option<&'b [u8]>,
+    stacked: &'b mut Vec<u8>,
+) -> &'b [u8] {
+    match (p.in_channels == 6, previous) {
+        (true, Some(prev)) => {
+            stacked.resize(2 * p.frame_bytes(), 0);
+            hint_format::image::stack_frames(current, prev, stacked);
+            stacked
+        }
+        _ => current,
+    }
+}
+
+/// `out` = `frame` (`[rows][cols][3]` bytes) mirrored left-right.
+pub fn mirror_frame(frame: &[u8], rows: usize, cols: usize, out: &mut [u8]) {
+    for r in 0..rows {
+        let (src, dst) = (&frame[r * cols * 3..(r + 1) * cols * 3], &mut out[r * cols * 3..]);
+        for c in 0..cols {
+            dst[c * 3..c * 3 + 3].copy_from_slice(&src[(cols - 1 - c) * 3..(cols - c) * 3]);
+        }
     }
 }
 
@@ -345,7 +404,11 @@ mod tests {
                 .expect("packs"),
         );
         let fp32 = CpuEvaluator::new(p.clone());
-        let half = CpuEvaluator { perception: p.clone(), bf16: Some(Arc::new(HeadBf16::pack(&p))) };
+        let half = CpuEvaluator {
+            perception: p.clone(),
+            bf16: Some(Arc::new(HeadBf16::pack(&p))),
+            mirror: false,
+        };
         assert_eq!(half.backend(), "cpu-bf16");
         let d = &repo.dynamics["car"];
         let dyn_packed = PackedDynamics::pack("d", &d.config, &d.tensors).expect("packs");
@@ -412,6 +475,75 @@ mod tests {
             let e = Precision::Bf16.resolve().unwrap_err();
             assert!(e.contains("avx512_bf16"), "{e}");
         }
+    }
+
+    #[test]
+    fn mirror_ensemble_takes_the_larger_of_the_two_views() {
+        let device = Device::flex();
+        let pc = PerceptionConfig::new().with_horizon(4);
+        let pm = PerceptionModel::init(&pc, &device);
+        let packed =
+            Arc::new(PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap());
+        let plain = CpuEvaluator::new(packed.clone());
+        let ensemble = CpuEvaluator::new(packed).with_mirror(true);
+        assert_eq!(ensemble.backend(), "cpu+mirror");
+        assert_eq!(ensemble.embedding_len(), 2 * plain.embedding_len());
+        let mut rng = Pcg64::seed_from_u64(5);
+        let img: Vec<u8> = (0..pc.frame_bytes()).map(|_| rng.random_range(0..=255u8)).collect();
+        let [rows, cols] = pc.image_hw;
+        let mut flipped = vec![0; img.len()];
+        mirror_frame(&img, rows, cols, &mut flipped);
+        assert_eq!(&flipped[..3], &img[(cols - 1) * 3..cols * 3], "first pixel is the row's last");
+        let one = |e: &CpuEvaluator, im: &[u8]| {
+            e.encode(&[ImageInput { current: im, previous: None }]).unwrap().remove(0)
+        };
+        let both = one(&ensemble, &img);
+        assert_eq!(both, [one(&plain, &img), one(&plain, &flipped)].concat());
+
+        let (k, h) = (200, pc.horizon);
+        let dp: Vec<f32> = (0..k * h * 3).map(|_| rng.random_range(-1.0..1.0f32)).collect();
+        let mirrored: Vec<f32> = dp.chunks(3).flat_map(|v| [-v[0], v[1], -v[2]]).collect();
+        let d = PackedDynamics::pack(
+            "d",
+            &DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]),
+            &map(dynamics_tensors(&DynamicsModel::init(
+                &DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]),
+                &device,
+            ))),
+        )
+        .unwrap();
+        let reward = Reward::default();
+        let run = |e: &CpuEvaluator, emb: &[f32], poses: &[f32]| {
+            let req = EvalRequest {
+                embedding: emb,
+                dynamics: &d,
+                state: &[0.0],
+                samples: Samples::PoseChanges(poses),
+                reward: &reward,
+            };
+            let mut out = vec![EvalOutput::default()];
+            e.evaluate(&[req], &mut out).unwrap();
+            out.remove(0).collision
+        };
+        let got = run(&ensemble, &both, &dp);
+        let a = run(&plain, &both[..plain.embedding_len()], &dp);
+        let b = run(&plain, &both[plain.embedding_len()..], &mirrored);
+        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-3), "the two views differ");
+        let want: Vec<f32> = a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect();
+        assert_eq!(got, want);
+        // A single view's embedding does not fit the ensemble.
+        let e = ensemble.evaluate(
+            &[EvalRequest {
+                embedding: &both[..plain.embedding_len()],
+                dynamics: &d,
+                state: &[0.0],
+                samples: Samples::PoseChanges(&dp),
+                reward: &reward,
+            }],
+            &mut [EvalOutput::default()],
+        );
+        let e = e.unwrap_err().to_string();
+        assert!(e.contains(&format!("expected {}", 2 * plain.embedding_len())), "{e}");
     }
 
     #[test]

@@ -35,6 +35,8 @@ pub struct Scratch {
     out1: Vec<f32>,
     embed: Vec<f32>,
     bf16: Bf16Scratch,
+    mirror_dp: Vec<f32>,
+    mirror_collision: Vec<f32>,
 }
 
 /// The perception head's large weights in bf16 (packed once per evaluator): the LSTM's
@@ -81,6 +83,8 @@ pub struct BlockJob<'a> {
     pub scratch: &'a mut Scratch,
     /// The head's bf16 weights when the evaluator runs in bf16, else float32 throughout.
     pub bf16: Option<&'a HeadBf16>,
+    /// Mirror ensemble ([`super`] module docs): the embedding holds the mirrored image's too.
+    pub mirror: bool,
 }
 
 impl WithSimd for BlockJob<'_> {
@@ -155,6 +159,7 @@ fn rollout_block(job: BlockJob<'_>) {
         reward,
         scratch: s,
         bf16: half,
+        mirror,
     } = job;
     let h = p.horizon;
     let n = reward.len();
@@ -172,7 +177,18 @@ fn rollout_block(job: BlockJob<'_>) {
         }
     }
     if r.reward.needs_perception() {
-        head(p, half, r.embedding, pose_changes, n, s, collision);
+        let (image, mirrored) = r.embedding.split_at(p.embedding_len());
+        head(p, half, image, pose_changes, n, s, collision);
+        if mirror {
+            let mut dp = std::mem::take(&mut s.mirror_dp);
+            let mut other = std::mem::take(&mut s.mirror_collision);
+            dp.clear();
+            dp.extend(pose_changes.chunks_exact(3).flat_map(|v| [-v[0], v[1], -v[2]]));
+            other.resize(collision.len(), 0.0);
+            head(p, half, mirrored, &dp, n, s, &mut other);
+            collision.iter_mut().zip(&other).for_each(|(c, &o)| *c = c.max(o));
+            (s.mirror_dp, s.mirror_collision) = (dp, other);
+        }
     } else {
         collision.fill(0.0);
     }

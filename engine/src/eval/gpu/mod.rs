@@ -209,7 +209,7 @@ impl Evaluator for GpuEvaluator {
         let mut job = Upload::default();
         let mut ks = Vec::new();
         for (i, r) in batch.iter().enumerate() {
-            let k = check_request(p, r).map_err(|e| match e {
+            let k = check_request(p, p.embedding_len(), r).map_err(|e| match e {
                 EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
                 other => other,
             })?;

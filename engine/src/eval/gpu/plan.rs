@@ -130,12 +130,15 @@ impl GpuEvaluator {
             let len = space.len();
             let check = r.eval_request(Samples::Actions(&[]), r.reward);
             let probe: Vec<f32> = space.middle();
-            check_request(p, &EvalRequest { samples: Samples::Actions(&probe), ..check }).map_err(
-                |e| match e {
-                    EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
-                    other => other,
-                },
-            )?;
+            check_request(
+                p,
+                p.embedding_len(),
+                &EvalRequest { samples: Samples::Actions(&probe), ..check },
+            )
+            .map_err(|e| match e {
+                EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
+                other => other,
+            })?;
             let mut info = job.add(&check, k, len, h)?;
             for round in 0..rounds {
                 let s = rng::substream(r.seed, round as u32);
