@@ -112,11 +112,6 @@ impl CpuEvaluator {
         self
     }
 
-    /// Whether the mirror ensemble is on.
-    pub fn mirror(&self) -> bool {
-        self.mirror
-    }
-
     /// [`Precision::Fp32`] or [`Precision::Bf16`].
     pub fn precision(&self) -> Precision {
         if self.bf16.is_some() { Precision::Bf16 } else { Precision::Fp32 }
@@ -503,15 +498,9 @@ mod tests {
         let (k, h) = (200, pc.horizon);
         let dp: Vec<f32> = (0..k * h * 3).map(|_| rng.random_range(-1.0..1.0f32)).collect();
         let mirrored: Vec<f32> = dp.chunks(3).flat_map(|v| [-v[0], v[1], -v[2]]).collect();
-        let d = PackedDynamics::pack(
-            "d",
-            &DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]),
-            &map(dynamics_tensors(&DynamicsModel::init(
-                &DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]),
-                &device,
-            ))),
-        )
-        .unwrap();
+        let dc = DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]);
+        let dm = DynamicsModel::init(&dc, &device);
+        let d = PackedDynamics::pack("d", &dc, &map(dynamics_tensors(&dm))).unwrap();
         let reward = Reward::default();
         let run = |e: &CpuEvaluator, emb: &[f32], poses: &[f32]| {
             let req = EvalRequest {
