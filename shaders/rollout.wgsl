@@ -150,23 +150,28 @@ var<workgroup> xh: array<f32, S * XH>;
 var<workgroup> partial: array<f32, 64>;
 
 // Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
-fn head(r: Request, s: u32, u: u32, lead: bool, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
+// `view` 0 is the image as taken; view 1 (mirror ensemble, VIEWS = 2) the mirrored image's
+// embedding, which follows the first in `inputs`, with the pose changes mirrored (x and yaw
+// negated).
+fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
     let p = perception_layout;
     let g4 = 4u * HIDDEN;
     let base = s * XH;
+    let embed_off = r.embed_off + view * 2u * HIDDEN;
+    let flip = select(1.0, -1.0, view == 1u);
     var c: array<f32, UNITS>;
     var h_new: array<f32, UNITS>;
     for (var m = 0u; m < UNITS; m++) {
         let j = u + U * m;
-        xh[base + EMBED + j] = inputs[r.embed_off + j];
-        c[m] = inputs[r.embed_off + HIDDEN + j];
+        xh[base + EMBED + j] = inputs[embed_off + j];
+        c[m] = inputs[embed_off + HIDDEN + j];
     }
     for (var t = 0u; t < H; t++) {
         // Pose embedding (lead): the pose change through the ReLU pose layers.
         if (lead) {
-            for (var i = 0u; i < 3u; i++) {
-                (*x)[i] = (*dp)[t * 3u + i];
-            }
+            (*x)[0] = flip * (*dp)[t * 3u];
+            (*x)[1] = (*dp)[t * 3u + 1u];
+            (*x)[2] = flip * (*dp)[t * 3u + 2u];
             for (var l = 0u; l < p.n_pose; l++) {
                 let layer = p.pose[l];
                 for (var o = 0u; o < layer.output; o++) {
@@ -388,7 +393,15 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         }
     }
     if (r.needs_perception == 1u) {
-        head(r, s, u, lead, &dp, &x, &y, &coll);
+        head(r, 0u, s, u, lead, &dp, &x, &y, &coll);
+        if (VIEWS == 2u) {
+            // Mirror ensemble: the larger of the two views' probabilities, step by step.
+            var mirrored: Steps;
+            head(r, 1u, s, u, lead, &dp, &x, &y, &mirrored);
+            for (var t = 0u; t < H; t++) {
+                coll[t] = max(coll[t], mirrored[t]);
+            }
+        }
     }
     if (!lead) {
         return;

@@ -8,6 +8,7 @@ use clap::Args;
 use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::cpu::CpuEvaluator;
+use hint_engine::eval::device::Ensemble;
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{Scenario, run_episode};
@@ -59,7 +60,10 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let rm = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
     let planner = planner::build(&PlannerSettings::of(kind, 0));
     let mut local = LocalPlanner {
-        evaluator: Arc::new(CpuEvaluator::new(models.perception.clone())),
+        // The server's default evaluator: the mirror ensemble.
+        evaluator: Arc::new(
+            CpuEvaluator::new(models.perception.clone()).with_mirror(Ensemble::default().mirror()),
+        ),
         dynamics: rm.dynamics.clone(),
         planner,
         reward: default_reward(robot.name()),

@@ -15,7 +15,7 @@ use anyhow::bail;
 use clap::Args;
 use hint_client::{Client, ClientConfig, ClientError, image, pb};
 use hint_engine::eval::cpu::Precision;
-use hint_engine::eval::device::DeviceChoice;
+use hint_engine::eval::device::{DeviceChoice, Ensemble};
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use rand::SeedableRng;
@@ -59,6 +59,9 @@ pub struct LoadArgs {
     /// where the CPU has AMX, as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
+    /// The server's test-time ensemble: mirror or none (as hint-server).
+    #[arg(long, value_enum, default_value = "mirror")]
+    ensemble: Ensemble,
     /// Add one flooding robot sending this many times --rate (its own connection, so its
     /// own identity), and measure the fleet with and without it.
     #[arg(long)]
@@ -184,6 +187,7 @@ async fn measure_with(
     let config = ServerConfig {
         device: args.device,
         precision: args.precision,
+        ensemble: args.ensemble,
         max_batch,
         max_queue: 4 * robots.max(16),
         max_queued_per_identity: args.max_queued_per_identity,

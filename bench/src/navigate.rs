@@ -16,6 +16,7 @@ use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::Evaluator;
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
+use hint_engine::eval::device::Ensemble;
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{
@@ -89,12 +90,12 @@ pub struct NavigateArgs {
     /// Episodes are seeded, so two runs that differ only here are paired episode by episode.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: Precision,
-    /// Test-time mirror ensemble: each step's collision probability is the larger of the model's
-    /// on the image and on the image mirrored left-right with the pose changes mirrored (twice
-    /// the perception head's work; the backend then reads `cpu+mirror`). An experiment, not what
-    /// the server runs: docs/RESULTS.md, section 2.
-    #[arg(long)]
-    mirror: bool,
+    /// Test-time ensemble, as hint-server's default: mirror (each step's collision probability
+    /// is the larger of the model's on the image and on the image mirrored left-right with the
+    /// pose changes mirrored; twice the perception head's work; the backend reads `cpu+mirror`)
+    /// or none (docs/RESULTS.md, section 2).
+    #[arg(long, value_enum, default_value = "mirror")]
+    ensemble: Ensemble,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -336,7 +337,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     let cpu: Arc<dyn Evaluator> = Arc::new(
         CpuEvaluator::with_precision(models.perception.clone(), args.precision)
             .map_err(anyhow::Error::msg)?
-            .with_mirror(args.mirror),
+            .with_mirror(args.ensemble.mirror()),
     );
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();

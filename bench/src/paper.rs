@@ -14,7 +14,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::Args;
 use hint_engine::eval::cpu::Precision;
-use hint_engine::eval::device::DeviceChoice;
+use hint_engine::eval::device::{DeviceChoice, Ensemble};
 use hint_engine::models::default_repository;
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::report::FleetReport;
@@ -65,6 +65,9 @@ pub struct PaperArgs {
     /// as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
+    /// The server's test-time ensemble: mirror or none (as hint-server).
+    #[arg(long, value_enum, default_value = "mirror")]
+    ensemble: Ensemble,
     /// Only redraw tables.md and the charts from the paper.json already in --out.
     #[arg(long)]
     replot: bool,
@@ -169,6 +172,7 @@ fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<FleetReport>
         models: run.repository.clone(),
         device: args.device,
         precision: args.precision,
+        ensemble: args.ensemble,
         max_queue: 256,
         ..ServerConfig::default()
     };

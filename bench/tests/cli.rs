@@ -141,9 +141,9 @@ fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
 
 #[test]
 fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
+    // The ensemble is navigate's default, as the server's.
     let out = bench(&[
         "navigate",
-        "--mirror",
         "--cells",
         "car:room",
         "--planners",
@@ -162,6 +162,25 @@ fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(v["backend"], "cpu+mirror");
     assert_eq!(v["cells"].as_array().unwrap().len(), 2);
+    let out = bench(&[
+        "navigate",
+        "--ensemble",
+        "none",
+        "--cells",
+        "car:room",
+        "--planners",
+        "hint-mppi",
+        "--worlds",
+        "1",
+        "--starts",
+        "1",
+        "--samples",
+        "128",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    assert_eq!(v["backend"], "cpu");
 }
 
 #[test]

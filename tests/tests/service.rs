@@ -97,7 +97,8 @@ async fn plan_and_stream_round_trips() {
         (20, 2, 30, 10)
     );
     assert_eq!(r.request_id, "req-jackal");
-    assert!(r.backend == "cpu" || r.backend.starts_with("gpu: "), "{}", r.backend);
+    // The served default: the mirror ensemble, on whichever evaluator serves.
+    assert!(r.backend == "cpu+mirror" || r.backend.starts_with("gpu+mirror: "), "{}", r.backend);
     assert!(!r.perception_version.is_empty() && !r.dynamics_version.is_empty());
     let t = r.timings.unwrap();
     assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
@@ -511,7 +512,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     );
     // The same plans in-process, robot by robot.
     let models = PlanModels::load(&hint_engine::models::default_repository()).unwrap();
-    let eval = CpuEvaluator::new(models.perception.clone());
+    let eval = CpuEvaluator::new(models.perception.clone()).with_mirror(true);
     let img = frame(1);
     let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
     for ((robot, sd, kind), reply) in fleet.iter().zip(&replies) {
@@ -559,7 +560,7 @@ async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
     let (half, full) = (start(bf16).await, start(cpu()).await);
     let a = client(&half.url()).await.plan(request("jackal", 2)).await.unwrap();
     let b = client(&full.url()).await.plan(request("jackal", 2)).await.unwrap();
-    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu-bf16", "cpu"));
+    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu-bf16+mirror", "cpu+mirror"));
     // Same seed, same samples: the first actions agree to a few percent of the range
     // (jackal: 1.2 m/s and 3.2 rad/s wide).
     let range = [1.2f32, 3.2];
@@ -620,10 +621,11 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     .await
     .expect("connects");
     let before = c.plan(request("jackal", 2)).await.unwrap();
-    assert!(before.backend.starts_with("gpu: "), "{}", before.backend);
+    assert!(before.backend.starts_with("gpu+mirror: "), "{}", before.backend);
     s.handle.gpu().expect("a GPU serves").lose();
     let after = c.plan(request("jackal", 2)).await.expect("plans go on after the GPU is lost");
-    assert_eq!(after.backend, "cpu");
+    // The CPU behind the GPU judges the same two views.
+    assert_eq!(after.backend, "cpu+mirror");
     assert_eq!(after.actions.len(), before.actions.len());
     let metrics = hint_server::service::metrics::handle().render();
     assert!(metrics.contains("hint_gpu_fallbacks_total"), "{metrics}");

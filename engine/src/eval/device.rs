@@ -1,7 +1,8 @@
 //! Choosing the evaluator from `--device`: `auto` takes a hardware GPU adapter when there is one
 //! and the CPU evaluator otherwise; `gpu` insists on a GPU and accepts a software adapter
 //! (llvmpipe) when that is all there is; `cpu` is the fused CPU evaluator. The CPU evaluator's
-//! arithmetic comes from `--precision` ([`Precision`]), resolved here once.
+//! arithmetic comes from `--precision` ([`Precision`]), resolved here once, and the test-time
+//! ensemble of either from `--ensemble` ([`Ensemble`]).
 
 use std::sync::Arc;
 
@@ -22,6 +23,33 @@ pub enum DeviceChoice {
     Gpu,
 }
 
+/// How many views of each image the perception model judges (`--ensemble`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum Ensemble {
+    /// The image as taken.
+    None,
+    /// The image and its left-right mirror, with each sample's pose changes mirrored for the
+    /// second; a step's collision probability is the larger of the two
+    /// ([`super::cpu::CpuEvaluator::with_mirror`]). Twice the perception head's work.
+    #[default]
+    Mirror,
+}
+
+impl Ensemble {
+    /// The name used on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::None => "none",
+            Self::Mirror => "mirror",
+        }
+    }
+
+    /// Whether the mirrored view is judged too.
+    pub fn mirror(self) -> bool {
+        self == Self::Mirror
+    }
+}
+
 /// The device a choice resolved to: a GPU context, or none for the CPU.
 #[derive(Clone, Debug)]
 pub struct Device {
@@ -31,6 +59,9 @@ pub struct Device {
     pub reason: String,
     /// The CPU evaluator's arithmetic, resolved ([`Precision::Fp32`] or [`Precision::Bf16`]).
     pub precision: Precision,
+    /// The test-time ensemble of every evaluator made here ([`Device::with_ensemble`]; none
+    /// unless set).
+    pub ensemble: Ensemble,
 }
 
 impl Device {
@@ -57,7 +88,16 @@ impl Device {
             )),
             _ => reason.push_str(", CPU products in fp32"),
         }
-        Ok(Self { gpu, reason, precision })
+        Ok(Self { gpu, reason, precision, ensemble: Ensemble::None })
+    }
+
+    /// The same device with evaluators judging `ensemble`'s views (said in the reason).
+    pub fn with_ensemble(mut self, ensemble: Ensemble) -> Self {
+        if ensemble.mirror() && !self.ensemble.mirror() {
+            self.reason.push_str(", mirror ensemble");
+        }
+        self.ensemble = ensemble;
+        self
     }
 
     /// The GPU `choice` resolves to (none for the CPU) and why.
@@ -92,23 +132,25 @@ impl Device {
     /// one (also when the GPU was lost before, or the model does not fit the shaders).
     pub fn evaluator(&self, perception: Arc<PackedPerception>) -> Arc<dyn Evaluator> {
         match &self.gpu {
-            Some(ctx) if !ctx.is_lost() => match GpuEvaluator::new(ctx.clone(), perception.clone())
-            {
-                Ok(gpu) => Arc::new(FallbackEvaluator::with_cpu(gpu, self.cpu(perception))),
-                Err(e) => {
-                    tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
-                    metrics::counter!("hint_gpu_fallbacks_total").increment(1);
-                    Arc::new(self.cpu(perception))
+            Some(ctx) if !ctx.is_lost() => {
+                match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.mirror()) {
+                    Ok(gpu) => Arc::new(FallbackEvaluator::with_cpu(gpu, self.cpu(perception))),
+                    Err(e) => {
+                        tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
+                        metrics::counter!("hint_gpu_fallbacks_total").increment(1);
+                        Arc::new(self.cpu(perception))
+                    }
                 }
-            },
+            }
             _ => Arc::new(self.cpu(perception)),
         }
     }
 
-    /// The CPU evaluator at this device's precision.
+    /// The CPU evaluator at this device's precision and ensemble.
     pub fn cpu(&self, perception: Arc<PackedPerception>) -> CpuEvaluator {
         // `precision` was resolved on this CPU in `open_with`, so this cannot fail.
         CpuEvaluator::with_precision(perception.clone(), self.precision)
             .unwrap_or_else(|_| CpuEvaluator::new(perception))
+            .with_mirror(self.ensemble.mirror())
     }
 }

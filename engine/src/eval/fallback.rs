@@ -25,8 +25,10 @@ impl FallbackEvaluator {
         Self::with_cpu(gpu, CpuEvaluator::new(perception))
     }
 
-    /// Serves on `gpu`, falling back to `cpu` (which must hold the same perception model).
+    /// Serves on `gpu`, falling back to `cpu` (which must hold the same perception model); the
+    /// CPU evaluator takes the GPU's ensemble, so an embedding made on one fits the other.
     pub fn with_cpu(gpu: GpuEvaluator, cpu: CpuEvaluator) -> Self {
+        let cpu = cpu.with_mirror(gpu.mirror());
         Self { gpu, cpu, failed: AtomicBool::new(false) }
     }
 
@@ -71,6 +73,10 @@ impl Evaluator for FallbackEvaluator {
 
     fn perception(&self) -> &PackedPerception {
         self.cpu.perception()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.cpu.embedding_len()
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {

@@ -9,7 +9,9 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use hint_server::service::auth::credentials_entry;
-use hint_server::service::{DeviceChoice, Listeners, Precision, Server, ServerConfig, TlsFiles};
+use hint_server::service::{
+    DeviceChoice, Ensemble, Listeners, Precision, Server, ServerConfig, TlsFiles,
+};
 use tokio::net::TcpListener;
 
 /// The HInt planning server: one stateless process holding the shared perception model and every
@@ -98,6 +100,12 @@ struct Args {
     /// (hint_evaluator_info).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
+    /// Test-time ensemble of the perception model: mirror (each image is also judged mirrored
+    /// left-right, with every sampled path mirrored, and a step's collision probability is the
+    /// larger of the two: more goals reached on unseen worlds, twice the perception head's work)
+    /// or none. Reported in every response's `backend` (`cpu+mirror`, `gpu+mirror: ...`).
+    #[arg(long, value_enum, default_value = "mirror")]
+    ensemble: Ensemble,
     /// Most requests evaluated together in one pass (1 turns batching off).
     #[arg(long, default_value_t = 16)]
     max_batch: usize,
@@ -249,6 +257,7 @@ async fn main() -> anyhow::Result<()> {
         models: a.models.unwrap_or_else(hint_engine::models::default_repository),
         device: a.device,
         precision: a.precision,
+        ensemble: a.ensemble,
         max_batch: a.max_batch,
         max_queue_delay: Duration::from_secs_f64(a.max_queue_delay_ms / 1e3),
         batch_gap: Duration::from_micros(a.batch_gap_us),

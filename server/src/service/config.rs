@@ -4,7 +4,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 pub use hint_engine::eval::cpu::Precision;
-pub use hint_engine::eval::device::DeviceChoice;
+pub use hint_engine::eval::device::{DeviceChoice, Ensemble};
 
 /// Settings of one server.
 #[derive(Clone, Debug)]
@@ -15,6 +15,8 @@ pub struct ServerConfig {
     pub device: DeviceChoice,
     /// The CPU evaluator's arithmetic (also the GPU's fallback).
     pub precision: Precision,
+    /// Test-time ensemble of the perception model (default: the mirror ensemble).
+    pub ensemble: Ensemble,
     /// Most requests evaluated in one pass (1 turns batching off).
     pub max_batch: usize,
     /// Longest a request waits for others to join its batch.
@@ -61,6 +63,7 @@ impl Default for ServerConfig {
             models: hint_engine::models::default_repository(),
             device: DeviceChoice::Auto,
             precision: Precision::Auto,
+            ensemble: Ensemble::Mirror,
             max_batch: 16,
             max_queue_delay: Duration::from_millis(2),
             batch_gap: Duration::from_micros(300),

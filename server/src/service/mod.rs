@@ -34,7 +34,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::transport::server::TcpIncoming;
 use tonic::{Request, Response, Status, Streaming};
 
-pub use config::{DeviceChoice, Precision, ServerConfig, TlsFiles};
+pub use config::{DeviceChoice, Ensemble, Precision, ServerConfig, TlsFiles};
 
 use auth::{Credentials, Identity, QueueShares, RateLimits, Scope};
 
@@ -355,8 +355,9 @@ impl Server {
                     .into(),
             ));
         }
-        let device =
-            Device::open_with(config.device, config.precision).map_err(ServerError::Config)?;
+        let device = Device::open_with(config.device, config.precision)
+            .map_err(ServerError::Config)?
+            .with_ensemble(config.ensemble);
         tracing::info!(evaluator = %device.reason, "device chosen");
         let served = load(&config, &device)?;
         let credentials = load_credentials(&config)?;

@@ -13,8 +13,8 @@
 //! encoded mirrored left-right, each sample's pose changes are mirrored too (x and yaw negated),
 //! and the collision probability of a step is the larger of the two heads' (a static world
 //! mirrored is as plausible a world, so where the two disagree the model is guessing). Twice the
-//! head's work; opt-in, for experiments (`hint-bench navigate --mirror`); not served
-//! (docs/RESULTS.md, section 2).
+//! head's work. Served by default (`hint-server --ensemble mirror`, [`super::device::Ensemble`]);
+//! the GPU evaluator has the same ensemble in its shaders. Why: docs/RESULTS.md, section 2.
 
 pub mod bf16;
 pub mod cell;

@@ -1,8 +1,11 @@
 //! The image encoder on the device (`shaders/encode.wgsl`): the frames of a batch as
 //! activations in `[-1, 1]`, then one dispatch per convolution and dense layer for all images.
+//! With the mirror ensemble each image is encoded twice, as taken and mirrored left-right, and
+//! its embedding is the two concatenated.
 
 use super::layout::{ENCODE_CONV, ENCODE_DENSE, EncodePass};
 use super::{ENCODE_WG, GpuEvaluator};
+use crate::eval::cpu::mirror_frame;
 use crate::eval::{EvalError, ImageInput, check_images};
 
 impl GpuEvaluator {
@@ -16,6 +19,31 @@ impl GpuEvaluator {
         if images.is_empty() {
             return Ok(Vec::new());
         }
+        if !self.mirror {
+            return self.encode_views(images);
+        }
+        let [rows, cols] = p.image_hw;
+        let flip = |f: &[u8]| {
+            let mut out = vec![0; f.len()];
+            mirror_frame(f, rows, cols, &mut out);
+            out
+        };
+        let mirrored: Vec<(Vec<u8>, Option<Vec<u8>>)> =
+            images.iter().map(|im| (flip(im.current), im.previous.map(flip))).collect();
+        let views: Vec<ImageInput<'_>> = images
+            .iter()
+            .zip(&mirrored)
+            .flat_map(|(im, (cur, prev))| {
+                [*im, ImageInput { current: cur, previous: prev.as_deref() }]
+            })
+            .collect();
+        let each = self.encode_views(&views)?;
+        Ok(each.chunks(2).map(|pair| pair.concat()).collect())
+    }
+
+    /// One embedding (`h0 ++ c0`) per image of `images`, checked already.
+    fn encode_views(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        let p = &*self.perception;
         let _one =
             self.busy.lock().map_err(|_| EvalError::Backend("GPU evaluator poisoned".into()))?;
         let ctx = &*self.ctx;

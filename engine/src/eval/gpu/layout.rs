@@ -391,7 +391,10 @@ mod tests {
     #[test]
     fn every_pipeline_validates_for_the_shipped_model() {
         let m = crate::planner::tests::shipped();
-        for (name, source, entry) in crate::eval::gpu::plan_sources(&m.perception) {
+        let sources = [false, true]
+            .into_iter()
+            .flat_map(|mirror| crate::eval::gpu::plan_sources(&m.perception, mirror));
+        for (name, source, entry) in sources {
             let module = naga::front::wgsl::parse_str(&source)
                 .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(&source)));
             naga::valid::Validator::new(

@@ -62,6 +62,8 @@ pub struct GpuEvaluator {
     cem_update: wgpu::ComputePipeline,
     encode_bgl: wgpu::BindGroupLayout,
     encode: wgpu::ComputePipeline,
+    /// Whether the mirror ensemble is on (module docs).
+    mirror: bool,
     /// One job at a time (errors are collected per device, not per call), and its buffers.
     busy: Mutex<Pool>,
 }
@@ -73,22 +75,29 @@ impl std::fmt::Debug for GpuEvaluator {
 }
 
 /// The perception model's sizes as WGSL constants, put in front of rollout.wgsl: the per-step
-/// loops get fixed trip counts and the per-invocation arrays their exact sizes.
-pub fn model_constants(p: &PackedPerception) -> String {
+/// loops get fixed trip counts and the per-invocation arrays their exact sizes. `VIEWS` is 2
+/// with the mirror ensemble, else 1.
+pub fn model_constants(p: &PackedPerception, mirror: bool) -> String {
     format!(
-        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\n",
+        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\n",
         p.horizon,
         p.hidden,
         p.embed,
-        p.embed + p.hidden
+        p.embed + p.hidden,
+        if mirror { 2 } else { 1 }
     )
 }
 
-/// The full source of each plan pipeline for `p`: (file name, source, entry point).
-pub fn plan_sources(p: &PackedPerception) -> Vec<(&'static str, String, &'static str)> {
+/// The full source of each plan pipeline for `p` (with the mirror ensemble or without): (file
+/// name, source, entry point).
+pub fn plan_sources(
+    p: &PackedPerception,
+    mirror: bool,
+) -> Vec<(&'static str, String, &'static str)> {
     let common = [LAYOUT_WGSL, BINDINGS_WGSL, RNG_WGSL].concat();
+    let constants = model_constants(p, mirror);
     vec![
-        ("rollout.wgsl", [common.as_str(), &model_constants(p), ROLLOUT_WGSL].concat(), "rollout"),
+        ("rollout.wgsl", [common.as_str(), &constants, ROLLOUT_WGSL].concat(), "rollout"),
         ("mppi_update.wgsl", [common.as_str(), MPPI_WGSL].concat(), "mppi_update"),
         ("cem_update.wgsl", [common.as_str(), CEM_WGSL].concat(), "cem_update"),
         ("encode.wgsl", [LAYOUT_WGSL, ENCODE_WGSL].concat(), "encode"),
@@ -96,12 +105,24 @@ pub fn plan_sources(p: &PackedPerception) -> Vec<(&'static str, String, &'static
 }
 
 impl GpuEvaluator {
-    /// Uploads `perception` to the context's device and builds the pipelines.
+    /// Uploads `perception` to the context's device and builds the pipelines (no ensemble).
     ///
     /// # Errors
     /// [`EvalError::Invalid`] when the model exceeds the shaders' sizes, [`EvalError::Backend`]
     /// when the device refuses a shader or buffer.
     pub fn new(ctx: Arc<GpuContext>, perception: Arc<PackedPerception>) -> Result<Self, EvalError> {
+        Self::build(ctx, perception, false)
+    }
+
+    /// As [`GpuEvaluator::new`], with the mirror ensemble (module docs) on or off.
+    ///
+    /// # Errors
+    /// As [`GpuEvaluator::new`].
+    pub fn build(
+        ctx: Arc<GpuContext>,
+        perception: Arc<PackedPerception>,
+        mirror: bool,
+    ) -> Result<Self, EvalError> {
         let layout = PerceptionLayout::of(&perception).map_err(EvalError::Invalid)?;
         let dev = &ctx.device;
         let weights = ctx.storage("perception weights", bytemuck::cast_slice(&perception.buffer));
@@ -144,7 +165,7 @@ impl GpuEvaluator {
                 cache: None,
             })
         };
-        let sources = plan_sources(&perception);
+        let sources = plan_sources(&perception, mirror);
         let rollout = pipeline(&plan_bgl, &sources[0]);
         let mppi_update = pipeline(&plan_bgl, &sources[1]);
         let cem_update = pipeline(&plan_bgl, &sources[2]);
@@ -161,6 +182,7 @@ impl GpuEvaluator {
             cem_update,
             encode_bgl,
             encode,
+            mirror,
             busy: Mutex::new(Pool::default()),
         })
     }
@@ -168,6 +190,11 @@ impl GpuEvaluator {
     /// The device this evaluator runs on.
     pub fn context(&self) -> &Arc<GpuContext> {
         &self.ctx
+    }
+
+    /// Whether the mirror ensemble is on.
+    pub fn mirror(&self) -> bool {
+        self.mirror
     }
 
     fn uniform_slots<T: bytemuck::Pod>(&self, passes: &[T]) -> (wgpu::Buffer, u32) {
@@ -188,11 +215,16 @@ impl GpuEvaluator {
 
 impl Evaluator for GpuEvaluator {
     fn backend(&self) -> String {
-        format!("gpu: {}", self.ctx.info.name)
+        let mirror = if self.mirror { "+mirror" } else { "" };
+        format!("gpu{mirror}: {}", self.ctx.info.name)
     }
 
     fn perception(&self) -> &PackedPerception {
         &self.perception
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.perception.embedding_len() * if self.mirror { 2 } else { 1 }
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
@@ -209,7 +241,7 @@ impl Evaluator for GpuEvaluator {
         let mut job = Upload::default();
         let mut ks = Vec::new();
         for (i, r) in batch.iter().enumerate() {
-            let k = check_request(p, p.embedding_len(), r).map_err(|e| match e {
+            let k = check_request(p, self.embedding_len(), r).map_err(|e| match e {
                 EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
                 other => other,
             })?;

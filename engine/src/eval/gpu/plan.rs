@@ -10,7 +10,7 @@ use super::layout::{
 };
 use super::upload::Upload;
 use super::{GpuEvaluator, SAMPLES_PER_WORKGROUP};
-use crate::eval::{EvalError, EvalRequest, Samples, check_request};
+use crate::eval::{EvalError, EvalRequest, Evaluator, Samples, check_request};
 use crate::plan::{ActionSpace, DevicePlanner, Plan, PlanRequest};
 use crate::rng;
 
@@ -132,7 +132,7 @@ impl GpuEvaluator {
             let probe: Vec<f32> = space.middle();
             check_request(
                 p,
-                p.embedding_len(),
+                self.embedding_len(),
                 &EvalRequest { samples: Samples::Actions(&probe), ..check },
             )
             .map_err(|e| match e {

@@ -325,3 +325,77 @@ fn a_lost_gpu_falls_back_to_the_cpu() {
     compare("plan before and after the fallback", &after.actions, &before.actions, 2e-3);
     eval.encode(&[ImageInput { current: &img, previous: None }]).expect("encodes on the CPU");
 }
+
+/// The mirror ensemble on the device against its CPU twin: embeddings (two views each), a
+/// rollout's collision probabilities (the step-wise max of two heads) and a whole MPPI plan.
+#[test]
+fn the_mirror_ensemble_agrees_with_the_cpu() {
+    let Some(ctx) = context() else { return };
+    let m = shipped();
+    let p = m.perception.clone();
+    let gpu = GpuEvaluator::build(ctx, p.clone(), true).expect("the shaders build");
+    let cpu = CpuEvaluator::new(p.clone()).with_mirror(true);
+    assert!(gpu.backend().starts_with("gpu+mirror: "), "{}", gpu.backend());
+    assert_eq!(gpu.embedding_len(), 2 * p.embedding_len());
+    let img = image(7);
+    let input = [ImageInput { current: &img, previous: None }];
+    let g_emb = gpu.encode(&input).expect("gpu encodes").remove(0);
+    let emb = cpu.encode(&input).expect("cpu encodes").remove(0);
+    compare("mirror embedding", &g_emb, &emb, TOL_EMBEDDING);
+    let (first, second) = emb.split_at(p.embedding_len());
+    assert!(first.iter().zip(second).any(|(a, b)| (a - b).abs() > 1e-3), "the views differ");
+
+    let d = &m.robot("jackal").unwrap().dynamics;
+    let mut rng = Pcg64::seed_from_u64(8);
+    let k = 200;
+    let actions: Vec<f32> = (0..k * d.horizon * d.action_dim)
+        .map(|i| {
+            let j = i % d.action_dim;
+            rng.random_range(d.action_low[j]..d.action_high[j])
+        })
+        .collect();
+    let reward = Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(2.0);
+    let state = vec![0.1; d.state_dim];
+    let req = EvalRequest {
+        embedding: &emb,
+        dynamics: d,
+        state: &state,
+        samples: Samples::Actions(&actions),
+        reward: &reward,
+    };
+    let (mut g, mut c) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
+    gpu.evaluate(&[req], &mut g).expect("gpu evaluates");
+    cpu.evaluate(&[req], &mut c).expect("cpu evaluates");
+    compare("mirror collision", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
+    compare("mirror reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
+    // Not the single view's: the ensemble changes what is predicted.
+    let plain = CpuEvaluator::new(p);
+    let mut one = vec![EvalOutput::default()];
+    plain.evaluate(&[EvalRequest { embedding: first, ..req }], &mut one).unwrap();
+    assert!(
+        c[0].collision.iter().zip(&one[0].collision).all(|(e, s)| e >= s)
+            && c[0].collision.iter().zip(&one[0].collision).any(|(e, s)| e - s > 1e-3),
+        "the ensemble's probabilities are at least the single view's, and somewhere above"
+    );
+    // A single view's embedding does not fit the device ensemble either.
+    let e =
+        gpu.evaluate(&[EvalRequest { embedding: first, ..req }], &mut g).unwrap_err().to_string();
+    assert!(e.contains(&format!("expected {}", 2 * first.len())), "{e}");
+
+    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| vec![0.1; m.robot(r).unwrap().dynamics.state_dim])
+        .collect();
+    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
+        .iter()
+        .map(|r| {
+            let d = &m.robot(r).unwrap().dynamics;
+            vec![d.action_high[0] * 0.5; d.horizon * d.action_dim]
+        })
+        .collect();
+    let reqs = plan_requests(&emb, &states, &reward, &warm);
+    let mppi = Mppi::new(MppiConfig { samples: 512, iterations: 2, ..MppiConfig::default() });
+    let g = mppi.plan(&gpu, &reqs).expect("gpu plans");
+    let c = mppi.plan(&cpu, &reqs).expect("cpu plans");
+    check_plans("mirror mppi", &g, &c, 2e-3);
+}
