@@ -5,7 +5,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_server::service::{DeviceChoice, LocalServer, Precision, Server, ServerConfig};
+use hint_server::service::{DeviceChoice, Ensemble, LocalServer, Precision, Server, ServerConfig};
 use tonic::Code;
 
 /// The tests of this file run one at a time: several time plans or load the machine, and
@@ -581,6 +581,22 @@ async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
     );
     half.stop().await.expect("server stops cleanly");
     full.stop().await.expect("server stops cleanly");
+}
+
+/// `ensemble: none` serves the single view: the response says `cpu`, and the plan is not the
+/// mirror ensemble's (same seed, same samples, another collision model).
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_server_without_the_ensemble_judges_one_view() {
+    let _serial = SERIAL.lock().await;
+    let (one, two) =
+        (start(ServerConfig { ensemble: Ensemble::None, ..cpu() }).await, start(cpu()).await);
+    let a = client(&one.url()).await.plan(request("car", 0)).await.unwrap();
+    let b = client(&two.url()).await.plan(request("car", 0)).await.unwrap();
+    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu", "cpu+mirror"));
+    assert_eq!(a.actions.len(), b.actions.len());
+    assert_ne!(a.collision_probabilities, b.collision_probabilities);
+    one.stop().await.expect("server stops cleanly");
+    two.stop().await.expect("server stops cleanly");
 }
 
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
