@@ -11,6 +11,7 @@
 
 mod closed_loop;
 mod load;
+mod memory;
 mod navigate;
 mod oracle;
 mod paper;

@@ -27,6 +27,7 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
 
@@ -96,6 +97,12 @@ pub struct NavigateArgs {
     /// or none (docs/RESULTS.md, section 2).
     #[arg(long, value_enum, default_value = "mirror")]
     ensemble: Ensemble,
+    /// An experiment, not served: perception memory. Each sampled path is also judged on the
+    /// images of these many steps ago (comma-separated, e.g. 4,8), re-expressed in the frame
+    /// the robot's odometry says each was taken from; a step's collision probability is the
+    /// largest of all views' (learned rows only).
+    #[arg(long, value_delimiter = ',')]
+    memory: Vec<usize>,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -195,6 +202,7 @@ pub fn spl(success: bool, shortest: f32, driven: f32) -> f64 {
 struct Source {
     local: LocalPlanner,
     oracle: Option<Arc<OracleEvaluator>>,
+    memory: Option<Arc<MemoryEvaluator>>,
     no_arrival: bool,
 }
 
@@ -202,6 +210,10 @@ impl PlanSource for Source {
     fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
         if let Some(o) = &self.oracle {
             o.set_pose(obs.pose);
+        }
+        if let Some(m) = &self.memory {
+            // The first step of an episode has no warm start.
+            m.begin_step(obs.odometry, obs.warm_start.is_none());
         }
         if self.no_arrival {
             return self.local.plan(&Observation { goal_radius: 0.0, ..*obs });
@@ -290,6 +302,9 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         if args.decompose { OracleMode::ALL.to_vec() } else { args.oracle.clone() };
     if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
         bail!("--worlds, --starts and --trials must be at least 1");
+    }
+    if args.memory.contains(&0) {
+        bail!("--memory: ages are steps back, each at least 1");
     }
     let weights: Vec<(String, f32)> = args
         .weights
@@ -380,9 +395,12 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     let oracle = (mode != OracleMode::Learned).then(|| {
                         Arc::new(OracleEvaluator::new(cpu.clone(), s.world.clone(), robot, mode))
                     });
-                    let evaluator: Arc<dyn Evaluator> = match &oracle {
-                        Some(o) => o.clone(),
-                        None => cpu.clone(),
+                    let memory = (oracle.is_none() && !args.memory.is_empty())
+                        .then(|| Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone())));
+                    let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
+                        (Some(o), _) => o.clone(),
+                        (None, Some(m)) => m.clone(),
+                        (None, None) => cpu.clone(),
                     };
                     let mut source = Source {
                         local: LocalPlanner {
@@ -396,6 +414,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                                 .collect(),
                         },
                         oracle,
+                        memory,
                         no_arrival: args.no_arrival,
                     };
                     for t in 0..args.trials {
@@ -444,6 +463,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "models": dir,
         "backend": cpu.backend(),
+        "memory": args.memory,
         "cells": results,
     });
     if let Some(dir) = &args.out {

@@ -120,6 +120,9 @@ pub struct Observation<'a> {
     /// Ground-truth pose in the world: privileged, for diagnosis only (the oracle evaluators of
     /// `hint-bench navigate`); a planner of a real robot never has it.
     pub pose: Pose,
+    /// The robot's own dead-reckoned pose (odometry, with its noise and drift): what a real
+    /// robot knows of where it has been.
+    pub odometry: Pose,
 }
 
 /// A planner's answer.
@@ -257,6 +260,7 @@ pub fn run_episode_recorded(
             warm_start: warm.as_deref(),
             seed: seed.wrapping_add(ep.steps as u64 * 0x9e37),
             pose: sim.pose,
+            odometry: sim.measured,
         };
         let t0 = Instant::now();
         let reply = source.plan(&obs)?;

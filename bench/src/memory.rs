@@ -1,0 +1,226 @@
+//! An experiment for `hint-bench navigate --memory AGES`: **perception memory**. The camera
+//! sees only ahead, so a manoeuvre that swings the robot round (the right-only car's loop, the
+//! fast drone's wide turns) takes it through space the current image does not show. An image
+//! taken a few steps ago did show it: [`MemoryEvaluator`] also judges every sampled path with the
+//! perception model on the images of `AGES` steps ago, the path re-expressed in the frame the
+//! old image was taken from (by the robot's own odometry, not the true pose), and a step's
+//! collision probability is the largest of all views'. The reward is then recomputed from the
+//! pose changes and those probabilities. Not served: the stateless server would need the old
+//! images and their relative poses in each request.
+
+use std::sync::{Arc, Mutex};
+
+use hint_engine::eval::cpu::rollout::task_reward;
+use hint_engine::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
+    check_outputs,
+};
+use hint_engine::reward::Reward;
+use hint_sim::Pose;
+
+/// The views of one planning step: embeddings of past images and where they were taken.
+#[derive(Default)]
+struct Memory {
+    /// (embedding, odometry pose) of every step of the episode so far, oldest first.
+    history: Vec<(Vec<f32>, Pose)>,
+    /// The odometry pose now.
+    now: Pose,
+}
+
+/// Wraps an evaluator with perception memory (module docs).
+pub struct MemoryEvaluator {
+    inner: Arc<dyn Evaluator>,
+    ages: Vec<usize>,
+    memory: Mutex<Memory>,
+}
+
+impl MemoryEvaluator {
+    /// Memory of the images `ages` steps back (each > 0) on top of `inner`.
+    pub fn new(inner: Arc<dyn Evaluator>, ages: Vec<usize>) -> Self {
+        Self { inner, ages, memory: Mutex::new(Memory::default()) }
+    }
+
+    /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the
+    /// memory is emptied).
+    pub fn begin_step(&self, now: Pose, first: bool) {
+        let mut m = self.memory.lock().unwrap_or_else(|p| p.into_inner());
+        if first {
+            m.history.clear();
+        }
+        m.now = now;
+    }
+
+    /// The past views of this step: (embedding, the pose now relative to where it was taken).
+    fn views(&self) -> Vec<(Vec<f32>, Pose)> {
+        let m = self.memory.lock().unwrap_or_else(|p| p.into_inner());
+        // The newest entry is this step's image (encode ran first).
+        let n = m.history.len();
+        self.ages
+            .iter()
+            .filter(|&&a| a < n)
+            .map(|&a| {
+                let (emb, then) = &m.history[n - 1 - a];
+                (emb.clone(), then.relative(m.now))
+            })
+            .collect()
+    }
+}
+
+impl Evaluator for MemoryEvaluator {
+    fn backend(&self) -> String {
+        format!("{} (memory {:?})", self.inner.backend(), self.ages)
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        let out = self.inner.encode(images)?;
+        if let Some(e) = out.first() {
+            let mut m = self.memory.lock().unwrap_or_else(|p| p.into_inner());
+            let now = m.now;
+            m.history.push((e.clone(), now));
+        }
+        Ok(out)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        self.inner.evaluate(batch, out)?;
+        check_outputs(batch, out)?;
+        let views = self.views();
+        if views.is_empty() {
+            return Ok(());
+        }
+        let h = self.inner.perception().horizon;
+        let only_collision = Reward { collision: 1.0, ..Reward::default() };
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            if !r.reward.needs_perception() {
+                continue;
+            }
+            let k = o.reward.len();
+            for (emb, offset) in &views {
+                // The sampled paths in the old image's frame.
+                let moved: Vec<f32> = o
+                    .pose_changes
+                    .chunks(3)
+                    .flat_map(|p| {
+                        let q = offset.compose(Pose::new(p[0], p[1], p[2]));
+                        [q.x, q.y, q.yaw]
+                    })
+                    .collect();
+                let req = EvalRequest {
+                    embedding: emb,
+                    samples: Samples::PoseChanges(&moved),
+                    reward: &only_collision,
+                    ..*r
+                };
+                let mut seen = [EvalOutput::default()];
+                self.inner.evaluate(&[req], &mut seen)?;
+                for (c, s) in o.collision.iter_mut().zip(&seen[0].collision) {
+                    *c = c.max(*s);
+                }
+            }
+            let actions = match r.samples {
+                Samples::Actions(a) => a,
+                Samples::PoseChanges(_) => &[],
+            };
+            let a = actions.len() / k;
+            for i in 0..k {
+                let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
+                o.reward[i] = task_reward(
+                    r.reward,
+                    &o.pose_changes[i * h * 3..(i + 1) * h * 3],
+                    &o.collision[i * h..(i + 1) * h],
+                    seq,
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::models::{PlanModels, default_repository};
+    use hint_engine::reward::RewardKind;
+    use hint_sim::{Camera, EnvKind, RobotKind, World};
+
+    #[test]
+    fn old_views_only_add_caution_and_the_reward_follows() {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let mem = MemoryEvaluator::new(inner.clone(), vec![1]);
+        let world = World::generate(EnvKind::Room, 1_000_001);
+        let spec = RobotKind::Car.spec();
+        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
+        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
+        let now = then.compose(Pose::new(0.0, 0.6, 0.8));
+        let render = |p: Pose| {
+            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
+            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
+            im
+        };
+        let d = &models.robot("car").unwrap().dynamics;
+        let actions: Vec<f32> = (0..64 * d.horizon * d.action_dim)
+            .map(|i| if i % d.action_dim == 0 { ((i / 7) % 5) as f32 * 0.2 - 0.4 } else { 0.5 })
+            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
+            .collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let run = |e: &dyn Evaluator, emb: &[f32]| {
+            let req = EvalRequest {
+                embedding: emb,
+                dynamics: d,
+                state: &[],
+                samples: Samples::Actions(&actions),
+                reward: &reward,
+            };
+            let mut out = [EvalOutput::default()];
+            e.evaluate(&[req], &mut out).unwrap();
+            out.into_iter().next().unwrap()
+        };
+        mem.begin_step(then, true);
+        let first = mem.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        // No image one step back yet: exactly the inner evaluator's answer.
+        let plain_then = run(&*inner, &first[0]);
+        let mem_then = run(&mem, &first[0]);
+        assert_eq!(mem_then.collision, plain_then.collision);
+        assert_eq!(mem_then.reward, plain_then.reward);
+        mem.begin_step(now, false);
+        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
+        let plain = run(&*inner, &emb[0]);
+        let with = run(&mem, &emb[0]);
+        assert_eq!(with.pose_changes, plain.pose_changes);
+        assert!(with.collision.iter().zip(&plain.collision).all(|(w, p)| w >= p));
+        assert!(
+            with.collision.iter().zip(&plain.collision).any(|(w, p)| w - p > 1e-3),
+            "the old view changes some probability"
+        );
+        // The reward is recomputed from the larger probabilities: never higher.
+        assert!(with.reward.iter().zip(&plain.reward).all(|(w, p)| w <= &(p + 1e-4)));
+        assert!(with.reward.iter().zip(&plain.reward).any(|(w, p)| p - w > 1e-3));
+        // A new episode forgets.
+        mem.begin_step(now, true);
+        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
+        assert_eq!(run(&mem, &emb[0]).collision, plain.collision);
+    }
+
+    #[test]
+    fn an_old_view_sees_the_path_where_it_now_lies() {
+        // Taken 2 m behind and facing the same way: a pose 1 m ahead now is 3 m ahead then.
+        let then = Pose::new(0.0, 0.0, 0.0);
+        let now = Pose::new(0.0, 2.0, 0.0);
+        let q = then.relative(now).compose(Pose::new(0.0, 1.0, 0.0));
+        assert!((q.y - 3.0).abs() < 1e-5 && q.x.abs() < 1e-5);
+        // Turned 90 degrees right since (yaw positive right): ahead now is to the right then.
+        let now = Pose::new(0.0, 0.0, std::f32::consts::FRAC_PI_2);
+        let q = then.relative(now).compose(Pose::new(0.0, 1.0, 0.0));
+        assert!((q.x + 1.0).abs() < 1e-5 && q.y.abs() < 1e-5, "{q:?}");
+    }
+}
