@@ -359,12 +359,17 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         "worlds": args.worlds,
         "planner_hint": "hint-mppi",
         "cells": details,
+        "ensemble": args.ensemble.name(),
         "command": format!(
-            "hint-bench paper --starts {} --trials {} --world-seed {} --worlds {} --out {}",
+            "hint-bench paper --starts {} --trials {} --world-seed {} --worlds {} --device {} \
+             --precision {} --ensemble {} --out {}",
             args.starts,
             args.trials,
             args.world_seed,
             args.worlds,
+            format!("{:?}", args.device).to_lowercase(),
+            args.precision.name(),
+            args.ensemble.name(),
             args.out.display()
         ),
     });
