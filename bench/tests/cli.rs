@@ -139,48 +139,28 @@ fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("oracle-perception"));
 }
 
+/// `navigate` on one car episode with `extra` arguments; its JSON.
+fn navigate_one_car(extra: &[&str]) -> serde_json::Value {
+    let mut args = vec!["navigate", "--cells", "car:room", "--planners", "hint-mppi"];
+    args.extend_from_slice(extra);
+    args.extend_from_slice(&["--worlds", "1", "--starts", "1", "--samples", "128", "--json"]);
+    let out = bench(&args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("JSON")
+}
+
 #[test]
 fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
     // The ensemble is navigate's default, as the server's.
-    let out = bench(&[
-        "navigate",
-        "--cells",
-        "car:room",
-        "--planners",
-        "hint-mppi",
-        "--oracle",
-        "learned,oracle-dynamics",
-        "--worlds",
-        "1",
-        "--starts",
-        "1",
-        "--samples",
-        "128",
-        "--json",
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let v = navigate_one_car(&["--oracle", "learned,oracle-dynamics"]);
     assert_eq!(v["backend"], "cpu+mirror");
     assert_eq!(v["cells"].as_array().unwrap().len(), 2);
-    let out = bench(&[
-        "navigate",
-        "--ensemble",
-        "none",
-        "--cells",
-        "car:room",
-        "--planners",
-        "hint-mppi",
-        "--worlds",
-        "1",
-        "--starts",
-        "1",
-        "--samples",
-        "128",
-        "--json",
-    ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
-    assert_eq!(v["backend"], "cpu");
+    assert_eq!(navigate_one_car(&["--ensemble", "none"])["backend"], "cpu");
+    // The memory experiment runs, says so, and refuses an age of 0.
+    let v = navigate_one_car(&["--memory", "1,3"]);
+    assert_eq!(v["memory"], serde_json::json!([1, 3]));
+    let out = bench(&["navigate", "--memory", "0"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--memory: ages are steps back"));
 }
 
 #[test]
