@@ -31,7 +31,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
-    /// Time full plans (encode + rollout + update) on the shipped models; PyTorch side by side.
+    /// Time full plans (encode + rollout + update) on the shipped models, one view of each image
+    /// (no ensemble); PyTorch side by side.
     Plan(plan::PlanArgs),
     /// Drive simulated robots in-process (no server) from fixed start poses to goal regions.
     ClosedLoop(closed_loop::ClosedLoopArgs),

@@ -1,4 +1,6 @@
-//! `hint-bench plan`: latency of one full plan, and the same plan in PyTorch and in JAX.
+//! `hint-bench plan`: latency of one full plan, and the same plan in PyTorch and in JAX. One view
+//! of the image, as the PyTorch and JAX twins compute it: the server's default mirror ensemble
+//! (`--ensemble mirror`) costs about 1.7x this on the CPU; `hint-bench load` measures it served.
 
 use std::path::PathBuf;
 use std::process::Command;
