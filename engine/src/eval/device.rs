@@ -23,14 +23,15 @@ pub enum DeviceChoice {
     Gpu,
 }
 
-/// How many views of each image the perception model judges (`--ensemble`).
+/// How many views of each image the perception model judges (`--ensemble`; the mirror ensemble
+/// is [`super::cpu::CpuEvaluator::with_mirror`] and [`super::gpu::GpuEvaluator::build`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Ensemble {
     /// The image as taken.
     None,
     /// The image and its left-right mirror, with each sample's pose changes mirrored for the
-    /// second; a step's collision probability is the larger of the two
-    /// ([`super::cpu::CpuEvaluator::with_mirror`]). Twice the perception head's work.
+    /// second; a step's collision probability is the larger of the two. Twice the perception
+    /// head's work.
     #[default]
     Mirror,
 }
