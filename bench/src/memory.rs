@@ -10,13 +10,13 @@
 
 use std::sync::{Arc, Mutex};
 
-use hint_engine::eval::cpu::rollout::task_reward;
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
-    check_outputs,
 };
 use hint_engine::reward::Reward;
 use hint_sim::Pose;
+
+use crate::oracle::rescore;
 
 /// The views of one planning step: embeddings of past images and where they were taken.
 #[derive(Default)]
@@ -91,7 +91,6 @@ impl Evaluator for MemoryEvaluator {
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         self.inner.evaluate(batch, out)?;
-        check_outputs(batch, out)?;
         let views = self.views();
         if views.is_empty() {
             return Ok(());
@@ -102,7 +101,6 @@ impl Evaluator for MemoryEvaluator {
             if !r.reward.needs_perception() {
                 continue;
             }
-            let k = o.reward.len();
             for (emb, offset) in &views {
                 // The sampled paths in the old image's frame.
                 let moved: Vec<f32> = o
@@ -129,16 +127,7 @@ impl Evaluator for MemoryEvaluator {
                 Samples::Actions(a) => a,
                 Samples::PoseChanges(_) => &[],
             };
-            let a = actions.len() / k;
-            for i in 0..k {
-                let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
-                o.reward[i] = task_reward(
-                    r.reward,
-                    &o.pose_changes[i * h * 3..(i + 1) * h * 3],
-                    &o.collision[i * h..(i + 1) * h],
-                    seq,
-                );
-            }
+            rescore(r.reward, actions, &o.pose_changes, &o.collision, h, &mut o.reward);
         }
         Ok(())
     }

@@ -101,6 +101,30 @@ impl OracleEvaluator {
     }
 }
 
+/// Each sample's task reward (into `rewards`, `[K]`) from its pose changes `dp` (`[K][H][3]`),
+/// collision probabilities (`[K][H]`) and actions (`[K][H][A]`, or empty when the samples were
+/// pose changes): for evaluators that replace or add to the learned collision probabilities.
+pub fn rescore(
+    reward: &Reward,
+    actions: &[f32],
+    dp: &[f32],
+    collision: &[f32],
+    h: usize,
+    rewards: &mut [f32],
+) {
+    let k = rewards.len();
+    let a = if actions.is_empty() { 0 } else { actions.len() / k };
+    for (i, out) in rewards.iter_mut().enumerate() {
+        let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
+        *out = task_reward(
+            reward,
+            &dp[i * h * 3..(i + 1) * h * 3],
+            &collision[i * h..(i + 1) * h],
+            seq,
+        );
+    }
+}
+
 /// Pose changes `[K][H][3]` of rolling `actions` (`[K][H][A]`) out through the true simulator
 /// from `state`, relative to the start (x left, y forward, yaw right, as the models predict).
 pub fn true_pose_changes(
@@ -208,16 +232,7 @@ impl Evaluator for OracleEvaluator {
                 self.inner.evaluate(&[req], &mut tmp)?;
                 std::mem::take(&mut tmp[0].collision)
             };
-            let a = if actions.is_empty() { 0 } else { actions.len() / k };
-            for i in 0..k {
-                let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
-                o.reward[i] = task_reward(
-                    r.reward,
-                    &dp[i * h * 3..(i + 1) * h * 3],
-                    &collision[i * h..(i + 1) * h],
-                    seq,
-                );
-            }
+            rescore(r.reward, actions, &dp, &collision, h, &mut o.reward);
             o.pose_changes = dp;
             o.collision = collision;
         }

@@ -337,10 +337,12 @@ fn the_mirror_ensemble_agrees_with_the_cpu() {
     let cpu = CpuEvaluator::new(p.clone()).with_mirror(true);
     assert!(gpu.backend().starts_with("gpu+mirror: "), "{}", gpu.backend());
     assert_eq!(gpu.embedding_len(), 2 * p.embedding_len());
+    // The CPU ensemble's embedding (both views) of image 7, states 0.1, half-speed warm starts.
+    let (emb, states, warm) =
+        fixture(&cpu, 7, 0.1, |d| vec![d.action_high[0] * 0.5; d.horizon * d.action_dim]);
     let img = image(7);
-    let input = [ImageInput { current: &img, previous: None }];
-    let g_emb = gpu.encode(&input).expect("gpu encodes").remove(0);
-    let emb = cpu.encode(&input).expect("cpu encodes").remove(0);
+    let g_emb =
+        gpu.encode(&[ImageInput { current: &img, previous: None }]).expect("gpu encodes").remove(0);
     compare("mirror embedding", &g_emb, &emb, TOL_EMBEDDING);
     let (first, second) = emb.split_at(p.embedding_len());
     assert!(first.iter().zip(second).any(|(a, b)| (a - b).abs() > 1e-3), "the views differ");
@@ -382,17 +384,6 @@ fn the_mirror_ensemble_agrees_with_the_cpu() {
         gpu.evaluate(&[EvalRequest { embedding: first, ..req }], &mut g).unwrap_err().to_string();
     assert!(e.contains(&format!("expected {}", 2 * first.len())), "{e}");
 
-    let states: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| vec![0.1; m.robot(r).unwrap().dynamics.state_dim])
-        .collect();
-    let warm: Vec<Vec<f32>> = ["jackal", "car-right-only"]
-        .iter()
-        .map(|r| {
-            let d = &m.robot(r).unwrap().dynamics;
-            vec![d.action_high[0] * 0.5; d.horizon * d.action_dim]
-        })
-        .collect();
     let reqs = plan_requests(&emb, &states, &reward, &warm);
     let mppi = Mppi::new(MppiConfig { samples: 512, iterations: 2, ..MppiConfig::default() });
     let g = mppi.plan(&gpu, &reqs).expect("gpu plans");
