@@ -18,6 +18,7 @@ mod paper;
 mod plan;
 mod precision;
 mod throughput;
+mod zoom;
 
 use clap::{Parser, Subcommand};
 

@@ -30,6 +30,7 @@ use serde::Serialize;
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
+use crate::zoom::ZoomEvaluator;
 
 /// The cells of the paper's first two tables.
 const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
@@ -103,6 +104,12 @@ pub struct NavigateArgs {
     /// largest of all views' (learned rows only).
     #[arg(long, value_delimiter = ',')]
     memory: Vec<usize>,
+    /// An experiment, not served: a zoomed second view for range. Each image is also encoded
+    /// magnified this many times about its centre (the same obstacles, as if the world were
+    /// squeezed along the optical axis) and each sampled path judged on it squeezed the same
+    /// way; a step's collision probability is the larger of the two views' (learned rows only).
+    #[arg(long)]
+    zoom: Option<f32>,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -306,6 +313,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
+    if let Some(z) = args.zoom {
+        if !(z > 1.0 && z <= 4.0) {
+            bail!("--zoom {z}: the magnification must be above 1 and at most 4");
+        }
+        if !args.memory.is_empty() {
+            bail!("--zoom and --memory are separate experiments: give one");
+        }
+    }
     let weights: Vec<(String, f32)> = args
         .weights
         .iter()
@@ -354,6 +369,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?
             .with_mirror(args.ensemble.mirror()),
     );
+    let zoom = args.zoom.map(|z| Arc::new(ZoomEvaluator::new(cpu.clone(), z)));
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -397,10 +413,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     });
                     let memory = (oracle.is_none() && !args.memory.is_empty())
                         .then(|| Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone())));
-                    let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
-                        (Some(o), _) => o.clone(),
-                        (None, Some(m)) => m.clone(),
-                        (None, None) => cpu.clone(),
+                    let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory, &zoom) {
+                        (Some(o), _, _) => o.clone(),
+                        (None, Some(m), _) => m.clone(),
+                        (None, None, Some(z)) => z.clone(),
+                        (None, None, None) => cpu.clone(),
                     };
                     let mut source = Source {
                         local: LocalPlanner {
@@ -464,6 +481,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "models": dir,
         "backend": cpu.backend(),
         "memory": args.memory,
+        "zoom": args.zoom,
         "cells": results,
     });
     if let Some(dir) = &args.out {
