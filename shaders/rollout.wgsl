@@ -142,6 +142,7 @@ fn sigmoid(v: f32) -> f32 {
 // j = u, u + U, u + 2U, ... of the LSTM; [embedding | h] of the workgroup's S samples lives in
 // workgroup memory. The sample's lead invocation (u = 0) makes the pose embedding and collects
 // the logit. Every invocation of the workgroup reaches every barrier.
+const TAU: f32 = 6.2831855;
 const U: u32 = 4u;
 const S: u32 = 16u; // samples per workgroup: 64 / U
 const UNITS: u32 = HIDDEN / U;
@@ -150,15 +151,18 @@ var<workgroup> xh: array<f32, S * XH>;
 var<workgroup> partial: array<f32, 64>;
 
 // Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
-// `view` 0 is the image as taken; view 1 (mirror ensemble, VIEWS = 2) the mirrored image's
-// embedding, which follows the first in `inputs`, with the pose changes mirrored (x and yaw
-// negated).
+// `view` 0 is the image as taken; the others (an ensemble, VIEWS > 1) follow it in `inputs` in
+// the CPU's embedding order (engine/src/eval/views.rs): with MIRRORS = 2 every odd view is
+// mirrored (x and yaw negated), and views from MIRRORS on are zoomed (each forward offset
+// divided by ZOOM, each heading squeezed to match, kept continuous along the sequence).
 fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
     let p = perception_layout;
     let g4 = 4u * HIDDEN;
     let base = s * XH;
     let embed_off = r.embed_off + view * 2u * HIDDEN;
-    let flip = select(1.0, -1.0, view == 1u);
+    let flip = select(1.0, -1.0, MIRRORS == 2u && view % 2u == 1u);
+    let zoomed = view >= MIRRORS;
+    var prev_yaw = 0.0;
     var c: array<f32, UNITS>;
     var h_new: array<f32, UNITS>;
     for (var m = 0u; m < UNITS; m++) {
@@ -169,9 +173,17 @@ fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Pos
     for (var t = 0u; t < H; t++) {
         // Pose embedding (lead): the pose change through the ReLU pose layers.
         if (lead) {
+            var fwd = (*dp)[t * 3u + 1u];
+            var yaw = (*dp)[t * 3u + 2u];
+            if (zoomed) {
+                fwd = fwd / ZOOM;
+                let q = atan2(sin(yaw), cos(yaw) / ZOOM);
+                yaw = q + floor((prev_yaw - q) / TAU + 0.5) * TAU;
+                prev_yaw = yaw;
+            }
             (*x)[0] = flip * (*dp)[t * 3u];
-            (*x)[1] = (*dp)[t * 3u + 1u];
-            (*x)[2] = flip * (*dp)[t * 3u + 2u];
+            (*x)[1] = fwd;
+            (*x)[2] = flip * yaw;
             for (var l = 0u; l < p.n_pose; l++) {
                 let layer = p.pose[l];
                 for (var o = 0u; o < layer.output; o++) {
@@ -394,12 +406,12 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
     }
     if (r.needs_perception == 1u) {
         head(r, 0u, s, u, lead, &dp, &x, &y, &coll);
-        if (VIEWS == 2u) {
-            // Mirror ensemble: the larger of the two views' probabilities, step by step.
-            var mirrored: Steps;
-            head(r, 1u, s, u, lead, &dp, &x, &y, &mirrored);
+        // An ensemble: the largest of the views' probabilities, step by step.
+        for (var v = 1u; v < VIEWS; v++) {
+            var other: Steps;
+            head(r, v, s, u, lead, &dp, &x, &y, &other);
             for (var t = 0u; t < H; t++) {
-                coll[t] = max(coll[t], mirrored[t]);
+                coll[t] = max(coll[t], other[t]);
             }
         }
     }

@@ -62,7 +62,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let mut local = LocalPlanner {
         // The server's default evaluator: the mirror ensemble.
         evaluator: Arc::new(
-            CpuEvaluator::new(models.perception.clone()).with_mirror(Ensemble::default().mirror()),
+            CpuEvaluator::new(models.perception.clone()).with_views(Ensemble::default().views()),
         ),
         dynamics: rm.dynamics.clone(),
         planner,

@@ -110,6 +110,10 @@ pub struct NavigateArgs {
     /// way; a step's collision probability is the larger of the two views' (learned rows only).
     #[arg(long)]
     zoom: Option<f32>,
+    /// With --zoom: the first step (0-based) the zoomed view judges; the nearer ones keep the
+    /// image as taken alone.
+    #[arg(long, default_value_t = 0)]
+    zoom_from: usize,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -367,9 +371,9 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     let cpu: Arc<dyn Evaluator> = Arc::new(
         CpuEvaluator::with_precision(models.perception.clone(), args.precision)
             .map_err(anyhow::Error::msg)?
-            .with_mirror(args.ensemble.mirror()),
+            .with_views(args.ensemble.views()),
     );
-    let zoom = args.zoom.map(|z| Arc::new(ZoomEvaluator::new(cpu.clone(), z)));
+    let zoom = args.zoom.map(|z| Arc::new(ZoomEvaluator::new(cpu.clone(), z, args.zoom_from)));
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -482,6 +486,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "backend": cpu.backend(),
         "memory": args.memory,
         "zoom": args.zoom,
+        "zoom_from": args.zoom_from,
         "cells": results,
     });
     if let Some(dir) = &args.out {

@@ -23,12 +23,14 @@ use crate::oracle::rescore;
 pub struct ZoomEvaluator {
     inner: Arc<dyn Evaluator>,
     factor: f32,
+    from: usize,
 }
 
 impl ZoomEvaluator {
-    /// The zoomed view `factor` (> 1) times magnified, on top of `inner`.
-    pub fn new(inner: Arc<dyn Evaluator>, factor: f32) -> Self {
-        Self { inner, factor }
+    /// The zoomed view `factor` (> 1) times magnified, on top of `inner`, judging the steps
+    /// from `from` (0-based) on.
+    pub fn new(inner: Arc<dyn Evaluator>, factor: f32, from: usize) -> Self {
+        Self { inner, factor, from }
     }
 }
 
@@ -81,7 +83,7 @@ pub fn squeeze_poses(dp: &[f32], h: usize, factor: f32) -> Vec<f32> {
 
 impl Evaluator for ZoomEvaluator {
     fn backend(&self) -> String {
-        format!("{} (zoom {})", self.inner.backend(), self.factor)
+        format!("{} (zoom {} from step {})", self.inner.backend(), self.factor, self.from)
     }
 
     fn perception(&self) -> &PackedPerception {
@@ -146,8 +148,10 @@ impl Evaluator for ZoomEvaluator {
             };
             let mut seen = [EvalOutput::default()];
             self.inner.evaluate(&[req], &mut seen)?;
-            for (c, s) in o.collision.iter_mut().zip(&seen[0].collision) {
-                *c = c.max(*s);
+            for (j, (c, s)) in o.collision.iter_mut().zip(&seen[0].collision).enumerate() {
+                if j % h >= self.from {
+                    *c = c.max(*s);
+                }
             }
             let actions = match r.samples {
                 Samples::Actions(a) => a,

@@ -512,7 +512,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     );
     // The same plans in-process, robot by robot.
     let models = PlanModels::load(&hint_engine::models::default_repository()).unwrap();
-    let eval = CpuEvaluator::new(models.perception.clone()).with_mirror(true);
+    let eval = CpuEvaluator::new(models.perception.clone()).with_views(Ensemble::default().views());
     let img = frame(1);
     let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
     for ((robot, sd, kind), reply) in fleet.iter().zip(&replies) {

@@ -9,6 +9,7 @@ use std::sync::Arc;
 use super::cpu::{CpuEvaluator, Precision};
 use super::fallback::FallbackEvaluator;
 use super::gpu::{AdapterPolicy, GpuContext, GpuEvaluator};
+use super::views::Views;
 use super::{Evaluator, PackedPerception};
 
 /// Which evaluator serves plans (`--device`).
@@ -23,17 +24,23 @@ pub enum DeviceChoice {
     Gpu,
 }
 
-/// How many views of each image the perception model judges (`--ensemble`; the mirror ensemble
-/// is [`super::cpu::CpuEvaluator::with_mirror`] and [`super::gpu::GpuEvaluator::build`]).
+/// Which views of each image the perception model judges (`--ensemble`; [`super::views`]); a
+/// step's collision probability is the largest of the views'. The head's work grows with the
+/// number of views.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Ensemble {
     /// The image as taken.
     None,
     /// The image and its left-right mirror, with each sample's pose changes mirrored for the
-    /// second; a step's collision probability is the larger of the two. Twice the perception
-    /// head's work.
+    /// second. Twice the perception head's work.
     #[default]
     Mirror,
+    /// The image and the image zoomed 1.5x about its centre, with each sample's path squeezed
+    /// along the optical axis to match (its far steps judged as nearer ones). Twice the head's
+    /// work.
+    Zoom,
+    /// Both: the image, mirrored, zoomed, and zoomed mirrored. Four times the head's work.
+    MirrorZoom,
 }
 
 impl Ensemble {
@@ -42,12 +49,17 @@ impl Ensemble {
         match self {
             Self::None => "none",
             Self::Mirror => "mirror",
+            Self::Zoom => "zoom",
+            Self::MirrorZoom => "mirror-zoom",
         }
     }
 
-    /// Whether the mirrored view is judged too.
-    pub fn mirror(self) -> bool {
-        self == Self::Mirror
+    /// The views it judges.
+    pub fn views(self) -> Views {
+        Views {
+            mirror: matches!(self, Self::Mirror | Self::MirrorZoom),
+            zoom: matches!(self, Self::Zoom | Self::MirrorZoom),
+        }
     }
 }
 
@@ -94,8 +106,8 @@ impl Device {
 
     /// The same device with evaluators judging `ensemble`'s views (said in the reason).
     pub fn with_ensemble(mut self, ensemble: Ensemble) -> Self {
-        if ensemble.mirror() && !self.ensemble.mirror() {
-            self.reason.push_str(", mirror ensemble");
+        if ensemble != self.ensemble && ensemble != Ensemble::None {
+            self.reason.push_str(&format!(", {} ensemble", ensemble.name()));
         }
         self.ensemble = ensemble;
         self
@@ -134,7 +146,7 @@ impl Device {
     pub fn evaluator(&self, perception: Arc<PackedPerception>) -> Arc<dyn Evaluator> {
         match &self.gpu {
             Some(ctx) if !ctx.is_lost() => {
-                match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.mirror()) {
+                match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.views()) {
                     Ok(gpu) => Arc::new(FallbackEvaluator::with_cpu(gpu, self.cpu(perception))),
                     Err(e) => {
                         tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
@@ -152,6 +164,6 @@ impl Device {
         // `precision` was resolved on this CPU in `open_with`, so this cannot fail.
         CpuEvaluator::with_precision(perception.clone(), self.precision)
             .unwrap_or_else(|_| CpuEvaluator::new(perception))
-            .with_mirror(self.ensemble.mirror())
+            .with_views(self.ensemble.views())
     }
 }

@@ -28,7 +28,7 @@ impl FallbackEvaluator {
     /// Serves on `gpu`, falling back to `cpu` (which must hold the same perception model); the
     /// CPU evaluator takes the GPU's ensemble, so an embedding made on one fits the other.
     pub fn with_cpu(gpu: GpuEvaluator, cpu: CpuEvaluator) -> Self {
-        let cpu = cpu.with_mirror(gpu.mirror());
+        let cpu = cpu.with_views(gpu.views());
         Self { gpu, cpu, failed: AtomicBool::new(false) }
     }
 

@@ -11,6 +11,7 @@ pub mod device;
 pub mod fallback;
 pub mod gpu;
 pub mod packed;
+pub mod views;
 
 pub use packed::{PackError, PackedDynamics, PackedPerception};
 
@@ -101,7 +102,7 @@ pub trait Evaluator: Send + Sync {
     fn perception(&self) -> &PackedPerception;
 
     /// Values of one request's image embedding as [`Evaluator::encode`] returns it (`h0 ++ c0`,
-    /// `2 * hidden`; twice that for a mirror ensemble, [`cpu::CpuEvaluator::with_mirror`]).
+    /// `2 * hidden`; that once per view of an ensemble, [`views`]).
     fn embedding_len(&self) -> usize {
         self.perception().embedding_len()
     }

@@ -9,12 +9,11 @@
 //! and activations with float32 sums ([`bf16`]: AMX tiles or `vdpbf16ps`), on CPUs with
 //! `avx512_bf16`. The image encoder and all element-wise work stay float32.
 //!
-//! [`CpuEvaluator::with_mirror`] turns on a test-time **mirror ensemble**: each image is also
-//! encoded mirrored left-right, each sample's pose changes are mirrored too (x and yaw negated),
-//! and the collision probability of a step is the larger of the two heads' (a static world
-//! mirrored is as plausible a world, so where the two disagree the model is guessing). Twice the
-//! head's work. Served by default (`hint-server --ensemble mirror`, [`super::device::Ensemble`]);
-//! the GPU evaluator has the same ensemble in its shaders. Why: docs/RESULTS.md, section 2.
+//! [`CpuEvaluator::with_views`] turns on test-time **views** ([`super::views`]): each image is
+//! also encoded mirrored and/or zoomed, each sample's pose changes are transformed to match, and
+//! the collision probability of a step is the largest of the views' heads'. The head's work
+//! grows with the number of views. Served by default (`hint-server --ensemble`,
+//! [`super::device::Ensemble`]); the GPU evaluator has the same views in its shaders.
 
 pub mod bf16;
 pub mod cell;
@@ -27,6 +26,7 @@ use std::sync::Arc;
 
 use rayon::prelude::*;
 
+use super::views::Views;
 use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request,
 };
@@ -81,13 +81,13 @@ impl Precision {
 pub struct CpuEvaluator {
     perception: Arc<PackedPerception>,
     bf16: Option<Arc<HeadBf16>>,
-    mirror: bool,
+    views: Views,
 }
 
 impl CpuEvaluator {
     /// A float32 evaluator for `perception`; dynamics models come with each request.
     pub fn new(perception: Arc<PackedPerception>) -> Self {
-        Self { perception, bf16: None, mirror: false }
+        Self { perception, bf16: None, views: Views::ONE }
     }
 
     /// An evaluator at `precision` (resolved on this CPU; bf16 packs the head's weights now, each
@@ -103,13 +103,18 @@ impl CpuEvaluator {
             Precision::Bf16 => Some(Arc::new(HeadBf16::pack(&perception))),
             _ => None,
         };
-        Ok(Self { perception, bf16, mirror: false })
+        Ok(Self { perception, bf16, views: Views::ONE })
     }
 
-    /// The same evaluator with the mirror ensemble (module docs) on or off.
-    pub fn with_mirror(mut self, on: bool) -> Self {
-        self.mirror = on;
+    /// The same evaluator judging `views` (module docs).
+    pub fn with_views(mut self, views: Views) -> Self {
+        self.views = views;
         self
+    }
+
+    /// The views it judges.
+    pub fn views(&self) -> Views {
+        self.views
     }
 
     /// [`Precision::Fp32`] or [`Precision::Bf16`].
@@ -121,7 +126,7 @@ impl CpuEvaluator {
 impl Evaluator for CpuEvaluator {
     fn backend(&self) -> String {
         let name = if self.bf16.is_some() { "cpu-bf16" } else { "cpu" };
-        if self.mirror { format!("{name}+mirror") } else { name.into() }
+        format!("{name}{}", self.views.suffix())
     }
 
     fn perception(&self) -> &PackedPerception {
@@ -129,33 +134,31 @@ impl Evaluator for CpuEvaluator {
     }
 
     fn embedding_len(&self) -> usize {
-        self.perception.embedding_len() * if self.mirror { 2 } else { 1 }
+        self.perception.embedding_len() * self.views.count()
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         let p = &*self.perception;
-        let frame = p.frame_bytes();
         super::check_images(p, images)?;
+        let views = self.views.list();
         Ok(images
             .par_iter()
             .map_init(
-                || (EncodeScratch::default(), Vec::new(), Vec::new()),
-                |(scratch, stacked, mirrored), im| {
+                || (EncodeScratch::default(), Vec::new(), Vec::new(), Vec::new()),
+                |(scratch, stacked, cur, prev), im| {
                     let mut out = Vec::with_capacity(self.embedding_len());
                     let bytes = network_input(p, im.current, im.previous, stacked);
                     encode_image(p, bytes, scratch, &mut out);
-                    if self.mirror {
-                        let [rows, cols] = p.image_hw;
-                        mirrored.resize(2 * frame, 0);
-                        let (cur, prev) = mirrored.split_at_mut(frame);
-                        mirror_frame(im.current, rows, cols, cur);
+                    let [rows, cols] = p.image_hw;
+                    for view in views.iter().filter(|v| !v.is_identity()) {
+                        view.frame(im.current, rows, cols, cur);
                         let prev = im.previous.map(|f| {
-                            mirror_frame(f, rows, cols, prev);
+                            view.frame(f, rows, cols, prev);
                             &prev[..]
                         });
-                        let mut view = Vec::with_capacity(p.embedding_len());
-                        encode_image(p, network_input(p, cur, prev, stacked), scratch, &mut view);
-                        out.extend_from_slice(&view);
+                        let mut e = Vec::with_capacity(p.embedding_len());
+                        encode_image(p, network_input(p, cur, prev, stacked), scratch, &mut e);
+                        out.extend_from_slice(&e);
                     }
                     out
                 },
@@ -185,6 +188,7 @@ impl Evaluator for CpuEvaluator {
             }
         }
         let half = self.bf16.as_deref();
+        let views = self.views.list();
         jobs.into_par_iter().for_each_init(
             Scratch::default,
             |scratch, (request, start, pose_changes, collision, reward)| {
@@ -197,7 +201,7 @@ impl Evaluator for CpuEvaluator {
                     reward,
                     scratch,
                     bf16: half,
-                    mirror: self.mirror,
+                    views: &views,
                 });
             },
         );
@@ -220,16 +224,6 @@ fn network_input<'b>(
             stacked
         }
         _ => current,
-    }
-}
-
-/// `out` = `frame` (`[rows][cols][3]` bytes) mirrored left-right.
-pub fn mirror_frame(frame: &[u8], rows: usize, cols: usize, out: &mut [u8]) {
-    for r in 0..rows {
-        let (src, dst) = (&frame[r * cols * 3..(r + 1) * cols * 3], &mut out[r * cols * 3..]);
-        for c in 0..cols {
-            dst[c * 3..c * 3 + 3].copy_from_slice(&src[(cols - 1 - c) * 3..(cols - c) * 3]);
-        }
     }
 }
 
@@ -402,7 +396,7 @@ mod tests {
         let half = CpuEvaluator {
             perception: p.clone(),
             bf16: Some(Arc::new(HeadBf16::pack(&p))),
-            mirror: false,
+            views: Views::ONE,
         };
         assert_eq!(half.backend(), "cpu-bf16");
         let d = &repo.dynamics["car"];
@@ -473,31 +467,36 @@ mod tests {
     }
 
     #[test]
-    fn mirror_ensemble_takes_the_larger_of_the_two_views() {
+    fn the_views_take_the_largest_probability_of_the_four() {
         let device = Device::flex();
         let pc = PerceptionConfig::new().with_horizon(4);
         let pm = PerceptionModel::init(&pc, &device);
         let packed =
             Arc::new(PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap());
         let plain = CpuEvaluator::new(packed.clone());
-        let ensemble = CpuEvaluator::new(packed).with_mirror(true);
-        assert_eq!(ensemble.backend(), "cpu+mirror");
-        assert_eq!(ensemble.embedding_len(), 2 * plain.embedding_len());
+        let all = Views { mirror: true, zoom: true };
+        let ensemble = CpuEvaluator::new(packed).with_views(all);
+        assert_eq!(ensemble.backend(), "cpu+mirror+zoom");
+        let n = plain.embedding_len();
+        assert_eq!(ensemble.embedding_len(), 4 * n);
         let mut rng = Pcg64::seed_from_u64(5);
         let img: Vec<u8> = (0..pc.frame_bytes()).map(|_| rng.random_range(0..=255u8)).collect();
         let [rows, cols] = pc.image_hw;
-        let mut flipped = vec![0; img.len()];
-        mirror_frame(&img, rows, cols, &mut flipped);
-        assert_eq!(&flipped[..3], &img[(cols - 1) * 3..cols * 3], "first pixel is the row's last");
         let one = |e: &CpuEvaluator, im: &[u8]| {
             e.encode(&[ImageInput { current: im, previous: None }]).unwrap().remove(0)
         };
-        let both = one(&ensemble, &img);
-        assert_eq!(both, [one(&plain, &img), one(&plain, &flipped)].concat());
+        // The embedding is each view's image encoded alone, in embedding order.
+        let emb = one(&ensemble, &img);
+        let mut expect = Vec::new();
+        for view in all.list() {
+            let mut im = Vec::new();
+            view.frame(&img, rows, cols, &mut im);
+            expect.extend(one(&plain, &im));
+        }
+        assert_eq!(emb, expect);
 
         let (k, h) = (200, pc.horizon);
         let dp: Vec<f32> = (0..k * h * 3).map(|_| rng.random_range(-1.0..1.0f32)).collect();
-        let mirrored: Vec<f32> = dp.chunks(3).flat_map(|v| [-v[0], v[1], -v[2]]).collect();
         let dc = DynamicsConfig::new(h, 1, 1, vec![-1.0], vec![1.0]).with_state_scale(vec![1.0]);
         let dm = DynamicsModel::init(&dc, &device);
         let d = PackedDynamics::pack("d", &dc, &map(dynamics_tensors(&dm))).unwrap();
@@ -514,16 +513,28 @@ mod tests {
             e.evaluate(&[req], &mut out).unwrap();
             out.remove(0).collision
         };
-        let got = run(&ensemble, &both, &dp);
-        let a = run(&plain, &both[..plain.embedding_len()], &dp);
-        let b = run(&plain, &both[plain.embedding_len()..], &mirrored);
-        assert!(a.iter().zip(&b).any(|(x, y)| (x - y).abs() > 1e-3), "the two views differ");
-        let want: Vec<f32> = a.iter().zip(&b).map(|(x, y)| x.max(*y)).collect();
+        let got = run(&ensemble, &emb, &dp);
+        let each: Vec<Vec<f32>> = all
+            .list()
+            .into_iter()
+            .enumerate()
+            .map(|(i, view)| {
+                let mut poses = Vec::new();
+                view.poses(&dp, h, &mut poses);
+                run(&plain, &emb[i * n..(i + 1) * n], &poses)
+            })
+            .collect();
+        for (v, other) in each.iter().enumerate().skip(1) {
+            let gap = each[0].iter().zip(other).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
+            assert!(gap > 1e-5, "view {v} differs from the image as taken (by {gap})");
+        }
+        let want: Vec<f32> =
+            (0..k * h).map(|j| each.iter().map(|c| c[j]).fold(f32::MIN, f32::max)).collect();
         assert_eq!(got, want);
         // A single view's embedding does not fit the ensemble.
         let e = ensemble.evaluate(
             &[EvalRequest {
-                embedding: &both[..plain.embedding_len()],
+                embedding: &emb[..n],
                 dynamics: &d,
                 state: &[0.0],
                 samples: Samples::PoseChanges(&dp),
@@ -532,7 +543,7 @@ mod tests {
             &mut [EvalOutput::default()],
         );
         let e = e.unwrap_err().to_string();
-        assert!(e.contains(&format!("expected {}", 2 * plain.embedding_len())), "{e}");
+        assert!(e.contains(&format!("expected {}", 4 * n)), "{e}");
     }
 
     #[test]

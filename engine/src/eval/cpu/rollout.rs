@@ -16,6 +16,7 @@ use super::cell::{CellShape, logits, lstm_cell};
 use super::gemm::{Mat, matmul};
 use super::math::{atan2, wrap};
 use crate::eval::packed::{DenseRef, PackedPerception};
+use crate::eval::views::View;
 use crate::eval::{EvalRequest, Samples};
 use crate::reward::Reward;
 
@@ -35,8 +36,8 @@ pub struct Scratch {
     out1: Vec<f32>,
     embed: Vec<f32>,
     bf16: Bf16Scratch,
-    mirror_dp: Vec<f32>,
-    mirror_collision: Vec<f32>,
+    view_dp: Vec<f32>,
+    view_collision: Vec<f32>,
 }
 
 /// The perception head's large weights in bf16 (packed once per evaluator): the LSTM's
@@ -83,8 +84,9 @@ pub struct BlockJob<'a> {
     pub scratch: &'a mut Scratch,
     /// The head's bf16 weights when the evaluator runs in bf16, else float32 throughout.
     pub bf16: Option<&'a HeadBf16>,
-    /// Mirror ensemble ([`super`] module docs): the embedding holds the mirrored image's too.
-    pub mirror: bool,
+    /// The views judged ([`crate::eval::views`]), in embedding order: the embedding holds one
+    /// image embedding per view.
+    pub views: &'a [View],
 }
 
 impl WithSimd for BlockJob<'_> {
@@ -159,7 +161,7 @@ fn rollout_block(job: BlockJob<'_>) {
         reward,
         scratch: s,
         bf16: half,
-        mirror,
+        views,
     } = job;
     let h = p.horizon;
     let n = reward.len();
@@ -177,17 +179,16 @@ fn rollout_block(job: BlockJob<'_>) {
         }
     }
     if r.reward.needs_perception() {
-        let (image, mirrored) = r.embedding.split_at(p.embedding_len());
-        head(p, half, image, pose_changes, n, s, collision);
-        if mirror {
-            let mut dp = std::mem::take(&mut s.mirror_dp);
-            let mut other = std::mem::take(&mut s.mirror_collision);
-            dp.clear();
-            dp.extend(pose_changes.chunks_exact(3).flat_map(|v| [-v[0], v[1], -v[2]]));
+        let len = p.embedding_len();
+        head(p, half, &r.embedding[..len], pose_changes, n, s, collision);
+        for (v, view) in views.iter().enumerate().skip(1) {
+            let mut dp = std::mem::take(&mut s.view_dp);
+            let mut other = std::mem::take(&mut s.view_collision);
+            view.poses(pose_changes, h, &mut dp);
             other.resize(collision.len(), 0.0);
-            head(p, half, mirrored, &dp, n, s, &mut other);
+            head(p, half, &r.embedding[v * len..(v + 1) * len], &dp, n, s, &mut other);
             collision.iter_mut().zip(&other).for_each(|(c, &o)| *c = c.max(o));
-            (s.mirror_dp, s.mirror_collision) = (dp, other);
+            (s.view_dp, s.view_collision) = (dp, other);
         }
     } else {
         collision.fill(0.0);

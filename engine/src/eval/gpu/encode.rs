@@ -1,11 +1,11 @@
 //! The image encoder on the device (`shaders/encode.wgsl`): the frames of a batch as
 //! activations in `[-1, 1]`, then one dispatch per convolution and dense layer for all images.
-//! With the mirror ensemble each image is encoded twice, as taken and mirrored left-right, and
-//! its embedding is the two concatenated.
+//! With an ensemble each image is encoded once per view (as taken, mirrored, zoomed:
+//! [`crate::eval::views`]), and its embedding is theirs concatenated in embedding order.
 
 use super::layout::{ENCODE_CONV, ENCODE_DENSE, EncodePass};
 use super::{ENCODE_WG, GpuEvaluator};
-use crate::eval::cpu::mirror_frame;
+use crate::eval::views::View;
 use crate::eval::{EvalError, ImageInput, check_images};
 
 impl GpuEvaluator {
@@ -19,26 +19,30 @@ impl GpuEvaluator {
         if images.is_empty() {
             return Ok(Vec::new());
         }
-        if !self.mirror {
+        let list = self.views.list();
+        if list.len() == 1 {
             return self.encode_views(images);
         }
         let [rows, cols] = p.image_hw;
-        let flip = |f: &[u8]| {
-            let mut out = vec![0; f.len()];
-            mirror_frame(f, rows, cols, &mut out);
+        let view_of = |view: View, f: &[u8]| {
+            let mut out = Vec::new();
+            view.frame(f, rows, cols, &mut out);
             out
         };
-        let mirrored: Vec<(Vec<u8>, Option<Vec<u8>>)> =
-            images.iter().map(|im| (flip(im.current), im.previous.map(flip))).collect();
-        let views: Vec<ImageInput<'_>> = images
+        // Every view of every image, in embedding order, image by image.
+        let frames: Vec<(Vec<u8>, Option<Vec<u8>>)> = images
             .iter()
-            .zip(&mirrored)
-            .flat_map(|(im, (cur, prev))| {
-                [*im, ImageInput { current: cur, previous: prev.as_deref() }]
+            .flat_map(|im| {
+                list.iter()
+                    .map(move |&v| (view_of(v, im.current), im.previous.map(|f| view_of(v, f))))
             })
             .collect();
+        let views: Vec<ImageInput<'_>> = frames
+            .iter()
+            .map(|(cur, prev)| ImageInput { current: cur, previous: prev.as_deref() })
+            .collect();
         let each = self.encode_views(&views)?;
-        Ok(each.chunks(2).map(|pair| pair.concat()).collect())
+        Ok(each.chunks(list.len()).map(|group| group.concat()).collect())
     }
 
     /// One embedding (`h0 ++ c0`) per image of `images`, checked already.

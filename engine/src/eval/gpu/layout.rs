@@ -391,9 +391,12 @@ mod tests {
     #[test]
     fn every_pipeline_validates_for_the_shipped_model() {
         let m = crate::planner::tests::shipped();
-        let sources = [false, true]
+        use crate::eval::views::Views;
+        let sources = [(false, false), (true, false), (false, true), (true, true)]
             .into_iter()
-            .flat_map(|mirror| crate::eval::gpu::plan_sources(&m.perception, mirror));
+            .flat_map(|(mirror, zoom)| {
+                crate::eval::gpu::plan_sources(&m.perception, Views { mirror, zoom })
+            });
         for (name, source, entry) in sources {
             let module = naga::front::wgsl::parse_str(&source)
                 .unwrap_or_else(|e| panic!("{name}: {}", e.emit_to_string(&source)));

@@ -11,6 +11,10 @@
 //!   request's mean (CEM: elites, covariance, Cholesky factor, best so far) in device memory, the
 //!   next iteration samples from it, and a last rollout pass evaluates the chosen sequence.
 //!   One readback per batch: the chosen sequence, its pose changes, collisions and reward.
+//! - **Views** ([`crate::eval::views`], `--ensemble`): the host makes each view's image (mirror,
+//!   zoom) and the encoder embeds them all in one batch; the rollout shader runs `head` once per
+//!   view on that view's embedding with the pose changes transformed as the CPU twin does, and
+//!   keeps each step's largest probability.
 //!
 //! Every GPU failure (validation error, lost device, failed mapping) becomes
 //! [`EvalError::Backend`]; nothing panics. [`super::fallback::FallbackEvaluator`] turns that into
@@ -27,6 +31,7 @@ use std::sync::{Arc, Mutex};
 
 pub use context::{AdapterPolicy, GpuContext};
 
+use super::views::Views;
 use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
     check_request,
@@ -62,8 +67,8 @@ pub struct GpuEvaluator {
     cem_update: wgpu::ComputePipeline,
     encode_bgl: wgpu::BindGroupLayout,
     encode: wgpu::ComputePipeline,
-    /// Whether the mirror ensemble is on (module docs).
-    mirror: bool,
+    /// The views judged (module docs).
+    views: Views,
     /// One job at a time (errors are collected per device, not per call), and its buffers.
     busy: Mutex<Pool>,
 }
@@ -75,27 +80,30 @@ impl std::fmt::Debug for GpuEvaluator {
 }
 
 /// The perception model's sizes as WGSL constants, put in front of rollout.wgsl: the per-step
-/// loops get fixed trip counts and the per-invocation arrays their exact sizes. `VIEWS` is 2
-/// with the mirror ensemble, else 1.
-pub fn model_constants(p: &PackedPerception, mirror: bool) -> String {
+/// loops get fixed trip counts and the per-invocation arrays their exact sizes. `VIEWS` is how
+/// many views are judged ([`Views::count`]), `MIRRORS` 2 where the mirrored ones are among them,
+/// `ZOOM` the zoom views' magnification ([`crate::eval::views::ZOOM`]).
+pub fn model_constants(p: &PackedPerception, views: Views) -> String {
     format!(
-        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\n",
+        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\nconst MIRRORS: u32 = {}u;\nconst ZOOM: f32 = {:?};\n",
         p.horizon,
         p.hidden,
         p.embed,
         p.embed + p.hidden,
-        if mirror { 2 } else { 1 }
+        views.count(),
+        if views.mirror { 2 } else { 1 },
+        crate::eval::views::ZOOM,
     )
 }
 
-/// The full source of each plan pipeline for `p` (with the mirror ensemble or without): (file
-/// name, source, entry point).
+/// The full source of each plan pipeline for `p` judging `views`: (file name, source, entry
+/// point).
 pub fn plan_sources(
     p: &PackedPerception,
-    mirror: bool,
+    views: Views,
 ) -> Vec<(&'static str, String, &'static str)> {
     let common = [LAYOUT_WGSL, BINDINGS_WGSL, RNG_WGSL].concat();
-    let constants = model_constants(p, mirror);
+    let constants = model_constants(p, views);
     vec![
         ("rollout.wgsl", [common.as_str(), &constants, ROLLOUT_WGSL].concat(), "rollout"),
         ("mppi_update.wgsl", [common.as_str(), MPPI_WGSL].concat(), "mppi_update"),
@@ -111,17 +119,17 @@ impl GpuEvaluator {
     /// [`EvalError::Invalid`] when the model exceeds the shaders' sizes, [`EvalError::Backend`]
     /// when the device refuses a shader or buffer.
     pub fn new(ctx: Arc<GpuContext>, perception: Arc<PackedPerception>) -> Result<Self, EvalError> {
-        Self::build(ctx, perception, false)
+        Self::build(ctx, perception, Views::ONE)
     }
 
-    /// As [`GpuEvaluator::new`], with the mirror ensemble (module docs) on or off.
+    /// As [`GpuEvaluator::new`], judging `views` (module docs).
     ///
     /// # Errors
     /// As [`GpuEvaluator::new`].
     pub fn build(
         ctx: Arc<GpuContext>,
         perception: Arc<PackedPerception>,
-        mirror: bool,
+        views: Views,
     ) -> Result<Self, EvalError> {
         let layout = PerceptionLayout::of(&perception).map_err(EvalError::Invalid)?;
         let dev = &ctx.device;
@@ -165,7 +173,7 @@ impl GpuEvaluator {
                 cache: None,
             })
         };
-        let sources = plan_sources(&perception, mirror);
+        let sources = plan_sources(&perception, views);
         let rollout = pipeline(&plan_bgl, &sources[0]);
         let mppi_update = pipeline(&plan_bgl, &sources[1]);
         let cem_update = pipeline(&plan_bgl, &sources[2]);
@@ -182,7 +190,7 @@ impl GpuEvaluator {
             cem_update,
             encode_bgl,
             encode,
-            mirror,
+            views,
             busy: Mutex::new(Pool::default()),
         })
     }
@@ -192,9 +200,9 @@ impl GpuEvaluator {
         &self.ctx
     }
 
-    /// Whether the mirror ensemble is on.
-    pub fn mirror(&self) -> bool {
-        self.mirror
+    /// The views it judges.
+    pub fn views(&self) -> Views {
+        self.views
     }
 
     fn uniform_slots<T: bytemuck::Pod>(&self, passes: &[T]) -> (wgpu::Buffer, u32) {
@@ -215,8 +223,7 @@ impl GpuEvaluator {
 
 impl Evaluator for GpuEvaluator {
     fn backend(&self) -> String {
-        let mirror = if self.mirror { "+mirror" } else { "" };
-        format!("gpu{mirror}: {}", self.ctx.info.name)
+        format!("gpu{}: {}", self.views.suffix(), self.ctx.info.name)
     }
 
     fn perception(&self) -> &PackedPerception {
@@ -224,7 +231,7 @@ impl Evaluator for GpuEvaluator {
     }
 
     fn embedding_len(&self) -> usize {
-        self.perception.embedding_len() * if self.mirror { 2 } else { 1 }
+        self.perception.embedding_len() * self.views.count()
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {

@@ -11,6 +11,7 @@ use rand_pcg::Pcg64;
 use super::{AdapterPolicy, GpuContext, GpuEvaluator};
 use crate::eval::cpu::CpuEvaluator;
 use crate::eval::fallback::FallbackEvaluator;
+use crate::eval::views::Views;
 use crate::eval::{EvalOutput, EvalRequest, Evaluator, ImageInput, Samples};
 use crate::planner::tests::shipped;
 use crate::planner::{Cem, CemConfig, Mppi, MppiConfig, Plan, PlanRequest, Planner};
@@ -330,22 +331,36 @@ fn a_lost_gpu_falls_back_to_the_cpu() {
 /// rollout's collision probabilities (the step-wise max of two heads) and a whole MPPI plan.
 #[test]
 fn the_mirror_ensemble_agrees_with_the_cpu() {
+    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: false });
+}
+
+/// The same for the four views of the mirror and zoom ensemble (squeezed paths in the shader).
+#[test]
+fn the_mirror_zoom_ensemble_agrees_with_the_cpu() {
+    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: true });
+}
+
+fn ensemble_agrees_with_the_cpu(views: Views) {
     let Some(ctx) = context() else { return };
     let m = shipped();
     let p = m.perception.clone();
-    let gpu = GpuEvaluator::build(ctx, p.clone(), true).expect("the shaders build");
-    let cpu = CpuEvaluator::new(p.clone()).with_mirror(true);
-    assert!(gpu.backend().starts_with("gpu+mirror: "), "{}", gpu.backend());
-    assert_eq!(gpu.embedding_len(), 2 * p.embedding_len());
+    let gpu = GpuEvaluator::build(ctx, p.clone(), views).expect("the shaders build");
+    let cpu = CpuEvaluator::new(p.clone()).with_views(views);
+    let prefix = format!("gpu{}: ", views.suffix());
+    assert!(gpu.backend().starts_with(&prefix), "{}", gpu.backend());
+    let n = views.count();
+    assert_eq!(gpu.embedding_len(), n * p.embedding_len());
     // The CPU ensemble's embedding (both views) of image 7, states 0.1, half-speed warm starts.
     let (emb, states, warm) =
         fixture(&cpu, 7, 0.1, |d| vec![d.action_high[0] * 0.5; d.horizon * d.action_dim]);
     let img = image(7);
     let g_emb =
         gpu.encode(&[ImageInput { current: &img, previous: None }]).expect("gpu encodes").remove(0);
-    compare("mirror embedding", &g_emb, &emb, TOL_EMBEDDING);
-    let (first, second) = emb.split_at(p.embedding_len());
-    assert!(first.iter().zip(second).any(|(a, b)| (a - b).abs() > 1e-3), "the views differ");
+    compare("ensemble embedding", &g_emb, &emb, TOL_EMBEDDING);
+    let (first, others) = emb.split_at(p.embedding_len());
+    for other in others.chunks(p.embedding_len()) {
+        assert!(first.iter().zip(other).any(|(a, b)| (a - b).abs() > 1e-3), "the views differ");
+    }
 
     let d = &m.robot("jackal").unwrap().dynamics;
     let mut rng = Pcg64::seed_from_u64(8);
@@ -368,8 +383,8 @@ fn the_mirror_ensemble_agrees_with_the_cpu() {
     let (mut g, mut c) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
     gpu.evaluate(&[req], &mut g).expect("gpu evaluates");
     cpu.evaluate(&[req], &mut c).expect("cpu evaluates");
-    compare("mirror collision", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
-    compare("mirror reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
+    compare("ensemble collision", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
+    compare("ensemble reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
     // Not the single view's: the ensemble changes what is predicted.
     let plain = CpuEvaluator::new(p);
     let mut one = vec![EvalOutput::default()];
@@ -382,11 +397,11 @@ fn the_mirror_ensemble_agrees_with_the_cpu() {
     // A single view's embedding does not fit the device ensemble either.
     let e =
         gpu.evaluate(&[EvalRequest { embedding: first, ..req }], &mut g).unwrap_err().to_string();
-    assert!(e.contains(&format!("expected {}", 2 * first.len())), "{e}");
+    assert!(e.contains(&format!("expected {}", n * first.len())), "{e}");
 
     let reqs = plan_requests(&emb, &states, &reward, &warm);
     let mppi = Mppi::new(MppiConfig { samples: 512, iterations: 2, ..MppiConfig::default() });
     let g = mppi.plan(&gpu, &reqs).expect("gpu plans");
     let c = mppi.plan(&cpu, &reqs).expect("cpu plans");
-    check_plans("mirror mppi", &g, &c, 2e-3);
+    check_plans("ensemble mppi", &g, &c, 2e-3);
 }
