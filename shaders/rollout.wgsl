@@ -410,7 +410,9 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         for (var v = 1u; v < VIEWS; v++) {
             var other: Steps;
             head(r, v, s, u, lead, &dp, &x, &y, &other);
-            for (var t = 0u; t < H; t++) {
+            // The zoomed views judge the steps from ZOOM_FROM on.
+            let first = select(0u, ZOOM_FROM, v >= MIRRORS);
+            for (var t = first; t < H; t++) {
                 coll[t] = max(coll[t], other[t]);
             }
         }

@@ -59,7 +59,7 @@ pub struct LoadArgs {
     /// where the CPU has AMX, as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
-    /// The server's test-time ensemble: mirror or none (as hint-server).
+    /// The server's test-time ensemble (as hint-server).
     #[arg(long, value_enum, default_value = "mirror")]
     ensemble: Ensemble,
     /// Add one flooding robot sending this many times --rate (its own connection, so its

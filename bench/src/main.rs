@@ -18,7 +18,6 @@ mod paper;
 mod plan;
 mod precision;
 mod throughput;
-mod zoom;
 
 use clap::{Parser, Subcommand};
 

@@ -30,7 +30,6 @@ use serde::Serialize;
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
-use crate::zoom::ZoomEvaluator;
 
 /// The cells of the paper's first two tables.
 const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
@@ -92,10 +91,9 @@ pub struct NavigateArgs {
     /// Episodes are seeded, so two runs that differ only here are paired episode by episode.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: Precision,
-    /// Test-time ensemble, as hint-server's default: mirror (each step's collision probability
-    /// is the larger of the model's on the image and on the image mirrored left-right with the
-    /// pose changes mirrored; twice the perception head's work; the backend reads `cpu+mirror`)
-    /// or none (docs/RESULTS.md, section 2).
+    /// Test-time ensemble, with hint-server's default: the views of each image that judge every
+    /// sampled path, a step's collision probability being the largest of the views' (the backend
+    /// reads e.g. `cpu+mirror`; docs/RESULTS.md, section 2).
     #[arg(long, value_enum, default_value = "mirror")]
     ensemble: Ensemble,
     /// An experiment, not served: perception memory. Each sampled path is also judged on the
@@ -104,16 +102,6 @@ pub struct NavigateArgs {
     /// largest of all views' (learned rows only).
     #[arg(long, value_delimiter = ',')]
     memory: Vec<usize>,
-    /// An experiment, not served: a zoomed second view for range. Each image is also encoded
-    /// magnified this many times about its centre (the same obstacles, as if the world were
-    /// squeezed along the optical axis) and each sampled path judged on it squeezed the same
-    /// way; a step's collision probability is the larger of the two views' (learned rows only).
-    #[arg(long)]
-    zoom: Option<f32>,
-    /// With --zoom: the first step (0-based) the zoomed view judges; the nearer ones keep the
-    /// image as taken alone.
-    #[arg(long, default_value_t = 0)]
-    zoom_from: usize,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -317,14 +305,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
-    if let Some(z) = args.zoom {
-        if !(z > 1.0 && z <= 4.0) {
-            bail!("--zoom {z}: the magnification must be above 1 and at most 4");
-        }
-        if !args.memory.is_empty() {
-            bail!("--zoom and --memory are separate experiments: give one");
-        }
-    }
     let weights: Vec<(String, f32)> = args
         .weights
         .iter()
@@ -373,7 +353,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?
             .with_views(args.ensemble.views()),
     );
-    let zoom = args.zoom.map(|z| Arc::new(ZoomEvaluator::new(cpu.clone(), z, args.zoom_from)));
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -417,11 +396,10 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     });
                     let memory = (oracle.is_none() && !args.memory.is_empty())
                         .then(|| Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone())));
-                    let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory, &zoom) {
-                        (Some(o), _, _) => o.clone(),
-                        (None, Some(m), _) => m.clone(),
-                        (None, None, Some(z)) => z.clone(),
-                        (None, None, None) => cpu.clone(),
+                    let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
+                        (Some(o), _) => o.clone(),
+                        (None, Some(m)) => m.clone(),
+                        (None, None) => cpu.clone(),
                     };
                     let mut source = Source {
                         local: LocalPlanner {
@@ -485,8 +463,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "models": dir,
         "backend": cpu.backend(),
         "memory": args.memory,
-        "zoom": args.zoom,
-        "zoom_from": args.zoom_from,
         "cells": results,
     });
     if let Some(dir) = &args.out {

@@ -65,7 +65,7 @@ pub struct PaperArgs {
     /// as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
-    /// The server's test-time ensemble: mirror or none (as hint-server).
+    /// The server's test-time ensemble (as hint-server).
     #[arg(long, value_enum, default_value = "mirror")]
     ensemble: Ensemble,
     /// Only redraw tables.md and the charts from the paper.json already in --out.

@@ -583,20 +583,23 @@ async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
     full.stop().await.expect("server stops cleanly");
 }
 
-/// `ensemble: none` serves the single view: the response says `cpu`, and the plan is not the
-/// mirror ensemble's (same seed, same samples, another collision model).
+/// Each `ensemble` serves its views: the response's backend names them (`cpu`, `cpu+mirror`,
+/// `cpu+mirror+zoom`), and the plans differ (same seed, same samples, other collision models).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_server_without_the_ensemble_judges_one_view() {
+async fn a_server_judges_the_views_its_ensemble_names() {
     let _serial = SERIAL.lock().await;
-    let (one, two) =
-        (start(ServerConfig { ensemble: Ensemble::None, ..cpu() }).await, start(cpu()).await);
-    let a = client(&one.url()).await.plan(request("car", 0)).await.unwrap();
-    let b = client(&two.url()).await.plan(request("car", 0)).await.unwrap();
-    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu", "cpu+mirror"));
-    assert_eq!(a.actions.len(), b.actions.len());
-    assert_ne!(a.collision_probabilities, b.collision_probabilities);
-    one.stop().await.expect("server stops cleanly");
-    two.stop().await.expect("server stops cleanly");
+    let mut replies = Vec::new();
+    for ensemble in [Ensemble::None, Ensemble::Mirror, Ensemble::MirrorZoom] {
+        let server = start(ServerConfig { ensemble, ..cpu() }).await;
+        replies.push(client(&server.url()).await.plan(request("car", 0)).await.unwrap());
+        server.stop().await.expect("server stops cleanly");
+    }
+    let backends: Vec<&str> = replies.iter().map(|r| r.backend.as_str()).collect();
+    assert_eq!(backends, ["cpu", "cpu+mirror", "cpu+mirror+zoom"]);
+    for (a, b) in [(0, 1), (1, 2)] {
+        assert_eq!(replies[a].actions.len(), replies[b].actions.len());
+        assert_ne!(replies[a].collision_probabilities, replies[b].collision_probabilities);
+    }
 }
 
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {

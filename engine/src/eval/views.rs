@@ -12,7 +12,9 @@
 //!   y / ZOOM, z` would be), so each path is squeezed the same way: forward offsets divided by
 //!   [`ZOOM`], headings bent to match. The far steps of a path, where the model is weak (its
 //!   AUC falls from 0.97 at steps 1-5 to 0.87 at step 10), become nearer steps of the squeezed
-//!   path, where it is reliable.
+//!   path, where it is reliable. The zoomed views judge only the steps from [`ZOOM_FROM`] on:
+//!   on the near ones the image as taken is the better judge (on dev worlds the plain car
+//!   collided four times as often when the zoomed views judged every step).
 //!
 //! Views are laid out in embedding order: the image as taken, then mirrored, then zoomed, then
 //! zoomed and mirrored (those that are on). The CPU evaluator ([`super::cpu`]) and the shaders
@@ -21,6 +23,10 @@
 
 /// The zoom view's magnification (chosen on dev worlds: 1.5 against 2, docs/RESULTS.md).
 pub const ZOOM: f32 = 1.5;
+
+/// The first step (0-based) the zoomed views judge; the nearer steps keep the other views'
+/// probabilities (chosen on dev worlds, docs/RESULTS.md).
+pub const ZOOM_FROM: usize = 4;
 
 /// Which views are judged besides the image as taken.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
@@ -75,6 +81,12 @@ impl View {
     /// Whether this is the image as taken.
     pub fn is_identity(self) -> bool {
         !self.mirror && !self.zoom
+    }
+
+    /// Whether this view's probability counts at step `t` (0-based): every step, or for the
+    /// zoomed views the steps from [`ZOOM_FROM`] on.
+    pub fn judges(self, t: usize) -> bool {
+        !self.zoom || t >= ZOOM_FROM
     }
 
     /// `frame` (`[rows][cols][3]` bytes) as this view sees it, into `out` (resized).

@@ -100,10 +100,11 @@ struct Args {
     /// (hint_evaluator_info).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
-    /// Test-time ensemble of the perception model: mirror (each image is also judged mirrored
-    /// left-right, with every sampled path mirrored, and a step's collision probability is the
-    /// larger of the two: more goals reached on unseen worlds, twice the perception head's work)
-    /// or none. Reported in every response's `backend` (`cpu+mirror`, `gpu+mirror: ...`).
+    /// Test-time ensemble of the perception model: which views of each image judge every
+    /// sampled path (the path transformed with the image), a step's collision probability being
+    /// the largest of the views' (more goals reached on unseen worlds; the perception head's
+    /// work once per view). Reported in every response's `backend` (`cpu+mirror`,
+    /// `gpu+mirror+zoom: ...`).
     #[arg(long, value_enum, default_value = "mirror")]
     ensemble: Ensemble,
     /// Most requests evaluated together in one pass (1 turns batching off).

@@ -528,8 +528,13 @@ mod tests {
             let gap = each[0].iter().zip(other).map(|(x, y)| (x - y).abs()).fold(0.0, f32::max);
             assert!(gap > 1e-5, "view {v} differs from the image as taken (by {gap})");
         }
-        let want: Vec<f32> =
-            (0..k * h).map(|j| each.iter().map(|c| c[j]).fold(f32::MIN, f32::max)).collect();
+        let views = all.list();
+        let want: Vec<f32> = (0..k * h)
+            .map(|j| {
+                let judged = (0..4).filter(|&v| views[v].judges(j % h));
+                judged.map(|v| each[v][j]).fold(f32::MIN, f32::max)
+            })
+            .collect();
         assert_eq!(got, want);
         // A single view's embedding does not fit the ensemble.
         let e = ensemble.evaluate(

@@ -187,7 +187,11 @@ fn rollout_block(job: BlockJob<'_>) {
             view.poses(pose_changes, h, &mut dp);
             other.resize(collision.len(), 0.0);
             head(p, half, &r.embedding[v * len..(v + 1) * len], &dp, n, s, &mut other);
-            collision.iter_mut().zip(&other).for_each(|(c, &o)| *c = c.max(o));
+            for (j, (c, &o)) in collision.iter_mut().zip(&other).enumerate() {
+                if view.judges(j % h) {
+                    *c = c.max(o);
+                }
+            }
             (s.view_dp, s.view_collision) = (dp, other);
         }
     } else {

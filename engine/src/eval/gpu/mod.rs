@@ -82,10 +82,11 @@ impl std::fmt::Debug for GpuEvaluator {
 /// The perception model's sizes as WGSL constants, put in front of rollout.wgsl: the per-step
 /// loops get fixed trip counts and the per-invocation arrays their exact sizes. `VIEWS` is how
 /// many views are judged ([`Views::count`]), `MIRRORS` 2 where the mirrored ones are among them,
-/// `ZOOM` the zoom views' magnification ([`crate::eval::views::ZOOM`]).
+/// `ZOOM` and `ZOOM_FROM` the zoomed views' magnification and first judged step
+/// ([`crate::eval::views`]).
 pub fn model_constants(p: &PackedPerception, views: Views) -> String {
     format!(
-        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\nconst MIRRORS: u32 = {}u;\nconst ZOOM: f32 = {:?};\n",
+        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\nconst MIRRORS: u32 = {}u;\nconst ZOOM: f32 = {:?};\nconst ZOOM_FROM: u32 = {}u;\n",
         p.horizon,
         p.hidden,
         p.embed,
@@ -93,6 +94,7 @@ pub fn model_constants(p: &PackedPerception, views: Views) -> String {
         views.count(),
         if views.mirror { 2 } else { 1 },
         crate::eval::views::ZOOM,
+        crate::eval::views::ZOOM_FROM,
     )
 }
 
