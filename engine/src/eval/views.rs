@@ -105,7 +105,8 @@ impl View {
     }
 
     /// Pose changes `[K][H][3]` (x left, y forward, unwrapped yaw) as this view sees them,
-    /// into `out` (resized): mirrored (x and yaw negated) and/or squeezed (y divided by [`ZOOM`], headings by [`squeeze_yaw`]).
+    /// into `out` (resized): mirrored (x and yaw negated) and/or squeezed (y divided by
+    /// [`ZOOM`], headings by [`squeeze_yaw`]).
     pub fn poses(self, dp: &[f32], h: usize, out: &mut Vec<f32>) {
         out.clear();
         let flip = if self.mirror { -1.0 } else { 1.0 };
