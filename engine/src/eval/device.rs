@@ -35,11 +35,9 @@ pub enum Ensemble {
     /// second. Twice the perception head's work.
     #[default]
     Mirror,
-    /// The image and the image zoomed 1.5x about its centre, with each sample's path squeezed
-    /// along the optical axis to match (its far steps judged as nearer ones). Twice the head's
-    /// work.
-    Zoom,
-    /// Both: the image, mirrored, zoomed, and zoomed mirrored. Four times the head's work.
+    /// The mirror's two views and both zoomed 1.5x about the centre, the zoomed ones judging
+    /// each sample's path squeezed along the optical axis to match, from its 5th step on (far
+    /// steps judged as nearer ones). Four times the head's work.
     MirrorZoom,
 }
 
@@ -49,7 +47,6 @@ impl Ensemble {
         match self {
             Self::None => "none",
             Self::Mirror => "mirror",
-            Self::Zoom => "zoom",
             Self::MirrorZoom => "mirror-zoom",
         }
     }
@@ -58,7 +55,7 @@ impl Ensemble {
     pub fn views(self) -> Views {
         Views {
             mirror: matches!(self, Self::Mirror | Self::MirrorZoom),
-            zoom: matches!(self, Self::Zoom | Self::MirrorZoom),
+            zoom: self == Self::MirrorZoom,
         }
     }
 }
