@@ -97,9 +97,8 @@ impl View {
             (false, true) => mirror_frame(frame, rows, cols, out),
             (true, false) => zoom_frame(frame, rows, cols, ZOOM, out),
             (true, true) => {
-                let mut zoomed = vec![0; frame.len()];
-                zoom_frame(frame, rows, cols, ZOOM, &mut zoomed);
-                mirror_frame(&zoomed, rows, cols, out);
+                zoom_frame(frame, rows, cols, ZOOM, out);
+                mirror_in_place(out, cols);
             }
         }
     }
@@ -143,6 +142,15 @@ pub fn mirror_frame(frame: &[u8], rows: usize, cols: usize, out: &mut [u8]) {
         for c in 0..cols {
             dst[c * 3..c * 3 + 3].copy_from_slice(&src[(cols - 1 - c) * 3..(cols - c) * 3]);
         }
+    }
+}
+
+/// `frame` (`[rows][cols][3]` bytes) mirrored left-right where it lies: each row's bytes
+/// reversed, then each pixel's three channels put back in order.
+fn mirror_in_place(frame: &mut [u8], cols: usize) {
+    for row in frame.chunks_exact_mut(cols * 3) {
+        row.reverse();
+        row.chunks_exact_mut(3).for_each(<[u8]>::reverse);
     }
 }
 
@@ -212,6 +220,10 @@ mod tests {
         mirror_frame(&im, rows, cols, &mut t);
         zoom_frame(&t, rows, cols, ZOOM, &mut b);
         assert_eq!(a, b);
+        // The zoomed-and-mirrored view (mirrored in place) is the same image.
+        let mut v = Vec::new();
+        View { mirror: true, zoom: true }.frame(&im, rows, cols, &mut v);
+        assert_eq!(v, a);
     }
 
     #[test]
