@@ -70,7 +70,10 @@ struct Request {
     needs_perception: u32,
     has_warm: u32,
     elites: u32,
-    pad_u: array<u32, 3>,
+    // the views this request names (bit 0 mirrored, bit 1 zoomed); the shader's others are
+    // not judged for it
+    views: u32,
+    pad_u: array<u32, 2>,
     dyn_layers: array<Dense, 4>,
     w_collision: f32,
     goal_x: f32,

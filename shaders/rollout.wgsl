@@ -408,6 +408,12 @@ fn rollout(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_inde
         head(r, 0u, s, u, lead, &dp, &x, &y, &coll);
         // An ensemble: the largest of the views' probabilities, step by step.
         for (var v = 1u; v < VIEWS; v++) {
+            // Only the views the request names (uniform across the workgroup: one request).
+            let mirrored = MIRRORS == 2u && v % 2u == 1u;
+            let zoomed = v >= MIRRORS;
+            if ((mirrored && (r.views & 1u) == 0u) || (zoomed && (r.views & 2u) == 0u)) {
+                continue;
+            }
             var other: Steps;
             head(r, v, s, u, lead, &dp, &x, &y, &other);
             // The zoomed views judge the steps from ZOOM_FROM on.

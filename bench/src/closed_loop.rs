@@ -60,7 +60,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
     let rm = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
     let planner = planner::build(&PlannerSettings::of(kind, 0));
     let mut local = LocalPlanner {
-        // The server's default evaluator: the mirror ensemble.
+        // The server's default evaluator and the views it judges this robot in.
         evaluator: Arc::new(
             CpuEvaluator::new(models.perception.clone()).with_views(Ensemble::default().views()),
         ),
@@ -68,6 +68,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         planner,
         reward: default_reward(robot.name()),
         weights: default_weights(robot.name()),
+        views: Ensemble::default().views_for(robot.name()),
     };
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {

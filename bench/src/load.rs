@@ -60,7 +60,7 @@ pub struct LoadArgs {
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
     /// The server's test-time ensemble (as hint-server).
-    #[arg(long, value_enum, default_value = "mirror")]
+    #[arg(long, value_enum, default_value = "tuned")]
     ensemble: Ensemble,
     /// Add one flooding robot sending this many times --rate (its own connection, so its
     /// own identity), and measure the fleet with and without it.

@@ -4,6 +4,7 @@
 
 use std::sync::Arc;
 
+use hint_engine::eval::views::Views;
 use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics};
 use hint_engine::planner::{PlanRequest, Planner};
 use hint_engine::reward::{Reward, RewardKind};
@@ -21,6 +22,9 @@ pub struct LocalPlanner {
     pub reward: RewardKind,
     /// Weights that replace the preset's (`Reward::set_weight` names), e.g. for tuning.
     pub weights: Vec<(String, f32)>,
+    /// Which of the evaluator's views judge this robot (the server's choice for it:
+    /// [`hint_engine::eval::device::Ensemble::views_for`]).
+    pub views: Views,
 }
 
 impl PlanSource for LocalPlanner {
@@ -39,6 +43,7 @@ impl PlanSource for LocalPlanner {
             reward: &reward,
             warm_start: obs.warm_start,
             seed: obs.seed,
+            views: self.views,
         };
         let plan =
             self.planner.plan(&*self.evaluator, &[req]).map_err(|e| e.to_string())?.remove(0);

@@ -164,6 +164,7 @@ mod tests {
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let run = |e: &dyn Evaluator, emb: &[f32]| {
             let req = EvalRequest {
+                views: hint_engine::eval::views::Views::ALL,
                 embedding: emb,
                 dynamics: d,
                 state: &[],

@@ -94,7 +94,7 @@ pub struct NavigateArgs {
     /// Test-time ensemble, with hint-server's default: the views of each image that judge every
     /// sampled path, a step's collision probability being the largest of the views' (the backend
     /// reads e.g. `cpu+mirror`; docs/RESULTS.md, section 2).
-    #[arg(long, value_enum, default_value = "mirror")]
+    #[arg(long, value_enum, default_value = "tuned")]
     ensemble: Ensemble,
     /// An experiment, not served: perception memory. Each sampled path is also judged on the
     /// images of these many steps ago (comma-separated, e.g. 4,8), re-expressed in the frame
@@ -411,6 +411,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),
+                            views: args.ensemble.views_for(robot.name()),
                         },
                         oracle,
                         memory,

@@ -66,7 +66,7 @@ pub struct PaperArgs {
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
     /// The server's test-time ensemble (as hint-server).
-    #[arg(long, value_enum, default_value = "mirror")]
+    #[arg(long, value_enum, default_value = "tuned")]
     ensemble: Ensemble,
     /// Only redraw tables.md and the charts from the paper.json already in --out.
     #[arg(long)]

@@ -128,6 +128,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         let embedding =
             evaluator.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
         let req = PlanRequest {
+            views: hint_engine::eval::views::Views::ALL,
             embedding: &embedding,
             dynamics: &robot.dynamics,
             state: &state,
@@ -353,6 +354,7 @@ fn batched(
             .iter()
             .enumerate()
             .map(|(j, e)| PlanRequest {
+                views: hint_engine::eval::views::Views::ALL,
                 embedding: e,
                 dynamics,
                 state,

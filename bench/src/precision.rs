@@ -91,6 +91,7 @@ pub fn run(args: PrecisionArgs) -> anyhow::Result<()> {
         let embedding = fp32.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
         let first_action = |eval: &dyn Evaluator, seed: u64| -> anyhow::Result<Vec<f32>> {
             let req = PlanRequest {
+                views: hint_engine::eval::views::Views::ALL,
                 embedding: &embedding,
                 dynamics: &robot.dynamics,
                 state: &state,

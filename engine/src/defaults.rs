@@ -2,6 +2,7 @@
 //! dev worlds. The service plans with it when a request leaves the reward kind unspecified, and
 //! the benchmarks use it so that they measure what the service does.
 
+use crate::eval::views::Views;
 use crate::reward::RewardKind;
 
 /// The reward preset the paper uses for a robot: goal heading for the cars, angle to the goal
@@ -35,6 +36,20 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
     w
 }
 
+/// The robots whose plans the zoomed views judge as well as the mirror's
+/// ([`crate::eval::views`]) when the server runs `--ensemble tuned` (its default). Chosen on
+/// three dev halves of 50 episodes per cell, mirror against mirror + zoom (docs/RESULTS.md,
+/// section 2): the lagged car gained on every half (44 -> 54, 34 -> 62, 48 -> 58 %); the
+/// other cells moved by noise either way (the car +2 / -4 / -6, car-limited 0 / -6 / -6),
+/// at twice the perception head's work.
+pub const ZOOMED_ROBOTS: &[&str] = &["car-lag"];
+
+/// The views that judge `robot`'s plans under `--ensemble tuned`: the image and its mirror,
+/// and the zoomed pair for [`ZOOMED_ROBOTS`].
+pub fn default_views(robot: &str) -> Views {
+    Views { mirror: true, zoom: ZOOMED_ROBOTS.contains(&robot) }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -50,5 +65,7 @@ mod tests {
         let drone: Vec<String> = default_weights("drone-fast").into_iter().map(|w| w.0).collect();
         assert_eq!(drone, ["collision"], "the drones keep the preset's progress weight");
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
+        assert_eq!(default_views("car-lag"), Views::ALL);
+        assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
     }
 }

@@ -6,6 +6,7 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::eval::views::Views;
 use crate::eval::{EvalRequest, PackedDynamics, Samples};
 use crate::reward::Reward;
 
@@ -179,6 +180,9 @@ pub struct PlanRequest<'a> {
     pub warm_start: Option<&'a [f32]>,
     /// Seed.
     pub seed: u64,
+    /// Which of the evaluator's views judge this robot's collisions
+    /// ([`crate::eval::EvalRequest::views`]).
+    pub views: Views,
 }
 
 impl<'a> PlanRequest<'a> {
@@ -190,6 +194,7 @@ impl<'a> PlanRequest<'a> {
             state: self.state,
             samples,
             reward,
+            views: self.views,
         }
     }
 }

@@ -36,7 +36,7 @@ fn served() -> &'static (Arc<Served>, ServerConfig) {
         let models = PlanModels::load(&config.models).expect("the shipped models load");
         let device = Device::open(DeviceChoice::Cpu).expect("the CPU evaluator");
         let evaluator = device.evaluator(models.perception.clone());
-        (Arc::new(Served { models, evaluator }), config)
+        (Arc::new(Served { models, evaluator, ensemble: device.ensemble }), config)
     })
 }
 

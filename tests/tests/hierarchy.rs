@@ -63,6 +63,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
         reward.set_weight(&name, v).unwrap();
     }
     let req = PlanRequest {
+        views: hint_engine::eval::views::Views::ALL,
         embedding: &emb,
         dynamics: &robot.dynamics,
         state: &[],
@@ -119,6 +120,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             planner,
             reward: RewardKind::GoalHeading,
             weights: hint_engine::defaults::default_weights("car-right-only"),
+            views: hint_engine::eval::views::Views::ALL,
         };
         run_episode(&scenario, &mut local, 1).unwrap()
     };

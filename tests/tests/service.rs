@@ -97,7 +97,8 @@ async fn plan_and_stream_round_trips() {
         (20, 2, 30, 10)
     );
     assert_eq!(r.request_id, "req-jackal");
-    // The served default: the mirror ensemble, on whichever evaluator serves.
+    // The served default, the tuned views, judge the jackal with the image and its mirror, on
+    // whichever evaluator serves.
     assert!(r.backend == "cpu+mirror" || r.backend.starts_with("gpu+mirror: "), "{}", r.backend);
     assert!(!r.perception_version.is_empty() && !r.dynamics_version.is_empty());
     let t = r.timings.unwrap();
@@ -526,6 +527,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         }
         let state = vec![0.1; *sd];
         let req = PlanRequest {
+            views: Ensemble::default().views_for(robot),
             embedding: &emb,
             dynamics: &rm.dynamics,
             state: &state,
@@ -584,7 +586,8 @@ async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
 }
 
 /// Each `ensemble` serves its views: the response's backend names them (`cpu`, `cpu+mirror`,
-/// `cpu+mirror+zoom`), and the plans differ (same seed, same samples, other collision models).
+/// `cpu+mirror+zoom`), and the plans differ (same seed, same samples, other collision models);
+/// the tuned ensemble serves each robot the views of its own.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_server_judges_the_views_its_ensemble_names() {
     let _serial = SERIAL.lock().await;
@@ -600,6 +603,28 @@ async fn a_server_judges_the_views_its_ensemble_names() {
         assert_eq!(replies[a].actions.len(), replies[b].actions.len());
         assert_ne!(replies[a].collision_probabilities, replies[b].collision_probabilities);
     }
+    // The tuned ensemble (the default) judges each robot in its own views: the car as the
+    // mirror ensemble does, the lagged car as the mirror and zoom ensemble does, to the value.
+    let lag = request("car-lag", 3);
+    let mut by = Vec::new();
+    for ensemble in [Ensemble::Mirror, Ensemble::MirrorZoom, Ensemble::Tuned] {
+        let server = start(ServerConfig { ensemble, ..cpu() }).await;
+        let mut c = client(&server.url()).await;
+        by.push((c.plan(request("car", 0)).await.unwrap(), c.plan(lag.clone()).await.unwrap()));
+        server.stop().await.expect("server stops cleanly");
+    }
+    let (tuned_car, tuned_lag) = &by[2];
+    assert_eq!(ServerConfig::default().ensemble, Ensemble::Tuned);
+    assert_eq!(
+        (tuned_car.backend.as_str(), tuned_lag.backend.as_str()),
+        ("cpu+mirror", "cpu+mirror+zoom")
+    );
+    let same = |a: &pb::PlanResponse, b: &pb::PlanResponse| {
+        a.actions == b.actions && a.collision_probabilities == b.collision_probabilities
+    };
+    assert!(same(tuned_car, &by[0].0), "the car as under the mirror ensemble");
+    assert!(same(tuned_lag, &by[1].1), "the lagged car as under the mirror and zoom ensemble");
+    assert!(!same(&by[0].1, &by[1].1), "the zoomed views change the lagged car's plan");
 }
 
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {

@@ -33,12 +33,17 @@ pub enum Ensemble {
     None,
     /// The image and its left-right mirror, with each sample's pose changes mirrored for the
     /// second. Twice the perception head's work.
-    #[default]
     Mirror,
     /// The mirror's two views and both zoomed 1.5x about the centre, the zoomed ones judging
     /// each sample's path squeezed along the optical axis to match, from its 5th step on (far
     /// steps judged as nearer ones). Four times the head's work.
     MirrorZoom,
+    /// Each robot's tuned views ([`crate::defaults::default_views`]): the mirror for every
+    /// robot, the zoomed views as well for the lagged car (the one robot they helped on every
+    /// dev half). Twice the head's work, four times for the lagged car; every image is encoded
+    /// in all four views.
+    #[default]
+    Tuned,
 }
 
 impl Ensemble {
@@ -48,14 +53,20 @@ impl Ensemble {
             Self::None => "none",
             Self::Mirror => "mirror",
             Self::MirrorZoom => "mirror-zoom",
+            Self::Tuned => "tuned",
         }
     }
 
-    /// The views it judges.
+    /// The views its evaluators are built with (every view any robot is judged in).
     pub fn views(self) -> Views {
-        Views {
-            mirror: matches!(self, Self::Mirror | Self::MirrorZoom),
-            zoom: self == Self::MirrorZoom,
+        Views { mirror: self != Self::None, zoom: matches!(self, Self::MirrorZoom | Self::Tuned) }
+    }
+
+    /// The views that judge `robot`'s plans ([`super::EvalRequest::views`]).
+    pub fn views_for(self, robot: &str) -> Views {
+        match self {
+            Self::Tuned => crate::defaults::default_views(robot),
+            _ => self.views(),
         }
     }
 }

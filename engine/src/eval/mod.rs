@@ -60,6 +60,11 @@ pub struct EvalRequest<'a> {
     pub samples: Samples<'a>,
     /// How to score them.
     pub reward: &'a Reward,
+    /// Which of the evaluator's views judge this request's collisions ([`views`]): those it
+    /// judges and these name, the image as taken always; [`views::Views::ALL`] for all of
+    /// them. The embedding holds every view of the evaluator either way. The service asks
+    /// for each robot's tuned views ([`crate::defaults::default_views`]).
+    pub views: views::Views,
 }
 
 /// Results for one request: per sample, pose changes, collision probabilities and reward.

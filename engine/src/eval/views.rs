@@ -50,6 +50,20 @@ impl Views {
     /// The image as taken, alone.
     pub const ONE: Views = Views { mirror: false, zoom: false };
 
+    /// Every view there is: as a request's views ([`super::EvalRequest::views`]), all that
+    /// the evaluator judges.
+    pub const ALL: Views = Views { mirror: true, zoom: true };
+
+    /// The views both sets hold.
+    pub fn and(self, other: Views) -> Views {
+        Views { mirror: self.mirror && other.mirror, zoom: self.zoom && other.zoom }
+    }
+
+    /// Whether `view` is among these (the image as taken always is).
+    pub fn holds(self, view: View) -> bool {
+        (!view.mirror || self.mirror) && (!view.zoom || self.zoom)
+    }
+
     /// How many views: 1, 2 or 4.
     pub fn count(self) -> usize {
         (1 + self.mirror as usize) * (1 + self.zoom as usize)
@@ -198,6 +212,12 @@ mod tests {
         assert_eq!(Views::ONE.list(), vec![View::default()]);
         assert_eq!([Views::ONE.count(), all.count()], [1, 4]);
         assert_eq!(all.suffix(), "+mirror+zoom");
+        // A request's views within an evaluator's: the image as taken is always judged.
+        let mirror = Views { mirror: true, zoom: false };
+        assert_eq!(Views::ALL.and(mirror), mirror);
+        let judged: Vec<View> = all.list().into_iter().filter(|&w| mirror.holds(w)).collect();
+        assert_eq!(judged, vec![v(false, false), v(true, false)]);
+        assert!(Views::ONE.holds(View::default()) && !Views::ONE.holds(v(false, true)));
     }
 
     #[test]

@@ -293,6 +293,7 @@ pub(crate) mod tests {
         let state = vec![0.1; rm.dynamics.state_dim];
         let reward = Reward::preset(crate::reward::RewardKind::GoalAngle, [-3.0, 5.0]);
         let req = PlanRequest {
+            views: crate::eval::views::Views::ALL,
             embedding: &emb,
             dynamics: &rm.dynamics,
             state: &state,
@@ -361,6 +362,7 @@ pub(crate) mod tests {
             .zip(&states)
             .enumerate()
             .map(|(i, (r, s))| PlanRequest {
+                views: crate::eval::views::Views::ALL,
                 embedding: &emb,
                 dynamics: &m.robot(r).unwrap().dynamics,
                 state: s,

@@ -103,9 +103,10 @@ struct Args {
     /// Test-time ensemble of the perception model: which views of each image judge every
     /// sampled path (the path transformed with the image), a step's collision probability being
     /// the largest of the views' (more goals reached on unseen worlds; the perception head's
-    /// work once per view). Reported in every response's `backend` (`cpu+mirror`,
-    /// `gpu+mirror+zoom: ...`).
-    #[arg(long, value_enum, default_value = "mirror")]
+    /// work once per view). `tuned`: the views chosen for each robot on dev worlds (the mirror
+    /// for every robot, the zoomed views too for car-lag). Reported in every response's
+    /// `backend` (`cpu+mirror`, `gpu+mirror+zoom: ...`).
+    #[arg(long, value_enum, default_value = "tuned")]
     ensemble: Ensemble,
     /// Most requests evaluated together in one pass (1 turns batching off).
     #[arg(long, default_value_t = 16)]

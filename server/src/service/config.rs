@@ -15,7 +15,7 @@ pub struct ServerConfig {
     pub device: DeviceChoice,
     /// The CPU evaluator's arithmetic (also the GPU's fallback).
     pub precision: Precision,
-    /// Test-time ensemble of the perception model (default: the mirror ensemble).
+    /// Test-time ensemble of the perception model (default: each robot's tuned views).
     pub ensemble: Ensemble,
     /// Most requests evaluated in one pass (1 turns batching off).
     pub max_batch: usize,
@@ -63,7 +63,7 @@ impl Default for ServerConfig {
             models: hint_engine::models::default_repository(),
             device: DeviceChoice::Auto,
             precision: Precision::Auto,
-            ensemble: Ensemble::Mirror,
+            ensemble: Ensemble::Tuned,
             max_batch: 16,
             max_queue_delay: Duration::from_millis(2),
             batch_gap: Duration::from_micros(300),

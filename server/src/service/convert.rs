@@ -9,6 +9,7 @@ use std::time::Instant;
 
 use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::EvalError;
+use hint_engine::eval::views::Views;
 use hint_engine::models::RobotModel;
 use hint_engine::plan::Plan;
 use hint_engine::planner::{CemConfig, MppiConfig, PlannerSettings};
@@ -39,6 +40,8 @@ pub struct ValidRequest {
     pub planner: PlannerSettings,
     /// Previous plan.
     pub warm_start: Option<Vec<f32>>,
+    /// The views that judge its collisions (the robot's, [`super::Ensemble::views_for`]).
+    pub views: Views,
     /// Seed.
     pub seed: u64,
     /// Echoed back.
@@ -250,6 +253,7 @@ pub fn validate(
         reward,
         planner,
         warm_start,
+        views: served.ensemble.views_for(&r.robot),
         seed: r.seed,
         request_id: r.request_id,
     })
@@ -304,11 +308,18 @@ pub fn response(
             rollout_us: t.rollout_us,
             total_us: total,
         }),
-        backend: served.evaluator.backend(),
+        backend: backend_for(&served.evaluator.backend(), served.ensemble.views(), r.views),
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,
     }
+}
+
+/// The evaluator's backend name (`cpu+mirror+zoom`, `gpu+mirror+zoom: <adapter>`) with the
+/// views that judged one request in place of all the evaluator's (`cpu+mirror` for a robot the
+/// zoomed views do not judge).
+fn backend_for(backend: &str, evaluator: Views, request: Views) -> String {
+    backend.replacen(evaluator.suffix(), request.and(evaluator).suffix(), 1)
 }
 
 /// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
@@ -337,5 +348,15 @@ mod tests {
         assert_eq!(parse_grpc_timeout("3S"), Some(std::time::Duration::from_secs(3)));
         assert_eq!(parse_grpc_timeout("x"), None);
         assert_eq!(parse_grpc_timeout(""), None);
+    }
+
+    #[test]
+    fn a_response_names_the_views_that_judged_it() {
+        let mirror = Views { mirror: true, zoom: false };
+        let gpu = "gpu+mirror+zoom: NVIDIA H100";
+        assert_eq!(backend_for(gpu, Views::ALL, mirror), "gpu+mirror: NVIDIA H100");
+        assert_eq!(backend_for(gpu, Views::ALL, Views::ALL), gpu);
+        assert_eq!(backend_for("cpu+mirror", mirror, Views::ALL), "cpu+mirror");
+        assert_eq!(backend_for("cpu", Views::ONE, Views::ALL), "cpu");
     }
 }

@@ -50,6 +50,8 @@ pub struct Served {
     pub models: PlanModels,
     /// The evaluator for its perception model.
     pub evaluator: Arc<dyn Evaluator>,
+    /// Its views, and which of them judge each robot ([`Ensemble::views_for`]).
+    pub ensemble: Ensemble,
 }
 
 /// Starting the server failed.
@@ -122,7 +124,7 @@ fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
     let evaluator = device.evaluator(models.perception.clone());
     metrics::evaluator(&evaluator.backend(), device.precision.name());
-    Ok(Served { models, evaluator })
+    Ok(Served { models, evaluator, ensemble: device.ensemble })
 }
 
 /// A loaded server, ready to [`Server::run`].

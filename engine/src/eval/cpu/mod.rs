@@ -296,6 +296,7 @@ mod tests {
             .collect();
         let reward = Reward::default();
         let req = EvalRequest {
+            views: Views::ALL,
             embedding: &burn_emb,
             dynamics: &dyn_packed,
             state: &state,
@@ -422,6 +423,7 @@ mod tests {
             let state = vec![0.5; c.state_dim];
             let reward = Reward::default();
             let req = EvalRequest {
+                views: Views::ALL,
                 embedding: &emb,
                 dynamics: &dyn_packed,
                 state: &state,
@@ -469,7 +471,8 @@ mod tests {
     #[test]
     fn the_views_take_the_largest_probability_of_the_four() {
         let device = Device::flex();
-        let pc = PerceptionConfig::new().with_horizon(4);
+        // Eight steps: the zoomed views judge the last four (ZOOM_FROM).
+        let pc = PerceptionConfig::new().with_horizon(8);
         let pm = PerceptionModel::init(&pc, &device);
         let packed =
             Arc::new(PackedPerception::pack("p", &pc, &map(perception_tensors(&pm))).unwrap());
@@ -501,8 +504,9 @@ mod tests {
         let dm = DynamicsModel::init(&dc, &device);
         let d = PackedDynamics::pack("d", &dc, &map(dynamics_tensors(&dm))).unwrap();
         let reward = Reward::default();
-        let run = |e: &CpuEvaluator, emb: &[f32], poses: &[f32]| {
+        let run_in = |e: &CpuEvaluator, views: Views, emb: &[f32], poses: &[f32]| {
             let req = EvalRequest {
+                views,
                 embedding: emb,
                 dynamics: &d,
                 state: &[0.0],
@@ -513,6 +517,7 @@ mod tests {
             e.evaluate(&[req], &mut out).unwrap();
             out.remove(0).collision
         };
+        let run = |e: &CpuEvaluator, emb: &[f32], poses: &[f32]| run_in(e, Views::ALL, emb, poses);
         let got = run(&ensemble, &emb, &dp);
         let each: Vec<Vec<f32>> = all
             .list()
@@ -529,16 +534,30 @@ mod tests {
             assert!(gap > 1e-5, "view {v} differs from the image as taken (by {gap})");
         }
         let views = all.list();
-        let want: Vec<f32> = (0..k * h)
-            .map(|j| {
-                let judged = (0..4).filter(|&v| views[v].judges(j % h));
-                judged.map(|v| each[v][j]).fold(f32::MIN, f32::max)
-            })
-            .collect();
-        assert_eq!(got, want);
+        // Each step: the largest of the views that judge it, among those the request names.
+        let want = |named: Views| -> Vec<f32> {
+            (0..k * h)
+                .map(|j| {
+                    let judged =
+                        (0..4).filter(|&v| views[v].judges(j % h) && named.holds(views[v]));
+                    judged.map(|v| each[v][j]).fold(f32::MIN, f32::max)
+                })
+                .collect()
+        };
+        assert_eq!(got, want(all));
+        // A request that names fewer views is judged by those alone (the embedding still
+        // holds all four).
+        let zoom_only = Views { mirror: false, zoom: true };
+        for named in [Views::ONE, Views { mirror: true, zoom: false }, zoom_only] {
+            assert_eq!(run_in(&ensemble, named, &emb, &dp), want(named), "{named:?}");
+        }
+        // (Which fails if a request's views were ignored, or the zoomed ones never counted.)
+        assert_ne!(want(Views::ONE), got);
+        assert_ne!(want(Views::ONE), want(zoom_only));
         // A single view's embedding does not fit the ensemble.
         let e = ensemble.evaluate(
             &[EvalRequest {
+                views: Views::ALL,
                 embedding: &emb[..n],
                 dynamics: &d,
                 state: &[0.0],
@@ -567,6 +586,7 @@ mod tests {
         let actions = vec![0.0; 6];
         let mut out = vec![EvalOutput::default()];
         let bad_state = EvalRequest {
+            views: Views::ALL,
             embedding: &emb,
             dynamics: &d,
             state: &[],

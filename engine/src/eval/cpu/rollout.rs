@@ -84,8 +84,8 @@ pub struct BlockJob<'a> {
     pub scratch: &'a mut Scratch,
     /// The head's bf16 weights when the evaluator runs in bf16, else float32 throughout.
     pub bf16: Option<&'a HeadBf16>,
-    /// The views judged ([`crate::eval::views`]), in embedding order: the embedding holds one
-    /// image embedding per view.
+    /// The evaluator's views ([`crate::eval::views`]), in embedding order: the embedding holds
+    /// one image embedding per view; those the request names ([`EvalRequest::views`]) judge.
     pub views: &'a [View],
 }
 
@@ -181,7 +181,8 @@ fn rollout_block(job: BlockJob<'_>) {
     if r.reward.needs_perception() {
         let len = p.embedding_len();
         head(p, half, &r.embedding[..len], pose_changes, n, s, collision);
-        for (v, view) in views.iter().enumerate().skip(1) {
+        let judged = views.iter().enumerate().skip(1).filter(|(_, w)| r.views.holds(**w));
+        for (v, view) in judged {
             let mut dp = std::mem::take(&mut s.view_dp);
             let mut other = std::mem::take(&mut s.view_collision);
             view.poses(pose_changes, h, &mut dp);

@@ -127,6 +127,7 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
         .iter()
         .enumerate()
         .map(|(i, r)| EvalRequest {
+            views: Views::ALL,
             embedding: &emb,
             dynamics: &m.robot(r).unwrap().dynamics,
             state: &states[i],
@@ -135,6 +136,7 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
         })
         .collect();
     batch.push(EvalRequest {
+        views: Views::ALL,
         embedding: &emb,
         dynamics: &m.robot("jackal").unwrap().dynamics,
         state: &states[0],
@@ -179,6 +181,9 @@ fn plan_requests<'a>(
         .iter()
         .enumerate()
         .map(|(i, r)| PlanRequest {
+            // The second robot is judged by the image and its mirror alone, as the tuned
+            // ensemble judges every robot but the lagged car (no matter to a plain evaluator).
+            views: if i == 0 { Views::ALL } else { Views { mirror: true, zoom: false } },
             embedding: emb,
             dynamics: &m.robot(r).unwrap().dynamics,
             state: &states[i],
@@ -310,6 +315,7 @@ fn a_lost_gpu_falls_back_to_the_cpu() {
     let state = vec![0.0; d.state_dim];
     let reward = Reward::preset(RewardKind::GoalAngle, [0.0, 5.0]);
     let req = PlanRequest {
+        views: Views::ALL,
         embedding: &emb,
         dynamics: d,
         state: &state,
@@ -374,6 +380,7 @@ fn ensemble_agrees_with_the_cpu(views: Views) {
     let reward = Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(2.0);
     let state = vec![0.1; d.state_dim];
     let req = EvalRequest {
+        views: Views::ALL,
         embedding: &emb,
         dynamics: d,
         state: &state,
@@ -394,6 +401,26 @@ fn ensemble_agrees_with_the_cpu(views: Views) {
             && c[0].collision.iter().zip(&one[0].collision).any(|(e, s)| e - s > 1e-3),
         "the ensemble's probabilities are at least the single view's, and somewhere above"
     );
+    // One batch of requests that name other views: each is judged by its own on the device
+    // as on the CPU (whose views the CPU tests check one by one).
+    let named = [
+        Views::ONE,
+        Views { mirror: true, zoom: false },
+        Views { mirror: false, zoom: true },
+        Views::ALL,
+    ];
+    let batch: Vec<EvalRequest<'_>> =
+        named.iter().map(|&v| EvalRequest { views: v, ..req }).collect();
+    let (mut gb, mut cb) = (vec![EvalOutput::default(); 4], vec![EvalOutput::default(); 4]);
+    gpu.evaluate(&batch, &mut gb).expect("gpu evaluates");
+    cpu.evaluate(&batch, &mut cb).expect("cpu evaluates");
+    for (i, (gi, ci)) in gb.iter().zip(&cb).enumerate() {
+        let v = named[i];
+        compare(&format!("{v:?} collision"), &gi.collision, &ci.collision, TOL_ROLLOUT);
+        compare(&format!("{v:?} reward"), &gi.reward, &ci.reward, TOL_ROLLOUT);
+    }
+    compare("the image alone, in the ensemble", &cb[0].collision, &one[0].collision, 1e-6);
+    assert_ne!(cb[0].collision, cb[3].collision, "fewer views, other probabilities");
     // A single view's embedding does not fit the device ensemble either.
     let e =
         gpu.evaluate(&[EvalRequest { embedding: first, ..req }], &mut g).unwrap_err().to_string();

@@ -79,6 +79,7 @@ impl Upload {
             self.push_inputs(&d.action_high)?;
         }
         info.needs_perception = r.reward.needs_perception() as u32;
+        info.views = r.views.mirror as u32 | (r.views.zoom as u32) << 1;
         let rw = r.reward;
         info.w_collision = rw.collision;
         info.goal_x = rw.goal[0];
