@@ -17,7 +17,10 @@
 //!   collided four times as often when the zoomed views judged every step).
 //!
 //! Views are laid out in embedding order: the image as taken, then mirrored, then zoomed, then
-//! zoomed and mirrored (those that are on). The CPU evaluator ([`super::cpu`]) and the shaders
+//! zoomed and mirrored (those that are on). An evaluator is built with a set of views and embeds
+//! every image in all of them; each request names the views that judge it
+//! ([`super::EvalRequest::views`]), so that one server judges each robot in the views tuned for
+//! it ([`crate::defaults::default_views`]). The CPU evaluator ([`super::cpu`]) and the shaders
 //! (`rollout.wgsl`'s `head`) apply the same path transforms; both encode the transformed images
 //! with the functions here. Why these views: docs/RESULTS.md, section 2.
 

@@ -11,7 +11,8 @@
 //!
 //! [`CpuEvaluator::with_views`] turns on test-time **views** ([`super::views`]): each image is
 //! also encoded mirrored and/or zoomed, each sample's pose changes are transformed to match, and
-//! the collision probability of a step is the largest of the views' heads'. The head's work
+//! the collision probability of a step is the largest of the views' heads' among those the
+//! request names ([`EvalRequest::views`]; the head is not run for the others). The head's work
 //! grows with the number of views. Served by default (`hint-server --ensemble`,
 //! [`super::device::Ensemble`]); the GPU evaluator has the same views in its shaders.
 

@@ -13,8 +13,8 @@
 //!   One readback per batch: the chosen sequence, its pose changes, collisions and reward.
 //! - **Views** ([`crate::eval::views`], `--ensemble`): the host makes each view's image (mirror,
 //!   zoom) and the encoder embeds them all in one batch; the rollout shader runs `head` once per
-//!   view on that view's embedding with the pose changes transformed as the CPU twin does, and
-//!   keeps each step's largest probability.
+//!   view the request names (`Request.views`) on that view's embedding with the pose changes
+//!   transformed as the CPU twin does, and keeps each step's largest probability.
 //!
 //! Every GPU failure (validation error, lost device, failed mapping) becomes
 //! [`EvalError::Backend`]; nothing panics. [`super::fallback::FallbackEvaluator`] turns that into
