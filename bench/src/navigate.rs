@@ -463,6 +463,16 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),
         "models": dir,
         "backend": cpu.backend(),
+        "ensemble": args.ensemble.name(),
+        // The views that judged each robot (the backend's, less those the ensemble does not
+        // give it).
+        "views": cells
+            .iter()
+            .map(|(robot, _)| {
+                let views = args.ensemble.views_for(robot.name()).and(args.ensemble.views());
+                (robot.name(), format!("cpu{}", views.suffix()))
+            })
+            .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,
         "cells": results,
     });

@@ -151,11 +151,15 @@ fn navigate_one_car(extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
-    // The ensemble is navigate's default, as the server's.
+    // The tuned views are navigate's default, as the server's: the car is judged by the image
+    // and its mirror (the evaluator has the zoomed views too, for the lagged car).
     let v = navigate_one_car(&["--oracle", "learned,oracle-dynamics"]);
-    assert_eq!(v["backend"], "cpu+mirror");
+    assert_eq!((&v["backend"], &v["ensemble"]), (&"cpu+mirror+zoom".into(), &"tuned".into()));
+    assert_eq!(v["views"]["car"], "cpu+mirror");
     assert_eq!(v["cells"].as_array().unwrap().len(), 2);
     assert_eq!(navigate_one_car(&["--ensemble", "none"])["backend"], "cpu");
+    let v = navigate_one_car(&["--ensemble", "mirror-zoom"]);
+    assert_eq!(v["views"]["car"], "cpu+mirror+zoom");
     // The memory experiment runs, says so, and refuses an age of 0.
     let v = navigate_one_car(&["--memory", "1,3"]);
     assert_eq!(v["memory"], serde_json::json!([1, 3]));
