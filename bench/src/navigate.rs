@@ -469,8 +469,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "views": cells
             .iter()
             .map(|(robot, _)| {
-                let views = args.ensemble.views_for(robot.name()).and(args.ensemble.views());
-                (robot.name(), format!("cpu{}", views.suffix()))
+                (robot.name(), format!("cpu{}", args.ensemble.views_for(robot.name()).suffix()))
             })
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,

@@ -62,7 +62,8 @@ impl Ensemble {
         Views { mirror: self != Self::None, zoom: matches!(self, Self::MirrorZoom | Self::Tuned) }
     }
 
-    /// The views that judge `robot`'s plans ([`super::EvalRequest::views`]).
+    /// The views that judge `robot`'s plans ([`super::EvalRequest::views`]), always among
+    /// [`Ensemble::views`].
     pub fn views_for(self, robot: &str) -> Views {
         match self {
             Self::Tuned => crate::defaults::default_views(robot),

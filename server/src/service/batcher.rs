@@ -257,7 +257,7 @@ pub fn plan_batch(
                     reward: &r.reward,
                     warm_start: r.warm_start.as_deref(),
                     seed: r.seed,
-                    views: r.views,
+                    views: r.views(),
                 }
             })
             .collect();

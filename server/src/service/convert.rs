@@ -40,12 +40,18 @@ pub struct ValidRequest {
     pub planner: PlannerSettings,
     /// Previous plan.
     pub warm_start: Option<Vec<f32>>,
-    /// The views that judge its collisions (the robot's, [`super::Ensemble::views_for`]).
-    pub views: Views,
     /// Seed.
     pub seed: u64,
     /// Echoed back.
     pub request_id: String,
+}
+
+impl ValidRequest {
+    /// The views that judge its collisions: its robot's under the snapshot's ensemble
+    /// ([`super::Ensemble::views_for`]).
+    pub fn views(&self) -> Views {
+        self.served.ensemble.views_for(&self.robot.robot)
+    }
 }
 
 fn invalid(msg: impl Into<String>) -> Status {
@@ -253,7 +259,6 @@ pub fn validate(
         reward,
         planner,
         warm_start,
-        views: served.ensemble.views_for(&r.robot),
         seed: r.seed,
         request_id: r.request_id,
     })
@@ -308,7 +313,7 @@ pub fn response(
             rollout_us: t.rollout_us,
             total_us: total,
         }),
-        backend: backend_for(&served.evaluator.backend(), served.ensemble.views(), r.views),
+        backend: backend_for(&served.evaluator.backend(), served.ensemble.views(), r.views()),
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,
