@@ -611,6 +611,16 @@ async fn a_server_judges_the_views_its_ensemble_names() {
         let server = start(ServerConfig { ensemble, ..cpu() }).await;
         let mut c = client(&server.url()).await;
         by.push((c.plan(request("car", 0)).await.unwrap(), c.plan(lag.clone()).await.unwrap()));
+        if ensemble == Ensemble::Tuned {
+            // ListRobots says beforehand what each robot's responses will say.
+            let info = c.list_robots().await.unwrap();
+            let of = |robot: &str| {
+                info.robots.iter().find(|r| r.robot == robot).map(|r| r.backend.clone())
+            };
+            assert_eq!(info.backend, "cpu+mirror+zoom");
+            assert_eq!(of("car").as_deref(), Some("cpu+mirror"));
+            assert_eq!(of("car-lag").as_deref(), Some("cpu+mirror+zoom"));
+        }
         server.stop().await.expect("server stops cleanly");
     }
     let (tuned_car, tuned_lag) = &by[2];

@@ -287,6 +287,14 @@ fn main() -> anyhow::Result<()> {
             info.backend,
             a.episodes
         );
+        // Each robot's plans are judged in its own views (`--ensemble tuned`): say which.
+        for m in &fleet {
+            if let Some(r) = info.robots.iter().find(|r| r.robot == m.robot.name()) {
+                if !r.backend.is_empty() && r.backend != info.backend {
+                    println!("  {}: {}", r.robot, r.backend);
+                }
+            }
+        }
     }
     // Every robot runs in its own thread; all of them plan through the same server at once.
     let results: Vec<anyhow::Result<RobotReport>> = std::thread::scope(|scope| {

@@ -323,7 +323,7 @@ pub fn response(
 /// The evaluator's backend name (`cpu+mirror+zoom`, `gpu+mirror+zoom: <adapter>`) with the
 /// views that judged one request in place of all the evaluator's (`cpu+mirror` for a robot the
 /// zoomed views do not judge).
-fn backend_for(backend: &str, evaluator: Views, request: Views) -> String {
+pub(super) fn backend_for(backend: &str, evaluator: Views, request: Views) -> String {
     backend.replacen(evaluator.suffix(), request.and(evaluator).suffix(), 1)
 }
 

@@ -630,6 +630,11 @@ impl PlannerRpc for PlannerService {
                     action_low: r.dynamics.action_low.clone(),
                     action_high: r.dynamics.action_high.clone(),
                     state_names: r.manifest.state_names.clone(),
+                    backend: convert::backend_for(
+                        &s.evaluator.backend(),
+                        s.ensemble.views(),
+                        s.ensemble.views_for(&r.robot),
+                    ),
                 })
                 .collect(),
             limits: Some(pb::Limits {
