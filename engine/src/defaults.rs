@@ -22,8 +22,16 @@ pub const DEFAULT_COLLISION_WEIGHT: f32 = 3.0;
 /// At collision weight 1, 2 and 3 did equally well on dev worlds; at the served collision weight
 /// 3, 3 beat 2 on both dev halves for both Jackals (jackal 80 / 86 -> 84 / 94 %, jackal-limited
 /// 74 / 84 -> 84 / 88 %, 400 paired episodes; 4 collided more) and lifted the Kobuki (25 -> 36 %).
-/// The drones fly at a set speed and did no better with 2.
+/// The drones fly at a set speed and did no better with 2 (the fast drone does better with less:
+/// [`FAST_DRONE_PROGRESS_WEIGHT`]).
 pub const DEFAULT_PROGRESS_WEIGHT: f32 = 3.0;
+
+/// Weight of the progress term for the fast drone, in place of the preset's 1.0. Chosen on five
+/// dev halves of 50 episodes (`hint-bench navigate --cells drone-fast:urban --weight
+/// progress=W`, docs/RESULTS.md): 0.25 against 1 was 68 / 68 / 80 / 78 / 68 % against 70 / 60 /
+/// 74 / 78 / 66 % (12 episodes won, 5 lost of 250; collisions 76 -> 69): it turns towards the
+/// goal less eagerly, and its wide turns sweep less of what the camera has not seen.
+pub const FAST_DRONE_PROGRESS_WEIGHT: f32 = 0.25;
 
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the
 /// server plans with when a request leaves the reward kind unspecified. A request that names a
@@ -32,6 +40,9 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
     let mut w = vec![("collision".to_string(), DEFAULT_COLLISION_WEIGHT)];
     if matches!(robot, "jackal" | "jackal-limited" | "kobuki") {
         w.push(("progress".to_string(), DEFAULT_PROGRESS_WEIGHT));
+    }
+    if robot == "drone-fast" {
+        w.push(("progress".to_string(), FAST_DRONE_PROGRESS_WEIGHT));
     }
     w
 }
@@ -62,8 +73,13 @@ mod tests {
             r.set_weight(&name, v).unwrap();
         }
         assert_eq!((r.collision, r.progress, r.angle), (3.0, 3.0, 0.3));
-        let drone: Vec<String> = default_weights("drone-fast").into_iter().map(|w| w.0).collect();
-        assert_eq!(drone, ["collision"], "the drones keep the preset's progress weight");
+        let slow: Vec<String> = default_weights("drone-slow").into_iter().map(|w| w.0).collect();
+        assert_eq!(slow, ["collision"], "the slow drone keeps the preset's progress weight");
+        let mut fast = Reward::preset(default_reward("drone-fast"), [0.0, 5.0]);
+        for (name, v) in default_weights("drone-fast") {
+            fast.set_weight(&name, v).unwrap();
+        }
+        assert_eq!((fast.collision, fast.progress, fast.angle), (3.0, 0.25, 0.3));
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
         assert_eq!(default_views("car-lag"), Views::ALL);
         assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
