@@ -17,6 +17,7 @@ mod oracle;
 mod paper;
 mod plan;
 mod precision;
+mod stride;
 mod throughput;
 
 use clap::{Parser, Subcommand};

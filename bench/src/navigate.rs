@@ -30,6 +30,7 @@ use serde::Serialize;
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
+use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
 const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
@@ -102,6 +103,11 @@ pub struct NavigateArgs {
     /// largest of all views' (learned rows only).
     #[arg(long, value_delimiter = ',')]
     memory: Vec<usize>,
+    /// An experiment, not served: a longer horizon. Each of a sample's actions is held for this
+    /// many control steps, the path rolled out that many horizons through the robot's dynamics
+    /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
+    #[arg(long, default_value_t = 1)]
+    stride: usize,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -302,6 +308,9 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
         bail!("--worlds, --starts and --trials must be at least 1");
     }
+    if args.stride == 0 {
+        bail!("--stride: each action is held for at least 1 step");
+    }
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
@@ -399,6 +408,10 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
                         (Some(o), _) => o.clone(),
                         (None, Some(m)) => m.clone(),
+                        (None, None) if args.stride > 1 => Arc::new(
+                            StrideEvaluator::new(cpu.clone(), args.stride, robot)
+                                .map_err(anyhow::Error::msg)?,
+                        ),
                         (None, None) => cpu.clone(),
                     };
                     let mut source = Source {
@@ -473,6 +486,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             })
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,
+        "stride": args.stride,
         "cells": results,
     });
     if let Some(dir) = &args.out {

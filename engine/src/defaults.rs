@@ -29,8 +29,8 @@ pub const DEFAULT_PROGRESS_WEIGHT: f32 = 3.0;
 /// Weight of the progress term for the fast drone, in place of the preset's 1.0. Chosen on five
 /// dev halves of 50 episodes (`hint-bench navigate --cells drone-fast:urban --weight
 /// progress=W`, docs/RESULTS.md): 0.25 against 1 was 68 / 68 / 80 / 78 / 68 % against 70 / 60 /
-/// 74 / 78 / 66 % (12 episodes won, 5 lost of 250; collisions 76 -> 69): it turns towards the
-/// goal less eagerly, and its wide turns sweep less of what the camera has not seen.
+/// 74 / 78 / 66 % (12 episodes won, 5 lost of 250; collisions 76 -> 69). The slow drone keeps
+/// the preset.
 pub const FAST_DRONE_PROGRESS_WEIGHT: f32 = 0.25;
 
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the

@@ -289,10 +289,11 @@ fn main() -> anyhow::Result<()> {
         );
         // Each robot's plans are judged in its own views (`--ensemble tuned`): say which.
         for m in &fleet {
-            if let Some(r) = info.robots.iter().find(|r| r.robot == m.robot.name()) {
-                if !r.backend.is_empty() && r.backend != info.backend {
-                    println!("  {}: {}", r.robot, r.backend);
-                }
+            if let Some(r) = info.robots.iter().find(|r| r.robot == m.robot.name())
+                && !r.backend.is_empty()
+                && r.backend != info.backend
+            {
+                println!("  {}: {}", r.robot, r.backend);
             }
         }
     }

@@ -1,0 +1,220 @@
+//! An experiment for `hint-bench navigate --stride N`: **a longer horizon from the same
+//! models**. The models look 10 steps ahead (2.5 s for the cars), too short for the right-only
+//! car's loop or for a Jackal to see its way round a long obstacle. The perception model was
+//! trained on time-stretched windows (paths resampled every 2nd or 3rd step: the same path driven
+//! 2-3x as fast), so it can judge a path that takes `N x 10` steps from its every `N`-th pose.
+//! [`StrideEvaluator`] holds each of a sample's 10 actions for `N` control steps, rolls the
+//! `N x 10` steps out through the robot's own dynamics model in `N` blocks of 10 (each block
+//! from the pose and state the one before ended in), and scores every `N`-th pose with
+//! perception and the reward. The planner still replans every control step and executes the
+//! first action once. Not served: the robots it applies to are those whose state after a block
+//! the actions fix (no state: the cars; the lagged car's buffer holds its last actions).
+
+use std::sync::Arc;
+
+use hint_engine::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
+    check_outputs, check_request,
+};
+use hint_engine::reward::Reward;
+use hint_sim::{Pose, RobotKind};
+
+use crate::oracle::rescore;
+
+/// Wraps an evaluator with a strided horizon (module docs).
+pub struct StrideEvaluator {
+    inner: Arc<dyn Evaluator>,
+    stride: usize,
+    robot: RobotKind,
+}
+
+impl StrideEvaluator {
+    /// Each action held `stride` (> 1) steps, for `robot`.
+    ///
+    /// # Errors
+    /// A robot whose state after a block the actions alone do not fix (the differential drives,
+    /// the drones).
+    pub fn new(inner: Arc<dyn Evaluator>, stride: usize, robot: RobotKind) -> Result<Self, String> {
+        let spec = robot.spec();
+        if spec.state_dim() != 0 && robot != RobotKind::CarLag {
+            return Err(format!(
+                "--stride: {robot}'s state ({}) after a block is not fixed by its actions; the \
+                 experiment covers the cars",
+                spec.state_names.join(", ")
+            ));
+        }
+        Ok(Self { inner, stride, robot })
+    }
+
+    /// Pose changes `[K][H][3]` of `blocks` (`[K][H][A]` each, consecutive) rolled out block
+    /// after block, every `stride`-th kept.
+    fn rollout(
+        &self,
+        r: &EvalRequest<'_>,
+        blocks: &[Vec<f32>],
+        k: usize,
+        h: usize,
+        adim: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
+        let mut end = vec![Pose::default(); k];
+        let mut full = vec![0.0f32; k * h * self.stride * 3];
+        for (b, acts) in blocks.iter().enumerate() {
+            // The state each sample is in at the start of this block.
+            let states: Vec<Vec<f32>> = if b == 0 || self.robot != RobotKind::CarLag {
+                vec![if b == 0 { r.state.to_vec() } else { Vec::new() }]
+            } else {
+                // The lag buffer: the previous block's last three actions, oldest first.
+                let prev = &blocks[b - 1];
+                (0..k).map(|i| prev[(i * h + h - 3) * adim..(i * h + h) * adim].to_vec()).collect()
+            };
+            let dp = if states.len() == 1 {
+                let req = EvalRequest {
+                    state: &states[0],
+                    samples: Samples::Actions(acts),
+                    reward: &no_perception,
+                    ..*r
+                };
+                let mut o = [EvalOutput::default()];
+                self.inner.evaluate(&[req], &mut o)?;
+                std::mem::take(&mut o[0].pose_changes)
+            } else {
+                let reqs: Vec<EvalRequest<'_>> = (0..k)
+                    .map(|i| EvalRequest {
+                        state: &states[i],
+                        samples: Samples::Actions(&acts[i * h * adim..(i + 1) * h * adim]),
+                        reward: &no_perception,
+                        ..*r
+                    })
+                    .collect();
+                let mut o = vec![EvalOutput::default(); k];
+                self.inner.evaluate(&reqs, &mut o)?;
+                o.into_iter().flat_map(|o| o.pose_changes).collect()
+            };
+            for i in 0..k {
+                let start = end[i];
+                for t in 0..h {
+                    let d = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+                    let p = start.compose(Pose::new(d[0], d[1], d[2]));
+                    let at = (i * h * self.stride + b * h + t) * 3;
+                    full[at..at + 3].copy_from_slice(&[p.x, p.y, p.yaw]);
+                    if t == h - 1 {
+                        end[i] = p;
+                    }
+                }
+            }
+        }
+        let n = h * self.stride;
+        let mut strided = vec![0.0f32; k * h * 3];
+        for i in 0..k {
+            for t in 0..h {
+                let from = (i * n + (t + 1) * self.stride - 1) * 3;
+                strided[(i * h + t) * 3..(i * h + t) * 3 + 3]
+                    .copy_from_slice(&full[from..from + 3]);
+            }
+        }
+        Ok(strided)
+    }
+}
+
+impl Evaluator for StrideEvaluator {
+    fn backend(&self) -> String {
+        format!("{} (stride {})", self.inner.backend(), self.stride)
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.inner.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        check_outputs(batch, out)?;
+        let h = self.inner.perception().horizon;
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            let Samples::Actions(a) = r.samples else {
+                // Pose-change samples (the hierarchy's first stage): as they are.
+                self.inner.evaluate(std::slice::from_ref(r), std::slice::from_mut(o))?;
+                continue;
+            };
+            let k = check_request(self.inner.perception(), self.inner.embedding_len(), r)?;
+            let adim = r.dynamics.action_dim;
+            // Block b, step t holds action (b * h + t) / stride.
+            let blocks: Vec<Vec<f32>> = (0..self.stride)
+                .map(|b| {
+                    let mut acts = vec![0.0f32; k * h * adim];
+                    for i in 0..k {
+                        for t in 0..h {
+                            let src = (i * h + (b * h + t) / self.stride) * adim;
+                            let dst = (i * h + t) * adim;
+                            acts[dst..dst + adim].copy_from_slice(&a[src..src + adim]);
+                        }
+                    }
+                    acts
+                })
+                .collect();
+            let dp = self.rollout(r, &blocks, k, h, adim)?;
+            let collision = if r.reward.needs_perception() {
+                let rw = Reward { collision: 1.0, ..Reward::default() };
+                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &rw, ..*r };
+                let mut tmp = [EvalOutput::default()];
+                self.inner.evaluate(&[req], &mut tmp)?;
+                std::mem::take(&mut tmp[0].collision)
+            } else {
+                vec![0.0; k * h]
+            };
+            o.resize(k, h);
+            rescore(r.reward, a, &dp, &collision, h, &mut o.reward);
+            o.pose_changes = dp;
+            o.collision = collision;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::models::{PlanModels, default_repository};
+
+    #[test]
+    fn a_stride_of_two_drives_twice_as_far_with_the_same_models() {
+        let m = PlanModels::load(&default_repository()).expect("shipped models");
+        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(m.perception.clone()));
+        let car = &m.robot("car").unwrap().dynamics;
+        let emb = cpu
+            .encode(&[ImageInput { current: &vec![90u8; 54 * 96 * 3], previous: None }])
+            .unwrap()
+            .remove(0);
+        let h = 10;
+        let actions = vec![0.0f32; h];
+        let reward = Reward::preset(hint_engine::reward::RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = |samples| EvalRequest {
+            embedding: &emb,
+            dynamics: car,
+            state: &[],
+            samples,
+            reward: &reward,
+            views: hint_engine::eval::views::Views::ONE,
+        };
+        let mut one = [EvalOutput::default()];
+        cpu.evaluate(&[req(Samples::Actions(&actions))], &mut one).unwrap();
+        let strided = StrideEvaluator::new(cpu.clone(), 2, RobotKind::Car).unwrap();
+        let mut two = [EvalOutput::default()];
+        strided.evaluate(&[req(Samples::Actions(&actions))], &mut two).unwrap();
+        // Straight ahead: step t of the strided path is step 2t + 1 of the plain one's
+        // continuation, twice as far.
+        let (y1, y2) = (one[0].pose_changes[(h - 1) * 3 + 1], two[0].pose_changes[(h - 1) * 3 + 1]);
+        assert!((y2 / y1 - 2.0).abs() < 0.05, "{y1} {y2}");
+        let y_mid = two[0].pose_changes[4 * 3 + 1];
+        assert!((y_mid - y1).abs() < 0.05, "step 5 of the strided path is step 10: {y_mid} {y1}");
+        assert!(StrideEvaluator::new(cpu, 2, RobotKind::Jackal).is_err());
+    }
+}
