@@ -13,10 +13,9 @@ use std::sync::{Arc, Mutex};
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
 };
-use hint_engine::reward::Reward;
 use hint_sim::Pose;
 
-use crate::oracle::rescore;
+use crate::oracle::{learned_collisions, rescore};
 
 /// The views of one planning step: embeddings of past images and where they were taken.
 #[derive(Default)]
@@ -96,7 +95,6 @@ impl Evaluator for MemoryEvaluator {
             return Ok(());
         }
         let h = self.inner.perception().horizon;
-        let only_collision = Reward { collision: 1.0, ..Reward::default() };
         for (r, o) in batch.iter().zip(out.iter_mut()) {
             if !r.reward.needs_perception() {
                 continue;
@@ -111,15 +109,9 @@ impl Evaluator for MemoryEvaluator {
                         [q.x, q.y, q.yaw]
                     })
                     .collect();
-                let req = EvalRequest {
-                    embedding: emb,
-                    samples: Samples::PoseChanges(&moved),
-                    reward: &only_collision,
-                    ..*r
-                };
-                let mut seen = [EvalOutput::default()];
-                self.inner.evaluate(&[req], &mut seen)?;
-                for (c, s) in o.collision.iter_mut().zip(&seen[0].collision) {
+                let old = EvalRequest { embedding: emb, ..*r };
+                let seen = learned_collisions(&*self.inner, &old, &moved)?;
+                for (c, s) in o.collision.iter_mut().zip(&seen) {
                     *c = c.max(*s);
                 }
             }
@@ -138,7 +130,7 @@ mod tests {
     use super::*;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::models::{PlanModels, default_repository};
-    use hint_engine::reward::RewardKind;
+    use hint_engine::reward::{Reward, RewardKind};
     use hint_sim::{Camera, EnvKind, RobotKind, World};
 
     #[test]

@@ -125,6 +125,20 @@ pub fn rescore(
     }
 }
 
+/// The learned collision probabilities `[K][H]` of the pose-change sequences `dp` (`[K][H][3]`)
+/// on `r`'s image and views: for evaluators that supply their own pose changes.
+pub fn learned_collisions(
+    inner: &dyn Evaluator,
+    r: &EvalRequest<'_>,
+    dp: &[f32],
+) -> Result<Vec<f32>, EvalError> {
+    let rw = Reward { collision: 1.0, ..Reward::default() };
+    let mut tmp = [EvalOutput::default()];
+    let req = EvalRequest { samples: Samples::PoseChanges(dp), reward: &rw, ..*r };
+    inner.evaluate(&[req], &mut tmp)?;
+    Ok(std::mem::take(&mut tmp[0].collision))
+}
+
 /// Pose changes `[K][H][3]` of rolling `actions` (`[K][H][A]`) out through the true simulator
 /// from `state`, relative to the start (x left, y forward, yaw right, as the models predict).
 pub fn true_pose_changes(
@@ -226,11 +240,7 @@ impl Evaluator for OracleEvaluator {
                 true_collisions(&self.world, self.robot, pose, &dp, h)
             } else {
                 // Learned perception of the (true) pose changes.
-                let rw = Reward { collision: 1.0, ..Reward::default() };
-                let mut tmp = [EvalOutput::default()];
-                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &rw, ..*r };
-                self.inner.evaluate(&[req], &mut tmp)?;
-                std::mem::take(&mut tmp[0].collision)
+                learned_collisions(&*self.inner, r, &dp)?
             };
             rescore(r.reward, actions, &dp, &collision, h, &mut o.reward);
             o.pose_changes = dp;

@@ -19,7 +19,7 @@ use hint_engine::eval::{
 use hint_engine::reward::Reward;
 use hint_sim::{Pose, RobotKind};
 
-use crate::oracle::rescore;
+use crate::oracle::{learned_collisions, rescore};
 
 /// Wraps an evaluator with a strided horizon (module docs).
 pub struct StrideEvaluator {
@@ -161,11 +161,7 @@ impl Evaluator for StrideEvaluator {
                 .collect();
             let dp = self.rollout(r, &blocks, k, h, adim)?;
             let collision = if r.reward.needs_perception() {
-                let rw = Reward { collision: 1.0, ..Reward::default() };
-                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &rw, ..*r };
-                let mut tmp = [EvalOutput::default()];
-                self.inner.evaluate(&[req], &mut tmp)?;
-                std::mem::take(&mut tmp[0].collision)
+                learned_collisions(&*self.inner, r, &dp)?
             } else {
                 vec![0.0; k * h]
             };
