@@ -9,7 +9,8 @@ use serde::{Deserialize, Serialize};
 pub struct FleetReport {
     /// The server's URL.
     pub server: String,
-    /// The evaluator that served (`cpu`, `gpu: <adapter>`).
+    /// The evaluator that served, with every view it holds (`cpu+mirror+zoom`; each robot's
+    /// plans name theirs in [`RobotReport::backends`]).
     pub backend: String,
     /// One entry per fleet member, in `--fleet` order.
     pub robots: Vec<RobotReport>,
@@ -40,6 +41,10 @@ pub struct RobotReport {
     pub steps: usize,
     /// Index into `runs` of the median episode.
     pub median_run: usize,
+    /// The backends that answered this robot's plans, as the responses named them (the
+    /// evaluator and the views that judged them, e.g. `cpu+mirror`; two after a GPU fallback).
+    #[serde(default)]
+    pub backends: Vec<String>,
     /// Every episode.
     pub runs: Vec<RunReport>,
 }
@@ -99,6 +104,7 @@ mod tests {
                 p99_ms: 3.0,
                 steps: 40,
                 median_run: 0,
+                backends: vec!["cpu+mirror".into()],
                 runs: vec![RunReport {
                     start: 0,
                     trial: 0,

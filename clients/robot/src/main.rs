@@ -146,6 +146,9 @@ struct GrpcPlanner {
     planner: pb::PlannerKind,
     samples: u32,
     stack_previous: bool,
+    /// Every backend that answered (the evaluator and the views that judged the plans; two
+    /// after a GPU fallback), in the order first seen.
+    backends: Vec<String>,
 }
 
 impl PlanSource for GrpcPlanner {
@@ -166,11 +169,14 @@ impl PlanSource for GrpcPlanner {
             .runtime
             .block_on(self.client.plan(req))
             .map_err(|e| format!("plan for {}: {e}", self.robot))?;
+        if !self.backends.contains(&reply.backend) {
+            self.backends.push(reply.backend.clone());
+        }
         Ok(PlanReply { first_action: reply.first_action, plan: reply.actions })
     }
 }
 
-fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotReport {
+fn summarize(m: &Member, episodes: &[Episode], trials: usize, backends: &[String]) -> RobotReport {
     let mut ms: Vec<f64> = episodes.iter().flat_map(|e| e.plan_ms.iter().copied()).collect();
     ms.sort_by(f64::total_cmp);
     let successes = episodes.iter().filter(|e| e.success).count();
@@ -186,6 +192,7 @@ fn summarize(m: &Member, episodes: &[Episode], trials: usize) -> RobotReport {
         p99_ms: percentile(&ms, 0.99),
         steps: episodes.iter().map(|e| e.steps).sum(),
         median_run: median_episode(episodes),
+        backends: backends.to_vec(),
         runs: episodes
             .iter()
             .enumerate()
@@ -311,6 +318,7 @@ fn main() -> anyhow::Result<()> {
                         planner: m.planner,
                         samples: a.samples,
                         stack_previous,
+                        backends: Vec::new(),
                     };
                     let scenarios: Vec<Scenario> = (0..a.worlds)
                         .flat_map(|w| Scenario::fixed(m.env, a.world_seed + w, m.robot, a.episodes))
@@ -358,7 +366,7 @@ fn main() -> anyhow::Result<()> {
                             manifest.steps, manifest.episodes, manifest.collisions, m.robot, m.env
                         );
                     }
-                    let result = summarize(m, &episodes, a.trials);
+                    let result = summarize(m, &episodes, a.trials, &source.backends);
                     if let (Some(dir), true) = (&a.png, a.png_median) {
                         let k = result.median_run;
                         save_png(dir, m, "median", &scenarios[k / a.trials], &episodes[k])?;

@@ -54,6 +54,11 @@ async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
         assert_eq!(r["episodes"], 1);
     }
     assert_eq!(robots[1]["planner"], "hierarchy");
+    // The default (tuned) views: the evaluator holds all four, each robot's plans name theirs.
+    assert_eq!(v["backend"], "cpu+mirror+zoom");
+    for r in robots {
+        assert_eq!(r["backends"], serde_json::json!(["cpu+mirror"]), "{}", r["robot"]);
+    }
     assert_eq!(
         std::fs::read_dir(pngs.path()).unwrap().count(),
         2,
