@@ -482,7 +482,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "views": cells
             .iter()
             .map(|(robot, _)| {
-                (robot.name(), format!("cpu{}", args.ensemble.views_for(robot.name()).suffix()))
+                let judged = args.ensemble.views_for(robot.name());
+                (robot.name(), args.ensemble.views().backend_judging(&cpu.backend(), judged))
             })
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,

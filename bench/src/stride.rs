@@ -61,12 +61,17 @@ impl StrideEvaluator {
         let mut full = vec![0.0f32; k * h * self.stride * 3];
         for (b, acts) in blocks.iter().enumerate() {
             // The state each sample is in at the start of this block.
-            let states: Vec<Vec<f32>> = if b == 0 || self.robot != RobotKind::CarLag {
-                vec![if b == 0 { r.state.to_vec() } else { Vec::new() }]
-            } else {
-                // The lag buffer: the previous block's last three actions, oldest first.
-                let prev = &blocks[b - 1];
-                (0..k).map(|i| prev[(i * h + h - 3) * adim..(i * h + h) * adim].to_vec()).collect()
+            let states: Vec<Vec<f32>> = match (b, self.robot) {
+                (0, _) => vec![r.state.to_vec()],
+                (_, RobotKind::CarLag) => {
+                    // The lag buffer: the previous block's last three actions, oldest first.
+                    let prev = &blocks[b - 1];
+                    (0..k)
+                        .map(|i| prev[(i * h + h - 3) * adim..(i * h + h) * adim].to_vec())
+                        .collect()
+                }
+                // The other cars have no state.
+                _ => vec![Vec::new()],
             };
             let dp = if states.len() == 1 {
                 let req = EvalRequest {

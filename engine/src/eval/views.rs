@@ -92,6 +92,13 @@ impl Views {
             (true, true) => "+mirror+zoom",
         }
     }
+
+    /// The backend name of an evaluator built with these views (`cpu+mirror+zoom`,
+    /// `gpu+mirror+zoom: <adapter>`) as it reads for a request judged in `judged` (those of them
+    /// these hold): `cpu+mirror` for a robot the zoomed views do not judge.
+    pub fn backend_judging(self, backend: &str, judged: Views) -> String {
+        backend.replacen(self.suffix(), judged.and(self).suffix(), 1)
+    }
 }
 
 impl View {
@@ -221,6 +228,16 @@ mod tests {
         let judged: Vec<View> = all.list().into_iter().filter(|&w| mirror.holds(w)).collect();
         assert_eq!(judged, vec![v(false, false), v(true, false)]);
         assert!(Views::ONE.holds(View::default()) && !Views::ONE.holds(v(false, true)));
+    }
+
+    #[test]
+    fn a_backend_name_says_the_views_that_judged() {
+        let gpu = "gpu+mirror+zoom: NVIDIA H100";
+        let mirror = Views { mirror: true, zoom: false };
+        assert_eq!(Views::ALL.backend_judging(gpu, mirror), "gpu+mirror: NVIDIA H100");
+        assert_eq!(Views::ALL.backend_judging(gpu, Views::ALL), gpu);
+        assert_eq!(mirror.backend_judging("cpu+mirror", Views::ALL), "cpu+mirror");
+        assert_eq!(Views::ONE.backend_judging("cpu", Views::ALL), "cpu");
     }
 
     #[test]

@@ -313,18 +313,11 @@ pub fn response(
             rollout_us: t.rollout_us,
             total_us: total,
         }),
-        backend: backend_for(&served.evaluator.backend(), served.ensemble.views(), r.views()),
+        backend: served.backend_for(&r.robot.robot),
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,
     }
-}
-
-/// The evaluator's backend name (`cpu+mirror+zoom`, `gpu+mirror+zoom: <adapter>`) with the
-/// views that judged one request in place of all the evaluator's (`cpu+mirror` for a robot the
-/// zoomed views do not judge).
-pub(super) fn backend_for(backend: &str, evaluator: Views, request: Views) -> String {
-    backend.replacen(evaluator.suffix(), request.and(evaluator).suffix(), 1)
 }
 
 /// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
@@ -353,15 +346,5 @@ mod tests {
         assert_eq!(parse_grpc_timeout("3S"), Some(std::time::Duration::from_secs(3)));
         assert_eq!(parse_grpc_timeout("x"), None);
         assert_eq!(parse_grpc_timeout(""), None);
-    }
-
-    #[test]
-    fn a_response_names_the_views_that_judged_it() {
-        let mirror = Views { mirror: true, zoom: false };
-        let gpu = "gpu+mirror+zoom: NVIDIA H100";
-        assert_eq!(backend_for(gpu, Views::ALL, mirror), "gpu+mirror: NVIDIA H100");
-        assert_eq!(backend_for(gpu, Views::ALL, Views::ALL), gpu);
-        assert_eq!(backend_for("cpu+mirror", mirror, Views::ALL), "cpu+mirror");
-        assert_eq!(backend_for("cpu", Views::ONE, Views::ALL), "cpu");
     }
 }

@@ -54,6 +54,16 @@ pub struct Served {
     pub ensemble: Ensemble,
 }
 
+impl Served {
+    /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
+    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`).
+    pub fn backend_for(&self, robot: &str) -> String {
+        self.ensemble
+            .views()
+            .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot))
+    }
+}
+
 /// Starting the server failed.
 #[derive(Debug, thiserror::Error)]
 pub enum ServerError {
@@ -630,11 +640,7 @@ impl PlannerRpc for PlannerService {
                     action_low: r.dynamics.action_low.clone(),
                     action_high: r.dynamics.action_high.clone(),
                     state_names: r.manifest.state_names.clone(),
-                    backend: convert::backend_for(
-                        &s.evaluator.backend(),
-                        s.ensemble.views(),
-                        s.ensemble.views_for(&r.robot),
-                    ),
+                    backend: s.backend_for(&r.robot),
                 })
                 .collect(),
             limits: Some(pb::Limits {
