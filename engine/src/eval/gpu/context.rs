@@ -210,7 +210,9 @@ impl GpuContext {
             .poll(wgpu::PollType::wait_indefinitely())
             .map_err(|e| EvalError::Backend(format!("GPU {}: {e}", self.info.name)))?;
         self.check()?;
-        match rx.try_recv() {
+        // The map callback runs in whichever thread's poll sees the work done: when another
+        // thread polls the same device, it can still be on its way as our poll returns.
+        match rx.recv_timeout(std::time::Duration::from_secs(30)) {
             Ok(Ok(())) => {}
             Ok(Err(e)) => {
                 return Err(EvalError::Backend(format!(
