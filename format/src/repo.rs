@@ -93,6 +93,17 @@ pub struct TrainingSummary {
     /// Extra loss weight of the last horizon step (perception; 0 or absent: every step alike).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub far_weight: f32,
+    /// Largest offset of a window's path from its image, in steps (perception memory; 0 or
+    /// absent: none).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub max_offset: usize,
+    /// Fraction of windows offset (perception).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub offset_fraction: f32,
+}
+
+fn is_zero_usize(v: &usize) -> bool {
+    *v == 0
 }
 
 fn is_zero(v: &f32) -> bool {

@@ -62,6 +62,16 @@ pub struct TrainOptions {
     /// 0: every step alike.
     #[serde(default)]
     pub far_weight: f32,
+    /// Offset windows (perception memory): the largest number of steps `k` by which a
+    /// window's path may start after its image was taken
+    /// ([`hint_sim::dataset::Dataset::path_from`]: the path from `t + k`, seen from the frame
+    /// at `t`, with that path's own collision labels). 0 turns it off.
+    #[serde(default)]
+    pub max_offset: usize,
+    /// Fraction of the windows offset by a `k` drawn uniformly from `1..=max_offset` (shorter
+    /// where the episode ended before `t + k`).
+    #[serde(default)]
+    pub offset_fraction: f32,
     /// Start from these weights (a saved model of the same config) instead of a fresh
     /// initialisation: continued training.
     #[serde(skip)]
@@ -158,11 +168,31 @@ pub struct PerceptionBatch {
     pub mask: Tensor<2>,
 }
 
-/// Builds a batch from `(source, window start, stride)` triples (stride 1: the window as
-/// driven; see [`TrainOptions::time_stretch`]).
+/// One training window of a perception batch.
+#[derive(Clone, Copy)]
+pub struct WindowItem<'a> {
+    /// Its dataset.
+    pub source: &'a Source,
+    /// The step whose image it holds.
+    pub t: usize,
+    /// Data steps per horizon step (1: the window as driven; [`TrainOptions::time_stretch`]).
+    pub stride: usize,
+    /// Steps from the image to the path's start (0: the path starts at the camera;
+    /// [`TrainOptions::max_offset`]).
+    pub offset: usize,
+}
+
+impl<'a> WindowItem<'a> {
+    /// The window at `t` as driven.
+    pub fn plain(source: &'a Source, t: usize) -> Self {
+        Self { source, t, stride: 1, offset: 0 }
+    }
+}
+
+/// Builds a batch from training windows.
 pub fn perception_batch(
     config: &PerceptionConfig,
-    items: &[(&Source, usize, usize)],
+    items: &[WindowItem<'_>],
     device: &Device,
 ) -> PerceptionBatch {
     let h = config.horizon;
@@ -170,7 +200,7 @@ pub fn perception_batch(
     let mut frames = Vec::with_capacity(b * 2);
     let (mut dp, mut labels, mut mask) =
         (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
-    for &(src, t, stride) in items {
+    for &WindowItem { source: src, t, stride, offset } in items {
         let w = src.data.window(t, h);
         frames.push(w.image);
         if config.stack_previous {
@@ -178,14 +208,14 @@ pub fn perception_batch(
             // previous frame is `stride` steps back.
             frames.push(if stride == 1 { w.prev_image } else { src.data.image_before(t, stride) });
         }
-        let path = if stride == 1 {
+        let path = if stride == 1 && offset == 0 {
             hint_sim::dataset::Path {
                 pose_changes: w.pose_changes,
                 collisions: w.collisions,
                 mask: w.mask,
             }
         } else {
-            src.data.path(t, h, stride)
+            src.data.path_from(t, offset, h, stride)
         };
         for (k, v) in path.pose_changes.iter().enumerate() {
             dp.push(v / config.pose_scale[k % 3]);
@@ -218,17 +248,20 @@ fn evenly(starts: &[usize], n: usize) -> Vec<usize> {
 }
 
 /// Collision probabilities, labels and horizon steps of every masked step of the windows
-/// `starts` of `src`.
+/// `starts` of `src`, their paths starting `offset` steps after the image (each start must
+/// allow it: [`hint_sim::dataset::Dataset::can_offset`]).
 pub fn predict_collisions(
     model: &PerceptionModel,
     config: &PerceptionConfig,
     src: &Source,
     starts: &[usize],
+    offset: usize,
     device: &Device,
 ) -> (Vec<f32>, Vec<bool>, Vec<usize>) {
     let (mut probs, mut labels, mut steps) = (Vec::new(), Vec::new(), Vec::new());
     for chunk in starts.chunks(128) {
-        let items: Vec<(&Source, usize, usize)> = chunk.iter().map(|&t| (src, t, 1)).collect();
+        let items: Vec<WindowItem<'_>> =
+            chunk.iter().map(|&t| WindowItem { offset, ..WindowItem::plain(src, t) }).collect();
         let batch = perception_batch(config, &items, device);
         let p = values(sigmoid(model.forward(batch.images, batch.pose_changes)));
 
@@ -255,12 +288,29 @@ pub fn evaluate_perception(
     use_validation_split: bool,
     device: &Device,
 ) -> (BTreeMap<String, CollisionMetrics>, CollisionMetrics) {
+    evaluate_perception_offset(model, config, sources, cap, use_validation_split, 0, device)
+}
+
+/// [`evaluate_perception`] on offset windows: each path starts `offset` steps after its image
+/// was taken (what perception memory asks of an image `offset` steps old), on the windows
+/// whose episode goes on that long.
+pub fn evaluate_perception_offset(
+    model: &PerceptionModel,
+    config: &PerceptionConfig,
+    sources: &[Source],
+    cap: usize,
+    use_validation_split: bool,
+    offset: usize,
+    device: &Device,
+) -> (BTreeMap<String, CollisionMetrics>, CollisionMetrics) {
     let mut per = BTreeMap::new();
     let (mut all_p, mut all_l, mut all_s) = (Vec::new(), Vec::new(), Vec::new());
     let h = config.horizon;
     for s in sources {
-        let starts = if use_validation_split { s.val.clone() } else { s.data.window_starts() };
-        let (p, l, st) = predict_collisions(model, config, s, &evenly(&starts, cap), device);
+        let mut starts = if use_validation_split { s.val.clone() } else { s.data.window_starts() };
+        starts.retain(|&t| s.data.can_offset(t, offset));
+        let (p, l, st) =
+            predict_collisions(model, config, s, &evenly(&starts, cap), offset, device);
         per.insert(s.name.clone(), CollisionMetrics::compute_by_step(&p, &l, &st, h));
         all_p.extend(p);
         all_l.extend(l);
@@ -306,7 +356,7 @@ pub fn train_perception(
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let items: Vec<(&Source, usize, usize)> = (0..o.batch_size)
+        let items: Vec<WindowItem<'_>> = (0..o.batch_size)
             .map(|_| {
                 let s = &sources[sampler.sample(&mut rng)];
                 let t = s.sample_train(o.collision_fraction, &mut rng);
@@ -315,7 +365,15 @@ pub fn train_perception(
                 } else {
                     1
                 };
-                (s, t, stride)
+                let mut offset = if o.max_offset > 0 && rng.random::<f32>() < o.offset_fraction {
+                    rng.random_range(1..=o.max_offset)
+                } else {
+                    0
+                };
+                while !s.data.can_offset(t, offset) {
+                    offset -= 1;
+                }
+                WindowItem { source: s, t, stride, offset }
             })
             .collect();
         let batch = perception_batch(config, &items, &train_device);
@@ -593,6 +651,8 @@ mod tests {
             time_stretch: 1,
             stretch_fraction: 0.0,
             far_weight: 0.0,
+            max_offset: 0,
+            offset_fraction: 0.0,
             init: None,
         }
     }
@@ -631,6 +691,43 @@ mod tests {
             report.overall.loss,
             before.loss
         );
+    }
+
+    #[test]
+    fn offset_windows_carry_the_later_path_and_its_labels() {
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
+        let horizon = 4;
+        let src = Source::load(dir.path(), horizon).unwrap();
+        let config = PerceptionConfig::new().with_horizon(horizon);
+        let device = Device::flex();
+        let t = src.data.window_starts().into_iter().find(|&t| src.data.can_offset(t, 3)).unwrap();
+        let items =
+            [WindowItem::plain(&src, t), WindowItem { offset: 3, ..WindowItem::plain(&src, t) }];
+        let b = perception_batch(&config, &items, &device);
+        let dp = values(b.pose_changes);
+        let (plain, offset) = dp.split_at(horizon * 3);
+        let path = src.data.path_from(t, 3, horizon, 1);
+        for (k, v) in offset.iter().enumerate() {
+            assert!((v * config.pose_scale[k % 3] - path.pose_changes[k]).abs() < 1e-5);
+        }
+        assert_ne!(plain, offset);
+        // The same image for both.
+        let px = values(b.images);
+        let (a, b2) = px.split_at(px.len() / 2);
+        assert_eq!(a, b2);
+        assert_eq!(values(b.labels)[horizon..], path.collisions[..]);
+        // Training with offsets on still lowers the held-out loss.
+        let sources = vec![src];
+        let model = PerceptionModel::init(&config, &device);
+        let (_, before) =
+            evaluate_perception_offset(&model, &config, &sources, 300, true, 2, &device);
+        let o = TrainOptions { max_offset: 3, offset_fraction: 0.5, ..options(60, 16, 1e-3) };
+        let (trained, _) =
+            train_perception(&config, &sources, &o, &device, &ProgressBar::hidden()).unwrap();
+        let (_, after) =
+            evaluate_perception_offset(&trained, &config, &sources, 300, true, 2, &device);
+        assert!(after.loss < before.loss, "offset loss {:.4} -> {:.4}", before.loss, after.loss);
     }
 
     #[test]

@@ -116,6 +116,15 @@ enum Command {
         /// predicts worst; `hint-train eval` prints the AUC per step). 0: every step alike.
         #[arg(long, default_value_t = 0.0, value_name = "W")]
         far_weight: f32,
+        /// Offset windows, for perception memory: a fraction of the windows' paths start up to
+        /// K steps after their image was taken (the path the robot drove from t + k, in the
+        /// frame at t, with that path's collisions), so the model learns to judge, on an older
+        /// image, the paths planned now (`hint-bench navigate --memory`). 0: off.
+        #[arg(long, default_value_t = 0, value_name = "K")]
+        max_offset: usize,
+        /// Fraction of the windows offset when --max-offset is above 0.
+        #[arg(long, default_value_t = 0.5)]
+        offset_fraction: f32,
         #[command(flatten)]
         common: Common,
     },
@@ -160,6 +169,11 @@ enum Command {
         /// Cap on windows per dataset.
         #[arg(long, default_value_t = 20_000)]
         max_windows: usize,
+        /// Perception: judge each window's path from the image taken K steps before the path
+        /// starts (offset windows, what perception memory asks of an older image; only the
+        /// windows whose episode goes on K steps). 0: the windows as driven.
+        #[arg(long, default_value_t = 0, value_name = "K")]
+        offset: usize,
         /// cpu or gpu.
         #[arg(long, value_enum, default_value = "cpu")]
         device: TrainDevice,
@@ -186,19 +200,21 @@ fn run(cli: Cli) -> Result<()> {
             time_stretch,
             stretch_fraction,
             far_weight,
+            max_offset,
+            offset_fraction,
             common,
         } => perception(
             &data,
             env_ratio,
             collision_fraction,
-            (time_stretch, stretch_fraction, far_weight),
+            Augment { time_stretch, stretch_fraction, far_weight, max_offset, offset_fraction },
             stack_previous,
             &common,
         ),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
-        Command::Eval { model, data, holdout, max_windows, device, json } => {
-            eval(&model, &data, holdout, max_windows, device, json)
+        Command::Eval { model, data, holdout, max_windows, offset, device, json } => {
+            eval(&model, &data, (holdout, max_windows, offset), device, json)
         }
     }
 }
@@ -264,6 +280,8 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         time_stretch: 1,
         stretch_fraction: 0.0,
         far_weight: 0.0,
+        max_offset: 0,
+        offset_fraction: 0.0,
         init: None,
     }
 }
@@ -284,14 +302,25 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         time_stretch: o.time_stretch,
         stretch_fraction: o.stretch_fraction,
         far_weight: o.far_weight,
+        max_offset: o.max_offset,
+        offset_fraction: o.offset_fraction,
     }
+}
+
+/// Training-window augmentations of `hint-train perception` (see its flags).
+struct Augment {
+    time_stretch: usize,
+    stretch_fraction: f32,
+    far_weight: f32,
+    max_offset: usize,
+    offset_fraction: f32,
 }
 
 fn perception(
     data: &[PathBuf],
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
-    (time_stretch, stretch_fraction, far_weight): (usize, f32, f32),
+    a: Augment,
     stack: bool,
     c: &Common,
 ) -> Result<()> {
@@ -301,6 +330,7 @@ fn perception(
     if !(0.0..=1.0).contains(&collision_fraction) {
         bail!("--collision-fraction must be in [0, 1], got {collision_fraction}");
     }
+    let Augment { time_stretch, stretch_fraction, far_weight, max_offset, offset_fraction } = a;
     if time_stretch == 0 {
         bail!("--time-stretch must be at least 1 (1: off)");
     }
@@ -309,6 +339,9 @@ fn perception(
     }
     if !(far_weight.is_finite() && far_weight >= 0.0) {
         bail!("--far-weight must be a finite number >= 0, got {far_weight}");
+    }
+    if !(0.0..=1.0).contains(&offset_fraction) {
+        bail!("--offset-fraction must be in [0, 1], got {offset_fraction}");
     }
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
@@ -386,6 +419,8 @@ fn perception(
     o.time_stretch = time_stretch;
     o.stretch_fraction = if time_stretch > 1 { stretch_fraction } else { 0.0 };
     o.far_weight = far_weight;
+    o.max_offset = max_offset;
+    o.offset_fraction = if max_offset > 0 { offset_fraction } else { 0.0 };
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
@@ -589,8 +624,7 @@ fn state_std(src: &Source) -> Vec<f32> {
 fn eval(
     model: &Path,
     data: &[PathBuf],
-    holdout: bool,
-    max_windows: usize,
+    (holdout, max_windows, offset): (bool, usize, usize),
     device: TrainDevice,
     json_out: bool,
 ) -> Result<()> {
@@ -604,12 +638,13 @@ fn eval(
         data.iter().map(|d| Source::load(d, horizon)).collect::<Result<_>>()?;
     let out = match &loaded {
         LoadedModel::Perception(p) => {
-            let (per, overall) = train::evaluate_perception(
+            let (per, overall) = train::evaluate_perception_offset(
                 &p.model,
                 &p.config,
                 &sources,
                 max_windows,
                 holdout,
+                offset,
                 &device,
             );
             let per_json: serde_json::Map<String, serde_json::Value> = per
@@ -619,12 +654,16 @@ fn eval(
             json!({
                 "kind": "perception",
                 "model": p.manifest.name,
+                "offset": offset,
                 "collision_accuracy": overall.collision_accuracy,
                 "collision_auc": overall.collision_auc,
                 "auc_by_step": overall.auc_by_step,
                 "steps": overall.steps,
                 "per_dataset": per_json,
             })
+        }
+        LoadedModel::Dynamics(_) if offset > 0 => {
+            bail!("--offset is for perception models; {} is a dynamics model", model.display())
         }
         LoadedModel::Dynamics(d) => {
             let robot = d.manifest.robot.clone().unwrap_or_default();

@@ -273,6 +273,43 @@ mod tests {
     }
 
     #[test]
+    fn offset_paths_are_the_later_path_seen_from_the_earlier_frame() {
+        let dir = tempfile::tempdir().unwrap();
+        synthetic(dir.path());
+        let d = Dataset::load(dir.path()).unwrap();
+        // Episode 0 collides at step 2, so no window starts there; episode 1 ends at step 6.
+        assert!(d.can_offset(0, 1) && !d.can_offset(0, 2) && !d.can_offset(1, 2));
+        assert!(d.can_offset(3, 2) && !d.can_offset(3, 3) && d.can_offset(4, 0));
+        let p = d.path_from(0, 1, 2, 1);
+        // The collision step (2) is the first of the offset path, as window 1's first.
+        assert_eq!((p.mask, p.collisions), (vec![1.0, 0.0], vec![1.0, 1.0]));
+        // Window 0's second pose (step 2 in the frame of step 0).
+        assert_eq!(p.pose_changes[..3], d.window(0, 2).pose_changes[3..6]);
+
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), 600, 10_000);
+        let d = Dataset::load(dir.path()).unwrap();
+        let mut checked = 0;
+        for t in d.window_starts() {
+            assert_eq!(d.path_from(t, 0, 8, 2), d.path(t, 8, 2));
+            // Offset 3 from the frame at t is the tail of the 13-step window from t.
+            if !d.can_offset(t, 3) {
+                continue;
+            }
+            let (w, p) = (d.window(t, 13), d.path_from(t, 3, 10, 1));
+            assert_eq!(p.mask, w.mask[3..]);
+            assert_eq!(p.collisions, w.collisions[3..]);
+            for (a, b) in p.pose_changes.iter().zip(&w.pose_changes[9..]) {
+                assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+            }
+            // And its labels are the ones of the window starting 3 steps later.
+            assert_eq!(p.collisions, d.window(t + 3, 10).collisions);
+            checked += 1;
+        }
+        assert!(checked > 100);
+    }
+
+    #[test]
     fn collected_windows_match_recorded_pose_changes() {
         let dir = tempfile::tempdir().unwrap();
         let steps = collect(dir.path(), 600, 10_000);

@@ -113,15 +113,51 @@ impl Dataset {
     /// # Panics
     /// When `t` is not one of [`Dataset::window_starts`] or `stride` is 0.
     pub fn path(&self, t: usize, horizon: usize, stride: usize) -> Path {
+        self.path_from(t, 0, horizon, stride)
+    }
+
+    /// Whether the robot drove on from step `t` to `t + offset` within the episode and can
+    /// start a window there (so no collision on the way): an offset window
+    /// ([`Dataset::path_from`]) exists.
+    pub fn can_offset(&self, t: usize, offset: usize) -> bool {
+        t + offset < self.len()
+            && self.episodes[t + offset] == self.episodes[t]
+            && self.is_start(t + offset)
+    }
+
+    /// The path the robot drove from step `t + offset` on, in the robot frame at `t` (where
+    /// the window's image was taken), sampled every `stride` steps, with the labels of those
+    /// steps: what an image taken `offset` steps before the path starts says about it. Pose
+    /// `h` is the one at `t + offset + (h + 1) stride`; `dyaw` is unwrapped from `t`. With
+    /// `offset` 0 this is [`Dataset::path`]. Such windows teach the perception model to judge
+    /// paths that do not start at the camera, so that older images can judge the paths
+    /// planned now (perception memory): the space beside the robot now was in view then.
+    ///
+    /// # Panics
+    /// When [`Dataset::can_offset`] is false for `t` and `offset`, or `stride` is 0.
+    pub fn path_from(&self, t: usize, offset: usize, horizon: usize, stride: usize) -> Path {
         assert!(self.is_start(t), "step {t} cannot start a window");
+        assert!(
+            self.can_offset(t, offset),
+            "the episode does not go on from {t} to {t} + {offset}"
+        );
         assert!(stride > 0, "stride must be positive");
         let origin = self.poses[t];
-        // The original steps 1..=n that belong to the episode: pose and collided-by-then.
+        // The yaw change from t to t + offset (unwrapped), the path's own starting heading.
+        let mut yaw = 0.0f32;
+        for k in t + 1..=t + offset {
+            yaw += wrap_angle(self.poses[k].yaw - self.poses[k - 1].yaw);
+        }
+        let t0 = t + offset;
+        // The original steps 1..=n after t0 that belong to the episode: pose and
+        // collided-by-then.
         let mut steps: Vec<([f32; 3], bool)> = Vec::with_capacity(horizon * stride);
-        let (mut yaw, mut collided) = (0.0f32, false);
+        let mut collided = false;
         for k in 0..horizon * stride {
-            let next = t + k + 1;
-            if !(next < self.len() && self.episodes[next] == self.episodes[t] && !self.done[t + k])
+            let next = t0 + k + 1;
+            if !(next < self.len()
+                && self.episodes[next] == self.episodes[t0]
+                && !self.done[t0 + k])
             {
                 break;
             }
