@@ -30,13 +30,18 @@ struct Memory {
 pub struct MemoryEvaluator {
     inner: Arc<dyn Evaluator>,
     ages: Vec<usize>,
+    /// When set, the old views judge only poses outside this half-angle (radians) of the
+    /// current camera's forward axis.
+    unseen_beyond: Option<f32>,
     memory: Mutex<Memory>,
 }
 
 impl MemoryEvaluator {
-    /// Memory of the images `ages` steps back (each > 0) on top of `inner`.
-    pub fn new(inner: Arc<dyn Evaluator>, ages: Vec<usize>) -> Self {
-        Self { inner, ages, memory: Mutex::new(Memory::default()) }
+    /// Memory of the images `ages` steps back (each > 0) on top of `inner`; with
+    /// `unseen_beyond` (a half field of view, radians), the old images judge only the poses
+    /// the current camera does not look at.
+    pub fn new(inner: Arc<dyn Evaluator>, ages: Vec<usize>, unseen_beyond: Option<f32>) -> Self {
+        Self { inner, ages, unseen_beyond, memory: Mutex::new(Memory::default()) }
     }
 
     /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the
@@ -111,8 +116,13 @@ impl Evaluator for MemoryEvaluator {
                     .collect();
                 let old = EvalRequest { embedding: emb, ..*r };
                 let seen = learned_collisions(&*self.inner, &old, &moved)?;
-                for (c, s) in o.collision.iter_mut().zip(&seen) {
-                    *c = c.max(*s);
+                for ((c, s), p) in o.collision.iter_mut().zip(&seen).zip(o.pose_changes.chunks(3)) {
+                    // x left, y forward: the bearing from the camera's axis.
+                    let outside =
+                        self.unseen_beyond.is_none_or(|half| p[0].atan2(p[1]).abs() > half);
+                    if outside {
+                        *c = c.max(*s);
+                    }
                 }
             }
             let actions = match r.samples {
@@ -137,7 +147,7 @@ mod tests {
     fn old_views_only_add_caution_and_the_reward_follows() {
         let models = PlanModels::load(&default_repository()).expect("shipped models");
         let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let mem = MemoryEvaluator::new(inner.clone(), vec![1]);
+        let mem = MemoryEvaluator::new(inner.clone(), vec![1], None);
         let world = World::generate(EnvKind::Room, 1_000_001);
         let spec = RobotKind::Car.spec();
         let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
@@ -187,6 +197,13 @@ mod tests {
         // The reward is recomputed from the larger probabilities: never higher.
         assert!(with.reward.iter().zip(&plain.reward).all(|(w, p)| w <= &(p + 1e-4)));
         assert!(with.reward.iter().zip(&plain.reward).any(|(w, p)| p - w > 1e-3));
+        // Gated to poses outside a half-angle of 180 degrees: none is, so the plain answer.
+        let gated = MemoryEvaluator::new(inner.clone(), vec![1], Some(std::f32::consts::PI));
+        gated.begin_step(then, true);
+        gated.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        gated.begin_step(now, false);
+        let e2 = gated.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
+        assert_eq!(run(&gated, &e2[0]).collision, plain.collision);
         // A new episode forgets.
         mem.begin_step(now, true);
         let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();

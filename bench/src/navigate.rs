@@ -103,6 +103,11 @@ pub struct NavigateArgs {
     /// largest of all views' (learned rows only).
     #[arg(long, value_delimiter = ',')]
     memory: Vec<usize>,
+    /// With --memory: the old images judge only the poses outside the current camera's field
+    /// of view (the robot's camera, half-angle from its spec), where the image as taken cannot
+    /// see; inside it, the current views alone.
+    #[arg(long, requires = "memory")]
+    memory_unseen: bool,
     /// An experiment, not served: a longer horizon. Each of a sample's actions is held for this
     /// many control steps, the path rolled out that many horizons through the robot's dynamics
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
@@ -308,6 +313,9 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
         bail!("--worlds, --starts and --trials must be at least 1");
     }
+    args.split
+        .check_indices(args.first_world, args.worlds)
+        .map_err(|e| anyhow::anyhow!("--first-world / --worlds: {e}"))?;
     if args.stride == 0 {
         bail!("--stride: each action is held for at least 1 step");
     }
@@ -403,8 +411,12 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     let oracle = (mode != OracleMode::Learned).then(|| {
                         Arc::new(OracleEvaluator::new(cpu.clone(), s.world.clone(), robot, mode))
                     });
-                    let memory = (oracle.is_none() && !args.memory.is_empty())
-                        .then(|| Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone())));
+                    let memory = (oracle.is_none() && !args.memory.is_empty()).then(|| {
+                        let half_fov = args
+                            .memory_unseen
+                            .then(|| robot.spec().camera.hfov_deg.to_radians() * 0.5);
+                        Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), half_fov))
+                    });
                     let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
                         (Some(o), _) => o.clone(),
                         (None, Some(m)) => m.clone(),
@@ -487,6 +499,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             })
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,
+        "memory_unseen": args.memory_unseen,
         "stride": args.stride,
         "cells": results,
     });

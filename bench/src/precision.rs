@@ -52,6 +52,9 @@ pub fn run(args: PrecisionArgs) -> anyhow::Result<()> {
     if args.observations == 0 || args.samples == 0 {
         anyhow::bail!("--observations and --samples must be at least 1");
     }
+    WorldSplit::Dev
+        .check_indices(args.first_world, args.observations as u64)
+        .map_err(|e| anyhow::anyhow!("--first-world / --observations: {e}"))?;
     let dir = args.models.clone().unwrap_or_else(default_repository);
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;

@@ -52,6 +52,24 @@ impl WorldSplit {
         r.start + i
     }
 
+    /// Checks that the split holds the worlds `first .. first + count` (indices into it, as
+    /// [`WorldSplit::seed`] takes them).
+    ///
+    /// # Errors
+    /// A message saying that the indices are not seeds, with the split's seed range.
+    pub fn check_indices(self, first: u64, count: u64) -> Result<(), String> {
+        let r = self.range();
+        let n = r.end - r.start;
+        if first.checked_add(count).is_none_or(|end| end > n) {
+            return Err(format!(
+                "worlds {first} .. {first} + {count} run past the {self} split, which holds {n} \
+                 worlds: world numbers are indices into it (seeds {} + index), not seeds",
+                r.start
+            ));
+        }
+        Ok(())
+    }
+
     /// Checks that the worlds `seed .. seed + worlds` are all training worlds (the only ones data
     /// may come from).
     ///
@@ -128,6 +146,10 @@ mod tests {
             assert_eq!(a.name().parse::<WorldSplit>().unwrap(), a);
         }
         assert_eq!(WorldSplit::of(3_000_000), None);
+        assert!(WorldSplit::Dev.check_indices(999_990, 10).is_ok());
+        let e = WorldSplit::Dev.check_indices(1_000_005, 10).unwrap_err();
+        assert!(e.contains("not seeds") && e.contains("1000000"), "{e}");
+        assert!(WorldSplit::Test.check_indices(u64::MAX, 2).is_err());
         assert!(WorldSplit::check_training(999_999, 1).is_ok());
         assert!(WorldSplit::check_training(999_999, 2).unwrap_err().contains("1000000"));
     }
