@@ -104,6 +104,13 @@ impl Evaluator for MemoryEvaluator {
             if !r.reward.needs_perception() {
                 continue;
             }
+            // Where the old views may judge: every step, or those the camera does not look at
+            // now (x left, y forward: the bearing from the camera's axis).
+            let judged: Vec<bool> = o
+                .pose_changes
+                .chunks(3)
+                .map(|p| self.unseen_beyond.is_none_or(|half| p[0].atan2(p[1]).abs() > half))
+                .collect();
             for (emb, offset) in &views {
                 // The sampled paths in the old image's frame.
                 let moved: Vec<f32> = o
@@ -116,11 +123,8 @@ impl Evaluator for MemoryEvaluator {
                     .collect();
                 let old = EvalRequest { embedding: emb, ..*r };
                 let seen = learned_collisions(&*self.inner, &old, &moved)?;
-                for ((c, s), p) in o.collision.iter_mut().zip(&seen).zip(o.pose_changes.chunks(3)) {
-                    // x left, y forward: the bearing from the camera's axis.
-                    let outside =
-                        self.unseen_beyond.is_none_or(|half| p[0].atan2(p[1]).abs() > half);
-                    if outside {
+                for ((c, s), &j) in o.collision.iter_mut().zip(&seen).zip(&judged) {
+                    if j {
                         *c = c.max(*s);
                     }
                 }

@@ -201,22 +201,13 @@ pub fn perception_batch(
     let (mut dp, mut labels, mut mask) =
         (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
     for &WindowItem { source: src, t, stride, offset } in items {
-        let w = src.data.window(t, h);
-        frames.push(w.image);
+        frames.push(src.data.image(t));
         if config.stack_previous {
             // A time-stretched window drives `stride` data steps per control step, so its
-            // previous frame is `stride` steps back.
-            frames.push(if stride == 1 { w.prev_image } else { src.data.image_before(t, stride) });
+            // previous frame is `stride` steps back (the window's own at stride 1).
+            frames.push(src.data.image_before(t, stride));
         }
-        let path = if stride == 1 && offset == 0 {
-            hint_sim::dataset::Path {
-                pose_changes: w.pose_changes,
-                collisions: w.collisions,
-                mask: w.mask,
-            }
-        } else {
-            src.data.path_from(t, offset, h, stride)
-        };
+        let path = src.data.path_from(t, offset, h, stride);
         for (k, v) in path.pose_changes.iter().enumerate() {
             dp.push(v / config.pose_scale[k % 3]);
         }
