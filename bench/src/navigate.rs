@@ -14,9 +14,9 @@ use anyhow::{Context, bail};
 use clap::Args;
 use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
-use hint_engine::eval::Evaluator;
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::device::Ensemble;
+use hint_engine::eval::{Evaluator, PackedPerception};
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlannerKind, PlannerSettings};
 use hint_sim::closed_loop::{
@@ -27,6 +27,7 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::blocks::{self, BlockEvaluator};
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
@@ -113,6 +114,16 @@ pub struct NavigateArgs {
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
     #[arg(long, default_value_t = 1)]
     stride: usize,
+    /// An experiment, not served: a longer horizon with every step planned. The planner samples
+    /// this many horizons of actions, rolled out through the robot's dynamics model block after
+    /// block, and the perception head is unrolled over all of them (1: off; learned rows only).
+    #[arg(long, default_value_t = 1, value_name = "B")]
+    horizon_blocks: usize,
+    /// With --horizon-blocks: the perception model directory that judges the long paths (e.g.
+    /// one fine-tuned over the longer horizon, `hint-train perception --horizon`); default: the
+    /// repository's, unrolled.
+    #[arg(long, value_name = "DIR")]
+    long_perception: Option<PathBuf>,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -319,6 +330,15 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.stride == 0 {
         bail!("--stride: each action is held for at least 1 step");
     }
+    if args.horizon_blocks == 0 {
+        bail!("--horizon-blocks: at least 1 (1 is the plain planner)");
+    }
+    if args.long_perception.is_some() && args.horizon_blocks < 2 {
+        bail!("--long-perception judges the paths of --horizon-blocks (2 or more)");
+    }
+    if args.horizon_blocks > 1 && (args.stride > 1 || !args.memory.is_empty()) {
+        bail!("--horizon-blocks does not combine with --stride or --memory");
+    }
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
@@ -370,6 +390,43 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?
             .with_views(args.ensemble.views()),
     );
+    // The perception head unrolled over every block (--horizon-blocks).
+    let long_cpu: Option<Arc<dyn Evaluator>> = if args.horizon_blocks > 1 {
+        let h = models.perception.horizon * args.horizon_blocks;
+        let base = match &args.long_perception {
+            Some(d) => {
+                let f = hint_models::repo::read_perception(d)
+                    .with_context(|| format!("--long-perception {}", d.display()))?;
+                let p = PackedPerception::pack(&d.display().to_string(), &f.config, &f.tensors)
+                    .map_err(|e| anyhow::anyhow!("--long-perception {}: {e}", d.display()))?;
+                if p.image_hw != models.perception.image_hw
+                    || p.in_channels != models.perception.in_channels
+                {
+                    bail!(
+                        "--long-perception {}: it takes {:?} images with {} channels, the \
+                         repository's model {:?} with {}",
+                        d.display(),
+                        p.image_hw,
+                        p.in_channels,
+                        models.perception.image_hw,
+                        models.perception.in_channels
+                    );
+                }
+                p
+            }
+            None => (*models.perception).clone(),
+        };
+        Some(Arc::new(
+            CpuEvaluator::with_precision(
+                Arc::new(blocks::long_perception(&base, h)),
+                args.precision,
+            )
+            .map_err(anyhow::Error::msg)?
+            .with_views(args.ensemble.views()),
+        ))
+    } else {
+        None
+    };
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -424,12 +481,28 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             StrideEvaluator::new(cpu.clone(), args.stride, robot)
                                 .map_err(anyhow::Error::msg)?,
                         ),
-                        (None, None) => cpu.clone(),
+                        (None, None) => match &long_cpu {
+                            Some(long) => Arc::new(
+                                BlockEvaluator::new(
+                                    cpu.clone(),
+                                    long.clone(),
+                                    rm.dynamics.clone(),
+                                    args.horizon_blocks,
+                                    robot,
+                                )
+                                .map_err(anyhow::Error::msg)?,
+                            ),
+                            None => cpu.clone(),
+                        },
+                    };
+                    let dynamics = match (&oracle, args.horizon_blocks) {
+                        (None, b) if b > 1 => Arc::new(blocks::long_dynamics(&rm.dynamics, b)),
+                        _ => rm.dynamics.clone(),
                     };
                     let mut source = Source {
                         local: LocalPlanner {
                             evaluator,
-                            dynamics: rm.dynamics.clone(),
+                            dynamics,
                             planner: planner::build(&settings_of(planner)),
                             reward: default_reward(robot.name()),
                             weights: default_weights(robot.name())
@@ -501,6 +574,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "memory": args.memory,
         "memory_unseen": args.memory_unseen,
         "stride": args.stride,
+        "horizon_blocks": args.horizon_blocks,
+        "long_perception": args.long_perception,
         "cells": results,
     });
     if let Some(dir) = &args.out {

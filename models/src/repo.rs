@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use burn::prelude::*;
 pub use hint_format::repo::{
     CONFIG, DatasetRef, FORMAT, FORMAT_VERSION, MANIFEST, ModelError, ModelKind, ModelManifest,
-    TrainingSummary, WEIGHTS, read_manifest, save_model,
+    TrainingSummary, WEIGHTS, read_manifest, read_perception, save_model,
 };
 use hint_format::repo::{DynamicsFiles, ModelFiles, PerceptionFiles, RepositoryFiles};
 
@@ -97,7 +97,7 @@ pub fn load_model(dir: &Path, device: &Device) -> Result<LoadedModel, ModelError
 /// # Errors
 /// [`ModelError`] naming the file and what is wrong.
 pub fn load_perception(dir: &Path, device: &Device) -> Result<LoadedPerception, ModelError> {
-    build_perception(hint_format::repo::read_perception(dir)?, device)
+    build_perception(read_perception(dir)?, device)
 }
 
 /// Loads a dynamics model.

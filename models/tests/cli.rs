@@ -115,6 +115,12 @@ fn train_eval_round_trip_and_refusals() {
     // The dynamics of one robot is not evaluated on another's data.
     let out = hint_train(&["eval", "--model", m, "--data", k, "--json"]);
     assert!(!out.status.success());
+    // Its horizon is its output width: not unrolled.
+    let out = hint_train(&["eval", "--model", m, "--data", j, "--horizon", "8"]);
+    assert!(
+        !out.status.success()
+            && String::from_utf8_lossy(&out.stderr).contains("--horizon is for perception models")
+    );
 
     let perception = dir.path().join("perception");
     let p = perception.to_str().unwrap();
@@ -142,6 +148,25 @@ fn train_eval_round_trip_and_refusals() {
         "{v}"
     );
     assert_eq!(v["auc_by_step"].as_array().map(Vec::len), Some(4), "{v}");
+    // The recurrent head unrolled past the horizon it was trained for.
+    let out = hint_train(&[
+        "eval",
+        "--model",
+        p,
+        "--data",
+        j,
+        "--max-windows",
+        "200",
+        "--horizon",
+        "6",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(
+        (v["horizon"].as_u64(), v["auc_by_step"].as_array().map(Vec::len)),
+        (Some(6), Some(6))
+    );
 
     // A single-frame model continued with --stack-previous is widened to two frames.
     let wide = dir.path().join("wide");
@@ -175,6 +200,28 @@ fn train_eval_round_trip_and_refusals() {
         "--force",
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("stack_previous true"));
+    // A model continued over a longer horizon: the same weights, unrolled further.
+    let long = dir.path().join("long");
+    let out = hint_train(&[
+        "perception",
+        "--data",
+        j,
+        "--out",
+        long.to_str().unwrap(),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--horizon",
+        "6",
+        "--init",
+        p,
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("now unrolled over --horizon 6"));
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(long.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["horizon"], 6);
     let out = continued(&["--far-weight=-1"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--far-weight"));
 }

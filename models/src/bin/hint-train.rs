@@ -174,6 +174,10 @@ enum Command {
         /// windows whose episode goes on K steps). 0: the windows as driven.
         #[arg(long, default_value_t = 0, value_name = "K")]
         offset: usize,
+        /// Perception: unroll the recurrent head over this many steps instead of the horizon
+        /// the model was trained for (windows of that length; how far it extrapolates).
+        #[arg(long, value_name = "STEPS")]
+        horizon: Option<usize>,
         /// cpu or gpu.
         #[arg(long, value_enum, default_value = "cpu")]
         device: TrainDevice,
@@ -213,8 +217,8 @@ fn run(cli: Cli) -> Result<()> {
         ),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
-        Command::Eval { model, data, holdout, max_windows, offset, device, json } => {
-            eval(&model, &data, (holdout, max_windows, offset), device, json)
+        Command::Eval { model, data, holdout, max_windows, offset, horizon, device, json } => {
+            eval(&model, &data, (holdout, max_windows, offset, horizon), device, json)
         }
     }
 }
@@ -385,14 +389,23 @@ fn perception(
                     dir.display()
                 );
             }
-            if init.config.horizon != c.horizon || init.config.stack_previous != stack {
+            if init.config.stack_previous != stack {
                 bail!(
-                    "--init {}: its horizon {} / stack_previous {} differ from --horizon {} / --stack-previous {stack}",
+                    "--init {}: its stack_previous {} differs from --stack-previous {stack}",
+                    dir.display(),
+                    init.config.stack_previous,
+                );
+            }
+            if init.config.horizon != c.horizon {
+                // The head is recurrent over the steps: no weight depends on the horizon, so
+                // the model trains on longer (or shorter) windows from the same function.
+                eprintln!(
+                    "--init {}: trained for {} steps, now unrolled over --horizon {}",
                     dir.display(),
                     init.config.horizon,
-                    init.config.stack_previous,
                     c.horizon
                 );
+                init.config.horizon = c.horizon;
             }
             if init.config.image_hw != image_hw {
                 bail!(
@@ -624,12 +637,22 @@ fn state_std(src: &Source) -> Vec<f32> {
 fn eval(
     model: &Path,
     data: &[PathBuf],
-    (holdout, max_windows, offset): (bool, usize, usize),
+    (holdout, max_windows, offset, unroll): (bool, usize, usize, Option<usize>),
     device: TrainDevice,
     json_out: bool,
 ) -> Result<()> {
     let device = device.device();
-    let loaded = repo::load_model(model, &device)?;
+    let mut loaded = repo::load_model(model, &device)?;
+    match (&mut loaded, unroll) {
+        (_, Some(0)) => bail!("--horizon: at least 1 step"),
+        (LoadedModel::Perception(p), Some(n)) => p.config.horizon = n,
+        (LoadedModel::Dynamics(_), Some(_)) => bail!(
+            "--horizon is for perception models (a dynamics model's horizon is its output \
+             width); {} is a dynamics model",
+            model.display()
+        ),
+        (_, None) => {}
+    }
     let horizon = match &loaded {
         LoadedModel::Perception(p) => p.config.horizon,
         LoadedModel::Dynamics(d) => d.config.horizon,
@@ -655,6 +678,7 @@ fn eval(
                 "kind": "perception",
                 "model": p.manifest.name,
                 "offset": offset,
+                "horizon": p.config.horizon,
                 "collision_accuracy": overall.collision_accuracy,
                 "collision_auc": overall.collision_auc,
                 "auc_by_step": overall.auc_by_step,
