@@ -120,8 +120,8 @@ pub struct NavigateArgs {
     #[arg(long, default_value_t = 1, value_name = "B")]
     horizon_blocks: usize,
     /// With --horizon-blocks: the perception model directory that judges the long paths (e.g.
-    /// one fine-tuned over the longer horizon, `hint-train perception --horizon`); default: the
-    /// repository's, unrolled.
+    /// one fine-tuned over the longer horizon, `hint-train perception --init M --horizon 20`);
+    /// default: the repository's, unrolled.
     #[arg(long, value_name = "DIR")]
     long_perception: Option<PathBuf>,
     /// Folder for navigate.json and the median-episode pictures.
