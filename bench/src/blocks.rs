@@ -70,6 +70,111 @@ impl StateRule {
     }
 }
 
+/// Rolls action sequences of `blocks` horizons out through a dynamics model trained for one,
+/// block after block, each from the pose and state the block before left (module docs). Shared
+/// by [`BlockEvaluator`] and the `--stride` experiment.
+#[derive(Clone, Copy, Debug)]
+pub struct BlockRollout {
+    blocks: usize,
+    rule: StateRule,
+    dt: f32,
+}
+
+impl BlockRollout {
+    /// `blocks` horizons for `robot`.
+    ///
+    /// # Errors
+    /// A robot whose state has no rule.
+    pub fn new(blocks: usize, robot: RobotKind) -> Result<Self, String> {
+        Ok(Self { blocks, rule: StateRule::of(robot)?, dt: robot.spec().dt })
+    }
+
+    /// The start state of the block that begins at step `end` (> 0), from a sample's actions
+    /// `[B H][A]` and the poses rolled out so far (relative to the start).
+    fn state_for(&self, actions: &[f32], poses: &[Pose], end: usize, adim: usize) -> Vec<f32> {
+        match self.rule {
+            StateRule::None => Vec::new(),
+            StateRule::LastActions(n) => actions[(end - n) * adim..end * adim].to_vec(),
+            StateRule::SpeedAndYawRate | StateRule::YawRate => {
+                let before = if end >= 2 { poses[end - 2] } else { Pose::default() };
+                let last = before.relative(poses[end - 1]);
+                let w = last.yaw / self.dt;
+                if self.rule == StateRule::YawRate {
+                    vec![w]
+                } else {
+                    vec![last.x.hypot(last.y) / self.dt, w]
+                }
+            }
+        }
+    }
+
+    /// Pose changes `[K][B H][3]` (relative to the start) of the action sequences `a`
+    /// (`[K][B H][A]`) through `dynamics` (horizon H) on `short`, from `r`'s state.
+    pub fn poses(
+        &self,
+        short: &dyn Evaluator,
+        dynamics: &PackedDynamics,
+        r: &EvalRequest<'_>,
+        a: &[f32],
+        k: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let (h, adim) = (dynamics.horizon, dynamics.action_dim);
+        let n = h * self.blocks;
+        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
+        let mut poses = vec![Pose::default(); k * n];
+        for b in 0..self.blocks {
+            let block: Vec<f32> = (0..k)
+                .flat_map(|i| {
+                    a[(i * n + b * h) * adim..(i * n + (b + 1) * h) * adim].iter().copied()
+                })
+                .collect();
+            let dp = if b == 0 || self.rule == StateRule::None {
+                let req = EvalRequest {
+                    dynamics,
+                    state: if b == 0 { r.state } else { &[] },
+                    samples: Samples::Actions(&block),
+                    reward: &no_perception,
+                    ..*r
+                };
+                let mut o = [EvalOutput::default()];
+                short.evaluate(&[req], &mut o)?;
+                std::mem::take(&mut o[0].pose_changes)
+            } else {
+                let states: Vec<Vec<f32>> = (0..k)
+                    .map(|i| {
+                        self.state_for(
+                            &a[i * n * adim..(i + 1) * n * adim],
+                            &poses[i * n..(i + 1) * n],
+                            b * h,
+                            adim,
+                        )
+                    })
+                    .collect();
+                let reqs: Vec<EvalRequest<'_>> = (0..k)
+                    .map(|i| EvalRequest {
+                        dynamics,
+                        state: &states[i],
+                        samples: Samples::Actions(&block[i * h * adim..(i + 1) * h * adim]),
+                        reward: &no_perception,
+                        ..*r
+                    })
+                    .collect();
+                let mut o = vec![EvalOutput::default(); k];
+                short.evaluate(&reqs, &mut o)?;
+                o.into_iter().flat_map(|o| o.pose_changes).collect()
+            };
+            for i in 0..k {
+                let start = if b == 0 { Pose::default() } else { poses[i * n + b * h - 1] };
+                for t in 0..h {
+                    let d = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+                    poses[i * n + b * h + t] = start.compose(Pose::new(d[0], d[1], d[2]));
+                }
+            }
+        }
+        Ok(poses.iter().flat_map(|p| [p.x, p.y, p.yaw]).collect())
+    }
+}
+
 /// Plans `blocks` horizons of the models at once (module docs).
 pub struct BlockEvaluator {
     /// Rolls out the dynamics, one block at a time.
@@ -78,9 +183,7 @@ pub struct BlockEvaluator {
     long: Arc<dyn Evaluator>,
     /// The robot's dynamics model as trained (one block).
     dynamics: Arc<PackedDynamics>,
-    blocks: usize,
-    rule: StateRule,
-    dt: f32,
+    rollout: BlockRollout,
 }
 
 impl BlockEvaluator {
@@ -107,94 +210,14 @@ impl BlockEvaluator {
                 dynamics.horizon
             ));
         }
-        let rule = StateRule::of(robot)?;
-        Ok(Self { short, long, dynamics, blocks, rule, dt: robot.spec().dt })
-    }
-
-    /// The start state of block `b` (> 0) for sample `i`, from its actions `[B H][A]` and the
-    /// poses rolled out so far (`[B H]`, relative to the start).
-    fn state_for(&self, actions: &[f32], poses: &[Pose], b: usize, adim: usize) -> Vec<f32> {
-        let h = self.dynamics.horizon;
-        let end = b * h;
-        match self.rule {
-            StateRule::None => Vec::new(),
-            StateRule::LastActions(n) => actions[(end - n) * adim..end * adim].to_vec(),
-            StateRule::SpeedAndYawRate | StateRule::YawRate => {
-                let before = if end >= 2 { poses[end - 2] } else { Pose::default() };
-                let last = before.relative(poses[end - 1]);
-                let w = last.yaw / self.dt;
-                if self.rule == StateRule::YawRate {
-                    vec![w]
-                } else {
-                    vec![last.x.hypot(last.y) / self.dt, w]
-                }
-            }
-        }
-    }
-
-    /// Pose changes `[K][B H][3]` (relative to the start) of the action sequences `a`
-    /// (`[K][B H][A]`), rolled out block after block.
-    fn rollout(&self, r: &EvalRequest<'_>, a: &[f32], k: usize) -> Result<Vec<f32>, EvalError> {
-        let (h, adim) = (self.dynamics.horizon, self.dynamics.action_dim);
-        let n = h * self.blocks;
-        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
-        let mut poses = vec![Pose::default(); k * n];
-        for b in 0..self.blocks {
-            let block: Vec<f32> = (0..k)
-                .flat_map(|i| {
-                    a[(i * n + b * h) * adim..(i * n + (b + 1) * h) * adim].iter().copied()
-                })
-                .collect();
-            let dp = if b == 0 || self.rule == StateRule::None {
-                let req = EvalRequest {
-                    dynamics: &self.dynamics,
-                    state: if b == 0 { r.state } else { &[] },
-                    samples: Samples::Actions(&block),
-                    reward: &no_perception,
-                    ..*r
-                };
-                let mut o = [EvalOutput::default()];
-                self.short.evaluate(&[req], &mut o)?;
-                std::mem::take(&mut o[0].pose_changes)
-            } else {
-                let states: Vec<Vec<f32>> = (0..k)
-                    .map(|i| {
-                        self.state_for(
-                            &a[i * n * adim..(i + 1) * n * adim],
-                            &poses[i * n..(i + 1) * n],
-                            b,
-                            adim,
-                        )
-                    })
-                    .collect();
-                let reqs: Vec<EvalRequest<'_>> = (0..k)
-                    .map(|i| EvalRequest {
-                        dynamics: &self.dynamics,
-                        state: &states[i],
-                        samples: Samples::Actions(&block[i * h * adim..(i + 1) * h * adim]),
-                        reward: &no_perception,
-                        ..*r
-                    })
-                    .collect();
-                let mut o = vec![EvalOutput::default(); k];
-                self.short.evaluate(&reqs, &mut o)?;
-                o.into_iter().flat_map(|o| o.pose_changes).collect()
-            };
-            for i in 0..k {
-                let start = if b == 0 { Pose::default() } else { poses[i * n + b * h - 1] };
-                for t in 0..h {
-                    let d = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
-                    poses[i * n + b * h + t] = start.compose(Pose::new(d[0], d[1], d[2]));
-                }
-            }
-        }
-        Ok(poses.iter().flat_map(|p| [p.x, p.y, p.yaw]).collect())
+        let rollout = BlockRollout::new(blocks, robot)?;
+        Ok(Self { short, long, dynamics, rollout })
     }
 }
 
 impl Evaluator for BlockEvaluator {
     fn backend(&self) -> String {
-        format!("{} ({} blocks)", self.short.backend(), self.blocks)
+        format!("{} ({} blocks)", self.short.backend(), self.rollout.blocks)
     }
 
     fn embedding_len(&self) -> usize {
@@ -219,7 +242,7 @@ impl Evaluator for BlockEvaluator {
                 continue;
             };
             let k = check_request(self.long.perception(), self.long.embedding_len(), r)?;
-            let dp = self.rollout(r, a, k)?;
+            let dp = self.rollout.poses(&*self.short, &self.dynamics, r, a, k)?;
             let collision = if r.reward.needs_perception() {
                 learned_collisions(&*self.long, r, &dp)?
             } else {

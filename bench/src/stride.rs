@@ -16,16 +16,16 @@ use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
     check_outputs, check_request,
 };
-use hint_engine::reward::Reward;
-use hint_sim::{Pose, RobotKind};
+use hint_sim::RobotKind;
 
+use crate::blocks::BlockRollout;
 use crate::oracle::{learned_collisions, rescore};
 
 /// Wraps an evaluator with a strided horizon (module docs).
 pub struct StrideEvaluator {
     inner: Arc<dyn Evaluator>,
     stride: usize,
-    robot: RobotKind,
+    rollout: BlockRollout,
 }
 
 impl StrideEvaluator {
@@ -43,82 +43,30 @@ impl StrideEvaluator {
                 spec.state_names.join(", ")
             ));
         }
-        Ok(Self { inner, stride, robot })
+        Ok(Self { inner, stride, rollout: BlockRollout::new(stride, robot)? })
     }
 
-    /// Pose changes `[K][H][3]` of `blocks` (`[K][H][A]` each, consecutive) rolled out block
-    /// after block, every `stride`-th kept.
-    fn rollout(
-        &self,
-        r: &EvalRequest<'_>,
-        blocks: &[Vec<f32>],
-        k: usize,
-        h: usize,
-        adim: usize,
-    ) -> Result<Vec<f32>, EvalError> {
-        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
-        let mut end = vec![Pose::default(); k];
-        let mut full = vec![0.0f32; k * h * self.stride * 3];
-        for (b, acts) in blocks.iter().enumerate() {
-            // The state each sample is in at the start of this block.
-            let states: Vec<Vec<f32>> = match (b, self.robot) {
-                (0, _) => vec![r.state.to_vec()],
-                (_, RobotKind::CarLag) => {
-                    // The lag buffer: the previous block's last three actions, oldest first.
-                    let prev = &blocks[b - 1];
-                    (0..k)
-                        .map(|i| prev[(i * h + h - 3) * adim..(i * h + h) * adim].to_vec())
-                        .collect()
-                }
-                // The other cars have no state.
-                _ => vec![Vec::new()],
-            };
-            let dp = if states.len() == 1 {
-                let req = EvalRequest {
-                    state: &states[0],
-                    samples: Samples::Actions(acts),
-                    reward: &no_perception,
-                    ..*r
-                };
-                let mut o = [EvalOutput::default()];
-                self.inner.evaluate(&[req], &mut o)?;
-                std::mem::take(&mut o[0].pose_changes)
-            } else {
-                let reqs: Vec<EvalRequest<'_>> = (0..k)
-                    .map(|i| EvalRequest {
-                        state: &states[i],
-                        samples: Samples::Actions(&acts[i * h * adim..(i + 1) * h * adim]),
-                        reward: &no_perception,
-                        ..*r
-                    })
-                    .collect();
-                let mut o = vec![EvalOutput::default(); k];
-                self.inner.evaluate(&reqs, &mut o)?;
-                o.into_iter().flat_map(|o| o.pose_changes).collect()
-            };
-            for i in 0..k {
-                let start = end[i];
-                for t in 0..h {
-                    let d = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
-                    let p = start.compose(Pose::new(d[0], d[1], d[2]));
-                    let at = (i * h * self.stride + b * h + t) * 3;
-                    full[at..at + 3].copy_from_slice(&[p.x, p.y, p.yaw]);
-                    if t == h - 1 {
-                        end[i] = p;
-                    }
-                }
-            }
-        }
+    /// Pose changes `[K][H][3]` of the actions `a` (`[K][H][A]`), each held `stride` steps:
+    /// the `stride x H` steps rolled out block after block, every `stride`-th pose kept.
+    fn rollout(&self, r: &EvalRequest<'_>, a: &[f32], k: usize) -> Result<Vec<f32>, EvalError> {
+        let (h, adim) = (r.dynamics.horizon, r.dynamics.action_dim);
         let n = h * self.stride;
-        let mut strided = vec![0.0f32; k * h * 3];
-        for i in 0..k {
-            for t in 0..h {
+        // Step s of the long sequence holds action s / stride.
+        let held: Vec<f32> = (0..k * n)
+            .flat_map(|j| {
+                let (i, s) = (j / n, j % n);
+                let src = (i * h + s / self.stride) * adim;
+                a[src..src + adim].iter().copied()
+            })
+            .collect();
+        let full = self.rollout.poses(&*self.inner, r.dynamics, r, &held, k)?;
+        Ok((0..k * h)
+            .flat_map(|j| {
+                let (i, t) = (j / h, j % h);
                 let from = (i * n + (t + 1) * self.stride - 1) * 3;
-                strided[(i * h + t) * 3..(i * h + t) * 3 + 3]
-                    .copy_from_slice(&full[from..from + 3]);
-            }
-        }
-        Ok(strided)
+                full[from..from + 3].iter().copied()
+            })
+            .collect())
     }
 }
 
@@ -149,22 +97,7 @@ impl Evaluator for StrideEvaluator {
                 continue;
             };
             let k = check_request(self.inner.perception(), self.inner.embedding_len(), r)?;
-            let adim = r.dynamics.action_dim;
-            // Block b, step t holds action (b * h + t) / stride.
-            let blocks: Vec<Vec<f32>> = (0..self.stride)
-                .map(|b| {
-                    let mut acts = vec![0.0f32; k * h * adim];
-                    for i in 0..k {
-                        for t in 0..h {
-                            let src = (i * h + (b * h + t) / self.stride) * adim;
-                            let dst = (i * h + t) * adim;
-                            acts[dst..dst + adim].copy_from_slice(&a[src..src + adim]);
-                        }
-                    }
-                    acts
-                })
-                .collect();
-            let dp = self.rollout(r, &blocks, k, h, adim)?;
+            let dp = self.rollout(r, a, k)?;
             let collision = if r.reward.needs_perception() {
                 learned_collisions(&*self.inner, r, &dp)?
             } else {
@@ -184,6 +117,7 @@ mod tests {
     use super::*;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::models::{PlanModels, default_repository};
+    use hint_engine::reward::Reward;
 
     #[test]
     fn a_stride_of_two_drives_twice_as_far_with_the_same_models() {
