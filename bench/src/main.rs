@@ -9,7 +9,6 @@
 //! hint-robot clients; `load` measures how large a fleet one server holds; `precision` compares
 //! the bf16 evaluator's plans with the float32 ones.
 
-mod blocks;
 mod closed_loop;
 mod load;
 mod memory;

@@ -14,6 +14,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use hint_bench::local::LocalPlanner;
 use hint_engine::defaults::{default_reward, default_weights};
+use hint_engine::eval::blocks::{self, BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::device::Ensemble;
 use hint_engine::eval::{Evaluator, PackedPerception};
@@ -27,7 +28,6 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::blocks::{self, BlockEvaluator};
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
@@ -114,15 +114,18 @@ pub struct NavigateArgs {
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
     #[arg(long, default_value_t = 1)]
     stride: usize,
-    /// An experiment, not served: a longer horizon with every step planned. The planner samples
-    /// this many horizons of actions, rolled out through the robot's dynamics model block after
-    /// block, and the perception head is unrolled over all of them (1: off; learned rows only).
-    #[arg(long, default_value_t = 1, value_name = "B")]
-    horizon_blocks: usize,
-    /// With --horizon-blocks: the perception model directory that judges the long paths (e.g.
-    /// one fine-tuned over the longer horizon, `hint-train perception --init M --horizon 20`);
-    /// default: the repository's, unrolled.
-    #[arg(long, value_name = "DIR")]
+    /// A longer horizon with every step planned ([`blocks`]): the planner samples this many
+    /// horizons of actions for every robot, rolled out through its dynamics model block after
+    /// block, and a long perception model judges the whole path (1: every robot plans one
+    /// horizon). Default: as served, the robots of `LONG_HORIZON_ROBOTS` in the blocks of the
+    /// repository's `perception-long/` (when it has one), the others one horizon. Learned
+    /// rows only.
+    #[arg(long, value_name = "B")]
+    horizon_blocks: Option<usize>,
+    /// With --horizon-blocks: the perception model directory that judges the long paths, or
+    /// `unrolled` for the repository's `perception/` unrolled over them; default: the
+    /// repository's `perception-long/` when its horizon is B horizons, else `unrolled`.
+    #[arg(long, value_name = "DIR|unrolled")]
     long_perception: Option<PathBuf>,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
@@ -330,15 +333,18 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.stride == 0 {
         bail!("--stride: each action is held for at least 1 step");
     }
-    if args.horizon_blocks == 0 {
+    if args.horizon_blocks == Some(0) {
         bail!("--horizon-blocks: at least 1 (1 is the plain planner)");
     }
-    if args.long_perception.is_some() && args.horizon_blocks < 2 {
+    if args.long_perception.is_some() && args.horizon_blocks.is_none_or(|b| b < 2) {
         bail!("--long-perception judges the paths of --horizon-blocks (2 or more)");
     }
-    if args.horizon_blocks > 1 && (args.stride > 1 || !args.memory.is_empty()) {
+    if args.horizon_blocks.is_some_and(|b| b > 1) && (args.stride > 1 || !args.memory.is_empty()) {
         bail!("--horizon-blocks does not combine with --stride or --memory");
     }
+    // --stride and --memory plan every robot one horizon of their own.
+    let horizon_blocks =
+        if args.stride > 1 || !args.memory.is_empty() { Some(1) } else { args.horizon_blocks };
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
@@ -390,42 +396,25 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             .map_err(anyhow::Error::msg)?
             .with_views(args.ensemble.views()),
     );
-    // The perception head unrolled over every block (--horizon-blocks).
-    let long_cpu: Option<Arc<dyn Evaluator>> = if args.horizon_blocks > 1 {
-        let h = models.perception.horizon * args.horizon_blocks;
-        let base = match &args.long_perception {
-            Some(d) => {
-                let f = hint_models::repo::read_perception(d)
-                    .with_context(|| format!("--long-perception {}", d.display()))?;
-                let p = PackedPerception::pack(&d.display().to_string(), &f.config, &f.tensors)
-                    .map_err(|e| anyhow::anyhow!("--long-perception {}: {e}", d.display()))?;
-                if p.image_hw != models.perception.image_hw
-                    || p.in_channels != models.perception.in_channels
-                {
-                    bail!(
-                        "--long-perception {}: it takes {:?} images with {} channels, the \
-                         repository's model {:?} with {}",
-                        d.display(),
-                        p.image_hw,
-                        p.in_channels,
-                        models.perception.image_hw,
-                        models.perception.in_channels
-                    );
-                }
-                p
-            }
-            None => (*models.perception).clone(),
-        };
-        Some(Arc::new(
-            CpuEvaluator::with_precision(
-                Arc::new(blocks::long_perception(&base, h)),
-                args.precision,
-            )
-            .map_err(anyhow::Error::msg)?
-            .with_views(args.ensemble.views()),
-        ))
-    } else {
-        None
+    // The perception model that judges the paths of robots planned in blocks.
+    let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
+        Some(1) => None,
+        Some(b) => {
+            let long = long_perception_for(&args, &models, b)?;
+            Some(Arc::new(
+                CpuEvaluator::with_precision(Arc::new(long), args.precision)
+                    .map_err(anyhow::Error::msg)?
+                    .with_views(args.ensemble.views()),
+            ))
+        }
+        None => match &models.long_perception {
+            Some((_, p)) => Some(Arc::new(
+                CpuEvaluator::with_precision(p.clone(), args.precision)
+                    .map_err(anyhow::Error::msg)?
+                    .with_views(args.ensemble.views()),
+            )),
+            None => None,
+        },
     };
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
@@ -451,6 +440,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     let mut results = Vec::new();
     for &(robot, env) in &cells {
         let rm = models.robot(robot.name()).map_err(anyhow::Error::msg)?;
+        let block_robot = match (horizon_blocks, &long_cpu) {
+            (_, None) | (Some(1), _) => None,
+            (Some(b), Some(_)) => Some(
+                BlockRobot::new(rm.dynamics.clone(), b, &rm.manifest.state_names, robot.spec().dt)
+                    .map_err(|e| anyhow::anyhow!("--horizon-blocks: {robot}: {e}"))?,
+            ),
+            (None, Some(_)) => rm.blocks.clone(),
+        };
         let scenarios: Vec<(u64, usize, Scenario)> = worlds
             .iter()
             .flat_map(|&w| {
@@ -481,22 +478,16 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             StrideEvaluator::new(cpu.clone(), args.stride, robot)
                                 .map_err(anyhow::Error::msg)?,
                         ),
-                        (None, None) => match &long_cpu {
-                            Some(long) => Arc::new(
-                                BlockEvaluator::new(
-                                    cpu.clone(),
-                                    long.clone(),
-                                    rm.dynamics.clone(),
-                                    args.horizon_blocks,
-                                    robot,
-                                )
-                                .map_err(anyhow::Error::msg)?,
+                        (None, None) => match (&long_cpu, &block_robot) {
+                            (Some(long), Some(b)) => Arc::new(
+                                BlockEvaluator::new(cpu.clone(), long.clone(), vec![b.clone()])
+                                    .map_err(|e| anyhow::anyhow!("--horizon-blocks: {e}"))?,
                             ),
-                            None => cpu.clone(),
+                            _ => cpu.clone(),
                         },
                     };
-                    let dynamics = match (&oracle, args.horizon_blocks) {
-                        (None, b) if b > 1 => Arc::new(blocks::long_dynamics(&rm.dynamics, b)),
+                    let dynamics = match (&oracle, &memory, &block_robot) {
+                        (None, None, Some(b)) if args.stride == 1 => b.planned.clone(),
                         _ => rm.dynamics.clone(),
                     };
                     let mut source = Source {
@@ -574,7 +565,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "memory": args.memory,
         "memory_unseen": args.memory_unseen,
         "stride": args.stride,
-        "horizon_blocks": args.horizon_blocks,
+        "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
         "cells": results,
     });
@@ -629,6 +620,43 @@ fn line(c: &CellResult) -> String {
         c.plan_p50_ms,
         c.plan_p99_ms
     )
+}
+
+/// The perception model that judges the paths of `blocks` horizons under `--horizon-blocks`
+/// (its docs): `--long-perception DIR` (checked against the repository's camera), `unrolled`,
+/// or by default the repository's `perception-long/` when it spans them.
+fn long_perception_for(
+    args: &NavigateArgs,
+    models: &PlanModels,
+    blocks: usize,
+) -> anyhow::Result<PackedPerception> {
+    let h = models.perception.horizon * blocks;
+    let unrolled = || blocks::long_perception(&models.perception, h);
+    let Some(d) = &args.long_perception else {
+        return Ok(match &models.long_perception {
+            Some((_, p)) if p.horizon == h => (**p).clone(),
+            _ => unrolled(),
+        });
+    };
+    if d.as_os_str() == "unrolled" {
+        return Ok(unrolled());
+    }
+    let f = hint_models::repo::read_perception(d)
+        .with_context(|| format!("--long-perception {}", d.display()))?;
+    let p = PackedPerception::pack(&d.display().to_string(), &f.config, &f.tensors)
+        .map_err(|e| anyhow::anyhow!("--long-perception {}: {e}", d.display()))?;
+    if p.image_hw != models.perception.image_hw || p.in_channels != models.perception.in_channels {
+        bail!(
+            "--long-perception {}: it takes {:?} images with {} channels, the repository's model \
+             {:?} with {}",
+            d.display(),
+            p.image_hw,
+            p.in_channels,
+            models.perception.image_hw,
+            models.perception.in_channels
+        );
+    }
+    Ok(blocks::long_perception(&p, h))
 }
 
 #[cfg(test)]

@@ -12,13 +12,13 @@
 
 use std::sync::Arc;
 
+use hint_engine::eval::blocks::BlockRollout;
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
     check_outputs, check_request,
 };
 use hint_sim::RobotKind;
 
-use crate::blocks::BlockRollout;
 use crate::oracle::{learned_collisions, rescore};
 
 /// Wraps an evaluator with a strided horizon (module docs).
@@ -43,7 +43,10 @@ impl StrideEvaluator {
                 spec.state_names.join(", ")
             ));
         }
-        Ok(Self { inner, stride, rollout: BlockRollout::new(stride, robot)? })
+        let names: Vec<String> = spec.state_names.iter().map(|n| n.to_string()).collect();
+        let rollout = BlockRollout::new(stride, &names, spec.action_dim(), spec.dt)
+            .map_err(|e| format!("--stride: {e}"))?;
+        Ok(Self { inner, stride, rollout })
     }
 
     /// Pose changes `[K][H][3]` of the actions `a` (`[K][H][A]`), each held `stride` steps:

@@ -55,6 +55,21 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
 /// at twice the perception head's work.
 pub const ZOOMED_ROBOTS: &[&str] = &["car-lag"];
 
+/// The robots the service plans over several horizons of their dynamics model
+/// ([`crate::eval::blocks`]) when the repository has a long perception model
+/// (`perception-long/`, the shipped one 20 steps: two blocks). Chosen on three dev halves of 50
+/// episodes per cell, plain against two blocks judged by the 20-step fine-tune (docs/RESULTS.md,
+/// section 2, "A 20-step horizon with every step planned"): the limited Jackal gained on two
+/// halves and held on the third (78 -> 84, 92 -> 92, 90 -> 98 %; 9 episodes won, 2 lost;
+/// timeouts 18 -> 9); the plain Jackal, the cars and the drones did not gain (the lagged car
+/// lost 20 and 16 points), and a plan takes twice as long.
+pub const LONG_HORIZON_ROBOTS: &[&str] = &["jackal-limited"];
+
+/// Whether `robot` is planned in blocks when the repository has a long perception model.
+pub fn plans_long_horizon(robot: &str) -> bool {
+    LONG_HORIZON_ROBOTS.contains(&robot)
+}
+
 /// The views that judge `robot`'s plans under `--ensemble tuned`: the image and its mirror,
 /// and the zoomed pair for [`ZOOMED_ROBOTS`].
 pub fn default_views(robot: &str) -> Views {

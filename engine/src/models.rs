@@ -1,5 +1,7 @@
 //! A model repository loaded for planning: the perception model and every robot's dynamics
-//! model in the packed layout, with the manifests that say what they are.
+//! model in the packed layout, with the manifests that say what they are, and the long
+//! perception model (`perception-long/`) with the robots planned in blocks over its horizon
+//! ([`crate::eval::blocks`], [`crate::defaults::LONG_HORIZON_ROBOTS`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -7,6 +9,8 @@ use std::sync::Arc;
 
 use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
+use crate::defaults::plans_long_horizon;
+use crate::eval::blocks::BlockRobot;
 use crate::eval::{PackError, PackedDynamics, PackedPerception};
 
 /// A robot's dynamics model, ready to plan with.
@@ -18,6 +22,21 @@ pub struct RobotModel {
     pub manifest: ModelManifest,
     /// Packed weights.
     pub dynamics: Arc<PackedDynamics>,
+    /// When the robot is planned over several horizons ([`crate::eval::blocks`]): how.
+    pub blocks: Option<BlockRobot>,
+}
+
+impl RobotModel {
+    /// The dynamics model the planner samples for and requests name: [`BlockRobot::planned`]
+    /// for a robot planned in blocks, else the model as trained.
+    pub fn planned(&self) -> &Arc<PackedDynamics> {
+        self.blocks.as_ref().map_or(&self.dynamics, |b| &b.planned)
+    }
+
+    /// The horizon its plans have.
+    pub fn horizon(&self) -> usize {
+        self.planned().horizon
+    }
 }
 
 /// Every model of a repository, packed.
@@ -29,6 +48,9 @@ pub struct PlanModels {
     pub perception_manifest: ModelManifest,
     /// Packed perception model.
     pub perception: Arc<PackedPerception>,
+    /// The long perception model (`perception-long/`) and its manifest, when the repository
+    /// has one: it judges the robots planned in blocks.
+    pub long_perception: Option<(ModelManifest, Arc<PackedPerception>)>,
     /// Dynamics models by robot name.
     pub robots: BTreeMap<String, Arc<RobotModel>>,
 }
@@ -42,6 +64,9 @@ pub enum LoadError {
     /// A model does not fit the packed layout.
     #[error(transparent)]
     Pack(#[from] PackError),
+    /// A robot cannot be planned in blocks.
+    #[error("{0}")]
+    Blocks(String),
 }
 
 impl PlanModels {
@@ -62,21 +87,50 @@ impl PlanModels {
         let pname = repo.perception.dir.display().to_string();
         let perception =
             PackedPerception::pack(&pname, &repo.perception.config, &repo.perception.tensors)?;
+        let long_perception = match &repo.long_perception {
+            Some(f) => {
+                let name = f.dir.display().to_string();
+                let p = PackedPerception::pack(&name, &f.config, &f.tensors)?;
+                Some((f.manifest.clone(), Arc::new(p)))
+            }
+            None => None,
+        };
         let mut robots = BTreeMap::new();
         for (robot, m) in repo.dynamics {
             let name = m.dir.display().to_string();
-            let dynamics = PackedDynamics::pack(&name, &m.config, &m.tensors)?;
+            let dynamics = Arc::new(PackedDynamics::pack(&name, &m.config, &m.tensors)?);
+            let blocks = match &long_perception {
+                Some((_, long)) if plans_long_horizon(&robot) => {
+                    let blocks = long.horizon / dynamics.horizon;
+                    let dt = m.manifest.dt.unwrap_or_default();
+                    let b = BlockRobot::new(dynamics.clone(), blocks, &m.manifest.state_names, dt)
+                        .map_err(|e| {
+                            LoadError::Blocks(format!(
+                                "{name}: planned over the {}-step horizon of perception-long/: {e}",
+                                long.horizon
+                            ))
+                        })?;
+                    Some(b)
+                }
+                _ => None,
+            };
             robots.insert(
                 robot.clone(),
-                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics: Arc::new(dynamics) }),
+                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks }),
             );
         }
         Ok(Self {
             dir: repo.dir,
             perception_manifest: repo.perception.manifest,
             perception: Arc::new(perception),
+            long_perception,
             robots,
         })
+    }
+
+    /// The robots planned in blocks, as [`crate::eval::blocks::BlockEvaluator::new`] takes them.
+    pub fn block_robots(&self) -> Vec<BlockRobot> {
+        self.robots.values().filter_map(|r| r.blocks.clone()).collect()
     }
 
     /// The model of `robot`.

@@ -472,8 +472,45 @@ pub struct RepositoryFiles {
     pub dir: PathBuf,
     /// `perception/`.
     pub perception: PerceptionFiles,
+    /// `perception-long/`, when the repository has one: the perception model that judges the
+    /// paths of robots planned over several horizons of their dynamics model (a whole multiple,
+    /// at least 2, of `perception/`'s horizon, with its image shape and frame stacking).
+    pub long_perception: Option<PerceptionFiles>,
     /// `dynamics/<robot>/`, by robot name.
     pub dynamics: BTreeMap<String, DynamicsFiles>,
+}
+
+/// The optional directory of [`RepositoryFiles::long_perception`].
+pub const LONG_PERCEPTION_DIR: &str = "perception-long";
+
+/// Checks a `perception-long/` model against `perception/`.
+fn check_long_perception(long: &PerceptionFiles, base: &PerceptionFiles) -> Result<(), ModelError> {
+    let (h, base_h) = (long.config.horizon, base.config.horizon);
+    let path = long.dir.join(MANIFEST);
+    if h < 2 * base_h || !h.is_multiple_of(base_h) {
+        return Err(ModelError::invalid(
+            &path,
+            format!(
+                "horizon {h} is not a whole multiple (2 or more) of perception/'s horizon {base_h}"
+            ),
+        ));
+    }
+    if long.config.image_hw != base.config.image_hw
+        || long.config.stack_previous != base.config.stack_previous
+    {
+        return Err(ModelError::invalid(
+            &path,
+            format!(
+                "it takes {:?} images (stack_previous {}), perception/ takes {:?} (stack_previous \
+                 {}): both judge the same camera frames",
+                long.config.image_hw,
+                long.config.stack_previous,
+                base.config.image_hw,
+                base.config.stack_previous
+            ),
+        ));
+    }
+    Ok(())
 }
 
 impl RepositoryFiles {
@@ -483,6 +520,14 @@ impl RepositoryFiles {
     /// [`ModelError`] naming the first file that is wrong; nothing is partially read.
     pub fn read(dir: &Path) -> Result<Self, ModelError> {
         let perception = read_perception(&dir.join("perception"))?;
+        let ldir = dir.join(LONG_PERCEPTION_DIR);
+        let long_perception = if ldir.exists() {
+            let long = read_perception(&ldir)?;
+            check_long_perception(&long, &perception)?;
+            Some(long)
+        } else {
+            None
+        };
         let ddir = dir.join("dynamics");
         let entries = std::fs::read_dir(&ddir)
             .map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
@@ -517,7 +562,7 @@ impl RepositoryFiles {
         if dynamics.is_empty() {
             return Err(ModelError::invalid(&ddir, "holds no dynamics model"));
         }
-        Ok(Self { dir: dir.to_path_buf(), perception, dynamics })
+        Ok(Self { dir: dir.to_path_buf(), perception, long_perception, dynamics })
     }
 }
 
@@ -633,5 +678,40 @@ mod tests {
         .unwrap();
         let e = RepositoryFiles::read(&repo).unwrap_err().to_string();
         assert!(e.contains("dynamics/kobuki"), "{e}");
+    }
+
+    #[test]
+    fn a_long_perception_model_must_span_whole_horizons_of_the_same_camera() {
+        let dir = tempfile::tempdir().unwrap();
+        let repo = dir.path();
+        let save_perception = |sub: &str, config: &PerceptionConfig| {
+            save_model(
+                &repo.join(sub),
+                perception_manifest(config),
+                config,
+                &tensors_of(&config.tensor_shapes()),
+            )
+            .unwrap();
+        };
+        save_perception("perception", &PerceptionConfig::new().with_horizon(4));
+        let (config, manifest) = dynamics_parts();
+        let jackal = repo.join("dynamics").join("jackal");
+        save_model(&jackal, manifest, &config, &tensors_of(&config.tensor_shapes())).unwrap();
+        assert!(RepositoryFiles::read(repo).unwrap().long_perception.is_none(), "optional");
+
+        save_perception(LONG_PERCEPTION_DIR, &PerceptionConfig::new().with_horizon(8));
+        let read = RepositoryFiles::read(repo).unwrap();
+        assert_eq!(read.long_perception.map(|p| p.config.horizon), Some(8));
+
+        save_perception(LONG_PERCEPTION_DIR, &PerceptionConfig::new().with_horizon(6));
+        let e = RepositoryFiles::read(repo).unwrap_err().to_string();
+        assert!(e.contains("perception-long") && e.contains("horizon 6"), "{e}");
+        save_perception(LONG_PERCEPTION_DIR, &PerceptionConfig::new().with_horizon(4));
+        let e = RepositoryFiles::read(repo).unwrap_err().to_string();
+        assert!(e.contains("horizon 4 is not a whole multiple (2 or more)"), "{e}");
+        let other_camera = PerceptionConfig::new().with_horizon(8).with_image_hw([40, 64]);
+        save_perception(LONG_PERCEPTION_DIR, &other_camera);
+        let e = RepositoryFiles::read(repo).unwrap_err().to_string();
+        assert!(e.contains("the same camera frames"), "{e}");
     }
 }

@@ -35,8 +35,7 @@ fn served() -> &'static (Arc<Served>, ServerConfig) {
         };
         let models = PlanModels::load(&config.models).expect("the shipped models load");
         let device = Device::open(DeviceChoice::Cpu).expect("the CPU evaluator");
-        let evaluator = device.evaluator(models.perception.clone());
-        (Arc::new(Served { models, evaluator, ensemble: device.ensemble }), config)
+        (Arc::new(Served::new(models, &device).expect("the shipped models serve")), config)
     })
 }
 
@@ -207,13 +206,13 @@ fn wild_request() -> impl Strategy<Value = pb::PlanRequest> {
 /// cases get past validation into planning, and each check is met one field at a time.
 fn near_valid_request() -> impl Strategy<Value = pb::PlanRequest> {
     let (served, _) = served();
-    let robots: Vec<(String, usize, usize)> = served
+    // Each robot's own horizon: the limited Jackal is planned 20 steps ahead.
+    let robots: Vec<(String, usize, usize, usize)> = served
         .models
         .robots
         .values()
-        .map(|r| (r.robot.clone(), r.dynamics.state_dim, r.dynamics.action_dim))
+        .map(|r| (r.robot.clone(), r.dynamics.state_dim, r.dynamics.action_dim, r.horizon()))
         .collect();
-    let horizon = served.models.perception.horizon;
     let base = (
         prop::sample::select(robots),
         0i32..4,
@@ -225,7 +224,7 @@ fn near_valid_request() -> impl Strategy<Value = pb::PlanRequest> {
     )
         .prop_map(
             move |(
-                (robot, state_dim, action_dim),
+                (robot, state_dim, action_dim, horizon),
                 planner,
                 reward,
                 (samples, it, noise, temp),

@@ -104,6 +104,40 @@ async fn plan_and_stream_round_trips() {
     let t = r.timings.unwrap();
     assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
 
+    // The limited Jackal is planned two horizons ahead (defaults::LONG_HORIZON_ROBOTS), judged
+    // by the repository's long perception model: 20 steps, said in its info and responses.
+    let limited = info.robots.iter().find(|r| r.robot == "jackal-limited").unwrap();
+    assert_eq!(limited.horizon, 20);
+    assert!(limited.backend.ends_with(", 2 x 10 steps"), "{}", limited.backend);
+    let jackal = info.robots.iter().find(|r| r.robot == "jackal").unwrap();
+    assert_eq!((jackal.horizon, jackal.backend.contains("steps")), (10, false));
+    let long = c.plan(request("jackal-limited", 2)).await.unwrap();
+    assert_eq!(
+        (
+            long.horizon,
+            long.actions.len(),
+            long.pose_changes.len(),
+            long.collision_probabilities.len()
+        ),
+        (20, 40, 60, 20)
+    );
+    assert!(long.backend.ends_with(", 2 x 10 steps"), "{}", long.backend);
+    let warm = c
+        .plan(pb::PlanRequest { warm_start: long.actions.clone(), ..request("jackal-limited", 2) })
+        .await
+        .unwrap();
+    assert_eq!(warm.actions.len(), 40);
+    let (code_, msg) = code(
+        c.plan(pb::PlanRequest { warm_start: r.actions.clone(), ..request("jackal-limited", 2) })
+            .await,
+    );
+    assert_eq!(code_, Code::InvalidArgument);
+    assert!(msg.contains("warm_start has 20 values") && msg.contains("= 40"), "{msg}");
+    let (code_, msg) =
+        code(c.plan(pb::PlanRequest { horizon: 10, ..request("jackal-limited", 2) }).await);
+    assert_eq!(code_, Code::InvalidArgument);
+    assert!(msg.contains("'jackal-limited' is planned 20 steps ahead"), "{msg}");
+
     let (tx, mut responses) = c.stream().await.unwrap();
     let mut warm = r.actions.clone();
     for i in 0..3 {
@@ -482,6 +516,7 @@ async fn shutdown_finishes_admitted_requests() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let _serial = SERIAL.lock().await;
+    use hint_engine::eval::blocks::BlockEvaluator;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::eval::{Evaluator, ImageInput};
     use hint_engine::models::PlanModels;
@@ -513,11 +548,25 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     );
     // The same plans in-process, robot by robot.
     let models = PlanModels::load(&hint_engine::models::default_repository()).unwrap();
-    let eval = CpuEvaluator::new(models.perception.clone()).with_views(Ensemble::default().views());
+    let views = Ensemble::default().views();
+    let plain: Arc<dyn Evaluator> =
+        Arc::new(CpuEvaluator::new(models.perception.clone()).with_views(views));
+    // The limited Jackal is planned in blocks, judged by the long perception model.
+    let (_, long) = models.long_perception.clone().expect("the shipped perception-long/");
+    let blocks: Arc<dyn Evaluator> = Arc::new(
+        BlockEvaluator::new(
+            plain.clone(),
+            Arc::new(CpuEvaluator::new(long).with_views(views)),
+            models.block_robots(),
+        )
+        .unwrap(),
+    );
     let img = frame(1);
-    let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
     for ((robot, sd, kind), reply) in fleet.iter().zip(&replies) {
         let rm = models.robot(robot).unwrap();
+        let eval = if rm.blocks.is_some() { &blocks } else { &plain };
+        assert_eq!(rm.blocks.is_some(), *robot == "jackal-limited");
+        let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
         assert_eq!(reply.dynamics_version, rm.manifest.version);
         assert_eq!(reply.action_dim as usize, rm.dynamics.action_dim);
         // The request leaves the reward kind unspecified: the robot's default weights apply.
@@ -529,14 +578,14 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         let req = PlanRequest {
             views: Ensemble::default().views_for(robot),
             embedding: &emb,
-            dynamics: &rm.dynamics,
+            dynamics: rm.planned(),
             state: &state,
             reward: &reward,
             warm_start: None,
             seed: 3,
         };
         let local = Mppi::new(MppiConfig { samples: 256, ..MppiConfig::default() })
-            .plan(&eval, &[req])
+            .plan(&**eval, &[req])
             .unwrap()
             .remove(0);
         assert_eq!(

@@ -4,8 +4,10 @@
 //! CPU implementation (the fallback every user can run), [`gpu::GpuEvaluator`] the WGSL one, and
 //! [`fallback::FallbackEvaluator`] serves on the GPU and switches to the CPU if the GPU fails.
 //! [`device::Device::open`] picks one from `--device` and [`device::Device::evaluator`] builds it. Requests in one batch may belong to
-//! different robots: each carries its own dynamics model.
+//! different robots: each carries its own dynamics model. [`blocks::BlockEvaluator`] plans the
+//! robots that look several horizons ahead on top of any of them.
 
+pub mod blocks;
 pub mod cpu;
 pub mod device;
 pub mod fallback;

@@ -17,7 +17,7 @@ use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
-use hint_engine::eval::ImageInput;
+use hint_engine::eval::{Evaluator, ImageInput};
 use hint_engine::planner::{self, PlanRequest, PlannerSettings};
 use hint_proto::v1 as pb;
 use tokio::sync::oneshot;
@@ -220,31 +220,53 @@ pub fn plan_batch(
         jobs.iter().all(|(r, _)| Arc::ptr_eq(&r.served, &jobs[0].0.served)),
         "one snapshot per call"
     );
-    let evaluator = &*jobs[0].0.served.evaluator;
+    let served = &jobs[0].0.served;
     let batch_start = Instant::now();
-    let images: Vec<ImageInput<'_>> = jobs
-        .iter()
-        .map(|(r, _)| ImageInput { current: &r.image, previous: r.previous.as_deref() })
-        .collect();
-    let embeddings = match evaluator.encode(&images) {
-        Ok(e) => e,
-        Err(e) => {
-            tracing::error!(error = %e, requests = jobs.len(), "encoding a batch failed");
-            return vec![Err(convert::backend_status(&e)); jobs.len()];
+    // Each request's images are encoded by the evaluator that plans it: the robots planned in
+    // blocks have their own perception model.
+    let evaluators: Vec<&Arc<dyn Evaluator>> =
+        jobs.iter().map(|(r, _)| served.evaluator_for(&r.robot)).collect();
+    let mut embeddings: Vec<Vec<f32>> = vec![Vec::new(); jobs.len()];
+    let mut encoded: Vec<&Arc<dyn Evaluator>> = Vec::new();
+    for &e in &evaluators {
+        if encoded.iter().any(|d| Arc::ptr_eq(d, e)) {
+            continue;
         }
-    };
+        encoded.push(e);
+        let members: Vec<usize> =
+            (0..jobs.len()).filter(|&i| Arc::ptr_eq(evaluators[i], e)).collect();
+        let images: Vec<ImageInput<'_>> = members
+            .iter()
+            .map(|&i| {
+                let r = jobs[i].0;
+                ImageInput { current: &r.image, previous: r.previous.as_deref() }
+            })
+            .collect();
+        match e.encode(&images) {
+            Ok(out) => {
+                for (&i, emb) in members.iter().zip(out) {
+                    embeddings[i] = emb;
+                }
+            }
+            Err(e) => {
+                tracing::error!(error = %e, requests = jobs.len(), "encoding a batch failed");
+                return vec![Err(convert::backend_status(&e)); jobs.len()];
+            }
+        }
+    }
     let encode_us = batch_start.elapsed().as_micros() as u64;
     let mut out: Vec<Option<Result<pb::PlanResponse, Status>>> =
         (0..jobs.len()).map(|_| None).collect();
-    // Group requests that share planner settings: each group is one batched plan.
-    let mut groups: Vec<(PlannerSettings, Vec<usize>)> = Vec::new();
+    // Group requests that share planner settings and evaluator: each group is one batched plan.
+    let mut groups: Vec<(PlannerSettings, &Arc<dyn Evaluator>, Vec<usize>)> = Vec::new();
     for (i, (r, _)) in jobs.iter().enumerate() {
-        match groups.iter_mut().find(|(p, _)| *p == r.planner) {
-            Some((_, members)) => members.push(i),
-            None => groups.push((r.planner.clone(), vec![i])),
+        let e = evaluators[i];
+        match groups.iter_mut().find(|(p, g, _)| *p == r.planner && Arc::ptr_eq(g, e)) {
+            Some((_, _, members)) => members.push(i),
+            None => groups.push((r.planner.clone(), e, vec![i])),
         }
     }
-    for (settings, members) in groups {
+    for (settings, evaluator, members) in groups {
         let planner = planner::build(&settings);
         let requests: Vec<PlanRequest<'_>> = members
             .iter()
@@ -252,7 +274,7 @@ pub fn plan_batch(
                 let r = jobs[i].0;
                 PlanRequest {
                     embedding: &embeddings[i],
-                    dynamics: &r.robot.dynamics,
+                    dynamics: r.robot.planned(),
                     state: &r.state,
                     reward: &r.reward,
                     warm_start: r.warm_start.as_deref(),
@@ -262,7 +284,7 @@ pub fn plan_batch(
             })
             .collect();
         let t0 = Instant::now();
-        let plans = planner.plan(evaluator, &requests);
+        let plans = planner.plan(&**evaluator, &requests);
         let timings = Timings { encode_us, rollout_us: t0.elapsed().as_micros() as u64 };
         match plans {
             Ok(plans) => {

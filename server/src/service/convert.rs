@@ -114,11 +114,11 @@ pub fn validate(
     let models = &served.models;
     let robot = models.robot(&r.robot).map_err(Status::not_found)?.clone();
     let d = &robot.dynamics;
-    let horizon = models.perception.horizon;
+    let horizon = robot.horizon();
     if r.horizon != 0 && r.horizon as usize != horizon {
         return Err(invalid(format!(
-            "horizon {} is not served: the models plan {horizon} steps",
-            r.horizon
+            "horizon {} is not served: robot '{}' is planned {horizon} steps ahead",
+            r.horizon, r.robot
         )));
     }
     let hw = models.perception.image_hw;
@@ -299,13 +299,13 @@ pub fn response(
     super::metrics::latency(&r.robot.robot, queue_us, t.encode_us + t.rollout_us, total);
     pb::PlanResponse {
         first_action: plan.first_action,
-        horizon: served.models.perception.horizon as u32,
+        horizon: r.robot.horizon() as u32,
         action_dim: r.robot.dynamics.action_dim as u32,
         actions: plan.actions,
         pose_changes: plan.pose_changes,
         collision_probabilities: plan.collision,
         score: plan.score,
-        perception_version: served.models.perception_manifest.version.clone(),
+        perception_version: served.perception_version_for(&r.robot).to_string(),
         dynamics_version: r.robot.manifest.version.clone(),
         timings: Some(pb::Timings {
             queue_us,

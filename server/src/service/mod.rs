@@ -40,27 +40,72 @@ use auth::{Credentials, Identity, QueueShares, RateLimits, Scope};
 
 use batcher::{BatchStats, Job};
 use hint_engine::eval::Evaluator;
+use hint_engine::eval::blocks::BlockEvaluator;
 use hint_engine::eval::device::Device;
 use hint_engine::eval::gpu::GpuContext;
-use hint_engine::models::{LoadError, PlanModels};
+use hint_engine::models::{LoadError, PlanModels, RobotModel};
 
-/// Models and the evaluator that serves them; swapped whole on reload.
+/// Models and the evaluators that serve them; swapped whole on reload.
 pub struct Served {
     /// The repository, packed.
     pub models: PlanModels,
     /// The evaluator for its perception model.
     pub evaluator: Arc<dyn Evaluator>,
+    /// The evaluator of the robots planned in blocks ([`hint_engine::eval::blocks`]): their
+    /// dynamics on `evaluator`, their paths judged by the repository's long perception model.
+    /// `None` when the repository plans no robot so.
+    pub blocks: Option<Arc<dyn Evaluator>>,
     /// Its views, and which of them judge each robot ([`Ensemble::views_for`]).
     pub ensemble: Ensemble,
 }
 
 impl Served {
     /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
-    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`).
+    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`), and for a robot
+    /// planned in blocks how many (`cpu+mirror, 2 x 10 steps`).
     pub fn backend_for(&self, robot: &str) -> String {
-        self.ensemble
+        let views = self
+            .ensemble
             .views()
-            .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot))
+            .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot));
+        match self.models.robots.get(robot).and_then(|r| r.blocks.as_ref()) {
+            Some(b) => format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon),
+            None => views,
+        }
+    }
+
+    /// The evaluators of `models` on `device`.
+    ///
+    /// # Errors
+    /// A robot planned in blocks that do not span the long perception model's horizon.
+    pub fn new(models: PlanModels, device: &Device) -> Result<Self, String> {
+        let evaluator = device.evaluator(models.perception.clone());
+        let robots = models.block_robots();
+        let blocks = match &models.long_perception {
+            Some((_, long)) if !robots.is_empty() => {
+                let long = device.evaluator(long.clone());
+                let b = BlockEvaluator::new(evaluator.clone(), long, robots)?;
+                Some(Arc::new(b) as Arc<dyn Evaluator>)
+            }
+            _ => None,
+        };
+        Ok(Self { models, evaluator, blocks, ensemble: device.ensemble })
+    }
+
+    /// The evaluator that plans `robot`'s requests.
+    pub fn evaluator_for(&self, robot: &RobotModel) -> &Arc<dyn Evaluator> {
+        match (&robot.blocks, &self.blocks) {
+            (Some(_), Some(b)) => b,
+            _ => &self.evaluator,
+        }
+    }
+
+    /// The version of the perception model that judges `robot`'s plans.
+    pub fn perception_version_for(&self, robot: &RobotModel) -> &str {
+        match (&robot.blocks, &self.models.long_perception) {
+            (Some(_), Some((m, _))) => &m.version,
+            _ => &self.models.perception_manifest.version,
+        }
     }
 }
 
@@ -132,9 +177,10 @@ fn server_tls(
 
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
-    let evaluator = device.evaluator(models.perception.clone());
-    metrics::evaluator(&evaluator.backend(), device.precision.name());
-    Ok(Served { models, evaluator, ensemble: device.ensemble })
+    let served = Served::new(models, device)
+        .map_err(|e| ServerError::Config(format!("{}: {e}", config.models.display())))?;
+    metrics::evaluator(&served.evaluator.backend(), device.precision.name());
+    Ok(served)
 }
 
 /// A loaded server, ready to [`Server::run`].
@@ -407,14 +453,23 @@ impl Server {
             s.evaluator.backend(),
             self.shared.device.reason
         );
+        if let Some((m, long)) = &s.models.long_perception {
+            out.push_str(&format!(
+                "long perception {} {} (horizon {}) for the robots planned in blocks\n",
+                m.name, m.version, long.horizon
+            ));
+        }
         for (name, r) in &s.models.robots {
             out.push_str(&format!(
-                "  robot {name}: dynamics {} {}, actions {:?} in {:?}..{:?}\n",
+                "  robot {name}: dynamics {} {}, actions {:?} in {:?}..{:?}, planned {} steps \
+                 ahead{}\n",
                 r.manifest.name,
                 r.manifest.version,
                 r.manifest.action_names,
                 r.manifest.action_low,
-                r.manifest.action_high
+                r.manifest.action_high,
+                r.horizon(),
+                if r.blocks.is_some() { " (in blocks)" } else { "" }
             ));
         }
         out
@@ -634,7 +689,7 @@ impl PlannerRpc for PlannerService {
                 .map(|r| pb::RobotInfo {
                     robot: r.robot.clone(),
                     version: r.manifest.version.clone(),
-                    horizon: r.dynamics.horizon as u32,
+                    horizon: r.horizon() as u32,
                     dt: r.manifest.dt.unwrap_or(0.0),
                     action_names: r.manifest.action_names.clone(),
                     action_low: r.dynamics.action_low.clone(),

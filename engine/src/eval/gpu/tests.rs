@@ -432,3 +432,56 @@ fn ensemble_agrees_with_the_cpu(views: Views) {
     let c = mppi.plan(&cpu, &reqs).expect("cpu plans");
     check_plans("ensemble mppi", &g, &c, 2e-3);
 }
+
+/// The limited Jackal planned in blocks ([`crate::eval::blocks`]) with both of its evaluators
+/// on the device — the dynamics block by block, each sample from its own state after the
+/// first, the long perception model over the 20 steps — agrees with the same on the CPU.
+#[test]
+fn blocks_agree_with_the_cpu() {
+    use crate::eval::blocks::BlockEvaluator;
+    let Some(ctx) = context() else { return };
+    let m = shipped();
+    let (_, long) = m.long_perception.clone().expect("the shipped perception-long/");
+    let views = Views { mirror: true, zoom: false };
+    let on_gpu = |p| -> Arc<dyn Evaluator> {
+        Arc::new(GpuEvaluator::build(ctx.clone(), p, views).expect("the shaders build"))
+    };
+    let on_cpu = |p| -> Arc<dyn Evaluator> { Arc::new(CpuEvaluator::new(p).with_views(views)) };
+    let robots = m.block_robots();
+    assert_eq!(robots.len(), 1, "the limited Jackal alone");
+    let gpu =
+        BlockEvaluator::new(on_gpu(m.perception.clone()), on_gpu(long.clone()), robots.clone())
+            .unwrap();
+    let cpu =
+        BlockEvaluator::new(on_cpu(m.perception.clone()), on_cpu(long), robots.clone()).unwrap();
+    let img = image(9);
+    let input = [ImageInput { current: &img, previous: None }];
+    let emb = cpu.encode(&input).unwrap().remove(0);
+    compare("blocks embedding", &gpu.encode(&input).unwrap().remove(0), &emb, TOL_EMBEDDING);
+    let d = &robots[0].planned;
+    assert_eq!(d.horizon, 20);
+    let mut rng = Pcg64::seed_from_u64(10);
+    let k = 64;
+    let actions: Vec<f32> = (0..k * d.horizon * d.action_dim)
+        .map(|i| {
+            let j = i % d.action_dim;
+            rng.random_range(d.action_low[j]..d.action_high[j])
+        })
+        .collect();
+    let reward = Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(2.0);
+    let req = EvalRequest {
+        views,
+        embedding: &emb,
+        dynamics: d,
+        state: &[0.3, 0.1],
+        samples: Samples::Actions(&actions),
+        reward: &reward,
+    };
+    let (mut g, mut c) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
+    gpu.evaluate(&[req], &mut g).expect("gpu evaluates");
+    cpu.evaluate(&[req], &mut c).expect("cpu evaluates");
+    compare("blocks pose changes", &g[0].pose_changes, &c[0].pose_changes, TOL_ROLLOUT);
+    compare("blocks collision", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
+    compare("blocks reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
+    assert_eq!(c[0].collision.len(), k * 20);
+}

@@ -1,0 +1,512 @@
+//! Planning past the models' horizon: **blocks**. The dynamics models predict 10 steps (2.5 s)
+//! at once, too short for some robots to find their way round an obstacle. A robot planned in
+//! `B` blocks gets `B x H`-step action sequences from the planner (its action space follows
+//! [`BlockRobot::planned`], the same network with its horizon `B` times as long); the
+//! [`BlockEvaluator`] rolls each out through the robot's own dynamics model block after block,
+//! each block from the pose the block before ended in and from the state it left the robot in,
+//! and the perception head, a recurrent network over the steps, judges all `B x H` poses (a
+//! perception model trained over the long horizon, `perception-long/` of the repository).
+//!
+//! The state a block starts from is read off the learned models alone: none for the cars; the
+//! lagged car's buffer (`yaw_rate_t-3 ..`) is the last actions of the block before; the
+//! differential drives' speed and yaw rate and the drones' yaw rate are read off the last
+//! predicted step of the block before (distance and yaw change over one control period).
+//!
+//! Which robots the service plans in blocks is [`crate::defaults::LONG_HORIZON_ROBOTS`];
+//! `hint-bench navigate --horizon-blocks` tries it on any.
+
+use std::sync::Arc;
+
+use super::cpu::rollout::task_reward;
+use super::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedDynamics, PackedPerception,
+    Samples, check_outputs, check_request,
+};
+use crate::reward::Reward;
+
+/// The dynamics model as the planner sees it in `blocks` blocks: the same network, its horizon
+/// `blocks` times as long.
+pub fn long_dynamics(d: &PackedDynamics, blocks: usize) -> PackedDynamics {
+    let mut long = d.clone();
+    long.horizon = d.horizon * blocks;
+    long
+}
+
+/// The perception model unrolled over `horizon` steps (no weight depends on the horizon).
+pub fn long_perception(p: &PackedPerception, horizon: usize) -> PackedPerception {
+    let mut long = p.clone();
+    long.horizon = horizon;
+    long
+}
+
+/// A planar pose relative to the start (x left, y forward, yaw right), as the models predict.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Pose {
+    x: f32,
+    y: f32,
+    yaw: f32,
+}
+
+fn wrap(a: f32) -> f32 {
+    use std::f32::consts::{PI, TAU};
+    let w = a.rem_euclid(TAU);
+    if w > PI { w - TAU } else { w }
+}
+
+fn rotate(x: f32, y: f32, angle: f32) -> (f32, f32) {
+    let (s, c) = angle.sin_cos();
+    (c * x - s * y, s * x + c * y)
+}
+
+impl Pose {
+    /// A pose change composed onto this pose.
+    fn compose(self, d: Pose) -> Pose {
+        let (x, y) = rotate(d.x, d.y, self.yaw);
+        Pose { x: self.x + x, y: self.y + y, yaw: wrap(self.yaw + d.yaw) }
+    }
+
+    /// `other` in this pose's frame.
+    fn relative(self, other: Pose) -> Pose {
+        let (x, y) = rotate(other.x - self.x, other.y - self.y, -self.yaw);
+        Pose { x, y, yaw: wrap(other.yaw - self.yaw) }
+    }
+}
+
+/// How a block's start state is found from the block before.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum StateRule {
+    /// No state (the cars).
+    None,
+    /// The last `n` actions, oldest first (the lagged car's buffer, `yaw_rate_t-3 ..`).
+    LastActions(usize),
+    /// Forward speed and yaw rate over the last step (the differential drives).
+    SpeedAndYawRate,
+    /// Yaw rate over the last step (the drones).
+    YawRate,
+}
+
+impl StateRule {
+    fn of(state_names: &[String], action_dim: usize) -> Result<Self, String> {
+        let names: Vec<&str> = state_names.iter().map(String::as_str).collect();
+        Ok(match names.as_slice() {
+            [] => Self::None,
+            ["linear_velocity", "angular_velocity"] => Self::SpeedAndYawRate,
+            ["yaw_rate"] => Self::YawRate,
+            buffer
+                if action_dim == 1
+                    && buffer.iter().rev().enumerate().all(|(i, n)| {
+                        n.strip_suffix(&format!("_t-{}", i + 1)).is_some_and(|a| !a.is_empty())
+                    }) =>
+            {
+                Self::LastActions(buffer.len())
+            }
+            _ => {
+                return Err(format!(
+                    "no rule for the start state of a block from the state ({}): planned in \
+                     blocks are robots with no state, a buffer of past actions, speed and yaw \
+                     rate, or yaw rate",
+                    names.join(", ")
+                ));
+            }
+        })
+    }
+}
+
+/// Rolls action sequences of `blocks` horizons out through a dynamics model trained for one,
+/// block after block, each from the pose and state the block before left (module docs).
+#[derive(Clone, Copy, Debug)]
+pub struct BlockRollout {
+    blocks: usize,
+    rule: StateRule,
+    dt: f32,
+}
+
+impl BlockRollout {
+    /// `blocks` horizons for a robot with these state names, `action_dim` actions and control
+    /// period `dt` seconds.
+    ///
+    /// # Errors
+    /// Fewer than 1 block, a state with no rule, a period that is not positive.
+    pub fn new(
+        blocks: usize,
+        state_names: &[String],
+        action_dim: usize,
+        dt: f32,
+    ) -> Result<Self, String> {
+        if blocks == 0 {
+            return Err("at least 1 block".into());
+        }
+        if dt.is_nan() || dt <= 0.0 {
+            return Err(format!("control period {dt} s is not positive"));
+        }
+        Ok(Self { blocks, rule: StateRule::of(state_names, action_dim)?, dt })
+    }
+
+    /// How many horizons.
+    pub fn blocks(&self) -> usize {
+        self.blocks
+    }
+
+    /// The start state of the block that begins at step `end` (> 0), from a sample's actions
+    /// `[B H][A]` and the poses rolled out so far (relative to the start).
+    fn state_for(&self, actions: &[f32], poses: &[Pose], end: usize, adim: usize) -> Vec<f32> {
+        match self.rule {
+            StateRule::None => Vec::new(),
+            StateRule::LastActions(n) => actions[(end - n) * adim..end * adim].to_vec(),
+            StateRule::SpeedAndYawRate | StateRule::YawRate => {
+                let before = if end >= 2 { poses[end - 2] } else { Pose::default() };
+                let last = before.relative(poses[end - 1]);
+                let w = last.yaw / self.dt;
+                if self.rule == StateRule::YawRate {
+                    vec![w]
+                } else {
+                    vec![last.x.hypot(last.y) / self.dt, w]
+                }
+            }
+        }
+    }
+
+    /// Pose changes `[K][B H][3]` (relative to the start) of the action sequences `a`
+    /// (`[K][B H][A]`) through `dynamics` (as trained, horizon H) on `short`, from `r`'s state.
+    ///
+    /// # Errors
+    /// What `short` refuses.
+    pub fn poses(
+        &self,
+        short: &dyn Evaluator,
+        dynamics: &PackedDynamics,
+        r: &EvalRequest<'_>,
+        a: &[f32],
+        k: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let (h, adim) = (dynamics.horizon, dynamics.action_dim);
+        let n = h * self.blocks;
+        if a.len() != k * n * adim {
+            return Err(EvalError::Invalid(format!(
+                "samples have {} values, expected {k} x {n} steps x {adim}",
+                a.len()
+            )));
+        }
+        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
+        let mut poses = vec![Pose::default(); k * n];
+        for b in 0..self.blocks {
+            let block: Vec<f32> = (0..k)
+                .flat_map(|i| {
+                    a[(i * n + b * h) * adim..(i * n + (b + 1) * h) * adim].iter().copied()
+                })
+                .collect();
+            let dp = if b == 0 || self.rule == StateRule::None {
+                // Every sample starts from the same state: one request.
+                let req = EvalRequest {
+                    dynamics,
+                    state: if b == 0 { r.state } else { &[] },
+                    samples: Samples::Actions(&block),
+                    reward: &no_perception,
+                    ..*r
+                };
+                let mut o = [EvalOutput::default()];
+                short.evaluate(&[req], &mut o)?;
+                std::mem::take(&mut o[0].pose_changes)
+            } else {
+                // Each sample left the robot in its own state: a request per sample.
+                let states: Vec<Vec<f32>> = (0..k)
+                    .map(|i| {
+                        self.state_for(
+                            &a[i * n * adim..(i + 1) * n * adim],
+                            &poses[i * n..(i + 1) * n],
+                            b * h,
+                            adim,
+                        )
+                    })
+                    .collect();
+                let reqs: Vec<EvalRequest<'_>> = (0..k)
+                    .map(|i| EvalRequest {
+                        dynamics,
+                        state: &states[i],
+                        samples: Samples::Actions(&block[i * h * adim..(i + 1) * h * adim]),
+                        reward: &no_perception,
+                        ..*r
+                    })
+                    .collect();
+                let mut o = vec![EvalOutput::default(); k];
+                short.evaluate(&reqs, &mut o)?;
+                o.into_iter().flat_map(|o| o.pose_changes).collect()
+            };
+            for i in 0..k {
+                let start = if b == 0 { Pose::default() } else { poses[i * n + b * h - 1] };
+                for t in 0..h {
+                    let d = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
+                    poses[i * n + b * h + t] = start.compose(Pose { x: d[0], y: d[1], yaw: d[2] });
+                }
+            }
+        }
+        Ok(poses.iter().flat_map(|p| [p.x, p.y, p.yaw]).collect())
+    }
+}
+
+/// A robot planned in blocks: its dynamics model as trained, as the planner sees it, and how
+/// its blocks are rolled out.
+#[derive(Clone, Debug)]
+pub struct BlockRobot {
+    /// The model as trained (one block).
+    pub trained: Arc<PackedDynamics>,
+    /// The same network with `blocks` times its horizon: the action space the planner samples
+    /// and the model the requests name.
+    pub planned: Arc<PackedDynamics>,
+    /// How its blocks follow one another.
+    pub rollout: BlockRollout,
+}
+
+impl BlockRobot {
+    /// `trained` planned in `blocks` blocks, for a robot with these state names and control
+    /// period.
+    ///
+    /// # Errors
+    /// A state with no rule ([`BlockRollout::new`]), fewer than 2 blocks.
+    pub fn new(
+        trained: Arc<PackedDynamics>,
+        blocks: usize,
+        state_names: &[String],
+        dt: f32,
+    ) -> Result<Self, String> {
+        if blocks < 2 {
+            return Err(format!("{blocks} block(s): at least 2 (1 is the plain planner)"));
+        }
+        let rollout = BlockRollout::new(blocks, state_names, trained.action_dim, dt)?;
+        let planned = Arc::new(long_dynamics(&trained, blocks));
+        Ok(Self { trained, planned, rollout })
+    }
+}
+
+/// Evaluates the requests of robots planned in blocks (module docs): requests name a
+/// [`BlockRobot::planned`] model; pose-change samples (the hierarchy's first stage) are judged
+/// over the long horizon as they are.
+pub struct BlockEvaluator {
+    /// Rolls out the dynamics, one block at a time.
+    short: Arc<dyn Evaluator>,
+    /// Judges the whole path: a perception model of the long horizon.
+    long: Arc<dyn Evaluator>,
+    robots: Vec<BlockRobot>,
+}
+
+impl BlockEvaluator {
+    /// `short` evaluates the dynamics models as trained, `long` judges paths of the long
+    /// horizon; `robots` are the robots it plans.
+    ///
+    /// # Errors
+    /// A robot whose blocks do not span `long`'s horizon.
+    pub fn new(
+        short: Arc<dyn Evaluator>,
+        long: Arc<dyn Evaluator>,
+        robots: Vec<BlockRobot>,
+    ) -> Result<Self, String> {
+        let h = long.perception().horizon;
+        if let Some(r) = robots.iter().find(|r| r.planned.horizon != h) {
+            return Err(format!(
+                "{} blocks of a {}-step dynamics model do not span the long perception model's \
+                 {h} steps",
+                r.rollout.blocks, r.trained.horizon
+            ));
+        }
+        Ok(Self { short, long, robots })
+    }
+}
+
+impl Evaluator for BlockEvaluator {
+    fn backend(&self) -> String {
+        self.short.backend()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.long.embedding_len()
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.long.perception()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.long.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        check_outputs(batch, out)?;
+        let n = self.long.perception().horizon;
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            let Samples::Actions(a) = r.samples else {
+                self.long.evaluate(std::slice::from_ref(r), std::slice::from_mut(o))?;
+                continue;
+            };
+            let robot =
+                self.robots.iter().find(|b| std::ptr::eq(&*b.planned, r.dynamics)).ok_or_else(
+                    || {
+                        EvalError::Invalid(format!(
+                            "a dynamics model of horizon {} that is not planned in blocks here",
+                            r.dynamics.horizon
+                        ))
+                    },
+                )?;
+            let k = check_request(self.long.perception(), self.long.embedding_len(), r)?;
+            let dp = robot.rollout.poses(&*self.short, &robot.trained, r, a, k)?;
+            let collision = if r.reward.needs_perception() {
+                let judge = Reward { collision: 1.0, ..Reward::default() };
+                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &judge, ..*r };
+                let mut tmp = [EvalOutput::default()];
+                self.long.evaluate(&[req], &mut tmp)?;
+                std::mem::take(&mut tmp[0].collision)
+            } else {
+                vec![0.0; k * n]
+            };
+            o.resize(k, n);
+            let per = a.len() / k;
+            for (i, reward) in o.reward.iter_mut().enumerate() {
+                *reward = task_reward(
+                    r.reward,
+                    &dp[i * n * 3..(i + 1) * n * 3],
+                    &collision[i * n..(i + 1) * n],
+                    &a[i * per..(i + 1) * per],
+                );
+            }
+            o.pose_changes = dp;
+            o.collision = collision;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::cpu::CpuEvaluator;
+    use crate::eval::views::Views;
+    use crate::models::{PlanModels, default_repository};
+    use crate::reward::RewardKind;
+
+    struct Setup {
+        models: PlanModels,
+        short: Arc<dyn Evaluator>,
+        long: Arc<dyn Evaluator>,
+        embedding: Vec<f32>,
+    }
+
+    /// The shipped models; the long evaluator is the base perception model unrolled over two
+    /// horizons (causal: its first steps are the plain model's).
+    fn setup() -> Setup {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let short: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let h = models.perception.horizon;
+        let long: Arc<dyn Evaluator> =
+            Arc::new(CpuEvaluator::new(Arc::new(long_perception(&models.perception, 2 * h))));
+        let embedding = short
+            .encode(&[ImageInput { current: &vec![90u8; 54 * 96 * 3], previous: None }])
+            .unwrap()
+            .remove(0);
+        Setup { models, short, long, embedding }
+    }
+
+    fn block_robot(s: &Setup, robot: &str) -> BlockRobot {
+        let m = s.models.robot(robot).unwrap();
+        BlockRobot::new(m.dynamics.clone(), 2, &m.manifest.state_names, m.manifest.dt.unwrap())
+            .unwrap()
+    }
+
+    #[test]
+    fn two_blocks_continue_the_first_and_judge_its_steps_as_the_plain_model_does() {
+        let s = setup();
+        let car = block_robot(&s, "car");
+        let h = car.trained.horizon;
+        // One sample turning one way for a block, then the other.
+        let actions: Vec<f32> = (0..2 * h).map(|t| if t < h { 0.8 } else { -0.8 }).collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = |d, samples| EvalRequest {
+            embedding: &s.embedding,
+            dynamics: d,
+            state: &[],
+            samples,
+            reward: &reward,
+            views: Views::ONE,
+        };
+        let mut one = [EvalOutput::default()];
+        s.short.evaluate(&[req(&car.trained, Samples::Actions(&actions[..h]))], &mut one).unwrap();
+        let blocks =
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), vec![car.clone()]).unwrap();
+        assert_eq!(blocks.perception().horizon, 2 * h);
+        let mut two = [EvalOutput::default()];
+        blocks.evaluate(&[req(&car.planned, Samples::Actions(&actions))], &mut two).unwrap();
+        let (p1, p2) = (&one[0].pose_changes, &two[0].pose_changes);
+        assert_eq!(p2.len(), 2 * h * 3);
+        // The first block is the plain rollout; the second starts where it ended and turns back.
+        for (a, b) in p1.iter().zip(&p2[..h * 3]) {
+            assert!((a - b).abs() < 1e-5, "{a} {b}");
+        }
+        let at = |p: &[f32], t: usize| Pose { x: p[t * 3], y: p[t * 3 + 1], yaw: p[t * 3 + 2] };
+        let (end, last) = (at(p1, h - 1), at(p2, 2 * h - 1));
+        assert!(end.y > 1.0 && last.y > end.y, "{end:?} {last:?}");
+        assert!(last.yaw.abs() < end.yaw.abs() * 0.5, "turned back: {end:?} {last:?}");
+        // A recurrent head is causal: the first h steps' probabilities are the plain model's.
+        for (a, b) in one[0].collision.iter().zip(&two[0].collision[..h]) {
+            assert!((a - b).abs() < 1e-4, "{a} {b}");
+        }
+        assert_eq!(two[0].collision.len(), 2 * h);
+        // The model as trained is not one it plans in blocks.
+        let e = blocks.evaluate(&[req(&car.trained, Samples::Actions(&actions))], &mut two);
+        assert!(matches!(e, Err(EvalError::Invalid(m)) if m.contains("not planned in blocks")));
+    }
+
+    #[test]
+    fn a_differential_drive_continues_at_the_speed_it_reached() {
+        let s = setup();
+        let jackal = block_robot(&s, "jackal");
+        let h = jackal.trained.horizon;
+        // Full speed straight on, from rest: the second block, started from the speed the first
+        // block's last step shows, covers more ground than the first (which accelerated).
+        let actions: Vec<f32> = (0..2 * h).flat_map(|_| [1.2, 0.0]).collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = EvalRequest {
+            embedding: &s.embedding,
+            dynamics: &jackal.planned,
+            state: &[0.0, 0.0],
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+            views: Views::ONE,
+        };
+        let blocks =
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), vec![jackal.clone()]).unwrap();
+        let mut o = [EvalOutput::default()];
+        blocks.evaluate(&[req], &mut o).unwrap();
+        let y = |t: usize| o[0].pose_changes[t * 3 + 1];
+        let (first, second) = (y(h - 1), y(2 * h - 1) - y(h - 1));
+        assert!(first > 0.5 && second > first, "{first} {second}");
+        // 2 blocks need a long evaluator of twice the horizon.
+        assert!(BlockEvaluator::new(s.short.clone(), s.short.clone(), vec![jackal]).is_err());
+    }
+
+    #[test]
+    fn block_states_follow_the_robots_state_names() {
+        let names = |n: &[&str]| n.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let rule = |n: &[&str], a| StateRule::of(&names(n), a);
+        assert_eq!(rule(&[], 1), Ok(StateRule::None));
+        assert_eq!(
+            rule(&["yaw_rate_t-3", "yaw_rate_t-2", "yaw_rate_t-1"], 1),
+            Ok(StateRule::LastActions(3))
+        );
+        assert_eq!(
+            rule(&["linear_velocity", "angular_velocity"], 2),
+            Ok(StateRule::SpeedAndYawRate)
+        );
+        assert_eq!(rule(&["yaw_rate"], 1), Ok(StateRule::YawRate));
+        assert!(rule(&["yaw_rate_t-1", "yaw_rate_t-2"], 1).is_err(), "newest last");
+        assert!(rule(&["battery"], 1).unwrap_err().contains("battery"));
+        // The lagged car's buffer continues from the block's last actions.
+        let lag = BlockRollout::new(2, &names(&["a_t-2", "a_t-1"]), 1, 0.25).unwrap();
+        let actions: Vec<f32> = (0..8).map(|t| t as f32).collect();
+        assert_eq!(lag.state_for(&actions, &[Pose::default(); 8], 4, 1), [2.0, 3.0]);
+        // A drive's speed and yaw rate come from its last step.
+        let drive =
+            BlockRollout::new(2, &names(&["linear_velocity", "angular_velocity"]), 2, 0.5).unwrap();
+        let poses = [Pose { x: 0.0, y: 0.5, yaw: 0.0 }, Pose { x: 0.0, y: 1.0, yaw: 0.1 }];
+        let s = drive.state_for(&[0.0; 8], &poses, 2, 2);
+        assert!((s[0] - 1.0).abs() < 1e-5 && (s[1] - 0.2).abs() < 1e-5, "{s:?}");
+        assert!(BlockRollout::new(2, &[], 1, 0.0).is_err());
+    }
+}
