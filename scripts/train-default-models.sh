@@ -9,7 +9,8 @@
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
 # machines because of threading). Takes about two and a half hours on a 2-core machine for the
-# defaults (perception stages 37 + 17 + 2 x ~8-14 min + 26 min, an on-policy round ~13 min, dynamics
+# defaults (perception stages 37 + 17 + 2 x ~8-14 min + 26 min, an on-policy round ~13 min, the
+# 20-step model 14 min, dynamics
 # 9 x 13 s plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -110,6 +111,12 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   "$train" perception --force --out "$out/perception" --name perception-shared --model-version 2 \
     --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
     --seed 21 --time-stretch 3 --stretch-fraction 0.5
+  # The long perception model (perception-long/, ~14 min): the shipped model continued over a
+  # 20-step horizon on the same data, to judge the robots the service plans two horizons ahead
+  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds).
+  "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
+    --init "$out/perception" --horizon 20 --data "${mw[@]}" --env-ratio 2 1 1 1 --steps 6000 \
+    --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
 fi
 
 if [ "$only" = all ] || [ "$only" = dynamics ]; then

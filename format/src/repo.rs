@@ -12,7 +12,8 @@
 //! Reading checks everything: format version, kind, config against manifest, every tensor's
 //! presence, dtype, shape (against what the config's sizes imply) and finiteness, no unexpected
 //! tensors; the error names the file and what is wrong. A repository is `perception/` plus
-//! `dynamics/<robot>/`, each robot's directory named as its manifest says.
+//! `dynamics/<robot>/`, each robot's directory named as its manifest says, and optionally
+//! `perception-long/`, a perception model over several of `perception/`'s horizons.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};

@@ -77,7 +77,8 @@ enum Command {
 
 #[derive(clap::Args)]
 struct Args {
-    /// Model repository (perception/ and dynamics/<robot>/); default: the shipped one.
+    /// Model repository (perception/, dynamics/<robot>/ and optionally perception-long/ for the
+    /// robots planned two horizons ahead); default: the shipped one.
     #[arg(long)]
     models: Option<PathBuf>,
     /// gRPC address (port 0 picks a free port and prints it).

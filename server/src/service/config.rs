@@ -9,7 +9,7 @@ pub use hint_engine::eval::device::{DeviceChoice, Ensemble};
 /// Settings of one server.
 #[derive(Clone, Debug)]
 pub struct ServerConfig {
-    /// Model repository (`perception/`, `dynamics/<robot>/`).
+    /// Model repository (`perception/`, `dynamics/<robot>/`, optionally `perception-long/`).
     pub models: PathBuf,
     /// Evaluator.
     pub device: DeviceChoice,
