@@ -187,7 +187,9 @@ impl BlockRollout {
                 a.len()
             )));
         }
-        let no_perception = Reward { collision: 0.0, ..r.reward.clone() };
+        // Only the pose changes are wanted from `short`: a reward that needs no perception and
+        // no target (the hierarchy's tracking target spans every block).
+        let no_perception = Reward { collision: 0.0, ..Reward::default() };
         let mut poses = vec![Pose::default(); k * n];
         for b in 0..self.blocks {
             let block: Vec<f32> = (0..k)
@@ -448,6 +450,13 @@ mod tests {
             assert!((a - b).abs() < 1e-4, "{a} {b}");
         }
         assert_eq!(two[0].collision.len(), 2 * h);
+        // The hierarchy's tracking stage: a target over every block.
+        let target: Vec<f32> = p2.clone();
+        let track = Reward::track(target);
+        let mut tracked = [EvalOutput::default()];
+        let r = EvalRequest { reward: &track, ..req(&car.planned, Samples::Actions(&actions)) };
+        blocks.evaluate(&[r], &mut tracked).unwrap();
+        assert!(tracked[0].reward[0].abs() < 1e-3, "its own path tracks perfectly");
         // The model as trained is not one it plans in blocks.
         let e = blocks.evaluate(&[req(&car.trained, Samples::Actions(&actions))], &mut two);
         assert!(matches!(e, Err(EvalError::Invalid(m)) if m.contains("not planned in blocks")));
