@@ -460,6 +460,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         for &planner in &planners {
             for &mode in &modes {
                 bar.set_message(format!("{robot} {env} {} {}", planner.name(), mode.name()));
+                // As served, the hierarchy plans one horizon (defaults::plans_long_horizon).
+                let block_robot = match horizon_blocks {
+                    None if !rm.in_blocks(planner) => None,
+                    _ => block_robot.clone(),
+                };
                 let mut episodes = Vec::with_capacity(per_cell);
                 for (si, (w, start, s)) in scenarios.iter().enumerate() {
                     let oracle = (mode != OracleMode::Learned).then(|| {
@@ -487,7 +492,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         },
                     };
                     let dynamics = match (&oracle, &memory, &block_robot) {
-                        (None, None, Some(b)) if args.stride == 1 => b.planned.clone(),
+                        (None, None, Some(b)) => b.planned.clone(),
                         _ => rm.dynamics.clone(),
                     };
                     let mut source = Source {

@@ -3,6 +3,7 @@
 //! the benchmarks use it so that they measure what the service does.
 
 use crate::eval::views::Views;
+use crate::plan::PlannerKind;
 use crate::reward::RewardKind;
 
 /// The reward preset the paper uses for a robot: goal heading for the cars, angle to the goal
@@ -62,12 +63,16 @@ pub const ZOOMED_ROBOTS: &[&str] = &["car-lag"];
 /// section 2, "A 20-step horizon with every step planned"): the limited Jackal gained on two
 /// halves and held on the third (78 -> 84, 92 -> 92, 90 -> 98 %; 9 episodes won, 2 lost;
 /// timeouts 18 -> 9); the plain Jackal, the cars and the drones did not gain (the lagged car
-/// lost 20 and 16 points), and a plan takes twice as long.
+/// lost 20 and 16 points), and a plan takes twice as long. HInt's planners only: the
+/// conventional hierarchy, whose 20-step pose plan the limited Jackal then cannot track, fell
+/// from 76 to 2 % on the same dev half (38 timeouts), so it keeps one horizon
+/// ([`plans_long_horizon`]).
 pub const LONG_HORIZON_ROBOTS: &[&str] = &["jackal-limited"];
 
-/// Whether `robot` is planned in blocks when the repository has a long perception model.
-pub fn plans_long_horizon(robot: &str) -> bool {
-    LONG_HORIZON_ROBOTS.contains(&robot)
+/// Whether `robot`'s plans by `planner` are made in blocks when the repository has a long
+/// perception model: [`LONG_HORIZON_ROBOTS`] under HInt's planners.
+pub fn plans_long_horizon(robot: &str, planner: PlannerKind) -> bool {
+    planner != PlannerKind::Hierarchy && LONG_HORIZON_ROBOTS.contains(&robot)
 }
 
 /// The views that judge `robot`'s plans under `--ensemble tuned`: the image and its mirror,
@@ -98,5 +103,9 @@ mod tests {
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
         assert_eq!(default_views("car-lag"), Views::ALL);
         assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
+        assert!(plans_long_horizon("jackal-limited", PlannerKind::HintMppi));
+        assert!(plans_long_horizon("jackal-limited", PlannerKind::HintCem));
+        assert!(!plans_long_horizon("jackal-limited", PlannerKind::Hierarchy));
+        assert!(!plans_long_horizon("jackal", PlannerKind::HintMppi));
     }
 }

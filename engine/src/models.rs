@@ -9,9 +9,10 @@ use std::sync::Arc;
 
 use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
-use crate::defaults::plans_long_horizon;
+use crate::defaults::{LONG_HORIZON_ROBOTS, plans_long_horizon};
 use crate::eval::blocks::BlockRobot;
 use crate::eval::{PackError, PackedDynamics, PackedPerception};
+use crate::plan::PlannerKind;
 
 /// A robot's dynamics model, ready to plan with.
 #[derive(Debug)]
@@ -22,20 +23,29 @@ pub struct RobotModel {
     pub manifest: ModelManifest,
     /// Packed weights.
     pub dynamics: Arc<PackedDynamics>,
-    /// When the robot is planned over several horizons ([`crate::eval::blocks`]): how.
+    /// When the robot's HInt plans look several horizons ahead ([`crate::eval::blocks`],
+    /// [`crate::defaults::plans_long_horizon`]): how.
     pub blocks: Option<BlockRobot>,
 }
 
 impl RobotModel {
     /// The dynamics model the planner samples for and requests name: [`BlockRobot::planned`]
-    /// for a robot planned in blocks, else the model as trained.
-    pub fn planned(&self) -> &Arc<PackedDynamics> {
-        self.blocks.as_ref().map_or(&self.dynamics, |b| &b.planned)
+    /// when it plans `in_blocks` and the robot has blocks, else the model as trained.
+    pub fn planned(&self, in_blocks: bool) -> &Arc<PackedDynamics> {
+        match &self.blocks {
+            Some(b) if in_blocks => &b.planned,
+            _ => &self.dynamics,
+        }
     }
 
-    /// The horizon its plans have.
-    pub fn horizon(&self) -> usize {
-        self.planned().horizon
+    /// Whether `planner`'s plans for this robot are made in blocks.
+    pub fn in_blocks(&self, planner: PlannerKind) -> bool {
+        self.blocks.is_some() && plans_long_horizon(&self.robot, planner)
+    }
+
+    /// The horizon of `planner`'s plans for this robot.
+    pub fn horizon(&self, planner: PlannerKind) -> usize {
+        self.planned(self.in_blocks(planner)).horizon
     }
 }
 
@@ -100,7 +110,7 @@ impl PlanModels {
             let name = m.dir.display().to_string();
             let dynamics = Arc::new(PackedDynamics::pack(&name, &m.config, &m.tensors)?);
             let blocks = match &long_perception {
-                Some((_, long)) if plans_long_horizon(&robot) => {
+                Some((_, long)) if LONG_HORIZON_ROBOTS.contains(&robot.as_str()) => {
                     let blocks = long.horizon / dynamics.horizon;
                     let dt = m.manifest.dt.unwrap_or_default();
                     let b = BlockRobot::new(dynamics.clone(), blocks, &m.manifest.state_names, dt)

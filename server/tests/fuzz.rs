@@ -15,6 +15,7 @@ use std::time::Instant;
 
 use hint_engine::eval::device::{Device, DeviceChoice};
 use hint_engine::models::PlanModels;
+use hint_engine::planner::PlannerKind;
 use hint_proto::v1 as pb;
 use hint_server::service::batcher::plan_batch;
 use hint_server::service::convert::validate;
@@ -207,11 +208,14 @@ fn wild_request() -> impl Strategy<Value = pb::PlanRequest> {
 fn near_valid_request() -> impl Strategy<Value = pb::PlanRequest> {
     let (served, _) = served();
     // Each robot's own horizon: the limited Jackal is planned 20 steps ahead.
-    let robots: Vec<(String, usize, usize, usize)> = served
+    let robots: Vec<(String, usize, usize, [usize; 2])> = served
         .models
         .robots
         .values()
-        .map(|r| (r.robot.clone(), r.dynamics.state_dim, r.dynamics.action_dim, r.horizon()))
+        .map(|r| {
+            let h = [r.horizon(PlannerKind::HintMppi), r.horizon(PlannerKind::Hierarchy)];
+            (r.robot.clone(), r.dynamics.state_dim, r.dynamics.action_dim, h)
+        })
         .collect();
     let base = (
         prop::sample::select(robots),
@@ -224,7 +228,7 @@ fn near_valid_request() -> impl Strategy<Value = pb::PlanRequest> {
     )
         .prop_map(
             move |(
-                (robot, state_dim, action_dim, horizon),
+                (robot, state_dim, action_dim, horizons),
                 planner,
                 reward,
                 (samples, it, noise, temp),
@@ -232,6 +236,8 @@ fn near_valid_request() -> impl Strategy<Value = pb::PlanRequest> {
                 warm,
                 seed,
             )| {
+                let hierarchy = planner == pb::PlannerKind::Hierarchy as i32;
+                let horizon = horizons[usize::from(hierarchy)];
                 pb::PlanRequest {
                     robot,
                     image: Some(pb::Image {

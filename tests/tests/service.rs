@@ -136,7 +136,15 @@ async fn plan_and_stream_round_trips() {
     let (code_, msg) =
         code(c.plan(pb::PlanRequest { horizon: 10, ..request("jackal-limited", 2) }).await);
     assert_eq!(code_, Code::InvalidArgument);
-    assert!(msg.contains("'jackal-limited' is planned 20 steps ahead"), "{msg}");
+    assert!(msg.contains("'jackal-limited' is planned 20 steps ahead by hint-mppi"), "{msg}");
+    // The conventional hierarchy plans it one horizon ahead (defaults::plans_long_horizon).
+    let hierarchy = pb::PlanRequest {
+        planner: pb::PlannerKind::Hierarchy as i32,
+        ..request("jackal-limited", 2)
+    };
+    let h = c.plan(hierarchy).await.unwrap();
+    assert_eq!((h.horizon, h.actions.len()), (10, 20));
+    assert!(!h.backend.contains("steps"), "{}", h.backend);
 
     let (tx, mut responses) = c.stream().await.unwrap();
     let mut warm = r.actions.clone();
@@ -578,7 +586,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         let req = PlanRequest {
             views: Ensemble::default().views_for(robot),
             embedding: &emb,
-            dynamics: rm.planned(),
+            dynamics: rm.planned(rm.blocks.is_some()),
             state: &state,
             reward: &reward,
             warm_start: None,

@@ -225,7 +225,7 @@ pub fn plan_batch(
     // Each request's images are encoded by the evaluator that plans it: the robots planned in
     // blocks have their own perception model.
     let evaluators: Vec<&Arc<dyn Evaluator>> =
-        jobs.iter().map(|(r, _)| served.evaluator_for(&r.robot)).collect();
+        jobs.iter().map(|(r, _)| served.evaluator_for(r.in_blocks)).collect();
     let mut embeddings: Vec<Vec<f32>> = vec![Vec::new(); jobs.len()];
     let mut encoded: Vec<&Arc<dyn Evaluator>> = Vec::new();
     for &e in &evaluators {
@@ -274,7 +274,7 @@ pub fn plan_batch(
                 let r = jobs[i].0;
                 PlanRequest {
                     embedding: &embeddings[i],
-                    dynamics: r.robot.planned(),
+                    dynamics: r.robot.planned(r.in_blocks),
                     state: &r.state,
                     reward: &r.reward,
                     warm_start: r.warm_start.as_deref(),

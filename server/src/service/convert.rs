@@ -12,7 +12,7 @@ use hint_engine::eval::EvalError;
 use hint_engine::eval::views::Views;
 use hint_engine::models::RobotModel;
 use hint_engine::plan::Plan;
-use hint_engine::planner::{CemConfig, MppiConfig, PlannerSettings};
+use hint_engine::planner::{CemConfig, MppiConfig, PlannerKind, PlannerSettings};
 use hint_engine::reward::{Reward, RewardKind};
 use hint_proto::v1 as pb;
 use tonic::Status;
@@ -28,6 +28,9 @@ pub struct ValidRequest {
     pub served: Arc<Served>,
     /// The robot's model in that snapshot.
     pub robot: Arc<RobotModel>,
+    /// Whether it is planned in blocks ([`RobotModel::in_blocks`]: the robot has them and the
+    /// planner is HInt's), by the snapshot's block evaluator.
+    pub in_blocks: bool,
     /// Current frame, `[rows][cols][3]` of the perception model.
     pub image: Vec<u8>,
     /// Previous frame (when the perception model stacks frames).
@@ -114,11 +117,21 @@ pub fn validate(
     let models = &served.models;
     let robot = models.robot(&r.robot).map_err(Status::not_found)?.clone();
     let d = &robot.dynamics;
-    let horizon = robot.horizon();
+    let planner_wire = pb::PlannerKind::try_from(r.planner)
+        .map_err(|_| invalid(format!("planner {} is not a PlannerKind", r.planner)))?;
+    let planner_kind = match planner_wire {
+        pb::PlannerKind::Unspecified | pb::PlannerKind::HintMppi => PlannerKind::HintMppi,
+        pb::PlannerKind::HintCem => PlannerKind::HintCem,
+        pb::PlannerKind::Hierarchy => PlannerKind::Hierarchy,
+    };
+    let in_blocks = robot.in_blocks(planner_kind) && served.blocks.is_some();
+    let horizon = robot.planned(in_blocks).horizon;
     if r.horizon != 0 && r.horizon as usize != horizon {
         return Err(invalid(format!(
-            "horizon {} is not served: robot '{}' is planned {horizon} steps ahead",
-            r.horizon, r.robot
+            "horizon {} is not served: robot '{}' is planned {horizon} steps ahead by {}",
+            r.horizon,
+            r.robot,
+            planner_kind.name()
         )));
     }
     let hw = models.perception.image_hw;
@@ -191,8 +204,6 @@ pub fn validate(
             )));
         }
     };
-    let kind = pb::PlannerKind::try_from(r.planner)
-        .map_err(|_| invalid(format!("planner {} is not a PlannerKind", r.planner)))?;
     let mppi = |p: Option<pb::MppiParams>| -> Result<MppiConfig, Status> {
         let p = p.unwrap_or_default();
         let d = MppiConfig::default();
@@ -218,7 +229,7 @@ pub fn validate(
         c.check().map_err(invalid)?;
         Ok(c)
     };
-    let planner = match kind {
+    let planner = match planner_wire {
         pb::PlannerKind::Unspecified | pb::PlannerKind::HintMppi => {
             PlannerSettings::Mppi(mppi(r.mppi)?)
         }
@@ -253,6 +264,7 @@ pub fn validate(
     Ok(ValidRequest {
         served: served.clone(),
         robot,
+        in_blocks,
         image: image_bytes,
         previous,
         state: r.state,
@@ -299,13 +311,13 @@ pub fn response(
     super::metrics::latency(&r.robot.robot, queue_us, t.encode_us + t.rollout_us, total);
     pb::PlanResponse {
         first_action: plan.first_action,
-        horizon: r.robot.horizon() as u32,
+        horizon: r.robot.planned(r.in_blocks).horizon as u32,
         action_dim: r.robot.dynamics.action_dim as u32,
         actions: plan.actions,
         pose_changes: plan.pose_changes,
         collision_probabilities: plan.collision,
         score: plan.score,
-        perception_version: served.perception_version_for(&r.robot).to_string(),
+        perception_version: served.perception_version_for(r.in_blocks).to_string(),
         dynamics_version: r.robot.manifest.version.clone(),
         timings: Some(pb::Timings {
             queue_us,
@@ -313,7 +325,7 @@ pub fn response(
             rollout_us: t.rollout_us,
             total_us: total,
         }),
-        backend: served.backend_for(&r.robot.robot),
+        backend: served.backend_for(&r.robot.robot, r.in_blocks),
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,

@@ -43,7 +43,8 @@ use hint_engine::eval::Evaluator;
 use hint_engine::eval::blocks::BlockEvaluator;
 use hint_engine::eval::device::Device;
 use hint_engine::eval::gpu::GpuContext;
-use hint_engine::models::{LoadError, PlanModels, RobotModel};
+use hint_engine::models::{LoadError, PlanModels};
+use hint_engine::planner::PlannerKind;
 
 /// Models and the evaluators that serve them; swapped whole on reload.
 pub struct Served {
@@ -61,16 +62,18 @@ pub struct Served {
 
 impl Served {
     /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
-    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`), and for a robot
-    /// planned in blocks how many (`cpu+mirror, 2 x 10 steps`).
-    pub fn backend_for(&self, robot: &str) -> String {
+    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`), and for plans made
+    /// `in_blocks` how many (`cpu+mirror, 2 x 10 steps`).
+    pub fn backend_for(&self, robot: &str, in_blocks: bool) -> String {
         let views = self
             .ensemble
             .views()
             .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot));
         match self.models.robots.get(robot).and_then(|r| r.blocks.as_ref()) {
-            Some(b) => format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon),
-            None => views,
+            Some(b) if in_blocks && self.blocks.is_some() => {
+                format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon)
+            }
+            _ => views,
         }
     }
 
@@ -92,18 +95,18 @@ impl Served {
         Ok(Self { models, evaluator, blocks, ensemble: device.ensemble })
     }
 
-    /// The evaluator that plans `robot`'s requests.
-    pub fn evaluator_for(&self, robot: &RobotModel) -> &Arc<dyn Evaluator> {
-        match (&robot.blocks, &self.blocks) {
-            (Some(_), Some(b)) => b,
+    /// The evaluator of plans made in blocks or not.
+    pub fn evaluator_for(&self, in_blocks: bool) -> &Arc<dyn Evaluator> {
+        match &self.blocks {
+            Some(b) if in_blocks => b,
             _ => &self.evaluator,
         }
     }
 
-    /// The version of the perception model that judges `robot`'s plans.
-    pub fn perception_version_for(&self, robot: &RobotModel) -> &str {
-        match (&robot.blocks, &self.models.long_perception) {
-            (Some(_), Some((m, _))) => &m.version,
+    /// The version of the perception model that judges plans made in blocks or not.
+    pub fn perception_version_for(&self, in_blocks: bool) -> &str {
+        match &self.models.long_perception {
+            Some((m, _)) if in_blocks => &m.version,
             _ => &self.models.perception_manifest.version,
         }
     }
@@ -468,8 +471,8 @@ impl Server {
                 r.manifest.action_names,
                 r.manifest.action_low,
                 r.manifest.action_high,
-                r.horizon(),
-                if r.blocks.is_some() { " (in blocks)" } else { "" }
+                r.horizon(PlannerKind::HintMppi),
+                if r.blocks.is_some() { " by HInt (in blocks)" } else { "" }
             ));
         }
         out
@@ -689,13 +692,13 @@ impl PlannerRpc for PlannerService {
                 .map(|r| pb::RobotInfo {
                     robot: r.robot.clone(),
                     version: r.manifest.version.clone(),
-                    horizon: r.horizon() as u32,
+                    horizon: r.horizon(PlannerKind::HintMppi) as u32,
                     dt: r.manifest.dt.unwrap_or(0.0),
                     action_names: r.manifest.action_names.clone(),
                     action_low: r.dynamics.action_low.clone(),
                     action_high: r.dynamics.action_high.clone(),
                     state_names: r.manifest.state_names.clone(),
-                    backend: s.backend_for(&r.robot),
+                    backend: s.backend_for(&r.robot, r.in_blocks(PlannerKind::HintMppi)),
                 })
                 .collect(),
             limits: Some(pb::Limits {
