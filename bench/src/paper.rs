@@ -330,6 +330,8 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         .ok()
         .and_then(|b| serde_json::from_slice(&b).ok());
     let mut tables_json = serde_json::Map::new();
+    // A run of some tables over an earlier paper.json says so in `reruns` (kept from before).
+    let mut reruns: Vec<Value> = Vec::new();
     if let Some(e) = &earlier {
         if let Some(t) = e["tables"].as_object() {
             for (k, v) in t {
@@ -337,6 +339,14 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
                     tables_json.insert(k.clone(), v.clone());
                 }
             }
+        }
+        if !tables_json.is_empty() {
+            reruns = e["reruns"].as_array().cloned().unwrap_or_default();
+            let unix = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or(0, |d| d.as_secs());
+            let names: Vec<&String> = tables.keys().collect();
+            reruns.push(json!({ "tables": names, "unix": unix }));
         }
         if let Some(c) = e["cells"].as_array() {
             let kept =
@@ -349,7 +359,7 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         t["trials"] = json!(trials);
         tables_json.insert(name.clone(), t);
     }
-    let out = json!({
+    let mut out = json!({
         "tables": tables_json,
         "paper": paper_numbers(),
         "trials": trials,
@@ -373,6 +383,9 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
             args.out.display()
         ),
     });
+    if !reruns.is_empty() {
+        out["reruns"] = json!(reruns);
+    }
     std::fs::create_dir_all(&args.out)?;
     std::fs::write(args.out.join("paper.json"), serde_json::to_string_pretty(&out)?)?;
     let md = markdown(&out);
