@@ -50,6 +50,17 @@ fn image(seed: u64) -> Vec<u8> {
     (0..shipped().perception.frame_bytes()).map(|_| rng.random_range(0..=255u8)).collect()
 }
 
+/// `k` action sequences of `d`'s horizon, uniform within its bounds.
+fn random_actions(d: &crate::eval::PackedDynamics, k: usize, seed: u64) -> Vec<f32> {
+    let mut rng = Pcg64::seed_from_u64(seed);
+    (0..k * d.horizon * d.action_dim)
+        .map(|i| {
+            let j = i % d.action_dim;
+            rng.random_range(d.action_low[j]..d.action_high[j])
+        })
+        .collect()
+}
+
 /// Largest |a - b| / max(1, |b|); on failure both vectors go to a file named in the panic.
 fn compare(what: &str, gpu: &[f32], cpu: &[f32], tol: f32) {
     assert_eq!(gpu.len(), cpu.len(), "{what}: lengths");
@@ -369,14 +380,7 @@ fn ensemble_agrees_with_the_cpu(views: Views) {
     }
 
     let d = &m.robot("jackal").unwrap().dynamics;
-    let mut rng = Pcg64::seed_from_u64(8);
-    let k = 200;
-    let actions: Vec<f32> = (0..k * d.horizon * d.action_dim)
-        .map(|i| {
-            let j = i % d.action_dim;
-            rng.random_range(d.action_low[j]..d.action_high[j])
-        })
-        .collect();
+    let actions = random_actions(d, 200, 8);
     let reward = Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(2.0);
     let state = vec![0.1; d.state_dim];
     let req = EvalRequest {
@@ -460,14 +464,8 @@ fn blocks_agree_with_the_cpu() {
     compare("blocks embedding", &gpu.encode(&input).unwrap().remove(0), &emb, TOL_EMBEDDING);
     let d = &robots[0].planned;
     assert_eq!(d.horizon, 20);
-    let mut rng = Pcg64::seed_from_u64(10);
     let k = 64;
-    let actions: Vec<f32> = (0..k * d.horizon * d.action_dim)
-        .map(|i| {
-            let j = i % d.action_dim;
-            rng.random_range(d.action_low[j]..d.action_high[j])
-        })
-        .collect();
+    let actions = random_actions(d, k, 10);
     let reward = Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(2.0);
     let req = EvalRequest {
         views,
