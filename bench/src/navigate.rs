@@ -191,6 +191,8 @@ pub struct CellResult {
     pub spl: f64,
     /// Mean simulated seconds to the goal over the successes (NaN without one).
     pub mean_time_to_goal_s: f64,
+    /// Steps each plan looked ahead (20 for a robot planned in two blocks).
+    pub horizon: usize,
     /// Plan latency percentiles, milliseconds.
     pub plan_p50_ms: f64,
     /// 99th percentile.
@@ -294,6 +296,7 @@ pub fn summarize(
         } else {
             times.iter().sum::<f64>() / times.len() as f64
         },
+        horizon: 0,
         plan_p50_ms: percentile(&ms, 0.5),
         plan_p99_ms: percentile(&ms, 0.99),
         median_png: None,
@@ -519,6 +522,10 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     }
                 }
                 let mut cell = summarize((robot, env, planner, mode), &scenarios, &episodes);
+                cell.horizon = match (mode, &block_robot) {
+                    (OracleMode::Learned, Some(b)) => b.planned.horizon,
+                    _ => rm.dynamics.horizon,
+                };
                 if let Some(out) = &args.out {
                     let stem = format!(
                         "{}-{}-{}-{}",

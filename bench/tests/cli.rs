@@ -212,3 +212,42 @@ fn paper_runs_a_table_through_server_and_robots() {
     let out = bench(&["paper", "--tables", "nope", "--robot-bin", robot.to_str().unwrap()]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("unknown table 'nope'"));
 }
+
+/// The limited Jackal is planned as served: HInt 20 steps ahead (perception-long/), the
+/// hierarchy 10; `--horizon-blocks 1` plans it 10 ahead, `--horizon-blocks 2` the plain Jackal
+/// 20; bad block settings are refused with the flag named.
+#[test]
+fn navigate_plans_each_robot_over_its_served_horizon() {
+    let run = |extra: &[&str]| {
+        let mut args = vec!["navigate", "--planners", "hint-mppi,hierarchy"];
+        args.extend_from_slice(extra);
+        args.extend_from_slice(&["--worlds", "1", "--starts", "1", "--samples", "128", "--json"]);
+        let out = bench(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+        v["cells"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|c| (c["planner"].as_str().unwrap().to_string(), c["horizon"].as_u64().unwrap()))
+            .collect::<Vec<_>>()
+    };
+    let h = |p: &str, n| (p.to_string(), n);
+    let served = run(&["--cells", "jackal-limited:urban"]);
+    assert_eq!(served, [h("hint-mppi", 20), h("hierarchy", 10)]);
+    let plain = run(&["--cells", "jackal-limited:urban", "--horizon-blocks", "1"]);
+    assert_eq!(plain, [h("hint-mppi", 10), h("hierarchy", 10)]);
+    let both = run(&["--cells", "jackal:urban", "--horizon-blocks", "2"]);
+    assert_eq!(both, [h("hint-mppi", 20), h("hierarchy", 20)]);
+    for (args, needle) in [
+        (&["--horizon-blocks", "0"][..], "--horizon-blocks: at least 1"),
+        (&["--long-perception", "unrolled"][..], "--long-perception judges the paths"),
+        (&["--horizon-blocks", "2", "--stride", "2"][..], "does not combine"),
+    ] {
+        let mut a = vec!["navigate", "--cells", "car:room"];
+        a.extend_from_slice(args);
+        let out = bench(&a);
+        assert!(!out.status.success());
+        assert!(String::from_utf8_lossy(&out.stderr).contains(needle), "{needle}");
+    }
+}
