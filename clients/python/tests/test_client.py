@@ -26,6 +26,15 @@ class ClientTest(unittest.TestCase):
         names = [r.robot for r in info.robots]
         self.assertIn("jackal-limited", names)
         self.assertEqual(info.perception.horizon, 10)
+        horizons = {r.robot: r.horizon for r in info.robots}
+        # The limited Jackal is planned two horizons ahead (perception-long/ of the repository).
+        self.assertEqual((horizons["jackal"], horizons["jackal-limited"]), (10, 20))
+
+    def test_a_robot_planned_two_horizons_ahead(self):
+        r = self.client.plan("jackal-limited", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0),
+                             samples=256, seed=1)
+        self.assertEqual((r.horizon, len(r.actions), len(r.collision_probabilities)), (20, 40, 20))
+        self.assertTrue(r.backend.endswith(", 2 x 10 steps"), r.backend)
 
     def test_plan_and_warm_start(self):
         r = self.client.plan("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, seed=1)
