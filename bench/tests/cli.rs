@@ -177,6 +177,12 @@ fn paper_runs_a_table_through_server_and_robots() {
         robot.display()
     );
     let dir = tempfile::tempdir().unwrap();
+    // An earlier paper.json (the shipped one): the tables not run are kept, and the run is
+    // added to its reruns.
+    let shipped = concat!(env!("CARGO_MANIFEST_DIR"), "/../docs/results/paper.json");
+    std::fs::copy(shipped, dir.path().join("paper.json")).unwrap();
+    let earlier: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(shipped).unwrap()).unwrap();
     let out = bench(&[
         "paper",
         "--tables",
@@ -205,6 +211,10 @@ fn paper_runs_a_table_through_server_and_robots() {
         }
     }
     assert_eq!(t["trials"], 1);
+    assert_eq!(v["tables"]["data_sources"], earlier["tables"]["data_sources"], "kept");
+    let reruns = v["reruns"].as_array().expect("reruns");
+    assert_eq!(reruns.len(), earlier["reruns"].as_array().map_or(0, Vec::len) + 1);
+    assert_eq!(reruns.last().unwrap()["tables"], serde_json::json!(["new_platforms"]));
     assert_eq!(v["paper"]["new_platforms"]["hint"]["jackal-limited"], 1.0);
     let png = dir.path().join("new_platforms/drone-fast-urban-hierarchy-median.png");
     assert!(png.exists(), "{} written", png.display());
