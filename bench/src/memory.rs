@@ -12,10 +12,9 @@ use std::sync::{Arc, Mutex};
 
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
+    learned_collisions, rescore,
 };
 use hint_sim::Pose;
-
-use crate::oracle::{learned_collisions, rescore};
 
 /// The views of one planning step: embeddings of past images and where they were taken.
 #[derive(Default)]

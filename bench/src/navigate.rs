@@ -251,6 +251,7 @@ impl PlanSource for Source {
 /// Summarises the episodes of one cell.
 pub fn summarize(
     (robot, env, planner, oracle): (RobotKind, EnvKind, PlannerKind, OracleMode),
+    horizon: usize,
     scenarios: &[(u64, usize, Scenario)],
     episodes: &[(usize, usize, Episode)],
 ) -> CellResult {
@@ -296,7 +297,7 @@ pub fn summarize(
         } else {
             times.iter().sum::<f64>() / times.len() as f64
         },
-        horizon: 0,
+        horizon,
         plan_p50_ms: percentile(&ms, 0.5),
         plan_p99_ms: percentile(&ms, 0.99),
         median_png: None,
@@ -394,30 +395,20 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if let Some(out) = &args.out {
         std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     }
-    let cpu: Arc<dyn Evaluator> = Arc::new(
-        CpuEvaluator::with_precision(models.perception.clone(), args.precision)
-            .map_err(anyhow::Error::msg)?
-            .with_views(args.ensemble.views()),
-    );
+    // The CPU evaluator of a perception model at --precision, judging the --ensemble's views.
+    let cpu_of = |p: Arc<PackedPerception>| -> anyhow::Result<Arc<dyn Evaluator>> {
+        Ok(Arc::new(
+            CpuEvaluator::with_precision(p, args.precision)
+                .map_err(anyhow::Error::msg)?
+                .with_views(args.ensemble.views()),
+        ))
+    };
+    let cpu = cpu_of(models.perception.clone())?;
     // The perception model that judges the paths of robots planned in blocks.
     let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
         Some(1) => None,
-        Some(b) => {
-            let long = long_perception_for(&args, &models, b)?;
-            Some(Arc::new(
-                CpuEvaluator::with_precision(Arc::new(long), args.precision)
-                    .map_err(anyhow::Error::msg)?
-                    .with_views(args.ensemble.views()),
-            ))
-        }
-        None => match &models.long_perception {
-            Some((_, p)) => Some(Arc::new(
-                CpuEvaluator::with_precision(p.clone(), args.precision)
-                    .map_err(anyhow::Error::msg)?
-                    .with_views(args.ensemble.views()),
-            )),
-            None => None,
-        },
+        Some(b) => Some(cpu_of(Arc::new(long_perception_for(&args, &models, b)?))?),
+        None => models.long_perception.as_ref().map(|(_, p)| cpu_of(p.clone())).transpose()?,
     };
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
@@ -521,11 +512,12 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         bar.inc(1);
                     }
                 }
-                let mut cell = summarize((robot, env, planner, mode), &scenarios, &episodes);
-                cell.horizon = match (mode, &block_robot) {
+                let horizon = match (mode, &block_robot) {
                     (OracleMode::Learned, Some(b)) => b.planned.horizon,
                     _ => rm.dynamics.horizon,
                 };
+                let mut cell =
+                    summarize((robot, env, planner, mode), horizon, &scenarios, &episodes);
                 if let Some(out) = &args.out {
                     let stem = format!(
                         "{}-{}-{}-{}",

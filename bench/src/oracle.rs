@@ -9,10 +9,9 @@
 
 use std::sync::{Arc, Mutex};
 
-use hint_engine::eval::cpu::rollout::task_reward;
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
-    check_outputs, check_request,
+    check_outputs, check_request, learned_collisions, rescore,
 };
 use hint_engine::reward::Reward;
 use hint_sim::{Pose, RobotKind, RobotSim, World};
@@ -99,44 +98,6 @@ impl OracleEvaluator {
     fn pose(&self) -> Pose {
         *self.pose.lock().unwrap_or_else(|p| p.into_inner())
     }
-}
-
-/// Each sample's task reward (into `rewards`, `[K]`) from its pose changes `dp` (`[K][H][3]`),
-/// collision probabilities (`[K][H]`) and actions (`[K][H][A]`, or empty when the samples were
-/// pose changes): for evaluators that replace or add to the learned collision probabilities.
-pub fn rescore(
-    reward: &Reward,
-    actions: &[f32],
-    dp: &[f32],
-    collision: &[f32],
-    h: usize,
-    rewards: &mut [f32],
-) {
-    let k = rewards.len();
-    let a = if actions.is_empty() { 0 } else { actions.len() / k };
-    for (i, out) in rewards.iter_mut().enumerate() {
-        let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
-        *out = task_reward(
-            reward,
-            &dp[i * h * 3..(i + 1) * h * 3],
-            &collision[i * h..(i + 1) * h],
-            seq,
-        );
-    }
-}
-
-/// The learned collision probabilities `[K][H]` of the pose-change sequences `dp` (`[K][H][3]`)
-/// on `r`'s image and views: for evaluators that supply their own pose changes.
-pub fn learned_collisions(
-    inner: &dyn Evaluator,
-    r: &EvalRequest<'_>,
-    dp: &[f32],
-) -> Result<Vec<f32>, EvalError> {
-    let rw = Reward { collision: 1.0, ..Reward::default() };
-    let mut tmp = [EvalOutput::default()];
-    let req = EvalRequest { samples: Samples::PoseChanges(dp), reward: &rw, ..*r };
-    inner.evaluate(&[req], &mut tmp)?;
-    Ok(std::mem::take(&mut tmp[0].collision))
 }
 
 /// Pose changes `[K][H][3]` of rolling `actions` (`[K][H][A]`) out through the true simulator

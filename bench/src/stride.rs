@@ -15,11 +15,9 @@ use std::sync::Arc;
 use hint_engine::eval::blocks::BlockRollout;
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
-    check_outputs, check_request,
+    check_outputs, check_request, learned_collisions, rescore,
 };
 use hint_sim::RobotKind;
-
-use crate::oracle::{learned_collisions, rescore};
 
 /// Wraps an evaluator with a strided horizon (module docs).
 pub struct StrideEvaluator {

@@ -17,10 +17,9 @@
 
 use std::sync::Arc;
 
-use super::cpu::rollout::task_reward;
 use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedDynamics, PackedPerception,
-    Samples, check_outputs, check_request,
+    Samples, check_outputs, check_request, learned_collisions, rescore,
 };
 use crate::reward::Reward;
 
@@ -351,24 +350,12 @@ impl Evaluator for BlockEvaluator {
             let k = check_request(self.long.perception(), self.long.embedding_len(), r)?;
             let dp = robot.rollout.poses(&*self.short, &robot.trained, r, a, k)?;
             let collision = if r.reward.needs_perception() {
-                let judge = Reward { collision: 1.0, ..Reward::default() };
-                let req = EvalRequest { samples: Samples::PoseChanges(&dp), reward: &judge, ..*r };
-                let mut tmp = [EvalOutput::default()];
-                self.long.evaluate(&[req], &mut tmp)?;
-                std::mem::take(&mut tmp[0].collision)
+                learned_collisions(&*self.long, r, &dp)?
             } else {
                 vec![0.0; k * n]
             };
             o.resize(k, n);
-            let per = a.len() / k;
-            for (i, reward) in o.reward.iter_mut().enumerate() {
-                *reward = task_reward(
-                    r.reward,
-                    &dp[i * n * 3..(i + 1) * n * 3],
-                    &collision[i * n..(i + 1) * n],
-                    &a[i * per..(i + 1) * per],
-                );
-            }
+            rescore(r.reward, a, &dp, &collision, n, &mut o.reward);
             o.pose_changes = dp;
             o.collision = collision;
         }

@@ -234,3 +234,42 @@ pub fn check_request(
     }
     Ok(r.samples.len() / per)
 }
+
+/// Each sample's task reward (into `rewards`, `[K]`) from its pose changes `dp` (`[K][H][3]`),
+/// collision probabilities (`[K][H]`) and actions (`[K][H][A]`, or empty when the samples were
+/// pose changes): for evaluators composed on others that replace or add to the learned collision
+/// probabilities ([`blocks`], the benchmarks' oracle, stride and memory experiments).
+pub fn rescore(
+    reward: &Reward,
+    actions: &[f32],
+    dp: &[f32],
+    collision: &[f32],
+    h: usize,
+    rewards: &mut [f32],
+) {
+    let k = rewards.len();
+    let a = if actions.is_empty() { 0 } else { actions.len() / k };
+    for (i, out) in rewards.iter_mut().enumerate() {
+        let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
+        *out = cpu::rollout::task_reward(
+            reward,
+            &dp[i * h * 3..(i + 1) * h * 3],
+            &collision[i * h..(i + 1) * h],
+            seq,
+        );
+    }
+}
+
+/// The learned collision probabilities `[K][H]` of the pose-change sequences `dp` (`[K][H][3]`)
+/// on `r`'s image and views: for evaluators that supply their own pose changes.
+pub fn learned_collisions(
+    inner: &dyn Evaluator,
+    r: &EvalRequest<'_>,
+    dp: &[f32],
+) -> Result<Vec<f32>, EvalError> {
+    let rw = Reward { collision: 1.0, ..Reward::default() };
+    let mut tmp = [EvalOutput::default()];
+    let req = EvalRequest { samples: Samples::PoseChanges(dp), reward: &rw, ..*r };
+    inner.evaluate(&[req], &mut tmp)?;
+    Ok(std::mem::take(&mut tmp[0].collision))
+}
