@@ -7,7 +7,7 @@
 //! episode. `--decompose` adds the oracle rows ([`crate::oracle`]): ground-truth perception,
 //! true dynamics, both, to say which part a failure comes from.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use anyhow::{Context, bail};
@@ -17,6 +17,7 @@ use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::blocks::{self, BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::device::Ensemble;
+use hint_engine::eval::ensemble::ModelEnsemble;
 use hint_engine::eval::{Evaluator, PackedPerception};
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlannerKind, PlannerSettings};
@@ -127,6 +128,14 @@ pub struct NavigateArgs {
     /// repository's `perception-long/` when its horizon is B horizons, else `unrolled`.
     #[arg(long, value_name = "DIR|unrolled")]
     long_perception: Option<PathBuf>,
+    /// An experiment, not served: a committee of perception models
+    /// ([`hint_engine::eval::ensemble`]). Every path is judged by the repository's perception
+    /// model and by this one too (a model directory, or `long` for the repository's
+    /// `perception-long/` unrolled over the plain horizon), each in the --ensemble's views; a
+    /// step's collision probability is the larger. Robots planned in blocks keep the long model
+    /// alone.
+    #[arg(long, value_name = "DIR|long")]
+    second_opinion: Option<PathBuf>,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -403,7 +412,16 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 .with_views(args.ensemble.views()),
         ))
     };
-    let cpu = cpu_of(models.perception.clone())?;
+    let cpu = match &args.second_opinion {
+        None => cpu_of(models.perception.clone())?,
+        Some(d) => {
+            let second = second_opinion_for(d, &models)?;
+            Arc::new(
+                ModelEnsemble::new(vec![cpu_of(models.perception.clone())?, cpu_of(second)?])
+                    .map_err(|e| anyhow::anyhow!("--second-opinion {}: {e}", d.display()))?,
+            )
+        }
+    };
     // The perception model that judges the paths of robots planned in blocks.
     let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
         Some(1) => None,
@@ -571,6 +589,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "stride": args.stride,
         "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
+        "second_opinion": args.second_opinion,
         "cells": results,
     });
     if let Some(dir) = &args.out {
@@ -626,6 +645,41 @@ fn line(c: &CellResult) -> String {
     )
 }
 
+/// The second perception model of `--second-opinion` (its docs), over the repository's horizon.
+fn second_opinion_for(d: &Path, models: &PlanModels) -> anyhow::Result<Arc<PackedPerception>> {
+    let h = models.perception.horizon;
+    if d.as_os_str() == "long" {
+        let Some((_, p)) = &models.long_perception else {
+            bail!("--second-opinion long: the repository has no perception-long/");
+        };
+        return Ok(Arc::new(blocks::long_perception(p, h)));
+    }
+    let p = read_packed(d).with_context(|| format!("--second-opinion {}", d.display()))?;
+    check_camera(&p, models).with_context(|| format!("--second-opinion {}", d.display()))?;
+    Ok(Arc::new(blocks::long_perception(&p, h)))
+}
+
+/// A perception model directory, packed for the evaluators.
+fn read_packed(d: &Path) -> anyhow::Result<PackedPerception> {
+    let f = hint_models::repo::read_perception(d)?;
+    PackedPerception::pack(&d.display().to_string(), &f.config, &f.tensors)
+        .map_err(anyhow::Error::msg)
+}
+
+/// Checks that a perception model takes the repository's images.
+fn check_camera(p: &PackedPerception, models: &PlanModels) -> anyhow::Result<()> {
+    if p.image_hw != models.perception.image_hw || p.in_channels != models.perception.in_channels {
+        bail!(
+            "it takes {:?} images with {} channels, the repository's model {:?} with {}",
+            p.image_hw,
+            p.in_channels,
+            models.perception.image_hw,
+            models.perception.in_channels
+        );
+    }
+    Ok(())
+}
+
 /// The perception model that judges the paths of `blocks` horizons under `--horizon-blocks`
 /// (its docs): `--long-perception DIR` (checked against the repository's camera), `unrolled`,
 /// or by default the repository's `perception-long/` when it spans them.
@@ -645,21 +699,8 @@ fn long_perception_for(
     if d.as_os_str() == "unrolled" {
         return Ok(unrolled());
     }
-    let f = hint_models::repo::read_perception(d)
-        .with_context(|| format!("--long-perception {}", d.display()))?;
-    let p = PackedPerception::pack(&d.display().to_string(), &f.config, &f.tensors)
-        .map_err(|e| anyhow::anyhow!("--long-perception {}: {e}", d.display()))?;
-    if p.image_hw != models.perception.image_hw || p.in_channels != models.perception.in_channels {
-        bail!(
-            "--long-perception {}: it takes {:?} images with {} channels, the repository's model \
-             {:?} with {}",
-            d.display(),
-            p.image_hw,
-            p.in_channels,
-            models.perception.image_hw,
-            models.perception.in_channels
-        );
-    }
+    let p = read_packed(d).with_context(|| format!("--long-perception {}", d.display()))?;
+    check_camera(&p, models).with_context(|| format!("--long-perception {}", d.display()))?;
     Ok(blocks::long_perception(&p, h))
 }
 

@@ -5,11 +5,13 @@
 //! [`fallback::FallbackEvaluator`] serves on the GPU and switches to the CPU if the GPU fails.
 //! [`device::Device::open`] picks one from `--device` and [`device::Device::evaluator`] builds it. Requests in one batch may belong to
 //! different robots: each carries its own dynamics model. [`blocks::BlockEvaluator`] plans the
-//! robots that look several horizons ahead on top of any of them.
+//! robots that look several horizons ahead on top of any of them, and [`ensemble::ModelEnsemble`]
+//! judges every path with several perception models.
 
 pub mod blocks;
 pub mod cpu;
 pub mod device;
+pub mod ensemble;
 pub mod fallback;
 pub mod gpu;
 pub mod packed;
