@@ -17,6 +17,7 @@ mod oracle;
 mod paper;
 mod plan;
 mod precision;
+mod reshape;
 mod stride;
 mod throughput;
 

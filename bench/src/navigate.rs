@@ -32,6 +32,7 @@ use serde::Serialize;
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode};
 use crate::percentile;
+use crate::reshape::ReshapeEvaluator;
 use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
@@ -136,6 +137,14 @@ pub struct NavigateArgs {
     /// alone.
     #[arg(long, value_name = "DIR|long")]
     second_opinion: Option<PathBuf>,
+    /// An experiment, not served: the reward scores step t's collision probability p as
+    /// p^G (`crate::reshape`; 1: as served). Learned rows only.
+    #[arg(long, value_name = "G", default_value_t = 1.0)]
+    collision_power: f32,
+    /// An experiment, not served: the reward weighs step t's collision probability
+    /// 1 + A t / (H - 1) times (the last step 1 + A times; 0: as served). Learned rows only.
+    #[arg(long, value_name = "A", default_value_t = 0.0)]
+    far_collision: f32,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -422,6 +431,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             )
         }
     };
+    let cpu: Arc<dyn Evaluator> = if args.collision_power != 1.0 || args.far_collision != 0.0 {
+        Arc::new(
+            ReshapeEvaluator::new(cpu, args.collision_power, args.far_collision)
+                .map_err(anyhow::Error::msg)?,
+        )
+    } else {
+        cpu
+    };
     // The perception model that judges the paths of robots planned in blocks.
     let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
         Some(1) => None,
@@ -590,6 +607,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
         "second_opinion": args.second_opinion,
+        "collision_power": args.collision_power,
+        "far_collision": args.far_collision,
         "cells": results,
     });
     if let Some(dir) = &args.out {

@@ -261,3 +261,40 @@ fn navigate_plans_each_robot_over_its_served_horizon() {
         assert!(String::from_utf8_lossy(&out.stderr).contains(needle), "{needle}");
     }
 }
+
+/// The experiments of `navigate` on the collision term: a second perception model judging beside
+/// the first (recorded in the JSON and the backend), and reshaped probabilities; bad settings
+/// are refused with the flag named.
+#[test]
+fn navigate_runs_a_second_opinion_and_a_reshaped_collision_term() {
+    let common = ["--planners", "hint-mppi", "--worlds", "1", "--starts", "1", "--samples", "128"];
+    let run = |extra: &[&str]| {
+        let mut args = vec!["navigate", "--cells", "car:room", "--json"];
+        args.extend_from_slice(&common);
+        args.extend_from_slice(extra);
+        let out = bench(&args);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        serde_json::from_slice::<serde_json::Value>(&out.stdout).expect("JSON")
+    };
+    let v = run(&["--second-opinion", "long"]);
+    assert_eq!(v["second_opinion"], "long");
+    let backend = v["backend"].as_str().unwrap();
+    assert!(backend.ends_with("2 perception models"), "{backend}");
+    assert_eq!(v["cells"][0]["episodes"], 1);
+    let v = run(&["--collision-power", "0.5", "--far-collision", "1"]);
+    assert_eq!(v["collision_power"], 0.5);
+    assert_eq!(v["far_collision"], 1.0);
+    for (args, needle) in [
+        (&["--second-opinion", "/nonexistent-model"][..], "--second-opinion /nonexistent-model"),
+        (&["--collision-power", "0"][..], "--collision-power 0: must be positive"),
+        (&["--far-collision=-1"][..], "--far-collision -1: must be 0 or more"),
+    ] {
+        let mut a = vec!["navigate", "--cells", "car:room"];
+        a.extend_from_slice(&common);
+        a.extend_from_slice(args);
+        let out = bench(&a);
+        assert!(!out.status.success());
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert!(err.contains(needle), "{needle}: {err}");
+    }
+}

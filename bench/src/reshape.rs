@@ -1,0 +1,125 @@
+//! An experiment for `hint-bench navigate --collision-power G --far-collision A`: **reshaped
+//! collision probabilities in the reward**. The perception model is weakest far along its
+//! horizon, and there it errs on the side of "clear": straight at a row of boxes from 2 m it
+//! predicts P < 0.05 at every step (docs/RESULTS.md, section 2). [`ReshapeEvaluator`] scores
+//! each sample with step `t`'s probability `p_t` replaced by `p_t^G * (1 + A t / (H - 1))`:
+//! a power below 1 lifts the small probabilities the model gives what it barely sees, the ramp
+//! weighs the far steps more. The probabilities themselves, and every other term of the
+//! reward, are the inner evaluator's. Not served.
+
+use std::sync::Arc;
+
+use hint_engine::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples, rescore,
+};
+
+/// Wraps an evaluator, reshaping the collision term of its reward (module docs).
+pub struct ReshapeEvaluator {
+    inner: Arc<dyn Evaluator>,
+    power: f32,
+    far: f32,
+}
+
+impl ReshapeEvaluator {
+    /// `p^power * (1 + far t / (H - 1))` in the reward.
+    ///
+    /// # Errors
+    /// A power that is not positive, a ramp below 0.
+    pub fn new(inner: Arc<dyn Evaluator>, power: f32, far: f32) -> Result<Self, String> {
+        if power.is_nan() || power <= 0.0 {
+            return Err(format!("--collision-power {power}: must be positive"));
+        }
+        if far.is_nan() || far < 0.0 {
+            return Err(format!("--far-collision {far}: must be 0 or more"));
+        }
+        Ok(Self { inner, power, far })
+    }
+
+    /// The collision term's per-step values `[K][H]` from probabilities `p`.
+    fn reshaped(&self, p: &[f32], h: usize) -> Vec<f32> {
+        let ramp = |t: usize| 1.0 + self.far * t as f32 / (h.max(2) - 1) as f32;
+        p.iter().enumerate().map(|(j, &q)| q.max(0.0).powf(self.power) * ramp(j % h)).collect()
+    }
+}
+
+impl Evaluator for ReshapeEvaluator {
+    fn backend(&self) -> String {
+        self.inner.backend()
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.inner.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        self.inner.evaluate(batch, out)?;
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            if !r.reward.needs_perception() || o.reward.is_empty() {
+                continue;
+            }
+            let h = o.collision.len() / o.reward.len();
+            let actions = match r.samples {
+                Samples::Actions(a) => a,
+                Samples::PoseChanges(_) => &[],
+            };
+            let c = self.reshaped(&o.collision, h);
+            rescore(r.reward, actions, &o.pose_changes, &c, h, &mut o.reward);
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::eval::views::Views;
+    use hint_engine::models::{PlanModels, default_repository};
+    use hint_engine::reward::{Reward, RewardKind};
+
+    #[test]
+    fn identity_settings_change_nothing_and_others_reshape_the_collision_term() {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let car = models.robot("car").unwrap();
+        let h = car.dynamics.horizon;
+        let image = vec![70u8; 54 * 96 * 3];
+        let e = cpu.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
+        let actions: Vec<f32> = (0..8).flat_map(|i| vec![(i as f32 - 3.5) / 2.0; h]).collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = EvalRequest {
+            embedding: &e,
+            dynamics: &car.dynamics,
+            state: &[],
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+            views: Views::ONE,
+        };
+        let run = |ev: &dyn Evaluator| {
+            let mut o = [EvalOutput::default()];
+            ev.evaluate(&[req], &mut o).unwrap();
+            o.into_iter().next().unwrap()
+        };
+        let plain = run(&*cpu);
+        let same = run(&ReshapeEvaluator::new(cpu.clone(), 1.0, 0.0).unwrap());
+        for (a, b) in plain.reward.iter().zip(&same.reward) {
+            assert!((a - b).abs() < 1e-4, "{a} {b}");
+        }
+        // A power below 1 lifts every probability below 1, so every reward falls.
+        let lifted = run(&ReshapeEvaluator::new(cpu.clone(), 0.5, 1.0).unwrap());
+        assert_eq!(lifted.collision, plain.collision);
+        for (a, b) in plain.reward.iter().zip(&lifted.reward) {
+            assert!(b < a, "{a} {b}");
+        }
+        assert!(ReshapeEvaluator::new(cpu.clone(), 0.0, 0.0).is_err());
+        assert!(ReshapeEvaluator::new(cpu, 1.0, -1.0).is_err());
+    }
+}
