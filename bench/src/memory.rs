@@ -11,7 +11,7 @@
 use std::sync::{Arc, Mutex};
 
 use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception,
     learned_collisions, rescore,
 };
 use hint_sim::Pose;
@@ -128,11 +128,7 @@ impl Evaluator for MemoryEvaluator {
                     }
                 }
             }
-            let actions = match r.samples {
-                Samples::Actions(a) => a,
-                Samples::PoseChanges(_) => &[],
-            };
-            rescore(r.reward, actions, &o.pose_changes, &o.collision, h, &mut o.reward);
+            rescore(r.reward, r.samples.actions(), &o.pose_changes, &o.collision, h, &mut o.reward);
         }
         Ok(())
     }
@@ -141,6 +137,7 @@ impl Evaluator for MemoryEvaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hint_engine::eval::Samples;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::models::{PlanModels, default_repository};
     use hint_engine::reward::{Reward, RewardKind};

@@ -10,7 +10,7 @@
 use std::sync::Arc;
 
 use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples, rescore,
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore,
 };
 
 /// Wraps an evaluator, reshaping the collision term of its reward (module docs).
@@ -66,12 +66,8 @@ impl Evaluator for ReshapeEvaluator {
                 continue;
             }
             let h = o.collision.len() / o.reward.len();
-            let actions = match r.samples {
-                Samples::Actions(a) => a,
-                Samples::PoseChanges(_) => &[],
-            };
             let c = self.reshaped(&o.collision, h);
-            rescore(r.reward, actions, &o.pose_changes, &c, h, &mut o.reward);
+            rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
         }
         Ok(())
     }
@@ -80,6 +76,7 @@ impl Evaluator for ReshapeEvaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hint_engine::eval::Samples;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::eval::views::Views;
     use hint_engine::models::{PlanModels, default_repository};

@@ -14,8 +14,8 @@
 use std::sync::Arc;
 
 use super::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, Samples,
-    check_outputs, learned_collisions, rescore,
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_outputs,
+    learned_collisions, rescore,
 };
 
 /// Perception models judging every path together (module docs).
@@ -112,11 +112,7 @@ impl Evaluator for ModelEnsemble {
                     *c = c.max(p);
                 }
             }
-            let actions = match r.samples {
-                Samples::Actions(a) => a,
-                Samples::PoseChanges(_) => &[],
-            };
-            rescore(r.reward, actions, &o.pose_changes, &o.collision, h, &mut o.reward);
+            rescore(r.reward, r.samples.actions(), &o.pose_changes, &o.collision, h, &mut o.reward);
         }
         Ok(())
     }
@@ -125,6 +121,7 @@ impl Evaluator for ModelEnsemble {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::eval::Samples;
     use crate::eval::blocks::long_perception;
     use crate::eval::cpu::CpuEvaluator;
     use crate::eval::views::Views;

@@ -42,7 +42,15 @@ pub enum Samples<'a> {
     PoseChanges(&'a [f32]),
 }
 
-impl Samples<'_> {
+impl<'a> Samples<'a> {
+    /// The action sequences, or nothing for pose-change samples (as [`rescore`] takes them).
+    pub fn actions(&self) -> &'a [f32] {
+        match *self {
+            Samples::Actions(a) => a,
+            Samples::PoseChanges(_) => &[],
+        }
+    }
+
     fn len(&self) -> usize {
         match self {
             Samples::Actions(a) | Samples::PoseChanges(a) => a.len(),
