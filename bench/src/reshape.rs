@@ -61,11 +61,11 @@ impl Evaluator for ReshapeEvaluator {
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         self.inner.evaluate(batch, out)?;
+        let h = self.perception().horizon;
         for (r, o) in batch.iter().zip(out.iter_mut()) {
-            if !r.reward.needs_perception() || o.reward.is_empty() {
+            if !r.reward.needs_perception() {
                 continue;
             }
-            let h = o.collision.len() / o.reward.len();
             let c = self.reshaped(&o.collision, h);
             rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
         }
