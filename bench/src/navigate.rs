@@ -30,7 +30,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use crate::memory::MemoryEvaluator;
-use crate::oracle::{OracleEvaluator, OracleMode};
+use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
 use crate::reshape::ReshapeEvaluator;
 use crate::stride::StrideEvaluator;
@@ -71,6 +71,13 @@ pub struct NavigateArgs {
     /// Oracle modes to run, comma-separated (overridden by --decompose).
     #[arg(long, value_delimiter = ',', default_value = "learned")]
     oracle: Vec<OracleMode>,
+    /// For `--oracle oracle-seen`: the field of view, degrees, of the camera whose sight
+    /// bounds what the oracle knows (default: each robot's own camera).
+    #[arg(long)]
+    seen_fov: Option<f32>,
+    /// For `--oracle oracle-seen`: earlier plans of the episode whose views count too.
+    #[arg(long, default_value_t = 0)]
+    seen_frames: usize,
     /// Plan for a point goal (goal radius 0 in the reward): the reward before arrival was
     /// added, for comparison. The episode's goal region is unchanged.
     #[arg(long)]
@@ -253,7 +260,7 @@ struct Source {
 impl PlanSource for Source {
     fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
         if let Some(o) = &self.oracle {
-            o.set_pose(obs.pose);
+            o.set_pose(obs.pose, obs.warm_start.is_none());
         }
         if let Some(m) = &self.memory {
             // The first step of an episode has no warm start.
@@ -497,7 +504,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 let mut episodes = Vec::with_capacity(per_cell);
                 for (si, (w, start, s)) in scenarios.iter().enumerate() {
                     let oracle = (mode != OracleMode::Learned).then(|| {
-                        Arc::new(OracleEvaluator::new(cpu.clone(), s.world.clone(), robot, mode))
+                        let half_fov =
+                            args.seen_fov.unwrap_or(robot.spec().camera.hfov_deg).to_radians()
+                                * 0.5;
+                        let sight = Sight { half_fov, frames: args.seen_frames };
+                        Arc::new(
+                            OracleEvaluator::new(cpu.clone(), s.world.clone(), robot, mode)
+                                .with_sight(sight),
+                        )
                     });
                     let memory = (oracle.is_none() && !args.memory.is_empty()).then(|| {
                         let half_fov = args
@@ -604,6 +618,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "memory": args.memory,
         "memory_unseen": args.memory_unseen,
         "stride": args.stride,
+        "seen_fov": args.seen_fov,
+        "seen_frames": args.seen_frames,
         "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
         "second_opinion": args.second_opinion,

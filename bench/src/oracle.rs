@@ -30,6 +30,9 @@ pub enum OracleMode {
     OracleDynamics,
     /// Ground truth for both.
     OracleBoth,
+    /// Ground-truth collisions with only the obstacles a camera could have seen (see
+    /// [`Sight`]), learned dynamics: what perfect perception of the images would give.
+    OracleSeen,
 }
 
 impl OracleMode {
@@ -44,11 +47,12 @@ impl OracleMode {
             Self::OraclePerception => "oracle-perception",
             Self::OracleDynamics => "oracle-dynamics",
             Self::OracleBoth => "oracle-both",
+            Self::OracleSeen => "oracle-seen",
         }
     }
 
     fn perception(self) -> bool {
-        matches!(self, Self::OraclePerception | Self::OracleBoth)
+        matches!(self, Self::OraclePerception | Self::OracleBoth | Self::OracleSeen)
     }
 
     fn dynamics(self) -> bool {
@@ -59,13 +63,53 @@ impl OracleMode {
 impl std::str::FromStr for OracleMode {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        Self::ALL.into_iter().find(|m| m.name() == s).ok_or_else(|| {
+        Self::ALL.into_iter().chain([Self::OracleSeen]).find(|m| m.name() == s).ok_or_else(|| {
             format!(
                 "unknown oracle mode '{s}'; valid: learned, oracle-perception, oracle-dynamics, \
-                 oracle-both"
+                 oracle-both, oracle-seen"
             )
         })
     }
+}
+
+/// What [`OracleMode::OracleSeen`] may know: the obstacles that a camera of `half_fov`
+/// (radians either side of the heading, at the robot's camera height) saw from the robot's
+/// true pose now or in the last `frames` plans of the episode. A ray stops at the first
+/// obstacle at least as tall as the camera; lower ones are seen and do not hide what is behind.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Sight {
+    /// Half the horizontal field of view, radians.
+    pub half_fov: f32,
+    /// Earlier plans of the episode whose views count too.
+    pub frames: usize,
+}
+
+/// Indices of the obstacles of `world` seen from `pose` by a camera `height` metres up with
+/// half field of view `half_fov`; two rays a degree, up to 40 m.
+pub fn seen_obstacles(world: &World, pose: Pose, height: f32, half_fov: f32) -> Vec<usize> {
+    let mut seen = vec![false; world.obstacles.len()];
+    let rays = ((half_fov.to_degrees() * 4.0).ceil() as usize).max(1);
+    let mut hits: Vec<(f32, usize)> = Vec::new();
+    for k in 0..=rays {
+        let b = -half_fov + 2.0 * half_fov * k as f32 / rays as f32;
+        let d = hint_sim::Vec2::heading(pose.yaw + b);
+        hits.clear();
+        for (i, o) in world.obstacles.iter().enumerate() {
+            if let Some(h) = o.shape.intersect(pose.position(), d) {
+                if h.t < 40.0 {
+                    hits.push((h.t, i));
+                }
+            }
+        }
+        hits.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for &(_, i) in &hits {
+            seen[i] = true;
+            if world.obstacles[i].height >= height {
+                break;
+            }
+        }
+    }
+    seen.iter().enumerate().filter(|(_, s)| **s).map(|(i, _)| i).collect()
 }
 
 /// An evaluator that knows the world: ground truth in place of the learned parts that `mode`
@@ -77,6 +121,10 @@ pub struct OracleEvaluator {
     robot: RobotKind,
     mode: OracleMode,
     pose: Mutex<Pose>,
+    sight: Sight,
+    /// For [`OracleMode::OracleSeen`]: the obstacles seen in each of the last plans, newest
+    /// last, and the world of those alone.
+    seen: Mutex<(std::collections::VecDeque<Vec<usize>>, Arc<World>)>,
 }
 
 impl OracleEvaluator {
@@ -87,12 +135,46 @@ impl OracleEvaluator {
         robot: RobotKind,
         mode: OracleMode,
     ) -> Self {
-        Self { inner, world, robot, mode, pose: Mutex::new(Pose::default()) }
+        let half_fov = robot.spec().camera.hfov_deg.to_radians() * 0.5;
+        let seen = Mutex::new((Default::default(), world.clone()));
+        let sight = Sight { half_fov, frames: 0 };
+        Self { inner, world, robot, mode, pose: Mutex::new(Pose::default()), sight, seen }
     }
 
-    /// The robot's true pose now (the frame the predicted pose changes are relative to).
-    pub fn set_pose(&self, pose: Pose) {
+    /// What [`OracleMode::OracleSeen`] may know (default: the robot's own camera, now only).
+    pub fn with_sight(mut self, sight: Sight) -> Self {
+        self.sight = sight;
+        self
+    }
+
+    /// The robot's true pose now (the frame the predicted pose changes are relative to);
+    /// `first` at the first plan of an episode.
+    pub fn set_pose(&self, pose: Pose, first: bool) {
         *self.pose.lock().unwrap_or_else(|p| p.into_inner()) = pose;
+        if self.mode != OracleMode::OracleSeen {
+            return;
+        }
+        let height = self.robot.spec().camera.height;
+        let now = seen_obstacles(&self.world, pose, height, self.sight.half_fov);
+        let mut seen = self.seen.lock().unwrap_or_else(|p| p.into_inner());
+        if first {
+            seen.0.clear();
+        }
+        seen.0.push_back(now);
+        while seen.0.len() > self.sight.frames + 1 {
+            seen.0.pop_front();
+        }
+        let mut keep = vec![false; self.world.obstacles.len()];
+        for &i in seen.0.iter().flatten() {
+            keep[i] = true;
+        }
+        let mut w = (*self.world).clone();
+        w.obstacles =
+            self.world.obstacles.iter().zip(&keep).filter(|(_, k)| **k).map(|(o, _)| *o).collect();
+        // The area's edge is not known either, only the walls seen.
+        w.min = hint_sim::Vec2::new(-1e6, -1e6);
+        w.max = hint_sim::Vec2::new(1e6, 1e6);
+        seen.1 = Arc::new(w);
     }
 
     fn pose(&self) -> Pose {
@@ -197,6 +279,9 @@ impl Evaluator for OracleEvaluator {
             };
             let collision = if !r.reward.needs_perception() {
                 vec![0.0; k * h]
+            } else if self.mode == OracleMode::OracleSeen {
+                let world = self.seen.lock().unwrap_or_else(|p| p.into_inner()).1.clone();
+                true_collisions(&world, self.robot, pose, &dp, h)
             } else if self.mode.perception() {
                 true_collisions(&self.world, self.robot, pose, &dp, h)
             } else {
@@ -237,5 +322,65 @@ mod tests {
         let c =
             true_collisions(&w, RobotKind::Car, Pose::new(0.0, 0.0, std::f32::consts::PI), &dp, 10);
         assert!(c.iter().all(|&v| v == 0.0));
+    }
+
+    #[test]
+    fn the_seen_oracle_knows_only_what_the_camera_saw() {
+        let mut w = World::empty(EnvKind::Room, 8.0);
+        let walls = w.obstacles.len();
+        let wall = w.obstacles[0];
+        let rect = |x: f32, y: f32, height: f32| Obstacle {
+            shape: Shape::Rect { c: Vec2::new(x, y), half: Vec2::new(0.3, 0.3), angle: 0.0 },
+            height,
+            ..wall
+        };
+        // Ahead (y forward at yaw 0): a tall box, a tall one hidden behind it, a low box and a
+        // tall one behind the low one; one tall box behind the robot, one beside it.
+        w.obstacles.extend([
+            rect(0.0, 2.0, 1.0),
+            rect(0.0, 4.0, 1.0),
+            rect(2.0, 2.0, 0.1),
+            rect(4.0, 4.0, 1.0),
+            rect(0.0, -2.0, 1.0),
+            rect(-3.0, 0.0, 1.0),
+        ]);
+        let seen = seen_obstacles(&w, Pose::default(), 0.3, 50f32.to_radians());
+        let boxes: Vec<usize> = seen.iter().filter(|&&i| i >= walls).map(|&i| i - walls).collect();
+        assert_eq!(boxes, vec![0, 2, 3], "seen: {seen:?}");
+        // A full circle sees the boxes behind and beside too, never the hidden one.
+        let all = seen_obstacles(&w, Pose::default(), 0.3, std::f32::consts::PI);
+        let boxes: Vec<usize> = all.iter().filter(|&&i| i >= walls).map(|&i| i - walls).collect();
+        assert_eq!(boxes, vec![0, 2, 3, 4, 5], "seen: {all:?}");
+
+        // The oracle drives into what it has not seen: the box behind, turned towards, is only
+        // a collision once a plan has looked at it.
+        let models =
+            hint_engine::models::PlanModels::load(&hint_engine::models::default_repository())
+                .expect("shipped models");
+        let cpu: Arc<dyn Evaluator> =
+            Arc::new(hint_engine::eval::cpu::CpuEvaluator::new(models.perception.clone()));
+        let o = OracleEvaluator::new(cpu, Arc::new(w), RobotKind::Car, OracleMode::OracleSeen)
+            .with_sight(Sight { half_fov: 45f32.to_radians(), frames: 1 });
+        let dp = true_pose_changes(RobotKind::Car, &[], &[0.0; 10], 10);
+        let back = Pose::new(0.0, 0.0, std::f32::consts::PI);
+        o.set_pose(Pose::default(), true);
+        let world = o.seen.lock().unwrap().1.clone();
+        assert!(true_collisions(&world, RobotKind::Car, back, &dp, 10).iter().all(|&v| v == 0.0));
+        o.set_pose(back, false);
+        let world = o.seen.lock().unwrap().1.clone();
+        assert!(true_collisions(&world, RobotKind::Car, back, &dp, 10).contains(&1.0));
+        // Still known one plan later (frames: 1), forgotten at a new episode.
+        o.set_pose(Pose::default(), false);
+        let known = o.seen.lock().unwrap().1.clone();
+        let at = |y: f32| {
+            known
+                .obstacles
+                .iter()
+                .any(|k| matches!(k.shape, Shape::Rect { c, .. } if c == Vec2::new(0.0, y)))
+        };
+        assert!(at(2.0) && at(-2.0) && !at(4.0));
+        o.set_pose(Pose::default(), true);
+        let world = o.seen.lock().unwrap().1.clone();
+        assert!(true_collisions(&world, RobotKind::Car, back, &dp, 10).iter().all(|&v| v == 0.0));
     }
 }

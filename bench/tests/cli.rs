@@ -165,6 +165,11 @@ fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
     assert_eq!(v["memory"], serde_json::json!([1, 3]));
     let out = bench(&["navigate", "--memory", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--memory: ages are steps back"));
+    // The oracle of what a (wider) camera saw runs and records its sight.
+    let v =
+        navigate_one_car(&["--oracle", "oracle-seen", "--seen-fov", "180", "--seen-frames", "4"]);
+    assert_eq!(v["cells"][0]["oracle"], "oracle-seen");
+    assert_eq!((&v["seen_fov"], &v["seen_frames"]), (&180.0.into(), &4.into()));
 }
 
 #[test]

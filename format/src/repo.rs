@@ -101,6 +101,9 @@ pub struct TrainingSummary {
     /// Fraction of windows offset (perception).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub offset_fraction: f32,
+    /// Fraction of windows mirrored left-right, image and path (perception).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub mirror_fraction: f32,
 }
 
 fn is_zero_usize(v: &usize) -> bool {

@@ -72,6 +72,12 @@ pub struct TrainOptions {
     /// where the episode ended before `t + k`).
     #[serde(default)]
     pub offset_fraction: f32,
+    /// Fraction of the windows mirrored left-right (perception): the image flipped, the path's
+    /// lateral offsets and headings negated, the labels kept. A static world mirrored is as
+    /// plausible a world and every footprint is symmetric, so a mirrored window is a window
+    /// the robot could have driven; the served mirror view asks the model the same question.
+    #[serde(default)]
+    pub mirror_fraction: f32,
     /// Start from these weights (a saved model of the same config) instead of a fresh
     /// initialisation: continued training.
     #[serde(skip)]
@@ -180,36 +186,47 @@ pub struct WindowItem<'a> {
     /// Steps from the image to the path's start (0: the path starts at the camera;
     /// [`TrainOptions::max_offset`]).
     pub offset: usize,
+    /// Mirrored left-right ([`TrainOptions::mirror_fraction`]).
+    pub mirror: bool,
 }
 
 impl<'a> WindowItem<'a> {
     /// The window at `t` as driven.
     pub fn plain(source: &'a Source, t: usize) -> Self {
-        Self { source, t, stride: 1, offset: 0 }
+        Self { source, t, stride: 1, offset: 0, mirror: false }
     }
 }
 
 /// Builds a batch from training windows.
-pub fn perception_batch(
+pub fn perception_batch<'a>(
     config: &PerceptionConfig,
-    items: &[WindowItem<'_>],
+    items: &[WindowItem<'a>],
     device: &Device,
 ) -> PerceptionBatch {
     let h = config.horizon;
     let b = items.len();
-    let mut frames = Vec::with_capacity(b * 2);
+    let mut frames: Vec<std::borrow::Cow<'_, [u8]>> = Vec::with_capacity(b * 2);
     let (mut dp, mut labels, mut mask) =
         (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
-    for &WindowItem { source: src, t, stride, offset } in items {
-        frames.push(src.data.image(t));
+    let [_, iw] = config.image_hw;
+    let frame = |image: &'a [u8], mirror: bool| -> std::borrow::Cow<'a, [u8]> {
+        match mirror {
+            false => std::borrow::Cow::Borrowed(image),
+            true => std::borrow::Cow::Owned(mirrored(image, iw)),
+        }
+    };
+    for &WindowItem { source: src, t, stride, offset, mirror } in items {
+        frames.push(frame(src.data.image(t), mirror));
         if config.stack_previous {
             // A time-stretched window drives `stride` data steps per control step, so its
             // previous frame is `stride` steps back (the window's own at stride 1).
-            frames.push(src.data.image_before(t, stride));
+            frames.push(frame(src.data.image_before(t, stride), mirror));
         }
         let path = src.data.path_from(t, offset, h, stride);
         for (k, v) in path.pose_changes.iter().enumerate() {
-            dp.push(v / config.pose_scale[k % 3]);
+            // Mirrored: x (left) and yaw change sign, y (forward) does not.
+            let sign = if mirror && k % 3 != 1 { -1.0 } else { 1.0 };
+            dp.push(sign * v / config.pose_scale[k % 3]);
         }
         labels.extend_from_slice(&path.collisions);
         // Steps after a collision lie beyond the episode's end and stay masked. Counting them
@@ -218,6 +235,7 @@ pub fn perception_batch(
         mask.extend_from_slice(&path.mask);
     }
     let mut pixels = Vec::new();
+    let frames: Vec<&[u8]> = frames.iter().map(|f| &**f).collect();
     images_to_chw(&frames, config.image_hw, config.in_channels(), &mut pixels);
     let [ih, iw] = config.image_hw;
     PerceptionBatch {
@@ -229,6 +247,17 @@ pub fn perception_batch(
         labels: Tensor::from_data(TensorData::new(labels, [b, h]), device),
         mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
     }
+}
+
+/// A row-major RGB image of `width` columns mirrored left-right.
+fn mirrored(image: &[u8], width: usize) -> Vec<u8> {
+    let mut out = Vec::with_capacity(image.len());
+    for row in image.chunks_exact(width * 3) {
+        for px in row.chunks_exact(3).rev() {
+            out.extend_from_slice(px);
+        }
+    }
+    out
 }
 
 fn evenly(starts: &[usize], n: usize) -> Vec<usize> {
@@ -364,7 +393,8 @@ pub fn train_perception(
                 while !s.data.can_offset(t, offset) {
                     offset -= 1;
                 }
-                WindowItem { source: s, t, stride, offset }
+                let mirror = o.mirror_fraction > 0.0 && rng.random::<f32>() < o.mirror_fraction;
+                WindowItem { source: s, t, stride, offset, mirror }
             })
             .collect();
         let batch = perception_batch(config, &items, &train_device);
@@ -644,6 +674,7 @@ mod tests {
             far_weight: 0.0,
             max_offset: 0,
             offset_fraction: 0.0,
+            mirror_fraction: 0.0,
             init: None,
         }
     }
@@ -719,6 +750,44 @@ mod tests {
         let (_, after) =
             evaluate_perception_offset(&trained, &config, &sources, 300, true, 2, &device);
         assert!(after.loss < before.loss, "offset loss {:.4} -> {:.4}", before.loss, after.loss);
+    }
+
+    #[test]
+    fn mirrored_windows_flip_the_image_and_the_path_and_keep_the_labels() {
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
+        let horizon = 4;
+        let src = Source::load(dir.path(), horizon).unwrap();
+        let config = PerceptionConfig::new().with_horizon(horizon);
+        let device = Device::flex();
+        let t = src.data.window_starts()[5];
+        let items =
+            [WindowItem::plain(&src, t), WindowItem { mirror: true, ..WindowItem::plain(&src, t) }];
+        let b = perception_batch(&config, &items, &device);
+        let dp = values(b.pose_changes);
+        let (plain, mirror) = dp.split_at(horizon * 3);
+        for k in 0..horizon * 3 {
+            let sign = if k % 3 == 1 { 1.0 } else { -1.0 };
+            assert_eq!(mirror[k], sign * plain[k], "component {k}");
+        }
+        assert!(plain.iter().step_by(3).any(|&x| x != 0.0), "the window turns");
+        // CHW: column c of the mirrored image is column W - 1 - c of the plain one.
+        let px = values(b.images);
+        let (a, m) = px.split_at(px.len() / 2);
+        let [h, w] = config.image_hw;
+        for ch in 0..3 {
+            for r in 0..h {
+                for c in 0..w {
+                    let i = (ch * h + r) * w;
+                    assert_eq!(m[i + c], a[i + w - 1 - c]);
+                }
+            }
+        }
+        assert_ne!(a, m);
+        let labels = values(b.labels);
+        assert_eq!(labels[..horizon], labels[horizon..]);
+        let mask = values(b.mask);
+        assert_eq!(mask[..horizon], mask[horizon..]);
     }
 
     #[test]

@@ -125,6 +125,12 @@ enum Command {
         /// Fraction of the windows offset when --max-offset is above 0.
         #[arg(long, default_value_t = 0.5)]
         offset_fraction: f32,
+        /// Mirror augmentation: a fraction of the windows mirrored left-right, image flipped
+        /// and the path's lateral offsets and headings negated, labels kept (a mirrored static
+        /// world is as plausible a world; the served mirror view asks the model the same
+        /// question). 0: off.
+        #[arg(long, default_value_t = 0.0, value_name = "F")]
+        mirror_fraction: f32,
         #[command(flatten)]
         common: Common,
     },
@@ -206,12 +212,20 @@ fn run(cli: Cli) -> Result<()> {
             far_weight,
             max_offset,
             offset_fraction,
+            mirror_fraction,
             common,
         } => perception(
             &data,
             env_ratio,
             collision_fraction,
-            Augment { time_stretch, stretch_fraction, far_weight, max_offset, offset_fraction },
+            Augment {
+                time_stretch,
+                stretch_fraction,
+                far_weight,
+                max_offset,
+                offset_fraction,
+                mirror_fraction,
+            },
             stack_previous,
             &common,
         ),
@@ -286,6 +300,7 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         far_weight: 0.0,
         max_offset: 0,
         offset_fraction: 0.0,
+        mirror_fraction: 0.0,
         init: None,
     }
 }
@@ -308,6 +323,7 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         far_weight: o.far_weight,
         max_offset: o.max_offset,
         offset_fraction: o.offset_fraction,
+        mirror_fraction: o.mirror_fraction,
     }
 }
 
@@ -318,6 +334,7 @@ struct Augment {
     far_weight: f32,
     max_offset: usize,
     offset_fraction: f32,
+    mirror_fraction: f32,
 }
 
 fn perception(
@@ -334,7 +351,14 @@ fn perception(
     if !(0.0..=1.0).contains(&collision_fraction) {
         bail!("--collision-fraction must be in [0, 1], got {collision_fraction}");
     }
-    let Augment { time_stretch, stretch_fraction, far_weight, max_offset, offset_fraction } = a;
+    let Augment {
+        time_stretch,
+        stretch_fraction,
+        far_weight,
+        max_offset,
+        offset_fraction,
+        mirror_fraction,
+    } = a;
     if time_stretch == 0 {
         bail!("--time-stretch must be at least 1 (1: off)");
     }
@@ -346,6 +370,9 @@ fn perception(
     }
     if !(0.0..=1.0).contains(&offset_fraction) {
         bail!("--offset-fraction must be in [0, 1], got {offset_fraction}");
+    }
+    if !(0.0..=1.0).contains(&mirror_fraction) {
+        bail!("--mirror-fraction must be in [0, 1], got {mirror_fraction}");
     }
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
@@ -434,6 +461,7 @@ fn perception(
     o.far_weight = far_weight;
     o.max_offset = max_offset;
     o.offset_fraction = if max_offset > 0 { offset_fraction } else { 0.0 };
+    o.mirror_fraction = mirror_fraction;
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
