@@ -11,6 +11,7 @@
 
 mod closed_loop;
 mod load;
+mod margin;
 mod memory;
 mod navigate;
 mod oracle;

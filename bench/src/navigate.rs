@@ -29,6 +29,7 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
+use crate::margin::MarginEvaluator;
 use crate::memory::MemoryEvaluator;
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
@@ -152,6 +153,11 @@ pub struct NavigateArgs {
     /// 1 + A t / (H - 1) times (the last step 1 + A times; 0: as served). Learned rows only.
     #[arg(long, value_name = "A", default_value_t = 0.0)]
     far_collision: f32,
+    /// An experiment, not served: each path is judged also rotated about its start by +E and
+    /// -E degrees, each step's collision probability the largest of the three
+    /// (`crate::margin`; 0: as served). Learned rows only.
+    #[arg(long, value_name = "E", default_value_t = 0.0)]
+    margin_deg: f32,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -446,6 +452,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     } else {
         cpu
     };
+    let cpu: Arc<dyn Evaluator> = if args.margin_deg != 0.0 {
+        Arc::new(MarginEvaluator::new(cpu, args.margin_deg).map_err(anyhow::Error::msg)?)
+    } else {
+        cpu
+    };
     // The perception model that judges the paths of robots planned in blocks.
     let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
         Some(1) => None,
@@ -625,6 +636,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "second_opinion": args.second_opinion,
         "collision_power": args.collision_power,
         "far_collision": args.far_collision,
+        "margin_deg": args.margin_deg,
         "cells": results,
     });
     if let Some(dir) = &args.out {

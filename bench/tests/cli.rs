@@ -271,7 +271,7 @@ fn navigate_plans_each_robot_over_its_served_horizon() {
 /// the first (recorded in the JSON and the backend), and reshaped probabilities; bad settings
 /// are refused with the flag named.
 #[test]
-fn navigate_runs_a_second_opinion_and_a_reshaped_collision_term() {
+fn navigate_runs_a_second_opinion_a_reshaped_collision_term_and_a_margin() {
     let common = ["--planners", "hint-mppi", "--worlds", "1", "--starts", "1", "--samples", "128"];
     let run = |extra: &[&str]| {
         let mut args = vec!["navigate", "--cells", "car:room", "--json"];
@@ -289,7 +289,10 @@ fn navigate_runs_a_second_opinion_and_a_reshaped_collision_term() {
     let v = run(&["--collision-power", "0.5", "--far-collision", "1"]);
     assert_eq!(v["collision_power"], 0.5);
     assert_eq!(v["far_collision"], 1.0);
+    let v = run(&["--margin-deg", "5"]);
+    assert_eq!(v["margin_deg"], 5.0);
     for (args, needle) in [
+        (&["--margin-deg", "50"][..], "--margin-deg 50: must be in (0, 45]"),
         (&["--second-opinion", "/nonexistent-model"][..], "--second-opinion /nonexistent-model"),
         (&["--collision-power", "0"][..], "--collision-power 0: must be positive"),
         (&["--far-collision=-1"][..], "--far-collision -1: must be 0 or more"),

@@ -1,0 +1,144 @@
+//! An experiment for `hint-bench navigate --margin-deg E`: **a safety margin in heading**. The
+//! oracle rows (docs/RESULTS.md, section 3) say the failing cells misjudge obstacles their
+//! image shows, and the failure pictures show close calls: the right-only car clips the corner
+//! of a box it drove past in full view. [`MarginEvaluator`] judges each sampled path also
+//! rotated about its start by `+E` and `-E` degrees (the same image and views) and takes each
+//! step's largest probability: a path is as dangerous as its neighbours. The margin grows with
+//! distance (at 3 m, 5 degrees is 0.26 m either side), where the model is least precise, and
+//! only paths near something the model sees are penalised, unlike a reshaped collision term
+//! ([`crate::reshape`]) that makes every path look a little dangerous. Not served: it triples
+//! the head's work.
+
+use std::sync::Arc;
+
+use hint_engine::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception,
+    learned_collisions, rescore,
+};
+
+/// Wraps an evaluator: each step's collision probability is the largest over the path and
+/// the path rotated by `±margin` (module docs).
+pub struct MarginEvaluator {
+    inner: Arc<dyn Evaluator>,
+    margin: f32,
+}
+
+impl MarginEvaluator {
+    /// A margin of `degrees` either side.
+    ///
+    /// # Errors
+    /// A margin that is not in (0, 45] degrees.
+    pub fn new(inner: Arc<dyn Evaluator>, degrees: f32) -> Result<Self, String> {
+        if !(degrees > 0.0 && degrees <= 45.0) {
+            return Err(format!("--margin-deg {degrees}: must be in (0, 45]"));
+        }
+        Ok(Self { inner, margin: degrees.to_radians() })
+    }
+}
+
+/// Pose changes `[K][H][3]` (x left, y forward, yaw) rotated about the start by `angle`, as
+/// if the robot had set off `angle` further to the right.
+pub fn rotated(dp: &[f32], angle: f32) -> Vec<f32> {
+    let (s, c) = angle.sin_cos();
+    dp.chunks_exact(3)
+        .flat_map(|p| [p[0] * c - p[1] * s, p[0] * s + p[1] * c, p[2] + angle])
+        .collect()
+}
+
+impl Evaluator for MarginEvaluator {
+    fn backend(&self) -> String {
+        self.inner.backend()
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.inner.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        self.inner.evaluate(batch, out)?;
+        let h = self.perception().horizon;
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            if !r.reward.needs_perception() {
+                continue;
+            }
+            let mut c = o.collision.clone();
+            for angle in [self.margin, -self.margin] {
+                let other = learned_collisions(&*self.inner, r, &rotated(&o.pose_changes, angle))?;
+                for (a, b) in c.iter_mut().zip(other) {
+                    *a = a.max(b);
+                }
+            }
+            rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
+            o.collision = c;
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_engine::eval::Samples;
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::eval::views::Views;
+    use hint_engine::models::{PlanModels, default_repository};
+    use hint_engine::reward::{Reward, RewardKind};
+
+    #[test]
+    fn rotation_keeps_distances_and_turns_headings() {
+        let dp = [0.0, 1.0, 0.0, 0.5, 2.0, 0.3];
+        let r = rotated(&dp, 0.2);
+        for (p, q) in dp.chunks(3).zip(r.chunks(3)) {
+            assert!((p[0].hypot(p[1]) - q[0].hypot(q[1])).abs() < 1e-5);
+            assert!((q[2] - p[2] - 0.2).abs() < 1e-6);
+        }
+        // A robot that turns right (yaw up) drifts towards -x; so does the rotated path.
+        assert!(r[0] < 0.0);
+        assert_eq!(rotated(&dp, 0.0), dp.to_vec());
+    }
+
+    #[test]
+    fn the_margin_only_adds_caution_and_the_reward_follows() {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let car = models.robot("car").unwrap();
+        let h = car.dynamics.horizon;
+        // A room image from a free pose: boxes in view, so some paths come near them.
+        let world = hint_sim::World::generate(hint_sim::EnvKind::Room, 1_000_001);
+        let spec = hint_sim::RobotKind::Car.spec();
+        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
+        let pose = world.random_free_pose(0.3, 0.0, &mut rng);
+        let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
+        hint_sim::Camera::new(spec.camera).render(&world, pose, spec.camera.height, &mut image);
+        let e = cpu.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
+        let actions: Vec<f32> = (0..16).flat_map(|i| vec![(i as f32 - 7.5) / 4.0; h]).collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = EvalRequest {
+            embedding: &e,
+            dynamics: &car.dynamics,
+            state: &[],
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+            views: Views::ONE,
+        };
+        let mut plain = [EvalOutput::default()];
+        cpu.evaluate(&[req], &mut plain).unwrap();
+        let m = MarginEvaluator::new(cpu.clone(), 8.0).unwrap();
+        let mut wide = [EvalOutput::default()];
+        m.evaluate(&[req], &mut wide).unwrap();
+        assert_eq!(plain[0].pose_changes, wide[0].pose_changes);
+        assert!(plain[0].collision.iter().zip(&wide[0].collision).all(|(a, b)| b >= a));
+        assert!(plain[0].collision.iter().zip(&wide[0].collision).any(|(a, b)| b > a));
+        // More caution, never a better score (the collision term is a cost).
+        assert!(plain[0].reward.iter().zip(&wide[0].reward).all(|(a, b)| b <= &(a + 1e-4)));
+        assert!(MarginEvaluator::new(cpu, 0.0).is_err());
+    }
+}
