@@ -7,7 +7,8 @@
 //! compared side by side. `navigate` is the navigation benchmark on dev or test worlds (with
 //! the oracle decomposition of [`oracle`]); `paper` reproduces the paper's tables through a real server and
 //! hint-robot clients; `load` measures how large a fleet one server holds; `precision` compares
-//! the bf16 evaluator's plans with the float32 ones.
+//! the bf16 evaluator's plans with the float32 ones; `rank` asks how well the perception model
+//! ranks the paths of one image.
 
 mod closed_loop;
 mod load;
@@ -18,6 +19,7 @@ mod oracle;
 mod paper;
 mod plan;
 mod precision;
+mod rank;
 mod reshape;
 mod stride;
 mod throughput;
@@ -54,6 +56,10 @@ enum Command {
     /// The bf16 evaluator's first actions against float32's on many observations (same seeds),
     /// as a distribution, with the float32 plan's own spread across seeds beside it.
     Precision(precision::PrecisionArgs),
+    /// How well the perception model ranks the sampled paths of one image against the
+    /// simulator's ground truth (within-image AUC, the collision rate of its safest tenth):
+    /// the question the planner asks, which the pooled held-out AUC does not.
+    Rank(rank::RankArgs),
 }
 
 pub(crate) use hint_sim::report::percentile;
@@ -67,5 +73,6 @@ fn main() -> anyhow::Result<()> {
         Command::Paper(args) => paper::run(args),
         Command::Load(args) => load::run(args),
         Command::Precision(args) => precision::run(args),
+        Command::Rank(args) => rank::run(args),
     }
 }

@@ -15,6 +15,7 @@ use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception,
     learned_collisions, rescore,
 };
+use hint_sim::geometry::turned;
 
 /// Wraps an evaluator: each step's collision probability is the largest over the path and
 /// the path rotated by `±margin` (module docs).
@@ -34,15 +35,6 @@ impl MarginEvaluator {
         }
         Ok(Self { inner, margin: degrees.to_radians() })
     }
-}
-
-/// Pose changes `[K][H][3]` (x left, y forward, yaw) rotated about the start by `angle`, as
-/// if the robot had set off `angle` further to the right.
-pub fn rotated(dp: &[f32], angle: f32) -> Vec<f32> {
-    let (s, c) = angle.sin_cos();
-    dp.chunks_exact(3)
-        .flat_map(|p| [p[0] * c - p[1] * s, p[0] * s + p[1] * c, p[2] + angle])
-        .collect()
 }
 
 impl Evaluator for MarginEvaluator {
@@ -71,7 +63,7 @@ impl Evaluator for MarginEvaluator {
             }
             let mut c = o.collision.clone();
             for angle in [self.margin, -self.margin] {
-                let other = learned_collisions(&*self.inner, r, &rotated(&o.pose_changes, angle))?;
+                let other = learned_collisions(&*self.inner, r, &turned(&o.pose_changes, angle))?;
                 for (a, b) in c.iter_mut().zip(other) {
                     *a = a.max(b);
                 }
@@ -91,19 +83,6 @@ mod tests {
     use hint_engine::eval::views::Views;
     use hint_engine::models::{PlanModels, default_repository};
     use hint_engine::reward::{Reward, RewardKind};
-
-    #[test]
-    fn rotation_keeps_distances_and_turns_headings() {
-        let dp = [0.0, 1.0, 0.0, 0.5, 2.0, 0.3];
-        let r = rotated(&dp, 0.2);
-        for (p, q) in dp.chunks(3).zip(r.chunks(3)) {
-            assert!((p[0].hypot(p[1]) - q[0].hypot(q[1])).abs() < 1e-5);
-            assert!((q[2] - p[2] - 0.2).abs() < 1e-6);
-        }
-        // A robot that turns right (yaw up) drifts towards -x; so does the rotated path.
-        assert!(r[0] < 0.0);
-        assert_eq!(rotated(&dp, 0.0), dp.to_vec());
-    }
 
     #[test]
     fn the_margin_only_adds_caution_and_the_reward_follows() {

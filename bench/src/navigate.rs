@@ -37,7 +37,7 @@ use crate::reshape::ReshapeEvaluator;
 use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
-const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
+pub(crate) const DEFAULT_CELLS: &str = "car:room,car-limited:room,car-right-only:room,car-lag:room,\
 jackal:urban,jackal-limited:urban,drone-slow:urban,drone-fast:urban";
 
 /// Arguments of `hint-bench navigate`.
@@ -336,7 +336,7 @@ pub fn summarize(
     }
 }
 
-fn parse_cell(c: &str) -> anyhow::Result<(RobotKind, EnvKind)> {
+pub(crate) fn parse_cell(c: &str) -> anyhow::Result<(RobotKind, EnvKind)> {
     let (r, e) = c
         .split_once(':')
         .with_context(|| format!("--cells: '{c}' is not ROBOT:ENV (e.g. jackal:urban)"))?;
@@ -693,7 +693,10 @@ fn line(c: &CellResult) -> String {
 }
 
 /// The second perception model of `--second-opinion` (its docs), over the repository's horizon.
-fn second_opinion_for(d: &Path, models: &PlanModels) -> anyhow::Result<Arc<PackedPerception>> {
+pub(crate) fn second_opinion_for(
+    d: &Path,
+    models: &PlanModels,
+) -> anyhow::Result<Arc<PackedPerception>> {
     let h = models.perception.horizon;
     if d.as_os_str() == "long" {
         let Some((_, p)) = &models.long_perception else {

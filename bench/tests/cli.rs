@@ -306,3 +306,29 @@ fn navigate_runs_a_second_opinion_a_reshaped_collision_term_and_a_margin() {
         assert!(err.contains(needle), "{needle}: {err}");
     }
 }
+
+#[test]
+fn rank_reports_within_image_and_pooled_aucs() {
+    let out = bench(&[
+        "rank",
+        "--cells",
+        "car:room",
+        "--worlds",
+        "1",
+        "--poses",
+        "3",
+        "--samples",
+        "64",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    let c = &v["cells"][0];
+    assert_eq!((c["robot"].as_str(), c["images"].as_u64()), (Some("car"), Some(3)));
+    for key in ["pooled_auc", "base_collision_rate"] {
+        let x = c[key].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&x), "{key} {x}");
+    }
+    let out = bench(&["rank", "--samples", "5"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--samples at least 10"));
+}

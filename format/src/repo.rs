@@ -104,6 +104,12 @@ pub struct TrainingSummary {
     /// Fraction of windows mirrored left-right, image and path (perception).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub mirror_fraction: f32,
+    /// Largest sideways image shift of the yaw augmentation, columns (perception; 0: off).
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub max_shift: usize,
+    /// Fraction of windows shifted (perception).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub shift_fraction: f32,
 }
 
 fn is_zero_usize(v: &usize) -> bool {

@@ -24,6 +24,7 @@ use crate::dynamics::{DynamicsConfig, DynamicsModel};
 use crate::metrics::{CollisionMetrics, PoseMetrics};
 use crate::perception::{PerceptionConfig, PerceptionModel, images_to_chw};
 use crate::weights::values;
+use hint_sim::geometry::turned;
 
 /// Optimiser and schedule settings.
 #[derive(Clone, Debug, Serialize, Deserialize)]
@@ -78,6 +79,18 @@ pub struct TrainOptions {
     /// the robot could have driven; the served mirror view asks the model the same question.
     #[serde(default)]
     pub mirror_fraction: f32,
+    /// Yaw augmentation (perception): the largest shift, in image columns, of a window's image
+    /// sideways, its path turned to match (the camera turned by the shift's angle at the image
+    /// centre, the robot setting off that much beside the optical axis). The data hold one path
+    /// per image, always along the optical axis, so the model can learn how dangerous a scene
+    /// is without learning which way is dangerous; shifted windows bind what the image shows
+    /// at a column to paths in that direction. 0 turns it off.
+    #[serde(default)]
+    pub max_shift: usize,
+    /// Fraction of the windows shifted by a nonzero shift drawn uniformly from
+    /// `-max_shift..=max_shift`.
+    #[serde(default)]
+    pub shift_fraction: f32,
     /// Start from these weights (a saved model of the same config) instead of a fresh
     /// initialisation: continued training.
     #[serde(skip)]
@@ -188,12 +201,15 @@ pub struct WindowItem<'a> {
     pub offset: usize,
     /// Mirrored left-right ([`TrainOptions::mirror_fraction`]).
     pub mirror: bool,
+    /// Image columns the content moves left (the camera turned right; negative: the other
+    /// way), [`TrainOptions::max_shift`].
+    pub shift: i32,
 }
 
 impl<'a> WindowItem<'a> {
     /// The window at `t` as driven.
     pub fn plain(source: &'a Source, t: usize) -> Self {
-        Self { source, t, stride: 1, offset: 0, mirror: false }
+        Self { source, t, stride: 1, offset: 0, mirror: false, shift: 0 }
     }
 }
 
@@ -209,20 +225,30 @@ pub fn perception_batch<'a>(
     let (mut dp, mut labels, mut mask) =
         (Vec::with_capacity(b * h * 3), Vec::with_capacity(b * h), Vec::with_capacity(b * h));
     let [_, iw] = config.image_hw;
-    let frame = |image: &'a [u8], mirror: bool| -> std::borrow::Cow<'a, [u8]> {
+    let frame = |image: &'a [u8], mirror: bool, shift: i32| -> std::borrow::Cow<'a, [u8]> {
+        let image = match shift {
+            0 => std::borrow::Cow::Borrowed(image),
+            s => std::borrow::Cow::Owned(shifted(image, iw, s)),
+        };
         match mirror {
-            false => std::borrow::Cow::Borrowed(image),
-            true => std::borrow::Cow::Owned(mirrored(image, iw)),
+            false => image,
+            true => std::borrow::Cow::Owned(mirrored(&image, iw)),
         }
     };
-    for &WindowItem { source: src, t, stride, offset, mirror } in items {
-        frames.push(frame(src.data.image(t), mirror));
+    for &WindowItem { source: src, t, stride, offset, mirror, shift } in items {
+        frames.push(frame(src.data.image(t), mirror, shift));
         if config.stack_previous {
             // A time-stretched window drives `stride` data steps per control step, so its
             // previous frame is `stride` steps back (the window's own at stride 1).
-            frames.push(frame(src.data.image_before(t, stride), mirror));
+            frames.push(frame(src.data.image_before(t, stride), mirror, shift));
         }
-        let path = src.data.path_from(t, offset, h, stride);
+        let mut path = src.data.path_from(t, offset, h, stride);
+        if shift != 0 {
+            // The camera turned right by the shift's angle: the path, in its frame, sets off
+            // that much to the left.
+            let angle = shift as f32 * column_angle(src, iw);
+            path.pose_changes = turned(&path.pose_changes, -angle);
+        }
         for (k, v) in path.pose_changes.iter().enumerate() {
             // Mirrored: x (left) and yaw change sign, y (forward) does not.
             let sign = if mirror && k % 3 != 1 { -1.0 } else { 1.0 };
@@ -246,6 +272,28 @@ pub fn perception_batch<'a>(
         pose_changes: Tensor::from_data(TensorData::new(dp, [b, h, 3]), device),
         labels: Tensor::from_data(TensorData::new(labels, [b, h]), device),
         mask: Tensor::from_data(TensorData::new(mask, [b, h]), device),
+    }
+}
+
+/// A row-major RGB image of `width` columns with its content moved `shift` columns left
+/// (right when negative), the columns uncovered filled with the nearest edge column.
+fn shifted(image: &[u8], width: usize, shift: i32) -> Vec<u8> {
+    let mut out = Vec::with_capacity(image.len());
+    for row in image.chunks_exact(width * 3) {
+        for c in 0..width as i32 {
+            let from = (c + shift).clamp(0, width as i32 - 1) as usize;
+            out.extend_from_slice(&row[from * 3..from * 3 + 3]);
+        }
+    }
+    out
+}
+
+/// The angle one image column spans at the centre of `src`'s camera, radians (0 for a robot
+/// the simulator does not know: its windows are not turned).
+fn column_angle(src: &Source, width: usize) -> f32 {
+    match src.data.meta().robot.parse::<hint_sim::RobotKind>() {
+        Ok(r) => 2.0 * (r.spec().camera.hfov_deg.to_radians() * 0.5).tan() / width as f32,
+        Err(_) => 0.0,
     }
 }
 
@@ -394,7 +442,14 @@ pub fn train_perception(
                     offset -= 1;
                 }
                 let mirror = o.mirror_fraction > 0.0 && rng.random::<f32>() < o.mirror_fraction;
-                WindowItem { source: s, t, stride, offset, mirror }
+                let shift = if o.max_shift > 0 && rng.random::<f32>() < o.shift_fraction {
+                    let m = o.max_shift as i32;
+                    let s = rng.random_range(1..=m);
+                    if rng.random::<bool>() { s } else { -s }
+                } else {
+                    0
+                };
+                WindowItem { source: s, t, stride, offset, mirror, shift }
             })
             .collect();
         let batch = perception_batch(config, &items, &train_device);
@@ -675,6 +730,8 @@ mod tests {
             max_offset: 0,
             offset_fraction: 0.0,
             mirror_fraction: 0.0,
+            max_shift: 0,
+            shift_fraction: 0.0,
             init: None,
         }
     }
@@ -788,6 +845,50 @@ mod tests {
         assert_eq!(labels[..horizon], labels[horizon..]);
         let mask = values(b.mask);
         assert_eq!(mask[..horizon], mask[horizon..]);
+    }
+
+    #[test]
+    fn shifted_windows_move_the_image_and_turn_the_path() {
+        let dir = tempfile::tempdir().unwrap();
+        collect(dir.path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
+        let horizon = 4;
+        let src = Source::load(dir.path(), horizon).unwrap();
+        let config = PerceptionConfig::new().with_horizon(horizon);
+        let device = Device::flex();
+        let t = src.data.window_starts()[5];
+        let plain = WindowItem::plain(&src, t);
+        let items = [plain, WindowItem { shift: 3, ..plain }, WindowItem { shift: -3, ..plain }];
+        let b = perception_batch(&config, &items, &device);
+        let px = values(b.images);
+        let n = px.len() / 3;
+        let (a, right, left) = (&px[..n], &px[n..2 * n], &px[2 * n..]);
+        let [h, w] = config.image_hw;
+        for ch in 0..3 {
+            for r in 0..h {
+                let row = (ch * h + r) * w;
+                for c in 0..w {
+                    assert_eq!(right[row + c], a[row + (c + 3).min(w - 1)]);
+                    assert_eq!(left[row + c], a[row + c.saturating_sub(3)]);
+                }
+            }
+        }
+        // The car's 90-degree camera: a column spans 2 / 96 rad at the centre. Turned right,
+        // the camera sees the path set off to the left (x up, yaw down), as far from the start.
+        let dp = values(b.pose_changes);
+        let scale = config.pose_scale;
+        let unscale = |v: &[f32]| -> Vec<f32> {
+            v.iter().enumerate().map(|(k, x)| x * scale[k % 3]).collect()
+        };
+        let (p0, p1) = (unscale(&dp[..horizon * 3]), unscale(&dp[horizon * 3..horizon * 6]));
+        let angle = 3.0 * 2.0 / 96.0;
+        for (q, r) in p0.chunks(3).zip(p1.chunks(3)) {
+            assert!((q[0].hypot(q[1]) - r[0].hypot(r[1])).abs() < 1e-4);
+            assert!((r[2] - (q[2] - angle)).abs() < 1e-5);
+        }
+        let last = (horizon - 1) * 3;
+        assert!(p1[last] > p0[last], "turned left: x {} -> {}", p0[last], p1[last]);
+        let labels = values(b.labels);
+        assert_eq!(labels[..horizon], labels[horizon..2 * horizon]);
     }
 
     #[test]

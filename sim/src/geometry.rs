@@ -109,6 +109,16 @@ impl Pose {
     }
 }
 
+/// Pose-change sequences, flat `[..][3]` (x left, y forward, yaw; as the models predict them,
+/// relative to the start), turned about the start by `angle` (positive: further to the right,
+/// the way a positive yaw turns): the same path set off `angle` off the original heading.
+pub fn turned(dp: &[f32], angle: f32) -> Vec<f32> {
+    let (s, c) = angle.sin_cos();
+    dp.chunks_exact(3)
+        .flat_map(|p| [p[0] * c - p[1] * s, p[0] * s + p[1] * c, p[2] + angle])
+        .collect()
+}
+
 /// Wraps an angle to `(-pi, pi]`.
 pub fn wrap_angle(a: f32) -> f32 {
     use std::f32::consts::{PI, TAU};
@@ -121,6 +131,20 @@ pub fn wrap_angle(a: f32) -> f32 {
 
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn turned_paths_are_the_poses_of_a_turned_start() {
+        let dp = [0.0, 1.0, 0.0, 0.5, 2.0, 0.3];
+        let t = turned(&dp, 0.2);
+        // Composing each pose after a start turned by 0.2 gives the same world poses.
+        let start = Pose::new(0.0, 0.0, 0.2);
+        for (p, q) in dp.chunks(3).zip(t.chunks(3)) {
+            let a = start.compose(Pose::new(p[0], p[1], p[2]));
+            assert!((a.x - q[0]).abs() < 1e-5 && (a.y - q[1]).abs() < 1e-5, "{a:?} {q:?}");
+            assert!((a.yaw - q[2]).abs() < 1e-5);
+        }
+        assert_eq!(turned(&dp, 0.0), dp.to_vec());
+    }
+
     use super::*;
 
     #[test]

@@ -131,6 +131,16 @@ enum Command {
         /// question). 0: off.
         #[arg(long, default_value_t = 0.0, value_name = "F")]
         mirror_fraction: f32,
+        /// Yaw augmentation: a fraction of the windows with the image shifted sideways by up to
+        /// PX columns and the path turned to match (the camera turned by that angle, the robot
+        /// setting off beside the optical axis): the data's one path per image always runs
+        /// along the axis, and these bind what a column shows to paths in its direction
+        /// (`hint-bench rank` measures that ranking). 0: off.
+        #[arg(long, default_value_t = 0, value_name = "PX")]
+        max_shift: usize,
+        /// Fraction of the windows shifted when --max-shift is above 0.
+        #[arg(long, default_value_t = 0.5)]
+        shift_fraction: f32,
         #[command(flatten)]
         common: Common,
     },
@@ -213,6 +223,8 @@ fn run(cli: Cli) -> Result<()> {
             max_offset,
             offset_fraction,
             mirror_fraction,
+            max_shift,
+            shift_fraction,
             common,
         } => perception(
             &data,
@@ -225,6 +237,8 @@ fn run(cli: Cli) -> Result<()> {
                 max_offset,
                 offset_fraction,
                 mirror_fraction,
+                max_shift,
+                shift_fraction,
             },
             stack_previous,
             &common,
@@ -301,6 +315,8 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         max_offset: 0,
         offset_fraction: 0.0,
         mirror_fraction: 0.0,
+        max_shift: 0,
+        shift_fraction: 0.0,
         init: None,
     }
 }
@@ -324,8 +340,13 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         max_offset: o.max_offset,
         offset_fraction: o.offset_fraction,
         mirror_fraction: o.mirror_fraction,
+        max_shift: o.max_shift,
+        shift_fraction: o.shift_fraction,
     }
 }
+
+/// `--max-shift` stays below half the image's width.
+const IMAGE_COLUMNS_LIMIT: usize = hint_sim::IMAGE_WIDTH / 2;
 
 /// Training-window augmentations of `hint-train perception` (see its flags).
 struct Augment {
@@ -335,6 +356,8 @@ struct Augment {
     max_offset: usize,
     offset_fraction: f32,
     mirror_fraction: f32,
+    max_shift: usize,
+    shift_fraction: f32,
 }
 
 fn perception(
@@ -358,6 +381,8 @@ fn perception(
         max_offset,
         offset_fraction,
         mirror_fraction,
+        max_shift,
+        shift_fraction,
     } = a;
     if time_stretch == 0 {
         bail!("--time-stretch must be at least 1 (1: off)");
@@ -373,6 +398,12 @@ fn perception(
     }
     if !(0.0..=1.0).contains(&mirror_fraction) {
         bail!("--mirror-fraction must be in [0, 1], got {mirror_fraction}");
+    }
+    if !(0.0..=1.0).contains(&shift_fraction) {
+        bail!("--shift-fraction must be in [0, 1], got {shift_fraction}");
+    }
+    if max_shift >= IMAGE_COLUMNS_LIMIT {
+        bail!("--max-shift must be below {IMAGE_COLUMNS_LIMIT} columns, got {max_shift}");
     }
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
@@ -462,6 +493,8 @@ fn perception(
     o.max_offset = max_offset;
     o.offset_fraction = if max_offset > 0 { offset_fraction } else { 0.0 };
     o.mirror_fraction = mirror_fraction;
+    o.max_shift = max_shift;
+    o.shift_fraction = if max_shift > 0 { shift_fraction } else { 0.0 };
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
