@@ -95,10 +95,10 @@ pub fn seen_obstacles(world: &World, pose: Pose, height: f32, half_fov: f32) -> 
         let d = hint_sim::Vec2::heading(pose.yaw + b);
         hits.clear();
         for (i, o) in world.obstacles.iter().enumerate() {
-            if let Some(h) = o.shape.intersect(pose.position(), d) {
-                if h.t < 40.0 {
-                    hits.push((h.t, i));
-                }
+            if let Some(h) = o.shape.intersect(pose.position(), d)
+                && h.t < 40.0
+            {
+                hits.push((h.t, i));
             }
         }
         hits.sort_by(|a, b| a.0.total_cmp(&b.0));
