@@ -29,7 +29,19 @@ pub enum Policy {
     Correlated,
     /// Independent uniform actions within the bounds (the paper's dynamics data).
     Uniform,
+    /// **Diagnosis only, never a product recipe**: [`FAN_PATHS`] episodes of at most
+    /// [`FAN_STEPS`] steps from each start pose, the robot put back at the same pose after each,
+    /// actions drawn as MPPI draws its samples (noise of half the action range, smoothed 0.6,
+    /// around the middle of the bounds). Many paths from one image, which no real robot can
+    /// drive (it cannot be put back), to ask whether the perception network *can* learn which
+    /// way is dangerous when the data show it (docs/RESULTS.md, section 3).
+    Fan,
 }
+
+/// Paths per start pose of [`Policy::Fan`].
+pub const FAN_PATHS: u32 = 8;
+/// Longest episode of [`Policy::Fan`], steps.
+pub const FAN_STEPS: u32 = 10;
 
 impl Policy {
     /// Name on the command line and in datasets.
@@ -37,6 +49,7 @@ impl Policy {
         match self {
             Self::Correlated => "correlated",
             Self::Uniform => "uniform",
+            Self::Fan => "fan",
         }
     }
 }
@@ -53,7 +66,8 @@ impl FromStr for Policy {
         match s {
             "correlated" => Ok(Self::Correlated),
             "uniform" => Ok(Self::Uniform),
-            _ => Err(format!("unknown policy '{s}'; valid policies: correlated, uniform")),
+            "fan" => Ok(Self::Fan),
+            _ => Err(format!("unknown policy '{s}'; valid policies: correlated, uniform, fan")),
         }
     }
 }
@@ -109,6 +123,11 @@ impl RandomWalk {
                     } else {
                         lo
                     }
+                }
+                Policy::Fan => {
+                    let half = 0.5 * (hi - lo);
+                    let mid = 0.5 * (hi + lo);
+                    (0.6 * (mid + half * gauss(rng)) + 0.4 * self.current[i]).clamp(lo, hi)
                 }
                 Policy::Correlated => {
                     let half = 0.5 * (hi - lo);
@@ -167,6 +186,8 @@ pub struct Collector {
     in_collision: bool,
     /// Index of the current world (`seed + world_index`).
     world_index: u64,
+    /// [`Policy::Fan`]: the start pose of the current fan and the paths driven from it.
+    fan: (Pose, u32),
 }
 
 impl Collector {
@@ -188,6 +209,7 @@ impl Collector {
             step_in_episode: 0,
             in_collision: false,
             world_index: 0,
+            fan: (start, 0),
         }
     }
 
@@ -222,7 +244,8 @@ impl Collector {
         step.pose = self.robot.measured;
         step.collision = self.in_collision;
         let a_dim = self.robot.spec().action_dim();
-        if self.in_collision || last_row || self.world_done() {
+        let fan_done = self.config.policy == Policy::Fan && self.step_in_episode >= FAN_STEPS;
+        if self.in_collision || last_row || self.world_done() || fan_done {
             step.action = vec![0.0; a_dim];
             step.pose_change = Pose::default();
             step.done = true;
@@ -251,13 +274,27 @@ impl Collector {
     }
 
     fn start_episode(&mut self) {
+        // A fan goes on from the same pose until it has all its paths (or the world changes).
+        let mut fresh = true;
         if self.world_done() {
             self.world_index += 1;
             self.world = World::generate(self.config.env, self.config.seed + self.world_index);
+        } else if self.config.policy == Policy::Fan && self.fan.1 + 1 < FAN_PATHS {
+            fresh = false;
         }
         let spec = self.robot.spec().clone();
-        let pose =
-            self.world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut self.rng);
+        let pose = if fresh {
+            let p = self.world.random_free_pose(
+                spec.footprint_radius,
+                spec.collides_above,
+                &mut self.rng,
+            );
+            self.fan = (p, 0);
+            p
+        } else {
+            self.fan.1 += 1;
+            self.fan.0
+        };
         self.robot.reset(pose);
         self.walk.reset();
         self.in_collision = false;
@@ -280,6 +317,25 @@ mod tests {
 
     fn config(robot: RobotKind, env: EnvKind, seed: u64) -> CollectConfig {
         CollectConfig { robot, env, steps: 400, seed, policy: Policy::Correlated, worlds: 1 }
+    }
+
+    #[test]
+    fn a_fan_drives_short_paths_from_one_pose() {
+        let steps: Vec<Step> = Collector::new(CollectConfig {
+            steps: 600,
+            policy: Policy::Fan,
+            ..config(RobotKind::Car, EnvKind::Room, 3)
+        })
+        .collect();
+        let firsts: Vec<&Step> = steps.iter().filter(|s| s.step == 0).collect();
+        assert!(firsts.len() > FAN_PATHS as usize * 2);
+        assert!(steps.iter().all(|s| s.step <= FAN_STEPS));
+        // The paths of a fan start from the same pose and image, and go different ways.
+        for fan in firsts.chunks_exact(FAN_PATHS as usize).take(2) {
+            assert!(fan.iter().all(|s| s.pose == fan[0].pose && s.image == fan[0].image));
+            assert!(fan.iter().any(|s| s.action != fan[0].action));
+        }
+        assert_ne!(firsts[0].pose, firsts[FAN_PATHS as usize].pose, "then a new pose");
     }
 
     #[test]

@@ -63,7 +63,8 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// `correlated` (smooth random walk, for perception data) or `uniform` (independent
-        /// actions, for dynamics data).
+        /// actions, for dynamics data); `fan` (diagnosis only, never a product recipe: 8
+        /// short paths from each start pose, the robot put back after each).
         #[arg(long, default_value = "correlated")]
         policy: Policy,
         /// Replace a dataset already in --out.
