@@ -30,6 +30,8 @@ use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, RngExt, SeedableRng};
 use serde::Serialize;
 
+use hint_models::metrics::roc_auc as auc;
+
 use crate::oracle::{seen_obstacles, true_collisions};
 
 /// `world` with only the obstacles seen from `pose` (and no edge): what the image shows.
@@ -107,33 +109,6 @@ pub struct RankCell {
     /// Over mixed images: the collision rate of each image's tenth of samples the model scores
     /// safest.
     pub safest_tenth_collision_rate: f64,
-}
-
-/// AUC of `scores` (higher = more dangerous) against `labels`, ties counted half.
-pub fn auc(scores: &[f32], labels: &[bool]) -> Option<f64> {
-    let mut idx: Vec<usize> = (0..scores.len()).collect();
-    idx.sort_by(|&a, &b| scores[a].total_cmp(&scores[b]));
-    let (mut rank_sum, mut pos) = (0.0f64, 0usize);
-    let mut i = 0;
-    while i < idx.len() {
-        let mut j = i;
-        while j < idx.len() && scores[idx[j]] == scores[idx[i]] {
-            j += 1;
-        }
-        let mid = (i + j + 1) as f64 / 2.0; // 1-based mean rank of the tie group
-        for &k in &idx[i..j] {
-            if labels[k] {
-                rank_sum += mid;
-                pos += 1;
-            }
-        }
-        i = j;
-    }
-    let neg = scores.len() - pos;
-    if pos == 0 || neg == 0 {
-        return None;
-    }
-    Some((rank_sum - (pos * (pos + 1)) as f64 / 2.0) / (pos * neg) as f64)
 }
 
 /// MPPI-like samples `[K][H][dim]`: noise of half the action range, smoothed 0.6, around the
@@ -337,16 +312,6 @@ fn line(c: &RankCell) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn auc_counts_pairs_and_ties() {
-        assert_eq!(auc(&[0.1, 0.9], &[false, true]), Some(1.0));
-        assert_eq!(auc(&[0.9, 0.1], &[false, true]), Some(0.0));
-        assert_eq!(auc(&[0.5, 0.5], &[false, true]), Some(0.5));
-        // 2 positives, 2 negatives: pairs (p, n) ordered right 3 of 4.
-        assert_eq!(auc(&[0.2, 0.6, 0.4, 0.8], &[false, false, true, true]), Some(0.75));
-        assert_eq!(auc(&[0.2, 0.6], &[true, true]), None);
-    }
 
     #[test]
     fn samples_stay_in_bounds_and_vary() {

@@ -809,13 +809,18 @@ mod tests {
         assert!(after.loss < before.loss, "offset loss {:.4} -> {:.4}", before.loss, after.loss);
     }
 
-    #[test]
-    fn mirrored_windows_flip_the_image_and_the_path_and_keep_the_labels() {
+    /// A short car/room random walk as a source of 4-step windows, and a model config for it.
+    fn car_windows() -> (tempfile::TempDir, Source, PerceptionConfig, usize) {
         let dir = tempfile::tempdir().unwrap();
         collect(dir.path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
         let horizon = 4;
         let src = Source::load(dir.path(), horizon).unwrap();
-        let config = PerceptionConfig::new().with_horizon(horizon);
+        (dir, src, PerceptionConfig::new().with_horizon(horizon), horizon)
+    }
+
+    #[test]
+    fn mirrored_windows_flip_the_image_and_the_path_and_keep_the_labels() {
+        let (_dir, src, config, horizon) = car_windows();
         let device = Device::flex();
         let t = src.data.window_starts()[5];
         let items =
@@ -849,11 +854,7 @@ mod tests {
 
     #[test]
     fn shifted_windows_move_the_image_and_turn_the_path() {
-        let dir = tempfile::tempdir().unwrap();
-        collect(dir.path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
-        let horizon = 4;
-        let src = Source::load(dir.path(), horizon).unwrap();
-        let config = PerceptionConfig::new().with_horizon(horizon);
+        let (_dir, src, config, horizon) = car_windows();
         let device = Device::flex();
         let t = src.data.window_starts()[5];
         let plain = WindowItem::plain(&src, t);
