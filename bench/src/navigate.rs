@@ -359,6 +359,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         .collect::<anyhow::Result<_>>()?;
     let modes: Vec<OracleMode> =
         if args.decompose { OracleMode::ALL.to_vec() } else { args.oracle.clone() };
+    if let Some(f) = args.seen_fov
+        && !(f > 0.0 && f <= 360.0)
+    {
+        bail!("--seen-fov {f}: must be in (0, 360] degrees");
+    }
     if args.worlds == 0 || args.starts == 0 || args.trials == 0 {
         bail!("--worlds, --starts and --trials must be at least 1");
     }

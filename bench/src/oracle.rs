@@ -30,8 +30,9 @@ pub enum OracleMode {
     OracleDynamics,
     /// Ground truth for both.
     OracleBoth,
-    /// Ground-truth collisions with only the obstacles a camera could have seen (see
-    /// [`Sight`]), learned dynamics: what perfect perception of the images would give.
+    /// Ground-truth collisions with only the obstacles a camera saw (see [`Sight`]), everything
+    /// else taken as free; learned dynamics: a perfect reading of the images, without the odds
+    /// of what they do not show.
     OracleSeen,
 }
 

@@ -13,6 +13,9 @@
 //! the pooled AUC over all samples of all images, and the **collision rate of the model's
 //! safest tenth** of each image's samples beside the base rate: what the planner meets when it
 //! trusts the model.
+//!
+//! Every robot's paths are judged over the perception model's own horizon (10 steps), the
+//! limited Jackal's too, whose served plans run 20 steps in two blocks.
 
 use std::path::PathBuf;
 use std::sync::Arc;

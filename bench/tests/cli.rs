@@ -293,6 +293,7 @@ fn navigate_runs_a_second_opinion_a_reshaped_collision_term_and_a_margin() {
     assert_eq!(v["margin_deg"], 5.0);
     for (args, needle) in [
         (&["--margin-deg", "50"][..], "--margin-deg 50: must be in (0, 45]"),
+        (&["--seen-fov", "400"][..], "--seen-fov 400: must be in (0, 360] degrees"),
         (&["--second-opinion", "/nonexistent-model"][..], "--second-opinion /nonexistent-model"),
         (&["--collision-power", "0"][..], "--collision-power 0: must be positive"),
         (&["--far-collision=-1"][..], "--far-collision -1: must be 0 or more"),
