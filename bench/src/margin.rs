@@ -11,18 +11,19 @@
 
 use std::sync::Arc;
 
-use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception,
-    learned_collisions, rescore,
-};
+use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, learned_collisions};
 use hint_sim::geometry::turned;
 
-/// Wraps an evaluator: each step's collision probability is the largest over the path and
-/// the path rotated by `±margin` (module docs).
-pub struct MarginEvaluator {
-    inner: Arc<dyn Evaluator>,
+use crate::reshape::{CollisionTerm, Rescored};
+
+/// Each step's collision probability the largest over the path and the path rotated by
+/// `±margin` radians (module docs).
+pub struct Margin {
     margin: f32,
 }
+
+/// Wraps an evaluator with a heading [`Margin`].
+pub type MarginEvaluator = Rescored<Margin>;
 
 impl MarginEvaluator {
     /// A margin of `degrees` either side.
@@ -33,51 +34,37 @@ impl MarginEvaluator {
         if !(degrees > 0.0 && degrees <= 45.0) {
             return Err(format!("--margin-deg {degrees}: must be in (0, 45]"));
         }
-        Ok(Self { inner, margin: degrees.to_radians() })
+        Ok(Rescored::with_term(inner, Margin { margin: degrees.to_radians() }))
     }
 }
 
-impl Evaluator for MarginEvaluator {
-    fn backend(&self) -> String {
-        self.inner.backend()
-    }
-
-    fn perception(&self) -> &PackedPerception {
-        self.inner.perception()
-    }
-
-    fn embedding_len(&self) -> usize {
-        self.inner.embedding_len()
-    }
-
-    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        self.inner.encode(images)
-    }
-
-    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
-        self.inner.evaluate(batch, out)?;
-        let h = self.perception().horizon;
-        for (r, o) in batch.iter().zip(out.iter_mut()) {
-            if !r.reward.needs_perception() {
-                continue;
+impl CollisionTerm for Margin {
+    fn values(
+        &self,
+        inner: &dyn Evaluator,
+        r: &EvalRequest<'_>,
+        o: &EvalOutput,
+        _: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let mut c = o.collision.clone();
+        for angle in [self.margin, -self.margin] {
+            let other = learned_collisions(inner, r, &turned(&o.pose_changes, angle))?;
+            for (a, b) in c.iter_mut().zip(other) {
+                *a = a.max(b);
             }
-            let mut c = o.collision.clone();
-            for angle in [self.margin, -self.margin] {
-                let other = learned_collisions(&*self.inner, r, &turned(&o.pose_changes, angle))?;
-                for (a, b) in c.iter_mut().zip(other) {
-                    *a = a.max(b);
-                }
-            }
-            rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
-            o.collision = c;
         }
-        Ok(())
+        Ok(c)
+    }
+
+    fn are_probabilities(&self) -> bool {
+        true
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+    use hint_engine::eval::ImageInput;
     use hint_engine::eval::Samples;
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::eval::views::Views;

@@ -113,6 +113,17 @@ pub fn seen_obstacles(world: &World, pose: Pose, height: f32, half_fov: f32) -> 
     seen.iter().enumerate().filter(|(_, s)| **s).map(|(i, _)| i).collect()
 }
 
+/// `world` with only the obstacles `known` (indices) and no edge to its area, whose walls are
+/// known only where seen: what a camera that saw those alone knows of it.
+pub fn world_of(world: &World, known: &[usize]) -> World {
+    World {
+        obstacles: known.iter().map(|&i| world.obstacles[i]).collect(),
+        min: hint_sim::Vec2::new(-1e6, -1e6),
+        max: hint_sim::Vec2::new(1e6, 1e6),
+        ..world.clone()
+    }
+}
+
 /// An evaluator that knows the world: ground truth in place of the learned parts that `mode`
 /// names, the learned `inner` evaluator for the rest. [`OracleEvaluator::set_pose`] must be
 /// called with the robot's true pose before each plan.
@@ -169,13 +180,8 @@ impl OracleEvaluator {
         for &i in seen.0.iter().flatten() {
             keep[i] = true;
         }
-        let mut w = (*self.world).clone();
-        w.obstacles =
-            self.world.obstacles.iter().zip(&keep).filter(|(_, k)| **k).map(|(o, _)| *o).collect();
-        // The area's edge is not known either, only the walls seen.
-        w.min = hint_sim::Vec2::new(-1e6, -1e6);
-        w.max = hint_sim::Vec2::new(1e6, 1e6);
-        seen.1 = Arc::new(w);
+        let known: Vec<usize> = (0..keep.len()).filter(|&i| keep[i]).collect();
+        seen.1 = Arc::new(world_of(&self.world, &known));
     }
 
     fn pose(&self) -> Pose {

@@ -35,19 +35,7 @@ use serde::Serialize;
 
 use hint_models::metrics::roc_auc as auc;
 
-use crate::oracle::{seen_obstacles, true_collisions};
-
-/// `world` with only the obstacles seen from `pose` (and no edge): what the image shows.
-fn seen_world(world: &World, pose: hint_sim::Pose, height: f32, half_fov: f32) -> World {
-    let mut w = world.clone();
-    w.obstacles = seen_obstacles(world, pose, height, half_fov)
-        .into_iter()
-        .map(|i| world.obstacles[i])
-        .collect();
-    w.min = hint_sim::Vec2::new(-1e6, -1e6);
-    w.max = hint_sim::Vec2::new(1e6, 1e6);
-    w
-}
+use crate::oracle::{seen_obstacles, true_collisions, world_of};
 
 /// Arguments of `hint-bench rank`.
 #[derive(Args, Debug)]
@@ -222,7 +210,8 @@ pub fn run(args: RankArgs) -> anyhow::Result<()> {
                     out[0].collision.chunks_exact(h).map(|c| c.iter().sum()).collect();
                 let labels: Vec<bool> = truth.chunks_exact(h).map(|c| c[h - 1] > 0.5).collect();
                 images += 1;
-                let seen = seen_world(&world, pose, spec.camera.height, half_fov);
+                let shown = seen_obstacles(&world, pose, spec.camera.height, half_fov);
+                let seen = world_of(&world, &shown);
                 let seen_truth = true_collisions(&seen, robot, pose, &out[0].pose_changes, h);
                 let seen_scores: Vec<f32> =
                     seen_truth.chunks_exact(h).map(|c| c.iter().sum()).collect();

@@ -7,42 +7,51 @@
 //! weighs the far steps more. The probabilities themselves, and every other term of the
 //! reward, are the inner evaluator's. Not served.
 
+//!
+//! [`Rescored`] is the wrapper the collision-term experiments share (this one and
+//! [`crate::margin`]): the inner evaluator's output with the reward's collision term scored
+//! from values a [`CollisionTerm`] derives from it.
+
 use std::sync::Arc;
 
 use hint_engine::eval::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore,
 };
 
-/// Wraps an evaluator, reshaping the collision term of its reward (module docs).
-pub struct ReshapeEvaluator {
-    inner: Arc<dyn Evaluator>,
-    power: f32,
-    far: f32,
-}
-
-impl ReshapeEvaluator {
-    /// `p^power * (1 + far t / (H - 1))` in the reward.
+/// How a collision-term experiment derives the values its reward scores.
+pub trait CollisionTerm: Send + Sync {
+    /// The per-step values `[K][H]` the reward's collision term scores for `r`, given the
+    /// inner evaluator's output `o` (horizon `h`).
     ///
     /// # Errors
-    /// A power that is not positive, a ramp below 0.
-    pub fn new(inner: Arc<dyn Evaluator>, power: f32, far: f32) -> Result<Self, String> {
-        if power.is_nan() || power <= 0.0 {
-            return Err(format!("--collision-power {power}: must be positive"));
-        }
-        if far.is_nan() || far < 0.0 {
-            return Err(format!("--far-collision {far}: must be 0 or more"));
-        }
-        Ok(Self { inner, power, far })
-    }
+    /// Whatever a further evaluation on `inner` returns.
+    fn values(
+        &self,
+        inner: &dyn Evaluator,
+        r: &EvalRequest<'_>,
+        o: &EvalOutput,
+        h: usize,
+    ) -> Result<Vec<f32>, EvalError>;
 
-    /// The collision term's per-step values `[K][H]` from probabilities `p`.
-    fn reshaped(&self, p: &[f32], h: usize) -> Vec<f32> {
-        let ramp = |t: usize| 1.0 + self.far * t as f32 / (h.max(2) - 1) as f32;
-        p.iter().enumerate().map(|(j, &q)| q.max(0.0).powf(self.power) * ramp(j % h)).collect()
+    /// Whether the values are collision probabilities, reported in place of the inner
+    /// evaluator's (otherwise the inner ones are reported and only the reward changes).
+    fn are_probabilities(&self) -> bool;
+}
+
+/// Wraps an evaluator, scoring its reward's collision term from `term`'s values.
+pub struct Rescored<T> {
+    inner: Arc<dyn Evaluator>,
+    term: T,
+}
+
+impl<T> Rescored<T> {
+    /// `inner` with its collision term from `term`.
+    pub fn with_term(inner: Arc<dyn Evaluator>, term: T) -> Self {
+        Self { inner, term }
     }
 }
 
-impl Evaluator for ReshapeEvaluator {
+impl<T: CollisionTerm> Evaluator for Rescored<T> {
     fn backend(&self) -> String {
         self.inner.backend()
     }
@@ -66,10 +75,59 @@ impl Evaluator for ReshapeEvaluator {
             if !r.reward.needs_perception() {
                 continue;
             }
-            let c = self.reshaped(&o.collision, h);
+            let c = self.term.values(&*self.inner, r, o, h)?;
             rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
+            if self.term.are_probabilities() {
+                o.collision = c;
+            }
         }
         Ok(())
+    }
+}
+
+/// Step `t`'s probability `p` scored as `p^power * (1 + far t / (H - 1))` (module docs).
+pub struct Reshape {
+    power: f32,
+    far: f32,
+}
+
+/// Wraps an evaluator, reshaping the collision term of its reward (module docs).
+pub type ReshapeEvaluator = Rescored<Reshape>;
+
+impl ReshapeEvaluator {
+    /// `p^power * (1 + far t / (H - 1))` in the reward.
+    ///
+    /// # Errors
+    /// A power that is not positive, a ramp below 0.
+    pub fn new(inner: Arc<dyn Evaluator>, power: f32, far: f32) -> Result<Self, String> {
+        if power.is_nan() || power <= 0.0 {
+            return Err(format!("--collision-power {power}: must be positive"));
+        }
+        if far.is_nan() || far < 0.0 {
+            return Err(format!("--far-collision {far}: must be 0 or more"));
+        }
+        Ok(Self::with_term(inner, Reshape { power, far }))
+    }
+}
+
+impl CollisionTerm for Reshape {
+    fn values(
+        &self,
+        _: &dyn Evaluator,
+        _: &EvalRequest<'_>,
+        o: &EvalOutput,
+        h: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let ramp = |t: usize| 1.0 + self.far * t as f32 / (h.max(2) - 1) as f32;
+        Ok(o.collision
+            .iter()
+            .enumerate()
+            .map(|(j, &q)| q.max(0.0).powf(self.power) * ramp(j % h))
+            .collect())
+    }
+
+    fn are_probabilities(&self) -> bool {
+        false
     }
 }
 

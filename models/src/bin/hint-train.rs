@@ -102,45 +102,8 @@ enum Command {
         /// start at zero, so training starts from what it computed.
         #[arg(long)]
         stack_previous: bool,
-        /// Time-stretch augmentation: resample a fraction of the windows' paths at a stride of
-        /// up to S steps (the same path driven up to S times as fast, with the collisions the
-        /// robot had on it), so the model learns collisions farther along the horizon than
-        /// the data's robots drive in H steps. 1: off.
-        #[arg(long, default_value_t = 1, value_name = "S")]
-        time_stretch: usize,
-        /// Fraction of the windows resampled when --time-stretch is above 1.
-        #[arg(long, default_value_t = 0.5)]
-        stretch_fraction: f32,
-        /// Extra loss weight of far horizon steps: step h of H weighs 1 + W h / (H - 1), so
-        /// the last step counts 1 + W times the first (far collisions are what the model
-        /// predicts worst; `hint-train eval` prints the AUC per step). 0: every step alike.
-        #[arg(long, default_value_t = 0.0, value_name = "W")]
-        far_weight: f32,
-        /// Offset windows, for perception memory: a fraction of the windows' paths start up to
-        /// K steps after their image was taken (the path the robot drove from t + k, in the
-        /// frame at t, with that path's collisions), so the model learns to judge, on an older
-        /// image, the paths planned now (`hint-bench navigate --memory`). 0: off.
-        #[arg(long, default_value_t = 0, value_name = "K")]
-        max_offset: usize,
-        /// Fraction of the windows offset when --max-offset is above 0.
-        #[arg(long, default_value_t = 0.5)]
-        offset_fraction: f32,
-        /// Mirror augmentation: a fraction of the windows mirrored left-right, image flipped
-        /// and the path's lateral offsets and headings negated, labels kept (a mirrored static
-        /// world is as plausible a world; the served mirror view asks the model the same
-        /// question). 0: off.
-        #[arg(long, default_value_t = 0.0, value_name = "F")]
-        mirror_fraction: f32,
-        /// Yaw augmentation: a fraction of the windows with the image shifted sideways by up to
-        /// PX columns and the path turned to match (the camera turned by that angle, the robot
-        /// setting off beside the optical axis): the data's one path per image always runs
-        /// along the axis, and these bind what a column shows to paths in its direction
-        /// (`hint-bench rank` measures that ranking). 0: off.
-        #[arg(long, default_value_t = 0, value_name = "PX")]
-        max_shift: usize,
-        /// Fraction of the windows shifted when --max-shift is above 0.
-        #[arg(long, default_value_t = 0.5)]
-        shift_fraction: f32,
+        #[command(flatten)]
+        augment: Augment,
         #[command(flatten)]
         common: Common,
     },
@@ -217,32 +180,9 @@ fn run(cli: Cli) -> Result<()> {
             env_ratio,
             collision_fraction,
             stack_previous,
-            time_stretch,
-            stretch_fraction,
-            far_weight,
-            max_offset,
-            offset_fraction,
-            mirror_fraction,
-            max_shift,
-            shift_fraction,
+            augment,
             common,
-        } => perception(
-            &data,
-            env_ratio,
-            collision_fraction,
-            Augment {
-                time_stretch,
-                stretch_fraction,
-                far_weight,
-                max_offset,
-                offset_fraction,
-                mirror_fraction,
-                max_shift,
-                shift_fraction,
-            },
-            stack_previous,
-            &common,
-        ),
+        } => perception(&data, env_ratio, collision_fraction, augment, stack_previous, &common),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
         Command::Eval { model, data, holdout, max_windows, offset, horizon, device, json } => {
@@ -348,15 +288,47 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
 /// `--max-shift` stays below half the image's width.
 const IMAGE_COLUMNS_LIMIT: usize = hint_sim::IMAGE_WIDTH / 2;
 
-/// Training-window augmentations of `hint-train perception` (see its flags).
+/// Training-window augmentations of `hint-train perception`.
+#[derive(Args, Debug)]
 struct Augment {
+    /// Time-stretch augmentation: resample a fraction of the windows' paths at a stride of
+    /// up to S steps (the same path driven up to S times as fast, with the collisions the
+    /// robot had on it), so the model learns collisions farther along the horizon than
+    /// the data's robots drive in H steps. 1: off.
+    #[arg(long, default_value_t = 1, value_name = "S")]
     time_stretch: usize,
+    /// Fraction of the windows resampled when --time-stretch is above 1.
+    #[arg(long, default_value_t = 0.5)]
     stretch_fraction: f32,
+    /// Extra loss weight of far horizon steps: step h of H weighs 1 + W h / (H - 1), so
+    /// the last step counts 1 + W times the first (far collisions are what the model
+    /// predicts worst; `hint-train eval` prints the AUC per step). 0: every step alike.
+    #[arg(long, default_value_t = 0.0, value_name = "W")]
     far_weight: f32,
+    /// Offset windows, for perception memory: a fraction of the windows' paths start up to
+    /// K steps after their image was taken (the path the robot drove from t + k, in the
+    /// frame at t, with that path's collisions), so the model learns to judge, on an older
+    /// image, the paths planned now (`hint-bench navigate --memory`). 0: off.
+    #[arg(long, default_value_t = 0, value_name = "K")]
     max_offset: usize,
+    /// Fraction of the windows offset when --max-offset is above 0.
+    #[arg(long, default_value_t = 0.5)]
     offset_fraction: f32,
+    /// Mirror augmentation: a fraction of the windows mirrored left-right, image flipped
+    /// and the path's lateral offsets and headings negated, labels kept (a mirrored static
+    /// world is as plausible a world; the served mirror view asks the model the same
+    /// question). 0: off.
+    #[arg(long, default_value_t = 0.0, value_name = "F")]
     mirror_fraction: f32,
+    /// Yaw augmentation: a fraction of the windows with the image shifted sideways by up to
+    /// PX columns and the path turned to match (the camera turned by that angle, the robot
+    /// setting off beside the optical axis): the data's one path per image always runs
+    /// along the axis, and these bind what a column shows to paths in its direction
+    /// (`hint-bench rank` measures that ranking). 0: off.
+    #[arg(long, default_value_t = 0, value_name = "PX")]
     max_shift: usize,
+    /// Fraction of the windows shifted when --max-shift is above 0.
+    #[arg(long, default_value_t = 0.5)]
     shift_fraction: f32,
 }
 
