@@ -81,6 +81,13 @@ pub struct PerceptionConfig {
     /// the training data so that every source's motion is in range.
     #[serde(default = "ones3")]
     pub pose_scale: [f32; 3],
+    /// Spatial attention in the head: at every step a softmax over the cells of the last
+    /// convolution's map, from the pose branch (`head.attend`, reading the input of the last
+    /// pose-branch layer), picks the image features of where that step's pose is, and those
+    /// features (`conv_channels[2]` of them) enter the LSTM beside the pose embedding. The image
+    /// embedding then carries the map after `h0 ++ c0`. Off in every model trained before it.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub attention: bool,
 }
 
 impl Default for PerceptionConfig {
@@ -95,6 +102,7 @@ impl Default for PerceptionConfig {
             pose_embed: default_pose_embed(),
             head_hidden: default_head_hidden(),
             pose_scale: ones3(),
+            attention: false,
         }
     }
 }
@@ -146,6 +154,24 @@ impl PerceptionConfig {
         self.dense = dense;
         self.lstm_hidden = lstm_hidden;
         self
+    }
+
+    /// With or without spatial attention in the head.
+    pub fn with_attention(mut self, attention: bool) -> Self {
+        self.attention = attention;
+        self
+    }
+
+    /// Cells of the last convolution's map the head attends over (0 without attention).
+    pub fn attention_cells(&self) -> usize {
+        let [h, w] = self.conv_output_hw();
+        if self.attention { h * w } else { 0 }
+    }
+
+    /// Image features that enter the LSTM beside the pose embedding at every step
+    /// (`conv_channels[2]` with attention, else 0).
+    pub fn attention_features(&self) -> usize {
+        if self.attention { self.conv_channels[2] } else { 0 }
     }
 
     /// Input channels (3, or 6 with the previous frame).
@@ -235,11 +261,16 @@ impl PerceptionConfig {
             width = d;
         }
         let mut width = 3;
+        let mut attend_input = 3;
         for (i, &d) in self.pose_embed.iter().enumerate() {
             linear(&mut s, &format!("head.pose.{i}"), width, d);
+            attend_input = width;
             width = d;
         }
-        lstm(&mut s, "head.lstm", width, self.lstm_hidden);
+        if self.attention {
+            linear(&mut s, "head.attend", attend_input, self.attention_cells());
+        }
+        lstm(&mut s, "head.lstm", width + self.attention_features(), self.lstm_hidden);
         linear(&mut s, "head.out1", self.lstm_hidden, self.head_hidden);
         linear(&mut s, "head.out2", self.head_hidden, 1);
         s
@@ -441,6 +472,13 @@ mod tests {
         assert_eq!(s["head.lstm.weight_ih"], [256, 16]);
         assert_eq!(s["head.out2.weight"], [1, 32]);
         assert_eq!(s.len(), 6 + 8 + 4 + 3 + 4);
+        let a = PerceptionConfig::new().with_attention(true);
+        let s = a.tensor_shapes();
+        assert_eq!(s["head.attend.weight"], [50, 16]);
+        assert_eq!(s["head.lstm.weight_ih"], [256, 16 + 64]);
+        assert_eq!(s.len(), 6 + 8 + 4 + 2 + 3 + 4);
+        let json = serde_json::to_string(&p).expect("serialises");
+        assert!(!json.contains("attention"), "models without attention keep their config");
         let d = DynamicsConfig::new(10, 2, 2, vec![0.0, -1.0], vec![1.0, 1.0]);
         let s = d.tensor_shapes();
         assert_eq!(s["dynamics.layers.0.weight"], [128, 22]);

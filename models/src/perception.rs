@@ -3,12 +3,20 @@
 //! It is split the way the planners use it: [`ImageEncoder`] runs once per plan and turns the
 //! image into the LSTM's initial state; [`PerceptionHead`] is the per-sample part (pose-change
 //! branch, LSTM, output MLP) that the planners evaluate K times.
+//!
+//! With [`PerceptionConfig::attention`] the head also looks at the image at every step: a
+//! softmax over the cells of the last convolution's map, computed from the pose branch, weighs
+//! those cells' features, and the weighted features enter the LSTM beside the pose embedding.
+//! BADGR's head sees the image only through the LSTM's initial state, so it must judge where a
+//! path goes from one summary of the whole image; with attention it can read the part of the
+//! image a step's pose is in (docs/RESULTS.md: the served model ranks the paths of one image
+//! much worse than the ground truth of what that image shows).
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
 use burn::nn::{Linear, LinearConfig};
 use burn::prelude::*;
-use burn::tensor::activation::relu;
+use burn::tensor::activation::{relu, softmax};
 
 use crate::lstm::LstmCell;
 
@@ -36,20 +44,30 @@ impl PerceptionModel {
         }
         let mut pose = Vec::new();
         let mut width = 3;
+        let mut attend_input = 3;
         for &d in &config.pose_embed {
             pose.push(LinearConfig::new(width, d).init(device));
+            attend_input = width;
             width = d;
         }
+        let cells = config.attention_cells();
+        let attend = config.attention.then(|| LinearConfig::new(attend_input, cells).init(device));
         PerceptionModel {
             encoder: ImageEncoder {
                 conv1: conv(config.in_channels(), c[0], 5),
                 conv2: conv(c[0], c[1], 3),
                 conv3: conv(c[1], c[2], 3),
                 dense,
+                attention: config.attention,
             },
             head: PerceptionHead {
                 pose,
-                lstm: LstmCell::new(width, config.lstm_hidden, device),
+                attend,
+                lstm: LstmCell::new(
+                    width + config.attention_features(),
+                    config.lstm_hidden,
+                    device,
+                ),
                 out1: LinearConfig::new(config.lstm_hidden, config.head_hidden).init(device),
                 out2: LinearConfig::new(config.head_hidden, 1).init(device),
             },
@@ -68,14 +86,22 @@ pub struct ImageEncoder {
     pub conv3: Conv2d,
     /// Dense layers; ReLU after every other one (BADGR: 256 ReLU, 128, 128 ReLU, 128).
     pub dense: Vec<Linear>,
+    /// Whether the embedding carries the last convolution's map for the head's attention.
+    pub attention: bool,
 }
 
 impl ImageEncoder {
-    /// `images` `[B, C, 54, 96]` scaled to `[-1, 1]` -> `[B, 2 * lstm_hidden]` (`h0 ++ c0`).
+    /// `images` `[B, C, 54, 96]` scaled to `[-1, 1]` -> `[B, 2 * lstm_hidden]` (`h0 ++ c0`), with
+    /// attention followed by the last convolution's map channel-last (`[cells][channels]`, cell
+    /// `row * cols + col`: the order the CPU evaluator's convolutions leave it in).
     pub fn forward(&self, images: Tensor<4>) -> Tensor<2> {
         let x = relu(self.conv1.forward(images)); // [B, 32, 25, 46]
         let x = relu(self.conv2.forward(x)); // [B, 64, 12, 22]
         let x = relu(self.conv3.forward(x)); // [B, 64, 5, 10]
+        let map = self.attention.then(|| {
+            let [b, c, h, w] = x.dims();
+            x.clone().reshape([b, c, h * w]).swap_dims(1, 2).reshape([b, h * w * c])
+        });
         let mut x: Tensor<2> = x.flatten(1, 3); // [B, 3200]
         let n = self.dense.len();
         for (i, layer) in self.dense.iter().enumerate() {
@@ -84,7 +110,10 @@ impl ImageEncoder {
                 x = relu(x);
             }
         }
-        x
+        match map {
+            Some(map) => Tensor::cat(vec![x, map], 1),
+            None => x,
+        }
     }
 }
 
@@ -93,6 +122,8 @@ impl ImageEncoder {
 pub struct PerceptionHead {
     /// Pose-change branch; ReLU after all but the last layer.
     pub pose: Vec<Linear>,
+    /// Attention logits over the map's cells, from the input of the last pose-branch layer.
+    pub attend: Option<Linear>,
     /// The recurrent core.
     pub lstm: LstmCell,
     /// Output MLP hidden layer (ReLU).
@@ -102,23 +133,37 @@ pub struct PerceptionHead {
 }
 
 impl PerceptionHead {
-    /// `init` `[B, 2 * hidden]` (from the encoder), `pose_changes` `[B, H, 3]` already divided by
-    /// `pose_scale` -> logits `[B, H]`.
+    /// `init` `[B, 2 * hidden]` (from the encoder; with attention followed by the map),
+    /// `pose_changes` `[B, H, 3]` already divided by `pose_scale` -> logits `[B, H]`.
     pub fn forward(&self, init: Tensor<2>, pose_changes: Tensor<3>) -> Tensor<2> {
         let [batch, horizon, _] = pose_changes.dims();
         let hidden = self.lstm.hidden_size();
         let mut h = init.clone().narrow(1, 0, hidden);
-        let mut c = init.narrow(1, hidden, hidden);
+        let mut c = init.clone().narrow(1, hidden, hidden);
         let mut x: Tensor<2> = pose_changes.reshape([batch * horizon, 3]);
         let n = self.pose.len();
+        let mut last_input = x.clone();
         for (i, layer) in self.pose.iter().enumerate() {
+            if i + 1 == n {
+                last_input = x.clone();
+            }
             x = layer.forward(x);
             if i + 1 < n {
                 x = relu(x);
             }
         }
+        if let Some(attend) = &self.attend {
+            // Softmax over the cells, then the weighted features of each step's cells.
+            let cells = attend.weight.dims()[1];
+            let channels = (init.dims()[1] - 2 * hidden) / cells;
+            let map: Tensor<3> =
+                init.narrow(1, 2 * hidden, cells * channels).reshape([batch, cells, channels]);
+            let weights = softmax(attend.forward(last_input), 1).reshape([batch, horizon, cells]);
+            let features = weights.matmul(map).reshape([batch * horizon, channels]);
+            x = Tensor::cat(vec![x, features], 1);
+        }
         let width = x.dims()[1];
-        let x: Tensor<3> = x.reshape([batch, horizon, width]); // [B, H, 16]
+        let x: Tensor<3> = x.reshape([batch, horizon, width]); // [B, H, 16 (+ 64)]
         let mut outs = Vec::with_capacity(horizon);
         for t in 0..horizon {
             let xt: Tensor<2> = x.clone().narrow(1, t, 1).squeeze_dim(1); // [B, 16]

@@ -86,6 +86,9 @@ pub fn perception_tensors(m: &PerceptionModel) -> Vec<NamedTensor> {
     for (i, l) in m.head.pose.iter().enumerate() {
         e.linear(&format!("head.pose.{i}"), l);
     }
+    if let Some(l) = &m.head.attend {
+        e.linear("head.attend", l);
+    }
     e.lstm("head.lstm", &m.head.lstm);
     e.linear("head.out1", &m.head.out1);
     e.linear("head.out2", &m.head.out2);
@@ -196,6 +199,53 @@ pub fn widen_to_stacked(tensors: &mut TensorMap) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Widens a perception model without attention to `config`, which has it: the LSTM's input
+/// weights get `config.attention_features()` zero columns after the pose embedding's, so the
+/// widened model computes what the original did until training teaches it to use the attended
+/// features, and `head.attend` takes `fresh`'s (a newly initialised model's) values, so that
+/// from the first step each pose attends to cells of its own (at zero every pose would read the
+/// same mean of the map, and training barely moved it: docs/RESULTS.md).
+///
+/// # Errors
+/// When `head.lstm.weight_ih` is missing or not as wide as the pose embedding, or the model
+/// already has `head.attend`.
+pub fn widen_to_attention(
+    tensors: &mut TensorMap,
+    config: &PerceptionConfig,
+    fresh: &TensorMap,
+) -> anyhow::Result<()> {
+    if tensors.contains_key("head.attend.weight") {
+        anyhow::bail!("the model already has head.attend");
+    }
+    let embed = *config.pose_embed.last().ok_or_else(|| anyhow::anyhow!("no pose branch"))?;
+    let extra = config.attention_features();
+    let w = tensors
+        .get_mut("head.lstm.weight_ih")
+        .ok_or_else(|| anyhow::anyhow!("no tensor head.lstm.weight_ih"))?;
+    let &[rows, cols] = w.shape.as_slice() else {
+        anyhow::bail!("head.lstm.weight_ih is {:?}, expected 2-D", w.shape);
+    };
+    if cols != embed {
+        anyhow::bail!("head.lstm.weight_ih takes {cols} inputs, the pose embedding is {embed}");
+    }
+    let mut data = Vec::with_capacity(rows * (cols + extra));
+    for r in 0..rows {
+        data.extend_from_slice(&w.data[r * cols..(r + 1) * cols]);
+        data.extend(std::iter::repeat_n(0.0, extra));
+    }
+    w.data = data;
+    w.shape = vec![rows, cols + extra];
+    let shapes = config.tensor_shapes();
+    for name in ["head.attend.weight", "head.attend.bias"] {
+        let t = fresh.get(name).ok_or_else(|| anyhow::anyhow!("the fresh model has no {name}"))?;
+        if t.shape != shapes[name] {
+            anyhow::bail!("the fresh {name} is {:?}, expected {:?}", t.shape, shapes[name]);
+        }
+        tensors.insert(name.to_string(), t.clone());
+    }
+    Ok(())
+}
+
 /// Builds a perception model of `config` from `tensors`.
 ///
 /// # Errors
@@ -220,6 +270,9 @@ pub fn perception_from(
         .enumerate()
         .map(|(i, l)| im.linear(&format!("head.pose.{i}"), l))
         .collect::<Result<_, _>>()?;
+    if let Some(l) = m.head.attend.take() {
+        m.head.attend = Some(im.linear("head.attend", l)?);
+    }
     m.head.lstm = im.lstm("head.lstm", m.head.lstm)?;
     m.head.out1 = im.linear("head.out1", m.head.out1)?;
     m.head.out2 = im.linear("head.out2", m.head.out2)?;
@@ -285,5 +338,42 @@ mod tests {
         }
         // Widening twice, or a tensor of another shape, is refused by name.
         assert!(widen_to_stacked(&mut tensors).unwrap_err().to_string().contains("conv1"));
+    }
+
+    #[test]
+    fn a_model_widened_to_attention_computes_what_it_did_until_trained() {
+        let device = Device::flex();
+        let config = PerceptionConfig::new().with_horizon(3);
+        let model = PerceptionModel::init(&config, &device);
+        let to_map = |m: &PerceptionModel| -> TensorMap {
+            perception_tensors(m).into_iter().map(|t| (t.name.clone(), t)).collect()
+        };
+        let mut tensors = to_map(&model);
+        let attending = config.clone().with_attention(true);
+        let fresh = to_map(&PerceptionModel::init(&attending, &device));
+        widen_to_attention(&mut tensors, &attending, &fresh).unwrap();
+        assert_eq!(tensors["head.attend.weight"], fresh["head.attend.weight"]);
+        let wide = perception_from(&attending, &tensors, &device).unwrap();
+
+        let [h, w] = config.image_hw;
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut pixels = Vec::new();
+        crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut pixels);
+        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.1 - 0.3).collect();
+        let run = |m: &PerceptionModel| {
+            values(m.forward(
+                Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device),
+                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
+            ))
+        };
+        let (a, b) = (run(&model), run(&wide));
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+        // The embedding carries the map after h0 ++ c0: 50 cells of 64 channels.
+        let image = Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device);
+        assert_eq!(wide.encoder.forward(image).dims(), [1, 128 + 50 * 64]);
+        let err = widen_to_attention(&mut tensors, &attending, &fresh).unwrap_err();
+        assert!(err.to_string().contains("already"), "{err}");
     }
 }

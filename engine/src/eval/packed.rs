@@ -16,10 +16,19 @@
 //!    The last layer's output is `h0 ++ c0`.
 //! 3. `pose.{i}` for all but the last pose-branch layer, ReLU after each; `1 / pose_scale` is folded
 //!    into the first layer's rows (the kernels take pose changes in metres and radians).
-//! 4. `lstm`: `[(embed + hidden)][4 * hidden]` + bias, gate order i, f, g, o. Rows `0..embed`
-//!    take the pose embedding, rows `embed..` the previous `h`. The last pose-branch layer (linear,
-//!    no activation) is folded into the input rows: `W_ih (P x + p) = (W_ih P) x + W_ih p`.
-//! 5. `out1` `[hidden][head_hidden]` + bias (ReLU), `out2` `[head_hidden][1]` + bias (logit).
+//! 4. `attend` `[pose_embed][cells]` + bias, only with attention
+//!    ([`PerceptionConfig::attention`]): softmax logits over the last convolution's cells from
+//!    the pose embedding (the input of the last pose-branch layer, which is folded away below;
+//!    `1 / pose_scale` folded in when that input is the pose changes themselves).
+//! 5. `lstm`: `[(embed + hidden)][4 * hidden]` + bias, gate order i, f, g, o. Rows `0..embed`
+//!    take the LSTM's input: the pose embedding (`pose_embed` rows), then with attention the
+//!    attended image features (`features` rows); rows `embed..` the previous `h`. The last
+//!    pose-branch layer (linear, no activation) is folded into the pose embedding's rows:
+//!    `W_ih (P x + p) = (W_ih P) x + W_ih p`.
+//! 6. `out1` `[hidden][head_hidden]` + bias (ReLU), `out2` `[head_hidden][1]` + bias (logit).
+//!
+//! An image embedding is `h0 ++ c0`, with attention followed by the last convolution's map
+//! channel-last (`[cells][features]`, cell `row * cols + col`).
 //!
 //! Dynamics buffer: `layers.{i}` `[in][out]` + bias, ReLU between layers; the input is the raw
 //! `[state, a_0, ..., a_{H-1}]` (the state scale and the action normalisation `(a - mid) / half`
@@ -161,8 +170,14 @@ pub struct PackedPerception {
     pub out2: DenseRef,
     /// LSTM hidden size.
     pub hidden: usize,
-    /// Width of the pose embedding that enters the LSTM.
+    /// Width of the LSTM's input besides `h`: the pose embedding, then the attended features.
     pub embed: usize,
+    /// Width of the pose embedding (`embed` without attention).
+    pub pose_embed: usize,
+    /// The attention logits layer, `[pose_embed][cells]`, with attention.
+    pub attend: Option<DenseRef>,
+    /// Channels of an attended feature (0 without attention).
+    pub features: usize,
 }
 
 impl PackedPerception {
@@ -263,7 +278,7 @@ impl PackedPerception {
         let (mut w_ih, b_ih) = {
             let w = b.tensor("head.lstm.weight_ih")?;
             let bias = b.tensor("head.lstm.bias")?;
-            let inp = config.pose_embed.last().copied().unwrap_or(3);
+            let inp = config.pose_embed.last().copied().unwrap_or(3) + config.attention_features();
             if w.shape != [4 * hidden, inp] || bias.shape != [4 * hidden] {
                 return Err(b.err(format!(
                     "head.lstm.weight_ih/bias have shapes {:?}/{:?}, expected [{}, {inp}]/[{}]",
@@ -280,9 +295,13 @@ impl PackedPerception {
         };
         let mut b_gates = b_ih;
         let mut pose = Vec::new();
+        let features = config.attention_features();
+        let mut attend = None;
         if let Some((p_w, p_b)) = pose_layers.pop() {
-            // gates = W_ih (P e + p) + b  ->  (W_ih P) e + (W_ih p + b)
-            let mut folded = vec![vec![0.0f64; p_w[0].len()]; 4 * hidden];
+            // gates = W_ih (P e + p) + b  ->  (W_ih P) e + (W_ih p + b); the attended features'
+            // columns (after the pose embedding's) stay as they are.
+            let emb_last = p_w.len();
+            let mut folded = vec![vec![0.0f64; p_w[0].len() + features]; 4 * hidden];
             for g in 0..4 * hidden {
                 for (k, prow) in p_w.iter().enumerate() {
                     for (j, v) in prow.iter().enumerate() {
@@ -290,6 +309,7 @@ impl PackedPerception {
                     }
                     b_gates[g] += w_ih[g][k] * p_b[k];
                 }
+                folded[g][p_w[0].len()..].copy_from_slice(&w_ih[g][emb_last..]);
             }
             w_ih = folded;
             for (i, (mut w, bias)) in pose_layers.into_iter().enumerate() {
@@ -298,6 +318,22 @@ impl PackedPerception {
                 }
                 pose.push(b.push(&w, &bias));
             }
+            if config.attention {
+                let (mut w, bias) = b.linear("head.attend")?;
+                let expect = p_w[0].len();
+                if w.len() != config.attention_cells() || w[0].len() != expect {
+                    return Err(b.err(format!(
+                        "head.attend has shape [{}, {}], expected [{}, {expect}]",
+                        w.len(),
+                        w[0].len(),
+                        config.attention_cells()
+                    )));
+                }
+                if n_pose == 1 {
+                    scale_inputs(&mut w);
+                }
+                attend = Some(b.push(&w, &bias));
+            }
             if n_pose == 1 {
                 scale_inputs(&mut w_ih);
             }
@@ -305,6 +341,7 @@ impl PackedPerception {
             scale_inputs(&mut w_ih);
         }
         let embed = w_ih[0].len();
+        let pose_embed = embed - features;
         let w_hh = b.tensor("head.lstm.weight_hh")?;
         if w_hh.shape != [4 * hidden, hidden] {
             return Err(b.err(format!(
@@ -344,6 +381,9 @@ impl PackedPerception {
             out2,
             hidden,
             embed,
+            pose_embed,
+            attend,
+            features,
         })
     }
 
@@ -357,9 +397,14 @@ impl PackedPerception {
         self.image_hw[0] * self.image_hw[1] * self.in_channels
     }
 
-    /// Length of an image embedding (`h0 ++ c0`).
+    /// Length of an image embedding (`h0 ++ c0`, with attention followed by the map).
     pub fn embedding_len(&self) -> usize {
-        2 * self.hidden
+        2 * self.hidden + self.cells() * self.features
+    }
+
+    /// Cells of the map the head attends over (0 without attention).
+    pub fn cells(&self) -> usize {
+        self.attend.map_or(0, |a| a.output)
     }
 }
 
@@ -512,5 +557,23 @@ mod tests {
             assert!(!buffer.iter().any(|v| v.is_subnormal()), "{what} keeps a subnormal weight");
             assert!(buffer.contains(&0.0), "{what}: the tiny weights became zeros");
         }
+    }
+
+    #[test]
+    fn attention_packs_its_layer_and_names_what_is_missing() {
+        let pc = PerceptionConfig::new().with_attention(true);
+        let p = PackedPerception::pack("p", &pc, &tensors(pc.tensor_shapes(), 0.1)).unwrap();
+        assert_eq!((p.pose_embed, p.features, p.embed, p.cells()), (16, 64, 80, 50));
+        assert_eq!(p.attend.map(|a| (a.input, a.output)), Some((16, 50)));
+        assert_eq!(p.lstm.input, 80 + 64);
+        assert_eq!(p.embedding_len(), 128 + 50 * 64);
+        // A model without attention, served with a config that asks for it.
+        let plain = tensors(PerceptionConfig::new().tensor_shapes(), 0.1);
+        let e = PackedPerception::pack("m", &pc, &plain).unwrap_err().to_string();
+        assert!(e.contains("head.lstm.weight_ih"), "{e}");
+        let mut no_attend = tensors(pc.tensor_shapes(), 0.1);
+        no_attend.remove("head.attend.weight");
+        let e = PackedPerception::pack("m", &pc, &no_attend).unwrap_err().to_string();
+        assert!(e.contains("head.attend.weight") && e.starts_with("m:"), "{e}");
     }
 }

@@ -11,7 +11,7 @@ use burn::prelude::Device;
 use hint_models::data::{Source, pose_change_std};
 use hint_models::device::TrainDevice;
 use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
-use hint_models::perception::PerceptionConfig;
+use hint_models::perception::{PerceptionConfig, PerceptionModel};
 use hint_models::repo::{self, DatasetRef, LoadedModel, ModelKind, ModelManifest, TrainingSummary};
 use hint_models::train::{self, TrainOptions};
 use hint_models::{plot, weights};
@@ -102,6 +102,12 @@ enum Command {
         /// start at zero, so training starts from what it computed.
         #[arg(long)]
         stack_previous: bool,
+        /// Spatial attention in the head: at every step the head reads the features of the
+        /// image cells that step's pose is in (see hint_models::perception). With --init of a
+        /// model without it, that model is widened: the attended features' weights start at
+        /// zero, so training starts from what it computed.
+        #[arg(long)]
+        attention: bool,
         #[command(flatten)]
         augment: Augment,
         #[command(flatten)]
@@ -180,9 +186,17 @@ fn run(cli: Cli) -> Result<()> {
             env_ratio,
             collision_fraction,
             stack_previous,
+            attention,
             augment,
             common,
-        } => perception(&data, env_ratio, collision_fraction, augment, stack_previous, &common),
+        } => perception(
+            &data,
+            env_ratio,
+            collision_fraction,
+            augment,
+            (stack_previous, attention),
+            &common,
+        ),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
         Command::Eval { model, data, holdout, max_windows, offset, horizon, device, json } => {
@@ -337,7 +351,7 @@ fn perception(
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
     a: Augment,
-    stack: bool,
+    (stack, attention): (bool, bool),
     c: &Common,
 ) -> Result<()> {
     if c.steps == Some(0) || c.batch_size == Some(0) {
@@ -426,6 +440,30 @@ fn perception(
                     init.config.stack_previous,
                 );
             }
+            if attention && !init.config.attention {
+                let wide = init.config.clone().with_attention(true);
+                let device = Device::flex();
+                Device::seed(&device, c.seed);
+                let fresh: weights::TensorMap =
+                    weights::perception_tensors(&PerceptionModel::init(&wide, &device))
+                        .into_iter()
+                        .map(|t| (t.name.clone(), t))
+                        .collect();
+                weights::widen_to_attention(&mut init.tensors, &wide, &fresh)
+                    .with_context(|| format!("--init {}: adding attention", dir.display()))?;
+                init.config = wide;
+                eprintln!(
+                    "--init {}: a model without attention, widened (the attended features' LSTM weights start at zero)",
+                    dir.display()
+                );
+            }
+            if init.config.attention != attention {
+                bail!(
+                    "--init {}: its attention {} differs from --attention {attention}",
+                    dir.display(),
+                    init.config.attention,
+                );
+            }
             if init.config.horizon != c.horizon {
                 // The head is recurrent over the steps: no weight depends on the horizon, so
                 // the model trains on longer (or shorter) windows from the same function.
@@ -451,6 +489,7 @@ fn perception(
             let mut config = PerceptionConfig::new()
                 .with_horizon(c.horizon)
                 .with_stack_previous(stack)
+                .with_attention(attention)
                 .with_image_hw(image_hw);
             config.check().map_err(anyhow::Error::msg)?;
             config.pose_scale = pose_change_std(&sources, c.horizon, 2000);

@@ -11,6 +11,7 @@ pub struct EncodeScratch {
     input: Vec<f32>,
     patches: Vec<f32>,
     output: Vec<f32>,
+    map: Vec<f32>,
 }
 
 /// `out = bias + x W` for `rows` rows, then ReLU if asked.
@@ -34,7 +35,7 @@ fn dense_rows(
 }
 
 /// Encodes one image (`[54][96][C]` bytes, already stacked if the model takes two frames) into
-/// `out` (`h0 ++ c0`).
+/// `out` (`h0 ++ c0`, with attention followed by the last convolution's map, channel-last).
 pub fn encode_image(p: &PackedPerception, image: &[u8], s: &mut EncodeScratch, out: &mut Vec<f32>) {
     let buf = &p.buffer;
     s.input.clear();
@@ -58,6 +59,11 @@ pub fn encode_image(p: &PackedPerception, image: &[u8], s: &mut EncodeScratch, o
         dense_rows(buf, &conv.dense, &s.patches, oh * ow, true, &mut s.output);
         std::mem::swap(&mut s.input, &mut s.output);
     }
+    let mut map = std::mem::take(&mut s.map);
+    map.clear();
+    if p.attend.is_some() {
+        map.extend_from_slice(&s.input);
+    }
     let n = p.dense.len();
     for (i, layer) in p.dense.iter().enumerate() {
         dense_rows(buf, layer, &s.input, 1, i % 2 == 0 && i + 1 < n, &mut s.output);
@@ -65,4 +71,6 @@ pub fn encode_image(p: &PackedPerception, image: &[u8], s: &mut EncodeScratch, o
     }
     out.clear();
     out.extend_from_slice(&s.input);
+    out.extend_from_slice(&map);
+    s.map = map;
 }

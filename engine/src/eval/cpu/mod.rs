@@ -383,17 +383,46 @@ mod tests {
         );
     }
 
-    /// The bf16 evaluator against the float32 one on the shipped models: pose changes,
-    /// collision probabilities and rewards close. Runs the AVX-512 BF16
-    /// kernel where the CPU has it and the portable loop elsewhere.
+    /// A model with attention whose attention logits are far from uniform (a fresh one starts
+    /// at zero): its `head.attend` weights redrawn at a scale that makes the softmax peaked.
+    fn attention_model(pc: &PerceptionConfig, seed: u64) -> (PerceptionModel, TensorMap) {
+        let device = Device::flex();
+        let mut tensors = map(perception_tensors(&PerceptionModel::init(pc, &device)));
+        let mut rng = Pcg64::seed_from_u64(seed);
+        for name in ["head.attend.weight", "head.attend.bias"] {
+            let t = tensors.get_mut(name).expect("an attention model has head.attend");
+            t.data.iter_mut().for_each(|v| *v = rng.random_range(-3.0..3.0f32));
+        }
+        let pm = hint_models::weights::perception_from(pc, &tensors, &device).expect("loads");
+        (pm, tensors)
+    }
+
     #[test]
-    fn bf16_head_stays_near_fp32_on_the_shipped_models() {
+    fn matches_burn_with_attention() {
+        let device = Device::flex();
+        let dc = DynamicsConfig::new(10, 0, 2, vec![0.0, -1.0], vec![1.0, 1.0]);
+        let dm = DynamicsModel::init(&dc, &device);
+        let dt = map(dynamics_tensors(&dm));
+        // The usual two-layer pose branch (attention reads the first layer's output), and one
+        // layer (attention reads the scaled pose changes).
+        for (pose_embed, seed) in [(vec![16, 16], 1), (vec![16], 2)] {
+            let pc = PerceptionConfig::new()
+                .with_attention(true)
+                .with_pose_embed(pose_embed)
+                .with_pose_scale([0.5, 2.0, 0.7]);
+            let (pm, pt) = attention_model(&pc, seed);
+            let packed = PackedPerception::pack("p", &pc, &pt).expect("packs");
+            assert_eq!(packed.embedding_len(), 2 * 64 + 50 * 64);
+            compare(&pc, &pm, &pt, &dc, &dm, &dt, 200, 1e-4);
+        }
+    }
+
+    /// The bf16 evaluator against the float32 one on `p` and the car's dynamics model, over
+    /// three seeded images of 300 samples: the largest differences of pose changes, collision
+    /// probabilities (and their mean) and rewards, checked against what bf16 may cost.
+    fn bf16_stays_near_fp32(p: Arc<PackedPerception>, what: &str) {
         let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
             .expect("shipped repository loads");
-        let p = Arc::new(
-            PackedPerception::pack("p", &repo.perception.config, &repo.perception.tensors)
-                .expect("packs"),
-        );
         let fp32 = CpuEvaluator::new(p.clone());
         let half = CpuEvaluator {
             perception: p.clone(),
@@ -444,14 +473,35 @@ mod tests {
             worst_r = worst_r.max(max_diff(&a[0].reward, &b[0].reward));
         }
         eprintln!(
-            "bf16 vs fp32: pose changes differ by at most {worst_dp}; collision probabilities by \
-             {mean_p} on average, at most {worst_p}; rewards by at most {worst_r}"
+            "{what}: bf16 vs fp32: pose changes differ by at most {worst_dp}; collision \
+             probabilities by {mean_p} on average, at most {worst_p}; rewards by at most {worst_r}"
         );
         assert!(worst_dp < 0.02, "pose changes differ by {worst_dp}");
         assert!(mean_p < 0.01, "collision probabilities differ by {mean_p} on average");
         assert!(worst_p < 0.1, "collision probabilities differ by {worst_p}");
         assert!(worst_p > 0.0, "the bf16 head computed exactly the float32 result");
         assert!(worst_r < 0.1 * h as f32, "rewards differ by {worst_r}");
+    }
+
+    /// The bf16 evaluator against the float32 one on the shipped models: pose changes,
+    /// collision probabilities and rewards close. Runs the AVX-512 BF16
+    /// kernel where the CPU has it and the portable loop elsewhere.
+    #[test]
+    fn bf16_head_stays_near_fp32_on_the_shipped_models() {
+        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
+            .expect("shipped repository loads");
+        let p = PackedPerception::pack("p", &repo.perception.config, &repo.perception.tensors)
+            .expect("packs");
+        bf16_stays_near_fp32(Arc::new(p), "shipped");
+    }
+
+    /// As above with attention: its LSTM rows for the attended features run in bf16 too.
+    #[test]
+    fn bf16_head_stays_near_fp32_with_attention() {
+        let pc = PerceptionConfig::new().with_attention(true).with_pose_scale([0.8, 0.85, 1.2]);
+        let (_, pt) = attention_model(&pc, 4);
+        let p = PackedPerception::pack("p", &pc, &pt).expect("packs");
+        bf16_stays_near_fp32(Arc::new(p), "attention");
     }
 
     #[test]

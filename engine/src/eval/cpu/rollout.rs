@@ -38,6 +38,7 @@ pub struct Scratch {
     bf16: Bf16Scratch,
     view_dp: Vec<f32>,
     view_collision: Vec<f32>,
+    attention: Vec<f32>,
 }
 
 /// The perception head's large weights in bf16 (packed once per evaluator): the LSTM's
@@ -266,8 +267,8 @@ fn head(
     collision: &mut [f32],
 ) {
     let buf = &p.buffer;
-    let (h, hid, e) = (p.horizon, p.hidden, p.embed);
-    let w = e + hid; // one row of [embedding | h]
+    let (h, hid, e, ep) = (p.horizon, p.hidden, p.embed, p.pose_embed);
+    let w = e + hid; // one row of [pose embedding | attended features | h]
     let g4 = 4 * hid;
     let o1 = p.out1.output;
     s.xh.resize(n * w, 0.0);
@@ -288,11 +289,11 @@ fn head(
             // One layer (the usual case): three multiply-adds per output, straight from the
             // pose changes (a product with an inner dimension of 3 is all overhead in gemm).
             let (wt, bias) = (layer.weight(buf), layer.bias(buf));
-            let (row0, rest) = wt.split_at(e);
-            let (row1, row2) = rest.split_at(e);
+            let (row0, rest) = wt.split_at(ep);
+            let (row1, row2) = rest.split_at(ep);
             for i in 0..n {
                 let v = &dp[(i * h + t) * 3..(i * h + t) * 3 + 3];
-                let out = &mut s.xh[i * w..i * w + e];
+                let out = &mut s.xh[i * w..i * w + ep];
                 let lanes = out.iter_mut().zip(bias).zip(row0).zip(row1).zip(row2);
                 for ((((o, &b), &a0), &a1), &a2) in lanes {
                     *o = (b + v[0] * a0 + v[1] * a1 + v[2] * a2).max(0.0);
@@ -310,8 +311,11 @@ fn head(
                     width = layer.output;
                     std::mem::swap(&mut cur, &mut next);
                 }
-                s.xh[i * w..i * w + e].copy_from_slice(&cur[..e]);
+                s.xh[i * w..i * w + ep].copy_from_slice(&cur[..ep]);
             }
+        }
+        if let Some(layer) = &p.attend {
+            attend(p, layer, init, n, w, s);
         }
         // Gates: [embedding | h] x W + b, gate order i, f, g, o.
         let weight = p.lstm.weight(buf);
@@ -339,6 +343,38 @@ fn head(
         dense_block(&mut s.out1, o1, hview, w1, half.map(|hb| &hb.out1), b1, &mut s.bf16);
         logits(&s.out1, w2, b2, n, &mut collision[t..], h);
     }
+}
+
+/// Attention for `n` samples at one step: a softmax over the map's cells from each sample's
+/// pose embedding (the first `pose_embed` columns of its `[embedding | h]` row), then the cells'
+/// features weighted by it into the next `features` columns.
+#[inline(always)]
+fn attend(
+    p: &PackedPerception,
+    layer: &DenseRef,
+    init: &[f32],
+    n: usize,
+    w: usize,
+    s: &mut Scratch,
+) {
+    let buf = &p.buffer;
+    let (ep, cells, f) = (p.pose_embed, layer.output, p.features);
+    s.attention.resize(n * cells, 0.0);
+    broadcast_bias(&mut s.attention, layer.bias(buf), n);
+    let emb = Mat { data: &s.xh, rows: n, cols: ep, stride: w };
+    matmul(&mut s.attention, cells, emb, Mat::dense(layer.weight(buf), ep, cells), true);
+    for row in s.attention.chunks_exact_mut(cells) {
+        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
+        let mut sum = 0.0;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
+    }
+    let map = Mat::dense(&init[2 * p.hidden..2 * p.hidden + cells * f], cells, f);
+    matmul(&mut s.xh[ep..], w, Mat::dense(&s.attention, n, cells), map, false);
 }
 
 /// The yaw that faces `(x, y)` in the robot frame (x left, y forward, yaw positive right).

@@ -107,6 +107,9 @@ impl PerceptionLayout {
         let over = |what: &str, have: usize, most: usize| {
             Err(format!("the GPU evaluator holds at most {most} {what}; this model has {have}"))
         };
+        if p.attend.is_some() {
+            return Err("the GPU evaluator has no spatial attention yet (the model's config has \"attention\": true)".into());
+        }
         if p.horizon > MAX_H {
             return over("horizon steps", p.horizon, MAX_H);
         }
@@ -299,6 +302,18 @@ mod tests {
             ),
             other => panic!("{name} is not a struct: {other:?}"),
         }
+    }
+
+    #[test]
+    fn a_model_with_attention_is_refused_by_name() {
+        let pc = hint_format::config::PerceptionConfig::new().with_attention(true);
+        let t = hint_format::testkit::tensors_of(&pc.tensor_shapes())
+            .into_iter()
+            .map(|t| (t.name.clone(), t))
+            .collect();
+        let p = PackedPerception::pack("p", &pc, &t).unwrap();
+        let e = PerceptionLayout::of(&p).unwrap_err();
+        assert!(e.contains("attention"), "{e}");
     }
 
     fn parse(files: &[&str]) -> naga::Module {
