@@ -2,7 +2,8 @@
 // one image (dispatch (ceil(outputs / 64), images, 1)). Convolutions are stride 2, valid,
 // channel-last with weights [(ky, kx, c)][out_c]; dense layers [in][out]. Activations ping-pong
 // between two regions of each image's slice of `act`; the host writes the image (scaled to
-// [-1, 1]) into region 0 and reads the embedding `h0 ++ c0` back from the last layer's region.
+// [-1, 1]) into region 0 and reads the embedding `h0 ++ c0` back from the last layer's region
+// (with attention also the last convolution's map, from a region the dense layers leave alone).
 // Twin: `encode_image` in engine/src/eval/cpu/encode.rs (im2col + gemm there, same sums).
 // Needs layout.wgsl in front.
 

@@ -38,7 +38,8 @@ struct Perception {
     lstm: Dense,
     out1: Dense,
     out2: Dense,
-    pad2: Dense,
+    // spatial attention's logits layer [POSE_EMBED][CELLS] (zeros without attention)
+    attend: Dense,
 }
 
 // One request of a batch: its robot's dynamics model, where its inputs and results live,

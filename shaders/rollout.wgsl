@@ -7,7 +7,7 @@
 
 const MAX_SEQ: u32 = 64u;
 const MAX_WIDTH: u32 = 256u;
-// The perception model's sizes, H, HIDDEN and EMBED, are constants the host puts in front of
+// The perception model's sizes, H, HIDDEN, EMBED, POSE_EMBED, CELLS, FEATURES, EMBEDDING..., are constants the host puts in front of
 // this file for the model it serves (`GpuEvaluator::new`), so every per-step loop has a fixed
 // trip count and the arrays their exact size.
 
@@ -149,17 +149,21 @@ const UNITS: u32 = HIDDEN / U;
 
 var<workgroup> xh: array<f32, S * XH>;
 var<workgroup> partial: array<f32, 64>;
+// Spatial attention (CELLS > 0): each sample's logits, then weights, over the map's cells.
+var<workgroup> attention: array<f32, S * ATT_CELLS>;
 
 // Stage 2 (twin: `head`): per step, pose embedding -> LSTM gates -> cell -> logit.
 // `view` 0 is the image as taken; the others (an ensemble, VIEWS > 1) follow it in `inputs` in
 // the CPU's embedding order (engine/src/eval/views.rs): with MIRRORS = 2 every odd view is
 // mirrored (x and yaw negated), and views from MIRRORS on are zoomed (each forward offset
 // divided by ZOOM, each heading squeezed to match, kept continuous along the sequence).
+// With attention (CELLS > 0) the U invocations then share the softmax over the map's cells and
+// the attended features, which enter [embedding | h] after the pose embedding (twin: `attend`).
 fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Poses>, x: ptr<function, Wide>, y: ptr<function, Wide>, coll: ptr<function, Steps>) {
     let p = perception_layout;
     let g4 = 4u * HIDDEN;
     let base = s * XH;
-    let embed_off = r.embed_off + view * 2u * HIDDEN;
+    let embed_off = r.embed_off + view * EMBEDDING;
     let flip = select(1.0, -1.0, MIRRORS == 2u && view % 2u == 1u);
     let zoomed = view >= MIRRORS;
     var prev_yaw = 0.0;
@@ -197,11 +201,14 @@ fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Pos
                     (*x)[o] = (*y)[o];
                 }
             }
-            for (var i = 0u; i < EMBED; i++) {
+            for (var i = 0u; i < POSE_EMBED; i++) {
                 xh[base + i] = (*x)[i];
             }
         }
         workgroupBarrier();
+        if (CELLS > 0u) {
+            attend(s, u, embed_off);
+        }
         // Gates [embedding | h] W + b (order i, f, g, o) of this invocation's units, then the
         // cell update; four inputs per iteration (LOOP BUDGET in shaders/README.md).
         let w = p.lstm.weight;
@@ -272,6 +279,60 @@ fn head(r: Request, view: u32, s: u32, u: u32, lead: bool, dp: ptr<function, Pos
         }
         workgroupBarrier();
     }
+}
+
+// Spatial attention for sample `s` at one step (twin: `attend` in cpu/rollout.rs), shared by
+// its U invocations: the logits of cells u, u + U, ... from the pose embedding in `xh`, the
+// softmax over all cells, then features u, u + U, ... of the map (after h0 ++ c0 in `inputs`)
+// weighted by it, into `xh` after the pose embedding. Every invocation reaches every barrier.
+fn attend(s: u32, u: u32, embed_off: u32) {
+    let a = perception_layout.attend;
+    let base = s * XH;
+    let row = s * ATT_CELLS;
+    for (var o = u; o < CELLS; o += U) {
+        var acc = perception[a.bias + o];
+        for (var q = 0u; q < POSE_EMBED / 4u; q++) {
+            let i = 4u * q;
+            let w = a.weight + i * CELLS + o;
+            acc += xh[base + i] * perception[w] + xh[base + i + 1u] * perception[w + CELLS]
+                + xh[base + i + 2u] * perception[w + 2u * CELLS]
+                + xh[base + i + 3u] * perception[w + 3u * CELLS];
+        }
+        for (var i = 4u * (POSE_EMBED / 4u); i < POSE_EMBED; i++) {
+            acc += xh[base + i] * perception[a.weight + i * CELLS + o];
+        }
+        attention[row + o] = acc;
+    }
+    workgroupBarrier();
+    var top = attention[row];
+    for (var o = 1u; o < CELLS; o++) {
+        top = max(top, attention[row + o]);
+    }
+    var sum = 0.0;
+    for (var o = 0u; o < CELLS; o++) {
+        sum += exp(attention[row + o] - top);
+    }
+    workgroupBarrier();
+    for (var o = u; o < CELLS; o += U) {
+        attention[row + o] = exp(attention[row + o] - top) / sum;
+    }
+    workgroupBarrier();
+    let map = embed_off + 2u * HIDDEN;
+    for (var f = u; f < FEATURES; f += U) {
+        var acc = 0.0;
+        for (var q = 0u; q < CELLS / 4u; q++) {
+            let c = 4u * q;
+            let m = map + c * FEATURES + f;
+            acc += attention[row + c] * inputs[m] + attention[row + c + 1u] * inputs[m + FEATURES]
+                + attention[row + c + 2u] * inputs[m + 2u * FEATURES]
+                + attention[row + c + 3u] * inputs[m + 3u * FEATURES];
+        }
+        for (var c = 4u * (CELLS / 4u); c < CELLS; c++) {
+            acc += attention[row + c] * inputs[map + c * FEATURES + f];
+        }
+        xh[base + POSE_EMBED + f] = acc;
+    }
+    workgroupBarrier();
 }
 
 fn wrap_angle(a: f32) -> f32 {

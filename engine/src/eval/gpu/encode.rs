@@ -45,14 +45,16 @@ impl GpuEvaluator {
         Ok(each.chunks(list.len()).map(|group| group.concat()).collect())
     }
 
-    /// One embedding (`h0 ++ c0`) per image of `images`, checked already.
+    /// One embedding (`h0 ++ c0`, with attention followed by the last convolution's map) per
+    /// image of `images`, checked already.
     fn encode_views(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         let p = &*self.perception;
         let _one =
             self.busy.lock().map_err(|_| EvalError::Backend("GPU evaluator poisoned".into()))?;
         let ctx = &*self.ctx;
         ctx.check()?;
-        // Each image gets two regions of the largest activation (the image itself included).
+        // Each image gets two regions of the largest activation (the image itself included), and
+        // with attention a third, so that the dense layers leave the last convolution's map.
         let image = p.image_floats();
         let widest = p
             .conv
@@ -62,7 +64,8 @@ impl GpuEvaluator {
             .chain([image])
             .max()
             .unwrap_or(image);
-        let stride = 2 * widest;
+        let regions = if p.attend.is_some() { 3 } else { 2 };
+        let stride = regions * widest;
         let frame = p.frame_bytes();
         let mut act = vec![0.0f32; stride * images.len()];
         let mut stacked = Vec::new();
@@ -97,9 +100,17 @@ impl GpuEvaluator {
             groups.push((c.out_hw[0] * c.out_hw[1] * c.dense.output) as u32);
             src = dst;
         }
+        let map = src;
+        // The dense layers ping-pong between two regions: with attention the two the map is not
+        // in.
+        let free: Vec<u32> = if p.attend.is_some() {
+            (0..3).map(|r| r * widest as u32).filter(|&r| r != map).collect()
+        } else {
+            vec![0, widest as u32]
+        };
         let n = p.dense.len();
         for (i, d) in p.dense.iter().enumerate() {
-            let dst = if src == 0 { widest as u32 } else { 0 };
+            let dst = if src == free[0] { free[1] } else { free[0] };
             let relu = (i % 2 == 0 && i + 1 < n) as u32;
             passes.push(EncodePass {
                 kind: ENCODE_DENSE,
@@ -146,9 +157,15 @@ impl GpuEvaluator {
             }
         }
         let all = ctx.submit_and_read(commands, &act_buf, act.len())?;
-        let e = p.embedding_len();
+        let state = 2 * p.hidden;
+        let cells = p.embedding_len() - state;
         Ok((0..images.len())
-            .map(|i| all[i * stride + src as usize..i * stride + src as usize + e].to_vec())
+            .map(|i| {
+                let (at, map) = (i * stride + src as usize, i * stride + map as usize);
+                let mut e = all[at..at + state].to_vec();
+                e.extend_from_slice(&all[map..map + cells]);
+                e
+            })
             .collect())
     }
 }

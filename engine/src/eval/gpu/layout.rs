@@ -40,6 +40,15 @@ pub const ENCODE_CONV: u32 = 0;
 pub const ENCODE_DENSE: u32 = 1;
 /// Most dynamics layers.
 pub const MAX_DYN_LAYERS: usize = 4;
+/// Samples per rollout workgroup (`S` in rollout.wgsl).
+pub const SAMPLES_PER_WORKGROUP: usize = 16;
+/// Floats of workgroup memory the rollout shader may use: the 16 KiB every WebGPU device has.
+pub const MAX_WORKGROUP_FLOATS: usize = 4096;
+
+/// Floats of workgroup memory `rollout.wgsl` declares for `p`: `xh`, `partial` and `attention`.
+pub fn workgroup_floats(p: &PackedPerception) -> usize {
+    SAMPLES_PER_WORKGROUP * (p.embed + p.hidden) + 64 + SAMPLES_PER_WORKGROUP * p.cells().max(1)
+}
 
 /// Twin of WGSL `Dense`.
 #[repr(C)]
@@ -95,7 +104,7 @@ pub struct PerceptionLayout {
     pub lstm: Dense,
     pub out1: Dense,
     pub out2: Dense,
-    pub pad2: Dense,
+    pub attend: Dense,
 }
 
 impl PerceptionLayout {
@@ -107,9 +116,6 @@ impl PerceptionLayout {
         let over = |what: &str, have: usize, most: usize| {
             Err(format!("the GPU evaluator holds at most {most} {what}; this model has {have}"))
         };
-        if p.attend.is_some() {
-            return Err("the GPU evaluator has no spatial attention yet (the model's config has \"attention\": true)".into());
-        }
         if p.horizon > MAX_H {
             return over("horizon steps", p.horizon, MAX_H);
         }
@@ -122,8 +128,14 @@ impl PerceptionLayout {
                 p.hidden
             ));
         }
-        if p.embed > MAX_EMBED {
-            return over("pose-embedding values", p.embed, MAX_EMBED);
+        if p.pose_embed > MAX_EMBED {
+            return over("pose-embedding values", p.pose_embed, MAX_EMBED);
+        }
+        let workgroup = workgroup_floats(p);
+        if workgroup > MAX_WORKGROUP_FLOATS {
+            return Err(format!(
+                "the rollout shader keeps [embedding | h] (and the attention weights) of {SAMPLES_PER_WORKGROUP} samples in workgroup memory, at most {MAX_WORKGROUP_FLOATS} floats; this model needs {workgroup}"
+            ));
         }
         if p.dense.len() > 8 || p.pose.len() > 4 || p.conv.len() != 3 {
             return Err(format!(
@@ -146,6 +158,7 @@ impl PerceptionLayout {
             lstm: (&p.lstm).into(),
             out1: (&p.out1).into(),
             out2: (&p.out2).into(),
+            attend: p.attend.as_ref().map(Dense::from).unwrap_or_default(),
             ..Self::default()
         };
         for (dst, c) in layout.conv.iter_mut().zip(&p.conv) {
@@ -305,15 +318,22 @@ mod tests {
     }
 
     #[test]
-    fn a_model_with_attention_is_refused_by_name() {
+    fn attention_fits_the_workgroup_and_a_wider_model_is_refused_by_name() {
+        let pack = |pc: hint_format::config::PerceptionConfig| {
+            let t = hint_format::testkit::tensors_of(&pc.tensor_shapes())
+                .into_iter()
+                .map(|t| (t.name.clone(), t))
+                .collect();
+            PackedPerception::pack("p", &pc, &t).unwrap()
+        };
         let pc = hint_format::config::PerceptionConfig::new().with_attention(true);
-        let t = hint_format::testkit::tensors_of(&pc.tensor_shapes())
-            .into_iter()
-            .map(|t| (t.name.clone(), t))
-            .collect();
-        let p = PackedPerception::pack("p", &pc, &t).unwrap();
-        let e = PerceptionLayout::of(&p).unwrap_err();
-        assert!(e.contains("attention"), "{e}");
+        let p = pack(pc.clone());
+        assert_eq!(workgroup_floats(&p), 16 * (80 + 64) + 64 + 16 * 50);
+        let layout = PerceptionLayout::of(&p).unwrap();
+        assert_eq!((layout.attend.input, layout.attend.output), (16, 50));
+        let wide = pack(pc.with_dense(vec![256, 128, 128, 256], 128));
+        let e = PerceptionLayout::of(&wide).unwrap_err();
+        assert!(e.contains("workgroup memory") && e.contains("4096"), "{e}");
     }
 
     fn parse(files: &[&str]) -> naga::Module {

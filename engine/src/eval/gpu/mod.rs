@@ -80,17 +80,25 @@ impl std::fmt::Debug for GpuEvaluator {
 }
 
 /// The perception model's sizes as WGSL constants, put in front of rollout.wgsl: the per-step
-/// loops get fixed trip counts and the per-invocation arrays their exact sizes. `VIEWS` is how
+/// loops get fixed trip counts and the per-invocation arrays their exact sizes. `EMBED` is the
+/// LSTM's input besides `h` (`POSE_EMBED` pose-embedding values, then `FEATURES` attended ones),
+/// `CELLS` the attention's cells (0 without attention; `ATT_CELLS`, at least 1, sizes its
+/// array), `EMBEDDING` one view's image embedding ([`PackedPerception::embedding_len`]). `VIEWS` is how
 /// many views are judged ([`Views::count`]), `MIRRORS` 2 where the mirrored ones are among them,
 /// `ZOOM` and `ZOOM_FROM` the zoomed views' magnification and first judged step
 /// ([`crate::eval::views`]).
 pub fn model_constants(p: &PackedPerception, views: Views) -> String {
     format!(
-        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst VIEWS: u32 = {}u;\nconst MIRRORS: u32 = {}u;\nconst ZOOM: f32 = {:?};\nconst ZOOM_FROM: u32 = {}u;\n",
+        "const H: u32 = {}u;\nconst HIDDEN: u32 = {}u;\nconst EMBED: u32 = {}u;\nconst XH: u32 = {}u;\nconst POSE_EMBED: u32 = {}u;\nconst CELLS: u32 = {}u;\nconst ATT_CELLS: u32 = {}u;\nconst FEATURES: u32 = {}u;\nconst EMBEDDING: u32 = {}u;\nconst VIEWS: u32 = {}u;\nconst MIRRORS: u32 = {}u;\nconst ZOOM: f32 = {:?};\nconst ZOOM_FROM: u32 = {}u;\n",
         p.horizon,
         p.hidden,
         p.embed,
         p.embed + p.hidden,
+        p.pose_embed,
+        p.cells(),
+        p.cells().max(1),
+        p.features,
+        p.embedding_len(),
         views.count(),
         if views.mirror { 2 } else { 1 },
         crate::eval::views::ZOOM,

@@ -348,19 +348,42 @@ fn a_lost_gpu_falls_back_to_the_cpu() {
 /// rollout's collision probabilities (the step-wise max of two heads) and a whole MPPI plan.
 #[test]
 fn the_mirror_ensemble_agrees_with_the_cpu() {
-    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: false });
+    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: false }, shipped().perception.clone());
 }
 
 /// The same for the four views of the mirror and zoom ensemble (squeezed paths in the shader).
 #[test]
 fn the_mirror_zoom_ensemble_agrees_with_the_cpu() {
-    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: true });
+    ensemble_agrees_with_the_cpu(Views { mirror: true, zoom: true }, shipped().perception.clone());
 }
 
-fn ensemble_agrees_with_the_cpu(views: Views) {
+/// A perception model with spatial attention (a fresh one, its attention logits redrawn far
+/// from uniform) in all four views: the map read back from the encoder, the shared softmax and
+/// attended features of `attend` in the shader.
+#[test]
+fn attention_agrees_with_the_cpu() {
+    use burn::prelude::Device;
+    use hint_models::perception::{PerceptionConfig, PerceptionModel};
+    let pc = PerceptionConfig::new().with_attention(true).with_pose_scale([0.8, 0.85, 1.2]);
+    let device = Device::flex();
+    let mut tensors: hint_format::weights::TensorMap =
+        hint_models::weights::perception_tensors(&PerceptionModel::init(&pc, &device))
+            .into_iter()
+            .map(|t| (t.name.clone(), t))
+            .collect();
+    let mut rng = Pcg64::seed_from_u64(21);
+    for name in ["head.attend.weight", "head.attend.bias"] {
+        let t = tensors.get_mut(name).expect("an attention model has head.attend");
+        t.data.iter_mut().for_each(|v| *v = rng.random_range(-3.0..3.0f32));
+    }
+    let p = crate::eval::PackedPerception::pack("attention", &pc, &tensors).expect("packs");
+    assert_eq!(p.cells(), 50);
+    ensemble_agrees_with_the_cpu(Views::ALL, Arc::new(p));
+}
+
+fn ensemble_agrees_with_the_cpu(views: Views, p: Arc<crate::eval::PackedPerception>) {
     let Some(ctx) = context() else { return };
     let m = shipped();
-    let p = m.perception.clone();
     let gpu = GpuEvaluator::build(ctx, p.clone(), views).expect("the shaders build");
     let cpu = CpuEvaluator::new(p.clone()).with_views(views);
     let prefix = format!("gpu{}: ", views.suffix());
