@@ -36,12 +36,16 @@ def encoder(w, img):
             x, w[f"encoder.conv{i}.weight"], (2, 2), "VALID",
             dimension_numbers=("NCHW", "OIHW", "NCHW"))
         x = jax.nn.relu(x + w[f"encoder.conv{i}.bias"][None, :, None, None])
+    # channel-last cells of the last convolution, for attention
+    fmap = jnp.swapaxes(x.reshape(x.shape[0], x.shape[1], -1), 1, 2).reshape(x.shape[0], -1)
     x = x.reshape(x.shape[0], -1)
     n = sum(1 for k in w if k.startswith("encoder.dense.") and k.endswith(".weight"))
     for i in range(n):
         x = linear(x, w[f"encoder.dense.{i}.weight"], w[f"encoder.dense.{i}.bias"])
         if i % 2 == 0 and i + 1 < n:
             x = jax.nn.relu(x)
+    if "head.attend.weight" in w:
+        x = jnp.concatenate([x, fmap], 1)
     return x
 
 
@@ -49,13 +53,21 @@ def head(w, cfg, init, dp):
     hid = cfg["lstm_hidden"]
     k = dp.shape[0]
     h = jnp.broadcast_to(init[:, :hid], (k, hid))
-    c = jnp.broadcast_to(init[:, hid:], (k, hid))
+    c = jnp.broadcast_to(init[:, hid:2 * hid], (k, hid))
     x = dp / jnp.asarray(cfg["pose_scale"])
     n = len(cfg["pose_embed"])
+    last_in = x
     for i in range(n):
+        last_in = x
         x = linear(x, w[f"head.pose.{i}.weight"], w[f"head.pose.{i}.bias"])
         if i + 1 < n:
             x = jax.nn.relu(x)
+    if cfg.get("attention"):
+        # Softmax over the map's cells from the last pose layer's input, then their features.
+        cells = w["head.attend.weight"].shape[0]
+        fmap = init[0, 2 * hid:].reshape(cells, -1)
+        a = jax.nn.softmax(linear(last_in, w["head.attend.weight"], w["head.attend.bias"]), -1)
+        x = jnp.concatenate([x, a @ fmap], -1)
     wih, whh, b = w["head.lstm.weight_ih"], w["head.lstm.weight_hh"], w["head.lstm.bias"]
 
     def step(carry, xt):

@@ -28,12 +28,15 @@ def encoder(w, img):
     x = img
     for i in (1, 2, 3):
         x = F.relu(F.conv2d(x, w[f"encoder.conv{i}.weight"], w[f"encoder.conv{i}.bias"], stride=2))
+    fmap = x.flatten(2).transpose(1, 2).flatten(1)  # channel-last cells, for attention
     x = x.flatten(1)
     n = sum(1 for k in w if k.startswith("encoder.dense.") and k.endswith(".weight"))
     for i in range(n):
         x = F.linear(x, w[f"encoder.dense.{i}.weight"], w[f"encoder.dense.{i}.bias"])
         if i % 2 == 0 and i + 1 < n:
             x = F.relu(x)
+    if "head.attend.weight" in w:
+        x = torch.cat([x, fmap], 1)
     return x
 
 
@@ -53,13 +56,21 @@ def head(w, cfg, init, dp):
     hid = cfg["lstm_hidden"]
     k, horizon, _ = dp.shape
     h = init[:, :hid].expand(k, hid).contiguous()
-    c = init[:, hid:].expand(k, hid).contiguous()
+    c = init[:, hid:2 * hid].expand(k, hid).contiguous()
     x = dp / torch.tensor(cfg["pose_scale"])
     n = len(cfg["pose_embed"])
+    last_in = x
     for i in range(n):
+        last_in = x
         x = F.linear(x, w[f"head.pose.{i}.weight"], w[f"head.pose.{i}.bias"])
         if i + 1 < n:
             x = F.relu(x)
+    if cfg.get("attention"):
+        # Softmax over the map's cells from the last pose layer's input, then their features.
+        cells = w["head.attend.weight"].shape[0]
+        fmap = init[0, 2 * hid:].reshape(cells, -1)
+        a = torch.softmax(F.linear(last_in, w["head.attend.weight"], w["head.attend.bias"]), -1)
+        x = torch.cat([x, a @ fmap], -1)
     cell = w["lstm_cell"]
     outs = []
     for t in range(horizon):

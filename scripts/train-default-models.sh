@@ -8,10 +8,8 @@
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
-# machines because of threading). Takes about two and a half hours on a 2-core machine for the
-# defaults (perception stages 37 + 17 + 2 x ~8-14 min + 26 min, an on-policy round ~13 min, the
-# 20-step model 14 min, dynamics
-# 9 x 13 s plus collection).
+# machines because of threading). Takes about an hour on a 2-core machine for the defaults
+# (perception 18 + 12 min, the 20-step model ~14 min, dynamics 9 x 13 s, plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -45,15 +43,6 @@ collect person industrial 30000 4 correlated "$data/perc-person-industrial"
 if [ "$only" = sources ]; then single=1; fi
 
 if [ "$only" = all ] || [ "$only" = perception ]; then
-  perc=("$data/perc-car-room" "$data/perc-kobuki-office" "$data/perc-jackal-urban" "$data/perc-person-industrial")
-  # Stages 1-2 (the first shipped model): 40k steps with equal source ratios, then 24k more with
-  # car/room sampled twice as often. One world per source.
-  "$train" perception --force --out "$data/perception-stage1" --name perception-shared \
-    --data "${perc[@]}" --steps 40000 --val-every 2000 --seed 1
-  "$train" perception --force --out "$data/perception-stage2" --name perception-shared \
-    --init "$data/perception-stage1" --data "${perc[@]}" --env-ratio 2 1 1 1 \
-    --steps 24000 --val-every 2000 --seed 2
-
   # Many worlds: the same four sources over hundreds of training worlds (hint_sim::split:
   # seeds below 1,000,000), car/room at 300k steps.
   "$sim" collect --robot car --env room --steps 300000 --seed 10000 --worlds 300 --out "$data/mw-car-room" --force
@@ -61,61 +50,26 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   "$sim" collect --robot jackal --env urban --steps 80000 --seed 30000 --worlds 100 --out "$data/mw-jackal-urban" --force
   "$sim" collect --robot person --env industrial --steps 60000 --seed 40000 --worlds 100 --out "$data/mw-person-industrial" --force
 
-  # On-policy rounds: the fleet drives to goals through a server (default rewards) with
-  # exploration noise (0.3 of half the action range) in training worlds, and logs what it
-  # experienced (hint-robot --record); the labels are the robots' own collisions.
-  cargo build --release -p hint-server -p hint-robot
-  fleet=car:room,car-right-only:room,car-lag:room,car-limited:room,jackal:urban,jackal-limited:urban,kobuki:office
-  on_policy() { # perception-model first-world worlds out
-    local repo="$data/repo-$(basename "$1")"
-    rm -rf "$repo" && mkdir -p "$repo"
-    ln -s "$(realpath "$1")" "$repo/perception"
-    ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
-    # Plaintext on loopback, for this script's own robots only.
-    target/release/hint-server --device cpu --models "$repo" --listen 127.0.0.1:50061 --insecure &
-    local server=$!
-    sleep 3
-    target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
-      --worlds "$3" --episodes 3 --samples 1024 --record "$data/$4" --explore 0.3 --timeout-ms 30000
-    kill $server; wait $server 2>/dev/null || true
-  }
-  # Round 1 with the stage-2 model, 200 worlds per robot. (The shipped model's round ran before
-  # the server's tuned default weights existed, with the presets' collision weight 1.)
-  on_policy "$data/perception-stage2" 60000 40 op1
-  on_policy "$data/perception-stage2" 60040 160 op1b
-
-  # Random walks in many worlds (car 2 : kobuki 1 : jackal 1 : person 1) plus the on-policy logs
-  # (car variants 2, jackal and kobuki 1 in all, per round).
-  mw=("$data/mw-car-room" "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial")
-  ratios=(2 1 1 1)
-  add_round() {
-    for d in car-room car-right-only-room car-lag-room car-limited-room; do mw+=("$data/$1/$d"); ratios+=(0.25); done
-    for d in jackal-urban jackal-limited-urban kobuki-office; do mw+=("$data/$1/$d"); ratios+=(0.1667); done
-  }
-  add_round op1; add_round op1b
-  # Stage 3: from stage 2's weights, two segments of 8,000 steps.
-  # (A second on-policy round with this model and 8,000 more steps on everything scored lower
-  # on dev worlds, so it is not part of the recipe; docs/RESULTS.md.)
-  prev="$data/perception-stage2"
-  for seg in 1 2; do
-    dest="$data/perception-stage3-$seg"
-    "$train" perception --force --out "$dest" --name perception-shared \
-      --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
-      --seed $((10 + seg))
-    prev="$dest"
-  done
-  # Stage 4 (shipped): 8,000 steps more on the same data with time-stretch augmentation: half
-  # the windows' paths resampled at 2x or 3x (the same path driven faster, with the collisions
-  # the robot had on it), so collisions farther along the horizon are learned. Chosen on dev
-  # worlds (+2.5 points mean over 800 paired episodes; a further 4x segment did not help).
-  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 2 \
-    --init "$prev" --data "${mw[@]}" --env-ratio "${ratios[@]}" --steps 8000 --val-every 4000 \
-    --seed 21 --time-stretch 3 --stretch-fraction 0.5
+  # Version 2 (BADGR's head, shipped until 2026-12-19) was trained in four stages from one world
+  # per source, then these many worlds plus two on-policy rounds of the fleet driving through a
+  # server; its recipe is this script as of commit 5eee09b, its numbers in docs/RESULTS.md.
+  # Version 3 (shipped): spatial attention in the head (hint_models::perception), trained from
+  # scratch on the four many-world random walks alone (no on-policy logs, no earlier stage):
+  # 16,000 steps at lr 3e-4 (~18 min), then 12,000 at 1.5e-4 (~12 min), with time stretch: half
+  # the windows' paths resampled at 2x or 3x (the same path driven faster, with its collisions).
+  # Chosen on dev worlds over version 2 (docs/RESULTS.md, section 2).
+  mw4=("$data/mw-car-room" "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial")
+  "$train" perception --force --out "$data/perception-v3-stage1" --name perception-shared \
+    --attention --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 16000 --lr 3e-4 --val-every 2000 \
+    --seed 5 --time-stretch 3 --stretch-fraction 0.5
+  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 3 \
+    --attention --init "$data/perception-v3-stage1" --data "${mw4[@]}" --env-ratio 2 1 1 1 \
+    --steps 12000 --lr 1.5e-4 --val-every 2000 --seed 6 --time-stretch 3 --stretch-fraction 0.5
   # The long perception model (perception-long/, ~14 min): the shipped model continued over a
   # 20-step horizon on the same data, to judge the robots the service plans two horizons ahead
   # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds).
   "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
-    --init "$out/perception" --horizon 20 --data "${mw[@]}" --env-ratio 2 1 1 1 --steps 6000 \
+    --attention --init "$out/perception" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
     --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
 fi
 

@@ -5,6 +5,8 @@
 //!
 //! The approximation is the classic odd rational minimax fit of degree 13/6 on `[-7.9, 7.9]`
 //! (beyond that `tanh` is 1 in float32); its error is a few ulp (tested against `f32::tanh`).
+//! [`exp`], for the attention's softmax, is `2^k 2^f` with the exponent `k` put into the float's
+//! bits and a polynomial for `2^f`, `f` in `[-0.5, 0.5]`.
 
 /// Past this magnitude `tanh` rounds to +-1 in float32.
 const TANH_CLAMP: f32 = 7.905_311;
@@ -32,6 +34,24 @@ pub fn tanh(x: f32) -> f32 {
 #[inline(always)]
 pub fn sigmoid(x: f32) -> f32 {
     0.5 * tanh(0.5 * x) + 0.5
+}
+
+/// `exp(x)`, relative error below 5e-6 for `x` in `[-87, 88]` (most of it the rounding of
+/// `x log2(e)` at large `|x|`; clamped there: no infinities,
+/// no subnormals). NaN gives NaN.
+#[inline(always)]
+pub fn exp(x: f32) -> f32 {
+    let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
+    let k = (t + 0.5).floor();
+    // 2^f = e^(f ln 2), Taylor to degree 6: the remainder is below 1.3e-7 for |f| <= 0.5.
+    let g = (t - k) * std::f32::consts::LN_2;
+    let p = g * (1.0 / 720.0) + 1.0 / 120.0;
+    let p = g * p + 1.0 / 24.0;
+    let p = g * p + 1.0 / 6.0;
+    let p = g * p + 0.5;
+    let p = g * p + 1.0;
+    let p = g * p + 1.0;
+    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
 }
 
 /// `atan(z)` for `z` in `[0, 1]` (Abramowitz & Stegun 4.4.49, error below 1e-5 rad).
@@ -95,6 +115,21 @@ mod tests {
         assert_eq!(tanh(1e30), 1.0);
         assert_eq!(tanh(-1e30), -1.0);
         assert!(tanh(f32::NAN).is_nan());
+    }
+
+    #[test]
+    fn exp_matches_std() {
+        let mut worst = 0.0f64;
+        let mut x = -87.0f32;
+        while x < 88.0 {
+            let exact = (x as f64).exp();
+            worst = worst.max(((exp(x) as f64 - exact) / exact).abs());
+            x += 1e-3;
+        }
+        assert!(worst < 5e-6, "worst relative exp error {worst}");
+        assert_eq!(exp(0.0), 1.0);
+        assert!(exp(-1e30) > 0.0 && exp(1e30).is_finite());
+        assert!(exp(f32::NAN).is_nan());
     }
 
     #[test]

@@ -14,7 +14,7 @@ use pulp::{Simd, WithSimd};
 use super::bf16::{self, Bf16Scratch, PackedBf16};
 use super::cell::{CellShape, logits, lstm_cell};
 use super::gemm::{Mat, matmul};
-use super::math::{atan2, wrap};
+use super::math::{atan2, exp, wrap};
 use crate::eval::packed::{DenseRef, PackedPerception};
 use crate::eval::views::View;
 use crate::eval::{EvalRequest, Samples};
@@ -367,7 +367,7 @@ fn attend(
         let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
         let mut sum = 0.0;
         for v in row.iter_mut() {
-            *v = (*v - max).exp();
+            *v = exp(*v - max);
             sum += *v;
         }
         let inv = 1.0 / sum;
