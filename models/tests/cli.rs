@@ -200,6 +200,29 @@ fn train_eval_round_trip_and_refusals() {
         "--force",
     ]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("stack_previous true"));
+    // A model without attention continued with --attention is widened; an attention model is
+    // not continued without it.
+    let out = continued(&["--attention"]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(String::from_utf8_lossy(&out.stderr).contains("a model without attention, widened"));
+    let config: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(wide.join("config.json")).unwrap()).unwrap();
+    assert_eq!(config["attention"], true);
+    let out = hint_train(&[
+        "perception",
+        "--data",
+        j,
+        "--out",
+        dir.path().join("plain").to_str().unwrap(),
+        "--steps",
+        "2",
+        "--horizon",
+        "4",
+        "--init",
+        w,
+    ]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--attention false"));
     // A model continued over a longer horizon: the same weights, unrolled further.
     let long = dir.path().join("long");
     let out = hint_train(&[
