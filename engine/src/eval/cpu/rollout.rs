@@ -6,7 +6,8 @@
 //! activations of [`super::math`] vectorize.
 //!
 //! Twin of `shaders/rollout.wgsl`: the same stages under the same names in the same order —
-//! `dynamics_mlp`, then `head` (per step pose embedding, gates, cell update, output), then
+//! `dynamics_mlp`, then `head` (per step pose embedding, attention where the model has it
+//! (`attend`), gates, cell update, output), then
 //! `task_reward` — for a block of samples here and one sample per invocation there.
 
 use pulp::{Simd, WithSimd};
