@@ -7,9 +7,10 @@
 
 const MAX_SEQ: u32 = 64u;
 const MAX_WIDTH: u32 = 256u;
-// The perception model's sizes, H, HIDDEN, EMBED, POSE_EMBED, CELLS, FEATURES, EMBEDDING..., are constants the host puts in front of
-// this file for the model it serves (`GpuEvaluator::new`), so every per-step loop has a fixed
-// trip count and the arrays their exact size.
+// The perception model's sizes (H, HIDDEN, EMBED, POSE_EMBED, CELLS, FEATURES, EMBEDDING, ...)
+// are constants the host puts in front of this file for the model it serves
+// (`GpuEvaluator::new`), so every per-step loop has a fixed trip count and the arrays their
+// exact size.
 
 // Per-invocation arrays live in the entry point (function address space) and are passed to
 // the stages by pointer.

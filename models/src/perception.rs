@@ -9,8 +9,9 @@
 //! those cells' features, and the weighted features enter the LSTM beside the pose embedding.
 //! BADGR's head sees the image only through the LSTM's initial state, so it must judge where a
 //! path goes from one summary of the whole image; with attention it can read the part of the
-//! image a step's pose is in (docs/RESULTS.md: the served model ranks the paths of one image
-//! much worse than the ground truth of what that image shows).
+//! image a step's pose is in. BADGR's network ranks the paths of one image much worse than
+//! the ground truth of what that image shows; with attention (shipped since perception version
+//! 3) it ranks them far better (docs/RESULTS.md, sections 2 and 3).
 
 use burn::module::Module;
 use burn::nn::conv::{Conv2d, Conv2dConfig};
