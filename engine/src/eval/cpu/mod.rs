@@ -229,7 +229,7 @@ fn network_input<'b>(
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     //! The fused evaluator against burn's forward pass of the same models.
     use super::*;
     use crate::eval::{PackedDynamics, Samples};
@@ -385,7 +385,10 @@ mod tests {
 
     /// A model with attention whose attention logits are far from uniform (a fresh one starts
     /// at zero): its `head.attend` weights redrawn at a scale that makes the softmax peaked.
-    fn attention_model(pc: &PerceptionConfig, seed: u64) -> (PerceptionModel, TensorMap) {
+    pub(crate) fn attention_model(
+        pc: &PerceptionConfig,
+        seed: u64,
+    ) -> (PerceptionModel, TensorMap) {
         let device = Device::flex();
         let mut tensors = map(perception_tensors(&PerceptionModel::init(pc, &device)));
         let mut rng = Pcg64::seed_from_u64(seed);

@@ -64,8 +64,8 @@ impl GpuEvaluator {
             .chain([image])
             .max()
             .unwrap_or(image);
-        let regions = if p.attend.is_some() { 3 } else { 2 };
-        let stride = regions * widest;
+        let attention = p.attend.is_some();
+        let stride = if attention { 3 } else { 2 } * widest;
         let frame = p.frame_bytes();
         let mut act = vec![0.0f32; stride * images.len()];
         let mut stacked = Vec::new();
@@ -103,7 +103,7 @@ impl GpuEvaluator {
         let map = src;
         // The dense layers ping-pong between two regions: with attention the two the map is not
         // in.
-        let free: Vec<u32> = if p.attend.is_some() {
+        let free: Vec<u32> = if attention {
             (0..3).map(|r| r * widest as u32).filter(|&r| r != map).collect()
         } else {
             vec![0, widest as u32]

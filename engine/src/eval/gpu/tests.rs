@@ -362,20 +362,9 @@ fn the_mirror_zoom_ensemble_agrees_with_the_cpu() {
 /// attended features of `attend` in the shader.
 #[test]
 fn attention_agrees_with_the_cpu() {
-    use burn::prelude::Device;
-    use hint_models::perception::{PerceptionConfig, PerceptionModel};
+    use hint_models::perception::PerceptionConfig;
     let pc = PerceptionConfig::new().with_attention(true).with_pose_scale([0.8, 0.85, 1.2]);
-    let device = Device::flex();
-    let mut tensors: hint_format::weights::TensorMap =
-        hint_models::weights::perception_tensors(&PerceptionModel::init(&pc, &device))
-            .into_iter()
-            .map(|t| (t.name.clone(), t))
-            .collect();
-    let mut rng = Pcg64::seed_from_u64(21);
-    for name in ["head.attend.weight", "head.attend.bias"] {
-        let t = tensors.get_mut(name).expect("an attention model has head.attend");
-        t.data.iter_mut().for_each(|v| *v = rng.random_range(-3.0..3.0f32));
-    }
+    let (_, tensors) = crate::eval::cpu::tests::attention_model(&pc, 21);
     let p = crate::eval::PackedPerception::pack("attention", &pc, &tensors).expect("packs");
     assert_eq!(p.cells(), 50);
     ensemble_agrees_with_the_cpu(Views::ALL, Arc::new(p));
