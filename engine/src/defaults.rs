@@ -34,11 +34,22 @@ pub const DEFAULT_PROGRESS_WEIGHT: f32 = 3.0;
 /// the preset.
 pub const FAST_DRONE_PROGRESS_WEIGHT: f32 = 0.25;
 
+/// Weight of the collision term for the fast drone, in place of [`DEFAULT_COLLISION_WEIGHT`].
+/// Chosen with perception version 3 on five dev halves of 50 episodes (`hint-bench navigate
+/// --cells drone-fast:urban --weight collision=W`, bf16, docs/RESULTS.md section 2): 8 against
+/// 3 was 82 / 74 / 88 / 92 / 90 % against 76 / 68 / 82 / 86 / 84 % (6 points up on every half;
+/// collisions 52 -> 35), 5 half as much on the first three, 12 no better than 8 and with more
+/// timeouts. With version 2 the weight had not mattered (section 2): what version 3 sees it
+/// now ranks well enough for a heavier penalty to steer by. The other robots keep 3.
+pub const FAST_DRONE_COLLISION_WEIGHT: f32 = 8.0;
+
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the
 /// server plans with when a request leaves the reward kind unspecified. A request that names a
 /// kind gets the paper's preset; its `RewardWeights` override either.
 pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
-    let mut w = vec![("collision".to_string(), DEFAULT_COLLISION_WEIGHT)];
+    let collision =
+        if robot == "drone-fast" { FAST_DRONE_COLLISION_WEIGHT } else { DEFAULT_COLLISION_WEIGHT };
+    let mut w = vec![("collision".to_string(), collision)];
     if matches!(robot, "jackal" | "jackal-limited" | "kobuki") {
         w.push(("progress".to_string(), DEFAULT_PROGRESS_WEIGHT));
     }
@@ -99,7 +110,7 @@ mod tests {
         for (name, v) in default_weights("drone-fast") {
             fast.set_weight(&name, v).unwrap();
         }
-        assert_eq!((fast.collision, fast.progress, fast.angle), (3.0, 0.25, 0.3));
+        assert_eq!((fast.collision, fast.progress, fast.angle), (8.0, 0.25, 0.3));
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
         assert_eq!(default_views("car-lag"), Views::ALL);
         assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
