@@ -13,9 +13,11 @@ pub fn default_reward(robot: &str) -> RewardKind {
 }
 
 /// Weight of the collision term the server plans with by default (a request that leaves the
-/// reward kind unspecified), in place of the paper's 1.0. Chosen on dev worlds with
-/// `hint-bench navigate --weight collision=W` (docs/RESULTS.md): 3 raised success on every
-/// cell over 1; 8 made the cars too timid to arrive in time.
+/// reward kind unspecified), in place of the paper's 1.0, for every robot but the fast drone
+/// ([`FAST_DRONE_COLLISION_WEIGHT`]). Chosen on dev worlds with `hint-bench navigate --weight
+/// collision=W` (docs/RESULTS.md): 3 raised success on every cell over 1; 8 made the cars too
+/// timid to arrive in time. Rechecked with perception version 3: 5 lost episodes to timeouts on
+/// the other seven cells.
 pub const DEFAULT_COLLISION_WEIGHT: f32 = 3.0;
 
 /// Weight of the progress term for robots that choose their own speed (the differential
