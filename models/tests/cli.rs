@@ -184,21 +184,26 @@ fn train_eval_round_trip_and_refusals() {
     let config: serde_json::Value =
         serde_json::from_slice(&std::fs::read(wide.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["stack_previous"], true);
+    // Continues the widened model `w` into `out` as a plain one (no --stack-previous, no
+    // --attention).
+    let from_wide = |out: &str| {
+        hint_train(&[
+            "perception",
+            "--data",
+            j,
+            "--out",
+            out,
+            "--steps",
+            "2",
+            "--horizon",
+            "4",
+            "--init",
+            w,
+            "--force",
+        ])
+    };
     // A two-frame model is not continued as a single-frame one; a negative weight is refused.
-    let out = hint_train(&[
-        "perception",
-        "--data",
-        j,
-        "--out",
-        p,
-        "--steps",
-        "2",
-        "--horizon",
-        "4",
-        "--init",
-        w,
-        "--force",
-    ]);
+    let out = from_wide(p);
     assert!(String::from_utf8_lossy(&out.stderr).contains("stack_previous true"));
     // A model without attention continued with --attention is widened; an attention model is
     // not continued without it.
@@ -208,19 +213,7 @@ fn train_eval_round_trip_and_refusals() {
     let config: serde_json::Value =
         serde_json::from_slice(&std::fs::read(wide.join("config.json")).unwrap()).unwrap();
     assert_eq!(config["attention"], true);
-    let out = hint_train(&[
-        "perception",
-        "--data",
-        j,
-        "--out",
-        dir.path().join("plain").to_str().unwrap(),
-        "--steps",
-        "2",
-        "--horizon",
-        "4",
-        "--init",
-        w,
-    ]);
+    let out = from_wide(dir.path().join("plain").to_str().unwrap());
     assert!(!out.status.success());
     assert!(String::from_utf8_lossy(&out.stderr).contains("--attention false"));
     // A model continued over a longer horizon: the same weights, unrolled further.
