@@ -4,9 +4,11 @@
 //! taken a few steps ago did show it: [`MemoryEvaluator`] also judges every sampled path with the
 //! perception model on the images of `AGES` steps ago, the path re-expressed in the frame the
 //! old image was taken from (by the robot's own odometry, not the true pose), and a step's
-//! collision probability is the largest of all views'. The reward is then recomputed from the
-//! pose changes and those probabilities. Not served: the stateless server would need the old
-//! images and their relative poses in each request.
+//! collision probability is the largest of all views' ([`Combine::Max`], or only for the poses
+//! the current camera does not look at, [`Combine::Unseen`]), or the probability of the newest
+//! view whose camera looked at that pose, where the current one did not ([`Combine::Seen`]).
+//! The reward is then recomputed from the pose changes and those probabilities. Not served: the
+//! stateless server would need the old images and their relative poses in each request.
 
 use std::sync::{Arc, Mutex};
 
@@ -25,22 +27,47 @@ struct Memory {
     now: Pose,
 }
 
+/// How the old views' collision probabilities are combined with the current one's.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Combine {
+    /// Every step: the largest of all views'.
+    Max,
+    /// Steps outside this half-angle (radians) of the current camera's forward axis: the
+    /// largest of all views'; inside it, the current view's alone.
+    Unseen(f32),
+    /// Steps outside this half-angle of the current camera's axis that lie inside the same
+    /// half-angle of an old camera's axis (ahead of it, beyond [`MIN_SEEN_RANGE`]): the
+    /// newest such view's probability replaces the current one; every other step keeps the
+    /// current view's (its prior for what no image showed).
+    Seen(f32),
+}
+
+/// Poses nearer than this (metres, along an old camera's axis) count as unseen by it: the
+/// footprint would be cut by the image's edge.
+pub const MIN_SEEN_RANGE: f32 = 0.3;
+
 /// Wraps an evaluator with perception memory (module docs).
 pub struct MemoryEvaluator {
     inner: Arc<dyn Evaluator>,
     ages: Vec<usize>,
-    /// When set, the old views judge only poses outside this half-angle (radians) of the
-    /// current camera's forward axis.
-    unseen_beyond: Option<f32>,
+    combine: Combine,
     memory: Mutex<Memory>,
 }
 
+/// Whether a camera at the origin looking along +y with half field of view `half` (radians)
+/// looks at the pose `(x, y)` (x left, y forward).
+fn in_view(x: f32, y: f32, half: f32) -> bool {
+    x.atan2(y).abs() <= half
+}
+
 impl MemoryEvaluator {
-    /// Memory of the images `ages` steps back (each > 0) on top of `inner`; with
-    /// `unseen_beyond` (a half field of view, radians), the old images judge only the poses
-    /// the current camera does not look at.
-    pub fn new(inner: Arc<dyn Evaluator>, ages: Vec<usize>, unseen_beyond: Option<f32>) -> Self {
-        Self { inner, ages, unseen_beyond, memory: Mutex::new(Memory::default()) }
+    /// Memory of the images `ages` steps back (each > 0) on top of `inner`, combined by
+    /// `combine`.
+    pub fn new(inner: Arc<dyn Evaluator>, mut ages: Vec<usize>, combine: Combine) -> Self {
+        // Newest first: under Combine::Seen the newest view that saw a pose judges it.
+        ages.sort_unstable();
+        ages.dedup();
+        Self { inner, ages, combine, memory: Mutex::new(Memory::default()) }
     }
 
     /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the
@@ -108,8 +135,13 @@ impl Evaluator for MemoryEvaluator {
             let judged: Vec<bool> = o
                 .pose_changes
                 .chunks(3)
-                .map(|p| self.unseen_beyond.is_none_or(|half| p[0].atan2(p[1]).abs() > half))
+                .map(|p| match self.combine {
+                    Combine::Max => true,
+                    Combine::Unseen(half) | Combine::Seen(half) => !in_view(p[0], p[1], half),
+                })
                 .collect();
+            // Under Combine::Seen: whether a newer old view already judged the step.
+            let mut taken = vec![false; judged.len()];
             for (emb, offset) in &views {
                 // The sampled paths in the old image's frame.
                 let moved: Vec<f32> = o
@@ -122,9 +154,22 @@ impl Evaluator for MemoryEvaluator {
                     .collect();
                 let old = EvalRequest { embedding: emb, ..*r };
                 let seen = learned_collisions(&*self.inner, &old, &moved)?;
-                for ((c, s), &j) in o.collision.iter_mut().zip(&seen).zip(&judged) {
-                    if j {
-                        *c = c.max(*s);
+                match self.combine {
+                    Combine::Max | Combine::Unseen(_) => {
+                        for ((c, s), &j) in o.collision.iter_mut().zip(&seen).zip(&judged) {
+                            if j {
+                                *c = c.max(*s);
+                            }
+                        }
+                    }
+                    Combine::Seen(half) => {
+                        for (i, q) in moved.chunks(3).enumerate() {
+                            let looked = q[1] > MIN_SEEN_RANGE && in_view(q[0], q[1], half);
+                            if judged[i] && !taken[i] && looked {
+                                o.collision[i] = seen[i];
+                                taken[i] = true;
+                            }
+                        }
                     }
                 }
             }
@@ -147,7 +192,7 @@ mod tests {
     fn old_views_only_add_caution_and_the_reward_follows() {
         let models = PlanModels::load(&default_repository()).expect("shipped models");
         let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let mem = MemoryEvaluator::new(inner.clone(), vec![1], None);
+        let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Max);
         let world = World::generate(EnvKind::Room, 1_000_001);
         let spec = RobotKind::Car.spec();
         let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
@@ -198,7 +243,8 @@ mod tests {
         assert!(with.reward.iter().zip(&plain.reward).all(|(w, p)| w <= &(p + 1e-4)));
         assert!(with.reward.iter().zip(&plain.reward).any(|(w, p)| p - w > 1e-3));
         // Gated to poses outside a half-angle of 180 degrees: none is, so the plain answer.
-        let gated = MemoryEvaluator::new(inner.clone(), vec![1], Some(std::f32::consts::PI));
+        let gated =
+            MemoryEvaluator::new(inner.clone(), vec![1], Combine::Unseen(std::f32::consts::PI));
         gated.begin_step(then, true);
         gated.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
         gated.begin_step(now, false);
@@ -208,6 +254,87 @@ mod tests {
         mem.begin_step(now, true);
         let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
         assert_eq!(run(&mem, &emb[0]).collision, plain.collision);
+    }
+
+    #[test]
+    fn under_seen_the_newest_view_that_looked_judges_what_the_camera_does_not_see() {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let world = World::generate(EnvKind::Room, 1_000_002);
+        let spec = RobotKind::Car.spec();
+        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(5);
+        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
+        // A metre on and turned a little right since: the paths ahead now lie ahead of the old
+        // camera too, some outside the current view's edges and inside the old one's.
+        let offset = Pose::new(0.0, 1.0, 0.2);
+        let now = then.compose(offset);
+        let render = |p: Pose| {
+            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
+            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
+            im
+        };
+        let d = &models.robot("car").unwrap().dynamics;
+        let actions: Vec<f32> = (0..64 * d.horizon * d.action_dim)
+            .map(|i| ((i / 3) % 7) as f32 * 0.3 - 0.9)
+            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
+            .collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        // A narrow view (20 degrees each side) leaves many poses to the old view.
+        let half = 20f32.to_radians();
+        let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Seen(half));
+        mem.begin_step(then, true);
+        let old = mem.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        mem.begin_step(now, false);
+        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
+        let mut plain = [EvalOutput::default()];
+        let mut with = [EvalOutput::default()];
+        {
+            let r = EvalRequest {
+                views: hint_engine::eval::views::Views::ALL,
+                embedding: &emb[0],
+                dynamics: d,
+                state: &[],
+                samples: Samples::Actions(&actions),
+                reward: &reward,
+            };
+            inner.evaluate(&[r], &mut plain).unwrap();
+            mem.evaluate(&[r], &mut with).unwrap();
+            let moved: Vec<f32> = plain[0]
+                .pose_changes
+                .chunks(3)
+                .flat_map(|p| {
+                    let q = offset.compose(Pose::new(p[0], p[1], p[2]));
+                    [q.x, q.y, q.yaw]
+                })
+                .collect();
+            let old_req = EvalRequest { embedding: &old[0], ..r };
+            let seen = learned_collisions(&*inner, &old_req, &moved).unwrap();
+            let (mut replaced, mut kept) = (0, 0);
+            for (i, (p, q)) in plain[0].pose_changes.chunks(3).zip(moved.chunks(3)).enumerate() {
+                let current_looks = in_view(p[0], p[1], half);
+                let old_looked = q[1] > MIN_SEEN_RANGE && in_view(q[0], q[1], half);
+                if !current_looks && old_looked {
+                    let (w, s) = (with[0].collision[i], seen[i]);
+                    assert!((w - s).abs() < 1e-5, "step {i}: the old view judges: {w} vs {s}");
+                    replaced += 1;
+                } else {
+                    let (w, p) = (with[0].collision[i], plain[0].collision[i]);
+                    assert!((w - p).abs() < 1e-5, "step {i}: kept: {w} vs {p}");
+                    kept += 1;
+                }
+            }
+            assert!(replaced > 0 && kept > 0, "both kinds of step occur: {replaced} / {kept}");
+            assert!(
+                with[0]
+                    .collision
+                    .iter()
+                    .zip(&plain[0].collision)
+                    .any(|(w, p)| (w - p).abs() > 1e-4),
+                "the old view changes some probability"
+            );
+            // The reward follows the probabilities used.
+            assert_ne!(with[0].reward, plain[0].reward);
+        }
     }
 
     #[test]

@@ -30,7 +30,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
 use crate::margin::MarginEvaluator;
-use crate::memory::MemoryEvaluator;
+use crate::memory::{Combine, MemoryEvaluator};
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
 use crate::reshape::ReshapeEvaluator;
@@ -117,8 +117,13 @@ pub struct NavigateArgs {
     /// With --memory: the old images judge only the poses outside the current camera's field
     /// of view (the robot's camera, half-angle from its spec), where the image as taken cannot
     /// see; inside it, the current views alone.
-    #[arg(long, requires = "memory")]
+    #[arg(long, requires = "memory", conflicts_with = "memory_seen")]
     memory_unseen: bool,
+    /// With --memory: a pose the current camera does not look at is judged by the newest old
+    /// image whose camera looked at it (in its field of view, ahead of it), that view's
+    /// probability replacing the current one; poses no image looked at keep the current view's.
+    #[arg(long, requires = "memory")]
+    memory_seen: bool,
     /// An experiment, not served: a longer horizon. Each of a sample's actions is held for this
     /// many control steps, the path rolled out that many horizons through the robot's dynamics
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
@@ -530,10 +535,15 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         )
                     });
                     let memory = (oracle.is_none() && !args.memory.is_empty()).then(|| {
-                        let half_fov = args
-                            .memory_unseen
-                            .then(|| robot.spec().camera.hfov_deg.to_radians() * 0.5);
-                        Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), half_fov))
+                        let half_fov = robot.spec().camera.hfov_deg.to_radians() * 0.5;
+                        let combine = if args.memory_seen {
+                            Combine::Seen(half_fov)
+                        } else if args.memory_unseen {
+                            Combine::Unseen(half_fov)
+                        } else {
+                            Combine::Max
+                        };
+                        Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), combine))
                     });
                     let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
                         (Some(o), _) => o.clone(),
@@ -633,6 +643,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,
         "memory_unseen": args.memory_unseen,
+        "memory_seen": args.memory_seen,
         "stride": args.stride,
         "seen_fov": args.seen_fov,
         "seen_frames": args.seen_frames,
