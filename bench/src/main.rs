@@ -21,6 +21,7 @@ mod plan;
 mod precision;
 mod rank;
 mod reshape;
+mod riskmap;
 mod stride;
 mod throughput;
 

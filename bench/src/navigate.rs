@@ -34,6 +34,7 @@ use crate::memory::{Combine, MemoryEvaluator};
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
 use crate::reshape::ReshapeEvaluator;
+use crate::riskmap::RiskMapEvaluator;
 use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
@@ -124,6 +125,15 @@ pub struct NavigateArgs {
     /// probability replacing the current one; poses no image looked at keep the current view's.
     #[arg(long, requires = "memory")]
     memory_seen: bool,
+    /// An experiment, not served: a risk map of the last FRAMES plans (bench/src/riskmap.rs).
+    /// A pose the current camera does not look at, in a cell of the odometry frame an earlier
+    /// plan's camera did, takes the smallest collision probability that plan gave the cell
+    /// (learned rows only; no extra network work).
+    #[arg(long, conflicts_with = "memory")]
+    risk_map: Option<usize>,
+    /// With --risk-map: the cell size, metres.
+    #[arg(long, default_value_t = 0.2, requires = "risk_map")]
+    risk_cell: f32,
     /// An experiment, not served: a longer horizon. Each of a sample's actions is held for this
     /// many control steps, the path rolled out that many horizons through the robot's dynamics
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
@@ -265,6 +275,7 @@ struct Source {
     local: LocalPlanner,
     oracle: Option<Arc<OracleEvaluator>>,
     memory: Option<Arc<MemoryEvaluator>>,
+    risk: Option<Arc<RiskMapEvaluator>>,
     no_arrival: bool,
 }
 
@@ -275,6 +286,9 @@ impl PlanSource for Source {
         }
         if let Some(m) = &self.memory {
             // The first step of an episode has no warm start.
+            m.begin_step(obs.odometry, obs.warm_start.is_none());
+        }
+        if let Some(m) = &self.risk {
             m.begin_step(obs.odometry, obs.warm_start.is_none());
         }
         if self.no_arrival {
@@ -384,12 +398,18 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.long_perception.is_some() && args.horizon_blocks.is_none_or(|b| b < 2) {
         bail!("--long-perception judges the paths of --horizon-blocks (2 or more)");
     }
-    if args.horizon_blocks.is_some_and(|b| b > 1) && (args.stride > 1 || !args.memory.is_empty()) {
-        bail!("--horizon-blocks does not combine with --stride or --memory");
+    let one_horizon = args.stride > 1 || !args.memory.is_empty() || args.risk_map.is_some();
+    if args.horizon_blocks.is_some_and(|b| b > 1) && one_horizon {
+        bail!("--horizon-blocks does not combine with --stride, --memory or --risk-map");
     }
     // --stride and --memory plan every robot one horizon of their own.
-    let horizon_blocks =
-        if args.stride > 1 || !args.memory.is_empty() { Some(1) } else { args.horizon_blocks };
+    let horizon_blocks = if one_horizon { Some(1) } else { args.horizon_blocks };
+    if args.risk_map == Some(0) {
+        bail!("--risk-map: at least 1 earlier plan");
+    }
+    if !(args.risk_cell > 0.0 && args.risk_cell.is_finite()) {
+        bail!("--risk-cell: a positive size in metres, got {}", args.risk_cell);
+    }
     if args.memory.contains(&0) {
         bail!("--memory: ages are steps back, each at least 1");
     }
@@ -545,9 +565,19 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         };
                         Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), combine))
                     });
+                    let risk = (oracle.is_none()).then_some(()).and(args.risk_map).map(|frames| {
+                        let half_fov = robot.spec().camera.hfov_deg.to_radians() * 0.5;
+                        Arc::new(RiskMapEvaluator::new(
+                            cpu.clone(),
+                            frames,
+                            half_fov,
+                            args.risk_cell,
+                        ))
+                    });
                     let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
                         (Some(o), _) => o.clone(),
                         (None, Some(m)) => m.clone(),
+                        (None, None) if risk.is_some() => risk.clone().expect("checked"),
                         (None, None) if args.stride > 1 => Arc::new(
                             StrideEvaluator::new(cpu.clone(), args.stride, robot)
                                 .map_err(anyhow::Error::msg)?,
@@ -578,6 +608,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         },
                         oracle,
                         memory,
+                        risk,
                         no_arrival: args.no_arrival,
                     };
                     for t in 0..args.trials {
@@ -644,6 +675,8 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "memory": args.memory,
         "memory_unseen": args.memory_unseen,
         "memory_seen": args.memory_seen,
+        "risk_map": args.risk_map,
+        "risk_cell": args.risk_map.map(|_| args.risk_cell),
         "stride": args.stride,
         "seen_fov": args.seen_fov,
         "seen_frames": args.seen_frames,

@@ -1,0 +1,231 @@
+//! An experiment for `hint-bench navigate --risk-map FRAMES`: a **risk map** of what earlier
+//! plans judged. The camera sees only ahead, so a manoeuvre that swings the robot round (the
+//! right-only car's loop to go left, the lagged car's late turns) takes it through space the
+//! current image does not show, where the model can only give the prior its data taught it.
+//! Every plan of the last `FRAMES` steps judged thousands of paths from its own image, in the
+//! setting the model was trained for (paths that start at the camera). [`RiskMapEvaluator`]
+//! keeps those judgements: each predicted pose that lay in that plan's field of view is put in a
+//! grid cell of the odometry frame, and the cell remembers the smallest collision probability
+//! any path reaching it was given (the path least burdened by what came before it, so nearly
+//! the risk of the cell itself). A pose the current camera does not look at, in a cell an
+//! earlier plan saw, takes the newest such plan's value instead of the current prior (never
+//! below the path's probability at the step before, as the labels are cumulative). No extra
+//! network work: it costs a hash lookup per pose. Not served: a stateless server would need the
+//! map in each request.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::{Arc, Mutex};
+
+use hint_engine::eval::{
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore,
+};
+use hint_sim::Pose;
+
+/// Poses nearer than this (metres, along a camera's axis) count as unseen by it.
+pub const MIN_SEEN_RANGE: f32 = 0.3;
+
+/// A grid cell of the odometry frame.
+type Cell = (i32, i32);
+
+#[derive(Default)]
+struct MapState {
+    /// The odometry pose now.
+    now: Pose,
+    /// What this step's plan has judged so far (cell -> smallest probability).
+    pending: HashMap<Cell, f32>,
+    /// The maps of earlier plans, newest first.
+    plans: VecDeque<HashMap<Cell, f32>>,
+}
+
+/// Wraps an evaluator with a risk map of earlier plans (module docs).
+pub struct RiskMapEvaluator {
+    inner: Arc<dyn Evaluator>,
+    frames: usize,
+    half_fov: f32,
+    cell: f32,
+    state: Mutex<MapState>,
+}
+
+fn in_view(x: f32, y: f32, half: f32) -> bool {
+    y > MIN_SEEN_RANGE && x.atan2(y).abs() <= half
+}
+
+impl RiskMapEvaluator {
+    /// Keeps the judgements of the last `frames` plans (each > 0) in cells of `cell` metres,
+    /// for a camera of half field of view `half_fov` (radians).
+    pub fn new(inner: Arc<dyn Evaluator>, frames: usize, half_fov: f32, cell: f32) -> Self {
+        Self { inner, frames, half_fov, cell, state: Mutex::new(MapState::default()) }
+    }
+
+    /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the map is
+    /// emptied). The step before's judgements join the map.
+    pub fn begin_step(&self, now: Pose, first: bool) {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        if first {
+            s.plans.clear();
+            s.pending.clear();
+        } else {
+            let done = std::mem::take(&mut s.pending);
+            if !done.is_empty() {
+                s.plans.push_front(done);
+                s.plans.truncate(self.frames);
+            }
+        }
+        s.now = now;
+    }
+
+    fn cell_of(&self, now: Pose, p: &[f32]) -> Cell {
+        let w = now.compose(Pose::new(p[0], p[1], p[2]));
+        ((w.x / self.cell).floor() as i32, (w.y / self.cell).floor() as i32)
+    }
+}
+
+impl Evaluator for RiskMapEvaluator {
+    fn backend(&self) -> String {
+        format!("{} (risk map, {} plans)", self.inner.backend(), self.frames)
+    }
+
+    fn perception(&self) -> &PackedPerception {
+        self.inner.perception()
+    }
+
+    fn embedding_len(&self) -> usize {
+        self.inner.embedding_len()
+    }
+
+    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.inner.encode(images)
+    }
+
+    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+        self.inner.evaluate(batch, out)?;
+        let h = self.inner.perception().horizon;
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        let now = s.now;
+        for (r, o) in batch.iter().zip(out.iter_mut()) {
+            if !r.reward.needs_perception() {
+                continue;
+            }
+            let mut changed = false;
+            for (dp, c) in o.pose_changes.chunks(3 * h).zip(o.collision.chunks_mut(h)) {
+                let mut before = 0.0f32;
+                for (p, ch) in dp.chunks(3).zip(c.iter_mut()) {
+                    let key = self.cell_of(now, p);
+                    if in_view(p[0], p[1], self.half_fov) {
+                        let e = s.pending.entry(key).or_insert(f32::INFINITY);
+                        *e = e.min(*ch);
+                    } else if let Some(m) = s.plans.iter().find_map(|m| m.get(&key)) {
+                        *ch = m.max(before);
+                        changed = true;
+                    }
+                    before = *ch;
+                }
+            }
+            if changed {
+                rescore(
+                    r.reward,
+                    r.samples.actions(),
+                    &o.pose_changes,
+                    &o.collision,
+                    h,
+                    &mut o.reward,
+                );
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use hint_engine::eval::Samples;
+    use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::models::{PlanModels, default_repository};
+    use hint_engine::reward::{Reward, RewardKind};
+    use hint_sim::{Camera, EnvKind, RobotKind, World};
+
+    #[test]
+    fn earlier_plans_judge_the_cells_the_camera_no_longer_sees() {
+        let models = PlanModels::load(&default_repository()).expect("shipped models");
+        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let world = World::generate(EnvKind::Room, 1_000_003);
+        let spec = RobotKind::Car.spec();
+        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(9);
+        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
+        let render = |p: Pose| {
+            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
+            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
+            im
+        };
+        let d = &models.robot("car").unwrap().dynamics;
+        let actions: Vec<f32> = (0..256 * d.horizon * d.action_dim)
+            .map(|i| ((i / 5) % 9) as f32 * 0.5 - 2.0)
+            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
+            .collect();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let half = 45f32.to_radians();
+        let map = RiskMapEvaluator::new(inner.clone(), 4, half, 0.2);
+        let run = |e: &dyn Evaluator, emb: &[f32]| {
+            let req = EvalRequest {
+                views: hint_engine::eval::views::Views::ALL,
+                embedding: emb,
+                dynamics: d,
+                state: &[],
+                samples: Samples::Actions(&actions),
+                reward: &reward,
+            };
+            let mut out = [EvalOutput::default()];
+            e.evaluate(&[req], &mut out).unwrap();
+            out.into_iter().next().unwrap()
+        };
+        let emb_then = inner.encode(&[ImageInput { current: &render(then), previous: None }]);
+        let emb_then = emb_then.unwrap().remove(0);
+        map.begin_step(then, true);
+        // The first plan has no map: the inner answer exactly.
+        let first = run(&map, &emb_then);
+        let plain_first = run(&*inner, &emb_then);
+        assert_eq!(first.collision, plain_first.collision);
+        assert_eq!(first.reward, plain_first.reward);
+        // Turned 90 degrees right on the spot: much of what was ahead is now to the left.
+        let now = then.compose(Pose::new(0.0, 0.0, std::f32::consts::FRAC_PI_2));
+        let emb = inner.encode(&[ImageInput { current: &render(now), previous: None }]);
+        let emb = emb.unwrap().remove(0);
+        map.begin_step(now, false);
+        let with = run(&map, &emb);
+        let plain = run(&*inner, &emb);
+        assert_eq!(with.pose_changes, plain.pose_changes);
+        // The cells the first plan saw, with their smallest probability.
+        let mut seen: HashMap<Cell, f32> = HashMap::new();
+        for (p, c) in first.pose_changes.chunks(3).zip(&first.collision) {
+            if in_view(p[0], p[1], half) {
+                let e = seen.entry(map.cell_of(then, p)).or_insert(f32::INFINITY);
+                *e = e.min(*c);
+            }
+        }
+        let h = d.horizon;
+        let mut replaced = 0;
+        for (k, (dp, c)) in
+            plain.pose_changes.chunks(3 * h).zip(plain.collision.chunks(h)).enumerate()
+        {
+            let mut before = 0.0f32;
+            for (i, (p, &pc)) in dp.chunks(3).zip(c).enumerate() {
+                let got = with.collision[k * h + i];
+                let want = match seen.get(&map.cell_of(now, p)) {
+                    Some(&m) if !in_view(p[0], p[1], half) => {
+                        replaced += 1;
+                        m.max(before)
+                    }
+                    _ => pc,
+                };
+                assert!((got - want).abs() < 1e-6, "sample {k} step {i}: {got} vs {want}");
+                before = got;
+            }
+        }
+        assert!(replaced > 0, "some poses fall in cells the first plan saw");
+        assert_ne!(with.reward, plain.reward, "the reward follows the probabilities");
+        // A new episode forgets.
+        map.begin_step(now, true);
+        assert_eq!(run(&map, &emb).collision, plain.collision);
+    }
+}
