@@ -34,7 +34,7 @@ use crate::memory::{Combine, MemoryEvaluator};
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
 use crate::reshape::ReshapeEvaluator;
-use crate::riskmap::RiskMapEvaluator;
+use crate::riskmap::{CellValue, RiskMapEvaluator};
 use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
@@ -134,6 +134,10 @@ pub struct NavigateArgs {
     /// With --risk-map: the cell size, metres.
     #[arg(long, default_value_t = 0.2, requires = "risk_map")]
     risk_cell: f32,
+    /// With --risk-map: what a cell remembers (min: the smallest cumulative probability;
+    /// hazard: the mean per-step hazard, compounded onto the path).
+    #[arg(long, value_enum, default_value = "min", requires = "risk_map")]
+    risk_value: CellValue,
     /// An experiment, not served: a longer horizon. Each of a sample's actions is held for this
     /// many control steps, the path rolled out that many horizons through the robot's dynamics
     /// model and judged on every N-th pose (the cars only; 1: off; learned rows only).
@@ -565,13 +569,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         };
                         Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), combine))
                     });
-                    let risk = (oracle.is_none()).then_some(()).and(args.risk_map).map(|frames| {
+                    let risk = args.risk_map.filter(|_| oracle.is_none()).map(|frames| {
                         let half_fov = robot.spec().camera.hfov_deg.to_radians() * 0.5;
                         Arc::new(RiskMapEvaluator::new(
                             cpu.clone(),
                             frames,
                             half_fov,
                             args.risk_cell,
+                            args.risk_value,
                         ))
                     });
                     let evaluator: Arc<dyn Evaluator> = match (&oracle, &memory) {
@@ -677,6 +682,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "memory_seen": args.memory_seen,
         "risk_map": args.risk_map,
         "risk_cell": args.risk_map.map(|_| args.risk_cell),
+        "risk_value": args.risk_map.map(|_| format!("{:?}", args.risk_value).to_lowercase()),
         "stride": args.stride,
         "seen_fov": args.seen_fov,
         "seen_frames": args.seen_frames,

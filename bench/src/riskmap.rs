@@ -27,13 +27,26 @@ pub const MIN_SEEN_RANGE: f32 = 0.3;
 /// A grid cell of the odometry frame.
 type Cell = (i32, i32);
 
+/// What a cell remembers of a plan's judgements.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum CellValue {
+    /// The smallest cumulative probability any path reaching the cell was given; a pose there
+    /// takes it (never below its path's probability at the step before).
+    Min,
+    /// The mean hazard of the paths' steps into the cell (the probability of colliding on that
+    /// step given none before, from the cumulative probabilities); a pose there compounds it
+    /// onto its path's probability at the step before.
+    Hazard,
+}
+
 #[derive(Default)]
 struct MapState {
     /// The odometry pose now.
     now: Pose,
-    /// What this step's plan has judged so far (cell -> smallest probability).
-    pending: HashMap<Cell, f32>,
-    /// The maps of earlier plans, newest first.
+    /// What this step's plan has judged so far (cell -> smallest probability, or summed
+    /// hazard and count).
+    pending: HashMap<Cell, (f32, f32)>,
+    /// The maps of earlier plans (cell -> value), newest first.
     plans: VecDeque<HashMap<Cell, f32>>,
 }
 
@@ -43,7 +56,14 @@ pub struct RiskMapEvaluator {
     frames: usize,
     half_fov: f32,
     cell: f32,
+    value: CellValue,
     state: Mutex<MapState>,
+}
+
+/// The probability of colliding on a step given none before, from the cumulative
+/// probabilities before it and at it.
+fn hazard(before: f32, at: f32) -> f32 {
+    ((at - before).max(0.0) / (1.0 - before).max(1e-6)).min(1.0)
 }
 
 fn in_view(x: f32, y: f32, half: f32) -> bool {
@@ -53,8 +73,14 @@ fn in_view(x: f32, y: f32, half: f32) -> bool {
 impl RiskMapEvaluator {
     /// Keeps the judgements of the last `frames` plans (each > 0) in cells of `cell` metres,
     /// for a camera of half field of view `half_fov` (radians).
-    pub fn new(inner: Arc<dyn Evaluator>, frames: usize, half_fov: f32, cell: f32) -> Self {
-        Self { inner, frames, half_fov, cell, state: Mutex::new(MapState::default()) }
+    pub fn new(
+        inner: Arc<dyn Evaluator>,
+        frames: usize,
+        half_fov: f32,
+        cell: f32,
+        value: CellValue,
+    ) -> Self {
+        Self { inner, frames, half_fov, cell, value, state: Mutex::new(MapState::default()) }
     }
 
     /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the map is
@@ -67,6 +93,11 @@ impl RiskMapEvaluator {
         } else {
             let done = std::mem::take(&mut s.pending);
             if !done.is_empty() {
+                let value = self.value;
+                let done = done
+                    .into_iter()
+                    .map(|(k, (v, n))| (k, if value == CellValue::Min { v } else { v / n }))
+                    .collect();
                 s.plans.push_front(done);
                 s.plans.truncate(self.frames);
             }
@@ -112,10 +143,22 @@ impl Evaluator for RiskMapEvaluator {
                 for (p, ch) in dp.chunks(3).zip(c.iter_mut()) {
                     let key = self.cell_of(now, p);
                     if in_view(p[0], p[1], self.half_fov) {
-                        let e = s.pending.entry(key).or_insert(f32::INFINITY);
-                        *e = e.min(*ch);
-                    } else if let Some(m) = s.plans.iter().find_map(|m| m.get(&key)) {
-                        *ch = m.max(before);
+                        match self.value {
+                            CellValue::Min => {
+                                let e = s.pending.entry(key).or_insert((f32::INFINITY, 1.0));
+                                e.0 = e.0.min(*ch);
+                            }
+                            CellValue::Hazard => {
+                                let hz = hazard(before, *ch);
+                                let e = s.pending.entry(key).or_insert((0.0, 0.0));
+                                *e = (e.0 + hz, e.1 + 1.0);
+                            }
+                        }
+                    } else if let Some(&m) = s.plans.iter().find_map(|m| m.get(&key)) {
+                        *ch = match self.value {
+                            CellValue::Min => m.max(before),
+                            CellValue::Hazard => 1.0 - (1.0 - before) * (1.0 - m),
+                        };
                         changed = true;
                     }
                     before = *ch;
@@ -165,7 +208,7 @@ mod tests {
             .collect();
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let half = 45f32.to_radians();
-        let map = RiskMapEvaluator::new(inner.clone(), 4, half, 0.2);
+        let map = RiskMapEvaluator::new(inner.clone(), 4, half, 0.2, CellValue::Min);
         let run = |e: &dyn Evaluator, emb: &[f32]| {
             let req = EvalRequest {
                 views: hint_engine::eval::views::Views::ALL,
