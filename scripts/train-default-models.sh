@@ -8,8 +8,9 @@
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
-# machines because of threading). Takes about an hour on a 2-core machine for the defaults
-# (perception 18 + 12 min, the 20-step model ~14 min, dynamics 9 x 13 s, plus collection).
+# machines because of threading). Takes about an hour and a half on a 2-core machine for the
+# defaults (perception 18 + 12 min, the 20-step model ~14 min, the on-policy round ~12 min and
+# its fine-tune ~7 min, dynamics 9 x 13 s, plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -42,6 +43,19 @@ collect person industrial 30000 4 correlated "$data/perc-person-industrial"
 
 if [ "$only" = sources ]; then single=1; fi
 
+# Dynamics first: the perception recipe's on-policy round drives the robots with them.
+if [ "$only" = all ] || [ "$only" = dynamics ]; then
+  # Dynamics data: per robot, a uniform and a correlated random walk in the open urban world.
+  seed=100
+  for robot in car car-limited car-right-only car-lag jackal jackal-limited kobuki drone-slow drone-fast; do
+    seed=$((seed + 1))
+    collect "$robot" urban 20000 "$seed" uniform "$data/dyn-$robot-uniform"
+    collect "$robot" urban 20000 "$((seed + 50))" correlated "$data/dyn-$robot-correlated"
+    "$train" dynamics --force --out "$out/dynamics/$robot" \
+      --data "$data/dyn-$robot-uniform" "$data/dyn-$robot-correlated" --steps 20000 --seed 1
+  done
+fi
+
 if [ "$only" = all ] || [ "$only" = perception ]; then
   # Many worlds: the same four sources over hundreds of training worlds (hint_sim::split:
   # seeds below 1,000,000), car/room at 300k steps.
@@ -54,36 +68,56 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   # per source, then these many worlds plus two on-policy rounds of the fleet driving through a
   # server; its recipe is this script as of commit 5eee09b, its numbers in docs/RESULTS.md.
   # Version 3 (shipped): spatial attention in the head (hint_models::perception), trained from
-  # scratch on the four many-world random walks alone (no on-policy logs, no earlier stage):
-  # 16,000 steps at lr 3e-4 (~18 min), then 12,000 at 1.5e-4 (~12 min), with time stretch: half
-  # the windows' paths resampled at 2x or 3x (the same path driven faster, with its collisions).
-  # Chosen on dev worlds over version 2 (docs/RESULTS.md, section 2).
+  # scratch on the four many-world random walks (no earlier model): 16,000 steps at lr 3e-4
+  # (~18 min), then 12,000 at 1.5e-4 (~12 min), with time stretch: half the windows' paths
+  # resampled at 2x or 3x (the same path driven faster, with its collisions); chosen on dev
+  # worlds over version 2 (docs/RESULTS.md, section 2). Then one on-policy round (stage 3,
+  # below).
   mw4=("$data/mw-car-room" "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial")
   "$train" perception --force --out "$data/perception-v3-stage1" --name perception-shared \
     --attention --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 16000 --lr 3e-4 --val-every 2000 \
     --seed 5 --time-stretch 3 --stretch-fraction 0.5
-  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 3 \
+  "$train" perception --force --out "$data/perception-v3-stage2" --name perception-shared --model-version 3 \
     --attention --init "$data/perception-v3-stage1" --data "${mw4[@]}" --env-ratio 2 1 1 1 \
     --steps 12000 --lr 1.5e-4 --val-every 2000 --seed 6 --time-stretch 3 --stretch-fraction 0.5
   # The long perception model (perception-long/, ~14 min): the shipped model continued over a
   # 20-step horizon on the same data, to judge the robots the service plans two horizons ahead
-  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds).
+  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds),
+  # continued from stage 2 (the model shipped until 2026-12-20).
   "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
-    --attention --init "$out/perception" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
+    --attention --init "$data/perception-v3-stage2" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
     --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
+  # Stage 3 (shipped since 2026-12-20): one on-policy round. The fleet drives to goals through a
+  # server holding stage 2 (default rewards and views, 1,024 samples, exploration noise 0.3 of
+  # half the action range) in 60 training worlds (seeds 60,000-60,059, 3 starts each, ~12 min)
+  # and logs what it experienced (hint-robot --record; the labels are the robots' own
+  # collisions, ~40,000 steps); stage 2 is then fine-tuned 6,000 steps on the random walks plus
+  # these logs (~7 min). Chosen on dev worlds (docs/RESULTS.md, section 2). The server ran in
+  # bf16 (a CPU with avx512_bf16); elsewhere give fp32, and the logs differ in detail.
+  cargo build --release -p hint-server -p hint-robot
+  repo="$data/repo-v3-stage2"
+  rm -rf "$repo" && mkdir -p "$repo"
+  ln -s "$(realpath "$data/perception-v3-stage2")" "$repo/perception"
+  ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
+  # Plaintext on loopback, for this script's own robots only.
+  target/release/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
+    --listen 127.0.0.1:50061 --insecure &
+  server=$!
+  sleep 4
+  fleet=car:room,car-right-only:room,car-lag:room,car-limited:room,jackal:urban,jackal-limited:urban,kobuki:office
+  rm -rf "$data/v3op1"
+  target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed 60000 \
+    --worlds 60 --episodes 3 --samples 1024 --record "$data/v3op1" --explore 0.3 --timeout-ms 30000
+  kill $server; wait $server 2>/dev/null || true
+  op=("$data/v3op1/car-room" "$data/v3op1/car-right-only-room" "$data/v3op1/car-lag-room"
+    "$data/v3op1/car-limited-room" "$data/v3op1/jackal-urban" "$data/v3op1/jackal-limited-urban"
+    "$data/v3op1/kobuki-office")
+  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 3 \
+    --attention --init "$data/perception-v3-stage2" --data "${mw4[@]}" "${op[@]}" \
+    --env-ratio 2 1 1 1 0.25 0.25 0.25 0.25 0.1667 0.1667 0.1667 --steps 6000 --lr 1e-4 \
+    --val-every 3000 --seed 81 --time-stretch 3 --stretch-fraction 0.5
 fi
 
-if [ "$only" = all ] || [ "$only" = dynamics ]; then
-  # Dynamics data: per robot, a uniform and a correlated random walk in the open urban world.
-  seed=100
-  for robot in car car-limited car-right-only car-lag jackal jackal-limited kobuki drone-slow drone-fast; do
-    seed=$((seed + 1))
-    collect "$robot" urban 20000 "$seed" uniform "$data/dyn-$robot-uniform"
-    collect "$robot" urban 20000 "$((seed + 50))" correlated "$data/dyn-$robot-correlated"
-    "$train" dynamics --force --out "$out/dynamics/$robot" \
-      --data "$data/dyn-$robot-uniform" "$data/dyn-$robot-correlated" --steps 20000 --seed 1
-  done
-fi
 
 if [ "$single" = 1 ]; then
   src=assets/models/sources
