@@ -8,8 +8,8 @@
 //! reward, are the inner evaluator's. Not served.
 
 //!
-//! [`Rescored`] is the wrapper the collision-term experiments share (this one and
-//! [`crate::margin`]): the inner evaluator's output with the reward's collision term scored
+//! [`Rescored`] is the wrapper the collision-term experiments share (this one,
+//! [`crate::margin`] and [`crate::riskmap`]): the inner evaluator's output with the reward's collision term scored
 //! from values a [`CollisionTerm`] derives from it.
 
 use std::sync::Arc;
@@ -48,6 +48,11 @@ impl<T> Rescored<T> {
     /// `inner` with its collision term from `term`.
     pub fn with_term(inner: Arc<dyn Evaluator>, term: T) -> Self {
         Self { inner, term }
+    }
+
+    /// The collision term.
+    pub fn term(&self) -> &T {
+        &self.term
     }
 }
 

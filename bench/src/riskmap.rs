@@ -16,10 +16,10 @@
 use std::collections::{HashMap, VecDeque};
 use std::sync::{Arc, Mutex};
 
-use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore,
-};
+use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator};
 use hint_sim::Pose;
+
+use crate::reshape::{CollisionTerm, Rescored};
 
 /// Poses nearer than this (metres, along a camera's axis) count as unseen by it.
 pub const MIN_SEEN_RANGE: f32 = 0.3;
@@ -50,9 +50,8 @@ struct MapState {
     plans: VecDeque<HashMap<Cell, f32>>,
 }
 
-/// Wraps an evaluator with a risk map of earlier plans (module docs).
-pub struct RiskMapEvaluator {
-    inner: Arc<dyn Evaluator>,
+/// The risk map of earlier plans (module docs): the collision term of [`RiskMapEvaluator`].
+pub struct RiskMap {
     frames: usize,
     half_fov: f32,
     cell: f32,
@@ -70,6 +69,9 @@ fn in_view(x: f32, y: f32, half: f32) -> bool {
     y > MIN_SEEN_RANGE && x.atan2(y).abs() <= half
 }
 
+/// Wraps an evaluator with a risk map of earlier plans (module docs).
+pub type RiskMapEvaluator = Rescored<RiskMap>;
+
 impl RiskMapEvaluator {
     /// Keeps the judgements of the last `frames` plans (each > 0) in cells of `cell` metres,
     /// for a camera of half field of view `half_fov` (radians).
@@ -80,9 +82,18 @@ impl RiskMapEvaluator {
         cell: f32,
         value: CellValue,
     ) -> Self {
-        Self { inner, frames, half_fov, cell, value, state: Mutex::new(MapState::default()) }
+        let state = Mutex::new(MapState::default());
+        Rescored::with_term(inner, RiskMap { frames, half_fov, cell, value, state })
     }
 
+    /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the map is
+    /// emptied). The step before's judgements join the map.
+    pub fn begin_step(&self, now: Pose, first: bool) {
+        self.term().begin_step(now, first);
+    }
+}
+
+impl RiskMap {
     /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the map is
     /// emptied). The step before's judgements join the map.
     pub fn begin_step(&self, now: Pose, first: bool) {
@@ -111,79 +122,55 @@ impl RiskMapEvaluator {
     }
 }
 
-impl Evaluator for RiskMapEvaluator {
-    fn backend(&self) -> String {
-        format!("{} (risk map, {} plans)", self.inner.backend(), self.frames)
-    }
-
-    fn perception(&self) -> &PackedPerception {
-        self.inner.perception()
-    }
-
-    fn embedding_len(&self) -> usize {
-        self.inner.embedding_len()
-    }
-
-    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        self.inner.encode(images)
-    }
-
-    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
-        self.inner.evaluate(batch, out)?;
-        let h = self.inner.perception().horizon;
+impl CollisionTerm for RiskMap {
+    fn values(
+        &self,
+        _inner: &dyn Evaluator,
+        _r: &EvalRequest<'_>,
+        o: &EvalOutput,
+        h: usize,
+    ) -> Result<Vec<f32>, EvalError> {
+        let mut c = o.collision.clone();
         let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let now = s.now;
-        for (r, o) in batch.iter().zip(out.iter_mut()) {
-            if !r.reward.needs_perception() {
-                continue;
-            }
-            let mut changed = false;
-            for (dp, c) in o.pose_changes.chunks(3 * h).zip(o.collision.chunks_mut(h)) {
-                let mut before = 0.0f32;
-                for (p, ch) in dp.chunks(3).zip(c.iter_mut()) {
-                    let key = self.cell_of(now, p);
-                    if in_view(p[0], p[1], self.half_fov) {
-                        match self.value {
-                            CellValue::Min => {
-                                let e = s.pending.entry(key).or_insert((f32::INFINITY, 1.0));
-                                e.0 = e.0.min(*ch);
-                            }
-                            CellValue::Hazard => {
-                                let hz = hazard(before, *ch);
-                                let e = s.pending.entry(key).or_insert((0.0, 0.0));
-                                *e = (e.0 + hz, e.1 + 1.0);
-                            }
+        for (dp, c) in o.pose_changes.chunks(3 * h).zip(c.chunks_mut(h)) {
+            let mut before = 0.0f32;
+            for (p, ch) in dp.chunks(3).zip(c.iter_mut()) {
+                let key = self.cell_of(now, p);
+                if in_view(p[0], p[1], self.half_fov) {
+                    match self.value {
+                        CellValue::Min => {
+                            let e = s.pending.entry(key).or_insert((f32::INFINITY, 1.0));
+                            e.0 = e.0.min(*ch);
                         }
-                    } else if let Some(&m) = s.plans.iter().find_map(|m| m.get(&key)) {
-                        *ch = match self.value {
-                            CellValue::Min => m.max(before),
-                            CellValue::Hazard => 1.0 - (1.0 - before) * (1.0 - m),
-                        };
-                        changed = true;
+                        CellValue::Hazard => {
+                            let hz = hazard(before, *ch);
+                            let e = s.pending.entry(key).or_insert((0.0, 0.0));
+                            *e = (e.0 + hz, e.1 + 1.0);
+                        }
                     }
-                    before = *ch;
+                } else if let Some(&m) = s.plans.iter().find_map(|m| m.get(&key)) {
+                    *ch = match self.value {
+                        CellValue::Min => m.max(before),
+                        CellValue::Hazard => 1.0 - (1.0 - before) * (1.0 - m),
+                    };
                 }
-            }
-            if changed {
-                rescore(
-                    r.reward,
-                    r.samples.actions(),
-                    &o.pose_changes,
-                    &o.collision,
-                    h,
-                    &mut o.reward,
-                );
+                before = *ch;
             }
         }
-        Ok(())
+        Ok(c)
+    }
+
+    fn are_probabilities(&self) -> bool {
+        true
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::Samples;
     use hint_engine::eval::cpu::CpuEvaluator;
+    use hint_engine::eval::{ImageInput, Samples};
     use hint_engine::models::{PlanModels, default_repository};
     use hint_engine::reward::{Reward, RewardKind};
     use hint_sim::{Camera, EnvKind, RobotKind, World};
@@ -242,7 +229,7 @@ mod tests {
         let mut seen: HashMap<Cell, f32> = HashMap::new();
         for (p, c) in first.pose_changes.chunks(3).zip(&first.collision) {
             if in_view(p[0], p[1], half) {
-                let e = seen.entry(map.cell_of(then, p)).or_insert(f32::INFINITY);
+                let e = seen.entry(map.term().cell_of(then, p)).or_insert(f32::INFINITY);
                 *e = e.min(*c);
             }
         }
@@ -254,7 +241,7 @@ mod tests {
             let mut before = 0.0f32;
             for (i, (p, &pc)) in dp.chunks(3).zip(c).enumerate() {
                 let got = with.collision[k * h + i];
-                let want = match seen.get(&map.cell_of(now, p)) {
+                let want = match seen.get(&map.term().cell_of(now, p)) {
                     Some(&m) if !in_view(p[0], p[1], half) => {
                         replaced += 1;
                         m.max(before)
