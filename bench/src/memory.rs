@@ -60,6 +60,18 @@ fn in_view(x: f32, y: f32, half: f32) -> bool {
     x.atan2(y).abs() <= half
 }
 
+/// Pose changes `[..][3]` relative to now, re-expressed in the frame an old image was taken
+/// from (`offset`: the pose now in that frame).
+fn in_frame(offset: Pose, pose_changes: &[f32]) -> Vec<f32> {
+    pose_changes
+        .chunks(3)
+        .flat_map(|p| {
+            let q = offset.compose(Pose::new(p[0], p[1], p[2]));
+            [q.x, q.y, q.yaw]
+        })
+        .collect()
+}
+
 impl MemoryEvaluator {
     /// Memory of the images `ages` steps back (each > 0) on top of `inner`, combined by
     /// `combine`.
@@ -143,15 +155,7 @@ impl Evaluator for MemoryEvaluator {
             // Under Combine::Seen: whether a newer old view already judged the step.
             let mut taken = vec![false; judged.len()];
             for (emb, offset) in &views {
-                // The sampled paths in the old image's frame.
-                let moved: Vec<f32> = o
-                    .pose_changes
-                    .chunks(3)
-                    .flat_map(|p| {
-                        let q = offset.compose(Pose::new(p[0], p[1], p[2]));
-                        [q.x, q.y, q.yaw]
-                    })
-                    .collect();
+                let moved = in_frame(*offset, &o.pose_changes);
                 let old = EvalRequest { embedding: emb, ..*r };
                 let seen = learned_collisions(&*self.inner, &old, &moved)?;
                 match self.combine {
@@ -299,14 +303,7 @@ mod tests {
             };
             inner.evaluate(&[r], &mut plain).unwrap();
             mem.evaluate(&[r], &mut with).unwrap();
-            let moved: Vec<f32> = plain[0]
-                .pose_changes
-                .chunks(3)
-                .flat_map(|p| {
-                    let q = offset.compose(Pose::new(p[0], p[1], p[2]));
-                    [q.x, q.y, q.yaw]
-                })
-                .collect();
+            let moved = in_frame(offset, &plain[0].pose_changes);
             let old_req = EvalRequest { embedding: &old[0], ..r };
             let seen = learned_collisions(&*inner, &old_req, &moved).unwrap();
             let (mut replaced, mut kept) = (0, 0);
