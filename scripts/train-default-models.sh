@@ -9,8 +9,8 @@
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
 # machines because of threading). Takes about an hour and a half on a 2-core machine for the
-# defaults (perception 18 + 12 min, the 20-step model ~14 min, the on-policy round ~12 min and
-# its fine-tune ~7 min, dynamics 9 x 13 s, plus collection).
+# defaults (perception 18 + 12 min, the 20-step model ~14 min, two on-policy rounds of ~12 min
+# and their fine-tunes of 5-7 min, dynamics 9 x 13 s, plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -71,8 +71,8 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   # scratch on the four many-world random walks (no earlier model): 16,000 steps at lr 3e-4
   # (~18 min), then 12,000 at 1.5e-4 (~12 min), with time stretch: half the windows' paths
   # resampled at 2x or 3x (the same path driven faster, with its collisions); chosen on dev
-  # worlds over version 2 (docs/RESULTS.md, section 2). Then one on-policy round (stage 3,
-  # below).
+  # worlds over version 2 (docs/RESULTS.md, section 2). Then two on-policy rounds (stages 3
+  # and 4, below).
   mw4=("$data/mw-car-room" "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial")
   "$train" perception --force --out "$data/perception-v3-stage1" --name perception-shared \
     --attention --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 16000 --lr 3e-4 --val-every 2000 \
@@ -87,35 +87,50 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
     --attention --init "$data/perception-v3-stage2" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
     --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
-  # Stage 3 (shipped since 2026-12-20): one on-policy round. The fleet drives to goals through a
-  # server holding stage 2 (default rewards and views, 1,024 samples, exploration noise 0.3 of
-  # half the action range) in 60 training worlds (seeds 60,000-60,059, 3 starts each, ~12 min)
-  # and logs what it experienced (hint-robot --record; the labels are the robots' own
-  # collisions, ~40,000 steps); stage 2 is then fine-tuned 6,000 steps on the random walks plus
-  # these logs (~7 min). Chosen on dev worlds (docs/RESULTS.md, section 2). The server ran in
-  # bf16 (a CPU with avx512_bf16); elsewhere give fp32, and the logs differ in detail.
+  # Stages 3 and 4 (stage 4 shipped since 2026-12-20): two on-policy rounds. Each time the fleet
+  # drives to goals through a server holding the model so far (default rewards and views, 1,024
+  # samples, exploration noise 0.3 of half the action range) in 60 new training worlds (3 starts
+  # each, ~12 min) and logs what it experienced (hint-robot --record; the labels are the robots'
+  # own collisions, ~40,000 steps a round); the model is then fine-tuned 6,000 steps on the
+  # random walks plus every round's logs so far (~5-7 min). Chosen on dev worlds
+  # (docs/RESULTS.md, section 2). The servers ran in bf16 (a CPU with avx512_bf16); elsewhere
+  # set HINT_PRECISION=fp32, and the logs differ in detail.
   cargo build --release -p hint-server -p hint-robot
-  repo="$data/repo-v3-stage2"
-  rm -rf "$repo" && mkdir -p "$repo"
-  ln -s "$(realpath "$data/perception-v3-stage2")" "$repo/perception"
-  ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
-  # Plaintext on loopback, for this script's own robots only.
-  target/release/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
-    --listen 127.0.0.1:50061 --insecure &
-  server=$!
-  sleep 4
   fleet=car:room,car-right-only:room,car-lag:room,car-limited:room,jackal:urban,jackal-limited:urban,kobuki:office
-  rm -rf "$data/v3op1"
-  target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed 60000 \
-    --worlds 60 --episodes 3 --samples 1024 --record "$data/v3op1" --explore 0.3 --timeout-ms 30000
-  kill $server; wait $server 2>/dev/null || true
-  op=("$data/v3op1/car-room" "$data/v3op1/car-right-only-room" "$data/v3op1/car-lag-room"
-    "$data/v3op1/car-limited-room" "$data/v3op1/jackal-urban" "$data/v3op1/jackal-limited-urban"
-    "$data/v3op1/kobuki-office")
+  on_policy() { # perception-model first-world out
+    local repo="$data/repo-$(basename "$1")"
+    rm -rf "$repo" && mkdir -p "$repo"
+    ln -s "$(realpath "$1")" "$repo/perception"
+    ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
+    ln -s "$(realpath "$out/perception-long")" "$repo/perception-long"
+    # Plaintext on loopback, for this script's own robots only.
+    target/release/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
+      --listen 127.0.0.1:50061 --insecure &
+    local server=$!
+    sleep 4
+    rm -rf "$data/$3"
+    target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
+      --worlds 60 --episodes 3 --samples 1024 --record "$data/$3" --explore 0.3 --timeout-ms 30000
+    kill $server; wait $server 2>/dev/null || true
+  }
+  logs=()
+  ratios=(2 1 1 1)
+  add_round() { # the car variants' logs a quarter each, the Jackals' and the kobuki's a sixth
+    for d in car-room car-right-only-room car-lag-room car-limited-room; do logs+=("$data/$1/$d"); ratios+=(0.25); done
+    for d in jackal-urban jackal-limited-urban kobuki-office; do logs+=("$data/$1/$d"); ratios+=(0.1667); done
+  }
+  on_policy "$data/perception-v3-stage2" 60000 v3op1
+  add_round v3op1
+  "$train" perception --force --out "$data/perception-v3-stage3" --name perception-shared --model-version 3 \
+    --attention --init "$data/perception-v3-stage2" --data "${mw4[@]}" "${logs[@]}" \
+    --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 81 \
+    --time-stretch 3 --stretch-fraction 0.5
+  on_policy "$data/perception-v3-stage3" 60060 v3op2
+  add_round v3op2
   "$train" perception --force --out "$out/perception" --name perception-shared --model-version 3 \
-    --attention --init "$data/perception-v3-stage2" --data "${mw4[@]}" "${op[@]}" \
-    --env-ratio 2 1 1 1 0.25 0.25 0.25 0.25 0.1667 0.1667 0.1667 --steps 6000 --lr 1e-4 \
-    --val-every 3000 --seed 81 --time-stretch 3 --stretch-fraction 0.5
+    --attention --init "$data/perception-v3-stage3" --data "${mw4[@]}" "${logs[@]}" \
+    --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 82 \
+    --time-stretch 3 --stretch-fraction 0.5
 fi
 
 
