@@ -43,7 +43,7 @@ collect person industrial 30000 4 correlated "$data/perc-person-industrial"
 
 if [ "$only" = sources ]; then single=1; fi
 
-# Dynamics first: the perception recipe's on-policy round drives the robots with them.
+# Dynamics first: the perception recipe's on-policy rounds drive the robots with them.
 if [ "$only" = all ] || [ "$only" = dynamics ]; then
   # Dynamics data: per robot, a uniform and a correlated random walk in the open urban world.
   seed=100
@@ -80,10 +80,9 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   "$train" perception --force --out "$data/perception-v3-stage2" --name perception-shared --model-version 3 \
     --attention --init "$data/perception-v3-stage1" --data "${mw4[@]}" --env-ratio 2 1 1 1 \
     --steps 12000 --lr 1.5e-4 --val-every 2000 --seed 6 --time-stretch 3 --stretch-fraction 0.5
-  # The long perception model (perception-long/, ~14 min): the shipped model continued over a
+  # The long perception model (perception-long/, ~14 min): stage 2 continued over a
   # 20-step horizon on the same data, to judge the robots the service plans two horizons ahead
-  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds),
-  # continued from stage 2 (the model shipped until 2026-12-20).
+  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds).
   "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
     --attention --init "$data/perception-v3-stage2" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
     --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
@@ -132,7 +131,6 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 82 \
     --time-stretch 3 --stretch-fraction 0.5
 fi
-
 
 if [ "$single" = 1 ]; then
   src=assets/models/sources
