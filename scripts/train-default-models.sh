@@ -118,18 +118,15 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     for d in car-room car-right-only-room car-lag-room car-limited-room; do logs+=("$data/$1/$d"); ratios+=(0.25); done
     for d in jackal-urban jackal-limited-urban kobuki-office; do logs+=("$data/$1/$d"); ratios+=(0.1667); done
   }
-  on_policy "$data/perception-v3-stage2" 60000 v3op1
-  add_round v3op1
-  "$train" perception --force --out "$data/perception-v3-stage3" --name perception-shared --model-version 3 \
-    --attention --init "$data/perception-v3-stage2" --data "${mw4[@]}" "${logs[@]}" \
-    --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 81 \
-    --time-stretch 3 --stretch-fraction 0.5
-  on_policy "$data/perception-v3-stage3" 60060 v3op2
-  add_round v3op2
-  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 3 \
-    --attention --init "$data/perception-v3-stage3" --data "${mw4[@]}" "${logs[@]}" \
-    --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 82 \
-    --time-stretch 3 --stretch-fraction 0.5
+  round() { # model-so-far first-world logs-name out seed
+    on_policy "$1" "$2" "$3"
+    add_round "$3"
+    "$train" perception --force --out "$4" --name perception-shared --model-version 3 \
+      --attention --init "$1" --data "${mw4[@]}" "${logs[@]}" --env-ratio "${ratios[@]}" \
+      --steps 6000 --lr 1e-4 --val-every 3000 --seed "$5" --time-stretch 3 --stretch-fraction 0.5
+  }
+  round "$data/perception-v3-stage2" 60000 v3op1 "$data/perception-v3-stage3" 81
+  round "$data/perception-v3-stage3" 60060 v3op2 "$out/perception" 82
 fi
 
 if [ "$single" = 1 ]; then
