@@ -406,7 +406,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     if args.horizon_blocks.is_some_and(|b| b > 1) && one_horizon {
         bail!("--horizon-blocks does not combine with --stride, --memory or --risk-map");
     }
-    // --stride and --memory plan every robot one horizon of their own.
+    // --stride, --memory and --risk-map plan every robot one horizon of their own.
     let horizon_blocks = if one_horizon { Some(1) } else { args.horizon_blocks };
     if args.risk_map == Some(0) {
         bail!("--risk-map: at least 1 earlier plan");
