@@ -60,6 +60,12 @@ fn in_view(x: f32, y: f32, half: f32) -> bool {
     x.atan2(y).abs() <= half
 }
 
+/// Whether such a camera looked at the pose: in its view and ahead of it, beyond
+/// [`MIN_SEEN_RANGE`].
+pub fn looked_at(x: f32, y: f32, half: f32) -> bool {
+    y > MIN_SEEN_RANGE && in_view(x, y, half)
+}
+
 /// Pose changes `[..][3]` relative to now, re-expressed in the frame an old image was taken
 /// from (`offset`: the pose now in that frame).
 fn in_frame(offset: Pose, pose_changes: &[f32]) -> Vec<f32> {
@@ -168,7 +174,7 @@ impl Evaluator for MemoryEvaluator {
                     }
                     Combine::Seen(half) => {
                         for (i, q) in moved.chunks(3).enumerate() {
-                            let looked = q[1] > MIN_SEEN_RANGE && in_view(q[0], q[1], half);
+                            let looked = looked_at(q[0], q[1], half);
                             if judged[i] && !taken[i] && looked {
                                 o.collision[i] = seen[i];
                                 taken[i] = true;
@@ -309,7 +315,7 @@ mod tests {
             let (mut replaced, mut kept) = (0, 0);
             for (i, (p, q)) in plain[0].pose_changes.chunks(3).zip(moved.chunks(3)).enumerate() {
                 let current_looks = in_view(p[0], p[1], half);
-                let old_looked = q[1] > MIN_SEEN_RANGE && in_view(q[0], q[1], half);
+                let old_looked = looked_at(q[0], q[1], half);
                 if !current_looks && old_looked {
                     let (w, s) = (with[0].collision[i], seen[i]);
                     assert!((w - s).abs() < 1e-5, "step {i}: the old view judges: {w} vs {s}");

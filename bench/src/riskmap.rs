@@ -19,10 +19,8 @@ use std::sync::{Arc, Mutex};
 use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator};
 use hint_sim::Pose;
 
+use crate::memory::looked_at;
 use crate::reshape::{CollisionTerm, Rescored};
-
-/// Poses nearer than this (metres, along a camera's axis) count as unseen by it.
-pub const MIN_SEEN_RANGE: f32 = 0.3;
 
 /// A grid cell of the odometry frame.
 type Cell = (i32, i32);
@@ -63,10 +61,6 @@ pub struct RiskMap {
 /// probabilities before it and at it.
 fn hazard(before: f32, at: f32) -> f32 {
     ((at - before).max(0.0) / (1.0 - before).max(1e-6)).min(1.0)
-}
-
-fn in_view(x: f32, y: f32, half: f32) -> bool {
-    y > MIN_SEEN_RANGE && x.atan2(y).abs() <= half
 }
 
 /// Wraps an evaluator with a risk map of earlier plans (module docs).
@@ -137,7 +131,7 @@ impl CollisionTerm for RiskMap {
             let mut before = 0.0f32;
             for (p, ch) in dp.chunks(3).zip(c.iter_mut()) {
                 let key = self.cell_of(now, p);
-                if in_view(p[0], p[1], self.half_fov) {
+                if looked_at(p[0], p[1], self.half_fov) {
                     match self.value {
                         CellValue::Min => {
                             let e = s.pending.entry(key).or_insert((f32::INFINITY, 1.0));
@@ -228,7 +222,7 @@ mod tests {
         // The cells the first plan saw, with their smallest probability.
         let mut seen: HashMap<Cell, f32> = HashMap::new();
         for (p, c) in first.pose_changes.chunks(3).zip(&first.collision) {
-            if in_view(p[0], p[1], half) {
+            if looked_at(p[0], p[1], half) {
                 let e = seen.entry(map.term().cell_of(then, p)).or_insert(f32::INFINITY);
                 *e = e.min(*c);
             }
@@ -242,7 +236,7 @@ mod tests {
             for (i, (p, &pc)) in dp.chunks(3).zip(c).enumerate() {
                 let got = with.collision[k * h + i];
                 let want = match seen.get(&map.term().cell_of(now, p)) {
-                    Some(&m) if !in_view(p[0], p[1], half) => {
+                    Some(&m) if !looked_at(p[0], p[1], half) => {
                         replaced += 1;
                         m.max(before)
                     }
