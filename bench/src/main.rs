@@ -23,6 +23,8 @@ mod rank;
 mod reshape;
 mod riskmap;
 mod stride;
+#[cfg(test)]
+mod testkit;
 mod throughput;
 
 use clap::{Parser, Subcommand};

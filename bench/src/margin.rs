@@ -64,47 +64,30 @@ impl CollisionTerm for Margin {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::ImageInput;
-    use hint_engine::eval::Samples;
-    use hint_engine::eval::cpu::CpuEvaluator;
+    use crate::testkit::{self, Room, Shipped};
     use hint_engine::eval::views::Views;
-    use hint_engine::models::{PlanModels, default_repository};
     use hint_engine::reward::{Reward, RewardKind};
 
     #[test]
     fn the_margin_only_adds_caution_and_the_reward_follows() {
-        let models = PlanModels::load(&default_repository()).expect("shipped models");
-        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let car = models.robot("car").unwrap();
-        let h = car.dynamics.horizon;
+        let shipped = Shipped::load();
+        let cpu = shipped.cpu.clone();
+        let car = shipped.car();
+        let h = car.horizon;
         // A room image from a free pose: boxes in view, so some paths come near them.
-        let world = hint_sim::World::generate(hint_sim::EnvKind::Room, 1_000_001);
-        let spec = hint_sim::RobotKind::Car.spec();
-        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
-        let pose = world.random_free_pose(0.3, 0.0, &mut rng);
-        let mut image = vec![0u8; hint_sim::IMAGE_BYTES];
-        hint_sim::Camera::new(spec.camera).render(&world, pose, spec.camera.height, &mut image);
-        let e = cpu.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
+        let room = Room::new(1_000_001);
+        let e = testkit::encode(&*cpu, &room.image(room.free_pose(3)));
         let actions: Vec<f32> = (0..16).flat_map(|i| vec![(i as f32 - 7.5) / 4.0; h]).collect();
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
-        let req = EvalRequest {
-            embedding: &e,
-            dynamics: &car.dynamics,
-            state: &[],
-            samples: Samples::Actions(&actions),
-            reward: &reward,
-            views: Views::ONE,
-        };
-        let mut plain = [EvalOutput::default()];
-        cpu.evaluate(&[req], &mut plain).unwrap();
+        let req = testkit::request(&e, car, &actions, &reward, Views::ONE);
+        let plain = testkit::evaluate(&*cpu, req);
         let m = MarginEvaluator::new(cpu.clone(), 8.0).unwrap();
-        let mut wide = [EvalOutput::default()];
-        m.evaluate(&[req], &mut wide).unwrap();
-        assert_eq!(plain[0].pose_changes, wide[0].pose_changes);
-        assert!(plain[0].collision.iter().zip(&wide[0].collision).all(|(a, b)| b >= a));
-        assert!(plain[0].collision.iter().zip(&wide[0].collision).any(|(a, b)| b > a));
+        let wide = testkit::evaluate(&m, req);
+        assert_eq!(plain.pose_changes, wide.pose_changes);
+        assert!(plain.collision.iter().zip(&wide.collision).all(|(a, b)| b >= a));
+        assert!(plain.collision.iter().zip(&wide.collision).any(|(a, b)| b > a));
         // More caution, never a better score (the collision term is a cost).
-        assert!(plain[0].reward.iter().zip(&wide[0].reward).all(|(a, b)| b <= &(a + 1e-4)));
+        assert!(plain.reward.iter().zip(&wide.reward).all(|(a, b)| b <= &(a + 1e-4)));
         assert!(MarginEvaluator::new(cpu, 0.0).is_err());
     }
 }

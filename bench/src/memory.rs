@@ -192,57 +192,37 @@ impl Evaluator for MemoryEvaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::Samples;
-    use hint_engine::eval::cpu::CpuEvaluator;
-    use hint_engine::models::{PlanModels, default_repository};
+    use crate::testkit::{self, Room, Shipped};
+    use hint_engine::eval::views::Views;
     use hint_engine::reward::{Reward, RewardKind};
-    use hint_sim::{Camera, EnvKind, RobotKind, World};
 
     #[test]
     fn old_views_only_add_caution_and_the_reward_follows() {
-        let models = PlanModels::load(&default_repository()).expect("shipped models");
-        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
+        let shipped = Shipped::load();
+        let inner = shipped.cpu.clone();
         let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Max);
-        let world = World::generate(EnvKind::Room, 1_000_001);
-        let spec = RobotKind::Car.spec();
-        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(3);
-        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
+        let room = Room::new(1_000_001);
+        let then = room.free_pose(3);
         let now = then.compose(Pose::new(0.0, 0.6, 0.8));
-        let render = |p: Pose| {
-            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
-            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
-            im
-        };
-        let d = &models.robot("car").unwrap().dynamics;
-        let actions: Vec<f32> = (0..64 * d.horizon * d.action_dim)
-            .map(|i| if i % d.action_dim == 0 { ((i / 7) % 5) as f32 * 0.2 - 0.4 } else { 0.5 })
-            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
-            .collect();
+        let d = shipped.car();
+        let actions = testkit::actions(d, 64, |i| {
+            if i % d.action_dim == 0 { ((i / 7) % 5) as f32 * 0.2 - 0.4 } else { 0.5 }
+        });
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let run = |e: &dyn Evaluator, emb: &[f32]| {
-            let req = EvalRequest {
-                views: hint_engine::eval::views::Views::ALL,
-                embedding: emb,
-                dynamics: d,
-                state: &[],
-                samples: Samples::Actions(&actions),
-                reward: &reward,
-            };
-            let mut out = [EvalOutput::default()];
-            e.evaluate(&[req], &mut out).unwrap();
-            out.into_iter().next().unwrap()
+            testkit::evaluate(e, testkit::request(emb, d, &actions, &reward, Views::ALL))
         };
         mem.begin_step(then, true);
-        let first = mem.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        let first = testkit::encode(&mem, &room.image(then));
         // No image one step back yet: exactly the inner evaluator's answer.
-        let plain_then = run(&*inner, &first[0]);
-        let mem_then = run(&mem, &first[0]);
+        let plain_then = run(&*inner, &first);
+        let mem_then = run(&mem, &first);
         assert_eq!(mem_then.collision, plain_then.collision);
         assert_eq!(mem_then.reward, plain_then.reward);
         mem.begin_step(now, false);
-        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
-        let plain = run(&*inner, &emb[0]);
-        let with = run(&mem, &emb[0]);
+        let emb = testkit::encode(&mem, &room.image(now));
+        let plain = run(&*inner, &emb);
+        let with = run(&mem, &emb);
         assert_eq!(with.pose_changes, plain.pose_changes);
         assert!(with.collision.iter().zip(&plain.collision).all(|(w, p)| w >= p));
         assert!(
@@ -256,88 +236,63 @@ mod tests {
         let gated =
             MemoryEvaluator::new(inner.clone(), vec![1], Combine::Unseen(std::f32::consts::PI));
         gated.begin_step(then, true);
-        gated.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        testkit::encode(&gated, &room.image(then));
         gated.begin_step(now, false);
-        let e2 = gated.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
-        assert_eq!(run(&gated, &e2[0]).collision, plain.collision);
+        let e2 = testkit::encode(&gated, &room.image(now));
+        assert_eq!(run(&gated, &e2).collision, plain.collision);
         // A new episode forgets.
         mem.begin_step(now, true);
-        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
-        assert_eq!(run(&mem, &emb[0]).collision, plain.collision);
+        let emb = testkit::encode(&mem, &room.image(now));
+        assert_eq!(run(&mem, &emb).collision, plain.collision);
     }
 
     #[test]
     fn under_seen_the_newest_view_that_looked_judges_what_the_camera_does_not_see() {
-        let models = PlanModels::load(&default_repository()).expect("shipped models");
-        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let world = World::generate(EnvKind::Room, 1_000_002);
-        let spec = RobotKind::Car.spec();
-        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(5);
-        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
+        let shipped = Shipped::load();
+        let inner = shipped.cpu.clone();
+        let room = Room::new(1_000_002);
+        let then = room.free_pose(5);
         // A metre on and turned a little right since: the paths ahead now lie ahead of the old
         // camera too, some outside the current view's edges and inside the old one's.
         let offset = Pose::new(0.0, 1.0, 0.2);
         let now = then.compose(offset);
-        let render = |p: Pose| {
-            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
-            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
-            im
-        };
-        let d = &models.robot("car").unwrap().dynamics;
-        let actions: Vec<f32> = (0..64 * d.horizon * d.action_dim)
-            .map(|i| ((i / 3) % 7) as f32 * 0.3 - 0.9)
-            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
-            .collect();
+        let d = shipped.car();
+        let actions = testkit::actions(d, 64, |i| ((i / 3) % 7) as f32 * 0.3 - 0.9);
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         // A narrow view (20 degrees each side) leaves many poses to the old view.
         let half = 20f32.to_radians();
         let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Seen(half));
         mem.begin_step(then, true);
-        let old = mem.encode(&[ImageInput { current: &render(then), previous: None }]).unwrap();
+        let old = testkit::encode(&mem, &room.image(then));
         mem.begin_step(now, false);
-        let emb = mem.encode(&[ImageInput { current: &render(now), previous: None }]).unwrap();
-        let mut plain = [EvalOutput::default()];
-        let mut with = [EvalOutput::default()];
-        {
-            let r = EvalRequest {
-                views: hint_engine::eval::views::Views::ALL,
-                embedding: &emb[0],
-                dynamics: d,
-                state: &[],
-                samples: Samples::Actions(&actions),
-                reward: &reward,
-            };
-            inner.evaluate(&[r], &mut plain).unwrap();
-            mem.evaluate(&[r], &mut with).unwrap();
-            let moved = in_frame(offset, &plain[0].pose_changes);
-            let old_req = EvalRequest { embedding: &old[0], ..r };
-            let seen = learned_collisions(&*inner, &old_req, &moved).unwrap();
-            let (mut replaced, mut kept) = (0, 0);
-            for (i, (p, q)) in plain[0].pose_changes.chunks(3).zip(moved.chunks(3)).enumerate() {
-                let current_looks = in_view(p[0], p[1], half);
-                let old_looked = looked_at(q[0], q[1], half);
-                if !current_looks && old_looked {
-                    let (w, s) = (with[0].collision[i], seen[i]);
-                    assert!((w - s).abs() < 1e-5, "step {i}: the old view judges: {w} vs {s}");
-                    replaced += 1;
-                } else {
-                    let (w, p) = (with[0].collision[i], plain[0].collision[i]);
-                    assert!((w - p).abs() < 1e-5, "step {i}: kept: {w} vs {p}");
-                    kept += 1;
-                }
+        let emb = testkit::encode(&mem, &room.image(now));
+        let r = testkit::request(&emb, d, &actions, &reward, Views::ALL);
+        let plain = testkit::evaluate(&*inner, r);
+        let with = testkit::evaluate(&mem, r);
+        let moved = in_frame(offset, &plain.pose_changes);
+        let old_req = EvalRequest { embedding: &old, ..r };
+        let seen = learned_collisions(&*inner, &old_req, &moved).unwrap();
+        let (mut replaced, mut kept) = (0, 0);
+        for (i, (p, q)) in plain.pose_changes.chunks(3).zip(moved.chunks(3)).enumerate() {
+            let current_looks = in_view(p[0], p[1], half);
+            let old_looked = looked_at(q[0], q[1], half);
+            if !current_looks && old_looked {
+                let (w, s) = (with.collision[i], seen[i]);
+                assert!((w - s).abs() < 1e-5, "step {i}: the old view judges: {w} vs {s}");
+                replaced += 1;
+            } else {
+                let (w, p) = (with.collision[i], plain.collision[i]);
+                assert!((w - p).abs() < 1e-5, "step {i}: kept: {w} vs {p}");
+                kept += 1;
             }
-            assert!(replaced > 0 && kept > 0, "both kinds of step occur: {replaced} / {kept}");
-            assert!(
-                with[0]
-                    .collision
-                    .iter()
-                    .zip(&plain[0].collision)
-                    .any(|(w, p)| (w - p).abs() > 1e-4),
-                "the old view changes some probability"
-            );
-            // The reward follows the probabilities used.
-            assert_ne!(with[0].reward, plain[0].reward);
         }
+        assert!(replaced > 0 && kept > 0, "both kinds of step occur: {replaced} / {kept}");
+        assert!(
+            with.collision.iter().zip(&plain.collision).any(|(w, p)| (w - p).abs() > 1e-4),
+            "the old view changes some probability"
+        );
+        // The reward follows the probabilities used.
+        assert_ne!(with.reward, plain.reward);
     }
 
     #[test]

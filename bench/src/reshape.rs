@@ -139,35 +139,21 @@ impl CollisionTerm for Reshape {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::Samples;
-    use hint_engine::eval::cpu::CpuEvaluator;
+    use crate::testkit::{self, Shipped};
     use hint_engine::eval::views::Views;
-    use hint_engine::models::{PlanModels, default_repository};
     use hint_engine::reward::{Reward, RewardKind};
 
     #[test]
     fn identity_settings_change_nothing_and_others_reshape_the_collision_term() {
-        let models = PlanModels::load(&default_repository()).expect("shipped models");
-        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let car = models.robot("car").unwrap();
-        let h = car.dynamics.horizon;
-        let image = vec![70u8; 54 * 96 * 3];
-        let e = cpu.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
+        let shipped = Shipped::load();
+        let cpu = shipped.cpu.clone();
+        let car = shipped.car();
+        let h = car.horizon;
+        let e = testkit::encode(&*cpu, &vec![70u8; hint_sim::IMAGE_BYTES]);
         let actions: Vec<f32> = (0..8).flat_map(|i| vec![(i as f32 - 3.5) / 2.0; h]).collect();
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
-        let req = EvalRequest {
-            embedding: &e,
-            dynamics: &car.dynamics,
-            state: &[],
-            samples: Samples::Actions(&actions),
-            reward: &reward,
-            views: Views::ONE,
-        };
-        let run = |ev: &dyn Evaluator| {
-            let mut o = [EvalOutput::default()];
-            ev.evaluate(&[req], &mut o).unwrap();
-            o.into_iter().next().unwrap()
-        };
+        let req = testkit::request(&e, car, &actions, &reward, Views::ONE);
+        let run = |ev: &dyn Evaluator| testkit::evaluate(ev, req);
         let plain = run(&*cpu);
         let same = run(&ReshapeEvaluator::new(cpu.clone(), 1.0, 0.0).unwrap());
         for (a, b) in plain.reward.iter().zip(&same.reward) {

@@ -163,48 +163,25 @@ impl CollisionTerm for RiskMap {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::cpu::CpuEvaluator;
-    use hint_engine::eval::{ImageInput, Samples};
-    use hint_engine::models::{PlanModels, default_repository};
+    use crate::testkit::{self, Room, Shipped};
+    use hint_engine::eval::views::Views;
     use hint_engine::reward::{Reward, RewardKind};
-    use hint_sim::{Camera, EnvKind, RobotKind, World};
 
     #[test]
     fn earlier_plans_judge_the_cells_the_camera_no_longer_sees() {
-        let models = PlanModels::load(&default_repository()).expect("shipped models");
-        let inner: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(models.perception.clone()));
-        let world = World::generate(EnvKind::Room, 1_000_003);
-        let spec = RobotKind::Car.spec();
-        let mut rng = <rand_pcg::Pcg64 as rand::SeedableRng>::seed_from_u64(9);
-        let then = world.random_free_pose(spec.footprint_radius, 0.0, &mut rng);
-        let render = |p: Pose| {
-            let mut im = vec![0u8; hint_sim::IMAGE_BYTES];
-            Camera::new(spec.camera).render(&world, p, spec.camera.height, &mut im);
-            im
-        };
-        let d = &models.robot("car").unwrap().dynamics;
-        let actions: Vec<f32> = (0..256 * d.horizon * d.action_dim)
-            .map(|i| ((i / 5) % 9) as f32 * 0.5 - 2.0)
-            .map(|v: f32| v.clamp(d.action_low[0], d.action_high[0]))
-            .collect();
+        let shipped = Shipped::load();
+        let inner = shipped.cpu.clone();
+        let room = Room::new(1_000_003);
+        let then = room.free_pose(9);
+        let d = shipped.car();
+        let actions = testkit::actions(d, 256, |i| ((i / 5) % 9) as f32 * 0.5 - 2.0);
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let half = 45f32.to_radians();
         let map = RiskMapEvaluator::new(inner.clone(), 4, half, 0.2, CellValue::Min);
         let run = |e: &dyn Evaluator, emb: &[f32]| {
-            let req = EvalRequest {
-                views: hint_engine::eval::views::Views::ALL,
-                embedding: emb,
-                dynamics: d,
-                state: &[],
-                samples: Samples::Actions(&actions),
-                reward: &reward,
-            };
-            let mut out = [EvalOutput::default()];
-            e.evaluate(&[req], &mut out).unwrap();
-            out.into_iter().next().unwrap()
+            testkit::evaluate(e, testkit::request(emb, d, &actions, &reward, Views::ALL))
         };
-        let emb_then = inner.encode(&[ImageInput { current: &render(then), previous: None }]);
-        let emb_then = emb_then.unwrap().remove(0);
+        let emb_then = testkit::encode(&*inner, &room.image(then));
         map.begin_step(then, true);
         // The first plan has no map: the inner answer exactly.
         let first = run(&map, &emb_then);
@@ -213,8 +190,7 @@ mod tests {
         assert_eq!(first.reward, plain_first.reward);
         // Turned 90 degrees right on the spot: much of what was ahead is now to the left.
         let now = then.compose(Pose::new(0.0, 0.0, std::f32::consts::FRAC_PI_2));
-        let emb = inner.encode(&[ImageInput { current: &render(now), previous: None }]);
-        let emb = emb.unwrap().remove(0);
+        let emb = testkit::encode(&*inner, &room.image(now));
         map.begin_step(now, false);
         let with = run(&map, &emb);
         let plain = run(&*inner, &emb);

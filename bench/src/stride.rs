@@ -116,40 +116,28 @@ impl Evaluator for StrideEvaluator {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use hint_engine::eval::cpu::CpuEvaluator;
-    use hint_engine::models::{PlanModels, default_repository};
-    use hint_engine::reward::Reward;
+    use crate::testkit::{self, Shipped};
+    use hint_engine::eval::views::Views;
+    use hint_engine::reward::{Reward, RewardKind};
 
     #[test]
     fn a_stride_of_two_drives_twice_as_far_with_the_same_models() {
-        let m = PlanModels::load(&default_repository()).expect("shipped models");
-        let cpu: Arc<dyn Evaluator> = Arc::new(CpuEvaluator::new(m.perception.clone()));
-        let car = &m.robot("car").unwrap().dynamics;
-        let emb = cpu
-            .encode(&[ImageInput { current: &vec![90u8; 54 * 96 * 3], previous: None }])
-            .unwrap()
-            .remove(0);
+        let shipped = Shipped::load();
+        let cpu = shipped.cpu.clone();
+        let car = shipped.car();
+        let emb = testkit::encode(&*cpu, &vec![90u8; hint_sim::IMAGE_BYTES]);
         let h = 10;
         let actions = vec![0.0f32; h];
-        let reward = Reward::preset(hint_engine::reward::RewardKind::GoalHeading, [0.0, 5.0]);
-        let req = |samples| EvalRequest {
-            embedding: &emb,
-            dynamics: car,
-            state: &[],
-            samples,
-            reward: &reward,
-            views: hint_engine::eval::views::Views::ONE,
-        };
-        let mut one = [EvalOutput::default()];
-        cpu.evaluate(&[req(Samples::Actions(&actions))], &mut one).unwrap();
+        let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
+        let req = testkit::request(&emb, car, &actions, &reward, Views::ONE);
+        let one = testkit::evaluate(&*cpu, req);
         let strided = StrideEvaluator::new(cpu.clone(), 2, RobotKind::Car).unwrap();
-        let mut two = [EvalOutput::default()];
-        strided.evaluate(&[req(Samples::Actions(&actions))], &mut two).unwrap();
+        let two = testkit::evaluate(&strided, req);
         // Straight ahead: step t of the strided path is step 2t + 1 of the plain one's
         // continuation, twice as far.
-        let (y1, y2) = (one[0].pose_changes[(h - 1) * 3 + 1], two[0].pose_changes[(h - 1) * 3 + 1]);
+        let (y1, y2) = (one.pose_changes[(h - 1) * 3 + 1], two.pose_changes[(h - 1) * 3 + 1]);
         assert!((y2 / y1 - 2.0).abs() < 0.05, "{y1} {y2}");
-        let y_mid = two[0].pose_changes[4 * 3 + 1];
+        let y_mid = two.pose_changes[4 * 3 + 1];
         assert!((y_mid - y1).abs() < 0.05, "step 5 of the strided path is step 10: {y_mid} {y1}");
         assert!(StrideEvaluator::new(cpu, 2, RobotKind::Jackal).is_err());
     }
