@@ -9,8 +9,8 @@
 
 //!
 //! [`Rescored`] is the wrapper the collision-term experiments share (this one,
-//! [`crate::margin`] and [`crate::riskmap`]): the inner evaluator's output with the reward's collision term scored
-//! from values a [`CollisionTerm`] derives from it.
+//! [`crate::margin`] and [`crate::riskmap`]): the inner evaluator's output with the reward's
+//! collision term scored from values a [`CollisionTerm`] derives from it.
 
 use std::sync::Arc;
 

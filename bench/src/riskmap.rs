@@ -80,8 +80,7 @@ impl RiskMapEvaluator {
         Rescored::with_term(inner, RiskMap { frames, half_fov, cell, value, state })
     }
 
-    /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the map is
-    /// emptied). The step before's judgements join the map.
+    /// [`RiskMap::begin_step`] of its term.
     pub fn begin_step(&self, now: Pose, first: bool) {
         self.term().begin_step(now, first);
     }

@@ -70,7 +70,7 @@ pub fn encode(e: &dyn Evaluator, image: &[u8]) -> Vec<f32> {
     e.encode(&[ImageInput { current: image, previous: None }]).expect("encode").remove(0)
 }
 
-/// A request of the car without state.
+/// A request of a robot whose dynamics take no state (the car's).
 pub fn request<'a>(
     embedding: &'a [f32],
     dynamics: &'a PackedDynamics,
