@@ -11,6 +11,7 @@
 //! ranks the paths of one image.
 
 mod closed_loop;
+mod costtogo;
 mod load;
 mod margin;
 mod memory;
