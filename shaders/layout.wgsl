@@ -91,7 +91,12 @@ struct Request {
     jitter: f32,
     // radius of the goal region (0: a point goal; see engine/src/reward.rs, arrival)
     goal_radius: f32,
-    pad_f: array<f32, 2>,
+    // weight of the cost-to-go and the robot's tightest curvatures right and left (1/m; see
+    // engine/src/reward.rs, cost-to-go)
+    w_cost_to_go: f32,
+    turn_right: f32,
+    turn_left: f32,
+    pad_f: array<f32, 3>,
     // per MPPI iteration or CEM round: the request's substream seed, low and high halves
     seeds: array<u32, 32>,
 }

@@ -347,6 +347,58 @@ fn bearing(vx: f32, vy: f32) -> f32 {
     return atan2(-vx, vy);
 }
 
+// Curvatures below this (1/m) are no turn; a way of turning is usable at this share of the
+// other's (twins: `STRAIGHT`, `USABLE` in engine/src/reward.rs).
+const STRAIGHT: f32 = 0.05;
+const USABLE: f32 = 0.25;
+
+// The shortest forward path to within `radius` of a goal `forward`, `left` metres away for a
+// car turning right at curvature `kappa` at most: a turn, then straight (twin:
+// `turn_then_straight`).
+fn turn_then_straight(forward: f32, left: f32, kappa: f32, radius: f32) -> f32 {
+    let direct = sqrt(forward * forward + left * left);
+    if (kappa < STRAIGHT) {
+        if (forward > 0.0 && abs(left) <= radius) {
+            return max(forward - radius, 0.0);
+        }
+        return direct + TAU / STRAIGHT;
+    }
+    let r = 1.0 / kappa;
+    let vx = forward;
+    let vy = left + r;
+    let d = sqrt(vx * vx + vy * vy);
+    if (d < r) {
+        return TAU * r + direct;
+    }
+    let alpha = atan2(vy, vx) + acos(r / d);
+    let a = 0.5 * 3.1415927 - alpha;
+    // Rust's rem_euclid: into [0, TAU).
+    var swept = a - TAU * trunc(a / TAU);
+    if (swept < 0.0) {
+        swept += TAU;
+    }
+    return max(r * swept + sqrt(max(d * d - r * r, 0.0)) - radius, 0.0);
+}
+
+// The cost-to-go of the last pose (x, y, yaw) to the goal region (twin: `cost_to_go`).
+fn cost_to_go(r: Request, x: f32, y: f32, yaw: f32) -> f32 {
+    let dx = r.goal_x - x;
+    let dy = r.goal_y - y;
+    let s = sin(yaw);
+    let c = cos(yaw);
+    let forward = -dx * s + dy * c;
+    let left = dx * c + dy * s;
+    let kr = r.turn_right;
+    let kl = r.turn_left;
+    let right_ok = kr >= STRAIGHT && kr >= USABLE * kl;
+    let left_ok = kl >= STRAIGHT && kl >= USABLE * kr;
+    var best = turn_then_straight(forward, left, select(0.0, kr, right_ok), r.goal_radius);
+    if (left_ok) {
+        best = min(best, turn_then_straight(forward, -left, kl, r.goal_radius));
+    }
+    return best;
+}
+
 // Stage 3 (twin: `task_reward`; formula in engine/src/reward.rs).
 fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, coll: ptr<function, Steps>) -> f32 {
     let gx = r.goal_x;
@@ -404,6 +456,10 @@ fn task_reward(r: Request, seq: ptr<function, Seq>, dp: ptr<function, Poses>, co
             s_action += abs((*seq)[i]);
         }
         total -= r.w_action * s_action;
+    }
+    if (r.w_cost_to_go != 0.0 && !arrived && H > 0u) {
+        let e = (H - 1u) * 3u;
+        total -= r.w_cost_to_go * cost_to_go(r, (*dp)[e], (*dp)[e + 1u], (*dp)[e + 2u]);
     }
     return total;
 }

@@ -11,7 +11,6 @@
 //! ranks the paths of one image.
 
 mod closed_loop;
-mod costtogo;
 mod load;
 mod margin;
 mod memory;

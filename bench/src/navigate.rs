@@ -29,7 +29,6 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::costtogo::CostToGoEvaluator;
 use crate::margin::MarginEvaluator;
 use crate::memory::{Combine, MemoryEvaluator};
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
@@ -90,7 +89,7 @@ pub struct NavigateArgs {
     samples: usize,
     /// Reward weight replacing the robot's default (its preset with the served default weights,
     /// `hint_engine::defaults::default_weights`), NAME=VALUE (collision, heading, angle,
-    /// progress, action, pose); repeatable. For tuning on dev worlds.
+    /// progress, action, pose, cost_to_go); repeatable. For tuning on dev worlds.
     #[arg(long = "weight", value_name = "NAME=VALUE")]
     weights: Vec<String>,
     /// MPPI setting replacing its default (BADGR's), NAME=VALUE (samples, iterations, noise,
@@ -178,12 +177,6 @@ pub struct NavigateArgs {
     /// (`crate::margin`; 0: as served). Learned rows only.
     #[arg(long, value_name = "E", default_value_t = 0.0)]
     margin_deg: f32,
-    /// An experiment, not served: W x the length of the shortest obstacle-free forward path
-    /// from each path's last pose to the goal region, for a car of the robot's turning radius
-    /// turning only the ways it can (both read off its sampled paths), is taken from the
-    /// reward (`crate::costtogo`; 0: as served). Learned rows only.
-    #[arg(long, value_name = "W", default_value_t = 0.0)]
-    cost_to_go: f32,
     /// Folder for navigate.json and the median-episode pictures.
     #[arg(long)]
     out: Option<PathBuf>,
@@ -498,11 +491,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     } else {
         cpu
     };
-    let cpu: Arc<dyn Evaluator> = if args.cost_to_go != 0.0 {
-        Arc::new(CostToGoEvaluator::new(cpu, args.cost_to_go).map_err(anyhow::Error::msg)?)
-    } else {
-        cpu
-    };
     // The perception model that judges the paths of robots planned in blocks.
     let long_cpu: Option<Arc<dyn Evaluator>> = match horizon_blocks {
         Some(1) => None,
@@ -621,6 +609,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),
+                            turning: rm.turning,
                             views: args.ensemble.views_for(robot.name()),
                         },
                         oracle,
@@ -704,7 +693,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "collision_power": args.collision_power,
         "far_collision": args.far_collision,
         "margin_deg": args.margin_deg,
-        "cost_to_go": args.cost_to_go,
         "cells": results,
     });
     if let Some(dir) = &args.out {

@@ -45,6 +45,15 @@ pub const FAST_DRONE_PROGRESS_WEIGHT: f32 = 0.25;
 /// now ranks well enough for a heavier penalty to steer by. The other robots keep 3.
 pub const FAST_DRONE_COLLISION_WEIGHT: f32 = 8.0;
 
+/// Weight of the cost-to-go term ([`crate::reward::cost_to_go`]) for the right-only car, whose
+/// heading term is switched off in its place: the turning-aware distance to the goal tells it
+/// which right turns lead into the loop a goal on its left needs, where the heading error
+/// rewards pointing at the goal it cannot turn towards. Chosen on dev worlds with `hint-bench
+/// navigate --cells car-right-only:room --weight heading=0 --weight cost_to_go=W`
+/// (docs/RESULTS.md section 2, "Cost-to-go"): see there for the halves. The other cars neither
+/// gained nor lost with it and keep the preset.
+pub const RIGHT_ONLY_COST_TO_GO_WEIGHT: f32 = 0.2;
+
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the
 /// server plans with when a request leaves the reward kind unspecified. A request that names a
 /// kind gets the paper's preset; its `RewardWeights` override either.
@@ -57,6 +66,10 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
     }
     if robot == "drone-fast" {
         w.push(("progress".to_string(), FAST_DRONE_PROGRESS_WEIGHT));
+    }
+    if robot == "car-right-only" {
+        w.push(("heading".to_string(), 0.0));
+        w.push(("cost_to_go".to_string(), RIGHT_ONLY_COST_TO_GO_WEIGHT));
     }
     w
 }
@@ -114,6 +127,13 @@ mod tests {
         }
         assert_eq!((fast.collision, fast.progress, fast.angle), (8.0, 0.25, 0.3));
         assert_eq!(default_reward("car-lag"), RewardKind::GoalHeading);
+        let mut right = Reward::preset(default_reward("car-right-only"), [0.0, 5.0]);
+        for (name, v) in default_weights("car-right-only") {
+            right.set_weight(&name, v).unwrap();
+        }
+        assert_eq!((right.heading, right.cost_to_go), (0.0, RIGHT_ONLY_COST_TO_GO_WEIGHT));
+        let car: Vec<String> = default_weights("car").into_iter().map(|w| w.0).collect();
+        assert_eq!(car, ["collision"], "the plain car keeps the preset's heading term");
         assert_eq!(default_views("car-lag"), Views::ALL);
         assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
         assert!(plans_long_horizon("jackal-limited", PlannerKind::HintMppi));

@@ -1,7 +1,9 @@
 //! A model repository loaded for planning: the perception model and every robot's dynamics
 //! model in the packed layout, with the manifests that say what they are, and the long
 //! perception model (`perception-long/`) with the robots planned in blocks over its horizon
-//! ([`crate::eval::blocks`], [`crate::defaults::LONG_HORIZON_ROBOTS`]).
+//! ([`crate::eval::blocks`], [`crate::defaults::LONG_HORIZON_ROBOTS`]). Loading also measures
+//! how tightly each robot turns each way ([`RobotModel::turning`]), which the cost-to-go term of
+//! the reward assumes ([`crate::reward::cost_to_go`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -11,8 +13,12 @@ use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
 use crate::defaults::{LONG_HORIZON_ROBOTS, plans_long_horizon};
 use crate::eval::blocks::BlockRobot;
-use crate::eval::{PackError, PackedDynamics, PackedPerception};
-use crate::plan::PlannerKind;
+use crate::eval::cpu::CpuEvaluator;
+use crate::eval::{EvalRequest, Evaluator, PackError, PackedDynamics, PackedPerception, Samples};
+use crate::plan::{ActionSpace, MppiConfig, PlannerKind};
+use crate::planner::Problem;
+use crate::planner::mppi::Mppi;
+use crate::reward::{Reward, turning_of};
 
 /// A robot's dynamics model, ready to plan with.
 #[derive(Debug)]
@@ -26,6 +32,41 @@ pub struct RobotModel {
     /// When the robot's HInt plans look several horizons ahead ([`crate::eval::blocks`],
     /// [`crate::defaults::plans_long_horizon`]): how.
     pub blocks: Option<BlockRobot>,
+    /// The tightest curvature it turns at, `[right, left]` (1/m): [`turning_of`] the paths its
+    /// dynamics model predicts, from a zero state, for the first MPPI iteration's samples of a
+    /// plan without a warm start (the served default settings, a fixed seed). What the
+    /// cost-to-go term of its reward assumes ([`Reward::turning`]).
+    pub turning: [f32; 2],
+}
+
+/// Measures [`RobotModel::turning`] for `dynamics` (`perception` is not run: the reward weighs
+/// no collisions).
+///
+/// # Errors
+/// The evaluator's, which a packed model does not give.
+pub fn measure_turning(
+    dynamics: &PackedDynamics,
+    perception: &Arc<PackedPerception>,
+) -> Result<[f32; 2], crate::eval::EvalError> {
+    let cpu = CpuEvaluator::new(perception.clone());
+    let reward = Reward { collision: 0.0, ..Reward::default() };
+    let state = vec![0.0; dynamics.state_dim];
+    let problem = Problem { space: ActionSpace::of(dynamics), warm_start: None, seed: 0x7475_726e };
+    let mut paths = Vec::new();
+    Mppi::new(MppiConfig::default()).optimize(&[problem], &mut |samples, out| {
+        let req = EvalRequest {
+            embedding: &[],
+            dynamics,
+            state: &state,
+            samples: Samples::Actions(samples[0]),
+            reward: &reward,
+            views: crate::eval::views::Views::ALL,
+        };
+        cpu.evaluate(&[req], out)?;
+        paths = std::mem::take(&mut out[0].pose_changes);
+        Ok(())
+    })?;
+    Ok(turning_of(&paths, dynamics.horizon))
 }
 
 impl RobotModel {
@@ -77,6 +118,9 @@ pub enum LoadError {
     /// A robot cannot be planned in blocks.
     #[error("{0}")]
     Blocks(String),
+    /// A robot's dynamics model could not be rolled out to measure its turning.
+    #[error("{0}")]
+    Turning(String),
 }
 
 impl PlanModels {
@@ -95,8 +139,11 @@ impl PlanModels {
     /// [`LoadError`] naming the model that does not fit.
     pub fn from_files(repo: RepositoryFiles) -> Result<Self, LoadError> {
         let pname = repo.perception.dir.display().to_string();
-        let perception =
-            PackedPerception::pack(&pname, &repo.perception.config, &repo.perception.tensors)?;
+        let perception = Arc::new(PackedPerception::pack(
+            &pname,
+            &repo.perception.config,
+            &repo.perception.tensors,
+        )?);
         let long_perception = match &repo.long_perception {
             Some(f) => {
                 let name = f.dir.display().to_string();
@@ -124,15 +171,17 @@ impl PlanModels {
                 }
                 _ => None,
             };
+            let turning = measure_turning(&dynamics, &perception)
+                .map_err(|e| LoadError::Turning(format!("{name}: measuring its turning: {e}")))?;
             robots.insert(
                 robot.clone(),
-                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks }),
+                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks, turning }),
             );
         }
         Ok(Self {
             dir: repo.dir,
             perception_manifest: repo.perception.manifest,
-            perception: Arc::new(perception),
+            perception,
             long_perception,
             robots,
         })
@@ -166,4 +215,24 @@ pub fn default_repository() -> PathBuf {
     }
     let built = Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/models/default");
     if built.exists() { built } else { PathBuf::from("assets/models/default") }
+}
+
+#[cfg(test)]
+mod tests {
+    use crate::planner::tests::shipped;
+    use crate::reward::USABLE;
+
+    #[test]
+    fn loading_measures_which_way_each_robot_turns() {
+        let m = shipped();
+        let [right, left] = m.robot("car-right-only").unwrap().turning;
+        assert!(right > 0.3 && left < USABLE * right, "right-only car: {right} {left}");
+        let [right, left] = m.robot("car").unwrap().turning;
+        assert!(
+            right > 0.3 && left > 0.3 && (right / left - 1.0).abs() < 0.5,
+            "car: {right} {left}"
+        );
+        let [lr, ll] = m.robot("car-limited").unwrap().turning;
+        assert!(lr < 0.8 * right && ll < 0.8 * left, "the limited car turns wider: {lr} {ll}");
+    }
 }

@@ -151,7 +151,7 @@ fn wild_request() -> impl Strategy<Value = pb::PlanRequest> {
         ),
     );
     let weights =
-        prop::option::of(prop::collection::vec(prop::option::of(odd_f32()), 6).prop_map(|w| {
+        prop::option::of(prop::collection::vec(prop::option::of(odd_f32()), 7).prop_map(|w| {
             pb::RewardWeights {
                 collision: w[0],
                 heading: w[1],
@@ -159,6 +159,7 @@ fn wild_request() -> impl Strategy<Value = pb::PlanRequest> {
                 progress: w[3],
                 action: w[4],
                 pose: w[5],
+                cost_to_go: w[6],
             }
         }));
     let goal =

@@ -24,17 +24,17 @@ _sym_db = _symbol_database.Default()
 
 
 
-DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\rplanner.proto\x12\x0fhint.planner.v1\"F\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x10\n\x08\x63hannels\x18\x03 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\",\n\x04Goal\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\x0e\n\x06radius\x18\x03 \x01(\x02\"h\n\nMppiParams\x12\x0f\n\x07samples\x18\x01 \x01(\r\x12\r\n\x05noise\x18\x02 \x01(\x02\x12\x13\n\x0btemperature\x18\x03 \x01(\x02\x12\x11\n\tsmoothing\x18\x04 \x01(\x02\x12\x12\n\niterations\x18\x05 \x01(\r\"c\n\tCemParams\x12\x15\n\rfirst_samples\x18\x01 \x01(\r\x12\x0f\n\x07samples\x18\x02 \x01(\r\x12\x0e\n\x06\x65lites\x18\x03 \x01(\r\x12\x0e\n\x06rounds\x18\x04 \x01(\r\x12\x0e\n\x06jitter\x18\x05 \x01(\x02\"\xd5\x01\n\rRewardWeights\x12\x16\n\tcollision\x18\x01 \x01(\x02H\x00\x88\x01\x01\x12\x14\n\x07heading\x18\x02 \x01(\x02H\x01\x88\x01\x01\x12\x12\n\x05\x61ngle\x18\x03 \x01(\x02H\x02\x88\x01\x01\x12\x15\n\x08progress\x18\x04 \x01(\x02H\x03\x88\x01\x01\x12\x13\n\x06\x61\x63tion\x18\x05 \x01(\x02H\x04\x88\x01\x01\x12\x11\n\x04pose\x18\x06 \x01(\x02H\x05\x88\x01\x01\x42\x0c\n\n_collisionB\n\n\x08_headingB\x08\n\x06_angleB\x0b\n\t_progressB\t\n\x07_actionB\x07\n\x05_pose\"\xcf\x03\n\x0bPlanRequest\x12\r\n\x05robot\x18\x01 \x01(\t\x12%\n\x05image\x18\x02 \x01(\x0b\x32\x16.hint.planner.v1.Image\x12.\n\x0eprevious_image\x18\x03 \x01(\x0b\x32\x16.hint.planner.v1.Image\x12\r\n\x05state\x18\x04 \x03(\x02\x12#\n\x04goal\x18\x05 \x01(\x0b\x32\x15.hint.planner.v1.Goal\x12-\n\x07planner\x18\x06 \x01(\x0e\x32\x1c.hint.planner.v1.PlannerKind\x12)\n\x04mppi\x18\x07 \x01(\x0b\x32\x1b.hint.planner.v1.MppiParams\x12\'\n\x03\x63\x65m\x18\x08 \x01(\x0b\x32\x1a.hint.planner.v1.CemParams\x12+\n\x06reward\x18\t \x01(\x0e\x32\x1b.hint.planner.v1.RewardKind\x12/\n\x07weights\x18\n \x01(\x0b\x32\x1e.hint.planner.v1.RewardWeights\x12\x12\n\nwarm_start\x18\x0b \x03(\x02\x12\x0c\n\x04seed\x18\x0c \x01(\x04\x12\x0f\n\x07horizon\x18\r \x01(\r\x12\x12\n\nrequest_id\x18\x0e \x01(\t\"T\n\x07Timings\x12\x10\n\x08queue_us\x18\x01 \x01(\x04\x12\x11\n\tencode_us\x18\x02 \x01(\x04\x12\x12\n\nrollout_us\x18\x03 \x01(\x04\x12\x10\n\x08total_us\x18\x04 \x01(\x04\"\xcb\x02\n\x0cPlanResponse\x12\x14\n\x0c\x66irst_action\x18\x01 \x03(\x02\x12\x0f\n\x07\x61\x63tions\x18\x02 \x03(\x02\x12\x14\n\x0cpose_changes\x18\x03 \x03(\x02\x12\x1f\n\x17\x63ollision_probabilities\x18\x04 \x03(\x02\x12\r\n\x05score\x18\x05 \x01(\x02\x12\x1a\n\x12perception_version\x18\x06 \x01(\t\x12\x18\n\x10\x64ynamics_version\x18\x07 \x01(\t\x12)\n\x07timings\x18\x08 \x01(\x0b\x32\x18.hint.planner.v1.Timings\x12\x0f\n\x07\x62\x61\x63kend\x18\t \x01(\t\x12\x0f\n\x07horizon\x18\n \x01(\r\x12\x12\n\naction_dim\x18\x0b \x01(\r\x12\x12\n\nbatch_size\x18\x0c \x01(\r\x12\x12\n\nrequest_id\x18\r \x01(\t\x12\x0f\n\x07samples\x18\x0e \x01(\r\"\x13\n\x11ListRobotsRequest\"\x9b\x01\n\x0ePerceptionInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x14\n\x0cimage_height\x18\x04 \x01(\r\x12\x13\n\x0bimage_width\x18\x05 \x01(\r\x12\x16\n\x0eimage_channels\x18\x06 \x01(\r\x12\x16\n\x0estack_previous\x18\x07 \x01(\x08\"\xad\x01\n\tRobotInfo\x12\r\n\x05robot\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\n\n\x02\x64t\x18\x04 \x01(\x02\x12\x14\n\x0c\x61\x63tion_names\x18\x05 \x03(\t\x12\x12\n\naction_low\x18\x06 \x03(\x02\x12\x13\n\x0b\x61\x63tion_high\x18\x07 \x03(\x02\x12\x13\n\x0bstate_names\x18\x08 \x03(\t\x12\x0f\n\x07\x62\x61\x63kend\x18\t \x01(\t\"c\n\x06Limits\x12\x13\n\x0bmax_samples\x18\x01 \x01(\r\x12\x16\n\x0emax_iterations\x18\x02 \x01(\r\x12\x11\n\tmax_batch\x18\x03 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\r\"\xaf\x01\n\x12ListRobotsResponse\x12\x33\n\nperception\x18\x01 \x01(\x0b\x32\x1f.hint.planner.v1.PerceptionInfo\x12*\n\x06robots\x18\x02 \x03(\x0b\x32\x1a.hint.planner.v1.RobotInfo\x12\'\n\x06limits\x18\x03 \x01(\x0b\x32\x17.hint.planner.v1.Limits\x12\x0f\n\x07\x62\x61\x63kend\x18\x04 \x01(\t\"\x0f\n\rReloadRequest\"<\n\x0eReloadResponse\x12\x1a\n\x12perception_version\x18\x01 \x01(\t\x12\x0e\n\x06robots\x18\x02 \x03(\t*~\n\x0bPlannerKind\x12\x1c\n\x18PLANNER_KIND_UNSPECIFIED\x10\x00\x12\x1a\n\x16PLANNER_KIND_HINT_MPPI\x10\x01\x12\x19\n\x15PLANNER_KIND_HINT_CEM\x10\x02\x12\x1a\n\x16PLANNER_KIND_HIERARCHY\x10\x03*|\n\nRewardKind\x12\x1b\n\x17REWARD_KIND_UNSPECIFIED\x10\x00\x12\x1c\n\x18REWARD_KIND_GOAL_HEADING\x10\x01\x12\x1a\n\x16REWARD_KIND_GOAL_ANGLE\x10\x02\x12\x17\n\x13REWARD_KIND_NO_GOAL\x10\x03\x32\xbf\x02\n\x07Planner\x12\x43\n\x04Plan\x12\x1c.hint.planner.v1.PlanRequest\x1a\x1d.hint.planner.v1.PlanResponse\x12M\n\nPlanStream\x12\x1c.hint.planner.v1.PlanRequest\x1a\x1d.hint.planner.v1.PlanResponse(\x01\x30\x01\x12U\n\nListRobots\x12\".hint.planner.v1.ListRobotsRequest\x1a#.hint.planner.v1.ListRobotsResponse\x12I\n\x06Reload\x12\x1e.hint.planner.v1.ReloadRequest\x1a\x1f.hint.planner.v1.ReloadResponseb\x06proto3')
+DESCRIPTOR = _descriptor_pool.Default().AddSerializedFile(b'\n\rplanner.proto\x12\x0fhint.planner.v1\"F\n\x05Image\x12\x0e\n\x06height\x18\x01 \x01(\r\x12\r\n\x05width\x18\x02 \x01(\r\x12\x10\n\x08\x63hannels\x18\x03 \x01(\r\x12\x0c\n\x04\x64\x61ta\x18\x04 \x01(\x0c\",\n\x04Goal\x12\t\n\x01x\x18\x01 \x01(\x02\x12\t\n\x01y\x18\x02 \x01(\x02\x12\x0e\n\x06radius\x18\x03 \x01(\x02\"h\n\nMppiParams\x12\x0f\n\x07samples\x18\x01 \x01(\r\x12\r\n\x05noise\x18\x02 \x01(\x02\x12\x13\n\x0btemperature\x18\x03 \x01(\x02\x12\x11\n\tsmoothing\x18\x04 \x01(\x02\x12\x12\n\niterations\x18\x05 \x01(\r\"c\n\tCemParams\x12\x15\n\rfirst_samples\x18\x01 \x01(\r\x12\x0f\n\x07samples\x18\x02 \x01(\r\x12\x0e\n\x06\x65lites\x18\x03 \x01(\r\x12\x0e\n\x06rounds\x18\x04 \x01(\r\x12\x0e\n\x06jitter\x18\x05 \x01(\x02\"\xfd\x01\n\rRewardWeights\x12\x16\n\tcollision\x18\x01 \x01(\x02H\x00\x88\x01\x01\x12\x14\n\x07heading\x18\x02 \x01(\x02H\x01\x88\x01\x01\x12\x12\n\x05\x61ngle\x18\x03 \x01(\x02H\x02\x88\x01\x01\x12\x15\n\x08progress\x18\x04 \x01(\x02H\x03\x88\x01\x01\x12\x13\n\x06\x61\x63tion\x18\x05 \x01(\x02H\x04\x88\x01\x01\x12\x11\n\x04pose\x18\x06 \x01(\x02H\x05\x88\x01\x01\x12\x17\n\ncost_to_go\x18\x07 \x01(\x02H\x06\x88\x01\x01\x42\x0c\n\n_collisionB\n\n\x08_headingB\x08\n\x06_angleB\x0b\n\t_progressB\t\n\x07_actionB\x07\n\x05_poseB\r\n\x0b_cost_to_go\"\xcf\x03\n\x0bPlanRequest\x12\r\n\x05robot\x18\x01 \x01(\t\x12%\n\x05image\x18\x02 \x01(\x0b\x32\x16.hint.planner.v1.Image\x12.\n\x0eprevious_image\x18\x03 \x01(\x0b\x32\x16.hint.planner.v1.Image\x12\r\n\x05state\x18\x04 \x03(\x02\x12#\n\x04goal\x18\x05 \x01(\x0b\x32\x15.hint.planner.v1.Goal\x12-\n\x07planner\x18\x06 \x01(\x0e\x32\x1c.hint.planner.v1.PlannerKind\x12)\n\x04mppi\x18\x07 \x01(\x0b\x32\x1b.hint.planner.v1.MppiParams\x12\'\n\x03\x63\x65m\x18\x08 \x01(\x0b\x32\x1a.hint.planner.v1.CemParams\x12+\n\x06reward\x18\t \x01(\x0e\x32\x1b.hint.planner.v1.RewardKind\x12/\n\x07weights\x18\n \x01(\x0b\x32\x1e.hint.planner.v1.RewardWeights\x12\x12\n\nwarm_start\x18\x0b \x03(\x02\x12\x0c\n\x04seed\x18\x0c \x01(\x04\x12\x0f\n\x07horizon\x18\r \x01(\r\x12\x12\n\nrequest_id\x18\x0e \x01(\t\"T\n\x07Timings\x12\x10\n\x08queue_us\x18\x01 \x01(\x04\x12\x11\n\tencode_us\x18\x02 \x01(\x04\x12\x12\n\nrollout_us\x18\x03 \x01(\x04\x12\x10\n\x08total_us\x18\x04 \x01(\x04\"\xcb\x02\n\x0cPlanResponse\x12\x14\n\x0c\x66irst_action\x18\x01 \x03(\x02\x12\x0f\n\x07\x61\x63tions\x18\x02 \x03(\x02\x12\x14\n\x0cpose_changes\x18\x03 \x03(\x02\x12\x1f\n\x17\x63ollision_probabilities\x18\x04 \x03(\x02\x12\r\n\x05score\x18\x05 \x01(\x02\x12\x1a\n\x12perception_version\x18\x06 \x01(\t\x12\x18\n\x10\x64ynamics_version\x18\x07 \x01(\t\x12)\n\x07timings\x18\x08 \x01(\x0b\x32\x18.hint.planner.v1.Timings\x12\x0f\n\x07\x62\x61\x63kend\x18\t \x01(\t\x12\x0f\n\x07horizon\x18\n \x01(\r\x12\x12\n\naction_dim\x18\x0b \x01(\r\x12\x12\n\nbatch_size\x18\x0c \x01(\r\x12\x12\n\nrequest_id\x18\r \x01(\t\x12\x0f\n\x07samples\x18\x0e \x01(\r\"\x13\n\x11ListRobotsRequest\"\x9b\x01\n\x0ePerceptionInfo\x12\x0c\n\x04name\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\x14\n\x0cimage_height\x18\x04 \x01(\r\x12\x13\n\x0bimage_width\x18\x05 \x01(\r\x12\x16\n\x0eimage_channels\x18\x06 \x01(\r\x12\x16\n\x0estack_previous\x18\x07 \x01(\x08\"\xad\x01\n\tRobotInfo\x12\r\n\x05robot\x18\x01 \x01(\t\x12\x0f\n\x07version\x18\x02 \x01(\t\x12\x0f\n\x07horizon\x18\x03 \x01(\r\x12\n\n\x02\x64t\x18\x04 \x01(\x02\x12\x14\n\x0c\x61\x63tion_names\x18\x05 \x03(\t\x12\x12\n\naction_low\x18\x06 \x03(\x02\x12\x13\n\x0b\x61\x63tion_high\x18\x07 \x03(\x02\x12\x13\n\x0bstate_names\x18\x08 \x03(\t\x12\x0f\n\x07\x62\x61\x63kend\x18\t \x01(\t\"c\n\x06Limits\x12\x13\n\x0bmax_samples\x18\x01 \x01(\r\x12\x16\n\x0emax_iterations\x18\x02 \x01(\r\x12\x11\n\tmax_batch\x18\x03 \x01(\r\x12\x19\n\x11max_message_bytes\x18\x04 \x01(\r\"\xaf\x01\n\x12ListRobotsResponse\x12\x33\n\nperception\x18\x01 \x01(\x0b\x32\x1f.hint.planner.v1.PerceptionInfo\x12*\n\x06robots\x18\x02 \x03(\x0b\x32\x1a.hint.planner.v1.RobotInfo\x12\'\n\x06limits\x18\x03 \x01(\x0b\x32\x17.hint.planner.v1.Limits\x12\x0f\n\x07\x62\x61\x63kend\x18\x04 \x01(\t\"\x0f\n\rReloadRequest\"<\n\x0eReloadResponse\x12\x1a\n\x12perception_version\x18\x01 \x01(\t\x12\x0e\n\x06robots\x18\x02 \x03(\t*~\n\x0bPlannerKind\x12\x1c\n\x18PLANNER_KIND_UNSPECIFIED\x10\x00\x12\x1a\n\x16PLANNER_KIND_HINT_MPPI\x10\x01\x12\x19\n\x15PLANNER_KIND_HINT_CEM\x10\x02\x12\x1a\n\x16PLANNER_KIND_HIERARCHY\x10\x03*|\n\nRewardKind\x12\x1b\n\x17REWARD_KIND_UNSPECIFIED\x10\x00\x12\x1c\n\x18REWARD_KIND_GOAL_HEADING\x10\x01\x12\x1a\n\x16REWARD_KIND_GOAL_ANGLE\x10\x02\x12\x17\n\x13REWARD_KIND_NO_GOAL\x10\x03\x32\xbf\x02\n\x07Planner\x12\x43\n\x04Plan\x12\x1c.hint.planner.v1.PlanRequest\x1a\x1d.hint.planner.v1.PlanResponse\x12M\n\nPlanStream\x12\x1c.hint.planner.v1.PlanRequest\x1a\x1d.hint.planner.v1.PlanResponse(\x01\x30\x01\x12U\n\nListRobots\x12\".hint.planner.v1.ListRobotsRequest\x1a#.hint.planner.v1.ListRobotsResponse\x12I\n\x06Reload\x12\x1e.hint.planner.v1.ReloadRequest\x1a\x1f.hint.planner.v1.ReloadResponseb\x06proto3')
 
 _globals = globals()
 _builder.BuildMessageAndEnumDescriptors(DESCRIPTOR, _globals)
 _builder.BuildTopDescriptorsAndMessages(DESCRIPTOR, 'planner_pb2', _globals)
 if not _descriptor._USE_C_DESCRIPTORS:
   DESCRIPTOR._loaded_options = None
-  _globals['_PLANNERKIND']._serialized_start=2174
-  _globals['_PLANNERKIND']._serialized_end=2300
-  _globals['_REWARDKIND']._serialized_start=2302
-  _globals['_REWARDKIND']._serialized_end=2426
+  _globals['_PLANNERKIND']._serialized_start=2214
+  _globals['_PLANNERKIND']._serialized_end=2340
+  _globals['_REWARDKIND']._serialized_start=2342
+  _globals['_REWARDKIND']._serialized_end=2466
   _globals['_IMAGE']._serialized_start=34
   _globals['_IMAGE']._serialized_end=104
   _globals['_GOAL']._serialized_start=106
@@ -44,27 +44,27 @@ if not _descriptor._USE_C_DESCRIPTORS:
   _globals['_CEMPARAMS']._serialized_start=258
   _globals['_CEMPARAMS']._serialized_end=357
   _globals['_REWARDWEIGHTS']._serialized_start=360
-  _globals['_REWARDWEIGHTS']._serialized_end=573
-  _globals['_PLANREQUEST']._serialized_start=576
-  _globals['_PLANREQUEST']._serialized_end=1039
-  _globals['_TIMINGS']._serialized_start=1041
-  _globals['_TIMINGS']._serialized_end=1125
-  _globals['_PLANRESPONSE']._serialized_start=1128
-  _globals['_PLANRESPONSE']._serialized_end=1459
-  _globals['_LISTROBOTSREQUEST']._serialized_start=1461
-  _globals['_LISTROBOTSREQUEST']._serialized_end=1480
-  _globals['_PERCEPTIONINFO']._serialized_start=1483
-  _globals['_PERCEPTIONINFO']._serialized_end=1638
-  _globals['_ROBOTINFO']._serialized_start=1641
-  _globals['_ROBOTINFO']._serialized_end=1814
-  _globals['_LIMITS']._serialized_start=1816
-  _globals['_LIMITS']._serialized_end=1915
-  _globals['_LISTROBOTSRESPONSE']._serialized_start=1918
-  _globals['_LISTROBOTSRESPONSE']._serialized_end=2093
-  _globals['_RELOADREQUEST']._serialized_start=2095
-  _globals['_RELOADREQUEST']._serialized_end=2110
-  _globals['_RELOADRESPONSE']._serialized_start=2112
-  _globals['_RELOADRESPONSE']._serialized_end=2172
-  _globals['_PLANNER']._serialized_start=2429
-  _globals['_PLANNER']._serialized_end=2748
+  _globals['_REWARDWEIGHTS']._serialized_end=613
+  _globals['_PLANREQUEST']._serialized_start=616
+  _globals['_PLANREQUEST']._serialized_end=1079
+  _globals['_TIMINGS']._serialized_start=1081
+  _globals['_TIMINGS']._serialized_end=1165
+  _globals['_PLANRESPONSE']._serialized_start=1168
+  _globals['_PLANRESPONSE']._serialized_end=1499
+  _globals['_LISTROBOTSREQUEST']._serialized_start=1501
+  _globals['_LISTROBOTSREQUEST']._serialized_end=1520
+  _globals['_PERCEPTIONINFO']._serialized_start=1523
+  _globals['_PERCEPTIONINFO']._serialized_end=1678
+  _globals['_ROBOTINFO']._serialized_start=1681
+  _globals['_ROBOTINFO']._serialized_end=1854
+  _globals['_LIMITS']._serialized_start=1856
+  _globals['_LIMITS']._serialized_end=1955
+  _globals['_LISTROBOTSRESPONSE']._serialized_start=1958
+  _globals['_LISTROBOTSRESPONSE']._serialized_end=2133
+  _globals['_RELOADREQUEST']._serialized_start=2135
+  _globals['_RELOADREQUEST']._serialized_end=2150
+  _globals['_RELOADRESPONSE']._serialized_start=2152
+  _globals['_RELOADRESPONSE']._serialized_end=2212
+  _globals['_PLANNER']._serialized_start=2469
+  _globals['_PLANNER']._serialized_end=2788
 # @@protoc_insertion_point(module_scope)

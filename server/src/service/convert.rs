@@ -184,6 +184,7 @@ pub fn validate(
             ("progress", w.progress),
             ("action", w.action),
             ("pose", w.pose),
+            ("cost_to_go", w.cost_to_go),
         ];
         for (name, v) in fields {
             if let Some(v) = v {
@@ -191,6 +192,7 @@ pub fn validate(
             }
         }
     }
+    reward.turning = robot.turning;
     let seq = horizon * d.action_dim;
     let warm_start = match r.warm_start.len() {
         0 => None,

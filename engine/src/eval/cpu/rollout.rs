@@ -19,7 +19,7 @@ use super::math::{atan2, exp, wrap};
 use crate::eval::packed::{DenseRef, PackedPerception};
 use crate::eval::views::View;
 use crate::eval::{EvalRequest, Samples};
-use crate::reward::Reward;
+use crate::reward::{Reward, cost_to_go};
 
 /// Samples per block: big enough for efficient products, small enough that a block's
 /// activations (about 128 x 512 floats) stay in L2 next to the head's weights.
@@ -429,6 +429,10 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
     }
     if rw.action != 0.0 {
         total -= rw.action * actions.iter().map(|a| a.abs()).sum::<f32>();
+    }
+    if rw.cost_to_go != 0.0 && !arrived && h > 0 {
+        let end = [dp[(h - 1) * 3], dp[(h - 1) * 3 + 1], dp[(h - 1) * 3 + 2]];
+        total -= rw.cost_to_go * cost_to_go(end, rw.goal, rw.goal_radius, rw.turning);
     }
     total
 }

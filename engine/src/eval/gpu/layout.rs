@@ -251,7 +251,10 @@ pub struct RequestInfo {
     pub smoothing: f32,
     pub jitter: f32,
     pub goal_radius: f32,
-    pub pad_f: [f32; 2],
+    pub w_cost_to_go: f32,
+    pub turn_right: f32,
+    pub turn_left: f32,
+    pub pad_f: [f32; 3],
     pub seeds: [u32; 2 * MAX_ROUNDS],
 }
 
@@ -419,6 +422,9 @@ mod tests {
                 smoothing,
                 jitter,
                 goal_radius,
+                w_cost_to_go,
+                turn_right,
+                turn_left,
                 seeds
             ]
         );

@@ -107,15 +107,27 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
     let img = image(3);
     let emb = cpu.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
     let mut rng = Pcg64::seed_from_u64(4);
-    let robots = ["jackal", "car-lag", "drone-fast"];
+    let robots = ["jackal", "car-lag", "drone-fast", "car-right-only"];
     let rewards = [
         // Goal regions that some samples reach and others do not (the arrival branch).
         Reward::preset(RewardKind::GoalAngle, [-2.0, 5.0]).with_goal_radius(3.0),
         Reward::preset(RewardKind::GoalHeading, [3.0, 4.0]).with_goal_radius(1.5),
         Reward::preset(RewardKind::NoGoal, [0.0, 0.0]),
+        // The cost-to-go of a car that turns right only, to a goal on its left.
+        Reward {
+            heading: 0.0,
+            cost_to_go: 0.2,
+            turning: m.robot("car-right-only").unwrap().turning,
+            ..Reward::preset(RewardKind::GoalHeading, [4.0, 3.0]).with_goal_radius(1.0)
+        },
     ];
+    assert!(
+        rewards[3].turning[0] > 0.3,
+        "the right-only car turns right: {:?}",
+        rewards[3].turning
+    );
     let h = m.perception.horizon;
-    let k = [300usize, 130, 65];
+    let k = [300usize, 130, 65, 90];
     let mut states = Vec::new();
     let mut samples = Vec::new();
     for (r, &n) in robots.iter().zip(&k) {

@@ -91,6 +91,9 @@ impl Upload {
         info.w_action = rw.action;
         info.w_pose = rw.pose;
         info.w_track = rw.track;
+        info.w_cost_to_go = rw.cost_to_go;
+        info.turn_right = rw.turning[0];
+        info.turn_left = rw.turning[1];
         info.plan_off = offset(self.plan.len(), "plan state")?;
         self.plan.resize(self.plan.len() + plan_slot_len(len, horizon), 0.0);
         self.total += k;
