@@ -48,10 +48,12 @@ pub const FAST_DRONE_COLLISION_WEIGHT: f32 = 8.0;
 /// Weight of the cost-to-go term ([`crate::reward::cost_to_go`]) for the right-only car, whose
 /// heading term is switched off in its place: the turning-aware distance to the goal tells it
 /// which right turns lead into the loop a goal on its left needs, where the heading error
-/// rewards pointing at the goal it cannot turn towards. Chosen on dev worlds with `hint-bench
-/// navigate --cells car-right-only:room --weight heading=0 --weight cost_to_go=W`
-/// (docs/RESULTS.md section 2, "Cost-to-go"): see there for the halves. The other cars neither
-/// gained nor lost with it and keep the preset.
+/// rewards pointing at the goal it cannot turn towards. Chosen on dev worlds (docs/RESULTS.md
+/// section 2, "A turning-aware cost-to-go"): with the heading term kept every weight lost;
+/// without it 0.1 / 0.2 / 0.3 / 0.45 gave 54 / 62 / 64 / 34 % against 54 % on the first half,
+/// and 0.2 on five halves of 50 episodes 62 / 68 / 70 / 54 / 66 % against 54 / 70 / 62 / 52 /
+/// 50 % (45 episodes won, 29 lost; collisions 84 -> 59). The other cars neither gained nor lost
+/// with it and keep the preset.
 pub const RIGHT_ONLY_COST_TO_GO_WEIGHT: f32 = 0.2;
 
 /// The weights a robot's default reward sets beyond its preset ([`default_reward`]): what the

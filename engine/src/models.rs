@@ -225,6 +225,12 @@ mod tests {
     #[test]
     fn loading_measures_which_way_each_robot_turns() {
         let m = shipped();
+        for (name, r) in &m.robots {
+            eprintln!(
+                "{name}: tightest curvature right {:.3}, left {:.3} (1/m)",
+                r.turning[0], r.turning[1]
+            );
+        }
         let [right, left] = m.robot("car-right-only").unwrap().turning;
         assert!(right > 0.3 && left < USABLE * right, "right-only car: {right} {left}");
         let [right, left] = m.robot("car").unwrap().turning;

@@ -331,7 +331,7 @@ mod tests {
         let r_region = task_reward(&region, &dp, &collision, &actions);
         // Point goal: after passing it the angle to it is ~180 degrees for three steps, the
         // progress is 3 - 3 = 0, and every collision probability counts.
-        let angle_after = 3.0 * std::f32::consts::PI;
+        let angle_after = 3.0 * PI;
         let expected_point = -(0.1 + 0.2 + 0.9 + 0.9) - 0.3 * angle_after + 1.0 * (3.0 - 3.0);
         assert!((r_point - expected_point).abs() < 1e-3, "{r_point} vs {expected_point}");
         // Region: arrived at step 3 (index 2): collisions up to it, no angle after it, full
