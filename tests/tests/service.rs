@@ -111,6 +111,11 @@ async fn plan_and_stream_round_trips() {
     assert!(limited.backend.ends_with(", 2 x 10 steps"), "{}", limited.backend);
     let jackal = info.robots.iter().find(|r| r.robot == "jackal").unwrap();
     assert_eq!((jackal.horizon, jackal.backend.contains("steps")), (10, false));
+    // How tightly each robot turns, measured at load: the right-only car turns right only.
+    let right_only = info.robots.iter().find(|r| r.robot == "car-right-only").unwrap();
+    let [right, left] = right_only.turning[..] else { panic!("{:?}", right_only.turning) };
+    assert!(right > 0.3 && left < 0.25 * right, "{:?}", right_only.turning);
+    assert_eq!(jackal.turning.len(), 2);
     let long = c.plan(request("jackal-limited", 2)).await.unwrap();
     assert_eq!(
         (
