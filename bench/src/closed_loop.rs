@@ -68,7 +68,6 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         planner,
         reward: default_reward(robot.name()),
         weights: default_weights(robot.name()),
-        turning: rm.turning,
         views: Ensemble::default().views_for(robot.name()),
     };
     let mut episodes = Vec::new();

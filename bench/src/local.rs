@@ -22,9 +22,6 @@ pub struct LocalPlanner {
     pub reward: RewardKind,
     /// Weights that replace the preset's (`Reward::set_weight` names), e.g. for tuning.
     pub weights: Vec<(String, f32)>,
-    /// How tightly the robot turns, as the service measured it when loading its model
-    /// ([`hint_engine::models::RobotModel::turning`]; the reward's cost-to-go reads it).
-    pub turning: [f32; 2],
     /// Which of the evaluator's views judge this robot (the server's choice for it:
     /// [`hint_engine::eval::device::Ensemble::views_for`]).
     pub views: Views,
@@ -39,7 +36,6 @@ impl PlanSource for LocalPlanner {
         for (name, v) in &self.weights {
             reward.set_weight(name, *v)?;
         }
-        reward.turning = self.turning;
         let req = PlanRequest {
             embedding: &embedding,
             dynamics: &self.dynamics,

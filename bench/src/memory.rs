@@ -183,7 +183,15 @@ impl Evaluator for MemoryEvaluator {
                     }
                 }
             }
-            rescore(r.reward, r.samples.actions(), &o.pose_changes, &o.collision, h, &mut o.reward);
+            rescore(
+                r.reward,
+                r.dynamics.turning,
+                r.samples.actions(),
+                &o.pose_changes,
+                &o.collision,
+                h,
+                &mut o.reward,
+            );
         }
         Ok(())
     }

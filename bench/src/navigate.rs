@@ -609,7 +609,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),
-                            turning: rm.turning,
                             views: args.ensemble.views_for(robot.name()),
                         },
                         oracle,

@@ -295,7 +295,7 @@ impl Evaluator for OracleEvaluator {
                 // Learned perception of the (true) pose changes.
                 learned_collisions(&*self.inner, r, &dp)?
             };
-            rescore(r.reward, actions, &dp, &collision, h, &mut o.reward);
+            rescore(r.reward, r.dynamics.turning, actions, &dp, &collision, h, &mut o.reward);
             o.pose_changes = dp;
             o.collision = collision;
         }

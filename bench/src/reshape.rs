@@ -81,7 +81,15 @@ impl<T: CollisionTerm> Evaluator for Rescored<T> {
                 continue;
             }
             let c = self.term.values(&*self.inner, r, o, h)?;
-            rescore(r.reward, r.samples.actions(), &o.pose_changes, &c, h, &mut o.reward);
+            rescore(
+                r.reward,
+                r.dynamics.turning,
+                r.samples.actions(),
+                &o.pose_changes,
+                &c,
+                h,
+                &mut o.reward,
+            );
             if self.term.are_probabilities() {
                 o.collision = c;
             }

@@ -105,7 +105,7 @@ impl Evaluator for StrideEvaluator {
                 vec![0.0; k * h]
             };
             o.resize(k, h);
-            rescore(r.reward, a, &dp, &collision, h, &mut o.reward);
+            rescore(r.reward, r.dynamics.turning, a, &dp, &collision, h, &mut o.reward);
             o.pose_changes = dp;
             o.collision = collision;
         }

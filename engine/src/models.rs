@@ -2,8 +2,8 @@
 //! model in the packed layout, with the manifests that say what they are, and the long
 //! perception model (`perception-long/`) with the robots planned in blocks over its horizon
 //! ([`crate::eval::blocks`], [`crate::defaults::LONG_HORIZON_ROBOTS`]). Loading also measures
-//! how tightly each robot turns each way ([`RobotModel::turning`]), which the cost-to-go term of
-//! the reward assumes ([`crate::reward::cost_to_go`]).
+//! how tightly each robot turns each way ([`PackedDynamics::turning`], [`measure_turning`]),
+//! which the cost-to-go term of the reward assumes ([`crate::reward::cost_to_go`]).
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -32,15 +32,11 @@ pub struct RobotModel {
     /// When the robot's HInt plans look several horizons ahead ([`crate::eval::blocks`],
     /// [`crate::defaults::plans_long_horizon`]): how.
     pub blocks: Option<BlockRobot>,
-    /// The tightest curvature it turns at, `[right, left]` (1/m): [`turning_of`] the paths its
-    /// dynamics model predicts, from a zero state, for the first MPPI iteration's samples of a
-    /// plan without a warm start (the served default settings, a fixed seed). What the
-    /// cost-to-go term of its reward assumes ([`Reward::turning`]).
-    pub turning: [f32; 2],
 }
 
-/// Measures [`RobotModel::turning`] for `dynamics` (`perception` is not run: the reward weighs
-/// no collisions).
+/// Measures [`PackedDynamics::turning`]: [`turning_of`] the paths `dynamics` predicts, from a
+/// zero state, for the first MPPI iteration's samples of a plan without a warm start (the served
+/// default settings, a fixed seed). `perception` is not run: the reward weighs no collisions.
 ///
 /// # Errors
 /// The evaluator's, which a packed model does not give.
@@ -155,7 +151,10 @@ impl PlanModels {
         let mut robots = BTreeMap::new();
         for (robot, m) in repo.dynamics {
             let name = m.dir.display().to_string();
-            let dynamics = Arc::new(PackedDynamics::pack(&name, &m.config, &m.tensors)?);
+            let mut packed = PackedDynamics::pack(&name, &m.config, &m.tensors)?;
+            packed.turning = measure_turning(&packed, &perception)
+                .map_err(|e| LoadError::Turning(format!("{name}: measuring its turning: {e}")))?;
+            let dynamics = Arc::new(packed);
             let blocks = match &long_perception {
                 Some((_, long)) if LONG_HORIZON_ROBOTS.contains(&robot.as_str()) => {
                     let blocks = long.horizon / dynamics.horizon;
@@ -171,11 +170,9 @@ impl PlanModels {
                 }
                 _ => None,
             };
-            let turning = measure_turning(&dynamics, &perception)
-                .map_err(|e| LoadError::Turning(format!("{name}: measuring its turning: {e}")))?;
             robots.insert(
                 robot.clone(),
-                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks, turning }),
+                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks }),
             );
         }
         Ok(Self {
@@ -228,17 +225,17 @@ mod tests {
         for (name, r) in &m.robots {
             eprintln!(
                 "{name}: tightest curvature right {:.3}, left {:.3} (1/m)",
-                r.turning[0], r.turning[1]
+                r.dynamics.turning[0], r.dynamics.turning[1]
             );
         }
-        let [right, left] = m.robot("car-right-only").unwrap().turning;
+        let [right, left] = m.robot("car-right-only").unwrap().dynamics.turning;
         assert!(right > 0.3 && left < USABLE * right, "right-only car: {right} {left}");
-        let [right, left] = m.robot("car").unwrap().turning;
+        let [right, left] = m.robot("car").unwrap().dynamics.turning;
         assert!(
             right > 0.3 && left > 0.3 && (right / left - 1.0).abs() < 0.5,
             "car: {right} {left}"
         );
-        let [lr, ll] = m.robot("car-limited").unwrap().turning;
+        let [lr, ll] = m.robot("car-limited").unwrap().dynamics.turning;
         assert!(lr < 0.8 * right && ll < 0.8 * left, "the limited car turns wider: {lr} {ll}");
     }
 }

@@ -34,8 +34,9 @@
 //! driving on, though the one leads into the 270-degree loop it needs and the other past the
 //! goal towards a wall. `L(p_H, g)` ([`cost_to_go`]) is the length of the shortest forward path,
 //! ignoring obstacles, from the last predicted pose to the goal region for a car that turns no
-//! tighter than the robot does and only the ways it does (`turning`, measured from its dynamics
-//! model when the models are loaded, [`turning_of`]): a turn at the tightest radius until the
+//! tighter than the robot does and only the ways it does (the dynamics model's
+//! [`crate::eval::PackedDynamics::turning`], measured when the models are loaded, [`turning_of`]):
+//! a turn at the tightest radius until the
 //! goal is dead ahead, then straight. A sequence that arrives within the horizon has `L = 0`.
 //! Also our addition; only the right-only car's default reward weights it
 //! ([`crate::defaults::default_weights`]).
@@ -66,12 +67,8 @@ pub struct Reward {
     /// Pose changes to track, `[H][3]` (empty unless `track > 0`).
     pub target: Vec<f32>,
     /// Weight of the cost-to-go from the last predicted pose to the goal region, metres
-    /// ([`cost_to_go`]).
+    /// ([`cost_to_go`], with the turning of the request's dynamics model).
     pub cost_to_go: f32,
-    /// The tightest curvature the robot turns at, `[right, left]` (1/m; below
-    /// [`STRAIGHT`] for a way it does not turn): what the cost-to-go assumes. The service fills
-    /// it from the robot's dynamics model ([`crate::models::RobotModel::turning`]).
-    pub turning: [f32; 2],
 }
 
 impl Default for Reward {
@@ -88,7 +85,6 @@ impl Default for Reward {
             track: 0.0,
             target: Vec::new(),
             cost_to_go: 0.0,
-            turning: [0.0, 0.0],
         }
     }
 }
@@ -191,8 +187,6 @@ impl Reward {
             ("goal.y", self.goal[1]),
             ("goal.radius", self.goal_radius),
             ("cost_to_go", self.cost_to_go),
-            ("turning.right", self.turning[0]),
-            ("turning.left", self.turning[1]),
         ];
         for (name, v) in fields {
             if !v.is_finite() {
@@ -201,9 +195,6 @@ impl Reward {
         }
         if self.goal_radius < 0.0 {
             return Err(format!("reward.goal.radius is {}, must be at least 0", self.goal_radius));
-        }
-        if self.turning.iter().any(|&k| k < 0.0) {
-            return Err(format!("reward.turning is {:?}, must be at least 0", self.turning));
         }
         if self.track != 0.0 && self.target.len() != horizon * 3 {
             return Err(format!(
@@ -230,10 +221,10 @@ pub const USABLE: f32 = 0.25;
 /// (`[K][H][3]`, x left, y forward, yaw right): the 98th percentile of each direction's
 /// per-step curvature over the steps that move at least 1 cm, 0 where it never turns that way.
 pub fn turning_of(dp: &[f32], h: usize) -> [f32; 2] {
-    let (mut right, mut left) = (Vec::new(), Vec::new());
     if h == 0 {
         return [0.0, 0.0];
     }
+    let (mut right, mut left) = (Vec::new(), Vec::new());
     for path in dp.chunks_exact(h * 3) {
         let mut prev = [0.0f32; 3];
         for step in path.chunks_exact(3) {
@@ -327,8 +318,8 @@ mod tests {
         let region = point.clone().with_goal_radius(0.5);
         let collision = [0.0, 0.0, 0.1, 0.2, 0.9, 0.9];
         let actions = [0.0; 12];
-        let r_point = task_reward(&point, &dp, &collision, &actions);
-        let r_region = task_reward(&region, &dp, &collision, &actions);
+        let r_point = task_reward(&point, [0.0; 2], &dp, &collision, &actions);
+        let r_region = task_reward(&region, [0.0; 2], &dp, &collision, &actions);
         // Point goal: after passing it the angle to it is ~180 degrees for three steps, the
         // progress is 3 - 3 = 0, and every collision probability counts.
         let angle_after = 3.0 * PI;
@@ -341,8 +332,8 @@ mod tests {
         // A sequence that stops short of the region is scored as before.
         let short: Vec<f32> = straight(h).iter().map(|v| v * 0.3).collect();
         assert_eq!(
-            task_reward(&point, &short, &collision, &actions),
-            task_reward(&region, &short, &collision, &actions)
+            task_reward(&point, [0.0; 2], &short, &collision, &actions),
+            task_reward(&region, [0.0; 2], &short, &collision, &actions)
         );
     }
 
@@ -408,20 +399,21 @@ mod tests {
         let dp = straight(h); // ends 4 m ahead
         let collision = [0.0; 4];
         let base = Reward { collision: 0.0, goal: [0.0, 9.0], ..Reward::default() };
-        let ctg = Reward { cost_to_go: 0.5, turning: [0.5, 0.5], ..base.clone() };
-        let (r0, r1) =
-            (task_reward(&base, &dp, &collision, &[]), task_reward(&ctg, &dp, &collision, &[]));
+        let ctg = Reward { cost_to_go: 0.5, ..base.clone() };
+        let k = [0.5, 0.5];
+        let (r0, r1) = (
+            task_reward(&base, k, &dp, &collision, &[]),
+            task_reward(&ctg, k, &dp, &collision, &[]),
+        );
         assert!((r0 - r1 - 0.5 * 5.0).abs() < 1e-4, "{r0} {r1}");
         // Arrived within the horizon: no cost-to-go.
         let near = Reward { goal: [0.0, 3.0], goal_radius: 0.5, ..ctg.clone() };
         let far = Reward { cost_to_go: 0.0, ..near.clone() };
         assert_eq!(
-            task_reward(&near, &dp, &collision, &[]),
-            task_reward(&far, &dp, &collision, &[])
+            task_reward(&near, k, &dp, &collision, &[]),
+            task_reward(&far, k, &dp, &collision, &[])
         );
         let mut bad = ctg;
-        bad.turning = [-1.0, 0.0];
-        assert!(bad.check(h).unwrap_err().contains("turning"));
         assert!(bad.set_weight("cost_to_go", f32::NAN).unwrap_err().contains("cost_to_go"));
     }
 

@@ -62,7 +62,6 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     for (name, v) in hint_engine::defaults::default_weights("car-right-only") {
         reward.set_weight(&name, v).unwrap();
     }
-    reward.turning = robot.turning;
     let req = PlanRequest {
         views: hint_engine::eval::views::Views::ALL,
         embedding: &emb,
@@ -121,7 +120,6 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             planner,
             reward: RewardKind::GoalHeading,
             weights: hint_engine::defaults::default_weights("car-right-only"),
-            turning: robot.turning,
             views: hint_engine::eval::views::Views::ALL,
         };
         run_episode(&scenario, &mut local, 1).unwrap()

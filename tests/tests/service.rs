@@ -587,7 +587,6 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         for (name, v) in hint_engine::defaults::default_weights(robot) {
             reward.set_weight(&name, v).unwrap();
         }
-        reward.turning = rm.turning;
         let state = vec![0.1; *sd];
         let req = PlanRequest {
             views: Ensemble::default().views_for(robot),

@@ -355,7 +355,7 @@ impl Evaluator for BlockEvaluator {
                 vec![0.0; k * n]
             };
             o.resize(k, n);
-            rescore(r.reward, a, &dp, &collision, n, &mut o.reward);
+            rescore(r.reward, r.dynamics.turning, a, &dp, &collision, n, &mut o.reward);
             o.pose_changes = dp;
             o.collision = collision;
         }

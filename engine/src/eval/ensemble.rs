@@ -112,7 +112,15 @@ impl Evaluator for ModelEnsemble {
                     *c = c.max(p);
                 }
             }
-            rescore(r.reward, r.samples.actions(), &o.pose_changes, &o.collision, h, &mut o.reward);
+            rescore(
+                r.reward,
+                r.dynamics.turning,
+                r.samples.actions(),
+                &o.pose_changes,
+                &o.collision,
+                h,
+                &mut o.reward,
+            );
         }
         Ok(())
     }
@@ -176,7 +184,15 @@ mod tests {
         }
         assert!(differ, "the two models should disagree somewhere");
         let mut expected = vec![0.0; 16];
-        rescore(&reward, &actions, &oab.pose_changes, &oab.collision, h, &mut expected);
+        rescore(
+            &reward,
+            car.dynamics.turning,
+            &actions,
+            &oab.pose_changes,
+            &oab.collision,
+            h,
+            &mut expected,
+        );
         assert_eq!(oab.reward, expected);
         assert!(oab.reward.iter().zip(&oa.reward).all(|(c, a)| c <= &(a + 1e-5)));
         // A request with one model's embedding is refused, naming the count.

@@ -248,9 +248,11 @@ pub fn check_request(
 /// Each sample's task reward (into `rewards`, `[K]`) from its pose changes `dp` (`[K][H][3]`),
 /// collision probabilities (`[K][H]`) and actions (`[K][H][A]`, or empty when the samples were
 /// pose changes): for evaluators composed on others that replace or add to the learned collision
-/// probabilities ([`blocks`], the benchmarks' oracle, stride and memory experiments).
+/// probabilities ([`blocks`], the benchmarks' oracle, stride and memory experiments), for a robot
+/// that turns at `turning` at most ([`PackedDynamics::turning`]).
 pub fn rescore(
     reward: &Reward,
+    turning: [f32; 2],
     actions: &[f32],
     dp: &[f32],
     collision: &[f32],
@@ -263,6 +265,7 @@ pub fn rescore(
         let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
         *out = cpu::rollout::task_reward(
             reward,
+            turning,
             &dp[i * h * 3..(i + 1) * h * 3],
             &collision[i * h..(i + 1) * h],
             seq,

@@ -425,6 +425,10 @@ pub struct PackedDynamics {
     pub action_high: Vec<f32>,
     /// MLP layers, ReLU between.
     pub layers: Vec<DenseRef>,
+    /// The tightest curvature the robot turns at, `[right, left]` (1/m), which the reward's
+    /// cost-to-go assumes ([`crate::reward::cost_to_go`]): measured when a repository is loaded
+    /// ([`crate::models::measure_turning`]); `[0, 0]` (goes straight) until then.
+    pub turning: [f32; 2],
     /// The layers' weights in bf16 for the CPU evaluator's bf16 path, packed on first use.
     bf16: std::sync::OnceLock<Vec<crate::eval::cpu::bf16::PackedBf16>>,
 }
@@ -520,6 +524,7 @@ impl PackedDynamics {
             action_low: config.action_low.clone(),
             action_high: config.action_high.clone(),
             layers,
+            turning: [0.0, 0.0],
             bf16: std::sync::OnceLock::new(),
         })
     }

@@ -192,7 +192,6 @@ pub fn validate(
             }
         }
     }
-    reward.turning = robot.turning;
     let seq = horizon * d.action_dim;
     let warm_start = match r.warm_start.len() {
         0 => None,

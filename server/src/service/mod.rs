@@ -699,7 +699,7 @@ impl PlannerRpc for PlannerService {
                     action_high: r.dynamics.action_high.clone(),
                     state_names: r.manifest.state_names.clone(),
                     backend: s.backend_for(&r.robot, r.in_blocks(PlannerKind::HintMppi)),
-                    turning: r.turning.to_vec(),
+                    turning: r.dynamics.turning.to_vec(),
                 })
                 .collect(),
             limits: Some(pb::Limits {

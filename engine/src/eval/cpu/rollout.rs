@@ -208,6 +208,7 @@ fn rollout_block(job: BlockJob<'_>) {
         };
         reward[i] = task_reward(
             r.reward,
+            r.dynamics.turning,
             &pose_changes[i * h * 3..(i + 1) * h * 3],
             &collision[i * h..(i + 1) * h],
             acts,
@@ -384,9 +385,16 @@ fn bearing(x: f32, y: f32) -> f32 {
     atan2(-x, y)
 }
 
-/// The reward of one sample (formula in [`crate::reward`]).
+/// The reward of one sample (formula in [`crate::reward`]) of a robot that turns at `turning`
+/// at most ([`crate::eval::PackedDynamics::turning`]).
 #[inline(always)]
-pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) -> f32 {
+pub fn task_reward(
+    rw: &Reward,
+    turning: [f32; 2],
+    dp: &[f32],
+    collision: &[f32],
+    actions: &[f32],
+) -> f32 {
     let h = collision.len();
     let [gx, gy] = rw.goal;
     let goal_bearing = bearing(gx, gy);
@@ -432,7 +440,7 @@ pub fn task_reward(rw: &Reward, dp: &[f32], collision: &[f32], actions: &[f32]) 
     }
     if rw.cost_to_go != 0.0 && !arrived && h > 0 {
         let end = [dp[(h - 1) * 3], dp[(h - 1) * 3 + 1], dp[(h - 1) * 3 + 2]];
-        total -= rw.cost_to_go * cost_to_go(end, rw.goal, rw.goal_radius, rw.turning);
+        total -= rw.cost_to_go * cost_to_go(end, rw.goal, rw.goal_radius, turning);
     }
     total
 }

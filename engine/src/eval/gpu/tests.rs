@@ -117,15 +117,11 @@ fn rollouts_and_rewards_agree_on_a_mixed_batch() {
         Reward {
             heading: 0.0,
             cost_to_go: 0.2,
-            turning: m.robot("car-right-only").unwrap().turning,
             ..Reward::preset(RewardKind::GoalHeading, [4.0, 3.0]).with_goal_radius(1.0)
         },
     ];
-    assert!(
-        rewards[3].turning[0] > 0.3,
-        "the right-only car turns right: {:?}",
-        rewards[3].turning
-    );
+    let turning = m.robot("car-right-only").unwrap().dynamics.turning;
+    assert!(turning[0] > 0.3, "the right-only car turns right: {turning:?}");
     let h = m.perception.horizon;
     let k = [300usize, 130, 65, 90];
     let mut states = Vec::new();

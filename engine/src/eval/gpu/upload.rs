@@ -92,8 +92,7 @@ impl Upload {
         info.w_pose = rw.pose;
         info.w_track = rw.track;
         info.w_cost_to_go = rw.cost_to_go;
-        info.turn_right = rw.turning[0];
-        info.turn_left = rw.turning[1];
+        [info.turn_right, info.turn_left] = d.turning;
         info.plan_off = offset(self.plan.len(), "plan state")?;
         self.plan.resize(self.plan.len() + plan_slot_len(len, horizon), 0.0);
         self.total += k;
