@@ -19,6 +19,7 @@ mod oracle;
 mod paper;
 mod plan;
 mod precision;
+mod profile;
 mod rank;
 mod reshape;
 mod riskmap;

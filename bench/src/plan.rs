@@ -58,6 +58,23 @@ pub struct PlanArgs {
     /// Skip the PyTorch and JAX comparisons.
     #[arg(long)]
     no_torch: bool,
+    /// Where each robot's served plan spends its time instead (`--profile`): every robot of the
+    /// repository (or those of `--robots`) in its served configuration (views, horizon
+    /// blocks, default reward, `--ensemble`) on the CPU evaluator, part by part (image
+    /// encodes, dynamics MLP, pose embedding, attention, LSTM gates and cell, output layer,
+    /// view transforms, reward, sampling and MPPI update) at each of `--profile-samples`, plus
+    /// the queueing and transport of the same plans through a server on loopback.
+    #[arg(long)]
+    profile: bool,
+    /// Robots to profile (comma-separated; default every robot of the repository).
+    #[arg(long, value_delimiter = ',')]
+    robots: Vec<String>,
+    /// Sample counts to profile.
+    #[arg(long, value_delimiter = ',', default_value = "1024,4096")]
+    profile_samples: Vec<usize>,
+    /// The served views to profile (as hint-server's --ensemble).
+    #[arg(long, value_enum, default_value = "tuned")]
+    ensemble: hint_engine::eval::device::Ensemble,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -89,6 +106,20 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         bail!("--samples and --iterations must be at least 1");
     }
     let dir = args.models.clone().unwrap_or_else(default_repository);
+    if args.profile {
+        let device =
+            Device::open_with(DeviceChoice::Cpu, args.precision).map_err(anyhow::Error::msg)?;
+        let run = crate::profile::ProfileRun {
+            models: &dir,
+            robots: args.robots.clone(),
+            samples: args.profile_samples.clone(),
+            iterations: args.iterations,
+            device,
+            ensemble: args.ensemble,
+            seed: args.seed,
+        };
+        return crate::profile::run(run, args.json);
+    }
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
     if args.horizon != models.perception.horizon {

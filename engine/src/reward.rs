@@ -43,6 +43,10 @@
 
 use serde::{Deserialize, Serialize};
 
+/// Largest weight a reward term may have: far above any tuned one (the served weights are 8
+/// at most), far below where a sum of penalties overflows `f32`.
+pub const MAX_WEIGHT: f32 = 1000.0;
+
 /// Reward weights (see the module docs for the formula). Angles in radians, distances in metres.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct Reward {
@@ -130,7 +134,7 @@ impl Reward {
     /// do.
     ///
     /// # Errors
-    /// An unknown name or a non-finite value, named.
+    /// An unknown name, or a value that is not finite or lies outside `[0, MAX_WEIGHT]`.
     pub fn set_weight(&mut self, name: &str, value: f32) -> Result<(), String> {
         let slot = match name {
             "collision" => &mut self.collision,
@@ -149,6 +153,12 @@ impl Reward {
         };
         if !value.is_finite() {
             return Err(format!("weights.{name} is not finite"));
+        }
+        if !(0.0..=MAX_WEIGHT).contains(&value) {
+            return Err(format!(
+                "weights.{name} is {value:e}, outside [0, {MAX_WEIGHT}] (a weight scales a \
+                 penalty; -3.4e38 once planned with score = -inf)"
+            ));
         }
         *slot = value;
         Ok(())

@@ -110,6 +110,16 @@ pub struct TrainingSummary {
     /// Fraction of windows shifted (perception).
     #[serde(default, skip_serializing_if = "is_zero")]
     pub shift_fraction: f32,
+    /// The teacher a distilled model learnt from (perception): its directory, name, version
+    /// and how it judged (`mirror` or `none`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub teacher: Option<String>,
+    /// Paths borrowed per window for distillation.
+    #[serde(default, skip_serializing_if = "is_zero_usize")]
+    pub distill_paths: usize,
+    /// Weight of the teacher's probabilities on the windows' own paths.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub distill_weight: f32,
 }
 
 fn is_zero_usize(v: &usize) -> bool {

@@ -95,6 +95,34 @@ pub struct TrainOptions {
     /// initialisation: continued training.
     #[serde(skip)]
     pub init: Option<crate::weights::TensorMap>,
+    /// Distillation (perception): a teacher whose judgement the model learns, on the windows'
+    /// own paths and on paths borrowed from the batch's other windows ([`Teacher`]).
+    #[serde(skip)]
+    pub teacher: Option<Teacher>,
+    /// Paths borrowed per window for distillation: each window's image also judges this many
+    /// paths of other windows of its batch (half of them mirrored), labelled by the teacher
+    /// alone. 0: the window's own path only.
+    #[serde(default)]
+    pub distill_paths: usize,
+    /// Weight of the teacher's probabilities against the labels the robot experienced, on the
+    /// windows' own paths (the borrowed paths have the teacher's alone): 1 learns the teacher
+    /// only, 0 the labels only.
+    #[serde(default)]
+    pub distill_weight: f32,
+}
+
+/// A perception model whose per-step collision probabilities a student learns: with `mirror`,
+/// the largest of its probabilities on the image and on the image mirrored left-right with the
+/// path mirrored, what the served mirror ensemble judges with two heads, so that one head of
+/// the student judges as the two did (docs/RESULTS.md: the served views).
+#[derive(Clone, Debug)]
+pub struct Teacher {
+    /// The teacher, on the training device's inner (non-autodiff) device.
+    pub model: PerceptionModel,
+    /// Its sizes and pose scale.
+    pub config: PerceptionConfig,
+    /// Judge each path also mirrored, and take the larger probability.
+    pub mirror: bool,
 }
 
 /// One point of the training curve.
@@ -387,6 +415,78 @@ pub fn evaluate_perception_offset(
     (per, CollisionMetrics::compute_by_step(&all_p, &all_l, &all_s, h))
 }
 
+/// What a distillation step feeds the student: every path each image judges and the targets.
+struct DistillBatch {
+    /// `[B (1 + P)]`: the image of each judged path (own paths first, then P rounds of
+    /// borrowed ones).
+    image_of: Tensor<1, Int>,
+    /// `[B (1 + P), H, 3]` scaled pose changes.
+    pose_changes: Tensor<3>,
+    /// `[B (1 + P), H]` the teacher's probabilities.
+    targets: Tensor<2>,
+    /// `[B (1 + P), H]` valid steps.
+    mask: Tensor<2>,
+}
+
+/// Builds the judged paths of a batch and the teacher's probabilities on them, on the inner
+/// device `device`, then moves them to `train`.
+fn distill_batch(
+    teacher: &Teacher,
+    config: &PerceptionConfig,
+    batch: &PerceptionBatch,
+    paths: usize,
+    rng: &mut impl rand::Rng,
+    device: &Device,
+    train: &Device,
+) -> DistillBatch {
+    let [b, _, _] = batch.pose_changes.dims();
+    let n = b * (1 + paths);
+    let mut image_of: Vec<i64> = (0..b as i64).collect();
+    let mut path_of: Vec<i64> = (0..b as i64).collect();
+    let mut signs = vec![1.0f32; n * 3];
+    for round in 0..paths {
+        for i in 0..b {
+            let j = if b > 1 { (i + rng.random_range(1..b)) % b } else { i };
+            image_of.push(i as i64);
+            path_of.push(j as i64);
+            if rng.random::<bool>() {
+                let row = (b * (1 + round) + i) * 3;
+                signs[row] = -1.0;
+                signs[row + 2] = -1.0;
+            }
+        }
+    }
+    let idx =
+        |v: &[i64], d: &Device| Tensor::<1, Int>::from_data(TensorData::new(v.to_vec(), [n]), d);
+    let (images_idx, paths_idx) = (idx(&image_of, device), idx(&path_of, device));
+    let signs = Tensor::<3>::from_data(TensorData::new(signs, [n, 1, 3]), device);
+    let pose_changes = batch.pose_changes.clone().select(0, paths_idx.clone()) * signs;
+    let mask = batch.mask.clone().select(0, paths_idx);
+    // The teacher's pose units may differ from the student's.
+    let rescale: Vec<f32> =
+        (0..3).map(|k| config.pose_scale[k] / teacher.config.pose_scale[k]).collect();
+    let rescale = Tensor::<3>::from_data(TensorData::new(rescale, [1, 1, 3]), device);
+    let teacher_dp = pose_changes.clone() * rescale;
+    let judge = |images: Tensor<4>, dp: Tensor<3>| {
+        let emb = teacher.model.encoder.forward(images).select(0, images_idx.clone());
+        sigmoid(teacher.model.head.forward(emb, dp))
+    };
+    let mut targets = judge(batch.images.clone(), teacher_dp.clone());
+    if teacher.mirror {
+        let flip =
+            Tensor::<3>::from_data(TensorData::new(vec![-1.0f32, 1.0, -1.0], [1, 1, 3]), device);
+        let mirrored = judge(batch.images.clone().flip([3]), teacher_dp * flip);
+        targets = targets.max_pair(mirrored);
+    }
+    let move_to = |t: Tensor<2>| Tensor::<2>::from_data(t.into_data(), train);
+    DistillBatch {
+        image_of: Tensor::<1, Int>::from_data(TensorData::new(image_of, [n]), train),
+        pose_changes: Tensor::<3>::from_data(pose_changes.into_data(), train),
+        targets: move_to(targets),
+        mask: move_to(mask),
+    }
+}
+
 /// Trains a perception model on `sources`.
 ///
 /// # Errors
@@ -452,13 +552,43 @@ pub fn train_perception(
                 WindowItem { source: s, t, stride, offset, mirror, shift }
             })
             .collect();
-        let batch = perception_batch(config, &items, &train_device);
-        let logits = model.forward(batch.images, batch.pose_changes);
-        let mask = match &step_weights {
-            Some(w) => batch.mask * w.clone(),
-            None => batch.mask,
+        let weigh = |mask: Tensor<2>| match &step_weights {
+            Some(w) => mask * w.clone(),
+            None => mask,
         };
-        let loss = masked_bce(logits, batch.labels, mask);
+        let loss = match &o.teacher {
+            None => {
+                let batch = perception_batch(config, &items, &train_device);
+                let logits = model.forward(batch.images, batch.pose_changes);
+                masked_bce(logits, batch.labels, weigh(batch.mask))
+            }
+            Some(teacher) => {
+                let inner = perception_batch(config, &items, device);
+                let d = distill_batch(
+                    teacher,
+                    config,
+                    &inner,
+                    o.distill_paths,
+                    &mut rng,
+                    device,
+                    &train_device,
+                );
+                let b = items.len();
+                let images = Tensor::<4>::from_data(inner.images.into_data(), &train_device);
+                let emb = model.encoder.forward(images).select(0, d.image_of);
+                let logits = model.head.forward(emb, d.pose_changes);
+                let soft = masked_bce(logits.clone(), d.targets, weigh(d.mask));
+                let w = o.distill_weight as f64;
+                if w >= 1.0 {
+                    soft
+                } else {
+                    let labels = Tensor::<2>::from_data(inner.labels.into_data(), &train_device);
+                    let mask = Tensor::<2>::from_data(inner.mask.into_data(), &train_device);
+                    let own = masked_bce(logits.narrow(0, 0, b), labels, weigh(mask));
+                    soft * w + own * (1.0 - w)
+                }
+            }
+        };
         let grads = GradientsParams::from_grads(loss.backward(), &model);
         model = optim.step(o.learning_rate, model, grads);
         loss_sum += scalar(loss);
@@ -733,6 +863,9 @@ mod tests {
             max_shift: 0,
             shift_fraction: 0.0,
             init: None,
+            teacher: None,
+            distill_paths: 0,
+            distill_weight: 0.0,
         }
     }
 

@@ -17,7 +17,7 @@ use hint_engine::eval::device::{Device, DeviceChoice};
 use hint_engine::models::PlanModels;
 use hint_engine::planner::PlannerKind;
 use hint_proto::v1 as pb;
-use hint_server::service::batcher::plan_batch;
+use hint_server::service::batcher::{Planned, plan_batch};
 use hint_server::service::convert::validate;
 use hint_server::service::{Served, ServerConfig};
 use proptest::prelude::*;
@@ -53,7 +53,8 @@ fn answer_request(req: pb::PlanRequest) -> Code {
     match validate(req, served, config) {
         Err(s) => s.code(),
         Ok(v) => {
-            let replies = plan_batch(&[(&v, Instant::now())], 1);
+            let planned = Planned { request: &v, settings: &v.planner, admitted: Instant::now() };
+            let replies = plan_batch(&[planned], 1);
             match &replies[0] {
                 Ok(r) => {
                     assert!(r.first_action.iter().all(|a| a.is_finite()), "{r:?}");
@@ -199,6 +200,7 @@ fn wild_request() -> impl Strategy<Value = pb::PlanRequest> {
                 seed,
                 horizon,
                 request_id: "fuzz".into(),
+                exact_samples: seed % 2 == 0,
             },
         )
 }

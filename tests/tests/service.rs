@@ -24,6 +24,14 @@ fn cpu() -> ServerConfig {
     }
 }
 
+async fn futures_results<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {
+    let mut out = Vec::new();
+    for t in tasks {
+        out.push(t.await.unwrap());
+    }
+    out
+}
+
 async fn start(config: ServerConfig) -> LocalServer {
     let server = Server::new(config).expect("server loads the shipped models");
     server.spawn("127.0.0.1:0".parse().unwrap()).await.expect("binds a free port")
@@ -218,7 +226,7 @@ async fn bad_input_is_answered_with_the_field_named() {
         (
             pb::PlanRequest { robot: "tank".into(), ..ok.clone() },
             Code::NotFound,
-            "no dynamics model for robot 'tank'",
+            "robot 'tank' is not served here",
         ),
         (
             pb::PlanRequest {
@@ -275,8 +283,11 @@ async fn bad_input_is_answered_with_the_field_named() {
     s.stop().await.expect("server stops cleanly");
 }
 
+/// A request whose deadline is shorter than its samples take is planned in time with fewer
+/// samples (degraded, and said so), or, when it asked for exactly its samples, refused at once
+/// without running.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
+async fn a_deadline_too_short_for_its_samples_degrades_the_plan_or_refuses_exact_samples() {
     let _serial = SERIAL.lock().await;
     let s = start(cpu()).await;
     let mut c = client(&s.url()).await;
@@ -289,12 +300,12 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
         full.mppi = Some(pb::MppiParams { samples, ..Default::default() });
         let t = c.plan(full.clone()).await.unwrap().timings.unwrap();
         let took = Duration::from_micros(t.encode_us + t.rollout_us);
-        if took >= Duration::from_millis(20) || samples >= 65_536 {
+        if took >= Duration::from_millis(20) || samples >= 16_384 {
             break took;
         }
         samples *= 2;
     };
-    // The server's running mean of a batch's cost settles on this plan's.
+    // The server's running mean of the compute per unit of cost settles on this plan's.
     for _ in 0..3 {
         c.plan(full.clone()).await.unwrap();
     }
@@ -304,60 +315,82 @@ async fn a_deadline_that_cannot_be_met_is_refused_without_running() {
     )
     .await
     .unwrap();
-    let (got, msg) = code(hurried.plan(full).await);
+    let exact = pb::PlanRequest { exact_samples: true, ..full.clone() };
+    let (got, msg) = code(hurried.plan(exact).await);
     assert_eq!(got, Code::DeadlineExceeded, "{msg}");
     assert!(
-        msg.contains("shorter than a plan takes"),
+        msg.contains("shorter than this request takes") && msg.contains("exact_samples"),
         "refused by the server without running: {msg}"
     );
+    let sent = std::time::Instant::now();
+    let r = hurried.plan(full).await.expect("planned in time with fewer samples");
+    assert!(sent.elapsed() < took / 3, "answered within its deadline");
+    assert!(r.degraded, "the response says the plan was degraded");
+    assert_eq!(r.requested_samples, samples);
+    assert!((256..samples).contains(&r.round_samples), "{} of {samples}", r.round_samples);
     s.stop().await.expect("server stops cleanly");
 }
 
 /// A request queued behind a long plan, whose deadline would pass while its own batch runs, is
-/// refused without running (an overloaded server does not spend its time on late answers).
+/// refused without running when it asked for exactly its samples (an overloaded server does not
+/// spend its time on late answers), and planned with fewer samples in time otherwise.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_queued_request_that_would_finish_too_late_is_not_run() {
+async fn a_queued_request_that_would_finish_too_late_is_degraded_or_not_run() {
     let _serial = SERIAL.lock().await;
-    let config = ServerConfig { max_batch: 1, ..cpu() };
+    // One lane and one request a batch; room for the long plans in every cost limit.
+    let config = ServerConfig {
+        max_batch: 1,
+        max_request_cost: 100.0,
+        bulk_cost: 100.0,
+        max_queued_cost_per_identity: 1000.0,
+        ..cpu()
+    };
     let s = start(config).await;
     let mut c = client(&s.url()).await;
     let mut slow = request("car", 0);
     slow.mppi = Some(pb::MppiParams { samples: 16_384, iterations: 4, ..Default::default() });
-    // The server learns what such a plan costs (its running mean of a batch's compute, which
-    // the deadline checks use); the test takes the same figure from the server (a response's own
-    // timings can be well below the mean after a slow first plan, and the hurried request was
-    // then refused at admission instead).
+    // The server learns what such a plan costs (its running mean of a batch's compute); the
+    // test takes the same figure from the server (a response's own timings can be well below
+    // the mean after a slow first plan, and the hurried request was then refused at admission).
     for _ in 0..3 {
         c.plan(slow.clone()).await.unwrap();
     }
     let plan = s.handle.typical_batch();
     assert!(plan > Duration::ZERO, "the server has timed its batches");
-    let mut hurried = Client::connect(
-        &s.url(),
-        ClientConfig { timeout: plan.mul_f64(1.4), attempts: 1, ..ClientConfig::default() },
-    )
-    .await
-    .unwrap();
-    // One plan occupies the worker; the next, queued just after it with a deadline of 1.4 plans,
-    // has about 0.4 plans left when its turn comes: less than a plan takes, and still before its
-    // deadline (the window is 0.4-0.6 plans either way).
-    let mut first = c.clone();
-    let before = s.handle.admitted();
-    let running = tokio::spawn({
-        let req = slow.clone();
-        async move { first.plan(req).await }
-    });
-    // The hurried request goes in only once the first is admitted (on a loaded machine the
-    // spawned task may take a while to send it; a fixed sleep let the hurried one go first).
-    let waited = std::time::Instant::now();
-    while s.handle.admitted() == before {
-        assert!(waited.elapsed() < Duration::from_secs(60), "the first request is admitted");
-        tokio::time::sleep(Duration::from_millis(1)).await;
+    for exact in [true, false] {
+        let mut hurried = Client::connect(
+            &s.url(),
+            ClientConfig { timeout: plan.mul_f64(1.4), attempts: 1, ..ClientConfig::default() },
+        )
+        .await
+        .unwrap();
+        // One plan occupies the worker; the next, queued just after it with a deadline of 1.4
+        // plans, has about 0.4 plans left when its turn comes: less than its samples take, and
+        // still before its deadline (the window is 0.4-0.6 plans either way).
+        let mut first = c.clone();
+        let before = s.handle.admitted();
+        let running = tokio::spawn({
+            let req = slow.clone();
+            async move { first.plan(req).await }
+        });
+        // The hurried request goes in only once the first is admitted (on a loaded machine the
+        // spawned task may take a while to send it; a fixed sleep let the hurried one go first).
+        let waited = std::time::Instant::now();
+        while s.handle.admitted() == before {
+            assert!(waited.elapsed() < Duration::from_secs(60), "the first request is admitted");
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+        let reply = hurried.plan(pb::PlanRequest { exact_samples: exact, ..slow.clone() }).await;
+        if exact {
+            let (got, msg) = code(reply);
+            assert_eq!(got, Code::DeadlineExceeded, "{msg}");
+            assert!(msg.contains("cannot be met"), "refused by the batcher without running: {msg}");
+        } else {
+            let r = reply.expect("planned in time with fewer samples");
+            assert!(r.degraded && r.round_samples < 16_384, "{} samples", r.round_samples);
+        }
+        running.await.unwrap().expect("the plan ahead of it is answered");
     }
-    let (got, msg) = code(hurried.plan(slow).await);
-    assert_eq!(got, Code::DeadlineExceeded, "{msg}");
-    assert!(msg.contains("cannot be met"), "refused by the batcher without running: {msg}");
-    running.await.unwrap().expect("the plan ahead of it is answered");
     s.stop().await.expect("server stops cleanly");
 }
 
@@ -500,8 +533,14 @@ async fn reload_under_load_fails_no_request_and_a_broken_repository_is_refused()
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_admitted_requests() {
     let _serial = SERIAL.lock().await;
-    let s = start(cpu()).await;
-    let c = client(&s.url()).await;
+    // Six long plans from one identity: room for them in its share of the queue's cost.
+    let s = start(ServerConfig { max_queued_cost_per_identity: 100.0, ..cpu() }).await;
+    let c = Client::connect(
+        &s.url(),
+        ClientConfig { attempts: 1, timeout: Duration::from_secs(20), ..ClientConfig::default() },
+    )
+    .await
+    .unwrap();
     let mut tasks = Vec::new();
     for i in 0..6 {
         let mut c = c.clone();
@@ -520,8 +559,9 @@ async fn shutdown_finishes_admitted_requests() {
     }
     let addr = s.addr;
     s.stop().await.expect("server stops cleanly");
-    for t in tasks {
-        assert!(t.await.unwrap().is_ok(), "a request admitted before shutdown is answered");
+    let results: Vec<_> = futures_results(tasks).await;
+    for r in results {
+        assert!(r.is_ok(), "a request admitted before shutdown is answered: {r:?}");
     }
     assert!(tokio::net::TcpStream::connect(addr).await.is_err(), "the server no longer listens");
 }

@@ -111,6 +111,8 @@ enum Command {
         #[command(flatten)]
         augment: Augment,
         #[command(flatten)]
+        distill: Distill,
+        #[command(flatten)]
         common: Common,
     },
     /// Train one robot's dynamics model on its own data.
@@ -188,12 +190,14 @@ fn run(cli: Cli) -> Result<()> {
             stack_previous,
             attention,
             augment,
+            distill,
             common,
         } => perception(
             &data,
             env_ratio,
             collision_fraction,
             augment,
+            distill,
             (stack_previous, attention),
             &common,
         ),
@@ -272,6 +276,9 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         max_shift: 0,
         shift_fraction: 0.0,
         init: None,
+        teacher: None,
+        distill_paths: 0,
+        distill_weight: 0.0,
     }
 }
 
@@ -296,7 +303,38 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         mirror_fraction: o.mirror_fraction,
         max_shift: o.max_shift,
         shift_fraction: o.shift_fraction,
+        teacher: None,
+        distill_paths: o.distill_paths,
+        distill_weight: o.distill_weight,
     }
+}
+
+/// Distillation of `hint-train perception`: a student learns a teacher's judgement.
+#[derive(Args, Debug)]
+struct Distill {
+    /// Teacher perception model (a model directory): the model learns its per-step collision
+    /// probabilities, judged as --teacher-views says, on each window's own path and on
+    /// --distill-paths paths borrowed from the batch's other windows. Without --init the
+    /// student starts fresh with the teacher's sizes (or --lstm-hidden), camera and pose
+    /// scale.
+    #[arg(long, value_name = "DIR")]
+    teacher: Option<PathBuf>,
+    /// How the teacher judges: mirror (the larger of its probabilities on the image and on
+    /// the image and path mirrored, as the served mirror ensemble does with two heads) or
+    /// none (the image as taken).
+    #[arg(long, default_value = "mirror", value_parser = ["mirror", "none"])]
+    teacher_views: String,
+    /// Paths borrowed per window (half of them mirrored), labelled by the teacher alone.
+    #[arg(long, default_value_t = 3, value_name = "P")]
+    distill_paths: usize,
+    /// Weight of the teacher's probabilities against the robot's own labels on each window's
+    /// own path: 1 learns the teacher alone.
+    #[arg(long, default_value_t = 0.8, value_name = "W")]
+    distill_weight: f32,
+    /// LSTM units of a fresh student (default: the teacher's, or BADGR's 64 without one): a
+    /// smaller head costs less per sampled path at plan time.
+    #[arg(long, value_name = "N")]
+    lstm_hidden: Option<usize>,
 }
 
 /// `--max-shift` stays below half the image's width.
@@ -351,6 +389,7 @@ fn perception(
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
     a: Augment,
+    distill: Distill,
     (stack, attention): (bool, bool),
     c: &Common,
 ) -> Result<()> {
@@ -391,6 +430,49 @@ fn perception(
     if max_shift >= IMAGE_COLUMNS_LIMIT {
         bail!("--max-shift must be below {IMAGE_COLUMNS_LIMIT} columns, got {max_shift}");
     }
+    if !(0.0..=1.0).contains(&distill.distill_weight) {
+        bail!("--distill-weight must be in [0, 1], got {}", distill.distill_weight);
+    }
+    if distill.lstm_hidden == Some(0) {
+        bail!("--lstm-hidden must be at least 1");
+    }
+    if distill.lstm_hidden.is_some() && c.init.is_some() {
+        bail!(
+            "--lstm-hidden sizes a fresh model; --init keeps the sizes of the model it continues"
+        );
+    }
+    let mut teacher_ref = distill.teacher.as_ref().map(|d| d.display().to_string());
+    let teacher = match &distill.teacher {
+        Some(dir) => {
+            let t = repo::load_perception(dir, &c.device.device())
+                .with_context(|| format!("--teacher {}", dir.display()))?;
+            if t.config.horizon != c.horizon {
+                bail!(
+                    "--teacher {}: trained for {} steps, --horizon is {}",
+                    dir.display(),
+                    t.config.horizon,
+                    c.horizon
+                );
+            }
+            if t.config.stack_previous != stack {
+                bail!(
+                    "--teacher {}: its stack_previous differs from --stack-previous",
+                    dir.display()
+                );
+            }
+            let teacher_ref = teacher_ref.as_mut().expect("set with the teacher");
+            *teacher_ref = format!(
+                "{teacher_ref} ({} {}, {})",
+                t.manifest.name, t.manifest.version, distill.teacher_views
+            );
+            Some(train::Teacher {
+                model: t.model,
+                config: t.config,
+                mirror: distill.teacher_views == "mirror",
+            })
+        }
+        None => None,
+    };
     prepare_out(&c.out, c.force)?;
     let sources: Vec<Source> =
         data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
@@ -486,16 +568,60 @@ fn perception(
             init.config
         }
         None => {
-            let mut config = PerceptionConfig::new()
-                .with_horizon(c.horizon)
-                .with_stack_previous(stack)
-                .with_attention(attention)
-                .with_image_hw(image_hw);
+            let mut config = match &teacher {
+                // A fresh student of the teacher: its camera, sizes and pose units.
+                Some(t) => t.config.clone().with_attention(attention),
+                None => PerceptionConfig::new()
+                    .with_horizon(c.horizon)
+                    .with_stack_previous(stack)
+                    .with_attention(attention)
+                    .with_image_hw(image_hw),
+            };
+            if let Some(hidden) = distill.lstm_hidden {
+                // The encoder's last layer gives the LSTM's (h0, c0).
+                config.lstm_hidden = hidden;
+                if let Some(last) = config.dense.last_mut() {
+                    *last = 2 * hidden;
+                }
+            }
             config.check().map_err(anyhow::Error::msg)?;
-            config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
+            if let Some(dir) = &distill.teacher {
+                // A fresh student starts from its teacher wherever the two agree in name and
+                // shape (the convolutions, the first dense layers, the pose branch, the
+                // attention logits); the rest (the LSTM, the output layers, the encoder's
+                // last layer when the LSTM is smaller) starts fresh.
+                let device = Device::flex();
+                Device::seed(&device, c.seed);
+                let mut tensors: weights::TensorMap =
+                    weights::perception_tensors(&PerceptionModel::init(&config, &device))
+                        .into_iter()
+                        .map(|t| (t.name.clone(), t))
+                        .collect();
+                let from = repo::load_perception(dir, &device)?;
+                let mut kept = Vec::new();
+                for (name, t) in tensors.iter_mut() {
+                    if let Some(src) = from.tensors.get(name).filter(|s| s.shape == t.shape) {
+                        *t = src.clone();
+                        kept.push(name.as_str());
+                    }
+                }
+                eprintln!(
+                    "--teacher {}: the student starts from its {}",
+                    dir.display(),
+                    kept.join(", ")
+                );
+                o.init = Some(tensors);
+            } else {
+                config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
+            }
             config
         }
     };
+    if let Some(t) = &teacher
+        && t.config.image_hw != config.image_hw
+    {
+        bail!("--teacher takes images of {:?}, the model {:?}", t.config.image_hw, config.image_hw);
+    }
     o.env_ratios = env_ratio;
     o.collision_fraction = collision_fraction;
     o.time_stretch = time_stretch;
@@ -506,6 +632,9 @@ fn perception(
     o.mirror_fraction = mirror_fraction;
     o.max_shift = max_shift;
     o.shift_fraction = if max_shift > 0 { shift_fraction } else { 0.0 };
+    o.distill_paths = if teacher.is_some() { distill.distill_paths } else { 0 };
+    o.distill_weight = if teacher.is_some() { distill.distill_weight } else { 0.0 };
+    o.teacher = teacher;
     let device = c.device.device();
     let pb = bar("perception");
     let (model, report) = train::train_perception(&config, &sources, &o, &device, &pb)?;
@@ -529,7 +658,10 @@ fn perception(
             name,
             data,
             &sources,
-            summary(&o, c, report.seconds, report.samples_per_s),
+            TrainingSummary {
+                teacher: teacher_ref.clone(),
+                ..summary(&o, c, report.seconds, report.samples_per_s)
+            },
             metrics.clone(),
         )
     };

@@ -15,8 +15,9 @@ use hint_server::service::{
 use tokio::net::TcpListener;
 
 /// The HInt planning server: one stateless process holding the shared perception model and every
-/// robot's dynamics model. SIGHUP reloads the model repository and the credentials file; SIGTERM
-/// or ctrl-c stops accepting, finishes admitted requests and exits.
+/// robot's dynamics model. SIGHUP reloads the credentials file and the model repository (each on
+/// its own: a broken repository does not keep a revoked token alive); SIGTERM or ctrl-c stops
+/// accepting, ends open streams, answers admitted requests and exits within --drain-timeout.
 ///
 /// It serves TLS (`--tls-cert`, `--tls-key`; mutual TLS with `--client-ca`) or, only when asked
 /// with `--insecure`, plaintext. `--tokens` turns on bearer-token credentials with the scopes
@@ -154,6 +155,61 @@ struct Args {
     /// Plaintext port serving gRPC health only (Kubernetes' gRPC probe cannot do TLS).
     #[arg(long)]
     health_listen: Option<SocketAddr>,
+    /// Most cost one request may have, in reference plans (one 4,096-sample, 10-step plan
+    /// judged by one view; a default request costs about 1): more is refused,
+    /// RESOURCE_EXHAUSTED naming this flag.
+    #[arg(long, default_value_t = 16.0)]
+    max_request_cost: f64,
+    /// Most cost one identity may hold in the queue, reference plans (beside
+    /// --max-queued-per-identity's count).
+    #[arg(long, default_value_t = 16.0)]
+    max_queued_cost_per_identity: f64,
+    /// Most cost waiting in the queues, reference plans (beside --max-queue's count).
+    #[arg(long, default_value_t = 256.0)]
+    max_queue_cost: f64,
+    /// Requests costing more than this many reference plans are planned in the bulk lane at
+    /// the lowest OS priority, so that they never hold up ordinary plans.
+    #[arg(long, default_value_t = 4.0)]
+    bulk_cost: f64,
+    /// When the server is too loaded to plan a request's samples by its deadline it plans it
+    /// with fewer, down to this many per round (the response says `degraded`; a request with
+    /// `exact_samples` is answered DEADLINE_EXCEEDED instead).
+    #[arg(long, default_value_t = 256)]
+    min_samples: usize,
+    /// After SIGTERM: seconds open streams and connections have to finish (streams end with
+    /// UNAVAILABLE after their current message, admitted plans are answered) before the server
+    /// cuts whatever is left and exits.
+    #[arg(long, default_value_t = 10.0)]
+    drain_timeout: f64,
+    /// Seconds a new connection has to open its first stream (TLS handshake and HTTP/2 preface
+    /// included) before it is closed.
+    #[arg(long, default_value_t = 10.0)]
+    handshake_timeout: f64,
+    /// Seconds a connection may stay open without a stream before it is closed (clients
+    /// reconnect on their next call).
+    #[arg(long, default_value_t = 300.0)]
+    idle_timeout: f64,
+    /// Most connections open at once; more are closed as they are accepted.
+    #[arg(long, default_value_t = 1024)]
+    max_connections: usize,
+    /// Most concurrent streams per connection (HTTP/2 SETTINGS_MAX_CONCURRENT_STREAMS).
+    #[arg(long, default_value_t = 64)]
+    max_concurrent_streams: u32,
+    /// Seconds between HTTP/2 keepalive PINGs on a connection; a PING unanswered for
+    /// --keepalive-timeout seconds closes it.
+    #[arg(long, default_value_t = 30.0)]
+    keepalive_interval: f64,
+    /// See --keepalive-interval.
+    #[arg(long, default_value_t = 10.0)]
+    keepalive_timeout: f64,
+}
+
+/// `v` seconds of flag `name` as a duration, refusing what is not a positive finite number.
+fn seconds(name: &str, v: f64) -> anyhow::Result<Duration> {
+    if !(v.is_finite() && v > 0.0 && v < 1e7) {
+        anyhow::bail!("--{name} must be a positive number of seconds, got {v}");
+    }
+    Ok(Duration::from_secs_f64(v))
 }
 
 fn random_token() -> anyhow::Result<String> {
@@ -275,6 +331,20 @@ async fn main() -> anyhow::Result<()> {
             client_ca: a.client_ca,
         }),
         tokens: a.tokens,
+        max_request_cost: a.max_request_cost,
+        max_queued_cost_per_identity: a.max_queued_cost_per_identity,
+        max_queue_cost: a.max_queue_cost,
+        bulk_cost: a.bulk_cost,
+        min_samples: a.min_samples,
+        drain_timeout: seconds("drain-timeout", a.drain_timeout)?,
+        connections: hint_server::service::conn::Limits {
+            handshake_timeout: seconds("handshake-timeout", a.handshake_timeout)?,
+            idle_timeout: seconds("idle-timeout", a.idle_timeout)?,
+            max_connections: a.max_connections,
+        },
+        max_concurrent_streams: a.max_concurrent_streams,
+        keepalive_interval: seconds("keepalive-interval", a.keepalive_interval)?,
+        keepalive_timeout: seconds("keepalive-timeout", a.keepalive_timeout)?,
         ..ServerConfig::default()
     };
     let server = Server::new(config.clone())?;

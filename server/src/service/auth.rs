@@ -218,42 +218,58 @@ impl Credentials {
     }
 }
 
-/// Requests each identity holds in the planning queue (admitted, not yet answered).
+/// Requests each identity holds in the planning queue (admitted, not yet answered or dropped),
+/// and their cost ([`super::admission`]).
 #[derive(Default)]
 pub struct QueueShares {
-    held: Mutex<HashMap<String, usize>>,
+    held: Mutex<HashMap<String, (usize, f64)>>,
 }
 
-/// One admitted request's share; given back when dropped (answered, failed or cancelled).
+/// One admitted request's share; given back when dropped (its job answered or thrown away).
 pub struct Share {
     owner: Arc<QueueShares>,
     key: String,
+    cost: f64,
 }
 
 impl QueueShares {
-    /// Takes a share for `key` unless it already holds `max`.
-    pub fn try_take(self: &Arc<Self>, key: &str, max: usize) -> Option<Share> {
+    /// Takes a share of `cost` for `key` unless it already holds `max` requests or the cost
+    /// would pass `max_cost` (a request alone may pass it: the per-request cap bounds that).
+    pub fn try_take(
+        self: &Arc<Self>,
+        key: &str,
+        max: usize,
+        cost: f64,
+        max_cost: f64,
+    ) -> Option<Share> {
         let mut held = self.held.lock().ok()?;
-        let n = held.entry(key.to_string()).or_insert(0);
-        if *n >= max {
+        let (n, c) = held.entry(key.to_string()).or_insert((0, 0.0));
+        if *n >= max || (*n > 0 && *c + cost > max_cost) {
             return None;
         }
         *n += 1;
-        Some(Share { owner: self.clone(), key: key.to_string() })
+        *c += cost;
+        Some(Share { owner: self.clone(), key: key.to_string(), cost })
     }
 
-    /// Shares held by `key` now.
+    /// Requests held by `key` now.
     pub fn held(&self, key: &str) -> usize {
-        self.held.lock().map(|h| h.get(key).copied().unwrap_or(0)).unwrap_or(0)
+        self.held.lock().map(|h| h.get(key).map_or(0, |v| v.0)).unwrap_or(0)
+    }
+
+    /// Cost held by `key` now, reference plans.
+    pub fn held_cost(&self, key: &str) -> f64 {
+        self.held.lock().map(|h| h.get(key).map_or(0.0, |v| v.1)).unwrap_or(0.0)
     }
 }
 
 impl Drop for Share {
     fn drop(&mut self) {
         if let Ok(mut held) = self.owner.held.lock()
-            && let Some(n) = held.get_mut(&self.key)
+            && let Some((n, c)) = held.get_mut(&self.key)
         {
             *n -= 1;
+            *c -= self.cost;
             if *n == 0 {
                 held.remove(&self.key);
             }
@@ -395,12 +411,23 @@ mod tests {
     #[test]
     fn shares_are_capped_per_key_and_given_back() {
         let q = Arc::new(QueueShares::default());
-        let a: Vec<Share> = (0..3).filter_map(|_| q.try_take("flooder", 3)).collect();
+        let a: Vec<Share> = (0..3).filter_map(|_| q.try_take("flooder", 3, 1.0, 100.0)).collect();
         assert_eq!(a.len(), 3);
-        assert!(q.try_take("flooder", 3).is_none());
-        assert!(q.try_take("robot-2", 3).is_some(), "another identity is unaffected");
+        assert!(q.try_take("flooder", 3, 1.0, 100.0).is_none());
+        assert!(q.try_take("robot-2", 3, 1.0, 100.0).is_some(), "another identity is unaffected");
         drop(a);
         assert_eq!(q.held("flooder"), 0);
-        assert!(q.try_take("flooder", 3).is_some());
+        assert!(q.try_take("flooder", 3, 1.0, 100.0).is_some());
+    }
+
+    #[test]
+    fn shares_are_capped_by_cost_too() {
+        let q = Arc::new(QueueShares::default());
+        let heavy = q.try_take("heavy", 8, 12.0, 16.0).expect("a request alone may be heavy");
+        assert!(q.try_take("heavy", 8, 12.0, 16.0).is_none(), "24 would pass the cost share 16");
+        let light = q.try_take("heavy", 8, 4.0, 16.0).expect("16 fits");
+        assert!((q.held_cost("heavy") - 16.0).abs() < 1e-9);
+        drop((heavy, light));
+        assert_eq!(q.held_cost("heavy"), 0.0);
     }
 }

@@ -1,20 +1,29 @@
-//! Dynamic batching: admitted requests wait in a bounded queue; one worker thread takes the first,
-//! gathers whoever else arrives within `max_queue_delay` (up to `max_batch`, and only while
-//! requests keep arriving less than `batch_gap` apart), and fills the batch **round-robin over
-//! identities** (one request of each robot identity in turn, oldest first), so a robot that
-//! floods the queue waits behind its own requests, not in front of everyone else's. It encodes
-//! all their
-//! images in one call and plans every group of requests with the same planner settings in one
-//! evaluator pass — robots of different kinds together, each request with its own dynamics
-//! model. Requests whose deadline passes before a batch could finish are answered
-//! DEADLINE_EXCEEDED without running. Each request is planned with the model snapshot it was
-//! validated against (a reload meanwhile splits the batch by snapshot); a backend failure is
-//! logged once per batch and answered UNAVAILABLE or INTERNAL ([`convert::backend_status`]).
+//! Dynamic batching, one batcher per lane ([`super::admission::Lane`]): admitted requests wait in
+//! a bounded queue; the lane's worker thread takes the first, gathers whoever else arrives
+//! within `max_queue_delay` (up to `max_batch`, and only while requests keep arriving less than
+//! `batch_gap` apart), and fills the batch **fairly by cost over identities**: one request of
+//! each identity in turn, a heavy one only once its identity has waited as many turns as it
+//! costs reference plans, so a robot that floods the queue waits behind its own requests and a
+//! heavy identity gets no more compute per turn than a light one. It encodes all their images
+//! in one call and plans every group of requests with the same planner settings in one
+//! evaluator pass: robots of different kinds together, each request with its own dynamics
+//! model.
+//!
+//! Before planning, requests whose caller has gone (cancelled, disconnected, timed out) are
+//! dropped without costing compute, and the batch is fitted to its deadlines: when the lane's
+//! measured time per unit of cost says the batch would finish after a request's deadline, the
+//! requests that may be degraded are planned with fewer samples (down to `--min-samples`), and
+//! those that cannot be met even so (or asked for `exact_samples`) are answered
+//! DEADLINE_EXCEEDED. A degraded plan says so in its response (`degraded`,
+//! `requested_samples`). Each request is planned with the model snapshot it was validated
+//! against (a reload meanwhile splits the batch by snapshot); a backend failure is logged once
+//! per batch and answered UNAVAILABLE or INTERNAL ([`convert::backend_status`]).
 
+use std::collections::{HashMap, VecDeque};
 use std::panic::AssertUnwindSafe;
 use std::sync::Arc;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::atomic::Ordering;
+use std::sync::mpsc::{Receiver, RecvTimeoutError, TryRecvError};
 use std::time::{Duration, Instant};
 
 use hint_engine::eval::{Evaluator, ImageInput};
@@ -23,6 +32,8 @@ use hint_proto::v1 as pb;
 use tokio::sync::oneshot;
 use tonic::Status;
 
+use super::admission::{self, Lane, LaneStats};
+use super::auth::Share;
 use super::convert::{self, Timings, ValidRequest};
 use super::metrics as m;
 
@@ -36,42 +47,60 @@ pub struct Job {
     pub admitted: Instant,
     /// Whose it is (the fairness key of [`super::auth::Identity`]).
     pub owner: String,
+    /// Its cost, reference plans ([`admission::cost`]).
+    pub cost: f64,
+    /// Planned with exactly its samples or not at all (`exact_samples`).
+    pub exact: bool,
     /// Where the answer goes.
     pub reply: oneshot::Sender<Result<pb::PlanResponse, Status>>,
+    /// Its identity's share of the queue, given back when the job is dropped.
+    pub _share: Share,
 }
 
-/// Statistics the service reads for admission.
-#[derive(Default)]
-pub struct BatchStats {
-    /// Running mean of a batch's compute time, microseconds.
-    pub compute_us: AtomicU64,
-    /// Requests admitted to the queue since the server started.
-    pub admitted: AtomicU64,
-    /// Requests admitted and not yet taken into a batch (admission refuses beyond
-    /// `max_queue`).
-    pub waiting: std::sync::atomic::AtomicUsize,
+impl Job {
+    /// Whether nobody waits for the answer any more.
+    fn cancelled(&self) -> bool {
+        self.reply.is_closed()
+    }
 }
 
-/// Admitted requests by owner, served round-robin.
+/// A lane's batching settings.
+#[derive(Clone, Copy, Debug)]
+pub struct Batching {
+    /// Most requests in one batch.
+    pub max_batch: usize,
+    /// Longest a request waits for others to join.
+    pub delay: Duration,
+    /// A quiet gap this long ends the gathering.
+    pub gap: Duration,
+    /// Fewest samples a degraded plan is made with.
+    pub min_samples: usize,
+}
+
+/// Admitted requests by owner, served in turn with a deficit counter per owner (deficit round
+/// robin on cost, one request per owner per turn).
 struct Fair<T> {
-    queues: std::collections::HashMap<String, std::collections::VecDeque<T>>,
+    queues: HashMap<String, VecDeque<T>>,
     /// Owners with waiting requests, next first.
-    order: std::collections::VecDeque<String>,
+    order: VecDeque<String>,
+    /// Turns' worth of cost each owner has waited for its next request.
+    deficit: HashMap<String, f64>,
     len: usize,
 }
 
 impl<T> Default for Fair<T> {
     fn default() -> Self {
-        Self { queues: Default::default(), order: Default::default(), len: 0 }
+        Self {
+            queues: Default::default(),
+            order: Default::default(),
+            deficit: Default::default(),
+            len: 0,
+        }
     }
 }
 
-impl Fair<Job> {
-    fn push(&mut self, j: Job) {
-        let owner = j.owner.clone();
-        self.push_for(owner, j);
-    }
-}
+/// Cost an owner may take per turn, reference plans.
+const QUANTUM: f64 = 1.0;
 
 impl<T> Fair<T> {
     fn push_for(&mut self, owner: String, j: T) {
@@ -83,34 +112,76 @@ impl<T> Fair<T> {
         self.len += 1;
     }
 
-    /// Up to `n` requests, one per owner in turn.
-    fn take(&mut self, n: usize) -> Vec<T> {
+    /// Up to `n` requests, one per owner per turn; an owner whose next request costs more than
+    /// it has waited for is passed over this turn (its wait counts towards the next).
+    fn take(&mut self, n: usize, cost: impl Fn(&T) -> f64) -> Vec<T> {
         let mut out = Vec::new();
+        // Every owner is passed over at most `ceil(cost / QUANTUM)` turns, so this ends.
         while out.len() < n {
             let Some(owner) = self.order.pop_front() else { break };
             let Some(q) = self.queues.get_mut(&owner) else { continue };
-            if let Some(j) = q.pop_front() {
-                out.push(j);
+            let Some(head) = q.front() else {
+                self.queues.remove(&owner);
+                continue;
+            };
+            let waited = self.deficit.get(&owner).copied().unwrap_or(0.0) + QUANTUM;
+            if cost(head) <= waited {
+                let j = q.pop_front().expect("a head");
                 self.len -= 1;
+                self.deficit.remove(&owner);
+                out.push(j);
+            } else {
+                self.deficit.insert(owner.clone(), waited);
             }
             if q.is_empty() {
                 self.queues.remove(&owner);
+                self.deficit.remove(&owner);
             } else {
                 self.order.push_back(owner);
             }
         }
         out
     }
+
+    /// Removes the entries `gone` says nobody waits for; returns them.
+    fn purge(&mut self, gone: impl Fn(&T) -> bool) -> Vec<T> {
+        let mut out = Vec::new();
+        for q in self.queues.values_mut() {
+            let (keep, drop): (VecDeque<T>, VecDeque<T>) = q.drain(..).partition(|j| !gone(j));
+            *q = keep;
+            out.extend(drop);
+        }
+        self.len -= out.len();
+        self.queues.retain(|_, q| !q.is_empty());
+        let queues = &self.queues;
+        self.order.retain(|o| queues.contains_key(o));
+        out
+    }
 }
 
-/// Runs until every sender is dropped, then answers what is left and returns.
-pub fn run(
-    rx: Receiver<Job>,
-    max_batch: usize,
-    delay: Duration,
-    gap: Duration,
-    stats: Arc<BatchStats>,
-) {
+impl Fair<Job> {
+    fn push(&mut self, j: Job) {
+        let owner = j.owner.clone();
+        self.push_for(owner, j);
+    }
+}
+
+/// Gives a job's place in the lane's waiting count back.
+fn left_queue(stats: &LaneStats, j: &Job) {
+    stats.waiting.fetch_sub(1, Ordering::Relaxed);
+    stats.waiting_cost_micro.fetch_sub((j.cost * 1e6) as u64, Ordering::Relaxed);
+}
+
+/// Answers nothing for cancelled jobs: counts them and drops them (their shares go back).
+fn drop_cancelled(lane: Lane, stats: &LaneStats, jobs: Vec<Job>) {
+    for j in jobs {
+        left_queue(stats, &j);
+        m::cancelled(lane.name());
+    }
+}
+
+/// Runs `lane`'s batcher until every sender is dropped, then answers what is left and returns.
+pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
     let mut fair = Fair::default();
     let mut open = true;
     loop {
@@ -120,112 +191,229 @@ pub fn run(
                 Err(_) => break,
             }
         }
-        let until = Instant::now() + delay;
+        let until = Instant::now() + b.delay;
         // Everything already queued, then whoever arrives within the window.
         while open {
             match rx.try_recv() {
                 Ok(j) => fair.push(j),
-                Err(std::sync::mpsc::TryRecvError::Empty) => break,
-                Err(std::sync::mpsc::TryRecvError::Disconnected) => open = false,
+                Err(TryRecvError::Empty) => break,
+                Err(TryRecvError::Disconnected) => open = false,
             }
         }
-        while open && fair.len < max_batch {
+        while open && fair.len < b.max_batch {
             let now = Instant::now();
             if now >= until {
                 break;
             }
             // Wait for the next request only while requests keep coming: a quiet gap ends the
             // batch early, so fewer robots than `max_batch` do not pay the whole window.
-            match rx.recv_timeout((until - now).min(gap)) {
+            match rx.recv_timeout((until - now).min(b.gap)) {
                 Ok(j) => fair.push(j),
                 Err(RecvTimeoutError::Timeout) => break,
                 Err(RecvTimeoutError::Disconnected) => open = false,
             }
         }
-        let jobs = fair.take(max_batch);
-        stats.waiting.fetch_sub(jobs.len(), Ordering::Relaxed);
+        drop_cancelled(lane, &stats, fair.purge(Job::cancelled));
+        let jobs = fair.take(b.max_batch, |j| j.cost);
+        for j in &jobs {
+            left_queue(&stats, j);
+        }
         let t0 = Instant::now();
-        let typical = Duration::from_micros(stats.compute_us.load(Ordering::Relaxed));
-        run_batch(jobs, typical);
-        let us = t0.elapsed().as_micros() as u64;
-        let old = stats.compute_us.load(Ordering::Relaxed);
-        stats.compute_us.store(if old == 0 { us } else { (old * 7 + us) / 8 }, Ordering::Relaxed);
+        let cost = run_batch(jobs, lane, &b, &stats);
+        stats.record(cost, t0.elapsed());
         if !open && fair.len == 0 {
             break;
         }
     }
 }
 
-/// Runs a batch; requests that cannot finish before their deadline (it passes within the
-/// `typical` time of a batch) are answered DEADLINE_EXCEEDED without running, so that an
-/// overloaded server spends its time on requests that can still be answered in time instead of
-/// on answers nobody waits for.
-fn run_batch(jobs: Vec<Job>, typical: Duration) {
+/// Share of a batch's tightest remaining deadline its estimated compute may fill when it is
+/// fitted to it.
+const FIT_MARGIN: f64 = 0.8;
+
+/// A job fitted to its deadline: the settings it is planned with.
+struct Fitted {
+    job: Job,
+    settings: PlannerSettings,
+    cost: f64,
+}
+
+/// Fits a batch to its deadlines (module docs): returns the jobs to plan with their settings,
+/// and answers the others DEADLINE_EXCEEDED.
+fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitted> {
     let now = Instant::now();
-    let (live, late): (Vec<Job>, Vec<Job>) =
-        jobs.into_iter().partition(|j| j.deadline.is_none_or(|d| d > now + typical));
-    for j in late {
+    let mut live: Vec<Fitted> = jobs
+        .into_iter()
+        .map(|job| Fitted { settings: job.request.planner.clone(), cost: job.cost, job })
+        .collect();
+    loop {
+        let budget = live
+            .iter()
+            .filter_map(|f| f.job.deadline)
+            .map(|d| d.saturating_duration_since(now))
+            .min();
+        let Some(budget) = budget else { return live };
+        // The time per unit of cost is measured on whole batches and a smaller plan pays
+        // relatively more overhead: aim below the budget.
+        let budget = budget.mul_f64(FIT_MARGIN);
+        let total = stats.estimate(live.iter().map(|f| f.cost).sum());
+        if total <= budget {
+            return live;
+        }
+        // Scale the degradable jobs' samples so that the whole batch fits the tightest budget:
+        // a job's cost is its encodes (fixed) plus a part in proportion to its samples.
+        let per_unit = stats.estimate(1.0).as_secs_f64().max(1e-9);
+        let room = budget.as_secs_f64() / per_unit;
+        let (mut fixed, mut scalable) = (0.0, 0.0);
+        for f in &live {
+            if f.job.exact {
+                fixed += f.cost;
+            } else {
+                let at_zero = admission::cost(
+                    &f.job.request,
+                    &admission::scaled(&f.job.request.planner, 0.0, 0),
+                );
+                fixed += at_zero;
+                scalable += f.job.cost - at_zero;
+            }
+        }
+        if scalable > 0.0 && room > fixed {
+            // The floor and the rounding to whole blocks of samples can leave it a little
+            // over: a few tries, each a tenth lower.
+            let mut factor = (room - fixed) / scalable;
+            for _ in 0..4 {
+                let fitted: Vec<(PlannerSettings, f64)> = live
+                    .iter()
+                    .map(|f| {
+                        if f.job.exact {
+                            (f.settings.clone(), f.cost)
+                        } else {
+                            let s =
+                                admission::scaled(&f.job.request.planner, factor, b.min_samples);
+                            let c = admission::cost(&f.job.request, &s);
+                            (s, c)
+                        }
+                    })
+                    .collect();
+                if stats.estimate(fitted.iter().map(|x| x.1).sum()) <= budget {
+                    for (f, (s, c)) in live.iter_mut().zip(fitted) {
+                        (f.settings, f.cost) = (s, c);
+                    }
+                    return live;
+                }
+                factor *= 0.9;
+            }
+        }
+        // Even at the floor the batch cannot meet its tightest deadline: answer that request
+        // now (it could not be met) and fit the rest again.
+        let (tightest, _) = live
+            .iter()
+            .enumerate()
+            .filter_map(|(i, f)| f.job.deadline.map(|d| (i, d)))
+            .min_by_key(|&(_, d)| d)
+            .expect("a deadline set the budget");
+        let f = live.remove(tightest);
         m::rejected("deadline");
-        let waited = now.duration_since(j.admitted).as_millis();
-        let _ = j.reply.send(Err(Status::deadline_exceeded(format!(
-            "the deadline cannot be met: the request waited {waited} ms in the queue and a batch takes ~{} ms",
-            typical.as_millis()
+        let waited = now.duration_since(f.job.admitted).as_millis();
+        let least = if f.job.exact {
+            f.job.cost
+        } else {
+            admission::cost(
+                &f.job.request,
+                &admission::scaled(&f.job.request.planner, 0.0, b.min_samples),
+            )
+        };
+        let _ = f.job.reply.send(Err(Status::deadline_exceeded(format!(
+            "the deadline cannot be met: the request waited {waited} ms in the {} lane and needs \
+             ~{} ms{}",
+            lane.name(),
+            stats.estimate(least).as_millis(),
+            if f.job.exact {
+                " at exactly its samples (exact_samples)"
+            } else {
+                " even at --min-samples"
+            }
         ))));
+        if live.is_empty() {
+            return live;
+        }
     }
+}
+
+/// Runs a batch (module docs); returns the cost it planned.
+fn run_batch(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> f64 {
+    let live = fit(jobs, lane, b, stats);
     if live.is_empty() {
-        return;
+        return 0.0;
     }
     m::batch_size(live.len());
     let batch = live.len();
+    let cost = live.iter().map(|f| f.cost).sum();
     // Requests validated against different snapshots (a reload in between) are planned apart.
-    let mut snapshots: Vec<Vec<Job>> = Vec::new();
-    for j in live {
-        match snapshots.iter_mut().find(|g| Arc::ptr_eq(&g[0].request.served, &j.request.served)) {
-            Some(g) => g.push(j),
-            None => snapshots.push(vec![j]),
+    let mut snapshots: Vec<Vec<Fitted>> = Vec::new();
+    for f in live {
+        match snapshots
+            .iter_mut()
+            .find(|g| Arc::ptr_eq(&g[0].job.request.served, &f.job.request.served))
+        {
+            Some(g) => g.push(f),
+            None => snapshots.push(vec![f]),
         }
     }
-    for jobs in snapshots {
-        let requests: Vec<(&ValidRequest, Instant)> =
-            jobs.iter().map(|j| (&j.request, j.admitted)).collect();
+    for group in snapshots {
+        let requests: Vec<Planned<'_>> = group
+            .iter()
+            .map(|f| Planned {
+                request: &f.job.request,
+                settings: &f.settings,
+                admitted: f.job.admitted,
+            })
+            .collect();
         let result = std::panic::catch_unwind(AssertUnwindSafe(|| plan_batch(&requests, batch)));
         let replies = match result {
             Ok(replies) => replies,
             Err(_) => {
                 tracing::error!(
-                    requests = jobs.len(),
+                    requests = group.len(),
                     "a batch panicked; its requests are answered INTERNAL and the server goes on"
                 );
-                vec![Err(Status::internal("the planner failed on this batch")); jobs.len()]
+                vec![Err(Status::internal("the planner failed on this batch")); group.len()]
             }
         };
-        for (j, r) in jobs.into_iter().zip(replies) {
-            let _ = j.reply.send(r);
+        for (f, r) in group.into_iter().zip(replies) {
+            let _ = f.job.reply.send(r);
         }
     }
+    cost
 }
 
-/// Plans validated requests of one snapshot (each with the instant it was admitted), as the
-/// batcher does: one encode call, one batched plan per group of equal settings; `batch` is
-/// the size reported back. Public for the fuzz tests, which drive decode, validation and
-/// planning without a socket.
+/// A request as planned: its settings may be degraded from what it asked for.
+pub struct Planned<'a> {
+    /// The validated request.
+    pub request: &'a ValidRequest,
+    /// The settings it is planned with.
+    pub settings: &'a PlannerSettings,
+    /// When it was admitted.
+    pub admitted: Instant,
+}
+
+/// Plans requests of one snapshot, as the batcher does: one encode call, one batched plan per
+/// group of equal settings; `batch` is the size reported back. Public for the fuzz tests, which
+/// drive decode, validation and planning without a socket.
 ///
 /// # Panics
 /// When `jobs` is empty or mixes snapshots (the batcher never does either).
-pub fn plan_batch(
-    jobs: &[(&ValidRequest, Instant)],
-    batch: usize,
-) -> Vec<Result<pb::PlanResponse, Status>> {
+pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResponse, Status>> {
     assert!(
-        jobs.iter().all(|(r, _)| Arc::ptr_eq(&r.served, &jobs[0].0.served)),
+        jobs.iter().all(|j| Arc::ptr_eq(&j.request.served, &jobs[0].request.served)),
         "one snapshot per call"
     );
-    let served = &jobs[0].0.served;
+    let served = &jobs[0].request.served;
     let batch_start = Instant::now();
     // Each request's images are encoded by the evaluator that plans it: the robots planned in
     // blocks have their own perception model.
     let evaluators: Vec<&Arc<dyn Evaluator>> =
-        jobs.iter().map(|(r, _)| served.evaluator_for(r.in_blocks)).collect();
+        jobs.iter().map(|j| served.evaluator_for(j.request.in_blocks)).collect();
     let mut embeddings: Vec<Vec<f32>> = vec![Vec::new(); jobs.len()];
     let mut encoded: Vec<&Arc<dyn Evaluator>> = Vec::new();
     for &e in &evaluators {
@@ -238,7 +426,7 @@ pub fn plan_batch(
         let images: Vec<ImageInput<'_>> = members
             .iter()
             .map(|&i| {
-                let r = jobs[i].0;
+                let r = jobs[i].request;
                 ImageInput { current: &r.image, previous: r.previous.as_deref() }
             })
             .collect();
@@ -258,20 +446,20 @@ pub fn plan_batch(
     let mut out: Vec<Option<Result<pb::PlanResponse, Status>>> =
         (0..jobs.len()).map(|_| None).collect();
     // Group requests that share planner settings and evaluator: each group is one batched plan.
-    let mut groups: Vec<(PlannerSettings, &Arc<dyn Evaluator>, Vec<usize>)> = Vec::new();
-    for (i, (r, _)) in jobs.iter().enumerate() {
+    let mut groups: Vec<(&PlannerSettings, &Arc<dyn Evaluator>, Vec<usize>)> = Vec::new();
+    for (i, j) in jobs.iter().enumerate() {
         let e = evaluators[i];
-        match groups.iter_mut().find(|(p, g, _)| *p == r.planner && Arc::ptr_eq(g, e)) {
+        match groups.iter_mut().find(|(p, g, _)| *p == j.settings && Arc::ptr_eq(g, e)) {
             Some((_, _, members)) => members.push(i),
-            None => groups.push((r.planner.clone(), e, vec![i])),
+            None => groups.push((j.settings, e, vec![i])),
         }
     }
     for (settings, evaluator, members) in groups {
-        let planner = planner::build(&settings);
+        let planner = planner::build(settings);
         let requests: Vec<PlanRequest<'_>> = members
             .iter()
             .map(|&i| {
-                let r = jobs[i].0;
+                let r = jobs[i].request;
                 PlanRequest {
                     embedding: &embeddings[i],
                     dynamics: r.robot.planned(r.in_blocks),
@@ -289,8 +477,18 @@ pub fn plan_batch(
         match plans {
             Ok(plans) => {
                 for (&i, plan) in members.iter().zip(plans) {
-                    let (r, admitted) = jobs[i];
-                    out[i] = Some(Ok(convert::response(r, plan, admitted, timings, batch)));
+                    let j = &jobs[i];
+                    let requested = admission::samples_of(&j.request.planner);
+                    let used = admission::samples_of(j.settings);
+                    m::samples(used, used < requested);
+                    out[i] = Some(Ok(convert::response(
+                        j.request,
+                        plan,
+                        j.admitted,
+                        timings,
+                        batch,
+                        (requested, used),
+                    )));
                 }
             }
             Err(e) => {
@@ -319,11 +517,42 @@ mod tests {
         }
         f.push_for("robot-a".into(), "a0".to_string());
         f.push_for("robot-b".into(), "b0".to_string());
-        assert_eq!(f.take(3), ["f0", "a0", "b0"], "the flooder's backlog does not go first");
+        let unit = |_: &String| 1.0;
+        assert_eq!(f.take(3, unit), ["f0", "a0", "b0"], "the flooder's backlog does not go first");
         f.push_for("robot-a".into(), "a1".to_string());
-        assert_eq!(f.take(2), ["f1", "a1"]);
-        assert_eq!(f.take(10), ["f2", "f3", "f4", "f5"]);
+        assert_eq!(f.take(2, unit), ["f1", "a1"]);
+        assert_eq!(f.take(10, unit), ["f2", "f3", "f4", "f5"]);
         assert_eq!(f.len, 0);
-        assert!(f.take(1).is_empty());
+        assert!(f.take(1, unit).is_empty());
+    }
+
+    #[test]
+    fn a_heavy_owner_takes_a_turn_per_unit_of_cost() {
+        let mut f = Fair::default();
+        for k in 0..3 {
+            f.push_for("heavy".into(), format!("h{k}"));
+        }
+        for k in 0..8 {
+            f.push_for("light".into(), format!("l{k}"));
+        }
+        // Heavy requests cost 4 turns, light ones one.
+        let cost = |s: &String| if s.starts_with('h') { 4.0 } else { 1.0 };
+        let order = f.take(11, cost);
+        let first_heavy = order.iter().position(|s| s.starts_with('h')).unwrap();
+        assert_eq!(first_heavy, 3, "the heavy owner waits 4 turns, its fourth takes it: {order:?}");
+        let heavy_in_first_eight = order[..8].iter().filter(|s| s.starts_with('h')).count();
+        assert!(heavy_in_first_eight <= 2, "{order:?}");
+    }
+
+    #[test]
+    fn cancelled_entries_are_purged_and_counted() {
+        let mut f = Fair::default();
+        for k in 0..5 {
+            f.push_for(if k % 2 == 0 { "a" } else { "b" }.into(), k);
+        }
+        let gone = f.purge(|k| *k % 2 == 1);
+        assert_eq!(gone, [1, 3]);
+        assert_eq!(f.len, 3);
+        assert_eq!(f.take(10, |_| 1.0), [0, 2, 4]);
     }
 }

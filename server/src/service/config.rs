@@ -43,6 +43,33 @@ pub struct ServerConfig {
     /// Most plans per second one identity may ask for on average (bursts of one second's
     /// worth); beyond that RESOURCE_EXHAUSTED before any compute. 0: no limit.
     pub max_rate_per_identity: f64,
+    /// Most cost one request may have, in reference plans ([`super::admission`]); more is
+    /// refused with RESOURCE_EXHAUSTED naming this limit.
+    pub max_request_cost: f64,
+    /// Most cost one identity may hold in the queue, reference plans (a single request may
+    /// pass it, up to `max_request_cost`).
+    pub max_queued_cost_per_identity: f64,
+    /// Most cost waiting in the queues, reference plans.
+    pub max_queue_cost: f64,
+    /// Requests costing more than this many reference plans are planned in the bulk lane, at
+    /// the lowest OS priority, so that they never delay ordinary plans.
+    pub bulk_cost: f64,
+    /// Fewest samples per round a request is planned with when the server is too loaded to
+    /// plan its own by its deadline (degraded, and said so in the response); below it the
+    /// request is answered DEADLINE_EXCEEDED.
+    pub min_samples: usize,
+    /// After SIGTERM, how long open streams and connections have to finish before the server
+    /// cuts them and exits.
+    pub drain_timeout: Duration,
+    /// Connection limits ([`super::conn`]).
+    pub connections: super::conn::Limits,
+    /// Most concurrent streams per HTTP/2 connection (advertised in SETTINGS).
+    pub max_concurrent_streams: u32,
+    /// HTTP/2 keepalive: a PING this often on a connection, which must be answered within
+    /// `keepalive_timeout` or the connection is closed (a peer that vanished).
+    pub keepalive_interval: Duration,
+    /// See `keepalive_interval`.
+    pub keepalive_timeout: Duration,
 }
 
 /// PEM files of the server's TLS identity.
@@ -75,6 +102,20 @@ impl Default for ServerConfig {
             tokens: None,
             max_queued_per_identity: 8,
             max_rate_per_identity: 0.0,
+            max_request_cost: 16.0,
+            max_queued_cost_per_identity: 16.0,
+            max_queue_cost: 256.0,
+            bulk_cost: 4.0,
+            min_samples: 256,
+            drain_timeout: Duration::from_secs(10),
+            connections: super::conn::Limits {
+                handshake_timeout: Duration::from_secs(10),
+                idle_timeout: Duration::from_secs(300),
+                max_connections: 1024,
+            },
+            max_concurrent_streams: 64,
+            keepalive_interval: Duration::from_secs(30),
+            keepalive_timeout: Duration::from_secs(10),
         }
     }
 }

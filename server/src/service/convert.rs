@@ -115,7 +115,17 @@ pub fn validate(
         return Err(invalid("robot is missing"));
     }
     let models = &served.models;
-    let robot = models.robot(&r.robot).map_err(Status::not_found)?.clone();
+    let robot = models
+        .robot(&r.robot)
+        .map_err(|_| {
+            let known: Vec<&str> = models.robots.keys().map(String::as_str).collect();
+            Status::not_found(format!(
+                "robot '{}' is not served here (robots: {})",
+                super::admission::shown(&r.robot),
+                known.join(", ")
+            ))
+        })?
+        .clone();
     let d = &robot.dynamics;
     let planner_wire = pb::PlannerKind::try_from(r.planner)
         .map_err(|_| invalid(format!("planner {} is not a PlannerKind", r.planner)))?;
@@ -130,7 +140,7 @@ pub fn validate(
         return Err(invalid(format!(
             "horizon {} is not served: robot '{}' is planned {horizon} steps ahead by {}",
             r.horizon,
-            r.robot,
+            robot.robot,
             planner_kind.name()
         )));
     }
@@ -145,7 +155,7 @@ pub fn validate(
         return Err(invalid(format!(
             "state has {} values, robot '{}' has {} ({:?})",
             r.state.len(),
-            r.robot,
+            robot.robot,
             d.state_dim,
             robot.manifest.state_names
         )));
@@ -305,6 +315,7 @@ pub fn response(
     admitted: Instant,
     t: Timings,
     batch: usize,
+    (requested, used): (usize, usize),
 ) -> pb::PlanResponse {
     let served = &r.served;
     let total = admitted.elapsed().as_micros() as u64;
@@ -330,13 +341,29 @@ pub fn response(
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,
+        degraded: used < requested,
+        requested_samples: requested as u32,
+        round_samples: used as u32,
+        error: None,
+    }
+}
+
+/// A PlanStream response that carries a request's error (the stream goes on).
+pub fn stream_error(status: &Status, request_id: String) -> pb::PlanResponse {
+    pb::PlanResponse {
+        request_id,
+        error: Some(pb::PlanError { code: status.code() as u32, message: status.message().into() }),
+        ..Default::default()
     }
 }
 
 /// Parses a `grpc-timeout` header value (`<digits><H|M|S|m|u|n>`).
 pub fn parse_grpc_timeout(v: &str) -> Option<std::time::Duration> {
     use std::time::Duration;
-    let (digits, unit) = v.split_at(v.len().checked_sub(1)?);
+    // Split at a character boundary whatever the value holds (header values reaching here are
+    // ASCII, but the parser must not rely on it).
+    let (cut, _) = v.char_indices().last()?;
+    let (digits, unit) = v.split_at(cut);
     let n: u64 = digits.parse().ok()?;
     Some(match unit {
         "H" => Duration::from_secs(n.saturating_mul(3600)),
@@ -359,5 +386,8 @@ mod tests {
         assert_eq!(parse_grpc_timeout("3S"), Some(std::time::Duration::from_secs(3)));
         assert_eq!(parse_grpc_timeout("x"), None);
         assert_eq!(parse_grpc_timeout(""), None);
+        assert_eq!(parse_grpc_timeout("1é"), None);
+        let huge = parse_grpc_timeout("99999999999999999H").expect("parses, saturated");
+        assert!(huge > std::time::Duration::from_secs(3600 * 24 * 365));
     }
 }

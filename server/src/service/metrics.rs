@@ -68,3 +68,29 @@ pub fn request(identity: &str, code: tonic::Code) {
     )
     .increment(1);
 }
+
+/// Counts a request dropped unplanned because its caller had gone (cancelled, disconnected or
+/// timed out) by lane.
+pub fn cancelled(lane: &'static str) {
+    metrics::counter!("hint_cancelled_total", "lane" => lane).increment(1);
+}
+
+/// Records the samples per round a plan was made with, and counts it when fewer than asked
+/// (`hint_degraded_total`: planned in time with fewer samples rather than refused).
+pub fn samples(used: usize, degraded: bool) {
+    metrics::histogram!("hint_plan_samples").record(used as f64);
+    if degraded {
+        metrics::counter!("hint_degraded_total").increment(1);
+    }
+}
+
+/// Counts a connection the server closed, by why (`handshake_timeout`, `idle_timeout`,
+/// `drain`, `drain_deadline`).
+pub fn connection_closed(why: &'static str) {
+    metrics::counter!("hint_connections_closed_total", "reason" => why).increment(1);
+}
+
+/// Counts a response stream ended with UNAVAILABLE because the server was draining.
+pub fn stream_ended_by_drain() {
+    metrics::counter!("hint_streams_ended_by_drain_total").increment(1);
+}

@@ -21,6 +21,7 @@ pub mod cell;
 pub mod encode;
 pub mod gemm;
 pub mod math;
+pub mod profile;
 pub mod rollout;
 
 use std::sync::Arc;

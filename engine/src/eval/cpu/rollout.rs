@@ -14,8 +14,9 @@ use pulp::{Simd, WithSimd};
 
 use super::bf16::{self, Bf16Scratch, PackedBf16};
 use super::cell::{CellShape, logits, lstm_cell};
-use super::gemm::{Mat, matmul};
+use super::gemm::{Mat, Strided, matmul, matmul_strided};
 use super::math::{atan2, exp, wrap};
+use super::profile::{Laps, Part};
 use crate::eval::packed::{DenseRef, PackedPerception};
 use crate::eval::views::View;
 use crate::eval::{EvalRequest, Samples};
@@ -40,6 +41,10 @@ pub struct Scratch {
     view_dp: Vec<f32>,
     view_collision: Vec<f32>,
     attention: Vec<f32>,
+    attention_max: Vec<f32>,
+    attention_sum: Vec<f32>,
+    /// Stage times when profiling ([`super::profile`]).
+    laps: Laps,
 }
 
 /// The perception head's large weights in bf16 (packed once per evaluator): the LSTM's
@@ -167,6 +172,7 @@ fn rollout_block(job: BlockJob<'_>) {
     } = job;
     let h = p.horizon;
     let n = reward.len();
+    s.laps.start();
     match r.samples {
         Samples::Actions(actions) => dynamics_mlp(
             r,
@@ -180,6 +186,7 @@ fn rollout_block(job: BlockJob<'_>) {
             pose_changes.copy_from_slice(&poses[start * h * 3..(start + n) * h * 3])
         }
     }
+    s.laps.lap(Part::Dynamics);
     if r.reward.needs_perception() {
         let len = p.embedding_len();
         head(p, half, &r.embedding[..len], pose_changes, n, s, collision);
@@ -189,6 +196,7 @@ fn rollout_block(job: BlockJob<'_>) {
             let mut other = std::mem::take(&mut s.view_collision);
             view.poses(pose_changes, h, &mut dp);
             other.resize(collision.len(), 0.0);
+            s.laps.lap(Part::Views);
             head(p, half, &r.embedding[v * len..(v + 1) * len], &dp, n, s, &mut other);
             for (j, (c, &o)) in collision.iter_mut().zip(&other).enumerate() {
                 if view.judges(j % h) {
@@ -196,6 +204,7 @@ fn rollout_block(job: BlockJob<'_>) {
                 }
             }
             (s.view_dp, s.view_collision) = (dp, other);
+            s.laps.lap(Part::Views);
         }
     } else {
         collision.fill(0.0);
@@ -214,6 +223,8 @@ fn rollout_block(job: BlockJob<'_>) {
             acts,
         );
     }
+    s.laps.lap(Part::Reward);
+    s.laps.finish();
 }
 
 /// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out` (products in bf16
@@ -316,6 +327,7 @@ fn head(
                 s.xh[i * w..i * w + ep].copy_from_slice(&cur[..ep]);
             }
         }
+        s.laps.lap(Part::PoseEmbed);
         if let Some(layer) = &p.attend {
             attend(p, layer, init, n, w, s);
         }
@@ -336,20 +348,26 @@ fn head(
             let packed = half.map(|hb| &hb.lstm);
             dense_block(&mut s.gates, g4, xh, weight, packed, p.lstm.bias(buf), &mut s.bf16);
         }
+        s.laps.lap(Part::Gates);
         // Cell update; the new h goes straight back into the [embedding | h] rows.
         let shape = CellShape { n, hidden: hid, row: w, embed: e };
         lstm_cell(&s.gates, &mut s.cell, &mut s.xh, shape);
+        s.laps.lap(Part::Cell);
         // Output MLP: relu(h W1 + b1) . w2 + b2 -> probability.
         let hview = Mat { data: &s.xh[e..], rows: n, cols: hid, stride: w };
         let (w1, b1) = (p.out1.weight(buf), p.out1.bias(buf));
         dense_block(&mut s.out1, o1, hview, w1, half.map(|hb| &hb.out1), b1, &mut s.bf16);
         logits(&s.out1, w2, b2, n, &mut collision[t..], h);
+        s.laps.lap(Part::Output);
     }
 }
 
 /// Attention for `n` samples at one step: a softmax over the map's cells from each sample's
 /// pose embedding (the first `pose_embed` columns of its `[embedding | h]` row), then the cells'
-/// features weighted by it into the next `features` columns.
+/// features weighted by it into the next `features` columns. The logits are computed transposed,
+/// `[cells][n]`, so that the softmax over each sample's cells runs as full-width vector passes
+/// across the block's samples: row by row (50 cells, a reduction each) it cost as much as the
+/// LSTM gates (`hint-bench plan --profile`).
 #[inline(always)]
 fn attend(
     p: &PackedPerception,
@@ -361,22 +379,48 @@ fn attend(
 ) {
     let buf = &p.buffer;
     let (ep, cells, f) = (p.pose_embed, layer.output, p.features);
-    s.attention.resize(n * cells, 0.0);
-    broadcast_bias(&mut s.attention, layer.bias(buf), n);
-    let emb = Mat { data: &s.xh, rows: n, cols: ep, stride: w };
-    matmul(&mut s.attention, cells, emb, Mat::dense(layer.weight(buf), ep, cells), true);
-    for row in s.attention.chunks_exact_mut(cells) {
-        let max = row.iter().fold(f32::NEG_INFINITY, |m, &v| m.max(v));
-        let mut sum = 0.0;
-        for v in row.iter_mut() {
-            *v = exp(*v - max);
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
-        row.iter_mut().for_each(|v| *v *= inv);
+    s.attention.resize(cells * n, 0.0);
+    for (row, &b) in s.attention.chunks_exact_mut(n).zip(layer.bias(buf)) {
+        row.fill(b);
     }
+    // logits^T = W^T emb^T (W is stored [pose_embed][cells]; emb is the rows' first columns).
+    let weight = Strided::transposed(layer.weight(buf), ep, cells);
+    let emb = Strided { data: &s.xh, rows: ep, cols: n, row_stride: 1, col_stride: w };
+    matmul_strided(&mut s.attention, (n, 1), weight, emb, true);
+    s.laps.lap(Part::AttentionLogits);
+    softmax_columns(&mut s.attention, n, &mut s.attention_max, &mut s.attention_sum);
+    s.laps.lap(Part::Softmax);
     let map = Mat::dense(&init[2 * p.hidden..2 * p.hidden + cells * f], cells, f);
-    matmul(&mut s.xh[ep..], w, Mat::dense(&s.attention, n, cells), map, false);
+    let weights = Strided::transposed(&s.attention, cells, n);
+    matmul_strided(&mut s.xh[ep..], (w, 1), weights, Strided::of(map), false);
+    s.laps.lap(Part::AttentionFeatures);
+}
+
+/// The softmax of every column of `a` (`[cells][n]`: column `i` is sample `i`'s logits), in
+/// place; `max` and `sum` are scratch.
+#[inline(always)]
+fn softmax_columns(a: &mut [f32], n: usize, max: &mut Vec<f32>, sum: &mut Vec<f32>) {
+    max.clear();
+    max.resize(n, f32::NEG_INFINITY);
+    for row in a.chunks_exact(n) {
+        for (m, &v) in max.iter_mut().zip(row) {
+            *m = m.max(v);
+        }
+    }
+    sum.clear();
+    sum.resize(n, 0.0);
+    for row in a.chunks_exact_mut(n) {
+        for ((v, &m), t) in row.iter_mut().zip(max.iter()).zip(sum.iter_mut()) {
+            *v = exp(*v - m);
+            *t += *v;
+        }
+    }
+    sum.iter_mut().for_each(|t| *t = 1.0 / *t);
+    for row in a.chunks_exact_mut(n) {
+        for (v, &t) in row.iter_mut().zip(sum.iter()) {
+            *v *= t;
+        }
+    }
 }
 
 /// The yaw that faces `(x, y)` in the robot frame (x left, y forward, yaw positive right).

@@ -59,8 +59,18 @@ impl GpuContext {
                 format!("{} ({:?}, {:?})", i.name, i.device_type, i.backend)
             })
             .collect();
+        // wgpu's GL backend is refused: its device is one GL context that every thread must
+        // lock, and the evaluator's concurrent use of it deadlocks ("Could not lock adapter
+        // context", wgpu-hal gles/device.rs) or fails; a machine with Mesa's OpenGL but no
+        // Vulkan driver offers llvmpipe only through it.
+        let refused: Vec<String> = adapters
+            .iter()
+            .filter(|a| a.get_info().backend == wgpu::Backend::Gl)
+            .map(|a| a.get_info().name)
+            .collect();
         let adapter = adapters
             .into_iter()
+            .filter(|a| a.get_info().backend != wgpu::Backend::Gl)
             .filter(|a| {
                 policy == AdapterPolicy::AllowSoftware
                     || a.get_info().device_type != wgpu::DeviceType::Cpu
@@ -68,21 +78,26 @@ impl GpuContext {
             .filter(|a| {
                 a.get_downlevel_capabilities().flags.contains(wgpu::DownlevelFlags::COMPUTE_SHADERS)
             })
-            // GL last among equals: its compute support is the narrowest.
-            .min_by_key(|a| {
-                let i = a.get_info();
-                (adapter_rank(i.device_type), i.backend == wgpu::Backend::Gl)
-            })
+            .min_by_key(|a| adapter_rank(a.get_info().device_type))
             .ok_or_else(|| {
                 let kind = match policy {
                     AdapterPolicy::Hardware => "hardware GPU",
                     AdapterPolicy::AllowSoftware => "GPU (hardware or software)",
                 };
+                let gl = if refused.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        "; refused (OpenGL backend, not safe for the evaluator): {}",
+                        refused.join(", ")
+                    )
+                };
                 if found.is_empty() {
                     format!("no {kind} adapter: wgpu found none (is a Vulkan driver installed?)")
                 } else {
                     format!(
-                        "no {kind} adapter with compute shaders; wgpu found: {}",
+                        "no {kind} adapter with compute shaders on Vulkan, Metal or DX12; wgpu \
+                         found: {}{gl} (a Vulkan driver, e.g. mesa-vulkan-drivers, gives one)",
                         found.join(", ")
                     )
                 }

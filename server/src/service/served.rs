@@ -1,0 +1,77 @@
+//! The snapshot a request is planned with: the repository's models, packed, and the evaluators
+//! that serve them (the robots planned in blocks have their own), swapped whole on reload.
+
+use std::sync::Arc;
+
+use hint_engine::eval::Evaluator;
+use hint_engine::eval::blocks::BlockEvaluator;
+use hint_engine::eval::device::Device;
+use hint_engine::models::PlanModels;
+
+use super::Ensemble;
+
+/// Models and the evaluators that serve them; swapped whole on reload.
+pub struct Served {
+    /// The repository, packed.
+    pub models: PlanModels,
+    /// The evaluator for its perception model.
+    pub evaluator: Arc<dyn Evaluator>,
+    /// The evaluator of the robots planned in blocks ([`hint_engine::eval::blocks`]): their
+    /// dynamics on `evaluator`, their paths judged by the repository's long perception model.
+    /// `None` when the repository plans no robot so.
+    pub blocks: Option<Arc<dyn Evaluator>>,
+    /// Its views, and which of them judge each robot ([`Ensemble::views_for`]).
+    pub ensemble: Ensemble,
+}
+
+impl Served {
+    /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
+    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`), and for plans made
+    /// `in_blocks` how many (`cpu+mirror, 2 x 10 steps`).
+    pub fn backend_for(&self, robot: &str, in_blocks: bool) -> String {
+        let views = self
+            .ensemble
+            .views()
+            .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot));
+        match self.models.robots.get(robot).and_then(|r| r.blocks.as_ref()) {
+            Some(b) if in_blocks && self.blocks.is_some() => {
+                format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon)
+            }
+            _ => views,
+        }
+    }
+
+    /// The evaluators of `models` on `device`.
+    ///
+    /// # Errors
+    /// A robot planned in blocks that do not span the long perception model's horizon.
+    pub fn new(models: PlanModels, device: &Device) -> Result<Self, String> {
+        let evaluator = device.evaluator(models.perception.clone());
+        let robots = models.block_robots();
+        let blocks = match &models.long_perception {
+            Some((_, long)) if !robots.is_empty() => {
+                let long = device.evaluator(long.clone());
+                let b = BlockEvaluator::new(evaluator.clone(), long, robots)?;
+                Some(Arc::new(b) as Arc<dyn Evaluator>)
+            }
+            _ => None,
+        };
+        Ok(Self { models, evaluator, blocks, ensemble: device.ensemble })
+    }
+
+    /// The evaluator of plans made in blocks or not.
+    pub fn evaluator_for(&self, in_blocks: bool) -> &Arc<dyn Evaluator> {
+        match &self.blocks {
+            Some(b) if in_blocks => b,
+            _ => &self.evaluator,
+        }
+    }
+
+    /// The version of the perception model that judges plans made in blocks or not.
+    pub fn perception_version_for(&self, in_blocks: bool) -> &str {
+        match &self.models.long_perception {
+            Some((m, _)) if in_blocks => &m.version,
+            _ => &self.models.perception_manifest.version,
+        }
+    }
+}
