@@ -179,6 +179,12 @@ pub struct ModelManifest {
     pub metrics: serde_json::Value,
     /// Tensor name -> shape.
     pub tensors: BTreeMap<String, Vec<usize>>,
+    /// File name -> `sha256:<hex>` of the directory's other files (`config.json`,
+    /// `weights.safetensors`), checked whenever the model is read: a file changed without a new
+    /// manifest is refused, naming it. Written by [`save_model`] and [`seal`]; a manifest
+    /// without it (a model made before) loads unchecked ([`ModelManifest::is_sealed`]).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub files: BTreeMap<String, String>,
 }
 
 impl ModelManifest {
@@ -207,8 +213,61 @@ impl ModelManifest {
             training: TrainingSummary::default(),
             metrics: serde_json::Value::Null,
             tensors: BTreeMap::new(),
+            files: BTreeMap::new(),
         }
     }
+
+    /// Whether the manifest records its files' hashes (so that loading checks them).
+    pub fn is_sealed(&self) -> bool {
+        !self.files.is_empty()
+    }
+}
+
+/// `sha256:<hex>` of `bytes`, as [`ModelManifest::files`] records it.
+pub fn file_hash(bytes: &[u8]) -> String {
+    use sha2::{Digest, Sha256};
+    let hex: String = Sha256::digest(bytes).iter().map(|b| format!("{b:02x}")).collect();
+    format!("sha256:{hex}")
+}
+
+/// Checks `bytes` of `file` in `dir` against the manifest's hash for it, when it has one.
+fn check_hash(
+    dir: &Path,
+    file: &str,
+    bytes: &[u8],
+    manifest: &ModelManifest,
+) -> Result<(), ModelError> {
+    match manifest.files.get(file) {
+        None if manifest.is_sealed() => {
+            Err(ModelError::invalid(&dir.join(MANIFEST), format!("files has no sha256 for {file}")))
+        }
+        Some(want) if *want != file_hash(bytes) => Err(ModelError::invalid(
+            &dir.join(file),
+            format!(
+                "its sha256 is not the one manifest.json records ({want}): the file changed \
+                 without a new manifest (retrain, or `hint-train seal --model {}` if the change \
+                 is meant)",
+                dir.display()
+            ),
+        )),
+        _ => Ok(()),
+    }
+}
+
+/// Records the sha256 of `dir`'s config and weights in its manifest (rewritten whole): for a
+/// model made before manifests carried them, or after a deliberate change of its files.
+///
+/// # Errors
+/// A file that cannot be read or written, or a manifest that does not parse.
+pub fn seal(dir: &Path) -> Result<ModelManifest, ModelError> {
+    let mut manifest = read_manifest(dir)?;
+    manifest.files.clear();
+    for file in [CONFIG, WEIGHTS] {
+        manifest.files.insert(file.to_string(), file_hash(&read(&dir.join(file))?));
+    }
+    let json = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
+    write(&dir.join(MANIFEST), &json)?;
+    Ok(manifest)
 }
 
 /// Everything that goes wrong loading a model; every variant names the file.
@@ -297,9 +356,10 @@ pub fn read_manifest(dir: &Path) -> Result<ModelManifest, ModelError> {
     Ok(m)
 }
 
-fn read_config<C: DeserializeOwned>(dir: &Path) -> Result<C, ModelError> {
+fn read_config<C: DeserializeOwned>(dir: &Path, manifest: &ModelManifest) -> Result<C, ModelError> {
     let path = dir.join(CONFIG);
     let bytes = read(&path)?;
+    check_hash(dir, CONFIG, &bytes, manifest)?;
     serde_json::from_slice(&bytes)
         .map_err(|e| ModelError::invalid(&path, format!("does not parse: {e}")))
 }
@@ -313,6 +373,7 @@ fn read_weights(
 ) -> Result<TensorMap, ModelError> {
     let path = dir.join(WEIGHTS);
     let bytes = read(&path)?;
+    check_hash(dir, WEIGHTS, &bytes, manifest)?;
     let tensors = weights::decode(&bytes).map_err(|m| ModelError::invalid(&path, m))?;
     let shapes: BTreeMap<String, Vec<usize>> =
         tensors.iter().map(|(k, t)| (k.clone(), t.shape.clone())).collect();
@@ -404,7 +465,7 @@ fn read_parts<C: DeserializeOwned>(
             format!("kind is {:?}, expected {kind_name}", manifest.kind),
         ));
     }
-    let config: C = read_config(dir)?;
+    let config: C = read_config(dir, &manifest)?;
     check(&config).map_err(|m| ModelError::invalid(&dir.join(CONFIG), m))?;
     Ok((manifest, config))
 }
@@ -478,8 +539,14 @@ pub fn save_model<C: Serialize>(
     let mut info = std::collections::HashMap::new();
     info.insert("format".to_string(), FORMAT.to_string());
     info.insert("kind".to_string(), format!("{:?}", manifest.kind).to_lowercase());
-    write(&dir.join(WEIGHTS), &weights::encode(tensors, info))?;
-    write(&dir.join(CONFIG), &serde_json::to_vec_pretty(config).expect("config serializes"))?;
+    let weights_bytes = weights::encode(tensors, info);
+    let config_bytes = serde_json::to_vec_pretty(config).expect("config serializes");
+    manifest.files = [(WEIGHTS, &weights_bytes), (CONFIG, &config_bytes)]
+        .into_iter()
+        .map(|(f, b)| (f.to_string(), file_hash(b)))
+        .collect();
+    write(&dir.join(WEIGHTS), &weights_bytes)?;
+    write(&dir.join(CONFIG), &config_bytes)?;
     let json = serde_json::to_vec_pretty(&manifest).expect("manifest serializes");
     write(&dir.join(MANIFEST), &json)?;
     Ok(manifest)
@@ -642,9 +709,12 @@ mod tests {
         save_model(&d.join("x"), manifest.clone(), &other, &tensors).unwrap();
         std::fs::copy(d.join("x").join(WEIGHTS), d.join(WEIGHTS)).unwrap();
         let e = err(&d);
-        assert!(e.contains("weights.safetensors") && e.contains("differ"), "{e}");
-        // ... and with the manifest agreeing, the loader names the tensor.
-        std::fs::copy(d.join("x").join(MANIFEST), d.join(MANIFEST)).unwrap();
+        assert!(e.contains("weights.safetensors") && e.contains("sha256"), "{e}");
+        // ... and with the manifest agreeing (an older one, without file hashes), the loader
+        // names the tensor.
+        let mut unsealed = read_manifest(&d.join("x")).unwrap();
+        unsealed.files.clear();
+        std::fs::write(d.join(MANIFEST), serde_json::to_vec(&unsealed).unwrap()).unwrap();
         let e = err(&d);
         assert!(e.contains("dynamics.layers.0.") && e.contains("shape"), "{e}");
 
@@ -698,6 +768,38 @@ mod tests {
         .unwrap();
         let e = RepositoryFiles::read(&repo).unwrap_err().to_string();
         assert!(e.contains("dynamics/kobuki"), "{e}");
+    }
+
+    #[test]
+    fn a_file_changed_without_a_new_manifest_is_refused_until_sealed() {
+        let dir = tempfile::tempdir().unwrap();
+        let (config, manifest) = dynamics_parts();
+        let d = dir.path().join("m");
+        save_model(&d, manifest, &config, &tensors_of(&config.tensor_shapes())).unwrap();
+        let m = read_dynamics(&d).unwrap().manifest;
+        assert!(m.is_sealed() && m.files[WEIGHTS].starts_with("sha256:"));
+        // Every weight zeroed: finite, the right shapes, and not the model the manifest names.
+        let mut zeros = tensors_of(&config.tensor_shapes());
+        zeros.iter_mut().for_each(|t| t.data.fill(0.0));
+        std::fs::write(d.join(WEIGHTS), weights::encode(&zeros, Default::default())).unwrap();
+        let e = read_dynamics(&d).unwrap_err().to_string();
+        assert!(e.contains("weights.safetensors") && e.contains("without a new manifest"), "{e}");
+        // The config too.
+        let d2 = dir.path().join("c");
+        save_model(&d2, m.clone(), &config, &tensors_of(&config.tensor_shapes())).unwrap();
+        let text = std::fs::read_to_string(d2.join(CONFIG)).unwrap();
+        std::fs::write(d2.join(CONFIG), format!("{text}\n")).unwrap();
+        let e = read_dynamics(&d2).unwrap_err().to_string();
+        assert!(e.contains("config.json") && e.contains("sha256"), "{e}");
+        // Sealing again accepts the change deliberately; an unsealed manifest loads unchecked.
+        seal(&d).unwrap();
+        assert!(
+            read_dynamics(&d).unwrap().tensors.values().all(|t| t.data.iter().all(|&v| v == 0.0))
+        );
+        let mut old = read_manifest(&d2).unwrap();
+        old.files.clear();
+        std::fs::write(d2.join(MANIFEST), serde_json::to_vec(&old).unwrap()).unwrap();
+        assert!(!read_dynamics(&d2).unwrap().manifest.is_sealed());
     }
 
     #[test]

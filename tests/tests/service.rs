@@ -168,8 +168,20 @@ async fn plan_and_stream_round_trips() {
         tx.send(req).await.unwrap();
         let resp = responses.message().await.unwrap().expect("one response per request");
         assert_eq!(resp.request_id, format!("stream-{i}"));
+        assert!(resp.error.is_none());
         warm = resp.actions;
     }
+    // A request's own error comes back in the stream, and the stream goes on.
+    let bad =
+        pb::PlanRequest { robot: "tank".into(), request_id: "bad".into(), ..request("jackal", 2) };
+    tx.send(bad).await.unwrap();
+    let resp = responses.message().await.unwrap().expect("an answer to the bad request");
+    let err = resp.error.expect("the request's error");
+    assert_eq!((resp.request_id.as_str(), err.code), ("bad", Code::NotFound as u32));
+    assert!(err.message.contains("tank"), "{}", err.message);
+    tx.send(request("jackal", 2)).await.unwrap();
+    let after = responses.message().await.unwrap().expect("the stream goes on");
+    assert!(after.error.is_none() && !after.actions.is_empty());
     drop(tx);
     assert!(
         responses.message().await.unwrap().is_none(),

@@ -70,12 +70,15 @@ class PlannerClient:
         """Robots served, the perception model and the server's limits."""
         return self._call(self.stub.ListRobots, pb.ListRobotsRequest())
 
-    def plan(self, robot, image, state=(), goal=(0.0, 5.0), planner="hint-mppi", samples=0,
-             warm_start=(), seed=0, previous_image=None, request_id="", goal_radius=0.0):
-        """One plan; returns a PlanResponse (first_action, actions, pose_changes, ...).
+    def request(self, robot, image, state=(), goal=(0.0, 5.0), planner="hint-mppi", samples=0,
+                warm_start=(), seed=0, previous_image=None, request_id="", goal_radius=0.0,
+                exact_samples=False):
+        """A PlanRequest with these fields (for plan() and stream()).
 
         goal_radius: radius of the goal region in metres; a predicted pose inside it counts as
-        arrived (0: a point goal)."""
+        arrived (0: a point goal). exact_samples: plan with exactly `samples` or not at all; by
+        default an overloaded server plans with fewer samples in time rather than answer
+        DEADLINE_EXCEEDED, and says so (response.degraded, response.round_samples)."""
         req = pb.PlanRequest(
             robot=robot,
             image=pb.Image(height=54, width=96, channels=3, data=bytes(image)),
@@ -86,10 +89,26 @@ class PlannerClient:
             warm_start=list(warm_start),
             seed=seed,
             request_id=request_id,
+            exact_samples=exact_samples,
         )
         if previous_image is not None:
             req.previous_image.CopyFrom(pb.Image(height=54, width=96, channels=3, data=bytes(previous_image)))
-        return self._call(self.stub.Plan, req)
+        return req
+
+    def plan(self, robot, image, **fields):
+        """One plan; returns a PlanResponse (first_action, actions, pose_changes, degraded, ...).
+        Takes the fields of request()."""
+        return self._call(self.stub.Plan, self.request(robot, image, **fields))
+
+    def stream(self, requests, timeout_s=None):
+        """One PlanStream: sends the PlanRequests of the iterable `requests` (e.g. a generator
+        fed by the control loop) and yields a PlanResponse per request, in order. A request that
+        fails (invalid, refused under load, past its deadline) yields a response whose `error`
+        is set (check `response.HasField("error")`: error.code is the gRPC status code) and the
+        stream goes on; an error of the stream itself (credentials revoked, the server shutting
+        down) raises grpc.RpcError."""
+        for response in self.stub.PlanStream(iter(requests), timeout=timeout_s, metadata=self.metadata):
+            yield response
 
     def close(self):
         self.channel.close()

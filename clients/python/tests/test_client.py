@@ -45,6 +45,21 @@ class ClientTest(unittest.TestCase):
                               warm_start=list(r.actions))
         self.assertEqual(len(r2.actions), 20)
 
+    def test_a_stream_carries_a_request_error_and_goes_on(self):
+        c = self.client
+        requests = [
+            c.request("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, request_id="a"),
+            c.request("tank", IMAGE, request_id="b"),
+            c.request("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, request_id="c"),
+        ]
+        replies = list(c.stream(requests, timeout_s=60.0))
+        self.assertEqual([r.request_id for r in replies], ["a", "b", "c"])
+        self.assertFalse(replies[0].HasField("error"))
+        self.assertTrue(replies[1].HasField("error"))
+        self.assertEqual(replies[1].error.code, grpc.StatusCode.NOT_FOUND.value[0])
+        self.assertIn("tank", replies[1].error.message)
+        self.assertEqual(len(replies[2].actions), 20, "the stream went on after the error")
+
     def test_bad_input_statuses(self):
         with self.assertRaises(grpc.RpcError) as e:
             self.client.plan("tank", IMAGE)

@@ -414,7 +414,10 @@ impl Client {
     }
 
     /// Opens a plan stream on one replica: send requests on the returned sender, read one
-    /// response per request, in order, from the returned stream.
+    /// response per request, in order, from the returned stream. A request that fails (invalid,
+    /// refused under load, past its deadline) is answered in the stream with `error` set
+    /// (`PlanError.code` is the gRPC status code) and the stream goes on; an error of the stream
+    /// itself (credentials revoked, the server shutting down) ends it with that status.
     ///
     /// # Errors
     /// The server's status when the stream cannot be opened.

@@ -153,18 +153,36 @@ impl Device {
     /// An evaluator of `perception` on this device: the GPU one with the CPU behind it, or the CPU
     /// one (also when the GPU was lost before, or the model does not fit the shaders).
     pub fn evaluator(&self, perception: Arc<PackedPerception>) -> Arc<dyn Evaluator> {
-        match &self.gpu {
-            Some(ctx) if !ctx.is_lost() => {
-                match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.views()) {
-                    Ok(gpu) => Arc::new(FallbackEvaluator::with_cpu(gpu, self.cpu(perception))),
-                    Err(e) => {
-                        tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
-                        metrics::counter!("hint_gpu_fallbacks_total").increment(1);
-                        Arc::new(self.cpu(perception))
-                    }
-                }
+        self.evaluator_checked(perception, None)
+    }
+
+    /// [`Device::evaluator`], the GPU admitted only once its plan for `probe` (a robot's
+    /// dynamics model) agrees with the CPU's ([`super::fallback::self_check`]); a GPU that
+    /// disagrees is refused, logged and counted, and the CPU evaluator is returned.
+    pub fn evaluator_checked(
+        &self,
+        perception: Arc<PackedPerception>,
+        probe: Option<&super::PackedDynamics>,
+    ) -> Arc<dyn Evaluator> {
+        let Some(ctx) = self.gpu.as_ref().filter(|c| !c.is_lost()) else {
+            return Arc::new(self.cpu(perception));
+        };
+        let gpu = match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.views())
+        {
+            Ok(gpu) => gpu,
+            Err(e) => {
+                tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
+                metrics::counter!("hint_gpu_fallbacks_total").increment(1);
+                return Arc::new(self.cpu(perception));
             }
-            _ => Arc::new(self.cpu(perception)),
+        };
+        let cpu = self.cpu(perception);
+        match probe {
+            None => Arc::new(FallbackEvaluator::with_cpu(gpu, cpu)),
+            Some(d) => match FallbackEvaluator::checked(gpu, cpu, d) {
+                Ok(f) => Arc::new(f),
+                Err((_, cpu)) => Arc::new(cpu),
+            },
         }
     }
 

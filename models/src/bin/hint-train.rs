@@ -142,6 +142,16 @@ enum Command {
         #[arg(long)]
         json: bool,
     },
+    /// Record the sha256 of model directories' files (config.json, weights.safetensors) in
+    /// their manifests, so that loading refuses a file changed without a new manifest (hint-train
+    /// writes them for every model it trains; this is for models made before, or a change made
+    /// on purpose). Each model is loaded again after sealing, to check it.
+    Seal {
+        /// Model directories (or repositories: every model under perception/,
+        /// perception-long/ and dynamics/*/).
+        #[arg(long, num_args = 1.., required = true)]
+        model: Vec<PathBuf>,
+    },
     /// Evaluate a saved model on datasets (all their windows).
     Eval {
         /// Model directory.
@@ -203,10 +213,44 @@ fn run(cli: Cli) -> Result<()> {
         ),
         Command::Dynamics { data, arch, common } => dynamics(&data, arch, &common),
         Command::Check { repo, steps, seed, json } => check(&repo, steps, seed, json),
+        Command::Seal { model } => seal(&model),
         Command::Eval { model, data, holdout, max_windows, offset, horizon, device, json } => {
             eval(&model, &data, (holdout, max_windows, offset, horizon), device, json)
         }
     }
+}
+
+fn seal(dirs: &[PathBuf]) -> Result<()> {
+    let mut models = Vec::new();
+    for d in dirs {
+        if d.join("manifest.json").exists() {
+            models.push(d.clone());
+            continue;
+        }
+        // A repository: its models.
+        for sub in ["perception", "perception-long"] {
+            if d.join(sub).join("manifest.json").exists() {
+                models.push(d.join(sub));
+            }
+        }
+        if let Ok(entries) = std::fs::read_dir(d.join("dynamics")) {
+            let mut robots: Vec<PathBuf> =
+                entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
+            robots.sort();
+            models.extend(robots);
+        }
+        if models.is_empty() {
+            bail!("{}: neither a model directory (manifest.json) nor a repository", d.display());
+        }
+    }
+    for m in models {
+        let manifest = hint_format::repo::seal(&m)?;
+        // What was sealed must load.
+        hint_format::repo::read_model(&m)
+            .with_context(|| format!("{} after sealing", m.display()))?;
+        eprintln!("sealed {} ({} {})", m.display(), manifest.name, manifest.version);
+    }
+    Ok(())
 }
 
 fn prepare_out(out: &Path, force: bool) -> Result<()> {

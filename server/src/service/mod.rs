@@ -85,6 +85,24 @@ fn load_credentials(config: &ServerConfig) -> Result<Credentials, ServerError> {
 
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
     let models = PlanModels::load(&config.models)?;
+    let mut unsealed: Vec<&str> = Vec::new();
+    if !models.perception_manifest.is_sealed() {
+        unsealed.push("perception");
+    }
+    if models.long_perception.as_ref().is_some_and(|(m, _)| !m.is_sealed()) {
+        unsealed.push("perception-long");
+    }
+    unsealed.extend(
+        models.robots.values().filter(|r| !r.manifest.is_sealed()).map(|r| r.robot.as_str()),
+    );
+    if !unsealed.is_empty() {
+        tracing::warn!(
+            models = ?unsealed,
+            "manifests without file hashes: a changed weights file would load unnoticed; run \
+             `hint-train seal --model {}`",
+            config.models.display()
+        );
+    }
     let served = Served::new(models, device)
         .map_err(|e| ServerError::Config(format!("{}: {e}", config.models.display())))?;
     metrics::evaluator(&served.evaluator.backend(), device.precision.name());

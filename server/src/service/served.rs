@@ -46,7 +46,9 @@ impl Served {
     /// # Errors
     /// A robot planned in blocks that do not span the long perception model's horizon.
     pub fn new(models: PlanModels, device: &Device) -> Result<Self, String> {
-        let evaluator = device.evaluator(models.perception.clone());
+        // A GPU serves only once its plan for a robot agrees with the CPU's.
+        let probe = models.robots.values().next().map(|r| r.dynamics.clone());
+        let evaluator = device.evaluator_checked(models.perception.clone(), probe.as_deref());
         let robots = models.block_robots();
         let blocks = match &models.long_perception {
             Some((_, long)) if !robots.is_empty() => {

@@ -503,3 +503,10 @@ fn blocks_agree_with_the_cpu() {
     compare("blocks reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
     assert_eq!(c[0].collision.len(), k * 20);
 }
+
+#[test]
+fn the_adapter_passes_the_self_check_the_server_runs_at_open() {
+    let Some((gpu, cpu)) = evaluators() else { return };
+    let probe = &shipped().robot("car-lag").unwrap().dynamics;
+    assert_eq!(crate::eval::fallback::self_check(&gpu, &cpu, probe), Ok(()));
+}
