@@ -34,6 +34,8 @@ spec:
           ports:
             - { name: grpc, containerPort: 50051 }
             - { name: health, containerPort: 50052 }
+            # Internal only: /metrics names identities (hint_requests_total{identity}). Bound
+            # to the pod's address for the scraper; not in the public Service below.
             - { name: metrics, containerPort: 9100 }
           readinessProbe:
             grpc: { port: 50052, service: hint.planner.v1.Planner }
@@ -65,4 +67,35 @@ spec:
   selector: { app: hint-server }
   ports:
     - { name: grpc, port: 50051, targetPort: grpc }
+---
+# Metrics for the cluster's Prometheus only: a Service of its own (scrape it by this name or by
+# pod), and a NetworkPolicy that lets nothing but the monitoring namespace reach port 9100
+# (gRPC on 50051 and health on 50052 stay open to the robots and the kubelet).
+apiVersion: v1
+kind: Service
+metadata:
+  name: hint-server-metrics
+  labels: { app: hint-server, role: metrics }
+spec:
+  clusterIP: None
+  selector: { app: hint-server }
+  ports:
     - { name: metrics, port: 9100, targetPort: metrics }
+---
+apiVersion: networking.k8s.io/v1
+kind: NetworkPolicy
+metadata:
+  name: hint-server-metrics
+spec:
+  podSelector:
+    matchLabels: { app: hint-server }
+  policyTypes: [Ingress]
+  ingress:
+    - ports:
+        - { port: 50051, protocol: TCP }
+        - { port: 50052, protocol: TCP }
+    - from:
+        - namespaceSelector:
+            matchLabels: { kubernetes.io/metadata.name: monitoring }
+      ports:
+        - { port: 9100, protocol: TCP }

@@ -10,6 +10,7 @@
 //! the bf16 evaluator's plans with the float32 ones; `rank` asks how well the perception model
 //! ranks the paths of one image.
 
+mod attack;
 mod closed_loop;
 mod load;
 mod margin;
@@ -60,6 +61,11 @@ enum Command {
     /// The bf16 evaluator's first actions against float32's on many observations (same seeds),
     /// as a distribution, with the float32 plan's own spread across seeds beside it.
     Precision(precision::PrecisionArgs),
+    /// Hostile clients against a server (or one started here): half-open and silent
+    /// connections, MAX_CONCURRENT_STREAMS, an overflowing grpc-timeout, oversized messages,
+    /// extreme weights, long names, a flood of cancelled requests, heavy neighbours; a table of
+    /// what held and the figure each measured.
+    Abuse(attack::AbuseArgs),
     /// How well the perception model ranks the sampled paths of one image against the
     /// simulator's ground truth (within-image AUC, the collision rate of its safest tenth):
     /// the question the planner asks, which the pooled held-out AUC does not.
@@ -78,5 +84,6 @@ fn main() -> anyhow::Result<()> {
         Command::Load(args) => load::run(args),
         Command::Precision(args) => precision::run(args),
         Command::Rank(args) => rank::run(args),
+        Command::Abuse(args) => attack::run(args),
     }
 }

@@ -157,8 +157,9 @@ struct Args {
     health_listen: Option<SocketAddr>,
     /// Most cost one request may have, in reference plans (one 4,096-sample, 10-step plan
     /// judged by one view; a default request costs about 1): more is refused,
-    /// RESOURCE_EXHAUSTED naming this flag.
-    #[arg(long, default_value_t = 16.0)]
+    /// RESOURCE_EXHAUSTED naming this flag. The default admits 16,384 samples x 2 iterations
+    /// judged in two views.
+    #[arg(long, default_value_t = 17.0)]
     max_request_cost: f64,
     /// Most cost one identity may hold in the queue, reference plans (beside
     /// --max-queued-per-identity's count).

@@ -5,7 +5,7 @@
 //! blocks judges twice the horizon) x views that judge them, plus the image encodes, in
 //! **reference plans** ([`REFERENCE_SAMPLE_STEPS`]: one 4,096-sample, 10-step plan judged by one
 //! view). A default request costs about 1; the largest the defaults allow
-//! (`--max-request-cost`) 16.
+//! (`--max-request-cost`) 17.
 //!
 //! Every check that can refuse a request does so here, before it costs compute: the per-request
 //! cost cap, the deadline (its budget against the lane's measured time per unit, at the
@@ -75,6 +75,10 @@ pub struct LaneStats {
     pub admitted: AtomicU64,
     /// Running mean of a batch's compute time, nanoseconds.
     pub batch_ns: AtomicU64,
+    /// Requests planned since the server started.
+    pub planned: AtomicU64,
+    /// Requests dropped unplanned because their caller had gone.
+    pub cancelled: AtomicU64,
 }
 
 impl LaneStats {

@@ -176,6 +176,7 @@ fn left_queue(stats: &LaneStats, j: &Job) {
 fn drop_cancelled(lane: Lane, stats: &LaneStats, jobs: Vec<Job>) {
     for j in jobs {
         left_queue(stats, &j);
+        stats.cancelled.fetch_add(1, Ordering::Relaxed);
         m::cancelled(lane.name());
     }
 }
@@ -348,6 +349,7 @@ fn run_batch(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> f64
     }
     m::batch_size(live.len());
     let batch = live.len();
+    stats.planned.fetch_add(batch as u64, Ordering::Relaxed);
     let cost = live.iter().map(|f| f.cost).sum();
     // Requests validated against different snapshots (a reload in between) are planned apart.
     let mut snapshots: Vec<Vec<Fitted>> = Vec::new();

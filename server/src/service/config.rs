@@ -102,7 +102,7 @@ impl Default for ServerConfig {
             tokens: None,
             max_queued_per_identity: 8,
             max_rate_per_identity: 0.0,
-            max_request_cost: 16.0,
+            max_request_cost: 17.0,
             max_queued_cost_per_identity: 16.0,
             max_queue_cost: 256.0,
             bulk_cost: 4.0,

@@ -180,6 +180,18 @@ impl ServerHandle {
         self.shared.served.load().evaluator.backend()
     }
 
+    /// Requests planned since the server started (both lanes).
+    pub fn planned(&self) -> u64 {
+        let s = &self.shared;
+        s.interactive.planned.load(Ordering::Relaxed) + s.bulk.planned.load(Ordering::Relaxed)
+    }
+
+    /// Requests dropped unplanned because their caller had gone (both lanes).
+    pub fn cancelled(&self) -> u64 {
+        let s = &self.shared;
+        s.interactive.cancelled.load(Ordering::Relaxed) + s.bulk.cancelled.load(Ordering::Relaxed)
+    }
+
     /// Connections open now.
     pub fn connections(&self) -> usize {
         self.shared.connections.len()
