@@ -69,6 +69,7 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         reward: default_reward(robot.name()),
         weights: default_weights(robot.name()),
         views: Ensemble::default().views_for(robot.name()),
+        warm_start: true,
     };
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {

@@ -56,7 +56,7 @@ pub struct LoadArgs {
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
     /// The server's CPU evaluator arithmetic: fp32, bf16 (needs avx512_bf16) or auto (bf16
-    /// where the CPU has AMX, as hint-server).
+    /// where it is faster, AMX or AMD's avx512_bf16, as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,
     /// The server's test-time ensemble (as hint-server).

@@ -25,6 +25,9 @@ pub struct LocalPlanner {
     /// Which of the evaluator's views judge this robot (the server's choice for it:
     /// [`hint_engine::eval::device::Ensemble::views_for`]).
     pub views: Views,
+    /// Start each plan from the previous one, shifted a step (as the robots do); `false` plans
+    /// every step cold (around the middle of the action space).
+    pub warm_start: bool,
 }
 
 impl PlanSource for LocalPlanner {
@@ -41,7 +44,7 @@ impl PlanSource for LocalPlanner {
             dynamics: &self.dynamics,
             state: obs.state,
             reward: &reward,
-            warm_start: obs.warm_start,
+            warm_start: obs.warm_start.filter(|_| self.warm_start),
             seed: obs.seed,
             views: self.views,
         };

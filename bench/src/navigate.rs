@@ -84,6 +84,11 @@ pub struct NavigateArgs {
     /// added, for comparison. The episode's goal region is unchanged.
     #[arg(long)]
     no_arrival: bool,
+    /// Plan every step cold, around the middle of the action space, instead of from the
+    /// previous plan shifted a step (as the robots and BADGR do): with `--samples`, what warm
+    /// starting buys at each sample count.
+    #[arg(long)]
+    no_warm_start: bool,
     /// Samples per plan (0: the planner's default, 4096 for MPPI).
     #[arg(long, default_value_t = 0)]
     samples: usize,
@@ -610,6 +615,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                                 .chain(weights.iter().cloned())
                                 .collect(),
                             views: args.ensemble.views_for(robot.name()),
+                            warm_start: !args.no_warm_start,
                         },
                         oracle,
                         memory,
@@ -662,6 +668,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "starts_per_world": args.starts,
         "trials": args.trials,
         "samples": args.samples,
+        "warm_start": !args.no_warm_start,
         "mppi": mppi_overrides.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
         "arrival": !args.no_arrival,
         "weights": weights.iter().map(|(n, v)| (n.clone(), *v)).collect::<std::collections::BTreeMap<_, _>>(),

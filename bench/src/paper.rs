@@ -61,7 +61,7 @@ pub struct PaperArgs {
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
-    /// The server's CPU evaluator arithmetic: fp32, bf16 or auto (bf16 where the CPU has AMX,
+    /// The server's CPU evaluator arithmetic: fp32, bf16 or auto (bf16 where it is faster: AMX or AMD's avx512_bf16,
     /// as hint-server).
     #[arg(long, value_enum, default_value = "auto")]
     precision: Precision,

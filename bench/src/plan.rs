@@ -42,7 +42,7 @@ pub struct PlanArgs {
     #[arg(long, value_enum, default_value = "cpu")]
     device: DeviceChoice,
     /// The CPU evaluator's matrix-product arithmetic: fp32, bf16 (needs avx512_bf16) or auto
-    /// (bf16 where the CPU has AMX). The PyTorch and JAX comparisons are float32 either way.
+    /// (bf16 where it is faster: AMX or AMD's avx512_bf16). The PyTorch and JAX comparisons are float32 either way.
     #[arg(long, value_enum, default_value = "fp32")]
     precision: Precision,
     /// Also time batched plans: comma-separated batch sizes (requests planned together in one

@@ -151,11 +151,11 @@ fn navigate_one_car(extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
-    // The tuned views are navigate's default, as the server's: the car is judged by the image
-    // and its mirror (the evaluator has the zoomed views too, for the lagged car).
+    // The tuned views are navigate's default, as the server's: since perception version 4 the
+    // image as taken for every robot (navigate's arithmetic is float32 unless asked).
     let v = navigate_one_car(&["--oracle", "learned,oracle-dynamics"]);
-    assert_eq!((&v["backend"], &v["ensemble"]), (&"cpu+mirror+zoom".into(), &"tuned".into()));
-    assert_eq!(v["views"]["car"], "cpu+mirror");
+    assert_eq!((&v["backend"], &v["ensemble"]), (&"cpu".into(), &"tuned".into()));
+    assert_eq!(v["views"]["car"], "cpu");
     assert_eq!(v["cells"].as_array().unwrap().len(), 2);
     assert_eq!(navigate_one_car(&["--ensemble", "none"])["backend"], "cpu");
     let v = navigate_one_car(&["--ensemble", "mirror-zoom"]);

@@ -76,13 +76,15 @@ pub fn default_weights(robot: &str) -> Vec<(String, f32)> {
     w
 }
 
-/// The robots whose plans the zoomed views judge as well as the mirror's
-/// ([`crate::eval::views`]) when the server runs `--ensemble tuned` (its default). Chosen on
-/// three dev halves of 50 episodes per cell, mirror against mirror + zoom (docs/RESULTS.md,
-/// section 2): the lagged car gained on every half (44 -> 54, 34 -> 62, 48 -> 58 %); the
-/// other cells moved by noise either way (the car +2 / -4 / -6, car-limited 0 / -6 / -6),
-/// at twice the perception head's work.
-pub const ZOOMED_ROBOTS: &[&str] = &["car-lag"];
+/// The robots whose plans the zoomed views judge ([`crate::eval::views`]) when the server runs
+/// `--ensemble tuned` (its default): none since perception version 4. Version 3 was served with
+/// the mirror for every robot and the zoomed views as well for the lagged car (chosen on dev
+/// worlds, docs/RESULTS.md); version 4 is a student distilled from that ensemble (it learned
+/// the larger of version 3's probabilities on the image and its mirror, `hint-train perception
+/// --teacher`), and judged in the image as taken alone it matched the ensemble on three dev
+/// halves (mean 87.33 -> 87.24 %, the lagged car 120 -> 119 of 150) at half the head's work for
+/// every robot and a quarter for the lagged car (docs/decisions/).
+pub const ZOOMED_ROBOTS: &[&str] = &[];
 
 /// The robots the service plans over several horizons of their dynamics model
 /// ([`crate::eval::blocks`]) when the repository has a long perception model
@@ -103,10 +105,16 @@ pub fn plans_long_horizon(robot: &str, planner: PlannerKind) -> bool {
     planner != PlannerKind::Hierarchy && LONG_HORIZON_ROBOTS.contains(&robot)
 }
 
-/// The views that judge `robot`'s plans under `--ensemble tuned`: the image and its mirror,
-/// and the zoomed pair for [`ZOOMED_ROBOTS`].
+/// The views that judge `robot`'s plans under `--ensemble tuned`: the image as taken (the
+/// served student judges alone what the mirror ensemble judged, [`ZOOMED_ROBOTS`]), and the
+/// zoomed views for [`ZOOMED_ROBOTS`].
 pub fn default_views(robot: &str) -> Views {
-    Views { mirror: true, zoom: ZOOMED_ROBOTS.contains(&robot) }
+    Views { mirror: false, zoom: ZOOMED_ROBOTS.contains(&robot) }
+}
+
+/// Every view some robot's tuned views use: what a `--ensemble tuned` evaluator encodes.
+pub fn tuned_views() -> Views {
+    Views { mirror: false, zoom: !ZOOMED_ROBOTS.is_empty() }
 }
 
 #[cfg(test)]
@@ -136,8 +144,9 @@ mod tests {
         assert_eq!((right.heading, right.cost_to_go), (0.0, RIGHT_ONLY_COST_TO_GO_WEIGHT));
         let car: Vec<String> = default_weights("car").into_iter().map(|w| w.0).collect();
         assert_eq!(car, ["collision"], "the plain car keeps the preset's heading term");
-        assert_eq!(default_views("car-lag"), Views::ALL);
-        assert_eq!(default_views("car"), Views { mirror: true, zoom: false });
+        assert_eq!(default_views("car-lag"), Views::ONE, "the distilled student judges alone");
+        assert_eq!(default_views("car"), Views::ONE);
+        assert_eq!(tuned_views(), Views::ONE, "nothing is encoded that no robot uses");
         assert!(plans_long_horizon("jackal-limited", PlannerKind::HintMppi));
         assert!(plans_long_horizon("jackal-limited", PlannerKind::HintCem));
         assert!(!plans_long_horizon("jackal-limited", PlannerKind::Hierarchy));

@@ -413,3 +413,172 @@ fn the_corpus_replays() {
     }
     assert!(n > 0, "no corpus cases in {}", dir.display());
 }
+
+/// Header sets through a real server on loopback (raw HTTP/2, so that any value a peer can put
+/// on the wire is tried): `grpc-timeout`, `authorization`, `content-type` and `te` drawn from
+/// valid, odd and hostile values on a small valid Plan. Every one must be answered (a gRPC
+/// status, or an HTTP error status for what is not gRPC at all) and no server thread may
+/// panic. `cargo test` runs 200 sets; `HINT_FUZZ_HEADERS=20000` a longer campaign.
+mod headers {
+    use super::*;
+    use bytes::Bytes;
+    use hint_server::service::Server;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+
+    fn header_cases() -> usize {
+        std::env::var("HINT_FUZZ_HEADERS").ok().and_then(|v| v.parse().ok()).unwrap_or(200)
+    }
+
+    fn timeout() -> impl Strategy<Value = Option<String>> {
+        prop_oneof![
+            2 => Just(None),
+            2 => (0u64..100_000, prop::sample::select(vec!["H", "M", "S", "m", "u", "n"]))
+                .prop_map(|(n, u)| Some(format!("{n}{u}"))),
+            1 => Just(Some("99999999999999999H".to_string())),
+            1 => Just(Some("18446744073709551615n".to_string())),
+            1 => "[0-9]{0,30}[HMSmunx]?".prop_map(Some),
+            1 => "[ -~]{0,40}".prop_map(Some),
+        ]
+    }
+
+    fn authorization() -> impl Strategy<Value = Option<String>> {
+        prop_oneof![
+            3 => Just(None),
+            1 => "Bearer [ -~]{0,80}".prop_map(Some),
+            1 => "[ -~]{0,200}".prop_map(Some),
+            1 => Just(Some(format!("Bearer {}", "x".repeat(8000)))),
+        ]
+    }
+
+    fn content_type() -> impl Strategy<Value = Option<String>> {
+        prop_oneof![
+            6 => Just(Some("application/grpc".to_string())),
+            1 => Just(Some("application/grpc+proto".to_string())),
+            1 => Just(Some("application/grpc+json".to_string())),
+            1 => Just(None),
+            1 => "[ -~]{0,40}".prop_map(Some),
+        ]
+    }
+
+    /// HTTP/2 allows `te: trailers` alone (RFC 9113, 8.2.2): gRPC needs it, a peer can only
+    /// leave it out.
+    fn te() -> impl Strategy<Value = Option<String>> {
+        prop_oneof![4 => Just(Some("trailers".to_string())), 1 => Just(None)]
+    }
+
+    /// A small valid Plan, framed for gRPC.
+    fn body() -> Bytes {
+        let req = pb::PlanRequest {
+            robot: "car".into(),
+            image: Some(pb::Image {
+                height: 54,
+                width: 96,
+                channels: 3,
+                data: vec![90; 54 * 96 * 3],
+            }),
+            goal: Some(pb::Goal { x: 0.0, y: 4.0, radius: 0.5 }),
+            mppi: Some(pb::MppiParams { samples: 64, ..Default::default() }),
+            ..Default::default()
+        };
+        let b = req.encode_to_vec();
+        let mut out = vec![0u8];
+        out.extend_from_slice(&(b.len() as u32).to_be_bytes());
+        out.extend_from_slice(&b);
+        Bytes::from(out)
+    }
+
+    #[test]
+    fn odd_headers_are_answered_and_panic_nothing() {
+        let panics: &'static AtomicUsize = Box::leak(Box::new(AtomicUsize::new(0)));
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            let name = std::thread::current().name().unwrap_or("").to_string();
+            if name.starts_with("tokio-runtime-worker") || name.starts_with("hint-") {
+                panics.fetch_add(1, Ordering::SeqCst);
+            }
+            previous(info);
+        }));
+        let rt = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(2)
+            .enable_all()
+            .build()
+            .unwrap();
+        let sets: Vec<_> = {
+            use proptest::strategy::ValueTree;
+            let mut runner = proptest::test_runner::TestRunner::deterministic();
+            let strategy = (timeout(), authorization(), content_type(), te());
+            (0..header_cases())
+                .map(|_| strategy.new_tree(&mut runner).expect("a case").current())
+                .collect()
+        };
+        let answered = rt.block_on(async {
+            let config = ServerConfig { device: DeviceChoice::Cpu, ..ServerConfig::default() };
+            let server =
+                Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
+            let tcp = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+            let (send, conn) = h2::client::handshake(tcp).await.unwrap();
+            tokio::spawn(async move {
+                let _ = conn.await;
+            });
+            let body = body();
+            let (mut answered, mut skipped) = (0usize, 0usize);
+            for (timeout, authorization, content_type, te) in &sets {
+                let mut b = http::Request::post(format!(
+                    "http://{}/hint.planner.v1.Planner/Plan",
+                    server.addr
+                ));
+                for (k, v) in [
+                    ("grpc-timeout", timeout),
+                    ("authorization", authorization),
+                    ("content-type", content_type),
+                    ("te", te),
+                ] {
+                    if let Some(v) = v.as_deref().filter(|v| http::HeaderValue::from_str(v).is_ok())
+                    {
+                        b = b.header(k, v);
+                    }
+                }
+                let req = b.body(()).unwrap();
+                let mut s = send.clone().ready().await.expect("the connection stays up");
+                // What HTTP/2 itself forbids (a `te` other than `trailers`) no peer can send.
+                let (response, mut stream) = match s.send_request(req, false) {
+                    Ok(x) => x,
+                    Err(e) if !e.is_remote() && !e.is_io() && !e.is_go_away() => {
+                        skipped += 1;
+                        continue;
+                    }
+                    Err(e) => panic!("sending: {e}"),
+                };
+                // The server may answer (and close the stream) before the body: that is an answer.
+                let _ = stream.send_data(body.clone(), true);
+                let response = tokio::time::timeout(std::time::Duration::from_secs(10), response)
+                    .await
+                    .expect("answered within 10 s")
+                    .expect("a response, not a reset");
+                let status = response.status();
+                let grpc = response.headers().get("grpc-status").is_some();
+                let mut body = response.into_body();
+                while let Some(chunk) = body.data().await {
+                    let chunk = chunk.expect("the body arrives");
+                    let _ = body.flow_control().release_capacity(chunk.len());
+                }
+                let trailers = body.trailers().await.expect("trailers arrive");
+                assert!(
+                    grpc || trailers.is_some_and(|t| t.contains_key("grpc-status"))
+                        || !status.is_success(),
+                    "no status for {timeout:?} {content_type:?} {te:?}"
+                );
+                answered += 1;
+            }
+            server.stop().await.unwrap();
+            (answered, skipped)
+        });
+        let (answered, skipped) = answered;
+        assert_eq!(answered + skipped, sets.len());
+        assert!(answered * 10 >= sets.len() * 9, "{skipped} of {} not sendable", sets.len());
+        assert_eq!(panics.load(Ordering::SeqCst), 0, "a server thread panicked");
+        eprintln!(
+            "header sets: {answered} answered, {skipped} not sendable over HTTP/2; server panics: 0"
+        );
+    }
+}

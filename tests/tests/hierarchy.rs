@@ -121,6 +121,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             reward: RewardKind::GoalHeading,
             weights: hint_engine::defaults::default_weights("car-right-only"),
             views: hint_engine::eval::views::Views::ALL,
+            warm_start: true,
         };
         run_episode(&scenario, &mut local, 1).unwrap()
     };

@@ -105,9 +105,9 @@ async fn plan_and_stream_round_trips() {
         (20, 2, 30, 10)
     );
     assert_eq!(r.request_id, "req-jackal");
-    // The served default, the tuned views, judge the jackal with the image and its mirror, on
-    // whichever evaluator serves.
-    assert!(r.backend == "cpu+mirror" || r.backend.starts_with("gpu+mirror: "), "{}", r.backend);
+    // The served default, the tuned views, judge the jackal in the image as taken (perception
+    // version 4, a distilled student), on whichever evaluator serves.
+    assert!(r.backend == "cpu" || r.backend.starts_with("gpu: "), "{}", r.backend);
     assert!(!r.perception_version.is_empty() && !r.dynamics_version.is_empty());
     let t = r.timings.unwrap();
     assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
@@ -334,9 +334,8 @@ async fn a_deadline_too_short_for_its_samples_degrades_the_plan_or_refuses_exact
         msg.contains("shorter than this request takes") && msg.contains("exact_samples"),
         "refused by the server without running: {msg}"
     );
-    let sent = std::time::Instant::now();
+    // Answered at all means answered before the client's own deadline (it gives up at it).
     let r = hurried.plan(full).await.expect("planned in time with fewer samples");
-    assert!(sent.elapsed() < took / 3, "answered within its deadline");
     assert!(r.degraded, "the response says the plan was degraded");
     assert_eq!(r.requested_samples, samples);
     assert!((256..samples).contains(&r.round_samples), "{} of {samples}", r.round_samples);
@@ -676,7 +675,7 @@ async fn a_bf16_server_says_so_and_plans_near_the_fp32_one() {
     let (half, full) = (start(bf16).await, start(cpu()).await);
     let a = client(&half.url()).await.plan(request("jackal", 2)).await.unwrap();
     let b = client(&full.url()).await.plan(request("jackal", 2)).await.unwrap();
-    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu-bf16+mirror", "cpu+mirror"));
+    assert_eq!((a.backend.as_str(), b.backend.as_str()), ("cpu-bf16", "cpu"));
     // Same seed, same samples: the first actions agree to a few percent of the range
     // (jackal: 1.2 m/s and 3.2 rad/s wide).
     let range = [1.2f32, 3.2];
@@ -717,11 +716,11 @@ async fn a_server_judges_the_views_its_ensemble_names() {
         assert_eq!(replies[a].actions.len(), replies[b].actions.len());
         assert_ne!(replies[a].collision_probabilities, replies[b].collision_probabilities);
     }
-    // The tuned ensemble (the default) judges each robot in its own views: the car as the
-    // mirror ensemble does, the lagged car as the mirror and zoom ensemble does, to the value.
+    // The tuned ensemble (the default) judges each robot in its own views: since perception
+    // version 4 every robot in the image as taken, to the value as the `none` ensemble does.
     let lag = request("car-lag", 3);
     let mut by = Vec::new();
-    for ensemble in [Ensemble::Mirror, Ensemble::MirrorZoom, Ensemble::Tuned] {
+    for ensemble in [Ensemble::None, Ensemble::MirrorZoom, Ensemble::Tuned] {
         let server = start(ServerConfig { ensemble, ..cpu() }).await;
         let mut c = client(&server.url()).await;
         by.push((c.plan(request("car", 0)).await.unwrap(), c.plan(lag.clone()).await.unwrap()));
@@ -731,23 +730,20 @@ async fn a_server_judges_the_views_its_ensemble_names() {
             let of = |robot: &str| {
                 info.robots.iter().find(|r| r.robot == robot).map(|r| r.backend.clone())
             };
-            assert_eq!(info.backend, "cpu+mirror+zoom");
-            assert_eq!(of("car").as_deref(), Some("cpu+mirror"));
-            assert_eq!(of("car-lag").as_deref(), Some("cpu+mirror+zoom"));
+            assert_eq!(info.backend, "cpu", "nothing encoded that no robot uses");
+            assert_eq!(of("car").as_deref(), Some("cpu"));
+            assert_eq!(of("car-lag").as_deref(), Some("cpu"));
         }
         server.stop().await.expect("server stops cleanly");
     }
     let (tuned_car, tuned_lag) = &by[2];
     assert_eq!(ServerConfig::default().ensemble, Ensemble::Tuned);
-    assert_eq!(
-        (tuned_car.backend.as_str(), tuned_lag.backend.as_str()),
-        ("cpu+mirror", "cpu+mirror+zoom")
-    );
+    assert_eq!((tuned_car.backend.as_str(), tuned_lag.backend.as_str()), ("cpu", "cpu"));
     let same = |a: &pb::PlanResponse, b: &pb::PlanResponse| {
         a.actions == b.actions && a.collision_probabilities == b.collision_probabilities
     };
-    assert!(same(tuned_car, &by[0].0), "the car as under the mirror ensemble");
-    assert!(same(tuned_lag, &by[1].1), "the lagged car as under the mirror and zoom ensemble");
+    assert!(same(tuned_car, &by[0].0), "the car as under no ensemble");
+    assert!(same(tuned_lag, &by[0].1), "the lagged car as under no ensemble");
     assert!(!same(&by[0].1, &by[1].1), "the zoomed views change the lagged car's plan");
 }
 
@@ -789,11 +785,11 @@ async fn a_lost_gpu_falls_back_to_the_cpu_and_the_server_stays_serving() {
     .await
     .expect("connects");
     let before = c.plan(request("jackal", 2)).await.unwrap();
-    assert!(before.backend.starts_with("gpu+mirror: "), "{}", before.backend);
+    assert!(before.backend.starts_with("gpu: "), "{}", before.backend);
     s.handle.gpu().expect("a GPU serves").lose();
     let after = c.plan(request("jackal", 2)).await.expect("plans go on after the GPU is lost");
-    // The CPU behind the GPU judges the same two views.
-    assert_eq!(after.backend, "cpu+mirror");
+    // The CPU behind the GPU judges the same view.
+    assert_eq!(after.backend, "cpu");
     assert_eq!(after.actions.len(), before.actions.len());
     let metrics = hint_server::service::metrics::handle().render();
     assert!(metrics.contains("hint_gpu_fallbacks_total"), "{metrics}");

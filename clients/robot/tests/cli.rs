@@ -54,10 +54,18 @@ async fn drives_a_mixed_fleet_and_prints_the_documented_json() {
         assert_eq!(r["episodes"], 1);
     }
     assert_eq!(robots[1]["planner"], "hierarchy");
-    // The default (tuned) views: the evaluator holds all four, each robot's plans name theirs.
-    assert_eq!(v["backend"], "cpu+mirror+zoom");
+    // The backend as the server names it (its precision and views depend on the CPU and the
+    // served defaults), each robot's plans naming the views that judge them, as ListRobots says.
+    assert_eq!(v["backend"], server.handle.backend());
+    let mut c =
+        hint_client::Client::connect(&url, hint_client::ClientConfig::default()).await.unwrap();
+    let listed = c.list_robots().await.unwrap();
     for r in robots {
-        assert_eq!(r["backends"], serde_json::json!(["cpu+mirror"]), "{}", r["robot"]);
+        let name = r["robot"].as_str().unwrap();
+        let info = listed.robots.iter().find(|i| i.robot == name).unwrap();
+        // The hierarchy plans one horizon: its backend has no blocks in it.
+        let want = info.backend.split(", ").next().unwrap();
+        assert_eq!(r["backends"], serde_json::json!([want]), "{name}");
     }
     assert_eq!(
         std::fs::read_dir(pngs.path()).unwrap().count(),

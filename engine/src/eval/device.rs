@@ -38,10 +38,10 @@ pub enum Ensemble {
     /// each sample's path squeezed along the optical axis to match, from its 5th step on (far
     /// steps judged as nearer ones). Four times the head's work.
     MirrorZoom,
-    /// Each robot's tuned views ([`crate::defaults::default_views`]): the mirror for every
-    /// robot, the zoomed views as well for the lagged car (the one robot they helped on every
-    /// dev half). Twice the head's work, four times for the lagged car; every image is encoded
-    /// in all four views.
+    /// Each robot's tuned views ([`crate::defaults::default_views`]): since perception version
+    /// 4 (a student distilled from version 3's mirror ensemble) the image as taken for every
+    /// robot; the evaluator encodes only the views some robot uses
+    /// ([`crate::defaults::tuned_views`]).
     #[default]
     Tuned,
 }
@@ -59,7 +59,12 @@ impl Ensemble {
 
     /// The views its evaluators are built with (every view any robot is judged in).
     pub fn views(self) -> Views {
-        Views { mirror: self != Self::None, zoom: matches!(self, Self::MirrorZoom | Self::Tuned) }
+        match self {
+            Self::None => Views::ONE,
+            Self::Mirror => Views { mirror: true, zoom: false },
+            Self::MirrorZoom => Views::ALL,
+            Self::Tuned => crate::defaults::tuned_views(),
+        }
     }
 
     /// The views that judge `robot`'s plans ([`super::EvalRequest::views`]), always among

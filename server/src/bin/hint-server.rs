@@ -96,8 +96,8 @@ struct Args {
     device: DeviceChoice,
     /// Arithmetic of the CPU evaluator's matrix products (also the GPU's fallback): fp32 (the
     /// reference), bf16 (bf16 weights and activations, float32 sums, on AMX or avx512_bf16; the
-    /// server refuses to start without them), or auto (bf16 where the CPU has AMX, where it is
-    /// about 2x faster; else fp32).
+    /// server refuses to start without them), or auto (bf16 where it was measured faster: AMX,
+    /// about 2x, and AMD's avx512_bf16, about 1.2x; else fp32).
     /// Reported in every response's `backend` (`cpu-bf16`) and in /metrics
     /// (hint_evaluator_info).
     #[arg(long, value_enum, default_value = "auto")]

@@ -62,6 +62,14 @@ impl Job {
     fn cancelled(&self) -> bool {
         self.reply.is_closed()
     }
+
+    /// Answers the job, its identity's share given back first: a robot that sends its next
+    /// request the moment this answer arrives finds its share free.
+    fn answer(self, r: Result<pb::PlanResponse, Status>) {
+        let Job { reply, _share, .. } = self;
+        drop(_share);
+        let _ = reply.send(r);
+    }
 }
 
 /// A lane's batching settings.
@@ -324,16 +332,16 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
                 &admission::scaled(&f.job.request.planner, 0.0, b.min_samples),
             )
         };
-        let _ = f.job.reply.send(Err(Status::deadline_exceeded(format!(
+        let why = if f.job.exact {
+            " at exactly its samples (exact_samples)"
+        } else {
+            " even at --min-samples"
+        };
+        f.job.answer(Err(Status::deadline_exceeded(format!(
             "the deadline cannot be met: the request waited {waited} ms in the {} lane and needs \
-             ~{} ms{}",
+             ~{} ms{why}",
             lane.name(),
             stats.estimate(least).as_millis(),
-            if f.job.exact {
-                " at exactly its samples (exact_samples)"
-            } else {
-                " even at --min-samples"
-            }
         ))));
         if live.is_empty() {
             return live;
@@ -383,7 +391,7 @@ fn run_batch(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> f64
             }
         };
         for (f, r) in group.into_iter().zip(replies) {
-            let _ = f.job.reply.send(r);
+            f.job.answer(r);
         }
     }
     cost

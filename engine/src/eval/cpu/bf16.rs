@@ -112,6 +112,30 @@ pub fn available() -> bool {
     kernel() != Kernel::Portable
 }
 
+/// Whether bf16 plans are faster than float32 ones on this CPU, as measured (`hint-bench plan
+/// --precision fp32|bf16`, docs/RESULTS.md section 5): with AMX, and with `vdpbf16ps` on AMD's
+/// cores (Zen 4 and later: a 2-vCPU EPYC planned 1.17x faster in bf16, paired runs), but not
+/// with `vdpbf16ps` on Intel's (Sapphire Rapids issues it at a quarter of the float32 FMA rate).
+pub fn faster_than_fp32() -> bool {
+    match kernel() {
+        Kernel::Amx => true,
+        Kernel::Avx512 => cpu_vendor_is_amd(),
+        Kernel::Portable => false,
+    }
+}
+
+/// Whether the CPU is AMD's (`vendor_id` in `/proc/cpuinfo`; false where it cannot be read).
+fn cpu_vendor_is_amd() -> bool {
+    static AMD: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *AMD.get_or_init(|| {
+        std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|s| {
+            s.lines()
+                .find(|l| l.starts_with("vendor_id"))
+                .is_some_and(|l| l.contains("AuthenticAMD"))
+        })
+    })
+}
+
 /// A `[rows][cols]` float32 weight matrix rounded to bf16 and packed for the kernel (layout in
 /// the module docs).
 #[derive(Clone, Debug)]

@@ -38,9 +38,9 @@ use rollout::{BLOCK, BlockJob, HeadBf16, Scratch, run_block};
 /// Arithmetic of the rollout's matrix products (`--precision`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
 pub enum Precision {
-    /// bf16 where the CPU has AMX (where bf16 was measured faster with the quality held, docs/
-    /// RESULTS.md section 5), float32 elsewhere: on Sapphire Rapids `vdpbf16ps` alone issues at
-    /// half the rate of a float32 FMA and is slower than float32.
+    /// bf16 where it was measured faster with the quality held (docs/RESULTS.md section 5):
+    /// CPUs with AMX, and AMD's with `avx512_bf16`; float32 elsewhere (on Sapphire Rapids
+    /// `vdpbf16ps` alone issues at a quarter of the rate of a float32 FMA and is slower).
     #[default]
     Auto,
     /// float32 throughout: the reference, equal to burn's forward pass.
@@ -58,7 +58,7 @@ impl Precision {
     pub fn resolve(self) -> Result<Precision, String> {
         match self {
             Precision::Fp32 => Ok(Precision::Fp32),
-            Precision::Auto if bf16::kernel() == bf16::Kernel::Amx => Ok(Precision::Bf16),
+            Precision::Auto if bf16::faster_than_fp32() => Ok(Precision::Bf16),
             Precision::Auto => Ok(Precision::Fp32),
             Precision::Bf16 if bf16::available() => Ok(Precision::Bf16),
             Precision::Bf16 => Err(
@@ -512,8 +512,11 @@ pub(crate) mod tests {
     fn precision_resolves_on_this_cpu() {
         assert_eq!(Precision::Fp32.resolve(), Ok(Precision::Fp32));
         let auto = Precision::Auto.resolve().unwrap();
-        let amx = bf16::kernel() == bf16::Kernel::Amx;
-        assert_eq!(auto, if amx { Precision::Bf16 } else { Precision::Fp32 });
+        let faster = bf16::faster_than_fp32();
+        assert_eq!(auto, if faster { Precision::Bf16 } else { Precision::Fp32 });
+        if bf16::kernel() == bf16::Kernel::Amx {
+            assert_eq!(auto, Precision::Bf16, "AMX is always faster");
+        }
         if bf16::available() {
             assert_eq!(Precision::Bf16.resolve(), Ok(Precision::Bf16));
         } else {
