@@ -6,7 +6,6 @@ use std::sync::Arc;
 use anyhow::Context;
 use clap::Args;
 use hint_bench::local::LocalPlanner;
-use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::cpu::CpuEvaluator;
 use hint_engine::eval::device::Ensemble;
 use hint_engine::models::{PlanModels, default_repository};
@@ -59,18 +58,10 @@ pub fn run(args: ClosedLoopArgs) -> anyhow::Result<()> {
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
     let rm = models.robot(&args.robot).map_err(anyhow::Error::msg)?;
     let planner = planner::build(&PlannerSettings::of(kind, 0));
-    let mut local = LocalPlanner {
-        // The server's default evaluator and the views it judges this robot in.
-        evaluator: Arc::new(
-            CpuEvaluator::new(models.perception.clone()).with_views(Ensemble::default().views()),
-        ),
-        dynamics: rm.dynamics.clone(),
-        planner,
-        reward: default_reward(robot.name()),
-        weights: default_weights(robot.name()),
-        views: Ensemble::default().views_for(robot.name()),
-        warm_start: true,
-    };
+    // The server's default evaluator and the views it judges this robot in.
+    let views = Ensemble::default().views(models.tuned_views());
+    let evaluator = Arc::new(CpuEvaluator::new(models.perception.clone()).with_views(views));
+    let mut local = LocalPlanner::served(evaluator, rm, planner, Ensemble::default());
     let mut episodes = Vec::new();
     for (i, s) in Scenario::fixed(env, args.world_seed, robot, args.starts).iter().enumerate() {
         for t in 0..args.trials {

@@ -4,8 +4,10 @@
 
 use std::sync::Arc;
 
+use hint_engine::eval::device::Ensemble;
 use hint_engine::eval::views::Views;
 use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics};
+use hint_engine::models::RobotModel;
 use hint_engine::planner::{PlanRequest, Planner};
 use hint_engine::reward::{Reward, RewardKind};
 use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
@@ -28,6 +30,32 @@ pub struct LocalPlanner {
     /// Start each plan from the previous one, shifted a step (as the robots do); `false` plans
     /// every step cold (around the middle of the action space).
     pub warm_start: bool,
+}
+
+impl LocalPlanner {
+    /// Plans for `robot` as the server does under `ensemble`: its profile's reward preset and
+    /// weights and its views (of those `evaluator` encodes), warm-started.
+    pub fn served(
+        evaluator: Arc<dyn Evaluator>,
+        robot: &RobotModel,
+        planner: Arc<dyn Planner>,
+        ensemble: Ensemble,
+    ) -> Self {
+        Self {
+            evaluator,
+            dynamics: robot.dynamics.clone(),
+            planner,
+            reward: robot.reward_kind(),
+            weights: profile_weights(robot),
+            views: ensemble.views_for(robot.views()),
+            warm_start: true,
+        }
+    }
+}
+
+/// The weights `robot`'s serving profile sets, as [`LocalPlanner::weights`] holds them.
+pub fn profile_weights(robot: &RobotModel) -> Vec<(String, f32)> {
+    robot.profile.reward.weights().into_iter().map(|(n, v)| (n.to_string(), v)).collect()
 }
 
 impl PlanSource for LocalPlanner {

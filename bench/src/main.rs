@@ -28,6 +28,7 @@ mod stride;
 #[cfg(test)]
 mod testkit;
 mod throughput;
+mod turning;
 
 use clap::{Parser, Subcommand};
 
@@ -66,6 +67,9 @@ enum Command {
     /// extreme weights, long names, a flood of cancelled requests, heavy neighbours; a table of
     /// what held and the figure each measured.
     Abuse(attack::AbuseArgs),
+    /// Measure how tightly each robot turns each way and (--write) cache it in its serving
+    /// profile, for the reward's cost-to-go.
+    Turning(turning::TurningArgs),
     /// How well the perception model ranks the sampled paths of one image against the
     /// simulator's ground truth (within-image AUC, the collision rate of its safest tenth):
     /// the question the planner asks, which the pooled held-out AUC does not.
@@ -85,5 +89,6 @@ fn main() -> anyhow::Result<()> {
         Command::Precision(args) => precision::run(args),
         Command::Rank(args) => rank::run(args),
         Command::Abuse(args) => attack::run(args),
+        Command::Turning(args) => turning::run(args),
     }
 }

@@ -13,7 +13,6 @@ use std::sync::Arc;
 use anyhow::{Context, bail};
 use clap::Args;
 use hint_bench::local::LocalPlanner;
-use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::blocks::{self, BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::device::Ensemble;
@@ -470,7 +469,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         Ok(Arc::new(
             CpuEvaluator::with_precision(p, args.precision)
                 .map_err(anyhow::Error::msg)?
-                .with_views(args.ensemble.views()),
+                .with_views(args.ensemble.views(models.tuned_views())),
         ))
     };
     let cpu = match &args.second_opinion {
@@ -609,12 +608,12 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             evaluator,
                             dynamics,
                             planner: planner::build(&settings_of(planner)),
-                            reward: default_reward(robot.name()),
-                            weights: default_weights(robot.name())
+                            reward: rm.reward_kind(),
+                            weights: hint_bench::local::profile_weights(rm)
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),
-                            views: args.ensemble.views_for(robot.name()),
+                            views: args.ensemble.views_for(rm.views()),
                             warm_start: !args.no_warm_start,
                         },
                         oracle,
@@ -680,8 +679,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "views": cells
             .iter()
             .map(|(robot, _)| {
-                let judged = args.ensemble.views_for(robot.name());
-                (robot.name(), args.ensemble.views().backend_judging(&cpu.backend(), judged))
+                let judged = models
+                    .robot(robot.name())
+                    .map_or(hint_engine::eval::views::Views::ONE, |r| args.ensemble.views_for(r.views()));
+                let encoded = args.ensemble.views(models.tuned_views());
+                (robot.name(), encoded.backend_judging(&cpu.backend(), judged))
             })
             .collect::<std::collections::BTreeMap<_, _>>(),
         "memory": args.memory,

@@ -10,6 +10,7 @@ use anyhow::{Context, bail};
 use clap::Args;
 use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::{Device, DeviceChoice};
+use hint_engine::eval::views::Views;
 use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics, PackedPerception};
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{self, PlanRequest, Planner, PlannerKind, PlannerSettings};
@@ -149,7 +150,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
     let planner = planner::build(&settings);
     let device = Device::open_with(args.device, args.precision).map_err(anyhow::Error::msg)?;
     let software = device.gpu.as_ref().is_some_and(|g| g.is_software());
-    let evaluator = device.evaluator(models.perception.clone());
+    let evaluator = device.evaluator(models.perception.clone(), Views::ONE);
     let evaluator = &*evaluator;
     let mut times = Vec::with_capacity(args.iterations);
     let mut first_action = Vec::new();
@@ -159,7 +160,7 @@ pub fn run(args: PlanArgs) -> anyhow::Result<()> {
         let embedding =
             evaluator.encode(&[ImageInput { current: &image, previous: None }])?.remove(0);
         let req = PlanRequest {
-            views: hint_engine::eval::views::Views::ALL,
+            views: Views::ALL,
             embedding: &embedding,
             dynamics: &robot.dynamics,
             state: &state,
@@ -385,7 +386,7 @@ fn batched(
             .iter()
             .enumerate()
             .map(|(j, e)| PlanRequest {
-                views: hint_engine::eval::views::Views::ALL,
+                views: Views::ALL,
                 embedding: e,
                 dynamics,
                 state,

@@ -16,7 +16,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use hint_client::{Client, ClientConfig, image, pb};
-use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::cpu::profile;
 use hint_engine::eval::device::{Device, Ensemble};
 use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput};
@@ -97,13 +96,10 @@ fn scene(robot: RobotKind, seed: u64) -> (Vec<u8>, Vec<f32>) {
     (img, sim.state())
 }
 
-/// The served default reward of `robot` towards a goal 6 m ahead and 1 m to the left.
-fn served_reward(robot: &str) -> anyhow::Result<Reward> {
-    let mut reward = Reward::preset(default_reward(robot), [1.0, 6.0]).with_goal_radius(1.0);
-    for (name, v) in default_weights(robot) {
-        reward.set_weight(&name, v).map_err(anyhow::Error::msg)?;
-    }
-    Ok(reward)
+/// The served default reward of `robot` (its profile's) towards a goal 6 m ahead and 1 m to
+/// the left.
+fn served_reward(robot: &hint_engine::models::RobotModel) -> anyhow::Result<Reward> {
+    Ok(robot.default_reward([1.0, 6.0]).map_err(anyhow::Error::msg)?.with_goal_radius(1.0))
 }
 
 /// One robot at one sample count, in-process.
@@ -121,8 +117,8 @@ fn profile_one(
         encode_ns: AtomicU64::new(0),
         evaluate_ns: AtomicU64::new(0),
     };
-    let views: Views = served.ensemble.views_for(robot);
-    let reward = served_reward(robot)?;
+    let views: Views = served.ensemble.views_for(model.views());
+    let reward = served_reward(model)?;
     let (img, state) = scene(kind, run.seed);
     let settings = PlannerSettings::of(PlannerKind::HintMppi, k);
     let planner = planner::build(&settings);
@@ -169,8 +165,8 @@ fn profile_one(
     Ok(json!({
         "robot": robot,
         "samples": k,
-        "views": views.and(served.ensemble.views()).count(),
-        "encoded_views": served.ensemble.views().count(),
+        "views": views.and(served.views).count(),
+        "encoded_views": served.views.count(),
         "in_blocks": in_blocks,
         "horizon": dynamics.horizon,
         "backend": served.backend_for(robot, in_blocks),

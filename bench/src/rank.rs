@@ -144,7 +144,7 @@ pub fn run(args: RankArgs) -> anyhow::Result<()> {
         Ok(Arc::new(
             CpuEvaluator::with_precision(p, args.precision)
                 .map_err(anyhow::Error::msg)?
-                .with_views(args.ensemble.views()),
+                .with_views(args.ensemble.views(models.tuned_views())),
         ))
     };
     let eval: Arc<dyn Evaluator> = match &args.second_opinion {
@@ -173,7 +173,7 @@ pub fn run(args: RankArgs) -> anyhow::Result<()> {
         // Only the collision term: the ranking is the model's, not the goal's.
         let reward =
             Reward { collision: 1.0, ..Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]) };
-        let views = args.ensemble.views_for(robot.name());
+        let views = args.ensemble.views_for(rm.views());
         let (mut all_scores, mut all_labels) = (Vec::new(), Vec::new());
         let (mut images, mut mixed, mut auc_sum, mut safest_sum) = (0, 0, 0.0, 0.0);
         let (mut seen_sum, mut seen_n) = (0.0, 0usize);

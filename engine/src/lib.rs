@@ -6,13 +6,12 @@
 //! - [`planner`]: [`planner::Mppi`], [`planner::Cem`] and the conventional
 //!   [`planner::HierarchyBaseline`], all stateless (warm start in, plan out);
 //! - [`reward`]: the paper's task rewards, with arrival in a goal region;
-//! - [`defaults`]: each robot's served default reward (the weights tuned on dev worlds);
-//! - [`models`]: a model repository read with `hint-format` and packed for planning;
+//! - [`models`]: a model repository read with `hint-format` and packed for planning, with each
+//!   robot's serving profile (its reward, views, horizon and planner defaults: data, not code);
 //! - [`rng`]: counter-based random numbers shared with the shaders.
 //!
 //! `hint-server` wraps it in gRPC; the benchmarks and the closed-loop tools call it directly.
 
-pub mod defaults;
 pub mod eval;
 pub mod models;
 pub mod plan;

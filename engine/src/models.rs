@@ -1,24 +1,27 @@
 //! A model repository loaded for planning: the perception model and every robot's dynamics
-//! model in the packed layout, with the manifests that say what they are, and the long
-//! perception model (`perception-long/`) with the robots planned in blocks over its horizon
-//! ([`crate::eval::blocks`], [`crate::defaults::LONG_HORIZON_ROBOTS`]). Loading also measures
+//! model in the packed layout, with the manifests that say what they are, each robot's serving
+//! profile (`dynamics/<robot>/serving.toml`: its reward, views, horizon and planner defaults,
+//! [`hint_format::profile`]), and the long perception model (`perception-long/`) that judges the
+//! robots whose profile plans them in blocks ([`crate::eval::blocks`]). Loading also measures
 //! how tightly each robot turns each way ([`PackedDynamics::turning`], [`measure_turning`]),
-//! which the cost-to-go term of the reward assumes ([`crate::reward::cost_to_go`]).
+//! which the cost-to-go term of the reward assumes ([`crate::reward::cost_to_go`]), unless the
+//! profile caches it for the dynamics model's version.
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use hint_format::profile::{RewardPreset, ServingProfile};
 use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
-use crate::defaults::{LONG_HORIZON_ROBOTS, plans_long_horizon};
 use crate::eval::blocks::BlockRobot;
 use crate::eval::cpu::CpuEvaluator;
+use crate::eval::views::Views;
 use crate::eval::{EvalRequest, Evaluator, PackError, PackedDynamics, PackedPerception, Samples};
 use crate::plan::{ActionSpace, MppiConfig, PlannerKind};
 use crate::planner::Problem;
 use crate::planner::mppi::Mppi;
-use crate::reward::{Reward, turning_of};
+use crate::reward::{Reward, RewardKind, turning_of};
 
 /// A robot's dynamics model, ready to plan with.
 #[derive(Debug)]
@@ -29,9 +32,11 @@ pub struct RobotModel {
     pub manifest: ModelManifest,
     /// Packed weights.
     pub dynamics: Arc<PackedDynamics>,
-    /// When the robot's HInt plans look several horizons ahead ([`crate::eval::blocks`],
-    /// [`crate::defaults::plans_long_horizon`]): how.
+    /// When the robot's HInt plans look several horizons ahead ([`crate::eval::blocks`], its
+    /// profile's `[horizon]`): how.
     pub blocks: Option<BlockRobot>,
+    /// Its serving profile (the default one when its directory has no `serving.toml`).
+    pub profile: ServingProfile,
 }
 
 /// Measures [`PackedDynamics::turning`]: [`turning_of`] the paths `dynamics` predicts, from a
@@ -56,7 +61,7 @@ pub fn measure_turning(
             state: &state,
             samples: Samples::Actions(samples[0]),
             reward: &reward,
-            views: crate::eval::views::Views::ALL,
+            views: Views::ALL,
         };
         cpu.evaluate(&[req], out)?;
         paths = std::mem::take(&mut out[0].pose_changes);
@@ -75,14 +80,59 @@ impl RobotModel {
         }
     }
 
-    /// Whether `planner`'s plans for this robot are made in blocks.
+    /// Whether `planner`'s plans for this robot are made in blocks: HInt's, when its profile
+    /// plans it so. The conventional hierarchy plans one horizon: its pose plan over several,
+    /// which the robot then cannot track, fell from 76 to 2 % on dev worlds (docs/decisions/).
     pub fn in_blocks(&self, planner: PlannerKind) -> bool {
-        self.blocks.is_some() && plans_long_horizon(&self.robot, planner)
+        self.blocks.is_some() && planner != PlannerKind::Hierarchy
+    }
+
+    /// The reward preset its requests are scored with when they name none.
+    pub fn reward_kind(&self) -> RewardKind {
+        reward_kind(self.profile.reward.preset)
+    }
+
+    /// Its served default reward towards `goal`: its profile's preset with its weights.
+    ///
+    /// # Errors
+    /// A weight the reward refuses (a profile's are checked at load, so none).
+    pub fn default_reward(&self, goal: [f32; 2]) -> Result<Reward, String> {
+        let mut r = Reward::preset(self.reward_kind(), goal);
+        for (name, v) in self.profile.reward.weights() {
+            r.set_weight(name, v)?;
+        }
+        Ok(r)
+    }
+
+    /// The views its profile has judge its plans (under `--ensemble tuned`).
+    pub fn views(&self) -> Views {
+        Views { mirror: self.profile.views.mirror, zoom: self.profile.views.zoom }
+    }
+
+    /// Its MPPI defaults: its profile's planner settings over BADGR's.
+    pub fn mppi(&self) -> MppiConfig {
+        let (p, d) = (&self.profile.planner, MppiConfig::default());
+        MppiConfig {
+            samples: p.samples.unwrap_or(d.samples),
+            iterations: p.iterations.unwrap_or(d.iterations),
+            noise: p.noise.unwrap_or(d.noise),
+            temperature: p.temperature.unwrap_or(d.temperature),
+            smoothing: p.smoothing.unwrap_or(d.smoothing),
+        }
     }
 
     /// The horizon of `planner`'s plans for this robot.
     pub fn horizon(&self, planner: PlannerKind) -> usize {
         self.planned(self.in_blocks(planner)).horizon
+    }
+}
+
+/// The reward a profile's preset names.
+pub fn reward_kind(preset: RewardPreset) -> RewardKind {
+    match preset {
+        RewardPreset::GoalHeading => RewardKind::GoalHeading,
+        RewardPreset::GoalAngle => RewardKind::GoalAngle,
+        RewardPreset::NoGoal => RewardKind::NoGoal,
     }
 }
 
@@ -100,6 +150,16 @@ pub struct PlanModels {
     pub long_perception: Option<(ModelManifest, Arc<PackedPerception>)>,
     /// Dynamics models by robot name.
     pub robots: BTreeMap<String, Arc<RobotModel>>,
+}
+
+impl PlanModels {
+    /// Every view some robot's profile has: what a `--ensemble tuned` evaluator encodes.
+    pub fn tuned_views(&self) -> Views {
+        self.robots.values().fold(Views::ONE, |v, r| {
+            let w = r.views();
+            Views { mirror: v.mirror || w.mirror, zoom: v.zoom || w.zoom }
+        })
+    }
 }
 
 /// Loading a repository for planning failed.
@@ -149,15 +209,24 @@ impl PlanModels {
             None => None,
         };
         let mut robots = BTreeMap::new();
+        let mut profiles = repo.profiles;
         for (robot, m) in repo.dynamics {
             let name = m.dir.display().to_string();
+            let profile = profiles.remove(&robot).unwrap_or_default();
             let mut packed = PackedDynamics::pack(&name, &m.config, &m.tensors)?;
-            packed.turning = measure_turning(&packed, &perception)
-                .map_err(|e| LoadError::Turning(format!("{name}: measuring its turning: {e}")))?;
+            packed.turning = match &profile.turning {
+                // Cached for this very model: no rollout at load.
+                Some(t) if t.dynamics_version == m.manifest.version => [t.right, t.left],
+                _ => measure_turning(&packed, &perception).map_err(|e| {
+                    LoadError::Turning(format!("{name}: measuring its turning: {e}"))
+                })?,
+            };
             let dynamics = Arc::new(packed);
-            let blocks = match &long_perception {
-                Some((_, long)) if LONG_HORIZON_ROBOTS.contains(&robot.as_str()) => {
-                    let blocks = long.horizon / dynamics.horizon;
+            // The repository has checked that a profile's block perception model is there and
+            // spans its blocks.
+            let blocks = match (&long_perception, profile.block_perception()) {
+                (Some((_, long)), Some(_)) => {
+                    let blocks = profile.horizon.blocks;
                     let dt = m.manifest.dt.unwrap_or_default();
                     let b = BlockRobot::new(dynamics.clone(), blocks, &m.manifest.state_names, dt)
                         .map_err(|e| {
@@ -172,7 +241,7 @@ impl PlanModels {
             };
             robots.insert(
                 robot.clone(),
-                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks }),
+                Arc::new(RobotModel { robot, manifest: m.manifest, dynamics, blocks, profile }),
             );
         }
         Ok(Self {
@@ -237,5 +306,16 @@ mod tests {
         );
         let [lr, ll] = m.robot("car-limited").unwrap().dynamics.turning;
         assert!(lr < 0.8 * right && ll < 0.8 * left, "the limited car turns wider: {lr} {ll}");
+    }
+
+    #[test]
+    fn a_profile_s_cached_turning_is_what_measuring_gives_bit_for_bit() {
+        let m = shipped();
+        for (name, r) in &m.robots {
+            let measured = super::measure_turning(&r.dynamics, &m.perception).unwrap();
+            if r.profile.turning.is_some() {
+                assert_eq!(r.dynamics.turning, measured, "{name}: the cache is stale");
+            }
+        }
     }
 }

@@ -7,6 +7,8 @@
 //! - [`repo`]: a model directory (`manifest.json`, `config.json`, `weights.safetensors`) and a
 //!   repository (`perception/`, `dynamics/<robot>/`): validating readers and the writer;
 //! - [`image`]: the camera image a perception model takes (shape, frame stacking);
+//! - [`profile`]: a robot's serving profile (`dynamics/<robot>/serving.toml`): its reward,
+//!   views, horizon, planner defaults and measured turning;
 //! - [`testkit`]: small valid models for other crates' tests.
 //!
 //! `hint-models` (training, burn) builds its modules from these types; `hint-engine` packs the
@@ -15,6 +17,7 @@
 
 pub mod config;
 pub mod image;
+pub mod profile;
 pub mod repo;
 pub mod testkit;
 pub mod weights;

@@ -565,6 +565,9 @@ pub struct RepositoryFiles {
     pub long_perception: Option<PerceptionFiles>,
     /// `dynamics/<robot>/`, by robot name.
     pub dynamics: BTreeMap<String, DynamicsFiles>,
+    /// Each robot's serving profile (`dynamics/<robot>/serving.toml`, or the default), by
+    /// robot name; every perception model one names is in the repository.
+    pub profiles: crate::profile::Profiles,
 }
 
 /// The optional directory of [`RepositoryFiles::long_perception`].
@@ -619,6 +622,7 @@ impl RepositoryFiles {
         let entries = std::fs::read_dir(&ddir)
             .map_err(|e| ModelError::Io { path: ddir.clone(), source: e })?;
         let mut dynamics = BTreeMap::new();
+        let mut profiles = BTreeMap::new();
         let mut names: Vec<PathBuf> =
             entries.filter_map(|e| e.ok().map(|e| e.path())).filter(|p| p.is_dir()).collect();
         names.sort();
@@ -644,12 +648,40 @@ impl RepositoryFiles {
                     ),
                 ));
             }
+            let profile = crate::profile::ServingProfile::read(&path)?;
+            if let Some(judge) = profile.block_perception() {
+                let ppath = path.join(crate::profile::PROFILE);
+                let long = match (judge, &long_perception) {
+                    (LONG_PERCEPTION_DIR, Some(long)) => long,
+                    _ => {
+                        return Err(ModelError::invalid(
+                            &ppath,
+                            format!(
+                                "horizon.perception is '{judge}', which the repository does not \
+                                 hold (it may name {LONG_PERCEPTION_DIR}/, when there is one)"
+                            ),
+                        ));
+                    }
+                };
+                let want = profile.horizon.blocks * m.manifest.horizon;
+                if long.manifest.horizon != want {
+                    return Err(ModelError::invalid(
+                        &ppath,
+                        format!(
+                            "horizon.blocks is {} of {} steps ({want} in all), but {judge}/ \
+                             judges {} steps",
+                            profile.horizon.blocks, m.manifest.horizon, long.manifest.horizon
+                        ),
+                    ));
+                }
+            }
+            profiles.insert(robot.clone(), profile);
             dynamics.insert(robot, m);
         }
         if dynamics.is_empty() {
             return Err(ModelError::invalid(&ddir, "holds no dynamics model"));
         }
-        Ok(Self { dir: dir.to_path_buf(), perception, long_perception, dynamics })
+        Ok(Self { dir: dir.to_path_buf(), perception, long_perception, dynamics, profiles })
     }
 }
 

@@ -59,8 +59,8 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
     let emb = eval.encode(&[ImageInput { current: &image, previous: None }]).unwrap().remove(0);
     // The reward the server plans with for this robot: its preset with the default weights.
     let mut reward = Reward::preset(RewardKind::GoalHeading, [0.0, 6.0]);
-    for (name, v) in hint_engine::defaults::default_weights("car-right-only") {
-        reward.set_weight(&name, v).unwrap();
+    for (name, v) in robot.profile.reward.weights() {
+        reward.set_weight(name, v).unwrap();
     }
     let req = PlanRequest {
         views: hint_engine::eval::views::Views::ALL,
@@ -119,7 +119,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             dynamics: robot.dynamics.clone(),
             planner,
             reward: RewardKind::GoalHeading,
-            weights: hint_engine::defaults::default_weights("car-right-only"),
+            weights: hint_bench::local::profile_weights(robot),
             views: hint_engine::eval::views::Views::ALL,
             warm_start: true,
         };

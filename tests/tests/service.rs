@@ -612,7 +612,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     );
     // The same plans in-process, robot by robot.
     let models = PlanModels::load(&hint_engine::models::default_repository()).unwrap();
-    let views = Ensemble::default().views();
+    let views = Ensemble::default().views(models.tuned_views());
     let plain: Arc<dyn Evaluator> =
         Arc::new(CpuEvaluator::new(models.perception.clone()).with_views(views));
     // The limited Jackal is planned in blocks, judged by the long perception model.
@@ -633,14 +633,15 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
         let emb = eval.encode(&[ImageInput { current: &img, previous: None }]).unwrap().remove(0);
         assert_eq!(reply.dynamics_version, rm.manifest.version);
         assert_eq!(reply.action_dim as usize, rm.dynamics.action_dim);
-        // The request leaves the reward kind unspecified: the robot's default weights apply.
+        // The request leaves the reward kind unspecified: the robot's profile's weights apply.
         let mut reward = Reward::preset(*kind, [-1.0, 5.0]);
-        for (name, v) in hint_engine::defaults::default_weights(robot) {
-            reward.set_weight(&name, v).unwrap();
+        assert_eq!(rm.reward_kind(), *kind);
+        for (name, v) in rm.profile.reward.weights() {
+            reward.set_weight(name, v).unwrap();
         }
         let state = vec![0.1; *sd];
         let req = PlanRequest {
-            views: Ensemble::default().views_for(robot),
+            views: Ensemble::default().views_for(rm.views()),
             embedding: &emb,
             dynamics: rm.planned(rm.blocks.is_some()),
             state: &state,

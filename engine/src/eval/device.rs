@@ -38,10 +38,10 @@ pub enum Ensemble {
     /// each sample's path squeezed along the optical axis to match, from its 5th step on (far
     /// steps judged as nearer ones). Four times the head's work.
     MirrorZoom,
-    /// Each robot's tuned views ([`crate::defaults::default_views`]): since perception version
-    /// 4 (a student distilled from version 3's mirror ensemble) the image as taken for every
-    /// robot; the evaluator encodes only the views some robot uses
-    /// ([`crate::defaults::tuned_views`]).
+    /// Each robot's views as its serving profile gives them (`[views]` of
+    /// `dynamics/<robot>/serving.toml`; since perception version 4, a student distilled from
+    /// version 3's mirror ensemble, the image as taken for every shipped robot). The evaluator
+    /// encodes only the views some robot uses.
     #[default]
     Tuned,
 }
@@ -57,23 +57,22 @@ impl Ensemble {
         }
     }
 
-    /// The views its evaluators are built with (every view any robot is judged in).
-    pub fn views(self) -> Views {
+    /// The views its evaluators encode (every view any robot is judged in), `tuned` being
+    /// every view some robot's profile has (the repository's
+    /// [`crate::models::PlanModels::tuned_views`]).
+    pub fn views(self, tuned: Views) -> Views {
         match self {
             Self::None => Views::ONE,
             Self::Mirror => Views { mirror: true, zoom: false },
             Self::MirrorZoom => Views::ALL,
-            Self::Tuned => crate::defaults::tuned_views(),
+            Self::Tuned => tuned,
         }
     }
 
-    /// The views that judge `robot`'s plans ([`super::EvalRequest::views`]), always among
-    /// [`Ensemble::views`].
-    pub fn views_for(self, robot: &str) -> Views {
-        match self {
-            Self::Tuned => crate::defaults::default_views(robot),
-            _ => self.views(),
-        }
+    /// The views that judge a robot whose profile has `profile` ([`super::EvalRequest::views`]),
+    /// always among those its evaluators encode.
+    pub fn views_for(self, profile: Views) -> Views {
+        self.views(profile)
     }
 }
 
@@ -155,10 +154,11 @@ impl Device {
         }
     }
 
-    /// An evaluator of `perception` on this device: the GPU one with the CPU behind it, or the CPU
-    /// one (also when the GPU was lost before, or the model does not fit the shaders).
-    pub fn evaluator(&self, perception: Arc<PackedPerception>) -> Arc<dyn Evaluator> {
-        self.evaluator_checked(perception, None)
+    /// An evaluator of `perception` encoding `views` on this device: the GPU one with the CPU
+    /// behind it, or the CPU one (also when the GPU was lost before, or the model does not fit
+    /// the shaders).
+    pub fn evaluator(&self, perception: Arc<PackedPerception>, views: Views) -> Arc<dyn Evaluator> {
+        self.evaluator_checked(perception, views, None)
     }
 
     /// [`Device::evaluator`], the GPU admitted only once its plan for `probe` (a robot's
@@ -167,21 +167,21 @@ impl Device {
     pub fn evaluator_checked(
         &self,
         perception: Arc<PackedPerception>,
+        views: Views,
         probe: Option<&super::PackedDynamics>,
     ) -> Arc<dyn Evaluator> {
         let Some(ctx) = self.gpu.as_ref().filter(|c| !c.is_lost()) else {
-            return Arc::new(self.cpu(perception));
+            return Arc::new(self.cpu(perception, views));
         };
-        let gpu = match GpuEvaluator::build(ctx.clone(), perception.clone(), self.ensemble.views())
-        {
+        let gpu = match GpuEvaluator::build(ctx.clone(), perception.clone(), views) {
             Ok(gpu) => gpu,
             Err(e) => {
                 tracing::error!(gpu = %ctx.name(), error = %e, "GPU evaluator unavailable; serving on the CPU");
                 metrics::counter!("hint_gpu_fallbacks_total").increment(1);
-                return Arc::new(self.cpu(perception));
+                return Arc::new(self.cpu(perception, views));
             }
         };
-        let cpu = self.cpu(perception);
+        let cpu = self.cpu(perception, views);
         match probe {
             None => Arc::new(FallbackEvaluator::with_cpu(gpu, cpu)),
             Some(d) => match FallbackEvaluator::checked(gpu, cpu, d) {
@@ -191,11 +191,11 @@ impl Device {
         }
     }
 
-    /// The CPU evaluator at this device's precision and ensemble.
-    pub fn cpu(&self, perception: Arc<PackedPerception>) -> CpuEvaluator {
+    /// The CPU evaluator at this device's precision, encoding `views`.
+    pub fn cpu(&self, perception: Arc<PackedPerception>, views: Views) -> CpuEvaluator {
         // `precision` was resolved on this CPU in `open_with`, so this cannot fail.
         CpuEvaluator::with_precision(perception.clone(), self.precision)
             .unwrap_or_else(|_| CpuEvaluator::new(perception))
-            .with_views(self.ensemble.views())
+            .with_views(views)
     }
 }

@@ -108,8 +108,8 @@ impl LaneStats {
 
 /// A request's cost in reference plans (module docs) under its planner `settings`.
 pub fn cost(r: &ValidRequest, settings: &PlannerSettings) -> f64 {
-    let views = r.views().and(r.served.ensemble.views()).count() as f64;
-    let encoded = r.served.ensemble.views().count() as f64;
+    let views = r.views().and(r.served.views).count() as f64;
+    let encoded = r.served.views.count() as f64;
     let horizon = r.robot.planned(r.in_blocks).horizon as f64;
     let sample_steps = settings.samples_per_plan() as f64 * horizon * views;
     sample_steps / REFERENCE_SAMPLE_STEPS + ENCODE_COST * encoded
@@ -221,7 +221,7 @@ impl Shared {
                  above --max-request-cost {}",
                 request.planner.samples_per_plan(),
                 request.robot.planned(request.in_blocks).horizon,
-                request.views().and(served.ensemble.views()).count(),
+                request.views().and(served.views).count(),
                 c.max_request_cost
             )));
         }

@@ -7,7 +7,6 @@
 use std::sync::Arc;
 use std::time::Instant;
 
-use hint_engine::defaults::{default_reward, default_weights};
 use hint_engine::eval::EvalError;
 use hint_engine::eval::views::Views;
 use hint_engine::models::RobotModel;
@@ -51,9 +50,9 @@ pub struct ValidRequest {
 
 impl ValidRequest {
     /// The views that judge its collisions: its robot's under the snapshot's ensemble
-    /// ([`super::Ensemble::views_for`]).
+    /// ([`super::Ensemble::views_for`]; under `tuned`, its serving profile's).
     pub fn views(&self) -> Views {
-        self.served.ensemble.views_for(&self.robot.robot)
+        self.served.ensemble.views_for(self.robot.views())
     }
 }
 
@@ -164,7 +163,7 @@ pub fn validate(
     let wire_kind = pb::RewardKind::try_from(r.reward)
         .map_err(|_| invalid(format!("reward {} is not a RewardKind", r.reward)))?;
     let kind = match wire_kind {
-        pb::RewardKind::Unspecified => default_reward(&r.robot),
+        pb::RewardKind::Unspecified => robot.reward_kind(),
         pb::RewardKind::GoalHeading => RewardKind::GoalHeading,
         pb::RewardKind::GoalAngle => RewardKind::GoalAngle,
         pb::RewardKind::NoGoal => RewardKind::NoGoal,
@@ -182,8 +181,9 @@ pub fn validate(
     };
     let mut reward = Reward::preset(kind, goal).with_goal_radius(goal_radius);
     if wire_kind == pb::RewardKind::Unspecified {
-        for (name, v) in default_weights(&r.robot) {
-            reward.set_weight(&name, v).map_err(invalid)?;
+        // The robot's serving profile: its weights over its preset.
+        for (name, v) in robot.profile.reward.weights() {
+            reward.set_weight(name, v).map_err(invalid)?;
         }
     }
     if let Some(w) = r.weights {
@@ -215,9 +215,11 @@ pub fn validate(
             )));
         }
     };
+    // Unset MPPI fields take the robot's profile's defaults (BADGR's where it has none).
+    let profile_mppi = robot.mppi();
     let mppi = |p: Option<pb::MppiParams>| -> Result<MppiConfig, Status> {
         let p = p.unwrap_or_default();
-        let d = MppiConfig::default();
+        let d = profile_mppi.clone();
         let c = MppiConfig {
             samples: or(p.samples as usize, d.samples),
             noise: or(p.noise, d.noise),

@@ -75,6 +75,32 @@ fn ends_stream(code: Code) -> bool {
     )
 }
 
+/// A robot's serving profile on the wire.
+fn profile_of(r: &hint_engine::models::RobotModel) -> pb::ServingProfile {
+    let p = &r.profile;
+    let m = r.mppi();
+    pb::ServingProfile {
+        reward_preset: match p.reward.preset {
+            hint_format::profile::RewardPreset::GoalHeading => "goal-heading",
+            hint_format::profile::RewardPreset::GoalAngle => "goal-angle",
+            hint_format::profile::RewardPreset::NoGoal => "no-goal",
+        }
+        .into(),
+        weights: p.reward.weights().into_iter().map(|(n, v)| (n.to_string(), v)).collect(),
+        mirror: p.views.mirror,
+        zoom: p.views.zoom,
+        horizon_blocks: p.horizon.blocks as u32,
+        block_perception: p.block_perception().unwrap_or_default().into(),
+        mppi: Some(pb::MppiParams {
+            samples: m.samples as u32,
+            noise: m.noise,
+            temperature: m.temperature,
+            smoothing: m.smoothing,
+            iterations: m.iterations as u32,
+        }),
+    }
+}
+
 type PlanStreamOut = Pin<Box<dyn Stream<Item = Result<pb::PlanResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
@@ -172,6 +198,7 @@ impl PlannerRpc for PlannerService {
                     state_names: r.manifest.state_names.clone(),
                     backend: s.backend_for(&r.robot, r.in_blocks(PlannerKind::HintMppi)),
                     turning: r.dynamics.turning.to_vec(),
+                    profile: Some(profile_of(r)),
                 })
                 .collect(),
             limits: Some(pb::Limits {

@@ -6,6 +6,7 @@ use std::sync::Arc;
 use hint_engine::eval::Evaluator;
 use hint_engine::eval::blocks::BlockEvaluator;
 use hint_engine::eval::device::Device;
+use hint_engine::eval::views::Views;
 use hint_engine::models::PlanModels;
 
 use super::Ensemble;
@@ -22,18 +23,19 @@ pub struct Served {
     pub blocks: Option<Arc<dyn Evaluator>>,
     /// Its views, and which of them judge each robot ([`Ensemble::views_for`]).
     pub ensemble: Ensemble,
+    /// The views its evaluators encode ([`Ensemble::views`] of the repository's profiles).
+    pub views: Views,
 }
 
 impl Served {
     /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
-    /// (`cpu+mirror`; `cpu+mirror+zoom` for the lagged car under `tuned`), and for plans made
-    /// `in_blocks` how many (`cpu+mirror, 2 x 10 steps`).
+    /// (`cpu`; `cpu+mirror` for a robot whose profile has the mirror, under `tuned`), and for
+    /// plans made `in_blocks` how many (`cpu, 2 x 10 steps`).
     pub fn backend_for(&self, robot: &str, in_blocks: bool) -> String {
-        let views = self
-            .ensemble
-            .views()
-            .backend_judging(&self.evaluator.backend(), self.ensemble.views_for(robot));
-        match self.models.robots.get(robot).and_then(|r| r.blocks.as_ref()) {
+        let model = self.models.robots.get(robot);
+        let judged = self.ensemble.views_for(model.map_or(Views::ONE, |r| r.views()));
+        let views = self.views.backend_judging(&self.evaluator.backend(), judged);
+        match model.and_then(|r| r.blocks.as_ref()) {
             Some(b) if in_blocks && self.blocks.is_some() => {
                 format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon)
             }
@@ -46,19 +48,21 @@ impl Served {
     /// # Errors
     /// A robot planned in blocks that do not span the long perception model's horizon.
     pub fn new(models: PlanModels, device: &Device) -> Result<Self, String> {
+        let views = device.ensemble.views(models.tuned_views());
         // A GPU serves only once its plan for a robot agrees with the CPU's.
         let probe = models.robots.values().next().map(|r| r.dynamics.clone());
-        let evaluator = device.evaluator_checked(models.perception.clone(), probe.as_deref());
+        let evaluator =
+            device.evaluator_checked(models.perception.clone(), views, probe.as_deref());
         let robots = models.block_robots();
         let blocks = match &models.long_perception {
             Some((_, long)) if !robots.is_empty() => {
-                let long = device.evaluator(long.clone());
+                let long = device.evaluator(long.clone(), views);
                 let b = BlockEvaluator::new(evaluator.clone(), long, robots)?;
                 Some(Arc::new(b) as Arc<dyn Evaluator>)
             }
             _ => None,
         };
-        Ok(Self { models, evaluator, blocks, ensemble: device.ensemble })
+        Ok(Self { models, evaluator, blocks, ensemble: device.ensemble, views })
     }
 
     /// The evaluator of plans made in blocks or not.
