@@ -76,9 +76,87 @@ pub struct LoadArgs {
     /// Width of the p99-over-time windows, seconds.
     #[arg(long, default_value_t = 30.0)]
     window_s: f64,
+    /// Draw fleet size against p99 from two `--search --json` outputs instead of measuring:
+    /// BEFORE and AFTER (dashed and solid), one panel per sample count, into --chart-out.
+    #[arg(long, num_args = 2, value_names = ["BEFORE", "AFTER"])]
+    chart: Option<Vec<std::path::PathBuf>>,
+    /// Where --chart draws (PNG).
+    #[arg(long, default_value = "load-search.png")]
+    chart_out: std::path::PathBuf,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
+}
+
+/// Fleet size against p99 (every request counted, refused ones as over the bound) of two
+/// searches, before (dashed) and after (solid), a panel per sample count, batching on and off.
+fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> anyhow::Result<()> {
+    use plotters::prelude::*;
+    hint_models::plot::register_font();
+    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("{}: {e}", path.display());
+    let root = BitMapBackend::new(path, (1200, 480)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(&e))?;
+    let panels = root.split_evenly((1, 2));
+    let points = |run: &Value, k: u64, batching: bool| -> Vec<(f64, f64)> {
+        let mut v: Vec<(f64, f64)> = run["measurements"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .filter(|m| {
+                m["samples"].as_u64() == Some(k) && m["batching"].as_bool() == Some(batching)
+            })
+            .map(|m| {
+                let p99 = m["p99_all_ms"].as_f64().unwrap_or(10_000.0).min(10_000.0);
+                (m["robots"].as_f64().unwrap_or(0.0), p99.max(1.0))
+            })
+            .collect();
+        v.sort_by(|a, b| a.0.total_cmp(&b.0));
+        v
+    };
+    for (panel, k) in panels.iter().zip([1024u64, 4096]) {
+        let all: Vec<(f64, f64)> = [before, after]
+            .iter()
+            .flat_map(|r| [true, false].map(|b| points(r, k, b)))
+            .flatten()
+            .collect();
+        let max_n = all.iter().map(|p| p.0).fold(8.0, f64::max) * 1.05;
+        let mut c = ChartBuilder::on(panel)
+            .caption(format!("K = {k}: fleet at 5 Hz against p99"), ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(56)
+            .build_cartesian_2d(0.0..max_n, (1.0..10_000.0).log_scale())
+            .map_err(|e| err(&e))?;
+        c.configure_mesh().x_desc("robots").y_desc("p99, ms (log)").draw().map_err(|e| err(&e))?;
+        let bound_line = [(0.0, bound), (max_n, bound)];
+        c.draw_series(LineSeries::new(bound_line, BLACK.mix(0.4)))
+            .map_err(|e| err(&e))?
+            .label(format!("{bound} ms"))
+            .legend(|(x, y)| PathElement::new([(x, y), (x + 16, y)], BLACK.mix(0.4)));
+        for (run, name, dashed) in [(before, "before", true), (after, "after", false)] {
+            for (batching, colour) in
+                [(true, RGBColor(30, 110, 230)), (false, RGBColor(230, 120, 30))]
+            {
+                let pts = points(run, k, batching);
+                let label = format!("{name}, batching {}", if batching { "on" } else { "off" });
+                let style = ShapeStyle::from(colour).stroke_width(if dashed { 1 } else { 3 });
+                c.draw_series(LineSeries::new(pts.clone(), style))
+                    .map_err(|e| err(&e))?
+                    .label(label)
+                    .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], style));
+                c.draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
+                    .map_err(|e| err(&e))?;
+            }
+        }
+        c.configure_series_labels()
+            .position(SeriesLabelPosition::UpperLeft)
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
+    }
+    root.present().map_err(|e| err(&e))?;
+    Ok(())
 }
 
 const FLEET: [RobotKind; 4] =
@@ -109,6 +187,10 @@ struct Tally {
     deadline: usize,
     rejected: usize,
     other: usize,
+    /// Answers planned with fewer samples than asked (the server was too loaded).
+    degraded: usize,
+    /// Samples per round each answer was planned with.
+    round_samples: Vec<f64>,
 }
 
 /// One measurement: N robots at `rate` Hz with K samples against a fresh server.
@@ -276,6 +358,10 @@ async fn measure_with(
                             t.ok += 1;
                             t.latencies_ms.push(ms);
                             t.batches.push(resp.batch_size as f64);
+                            t.round_samples.push(resp.round_samples as f64);
+                            if resp.degraded {
+                                t.degraded += 1;
+                            }
                             if ms > period.as_secs_f64() * 1e3 {
                                 t.late += 1;
                             }
@@ -325,6 +411,9 @@ async fn measure_with(
         "rejected": t.rejected,
         "errors": t.other,
         "mean_batch": mean_batch,
+        "degraded": t.degraded,
+        "round_samples_p50": finite_or_null(percentile(&sorted(&t.round_samples), 0.5)),
+        "round_samples_min": t.round_samples.iter().cloned().fold(f64::INFINITY, f64::min),
         "flooder": flooder,
         "windows": windows(&t.series, args.window_s, args.duration),
         "rss_mib_after_warmup_and_at_end": [usage_start.0, usage_end.0],
@@ -334,6 +423,12 @@ async fn measure_with(
         o.extend(e);
     }
     Ok(out)
+}
+
+fn sorted(v: &[f64]) -> Vec<f64> {
+    let mut v = v.to_vec();
+    v.sort_by(f64::total_cmp);
+    v
 }
 
 fn finite_or_null(v: f64) -> Value {
@@ -399,7 +494,7 @@ async fn search(
 /// One measurement as a line on stderr (progress; stdout keeps the JSON clean).
 fn report_line(m: &Value) {
     eprintln!(
-        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}",
+        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}, degraded {} (samples p50 {}, min {})",
         m["robots"],
         m["samples"],
         if m["batching"].as_bool() == Some(true) { "on" } else { "off" },
@@ -410,6 +505,9 @@ fn report_line(m: &Value) {
         m["deadline_misses"],
         m["rejected"],
         m["mean_batch"].as_f64().unwrap_or(0.0),
+        m["degraded"],
+        m["round_samples_p50"],
+        m["round_samples_min"],
     );
 }
 
@@ -418,6 +516,15 @@ fn report_line(m: &Value) {
 /// # Errors
 /// Settings out of range, a server that does not start.
 pub fn run(args: LoadArgs) -> anyhow::Result<()> {
+    if let Some(files) = &args.chart {
+        let read = |p: &std::path::PathBuf| -> anyhow::Result<Value> {
+            let bytes = std::fs::read(p).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
+            serde_json::from_slice(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+        };
+        chart(&read(&files[0])?, &read(&files[1])?, args.p99_bound_ms, &args.chart_out)?;
+        println!("drew {}", args.chart_out.display());
+        return Ok(());
+    }
     let positive = |v: f64| v.is_finite() && v > 0.0;
     if args.robots == 0 || !positive(args.rate) || !positive(args.duration) || args.max_batch == 0 {
         bail!("--robots, --rate, --duration and --max-batch must be positive");

@@ -103,7 +103,7 @@ fn cell(
     Cell { row, column, robot, env, planner }
 }
 
-/// The paper's numbers (DESIGN.md, from the paper's tables), in the JSON's shape.
+/// The paper's numbers (docs/ARCHITECTURE.md section 1, from the paper's tables), in the JSON's shape.
 fn paper_numbers() -> Value {
     json!({
         "dynamics_variants": {

@@ -6,8 +6,8 @@
 
 use serde::{Deserialize, Serialize};
 
+use crate::eval::packed::PackedDynamics;
 use crate::eval::views::Views;
-use crate::eval::{EvalRequest, PackedDynamics, Samples};
 use crate::reward::Reward;
 
 /// A box of action sequences: `horizon` steps of `dim` values within `[low, high]`.
@@ -183,20 +183,6 @@ pub struct PlanRequest<'a> {
     /// Which of the evaluator's views judge this robot's collisions
     /// ([`crate::eval::EvalRequest::views`]).
     pub views: Views,
-}
-
-impl<'a> PlanRequest<'a> {
-    /// This robot's evaluation of `samples` under `reward`.
-    pub fn eval_request(&self, samples: Samples<'a>, reward: &'a Reward) -> EvalRequest<'a> {
-        EvalRequest {
-            embedding: self.embedding,
-            dynamics: self.dynamics,
-            state: self.state,
-            samples,
-            reward,
-            views: self.views,
-        }
-    }
 }
 
 /// A plan.

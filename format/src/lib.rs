@@ -3,6 +3,7 @@
 //!
 //! - [`config`]: the network sizes of a perception or dynamics model (`config.json`) and the
 //!   tensors, with their shapes, that a model of those sizes has;
+//! - [`error`]: what goes wrong reading them, naming the file;
 //! - [`weights`]: float32 tensors in PyTorch's layouts in `weights.safetensors`;
 //! - [`repo`]: a model directory (`manifest.json`, `config.json`, `weights.safetensors`) and a
 //!   repository (`perception/`, `dynamics/<robot>/`): validating readers and the writer;
@@ -16,6 +17,7 @@
 //! the same messages.
 
 pub mod config;
+pub mod error;
 pub mod image;
 pub mod profile;
 pub mod repo;

@@ -37,7 +37,7 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
-use crate::repo::ModelError;
+use crate::error::ModelError;
 
 /// File name of a robot's serving profile, in its dynamics model's directory.
 pub const PROFILE: &str = "serving.toml";

@@ -270,33 +270,7 @@ pub fn seal(dir: &Path) -> Result<ModelManifest, ModelError> {
     Ok(manifest)
 }
 
-/// Everything that goes wrong loading a model; every variant names the file.
-#[derive(Debug, thiserror::Error)]
-pub enum ModelError {
-    /// Filesystem error.
-    #[error("{path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// The error.
-        source: std::io::Error,
-    },
-    /// The file's content is wrong; the message names the field or tensor.
-    #[error("{path}: {message}")]
-    Invalid {
-        /// The file.
-        path: PathBuf,
-        /// What is wrong.
-        message: String,
-    },
-}
-
-impl ModelError {
-    /// A content error of `path`.
-    pub fn invalid(path: &Path, message: impl Into<String>) -> Self {
-        Self::Invalid { path: path.to_path_buf(), message: message.into() }
-    }
-}
+pub use crate::error::ModelError;
 
 fn read(path: &Path) -> Result<Vec<u8>, ModelError> {
     std::fs::read(path).map_err(|e| ModelError::Io { path: path.to_path_buf(), source: e })

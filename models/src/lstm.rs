@@ -22,7 +22,8 @@ impl LstmCell {
     pub fn new(d_input: usize, hidden: usize, device: &Device) -> Self {
         let mut input = LinearConfig::new(d_input, 4 * hidden).init(device);
         if let Some(bias) = input.bias.take() {
-            let mut b = crate::weights::values(bias.val());
+            let mut b: Vec<f32> =
+                bias.val().into_data().convert::<f32>().try_to_vec().expect("f32 values");
             b[hidden..2 * hidden].fill(1.0);
             let t = Tensor::<1>::from_data(TensorData::new(b, [4 * hidden]), device);
             input.bias = Some(burn::module::Param::from_tensor(t));

@@ -4,7 +4,7 @@
 //! # Frames
 //! The world frame has `x` pointing to the left of a robot at yaw 0 and `y` straight ahead of
 //! it; yaw is measured so that a positive yaw rate is a turn to the robot's *right*. This is the
-//! frame in which DESIGN.md's car equations (`x -= dt * v * sin(yaw)`, `y += dt * v * cos(yaw)`)
+//! frame in which the paper's car equations (docs/ARCHITECTURE.md) (`x -= dt * v * sin(yaw)`, `y += dt * v * cos(yaw)`)
 //! make the right-turn-only variant (`a` in `(0, 2pi/3)`) turn right. The maths is the ordinary
 //! rotation `R(yaw) = [[cos, -sin], [sin, cos]]`; only the picture differs: top-down maps draw
 //! `x` growing to the left, so that what looks right in the map is right for the robot.

@@ -14,7 +14,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::geometry::{Pose, Vec2, wrap_angle};
 
-/// Constant forward speed of the simulated cars, in m/s (DESIGN.md's `SPEED`).
+/// Constant forward speed of the simulated cars, in m/s (docs/ARCHITECTURE.md section 1).
 pub const CAR_SPEED: f32 = 1.5;
 
 /// Every robot the simulator knows.
@@ -387,7 +387,7 @@ impl RobotSim {
     }
 }
 
-/// DESIGN.md's car: `yaw += dt*a; x -= dt*v*sin(yaw); y += dt*v*cos(yaw)`, as sub-steps along
+/// The paper's car (docs/ARCHITECTURE.md section 1): `yaw += dt*a; x -= dt*v*sin(yaw); y += dt*v*cos(yaw)`, as sub-steps along
 /// the straight segment it drives.
 fn car_step(start: Pose, yaw_rate: f32, dt: f32) -> Vec<Pose> {
     let yaw = start.yaw + dt * yaw_rate;
@@ -446,7 +446,7 @@ mod tests {
         rand_pcg::Pcg64::seed_from_u64(1)
     }
 
-    /// DESIGN.md's equations, written out independently of `car_step`.
+    /// The paper's equations (docs/ARCHITECTURE.md section 1), written out independently of `car_step`.
     fn design_car(p: Pose, a: f32) -> Pose {
         let dt = 0.25;
         let yaw = p.yaw + dt * a;

@@ -79,6 +79,20 @@ pub struct EvalRequest<'a> {
     pub views: views::Views,
 }
 
+impl<'a> EvalRequest<'a> {
+    /// The evaluation of `samples` under `reward` for the robot of plan request `r`.
+    pub fn of(r: &PlanRequest<'a>, samples: Samples<'a>, reward: &'a Reward) -> Self {
+        Self {
+            embedding: r.embedding,
+            dynamics: r.dynamics,
+            state: r.state,
+            samples,
+            reward,
+            views: r.views,
+        }
+    }
+}
+
 /// Results for one request: per sample, pose changes, collision probabilities and reward.
 #[derive(Clone, Debug, Default)]
 pub struct EvalOutput {

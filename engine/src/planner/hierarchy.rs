@@ -100,7 +100,7 @@ impl HierarchyBaseline {
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(&seqs)
-            .map(|(r, s)| r.eval_request(Samples::Actions(s), &none))
+            .map(|(r, s)| EvalRequest::of(r, Samples::Actions(s), &none))
             .collect();
         let mut out = vec![EvalOutput::default(); requests.len()];
         evaluator.evaluate(&batch, &mut out)?;
@@ -160,7 +160,7 @@ impl HierarchyBaseline {
             let batch: Vec<EvalRequest<'_>> = requests
                 .iter()
                 .zip(&poses)
-                .map(|(r, p)| r.eval_request(Samples::PoseChanges(p), r.reward))
+                .map(|(r, p)| EvalRequest::of(r, Samples::PoseChanges(p), r.reward))
                 .collect();
             evaluator.evaluate(&batch, out)
         };

@@ -81,7 +81,7 @@ pub(crate) fn integrated<'o>(
         let batch: Vec<EvalRequest<'_>> = requests
             .iter()
             .zip(samples)
-            .map(|(r, s)| r.eval_request(Samples::Actions(s), r.reward))
+            .map(|(r, s)| EvalRequest::of(r, Samples::Actions(s), r.reward))
             .collect();
         evaluator.evaluate(&batch, out)
     }

@@ -1,4 +1,4 @@
-//! Dynamic batching, one batcher per lane ([`super::admission::Lane`]): admitted requests wait in
+//! Dynamic batching, one batcher per lane ([`super::cost::Lane`]): admitted requests wait in
 //! a bounded queue; the lane's worker thread takes the first, gathers whoever else arrives
 //! within `max_queue_delay` (up to `max_batch`, and only while requests keep arriving less than
 //! `batch_gap` apart), and fills the batch **fairly by cost over identities**: one request of
@@ -32,9 +32,9 @@ use hint_proto::v1 as pb;
 use tokio::sync::oneshot;
 use tonic::Status;
 
-use super::admission::{self, Lane, LaneStats};
 use super::auth::Share;
 use super::convert::{self, Timings, ValidRequest};
+use super::cost::{self, Lane, LaneStats};
 use super::metrics as m;
 
 /// One admitted request.
@@ -47,7 +47,7 @@ pub struct Job {
     pub admitted: Instant,
     /// Whose it is (the fairness key of [`super::auth::Identity`]).
     pub owner: String,
-    /// Its cost, reference plans ([`admission::cost`]).
+    /// Its cost, reference plans ([`cost::cost`]).
     pub cost: f64,
     /// Planned with exactly its samples or not at all (`exact_samples`).
     pub exact: bool,
@@ -278,10 +278,8 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
             if f.job.exact {
                 fixed += f.cost;
             } else {
-                let at_zero = admission::cost(
-                    &f.job.request,
-                    &admission::scaled(&f.job.request.planner, 0.0, 0),
-                );
+                let at_zero =
+                    cost::cost(&f.job.request, &cost::scaled(&f.job.request.planner, 0.0, 0));
                 fixed += at_zero;
                 scalable += f.job.cost - at_zero;
             }
@@ -297,9 +295,8 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
                         if f.job.exact {
                             (f.settings.clone(), f.cost)
                         } else {
-                            let s =
-                                admission::scaled(&f.job.request.planner, factor, b.min_samples);
-                            let c = admission::cost(&f.job.request, &s);
+                            let s = cost::scaled(&f.job.request.planner, factor, b.min_samples);
+                            let c = cost::cost(&f.job.request, &s);
                             (s, c)
                         }
                     })
@@ -327,10 +324,7 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
         let least = if f.job.exact {
             f.job.cost
         } else {
-            admission::cost(
-                &f.job.request,
-                &admission::scaled(&f.job.request.planner, 0.0, b.min_samples),
-            )
+            cost::cost(&f.job.request, &cost::scaled(&f.job.request.planner, 0.0, b.min_samples))
         };
         let why = if f.job.exact {
             " at exactly its samples (exact_samples)"
@@ -488,8 +482,8 @@ pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResp
             Ok(plans) => {
                 for (&i, plan) in members.iter().zip(plans) {
                     let j = &jobs[i];
-                    let requested = admission::samples_of(&j.request.planner);
-                    let used = admission::samples_of(j.settings);
+                    let requested = cost::samples_of(&j.request.planner);
+                    let used = cost::samples_of(j.settings);
                     m::samples(used, used < requested);
                     out[i] = Some(Ok(convert::response(
                         j.request,

@@ -120,7 +120,7 @@ pub fn validate(
             let known: Vec<&str> = models.robots.keys().map(String::as_str).collect();
             Status::not_found(format!(
                 "robot '{}' is not served here (robots: {})",
-                super::admission::shown(&r.robot),
+                shown(&r.robot),
                 known.join(", ")
             ))
         })?
@@ -378,9 +378,27 @@ pub fn parse_grpc_timeout(v: &str) -> Option<std::time::Duration> {
     })
 }
 
+/// `name` cut to 64 characters for a message (a 100 KB robot name was once echoed whole).
+pub fn shown(name: &str) -> String {
+    const MAX: usize = 64;
+    match name.char_indices().nth(MAX) {
+        Some((end, _)) => format!("{}... ({} bytes)", &name[..end], name.len()),
+        None => name.to_string(),
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn long_names_are_cut_in_messages() {
+        let long = "r".repeat(100_000);
+        let s = shown(&long);
+        assert!(s.len() < 100, "{s}");
+        assert!(s.ends_with("(100000 bytes)"));
+        assert_eq!(shown("jackal"), "jackal");
+    }
 
     #[test]
     fn grpc_timeouts_parse() {

@@ -16,9 +16,9 @@ use hint_proto::PlannerServer;
 use tokio::net::TcpListener;
 use tonic::transport::server::TcpIncoming;
 
-use super::admission::Lane;
 use super::batcher::{self, Batching};
 use super::conn::{Incoming, TrackStreamsLayer};
+use super::cost::Lane;
 use super::handlers::PlannerService;
 use super::{Server, ServerError, metrics};
 

@@ -22,6 +22,7 @@ pub mod batcher;
 pub mod config;
 pub mod conn;
 pub mod convert;
+pub mod cost;
 mod handlers;
 mod lifecycle;
 mod local;
@@ -45,9 +46,10 @@ pub use lifecycle::Listeners;
 pub use local::LocalServer;
 pub use served::Served;
 
-use admission::{LaneStats, Queues};
+use admission::Queues;
 use auth::{Credentials, QueueShares, RateLimits};
 use batcher::Job;
+use cost::LaneStats;
 
 /// Starting the server failed.
 #[derive(Debug, thiserror::Error)]

@@ -1,6 +1,6 @@
 //! Activation functions the compiler can vectorize: a rational `tanh` (no `exp`, no branch) and
 //! `sigmoid(x) = 0.5 * tanh(x / 2) + 0.5`. Scalar `exp`/`tanh` in the LSTM gates cost more than
-//! every matrix product of a rollout together (DESIGN.md section 4); these are a handful of
+//! every matrix product of a rollout together (docs/ARCHITECTURE.md section 5); these are a handful of
 //! multiply-adds and one division, and run 16 lanes wide under AVX-512.
 //!
 //! The approximation is the classic odd rational minimax fit of degree 13/6 on `[-7.9, 7.9]`

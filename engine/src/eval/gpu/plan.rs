@@ -128,7 +128,7 @@ impl GpuEvaluator {
         for (i, r) in requests.iter().enumerate() {
             let space = ActionSpace::of(r.dynamics);
             let len = space.len();
-            let check = r.eval_request(Samples::Actions(&[]), r.reward);
+            let check = EvalRequest::of(r, Samples::Actions(&[]), r.reward);
             let probe: Vec<f32> = space.middle();
             check_request(
                 p,
