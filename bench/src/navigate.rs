@@ -88,7 +88,8 @@ pub struct NavigateArgs {
     /// starting buys at each sample count.
     #[arg(long)]
     no_warm_start: bool,
-    /// Samples per plan (0: the planner's default, 4096 for MPPI).
+    /// Samples per plan (0: the robot's served default, its serving profile's; CEM's default
+    /// otherwise).
     #[arg(long, default_value_t = 0)]
     samples: usize,
     /// Reward weight replacing the robot's default (its preset with the served default weights,
@@ -446,15 +447,23 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         probe.check().map_err(|e| anyhow::anyhow!("--mppi '{m}': {e}"))?;
         mppi_overrides.push((name.to_string(), v));
     }
-    let settings_of = |kind: PlannerKind| -> PlannerSettings {
-        let mut s = PlannerSettings::of(kind, args.samples);
-        if let PlannerSettings::Mppi(c) | PlannerSettings::Hierarchy(c) = &mut s {
-            for (name, v) in &mppi_overrides {
-                c.set(name, *v).expect("checked above");
+    // A robot's planner as the server plans for it: its profile's MPPI defaults (the served
+    // samples), then --samples and --mppi.
+    let settings_of =
+        |kind: PlannerKind, robot: &hint_engine::models::RobotModel| -> PlannerSettings {
+            let mut s = PlannerSettings::of(kind, args.samples);
+            if let PlannerSettings::Mppi(c) | PlannerSettings::Hierarchy(c) = &mut s {
+                let served = robot.mppi();
+                *c = planner::MppiConfig {
+                    samples: if args.samples > 0 { args.samples } else { served.samples },
+                    ..served
+                };
+                for (name, v) in &mppi_overrides {
+                    c.set(name, *v).expect("checked above");
+                }
             }
-        }
-        s
-    };
+            s
+        };
     let dir = args.models.clone().unwrap_or_else(default_repository);
     let models =
         PlanModels::load(&dir).with_context(|| format!("loading models from {}", dir.display()))?;
@@ -607,7 +616,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         local: LocalPlanner {
                             evaluator,
                             dynamics,
-                            planner: planner::build(&settings_of(planner)),
+                            planner: planner::build(&settings_of(planner, rm)),
                             reward: rm.reward_kind(),
                             weights: hint_bench::local::profile_weights(rm)
                                 .into_iter()

@@ -27,7 +27,8 @@
 //! ```
 //!
 //! Every section and key is optional; a robot without the file gets [`ServingProfile::default`]
-//! (the goal-angle preset with collision weight 3, one view, one horizon, BADGR's MPPI). Unknown
+//! (the goal-angle preset with collision weight 3, one view, one horizon, BADGR's MPPI with 1,024
+//! samples). Unknown
 //! keys and out-of-range values are refused naming the file and the key; a profile that names a
 //! perception model the repository lacks is refused when the repository is read
 //! ([`crate::repo::RepositoryFiles::read`]), so a Reload with it is refused as a whole.
@@ -203,9 +204,13 @@ pub struct ServingProfile {
 /// every shipped robot but one: docs/decisions/).
 pub const GENERIC_COLLISION_WEIGHT: f32 = 3.0;
 
+/// MPPI samples per plan of a robot without a profile: 1,024, warm-started from the previous
+/// plan as robots do, did as well as BADGR's 4,096 on three dev halves (docs/decisions/).
+pub const GENERIC_SAMPLES: usize = 1024;
+
 impl Default for ServingProfile {
     /// The generic profile of a robot with no `serving.toml`: the goal-angle preset with the
-    /// generic collision weight, one view, one horizon, BADGR's MPPI.
+    /// generic collision weight, one view, one horizon, BADGR's MPPI at 1,024 samples.
     fn default() -> Self {
         Self {
             reward: RewardProfile {
@@ -214,7 +219,7 @@ impl Default for ServingProfile {
             },
             views: ViewsProfile::default(),
             horizon: HorizonProfile::default(),
-            planner: PlannerProfile::default(),
+            planner: PlannerProfile { samples: Some(GENERIC_SAMPLES), ..PlannerProfile::default() },
             turning: None,
         }
     }

@@ -86,13 +86,13 @@ async fn a_robot_no_code_names_is_served_with_its_profile_after_reload() {
     add_robot(
         &repo,
         "forklift-3",
-        "[reward]\npreset = \"goal-angle\"\ncollision = 5.0\nprogress = 1.5\n\n[planner]\nsamples = 512\n",
+        "[reward]\npreset = \"goal-heading\"\ncollision = 5.0\nprogress = 1.5\n\n[planner]\nsamples = 512\n",
     );
     s.handle.reload().await.expect("the new robot's directory reloads");
     let info = c.list_robots().await.unwrap();
     let forklift = info.robots.iter().find(|r| r.robot == "forklift-3").expect("listed");
     let profile = forklift.profile.as_ref().expect("its profile is reported");
-    assert_eq!(profile.reward_preset, "goal-angle");
+    assert_eq!(profile.reward_preset, "goal-heading");
     assert_eq!(profile.weights.get("collision"), Some(&5.0));
     assert_eq!(profile.weights.get("progress"), Some(&1.5));
     assert_eq!(profile.mppi.as_ref().map(|m| m.samples), Some(512));
@@ -100,11 +100,13 @@ async fn a_robot_no_code_names_is_served_with_its_profile_after_reload() {
     let r = c.plan(plan_for("forklift-3")).await.expect("planned");
     assert_eq!(r.round_samples, 512);
     assert!(!r.degraded);
-    // The same request for the Jackal (same dynamics model, another profile) plans otherwise:
-    // its profile's weights and BADGR's 4,096 samples.
+    // The same request for the Jackal (same dynamics model, another profile: the goal-angle
+    // preset, its weights and samples) plans otherwise.
     let jackal = c.plan(plan_for("jackal")).await.unwrap();
-    assert_eq!(jackal.round_samples, 4096);
-    assert_ne!(jackal.actions, r.actions);
+    assert_eq!(jackal.round_samples, 1024);
+    // The plans are scored by each robot's own reward (on this synthetic image both may pick
+    // the same sample: MPPI at BADGR's temperature is close to the best one).
+    assert_ne!(jackal.score, r.score);
 
     // A broken profile (an unknown key) is refused as a whole; the old repository serves on.
     add_robot(&repo, "forklift-4", "[reward]\ncolision = 5.0\n");

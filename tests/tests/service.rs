@@ -371,13 +371,13 @@ async fn a_queued_request_that_would_finish_too_late_is_degraded_or_not_run() {
     for exact in [true, false] {
         let mut hurried = Client::connect(
             &s.url(),
-            ClientConfig { timeout: plan.mul_f64(1.4), attempts: 1, ..ClientConfig::default() },
+            ClientConfig { timeout: plan.mul_f64(1.6), attempts: 1, ..ClientConfig::default() },
         )
         .await
         .unwrap();
-        // One plan occupies the worker; the next, queued just after it with a deadline of 1.4
-        // plans, has about 0.4 plans left when its turn comes: less than its samples take, and
-        // still before its deadline (the window is 0.4-0.6 plans either way).
+        // One plan occupies the worker; the next, queued just after it with a deadline of 1.6
+        // plans, has about 0.6 plans left when its turn comes: less than its samples take, and
+        // still before its deadline.
         let mut first = c.clone();
         let before = s.handle.admitted();
         let running = tokio::spawn({

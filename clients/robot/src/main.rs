@@ -75,7 +75,7 @@ struct Args {
     /// Worlds to drive in (seeds WORLD_SEED, WORLD_SEED+1, ...), --episodes start poses each.
     #[arg(long, default_value_t = 1)]
     worlds: u64,
-    /// Samples per plan (0: the server's default, 4096).
+    /// Samples per plan (0: the server's default for the robot, its serving profile's).
     #[arg(long, default_value_t = 0)]
     samples: u32,
     /// Deadline of each plan request, milliseconds.

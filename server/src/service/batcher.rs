@@ -237,8 +237,10 @@ pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
 }
 
 /// Share of a batch's tightest remaining deadline its estimated compute may fill when it is
-/// fitted to it.
-const FIT_MARGIN: f64 = 0.8;
+/// fitted to it: half, because the time per unit of cost is a running mean over whole batches
+/// and a loaded machine's next batch can take half as long again; a missed deadline costs the
+/// robot its plan, a few samples fewer only a little of its quality.
+const FIT_MARGIN: f64 = 0.5;
 
 /// A job fitted to its deadline: the settings it is planned with.
 struct Fitted {
