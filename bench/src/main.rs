@@ -28,6 +28,7 @@ mod stride;
 #[cfg(test)]
 mod testkit;
 mod throughput;
+mod tune;
 mod turning;
 
 use clap::{Parser, Subcommand};
@@ -67,6 +68,10 @@ enum Command {
     /// extreme weights, long names, a flood of cancelled requests, heavy neighbours; a table of
     /// what held and the figure each measured.
     Abuse(attack::AbuseArgs),
+    /// The dev-world tuner: candidate serving profiles for one robot against a baseline on
+    /// paired dev episodes (screen on one half, confirm the best on the others, adopt by a rule
+    /// given before the run); writes the profile, the evidence (JSON) and a plot.
+    Tune(tune::TuneArgs),
     /// Measure how tightly each robot turns each way and (--write) cache it in its serving
     /// profile, for the reward's cost-to-go.
     Turning(turning::TurningArgs),
@@ -90,5 +95,6 @@ fn main() -> anyhow::Result<()> {
         Command::Rank(args) => rank::run(args),
         Command::Abuse(args) => attack::run(args),
         Command::Turning(args) => turning::run(args),
+        Command::Tune(args) => tune::run(args),
     }
 }

@@ -114,7 +114,9 @@ pub fn self_check(
     let c = mppi.plan(cpu, &[request(&c_emb)]).map_err(fail("the CPU's plan"))?.remove(0);
     for (i, (a, b)) in g.first_action.iter().zip(&c.first_action).enumerate() {
         let range = dynamics.action_high[i] - dynamics.action_low[i];
-        if !((a - b).abs() <= SELF_CHECK_ACTION_TOLERANCE * range) {
+        // Written so that a NaN on either side fails the check.
+        let close = (a - b).abs() <= SELF_CHECK_ACTION_TOLERANCE * range;
+        if !close {
             return Err(format!(
                 "first action {i}: GPU {a}, CPU {b} (more than {SELF_CHECK_ACTION_TOLERANCE} of \
                  its range apart)"
@@ -122,7 +124,8 @@ pub fn self_check(
         }
     }
     for (t, (a, b)) in g.collision.iter().zip(&c.collision).enumerate() {
-        if !((a - b).abs() <= SELF_CHECK_PROBABILITY_TOLERANCE) {
+        let close = (a - b).abs() <= SELF_CHECK_PROBABILITY_TOLERANCE;
+        if !close {
             return Err(format!("collision probability at step {t}: GPU {a}, CPU {b}"));
         }
     }
