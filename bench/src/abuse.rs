@@ -321,7 +321,7 @@ pub async fn max_concurrent_streams(target: &Target) -> Outcome {
         _ = tokio::time::sleep(Duration::from_secs(5)) => {}
     }
     let limit = conn.max_concurrent_send_streams();
-    let held = limit < usize::MAX && limit <= 10_000;
+    let held = limit <= 10_000;
     Outcome::new(what, held, format!("{limit}"))
 }
 

@@ -43,7 +43,7 @@ pub struct PaperArgs {
     /// Worlds per cell (seeds WORLD_SEED, WORLD_SEED+1, ...).
     #[arg(long, default_value_t = 5)]
     worlds: u64,
-    /// Samples per plan (0: the server's default, 4096).
+    /// Samples per plan (0: each robot's served default, its serving profile's; 1,024 shipped).
     #[arg(long, default_value_t = 0)]
     samples: u32,
     /// Where paper.json, tables.md and the median-episode PNGs go.

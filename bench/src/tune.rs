@@ -357,10 +357,9 @@ pub fn run(args: TuneArgs) -> anyhow::Result<()> {
     let mut results: Vec<Vec<Option<HalfResult>>> = (0..=cands.len()).map(|_| Vec::new()).collect();
     let profile_of = |c: usize| if c == 0 { &base } else { &cands[c - 1].1 };
     let label_of = |c: usize| if c == 0 { "baseline".to_string() } else { cands[c - 1].0.clone() };
-    for c in 0..=cands.len() {
+    for (c, runs) in results.iter_mut().enumerate() {
         bar.set_message(format!("screen: {}", label_of(c)));
-        let r = bench.run_half(profile_of(c), &half(0), &bar)?;
-        results[c].push(Some(r));
+        runs.push(Some(bench.run_half(profile_of(c), &half(0), &bar)?));
     }
     let rate = |r: &HalfResult| 100.0 * r.successes as f64 / r.episodes.len().max(1) as f64;
     let base_first = rate(results[0][0].as_ref().expect("screened"));
@@ -458,7 +457,7 @@ pub fn run(args: TuneArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
         return Ok(());
     }
-    println!("{:<34} {}", "candidate", "success per half (paired won/lost, gain, rule)");
+    println!("{:<34} success per half (paired won/lost, gain, rule)", "candidate");
     for c in &out["candidates"].as_array().cloned().unwrap_or_default() {
         let rates: Vec<String> = c["halves"]
             .as_array()

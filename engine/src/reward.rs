@@ -38,8 +38,8 @@
 //! [`crate::eval::PackedDynamics::turning`], measured when the models are loaded, [`turning_of`]):
 //! a turn at the tightest radius until the
 //! goal is dead ahead, then straight. A sequence that arrives within the horizon has `L = 0`.
-//! Also our addition; only the right-only car's default reward weights it
-//! ([`crate::defaults::default_weights`]).
+//! Also our addition; only the right-only car's serving profile weights it
+//! ([`crate::models::RobotModel::default_reward`]).
 
 use serde::{Deserialize, Serialize};
 

@@ -12,7 +12,8 @@
 //! differential drives' speed and yaw rate and the drones' yaw rate are read off the last
 //! predicted step of the block before (distance and yaw change over one control period).
 //!
-//! Which robots the service plans in blocks is [`crate::defaults::LONG_HORIZON_ROBOTS`];
+//! Which robots the service plans in blocks their serving profiles say
+//! ([`crate::models::RobotModel::in_blocks`]);
 //! `hint-bench navigate --horizon-blocks` tries it on any.
 
 use std::sync::Arc;

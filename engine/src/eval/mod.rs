@@ -75,7 +75,7 @@ pub struct EvalRequest<'a> {
     /// Which of the evaluator's views judge this request's collisions ([`views`]): those it
     /// judges and these name, the image as taken always; [`views::Views::ALL`] for all of
     /// them. The embedding holds every view of the evaluator either way. The service asks
-    /// for each robot's tuned views ([`crate::defaults::default_views`]).
+    /// for each robot's tuned views ([`crate::models::RobotModel::views`]).
     pub views: views::Views,
 }
 

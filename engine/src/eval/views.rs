@@ -20,9 +20,9 @@
 //! zoomed and mirrored (those that are on). An evaluator is built with a set of views and embeds
 //! every image in all of them; each request names the views that judge it
 //! ([`super::EvalRequest::views`]), so that one server judges each robot in the views tuned for
-//! it ([`crate::defaults::default_views`]). The CPU evaluator ([`super::cpu`]) and the shaders
+//! it ([`crate::models::RobotModel::views`], from its serving profile). The CPU evaluator ([`super::cpu`]) and the shaders
 //! (`rollout.wgsl`'s `head`) apply the same path transforms; both encode the transformed images
-//! with the functions here. Why these views: docs/RESULTS.md, section 2.
+//! with the functions here. Why these views: docs/decisions/.
 
 /// The zoom view's magnification (chosen on dev worlds: 1.5 against 2, docs/RESULTS.md).
 pub const ZOOM: f32 = 1.5;

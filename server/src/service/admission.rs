@@ -3,7 +3,7 @@
 //! **Cost** is counted in the units the evaluator spends: sampled sequences over the whole plan
 //! (MPPI iterations, CEM rounds, the hierarchy's stages) x steps judged (a robot planned in
 //! blocks judges twice the horizon) x views that judge them, plus the image encodes, in
-//! **reference plans** ([`REFERENCE_SAMPLE_STEPS`]: one 4,096-sample, 10-step plan judged by one
+//! **reference plans** ([`super::cost::REFERENCE_SAMPLE_STEPS`]: one 4,096-sample, 10-step plan judged by one
 //! view). A default request costs about 1; the largest the defaults allow
 //! (`--max-request-cost`) 17.
 //!

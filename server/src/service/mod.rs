@@ -4,7 +4,7 @@
 //! [`Server::spawn`] runs the same server on a task (tests on port 0, the benchmarks).
 //!
 //! Request path: the connection is accepted under its limits ([`conn`]); the handler
-//! ([`handlers`]) checks the caller's credentials against the method's scope ([`auth`]:
+//! (`handlers`) checks the caller's credentials against the method's scope ([`auth`]:
 //! UNAUTHENTICATED / PERMISSION_DENIED), validates the request against the current models
 //! ([`convert::validate`]), and [`admission`] prices it in reference plans and refuses it at
 //! once when it costs too much, when its deadline is shorter than it can be planned in, when its
@@ -13,8 +13,8 @@
 //! to its deadlines (fewer samples rather than a missed deadline) and answers through a oneshot
 //! channel. The transport is TLS (mutual TLS with a client CA) when configured.
 //!
-//! The modules by concern: [`served`] the model snapshot, [`tls`] the TLS identity,
-//! [`lifecycle`] serving and the drain, [`local`] a server on a task.
+//! The modules by concern: `served` the model snapshot, `tls` the TLS identity,
+//! `lifecycle` serving and the drain, `local` a server on a task.
 
 pub mod admission;
 pub mod auth;
