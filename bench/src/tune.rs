@@ -79,8 +79,9 @@ pub struct TuneArgs {
     /// Candidates taken from the screen to the confirming halves.
     #[arg(long, default_value_t = 2)]
     confirm: usize,
-    /// The rule: the least gain in mean success over every half run, points.
-    #[arg(long, default_value_t = 2.0)]
+    /// The rule: the least gain in mean success over every half run, points (negative: a
+    /// candidate may be adopted a little worse, e.g. for its lower cost).
+    #[arg(long, default_value_t = 2.0, allow_negative_numbers = true)]
     min_gain: f64,
     /// The rule: the most a candidate may lose to the baseline on any one half, points.
     #[arg(long, default_value_t = 4.0)]

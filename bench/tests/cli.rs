@@ -333,3 +333,191 @@ fn rank_reports_within_image_and_pooled_aucs() {
     let out = bench(&["rank", "--samples", "5"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--samples at least 10"));
 }
+
+/// A copy of the shipped repository with `name` added: the Kobuki's dynamics model under
+/// another name and no serving profile (a team's own robot).
+fn repository_with_new_robot(name: &str) -> tempfile::TempDir {
+    let shipped = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../assets/models/default");
+    let dir = tempfile::tempdir().unwrap();
+    let copy = |from: &std::path::Path, to: &std::path::Path| {
+        for e in walk(from) {
+            let rel = e.strip_prefix(from).unwrap();
+            std::fs::create_dir_all(to.join(rel).parent().unwrap()).unwrap();
+            std::fs::copy(&e, to.join(rel)).unwrap();
+        }
+    };
+    copy(&shipped, dir.path());
+    let robot = dir.path().join("dynamics").join(name);
+    std::fs::create_dir_all(&robot).unwrap();
+    for f in ["config.json", "weights.safetensors"] {
+        std::fs::copy(shipped.join("dynamics/kobuki").join(f), robot.join(f)).unwrap();
+    }
+    let mut manifest: serde_json::Value = serde_json::from_slice(
+        &std::fs::read(shipped.join("dynamics/kobuki/manifest.json")).unwrap(),
+    )
+    .unwrap();
+    manifest["robot"] = name.into();
+    manifest["name"] = format!("dynamics-{name}").into();
+    std::fs::write(robot.join("manifest.json"), serde_json::to_vec_pretty(&manifest).unwrap())
+        .unwrap();
+    dir
+}
+
+fn walk(dir: &std::path::Path) -> Vec<std::path::PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() { out.extend(walk(&p)) } else { out.push(p) }
+    }
+    out
+}
+
+#[test]
+fn tune_adopts_by_its_rule_and_writes_the_profile_into_the_repository() {
+    let repo = repository_with_new_robot("forklift-3");
+    let out = tempfile::tempdir().unwrap();
+    let tune = |extra: &[&str]| {
+        let mut args = vec![
+            "tune",
+            "--robot",
+            "forklift-3",
+            "--sim-robot",
+            "kobuki",
+            "--env",
+            "office",
+            "--try",
+            "progress=3",
+            "--try",
+            "collision=5",
+            "--halves",
+            "2",
+            "--worlds",
+            "1",
+            "--starts",
+            "2",
+            "--confirm",
+            "1",
+            "--models",
+            repo.path().to_str().unwrap(),
+            "--out",
+            out.path().to_str().unwrap(),
+            "--json",
+        ];
+        args.extend_from_slice(extra);
+        let o = bench(&args);
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        serde_json::from_slice::<serde_json::Value>(&o.stdout).expect("JSON")
+    };
+    // A rule nothing can meet: the baseline (the generic profile) stays, and the repository is
+    // left as it was.
+    let v = tune(&["--min-gain", "1000"]);
+    assert_eq!(v["adopted"], serde_json::Value::Null);
+    let cands = v["candidates"].as_array().unwrap();
+    assert_eq!(cands.len(), 3, "the baseline and two candidates");
+    assert_eq!(cands[0]["halves"].as_array().unwrap().len(), 2, "the baseline runs every half");
+    let halves_run: Vec<usize> =
+        cands[1..].iter().map(|c| c["halves"].as_array().unwrap().len()).collect();
+    assert_eq!(halves_run.iter().filter(|&&h| h == 2).count(), 1, "one confirmed: {halves_run:?}");
+    for c in cands {
+        for h in c["halves"].as_array().unwrap() {
+            assert_eq!(h["episodes"], 2);
+        }
+    }
+    assert!(!repo.path().join("dynamics/forklift-3/serving.toml").exists());
+    for f in ["serving.toml", "tune.json", "tune.png"] {
+        assert!(out.path().join(f).exists(), "{f}");
+    }
+    // A rule anything meets: the confirmed candidate is adopted and written where a Reload
+    // serves it, a profile the repository's own parser takes.
+    let v = tune(&["--min-gain", "-1000", "--max-half-loss", "1000", "--write"]);
+    let adopted = v["adopted"].as_str().expect("adopted").to_string();
+    let written =
+        std::fs::read_to_string(repo.path().join("dynamics/forklift-3/serving.toml")).unwrap();
+    let (name, value) = adopted.split_once('=').unwrap();
+    assert!(written.contains(&format!("{name} = {value}")), "{adopted}: {written}");
+    // Loaded back as the robot's own profile (the next run's baseline), it plays the adopted
+    // candidate's episodes again, episode by episode.
+    let adopted_first = v["candidates"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|c| c["label"] == adopted.as_str())
+        .unwrap()["halves"][0]["per_episode"]
+        .clone();
+    let again = tune(&["--min-gain", "1000"]);
+    assert_eq!(again["candidates"][0]["halves"][0]["per_episode"], adopted_first);
+    // Bad factors are named.
+    let other = tempfile::tempdir().unwrap();
+    let o = bench(&[
+        "tune",
+        "--robot",
+        "jackal",
+        "--env",
+        "urban",
+        "--try",
+        "fisheye=1",
+        "--out",
+        other.path().to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&o.stderr).contains("fisheye"));
+}
+
+#[test]
+fn tune_episodes_pair_with_navigate_at_the_same_precision() {
+    let out = tempfile::tempdir().unwrap();
+    let o = bench(&[
+        "tune",
+        "--robot",
+        "drone-fast",
+        "--env",
+        "urban",
+        "--try",
+        "collision=3",
+        "--halves",
+        "1",
+        "--worlds",
+        "2",
+        "--starts",
+        "2",
+        "--first-world",
+        "5",
+        "--precision",
+        "fp32",
+        "--json",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let t: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let tuned: Vec<bool> = t["candidates"][0]["halves"][0]["per_episode"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|b| b.as_bool().unwrap())
+        .collect();
+    let o = bench(&[
+        "navigate",
+        "--cells",
+        "drone-fast:urban",
+        "--planners",
+        "hint-mppi",
+        "--first-world",
+        "5",
+        "--worlds",
+        "2",
+        "--starts",
+        "2",
+        "--precision",
+        "fp32",
+        "--json",
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let n: serde_json::Value = serde_json::from_slice(&o.stdout).unwrap();
+    let navigated: Vec<bool> = n["cells"][0]["runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["success"].as_bool().unwrap())
+        .collect();
+    assert_eq!(tuned, navigated, "the baseline's episodes are navigate's, episode by episode");
+}
