@@ -26,7 +26,7 @@ for _ in $(seq 100); do
   kill -0 $server 2>/dev/null || { cat "${TMPDIR:-/tmp}/hint-server-demo.log"; exit 1; }
   sleep 0.1
 done
-grep -m1 "listening on" "${TMPDIR:-/tmp}/hint-server-demo.log"
+grep -m1 "listening on" "${TMPDIR:-/tmp}/hint-server-demo.log" >&2
 "$target/hint-robot" --server "https://localhost:$port" --ca "$secrets/certs/ca.pem" \
   --token-file "$secrets/fleet.token" \
   --fleet car-right-only:room,jackal-limited:urban,drone-fast:urban --episodes "${HINT_EPISODES:-3}" "$@"

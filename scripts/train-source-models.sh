@@ -3,7 +3,7 @@
 # perception models of assets/models/sources/ (kobuki, jackal, person, kobuki+jackal,
 # kobuki+jackal+person) that `hint-bench paper --tables data-sources` deploys on the Jackal.
 #
-#   scripts/train-source-models.sh [--data DIR] [--out DIR] [--only NAME]
+#   scripts/train-source-models.sh [--data DIR] [--out DIR] [--ship DIR] [--only NAME]
 #
 # Each source drives only in its own environment, as in the paper: kobuki in offices, jackal in
 # the city, person (a hand-held camera) in warehouses, over 100 training worlds each (the same
@@ -15,20 +15,27 @@
 # differ in their data alone.
 #
 # Resumable: a stage whose model directory is complete (manifest.json) is skipped, so an
-# interrupted run loses at most the stage it was in (each ~12-20 minutes on 2 cores; about 2.5
-# hours for all five from nothing, plus ~10 minutes of collection).
+# interrupted run loses at most the stage it was in. Measured on 2 cores: stage 1 of the jackal
+# model 51 min (16,000 steps at 167 windows/s), stage 2 74 min on a shared machine: about two
+# hours per model, ten for all five, plus ~10 minutes of collection.
+#
+# The models are trained into target/source-models/ (--out) and copied into
+# assets/models/sources/ (--ship) only when all five are complete, so the shipped table never
+# mixes two recipes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 data=target/source-model-data
-out=assets/models/sources
+out=target/source-models
+ship=assets/models/sources
 only=""
 while [ $# -gt 0 ]; do
   case "$1" in
     --data) data="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
+    --ship) ship="$2"; shift 2 ;;
     --only) only="$2"; shift 2 ;;
-    -h|--help) sed -n 2,20p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,27p "$0"; exit 0 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -77,3 +84,16 @@ model kobuki+jackal "$data/mw-kobuki-office" "$data/mw-jackal-urban"
 model person "$data/mw-person-industrial"
 model kobuki+jackal+person "$data/mw-kobuki-office" "$data/mw-jackal-urban" "$data/mw-person-industrial"
 model kobuki "$data/mw-kobuki-office"
+
+# Ship the set only when it is whole (and not for --only).
+names=(kobuki jackal person kobuki+jackal kobuki+jackal+person)
+for n in "${names[@]}"; do
+  [ -f "$out/$n/manifest.json" ] || { echo "not shipped: $out/$n is not trained yet" >&2; exit 0; }
+done
+if [ -z "$only" ]; then
+  "$train" seal --model "${names[@]/#/$out/}"
+  for n in "${names[@]}"; do
+    rm -rf "${ship:?}/$n" && cp -r "$out/$n" "$ship/$n"
+  done
+  echo "shipped the five source models to $ship" >&2
+fi
