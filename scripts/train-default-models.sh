@@ -82,7 +82,7 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     --steps 12000 --lr 1.5e-4 --val-every 2000 --seed 6 --time-stretch 3 --stretch-fraction 0.5
   # The long perception model (perception-long/, ~14 min): stage 2 continued over a
   # 20-step horizon on the same data, to judge the robots the service plans two horizons ahead
-  # (hint_engine::defaults::LONG_HORIZON_ROBOTS, the limited Jackal; chosen on dev worlds).
+  # (those whose serving profile says [horizon] blocks = 2: the limited Jackal; chosen on dev worlds).
   "$train" perception --force --out "$out/perception-long" --name perception-shared-h20 \
     --attention --init "$data/perception-v3-stage2" --horizon 20 --data "${mw4[@]}" --env-ratio 2 1 1 1 --steps 6000 \
     --val-every 3000 --seed 41 --time-stretch 3 --stretch-fraction 0.5
@@ -104,7 +104,7 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     ln -s "$(realpath "$out/perception-long")" "$repo/perception-long"
     # Plaintext on loopback, for this script's own robots only.
     target/release/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
-      --listen 127.0.0.1:50061 --insecure &
+      --ensemble "${views:-tuned}" --listen 127.0.0.1:50061 --insecure &
     local server=$!
     sleep 4
     rm -rf "$data/$3"
@@ -126,7 +126,29 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
       --steps 6000 --lr 1e-4 --val-every 3000 --seed "$5" --time-stretch 3 --stretch-fraction 0.5
   }
   round "$data/perception-v3-stage2" 60000 v3op1 "$data/perception-v3-stage3" 81
-  round "$data/perception-v3-stage3" 60060 v3op2 "$out/perception" 82
+  round "$data/perception-v3-stage3" 60060 v3op2 "$data/perception-v3-stage4" 82
+  # Version 4 (shipped since 2026-12-21, docs/decisions/031): a student distilled from stage 4
+  # judged in two views (the image and its mirror, each step's probability the larger), so that
+  # one view judges as they did. One more on-policy round through a server holding stage 4 in
+  # those views (training worlds 60,180-60,239; the shipped round's server also zoomed the
+  # lagged car's views, so its logs differ there), then 6,000 steps from stage 4's weights on the
+  # random walks and that round: the student learns the teacher's probabilities on each
+  # window's own path (mixed 0.8 : 0.2 with the robot's own labels) and on 3 paths borrowed from
+  # other windows of the batch (~17 min on 2 cores).
+  views=mirror on_policy "$data/perception-v3-stage4" 60180 v4op1
+  logs=()
+  ratios=(2 1 1 1)
+  add_round v4op1
+  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 4 \
+    --attention --init "$data/perception-v3-stage4" --teacher "$data/perception-v3-stage4" \
+    --teacher-views mirror --distill-paths 3 --distill-weight 0.8 --data "${mw4[@]}" "${logs[@]}" \
+    --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 91 \
+    --time-stretch 3 --stretch-fraction 0.5
+  for st in 1 2 3 4; do
+    for f in manifest.json training.json training-curve.png; do
+      cp "$data/perception-v3-stage$st/$f" "$out/perception/stage$st-$f"
+    done
+  done
 fi
 
 if [ "$single" = 1 ]; then

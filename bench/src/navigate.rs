@@ -93,7 +93,7 @@ pub struct NavigateArgs {
     #[arg(long, default_value_t = 0)]
     samples: usize,
     /// Reward weight replacing the robot's default (its preset with the served default weights,
-    /// `hint_engine::defaults::default_weights`), NAME=VALUE (collision, heading, angle,
+    /// its serving profile's `[reward]`), NAME=VALUE (collision, heading, angle,
     /// progress, action, pose, cost_to_go); repeatable. For tuning on dev worlds.
     #[arg(long = "weight", value_name = "NAME=VALUE")]
     weights: Vec<String>,
@@ -151,7 +151,7 @@ pub struct NavigateArgs {
     /// A longer horizon with every step planned ([`blocks`]): the planner samples this many
     /// horizons of actions for every robot, rolled out through its dynamics model block after
     /// block, and a long perception model judges the whole path (1: every robot plans one
-    /// horizon). Default: as served, the robots of `LONG_HORIZON_ROBOTS` in the blocks of the
+    /// horizon). Default: as served, the robots whose profile has `[horizon] blocks` in the blocks of the
     /// repository's `perception-long/` (when it has one), the others one horizon. Learned
     /// rows only.
     #[arg(long, value_name = "B")]
@@ -554,7 +554,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         for &planner in &planners {
             for &mode in &modes {
                 bar.set_message(format!("{robot} {env} {} {}", planner.name(), mode.name()));
-                // As served, the hierarchy plans one horizon (defaults::plans_long_horizon).
+                // As served, the hierarchy plans one horizon (RobotModel::in_blocks).
                 let block_robot = match horizon_blocks {
                     None if !rm.in_blocks(planner) => None,
                     _ => block_robot.clone(),

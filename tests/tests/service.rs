@@ -112,7 +112,7 @@ async fn plan_and_stream_round_trips() {
     let t = r.timings.unwrap();
     assert!(t.total_us >= t.rollout_us && t.rollout_us > 0);
 
-    // The limited Jackal is planned two horizons ahead (defaults::LONG_HORIZON_ROBOTS), judged
+    // The limited Jackal is planned two horizons ahead (its serving profile's [horizon] blocks = 2), judged
     // by the repository's long perception model: 20 steps, said in its info and responses.
     let limited = info.robots.iter().find(|r| r.robot == "jackal-limited").unwrap();
     assert_eq!(limited.horizon, 20);
@@ -150,7 +150,7 @@ async fn plan_and_stream_round_trips() {
         code(c.plan(pb::PlanRequest { horizon: 10, ..request("jackal-limited", 2) }).await);
     assert_eq!(code_, Code::InvalidArgument);
     assert!(msg.contains("'jackal-limited' is planned 20 steps ahead by hint-mppi"), "{msg}");
-    // The conventional hierarchy plans it one horizon ahead (defaults::plans_long_horizon).
+    // The conventional hierarchy plans it one horizon ahead (RobotModel::in_blocks).
     let hierarchy = pb::PlanRequest {
         planner: pb::PlannerKind::Hierarchy as i32,
         ..request("jackal-limited", 2)

@@ -156,7 +156,8 @@ struct Args {
     #[arg(long)]
     health_listen: Option<SocketAddr>,
     /// Most cost one request may have, in reference plans (one 4,096-sample, 10-step plan
-    /// judged by one view; a default request costs about 1): more is refused,
+    /// judged by one view; a request at the served 1,024 samples costs about a quarter of one):
+    /// more is refused,
     /// RESOURCE_EXHAUSTED naming this flag. The default admits 16,384 samples x 2 iterations
     /// judged in two views.
     #[arg(long, default_value_t = 17.0)]
