@@ -236,12 +236,15 @@ async fn cancelled_requests_cost_no_plan() {
         bulk_cost: 1000.0,
         max_request_cost: 1000.0,
         max_queued_cost_per_identity: 1000.0,
+        max_samples: 65_536,
         ..config()
     })
     .await;
     let mut long = client(&s.url(), None, Duration::from_secs(30)).await;
     let mut slow = plan(16_384);
-    slow.mppi = Some(pb::MppiParams { samples: 16_384, iterations: 6, ..Default::default() });
+    // Long enough (about a second here alone: 65,536 samples x 8 iterations) that the quitters
+    // below have all given up before it ends, even on a loaded machine.
+    slow.mppi = Some(pb::MppiParams { samples: 65_536, iterations: 8, ..Default::default() });
     let running = tokio::spawn(async move { long.plan(slow).await });
     let waited = Instant::now();
     while s.handle.admitted() == 0 {
@@ -259,11 +262,19 @@ async fn cancelled_requests_cost_no_plan() {
     for g in gone {
         assert!(g.await.unwrap().is_err(), "the quitter gave up");
     }
+    assert!(!running.is_finished(), "the long plan outlasts the quitters");
     running.await.unwrap().expect("the long plan is answered");
+    // A quitter whose request the server had not yet taken in when it gave up was never admitted.
+    let admitted_quitters = s.handle.admitted() - 1;
     // One more plan, so the batcher has passed the cancelled ones.
     client(&s.url(), None, Duration::from_secs(10)).await.plan(plan(256)).await.unwrap();
     assert_eq!(s.handle.planned(), 2, "only the long plan and the last were planned");
-    assert_eq!(s.handle.cancelled(), 8, "the 8 given up were dropped unplanned");
+    assert_eq!(
+        s.handle.cancelled(),
+        admitted_quitters,
+        "every quitter admitted was dropped unplanned"
+    );
+    assert!(admitted_quitters >= 1, "the case was exercised");
     s.stop().await.unwrap();
     no_server_panic();
 }

@@ -240,9 +240,13 @@ async fn channel_ready(channel: &Channel) -> bool {
 }
 
 /// UNAVAILABLE, or the connection failing under a request already sent (tonic reports that
-/// as UNKNOWN "transport error"): the replica went away, so another may answer.
+/// as UNKNOWN "transport error", or as CANCELLED "operation was canceled" when the connection
+/// went away before the request left its queue, or the server's stream was reset with CANCEL
+/// as its process died): the replica went away, so another may answer. A caller's own
+/// cancellation never comes back as a status (its future is dropped), so CANCELLED here is
+/// always the replica's.
 fn retryable(s: &Status) -> bool {
-    s.code() == Code::Unavailable
+    matches!(s.code(), Code::Unavailable | Code::Cancelled)
         || (s.code() == Code::Unknown && s.message().starts_with("transport error"))
 }
 
@@ -452,4 +456,20 @@ pub fn read_token(path: &std::path::Path) -> Result<String, ClientError> {
 /// An image message for `data` (`[54][96][3]` bytes).
 pub fn image(data: Vec<u8>) -> pb::Image {
     pb::Image { height: 54, width: 96, channels: 3, data }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_replica_going_away_is_retried_and_an_answer_is_not() {
+        assert!(retryable(&Status::unavailable("connection refused")));
+        assert!(retryable(&Status::unknown("transport error")));
+        assert!(retryable(&Status::cancelled("operation was canceled")));
+        assert!(!retryable(&Status::unknown("something else")));
+        assert!(!retryable(&Status::invalid_argument("weights.collision")));
+        assert!(!retryable(&Status::deadline_exceeded("the deadline cannot be met")));
+        assert!(!retryable(&Status::resource_exhausted("max-request-cost")));
+    }
 }
