@@ -4,7 +4,7 @@
 //! same seed. The mixing function is the PCG output permutation applied in three rounds over the
 //! counter and both halves of the seed.
 //!
-//! Keep in sync with `shaders/rng.wgsl` once it exists (issue "Compute-shader evaluator").
+//! Keep in sync with `shaders/rng.wgsl`.
 
 /// PCG's output permutation (RXS-M-XS) on 32 bits.
 #[inline(always)]

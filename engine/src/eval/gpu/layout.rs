@@ -361,7 +361,7 @@ mod tests {
 
     #[test]
     fn structs_match_the_wgsl_byte_for_byte() {
-        let layout = include_str!("../../../../shaders/layout.wgsl");
+        let layout = include_str!("../../../shaders/layout.wgsl");
         let m = parse(&[layout]);
         check!(m, "Dense", Dense, [input, output, weight, bias]);
         check!(m, "Conv", Conv, [kernel, in_c, in_h, in_w, out_h, out_w, out_c, weight, bias]);
@@ -429,7 +429,7 @@ mod tests {
             ]
         );
         check!(m, "Pass", Pass, [mode, round, total, horizon, count]);
-        let enc = parse(&[layout, include_str!("../../../../shaders/encode.wgsl")]);
+        let enc = parse(&[layout, include_str!("../../../shaders/encode.wgsl")]);
         check!(enc, "EncodePass", EncodePass, [kind, layer, src, dst, stride, relu]);
     }
 
@@ -457,7 +457,7 @@ mod tests {
 
     #[test]
     fn shader_limits_match_the_host() {
-        let rollout = include_str!("../../../../shaders/rollout.wgsl");
+        let rollout = include_str!("../../../shaders/rollout.wgsl");
         for (name, value) in [("MAX_SEQ", MAX_SEQ), ("MAX_WIDTH", MAX_WIDTH)] {
             let decl = format!("const {name}: u32 = {value}u;");
             assert!(rollout.contains(&decl), "rollout.wgsl lacks `{decl}`");
@@ -465,7 +465,7 @@ mod tests {
         let per_group = crate::eval::gpu::SAMPLES_PER_WORKGROUP;
         assert!(rollout.contains(&format!("const S: u32 = {per_group}u;")));
         assert!(rollout.contains("const U: u32 = 4u;") && 64 / 4 == per_group);
-        let layout = include_str!("../../../../shaders/layout.wgsl");
+        let layout = include_str!("../../../shaders/layout.wgsl");
         assert!(layout.contains(&format!("seeds: array<u32, {}>", 2 * MAX_ROUNDS)));
         assert!(layout.contains(&format!("dyn_layers: array<Dense, {MAX_DYN_LAYERS}>")));
         for (name, value) in [

@@ -42,13 +42,13 @@ use layout::{MODE_EVALUATE, Pass, PerceptionLayout};
 use upload::Upload;
 use wgpu::util::DeviceExt;
 
-const LAYOUT_WGSL: &str = include_str!("../../../../shaders/layout.wgsl");
-const BINDINGS_WGSL: &str = include_str!("../../../../shaders/bindings.wgsl");
-const RNG_WGSL: &str = include_str!("../../../../shaders/rng.wgsl");
-const ROLLOUT_WGSL: &str = include_str!("../../../../shaders/rollout.wgsl");
-const MPPI_WGSL: &str = include_str!("../../../../shaders/mppi_update.wgsl");
-const CEM_WGSL: &str = include_str!("../../../../shaders/cem_update.wgsl");
-const ENCODE_WGSL: &str = include_str!("../../../../shaders/encode.wgsl");
+const LAYOUT_WGSL: &str = include_str!("../../../shaders/layout.wgsl");
+const BINDINGS_WGSL: &str = include_str!("../../../shaders/bindings.wgsl");
+const RNG_WGSL: &str = include_str!("../../../shaders/rng.wgsl");
+const ROLLOUT_WGSL: &str = include_str!("../../../shaders/rollout.wgsl");
+const MPPI_WGSL: &str = include_str!("../../../shaders/mppi_update.wgsl");
+const CEM_WGSL: &str = include_str!("../../../shaders/cem_update.wgsl");
+const ENCODE_WGSL: &str = include_str!("../../../shaders/encode.wgsl");
 
 /// Workgroup size of the encode shader.
 const ENCODE_WG: u32 = 64;
