@@ -344,36 +344,6 @@ impl Drop for Replica {
     }
 }
 
-struct GrpcPlanner {
-    runtime: tokio::runtime::Runtime,
-    client: Client,
-    plans: Arc<AtomicUsize>,
-}
-
-impl hint_sim::closed_loop::PlanSource for GrpcPlanner {
-    fn plan(
-        &mut self,
-        obs: &hint_sim::closed_loop::Observation<'_>,
-    ) -> Result<hint_sim::closed_loop::PlanReply, String> {
-        let req = pb::PlanRequest {
-            robot: "car".into(),
-            image: Some(image(obs.image.to_vec())),
-            state: obs.state.to_vec(),
-            goal: Some(pb::Goal { x: obs.goal[0], y: obs.goal[1], radius: obs.goal_radius }),
-            mppi: Some(pb::MppiParams { samples: 512, ..Default::default() }),
-            warm_start: obs.warm_start.map(<[f32]>::to_vec).unwrap_or_default(),
-            seed: obs.seed,
-            ..Default::default()
-        };
-        let reply = self.runtime.block_on(self.client.plan(req)).map_err(|e| e.to_string())?;
-        self.plans.fetch_add(1, Ordering::SeqCst);
-        Ok(hint_sim::closed_loop::PlanReply {
-            first_action: reply.first_action,
-            plan: reply.actions,
-        })
-    }
-}
-
 /// How far a fleet run is.
 struct Progress {
     plans: Arc<AtomicUsize>,
@@ -422,15 +392,23 @@ fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> (Vec<EpisodeResult>
             .map(|s| {
                 let (urls, progress) = (urls.to_vec(), &progress);
                 scope.spawn(move || {
-                    let runtime =
-                        tokio::runtime::Builder::new_current_thread().enable_all().build().unwrap();
+                    // One worker of its own, so that the planner's blocking calls from this
+                    // thread are driven (a current-thread runtime's Handle cannot drive I/O).
+                    let runtime = tokio::runtime::Builder::new_multi_thread()
+                        .worker_threads(1)
+                        .enable_all()
+                        .build()
+                        .unwrap();
                     let cfg = ClientConfig {
                         timeout: Duration::from_secs(10),
                         ..ClientConfig::default()
                     };
                     let client = runtime.block_on(Client::connect_many(&urls, cfg)).unwrap();
-                    let plans = progress.plans.clone();
-                    let mut planner = GrpcPlanner { runtime, client, plans };
+                    // The planner hint-robot drives its fleet with.
+                    let mut planner = hint_robot::GrpcPlanner {
+                        plans: progress.plans.clone(),
+                        ..hint_robot::GrpcPlanner::new(client, runtime.handle().clone(), "car", 512)
+                    };
                     let out: Vec<_> = (0..2)
                         .map(|e| run_episode(s, &mut planner, e).map(|ep| (ep.success, ep.steps)))
                         .collect();
@@ -441,7 +419,7 @@ fn drive(urls: &[String], during: impl FnOnce(&Progress)) -> (Vec<EpisodeResult>
                     while planner.client.healthy_replicas() < urls.len()
                         && std::time::Instant::now() < until
                     {
-                        planner.runtime.block_on(async {
+                        runtime.block_on(async {
                             tokio::time::sleep(Duration::from_millis(20)).await
                         });
                     }

@@ -11,10 +11,10 @@ use std::time::Duration;
 
 use anyhow::{Context, bail};
 use clap::Parser;
-use hint_client::{Client, ClientConfig, TlsOptions, image, pb, read_token};
+use hint_client::{Client, ClientConfig, TlsOptions, pb, read_token};
+use hint_robot::GrpcPlanner;
 use hint_sim::closed_loop::{
-    Episode, Observation, PlanReply, PlanSource, Scenario, draw_episode, median_episode,
-    run_episode_recorded,
+    Episode, Scenario, draw_episode, median_episode, run_episode_recorded,
 };
 use hint_sim::dataset::{DatasetMeta, DatasetWriter, Step, WriteOptions};
 use hint_sim::report::{FleetReport, RobotReport, RunReport, percentile};
@@ -136,44 +136,6 @@ fn members(a: &Args) -> anyhow::Result<Vec<Member>> {
             })
         })
         .collect()
-}
-
-/// Plans over gRPC for one robot.
-struct GrpcPlanner {
-    client: Client,
-    runtime: tokio::runtime::Handle,
-    robot: String,
-    planner: pb::PlannerKind,
-    samples: u32,
-    stack_previous: bool,
-    /// Every backend that answered (the evaluator and the views that judged the plans; two
-    /// after a GPU fallback), in the order first seen.
-    backends: Vec<String>,
-}
-
-impl PlanSource for GrpcPlanner {
-    fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
-        let req = pb::PlanRequest {
-            robot: self.robot.clone(),
-            image: Some(image(obs.image.to_vec())),
-            previous_image: self.stack_previous.then(|| image(obs.previous.to_vec())),
-            state: obs.state.to_vec(),
-            goal: Some(pb::Goal { x: obs.goal[0], y: obs.goal[1], radius: obs.goal_radius }),
-            planner: self.planner as i32,
-            mppi: Some(pb::MppiParams { samples: self.samples, ..Default::default() }),
-            warm_start: obs.warm_start.map(<[f32]>::to_vec).unwrap_or_default(),
-            seed: obs.seed,
-            ..Default::default()
-        };
-        let reply = self
-            .runtime
-            .block_on(self.client.plan(req))
-            .map_err(|e| format!("plan for {}: {e}", self.robot))?;
-        if !self.backends.contains(&reply.backend) {
-            self.backends.push(reply.backend.clone());
-        }
-        Ok(PlanReply { first_action: reply.first_action, plan: reply.actions })
-    }
 }
 
 fn summarize(m: &Member, episodes: &[Episode], trials: usize, backends: &[String]) -> RobotReport {
@@ -312,13 +274,9 @@ fn main() -> anyhow::Result<()> {
                 let (client, handle, a) = (client.clone(), runtime.handle().clone(), &a);
                 scope.spawn(move || -> anyhow::Result<RobotReport> {
                     let mut source = GrpcPlanner {
-                        client,
-                        runtime: handle,
-                        robot: m.robot.name().into(),
                         planner: m.planner,
-                        samples: a.samples,
                         stack_previous,
-                        backends: Vec::new(),
+                        ..GrpcPlanner::new(client, handle, m.robot.name(), a.samples)
                     };
                     let scenarios: Vec<Scenario> = (0..a.worlds)
                         .flat_map(|w| Scenario::fixed(m.env, a.world_seed + w, m.robot, a.episodes))
