@@ -169,7 +169,7 @@ fn profile_one(
         "encoded_views": served.views.count(),
         "in_blocks": in_blocks,
         "horizon": dynamics.horizon,
-        "backend": served.backend_for(robot, in_blocks),
+        "backend": served.backend_for(model, in_blocks),
         "plan_ms_mean": wall,
         "plan_ms_median": percentile(&times, 0.5),
         "encode_ms": encode,

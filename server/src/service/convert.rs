@@ -1,8 +1,10 @@
-//! Wire requests to validated plan jobs, and plans to wire responses. Every check of a request
-//! happens here, once, against the model snapshot it is admitted with; each failure names the
-//! field (INVALID_ARGUMENT) or the robot (NOT_FOUND). What passes is a [`ValidRequest`] that
-//! holds the snapshot and the robot's model, so nothing downstream looks a name up again or
-//! checks again; [`response`] is the one conversion back to the wire.
+//! Wire requests to validated plan jobs, and plans to wire responses. Every check the service
+//! makes of a request happens here, once, against the model snapshot it is admitted with; each
+//! failure names the field (INVALID_ARGUMENT) or the robot (NOT_FOUND). What passes is a
+//! [`ValidRequest`] that holds the snapshot and the robot's model, so nothing downstream looks a
+//! name up again; [`response`] is the one conversion back to the wire. (The engine's planners
+//! check their settings once more when they plan, as a library must for any caller: a few
+//! comparisons, never a second source of errors for a request that passed here.)
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -339,7 +341,7 @@ pub fn response(
             rollout_us: t.rollout_us,
             total_us: total,
         }),
-        backend: served.backend_for(&r.robot.robot, r.in_blocks),
+        backend: served.backend_for(&r.robot, r.in_blocks),
         batch_size: batch as u32,
         request_id: r.request_id.clone(),
         samples: plan.samples as u32,

@@ -196,7 +196,7 @@ impl PlannerRpc for PlannerService {
                     action_low: r.dynamics.action_low.clone(),
                     action_high: r.dynamics.action_high.clone(),
                     state_names: r.manifest.state_names.clone(),
-                    backend: s.backend_for(&r.robot, r.in_blocks(PlannerKind::HintMppi)),
+                    backend: s.backend_for(r, r.in_blocks(PlannerKind::HintMppi)),
                     turning: r.dynamics.turning.to_vec(),
                     profile: Some(profile_of(r)),
                 })

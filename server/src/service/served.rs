@@ -7,7 +7,7 @@ use hint_engine::eval::Evaluator;
 use hint_engine::eval::blocks::BlockEvaluator;
 use hint_engine::eval::device::Device;
 use hint_engine::eval::views::Views;
-use hint_engine::models::PlanModels;
+use hint_engine::models::{PlanModels, RobotModel};
 
 use super::Ensemble;
 
@@ -31,11 +31,11 @@ impl Served {
     /// The evaluator's backend name as `robot`'s plans read it: with the views that judge them
     /// (`cpu`; `cpu+mirror` for a robot whose profile has the mirror, under `tuned`), and for
     /// plans made `in_blocks` how many (`cpu, 2 x 10 steps`).
-    pub fn backend_for(&self, robot: &str, in_blocks: bool) -> String {
-        let model = self.models.robots.get(robot);
-        let judged = self.ensemble.views_for(model.map_or(Views::ONE, |r| r.views()));
+    /// `robot` is the model a request was validated with: nothing is looked up by name again.
+    pub fn backend_for(&self, robot: &RobotModel, in_blocks: bool) -> String {
+        let judged = self.ensemble.views_for(robot.views());
         let views = self.views.backend_judging(&self.evaluator.backend(), judged);
-        match model.and_then(|r| r.blocks.as_ref()) {
+        match robot.blocks.as_ref() {
             Some(b) if in_blocks && self.blocks.is_some() => {
                 format!("{views}, {} x {} steps", b.rollout.blocks(), b.trained.horizon)
             }
