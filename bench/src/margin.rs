@@ -14,7 +14,7 @@ use std::sync::Arc;
 use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, learned_collisions};
 use hint_sim::geometry::turned;
 
-use crate::reshape::{CollisionTerm, Rescored};
+use hint_engine::eval::rescored::{CollisionTerm, Rescored};
 
 /// Each step's collision probability the largest over the path and the path rotated by
 /// `±margin` radians (module docs).
@@ -25,17 +25,18 @@ pub struct Margin {
 /// Wraps an evaluator with a heading [`Margin`].
 pub type MarginEvaluator = Rescored<Margin>;
 
-impl MarginEvaluator {
-    /// A margin of `degrees` either side.
-    ///
-    /// # Errors
-    /// A margin that is not in (0, 45] degrees.
-    pub fn new(inner: Arc<dyn Evaluator>, degrees: f32) -> Result<Self, String> {
-        if !(degrees > 0.0 && degrees <= 45.0) {
-            return Err(format!("--margin-deg {degrees}: must be in (0, 45]"));
-        }
-        Ok(Rescored::with_term(inner, Margin { margin: degrees.to_radians() }))
+/// `inner` with a margin of `degrees` either side.
+///
+/// # Errors
+/// A margin that is not in (0, 45] degrees.
+pub fn margin_evaluator(
+    inner: Arc<dyn Evaluator>,
+    degrees: f32,
+) -> Result<MarginEvaluator, String> {
+    if !(degrees > 0.0 && degrees <= 45.0) {
+        return Err(format!("--margin-deg {degrees}: must be in (0, 45]"));
     }
+    Ok(Rescored::new(inner, Margin { margin: degrees.to_radians() }))
 }
 
 impl CollisionTerm for Margin {
@@ -45,7 +46,7 @@ impl CollisionTerm for Margin {
         r: &EvalRequest<'_>,
         o: &EvalOutput,
         _: usize,
-    ) -> Result<Vec<f32>, EvalError> {
+    ) -> Result<Option<Vec<f32>>, EvalError> {
         let mut c = o.collision.clone();
         for angle in [self.margin, -self.margin] {
             let other = learned_collisions(inner, r, &turned(&o.pose_changes, angle))?;
@@ -53,7 +54,7 @@ impl CollisionTerm for Margin {
                 *a = a.max(b);
             }
         }
-        Ok(c)
+        Ok(Some(c))
     }
 
     fn are_probabilities(&self) -> bool {
@@ -81,13 +82,13 @@ mod tests {
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let req = testkit::request(&e, car, &actions, &reward, Views::ONE);
         let plain = testkit::evaluate(&*cpu, req);
-        let m = MarginEvaluator::new(cpu.clone(), 8.0).unwrap();
+        let m = margin_evaluator(cpu.clone(), 8.0).unwrap();
         let wide = testkit::evaluate(&m, req);
         assert_eq!(plain.pose_changes, wide.pose_changes);
         assert!(plain.collision.iter().zip(&wide.collision).all(|(a, b)| b >= a));
         assert!(plain.collision.iter().zip(&wide.collision).any(|(a, b)| b > a));
         // More caution, never a better score (the collision term is a cost).
         assert!(plain.reward.iter().zip(&wide.reward).all(|(a, b)| b <= &(a + 1e-4)));
-        assert!(MarginEvaluator::new(cpu, 0.0).is_err());
+        assert!(margin_evaluator(cpu, 0.0).is_err());
     }
 }

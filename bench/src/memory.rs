@@ -12,10 +12,8 @@
 
 use std::sync::{Arc, Mutex};
 
-use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception,
-    learned_collisions, rescore,
-};
+use hint_engine::eval::rescored::{CollisionTerm, Rescored};
+use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator, learned_collisions};
 use hint_sim::Pose;
 
 /// The views of one planning step: embeddings of past images and where they were taken.
@@ -46,12 +44,26 @@ pub enum Combine {
 /// footprint would be cut by the image's edge.
 pub const MIN_SEEN_RANGE: f32 = 0.3;
 
-/// Wraps an evaluator with perception memory (module docs).
-pub struct MemoryEvaluator {
-    inner: Arc<dyn Evaluator>,
+/// Perception memory as the collision term (module docs): the old views and how they combine.
+pub struct PerceptionMemory {
     ages: Vec<usize>,
     combine: Combine,
     memory: Mutex<Memory>,
+}
+
+/// Wraps an evaluator with perception memory (module docs).
+pub type MemoryEvaluator = Rescored<PerceptionMemory>;
+
+/// Memory of the images `ages` steps back (each > 0) on top of `inner`, combined by `combine`.
+pub fn memory_evaluator(
+    inner: Arc<dyn Evaluator>,
+    mut ages: Vec<usize>,
+    combine: Combine,
+) -> MemoryEvaluator {
+    // Newest first: under Combine::Seen the newest view that saw a pose judges it.
+    ages.sort_unstable();
+    ages.dedup();
+    Rescored::new(inner, PerceptionMemory { ages, combine, memory: Mutex::new(Memory::default()) })
 }
 
 /// Whether a camera at the origin looking along +y with half field of view `half` (radians)
@@ -78,16 +90,7 @@ fn in_frame(offset: Pose, pose_changes: &[f32]) -> Vec<f32> {
         .collect()
 }
 
-impl MemoryEvaluator {
-    /// Memory of the images `ages` steps back (each > 0) on top of `inner`, combined by
-    /// `combine`.
-    pub fn new(inner: Arc<dyn Evaluator>, mut ages: Vec<usize>, combine: Combine) -> Self {
-        // Newest first: under Combine::Seen the newest view that saw a pose judges it.
-        ages.sort_unstable();
-        ages.dedup();
-        Self { inner, ages, combine, memory: Mutex::new(Memory::default()) }
-    }
-
+impl PerceptionMemory {
     /// Starts a planning step at odometry pose `now`; `first` starts a new episode (the
     /// memory is emptied).
     pub fn begin_step(&self, now: Pose, first: bool) {
@@ -114,86 +117,71 @@ impl MemoryEvaluator {
     }
 }
 
-impl Evaluator for MemoryEvaluator {
-    fn backend(&self) -> String {
-        format!("{} (memory {:?})", self.inner.backend(), self.ages)
+impl CollisionTerm for PerceptionMemory {
+    fn backend(&self, inner: String) -> String {
+        format!("{inner} (memory {:?})", self.ages)
     }
 
-    fn perception(&self) -> &PackedPerception {
-        self.inner.perception()
-    }
-
-    fn embedding_len(&self) -> usize {
-        self.inner.embedding_len()
-    }
-
-    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        let out = self.inner.encode(images)?;
-        if let Some(e) = out.first() {
+    fn encoded(&self, embeddings: &[Vec<f32>]) {
+        if let Some(e) = embeddings.first() {
             let mut m = self.memory.lock().unwrap_or_else(|p| p.into_inner());
             let now = m.now;
             m.history.push((e.clone(), now));
         }
-        Ok(out)
     }
 
-    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
-        self.inner.evaluate(batch, out)?;
+    fn are_probabilities(&self) -> bool {
+        true
+    }
+
+    fn values(
+        &self,
+        inner: &dyn Evaluator,
+        r: &EvalRequest<'_>,
+        o: &EvalOutput,
+        _h: usize,
+    ) -> Result<Option<Vec<f32>>, EvalError> {
         let views = self.views();
         if views.is_empty() {
-            return Ok(());
+            return Ok(None);
         }
-        let h = self.inner.perception().horizon;
-        for (r, o) in batch.iter().zip(out.iter_mut()) {
-            if !r.reward.needs_perception() {
-                continue;
-            }
-            // Where the old views may judge: every step, or those the camera does not look at
-            // now (x left, y forward: the bearing from the camera's axis).
-            let judged: Vec<bool> = o
-                .pose_changes
-                .chunks(3)
-                .map(|p| match self.combine {
-                    Combine::Max => true,
-                    Combine::Unseen(half) | Combine::Seen(half) => !in_view(p[0], p[1], half),
-                })
-                .collect();
-            // Under Combine::Seen: whether a newer old view already judged the step.
-            let mut taken = vec![false; judged.len()];
-            for (emb, offset) in &views {
-                let moved = in_frame(*offset, &o.pose_changes);
-                let old = EvalRequest { embedding: emb, ..*r };
-                let seen = learned_collisions(&*self.inner, &old, &moved)?;
-                match self.combine {
-                    Combine::Max | Combine::Unseen(_) => {
-                        for ((c, s), &j) in o.collision.iter_mut().zip(&seen).zip(&judged) {
-                            if j {
-                                *c = c.max(*s);
-                            }
+        let mut collision = o.collision.clone();
+        // Where the old views may judge: every step, or those the camera does not look at
+        // now (x left, y forward: the bearing from the camera's axis).
+        let judged: Vec<bool> = o
+            .pose_changes
+            .chunks(3)
+            .map(|p| match self.combine {
+                Combine::Max => true,
+                Combine::Unseen(half) | Combine::Seen(half) => !in_view(p[0], p[1], half),
+            })
+            .collect();
+        // Under Combine::Seen: whether a newer old view already judged the step.
+        let mut taken = vec![false; judged.len()];
+        for (emb, offset) in &views {
+            let moved = in_frame(*offset, &o.pose_changes);
+            let old = EvalRequest { embedding: emb, ..*r };
+            let seen = learned_collisions(inner, &old, &moved)?;
+            match self.combine {
+                Combine::Max | Combine::Unseen(_) => {
+                    for ((c, s), &j) in collision.iter_mut().zip(&seen).zip(&judged) {
+                        if j {
+                            *c = c.max(*s);
                         }
                     }
-                    Combine::Seen(half) => {
-                        for (i, q) in moved.chunks(3).enumerate() {
-                            let looked = looked_at(q[0], q[1], half);
-                            if judged[i] && !taken[i] && looked {
-                                o.collision[i] = seen[i];
-                                taken[i] = true;
-                            }
+                }
+                Combine::Seen(half) => {
+                    for (i, q) in moved.chunks(3).enumerate() {
+                        let looked = looked_at(q[0], q[1], half);
+                        if judged[i] && !taken[i] && looked {
+                            collision[i] = seen[i];
+                            taken[i] = true;
                         }
                     }
                 }
             }
-            rescore(
-                r.reward,
-                r.dynamics.turning,
-                r.samples.actions(),
-                &o.pose_changes,
-                &o.collision,
-                h,
-                &mut o.reward,
-            );
         }
-        Ok(())
+        Ok(Some(collision))
     }
 }
 
@@ -208,7 +196,7 @@ mod tests {
     fn old_views_only_add_caution_and_the_reward_follows() {
         let shipped = Shipped::load();
         let inner = shipped.cpu.clone();
-        let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Max);
+        let mem = memory_evaluator(inner.clone(), vec![1], Combine::Max);
         let room = Room::new(1_000_001);
         let then = room.free_pose(3);
         let now = then.compose(Pose::new(0.0, 0.6, 0.8));
@@ -220,14 +208,14 @@ mod tests {
         let run = |e: &dyn Evaluator, emb: &[f32]| {
             testkit::evaluate(e, testkit::request(emb, d, &actions, &reward, Views::ALL))
         };
-        mem.begin_step(then, true);
+        mem.term().begin_step(then, true);
         let first = testkit::encode(&mem, &room.image(then));
         // No image one step back yet: exactly the inner evaluator's answer.
         let plain_then = run(&*inner, &first);
         let mem_then = run(&mem, &first);
         assert_eq!(mem_then.collision, plain_then.collision);
         assert_eq!(mem_then.reward, plain_then.reward);
-        mem.begin_step(now, false);
+        mem.term().begin_step(now, false);
         let emb = testkit::encode(&mem, &room.image(now));
         let plain = run(&*inner, &emb);
         let with = run(&mem, &emb);
@@ -241,15 +229,14 @@ mod tests {
         assert!(with.reward.iter().zip(&plain.reward).all(|(w, p)| w <= &(p + 1e-4)));
         assert!(with.reward.iter().zip(&plain.reward).any(|(w, p)| p - w > 1e-3));
         // Gated to poses outside a half-angle of 180 degrees: none is, so the plain answer.
-        let gated =
-            MemoryEvaluator::new(inner.clone(), vec![1], Combine::Unseen(std::f32::consts::PI));
-        gated.begin_step(then, true);
+        let gated = memory_evaluator(inner.clone(), vec![1], Combine::Unseen(std::f32::consts::PI));
+        gated.term().begin_step(then, true);
         testkit::encode(&gated, &room.image(then));
-        gated.begin_step(now, false);
+        gated.term().begin_step(now, false);
         let e2 = testkit::encode(&gated, &room.image(now));
         assert_eq!(run(&gated, &e2).collision, plain.collision);
         // A new episode forgets.
-        mem.begin_step(now, true);
+        mem.term().begin_step(now, true);
         let emb = testkit::encode(&mem, &room.image(now));
         assert_eq!(run(&mem, &emb).collision, plain.collision);
     }
@@ -269,10 +256,10 @@ mod tests {
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         // A narrow view (20 degrees each side) leaves many poses to the old view.
         let half = 20f32.to_radians();
-        let mem = MemoryEvaluator::new(inner.clone(), vec![1], Combine::Seen(half));
-        mem.begin_step(then, true);
+        let mem = memory_evaluator(inner.clone(), vec![1], Combine::Seen(half));
+        mem.term().begin_step(then, true);
         let old = testkit::encode(&mem, &room.image(then));
-        mem.begin_step(now, false);
+        mem.term().begin_step(now, false);
         let emb = testkit::encode(&mem, &room.image(now));
         let r = testkit::request(&emb, d, &actions, &reward, Views::ALL);
         let plain = testkit::evaluate(&*inner, r);

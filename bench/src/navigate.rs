@@ -28,12 +28,12 @@ use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 
-use crate::margin::MarginEvaluator;
-use crate::memory::{Combine, MemoryEvaluator};
+use crate::margin::margin_evaluator;
+use crate::memory::{Combine, MemoryEvaluator, memory_evaluator};
 use crate::oracle::{OracleEvaluator, OracleMode, Sight};
 use crate::percentile;
-use crate::reshape::ReshapeEvaluator;
-use crate::riskmap::{CellValue, RiskMapEvaluator};
+use crate::reshape::reshape_evaluator;
+use crate::riskmap::{CellValue, RiskMapEvaluator, risk_map_evaluator};
 use crate::stride::StrideEvaluator;
 
 /// The cells of the paper's first two tables.
@@ -295,10 +295,10 @@ impl PlanSource for Source {
         }
         if let Some(m) = &self.memory {
             // The first step of an episode has no warm start.
-            m.begin_step(obs.odometry, obs.warm_start.is_none());
+            m.term().begin_step(obs.odometry, obs.warm_start.is_none());
         }
         if let Some(m) = &self.risk {
-            m.begin_step(obs.odometry, obs.warm_start.is_none());
+            m.term().begin_step(obs.odometry, obs.warm_start.is_none());
         }
         if self.no_arrival {
             return self.local.plan(&Observation { goal_radius: 0.0, ..*obs });
@@ -493,14 +493,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     };
     let cpu: Arc<dyn Evaluator> = if args.collision_power != 1.0 || args.far_collision != 0.0 {
         Arc::new(
-            ReshapeEvaluator::new(cpu, args.collision_power, args.far_collision)
+            reshape_evaluator(cpu, args.collision_power, args.far_collision)
                 .map_err(anyhow::Error::msg)?,
         )
     } else {
         cpu
     };
     let cpu: Arc<dyn Evaluator> = if args.margin_deg != 0.0 {
-        Arc::new(MarginEvaluator::new(cpu, args.margin_deg).map_err(anyhow::Error::msg)?)
+        Arc::new(margin_evaluator(cpu, args.margin_deg).map_err(anyhow::Error::msg)?)
     } else {
         cpu
     };
@@ -580,11 +580,11 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         } else {
                             Combine::Max
                         };
-                        Arc::new(MemoryEvaluator::new(cpu.clone(), args.memory.clone(), combine))
+                        Arc::new(memory_evaluator(cpu.clone(), args.memory.clone(), combine))
                     });
                     let risk = args.risk_map.filter(|_| oracle.is_none()).map(|frames| {
                         let half_fov = robot.spec().camera.hfov_deg.to_radians() * 0.5;
-                        Arc::new(RiskMapEvaluator::new(
+                        Arc::new(risk_map_evaluator(
                             cpu.clone(),
                             frames,
                             half_fov,

@@ -8,95 +8,13 @@
 //! reward, are the inner evaluator's. Not served.
 
 //!
-//! [`Rescored`] is the wrapper the collision-term experiments share (this one,
-//! [`crate::margin`] and [`crate::riskmap`]): the inner evaluator's output with the reward's
-//! collision term scored from values a [`CollisionTerm`] derives from it.
+//! A [`CollisionTerm`] over the engine's [`Rescored`] wrapper, as are [`crate::margin`],
+//! [`crate::riskmap`] and [`crate::memory`].
 
 use std::sync::Arc;
 
-use hint_engine::eval::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore,
-};
-
-/// How a collision-term experiment derives the values its reward scores.
-pub trait CollisionTerm: Send + Sync {
-    /// The per-step values `[K][H]` the reward's collision term scores for `r`, given the
-    /// inner evaluator's output `o` (horizon `h`).
-    ///
-    /// # Errors
-    /// Whatever a further evaluation on `inner` returns.
-    fn values(
-        &self,
-        inner: &dyn Evaluator,
-        r: &EvalRequest<'_>,
-        o: &EvalOutput,
-        h: usize,
-    ) -> Result<Vec<f32>, EvalError>;
-
-    /// Whether the values are collision probabilities, reported in place of the inner
-    /// evaluator's (otherwise the inner ones are reported and only the reward changes).
-    fn are_probabilities(&self) -> bool;
-}
-
-/// Wraps an evaluator, scoring its reward's collision term from `term`'s values.
-pub struct Rescored<T> {
-    inner: Arc<dyn Evaluator>,
-    term: T,
-}
-
-impl<T> Rescored<T> {
-    /// `inner` with its collision term from `term`.
-    pub fn with_term(inner: Arc<dyn Evaluator>, term: T) -> Self {
-        Self { inner, term }
-    }
-
-    /// The collision term.
-    pub fn term(&self) -> &T {
-        &self.term
-    }
-}
-
-impl<T: CollisionTerm> Evaluator for Rescored<T> {
-    fn backend(&self) -> String {
-        self.inner.backend()
-    }
-
-    fn perception(&self) -> &PackedPerception {
-        self.inner.perception()
-    }
-
-    fn embedding_len(&self) -> usize {
-        self.inner.embedding_len()
-    }
-
-    fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        self.inner.encode(images)
-    }
-
-    fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
-        self.inner.evaluate(batch, out)?;
-        let h = self.perception().horizon;
-        for (r, o) in batch.iter().zip(out.iter_mut()) {
-            if !r.reward.needs_perception() {
-                continue;
-            }
-            let c = self.term.values(&*self.inner, r, o, h)?;
-            rescore(
-                r.reward,
-                r.dynamics.turning,
-                r.samples.actions(),
-                &o.pose_changes,
-                &c,
-                h,
-                &mut o.reward,
-            );
-            if self.term.are_probabilities() {
-                o.collision = c;
-            }
-        }
-        Ok(())
-    }
-}
+use hint_engine::eval::rescored::{CollisionTerm, Rescored};
+use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator};
 
 /// Step `t`'s probability `p` scored as `p^power * (1 + far t / (H - 1))` (module docs).
 pub struct Reshape {
@@ -107,20 +25,22 @@ pub struct Reshape {
 /// Wraps an evaluator, reshaping the collision term of its reward (module docs).
 pub type ReshapeEvaluator = Rescored<Reshape>;
 
-impl ReshapeEvaluator {
-    /// `p^power * (1 + far t / (H - 1))` in the reward.
-    ///
-    /// # Errors
-    /// A power that is not positive, a ramp below 0.
-    pub fn new(inner: Arc<dyn Evaluator>, power: f32, far: f32) -> Result<Self, String> {
-        if power.is_nan() || power <= 0.0 {
-            return Err(format!("--collision-power {power}: must be positive"));
-        }
-        if far.is_nan() || far < 0.0 {
-            return Err(format!("--far-collision {far}: must be 0 or more"));
-        }
-        Ok(Self::with_term(inner, Reshape { power, far }))
+/// `inner` with `p^power * (1 + far t / (H - 1))` in the reward.
+///
+/// # Errors
+/// A power that is not positive, a ramp below 0.
+pub fn reshape_evaluator(
+    inner: Arc<dyn Evaluator>,
+    power: f32,
+    far: f32,
+) -> Result<ReshapeEvaluator, String> {
+    if power.is_nan() || power <= 0.0 {
+        return Err(format!("--collision-power {power}: must be positive"));
     }
+    if far.is_nan() || far < 0.0 {
+        return Err(format!("--far-collision {far}: must be 0 or more"));
+    }
+    Ok(Rescored::new(inner, Reshape { power, far }))
 }
 
 impl CollisionTerm for Reshape {
@@ -130,13 +50,15 @@ impl CollisionTerm for Reshape {
         _: &EvalRequest<'_>,
         o: &EvalOutput,
         h: usize,
-    ) -> Result<Vec<f32>, EvalError> {
+    ) -> Result<Option<Vec<f32>>, EvalError> {
         let ramp = |t: usize| 1.0 + self.far * t as f32 / (h.max(2) - 1) as f32;
-        Ok(o.collision
-            .iter()
-            .enumerate()
-            .map(|(j, &q)| q.max(0.0).powf(self.power) * ramp(j % h))
-            .collect())
+        Ok(Some(
+            o.collision
+                .iter()
+                .enumerate()
+                .map(|(j, &q)| q.max(0.0).powf(self.power) * ramp(j % h))
+                .collect(),
+        ))
     }
 
     fn are_probabilities(&self) -> bool {
@@ -163,17 +85,17 @@ mod tests {
         let req = testkit::request(&e, car, &actions, &reward, Views::ONE);
         let run = |ev: &dyn Evaluator| testkit::evaluate(ev, req);
         let plain = run(&*cpu);
-        let same = run(&ReshapeEvaluator::new(cpu.clone(), 1.0, 0.0).unwrap());
+        let same = run(&reshape_evaluator(cpu.clone(), 1.0, 0.0).unwrap());
         for (a, b) in plain.reward.iter().zip(&same.reward) {
             assert!((a - b).abs() < 1e-4, "{a} {b}");
         }
         // A power below 1 lifts every probability below 1, so every reward falls.
-        let lifted = run(&ReshapeEvaluator::new(cpu.clone(), 0.5, 1.0).unwrap());
+        let lifted = run(&reshape_evaluator(cpu.clone(), 0.5, 1.0).unwrap());
         assert_eq!(lifted.collision, plain.collision);
         for (a, b) in plain.reward.iter().zip(&lifted.reward) {
             assert!(b < a, "{a} {b}");
         }
-        assert!(ReshapeEvaluator::new(cpu.clone(), 0.0, 0.0).is_err());
-        assert!(ReshapeEvaluator::new(cpu, 1.0, -1.0).is_err());
+        assert!(reshape_evaluator(cpu.clone(), 0.0, 0.0).is_err());
+        assert!(reshape_evaluator(cpu, 1.0, -1.0).is_err());
     }
 }

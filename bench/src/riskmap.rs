@@ -20,7 +20,7 @@ use hint_engine::eval::{EvalError, EvalOutput, EvalRequest, Evaluator};
 use hint_sim::Pose;
 
 use crate::memory::looked_at;
-use crate::reshape::{CollisionTerm, Rescored};
+use hint_engine::eval::rescored::{CollisionTerm, Rescored};
 
 /// A grid cell of the odometry frame.
 type Cell = (i32, i32);
@@ -66,24 +66,17 @@ fn hazard(before: f32, at: f32) -> f32 {
 /// Wraps an evaluator with a risk map of earlier plans (module docs).
 pub type RiskMapEvaluator = Rescored<RiskMap>;
 
-impl RiskMapEvaluator {
-    /// Keeps the judgements of the last `frames` plans (each > 0) in cells of `cell` metres,
-    /// for a camera of half field of view `half_fov` (radians).
-    pub fn new(
-        inner: Arc<dyn Evaluator>,
-        frames: usize,
-        half_fov: f32,
-        cell: f32,
-        value: CellValue,
-    ) -> Self {
-        let state = Mutex::new(MapState::default());
-        Rescored::with_term(inner, RiskMap { frames, half_fov, cell, value, state })
-    }
-
-    /// [`RiskMap::begin_step`] of its term.
-    pub fn begin_step(&self, now: Pose, first: bool) {
-        self.term().begin_step(now, first);
-    }
+/// `inner` keeping the judgements of the last `frames` plans (each > 0) in cells of `cell`
+/// metres, for a camera of half field of view `half_fov` (radians).
+pub fn risk_map_evaluator(
+    inner: Arc<dyn Evaluator>,
+    frames: usize,
+    half_fov: f32,
+    cell: f32,
+    value: CellValue,
+) -> RiskMapEvaluator {
+    let state = Mutex::new(MapState::default());
+    Rescored::new(inner, RiskMap { frames, half_fov, cell, value, state })
 }
 
 impl RiskMap {
@@ -122,7 +115,7 @@ impl CollisionTerm for RiskMap {
         _r: &EvalRequest<'_>,
         o: &EvalOutput,
         h: usize,
-    ) -> Result<Vec<f32>, EvalError> {
+    ) -> Result<Option<Vec<f32>>, EvalError> {
         let mut c = o.collision.clone();
         let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
         let now = s.now;
@@ -151,7 +144,7 @@ impl CollisionTerm for RiskMap {
                 before = *ch;
             }
         }
-        Ok(c)
+        Ok(Some(c))
     }
 
     fn are_probabilities(&self) -> bool {
@@ -176,12 +169,12 @@ mod tests {
         let actions = testkit::actions(d, 256, |i| ((i / 5) % 9) as f32 * 0.5 - 2.0);
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
         let half = 45f32.to_radians();
-        let map = RiskMapEvaluator::new(inner.clone(), 4, half, 0.2, CellValue::Min);
+        let map = risk_map_evaluator(inner.clone(), 4, half, 0.2, CellValue::Min);
         let run = |e: &dyn Evaluator, emb: &[f32]| {
             testkit::evaluate(e, testkit::request(emb, d, &actions, &reward, Views::ALL))
         };
         let emb_then = testkit::encode(&*inner, &room.image(then));
-        map.begin_step(then, true);
+        map.term().begin_step(then, true);
         // The first plan has no map: the inner answer exactly.
         let first = run(&map, &emb_then);
         let plain_first = run(&*inner, &emb_then);
@@ -190,7 +183,7 @@ mod tests {
         // Turned 90 degrees right on the spot: much of what was ahead is now to the left.
         let now = then.compose(Pose::new(0.0, 0.0, std::f32::consts::FRAC_PI_2));
         let emb = testkit::encode(&*inner, &room.image(now));
-        map.begin_step(now, false);
+        map.term().begin_step(now, false);
         let with = run(&map, &emb);
         let plain = run(&*inner, &emb);
         assert_eq!(with.pose_changes, plain.pose_changes);
@@ -224,7 +217,7 @@ mod tests {
         assert!(replaced > 0, "some poses fall in cells the first plan saw");
         assert_ne!(with.reward, plain.reward, "the reward follows the probabilities");
         // A new episode forgets.
-        map.begin_step(now, true);
+        map.term().begin_step(now, true);
         assert_eq!(run(&map, &emb).collision, plain.collision);
     }
 }

@@ -15,6 +15,7 @@ pub mod ensemble;
 pub mod fallback;
 pub mod gpu;
 pub mod packed;
+pub mod rescored;
 pub mod views;
 
 pub use packed::{PackError, PackedDynamics, PackedPerception};
