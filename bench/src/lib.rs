@@ -1,7 +1,5 @@
 //! `hint-bench` as a library: what the end-to-end tests share with the benchmarks.
-//! - [`local`]: [`local::LocalPlanner`], in-process plans for the simulator's closed loop;
 //! - [`abuse`]: hostile clients (raw HTTP/2 and `hint-client`), for `hint-bench abuse` and the
 //!   hostile-client suite of `tests/`.
 
 pub mod abuse;
-pub mod local;

@@ -1,37 +1,24 @@
-//! `hint-bench`: benchmarks of the planner.
+//! `hint-bench`: benchmarks of the planner, and the experiments of `hint-experiments` as
+//! subcommands.
 //!
-//! `hint-bench plan` times whole plans (encode the image, roll out every sample through the
-//! dynamics model and the perception head, score, update) on the shipped models with the CPU
-//! evaluator, and runs the same plan in PyTorch with the same weights in the same invocation
-//! (through `$HINT_PYTHON bench/torch_plan.py`, when that interpreter has torch) so the two are
-//! compared side by side. `navigate` is the navigation benchmark on dev or test worlds (with
-//! the oracle decomposition of [`oracle`]); `paper` reproduces the paper's tables through a real server and
-//! hint-robot clients; `load` measures how large a fleet one server holds; `precision` compares
-//! the bf16 evaluator's plans with the float32 ones; `rank` asks how well the perception model
-//! ranks the paths of one image.
+//! The benchmarks (this crate): `plan` times whole plans (encode the image, roll out every sample
+//! through the dynamics model and the perception head, score, update) on the shipped models with
+//! the CPU evaluator, and runs the same plan in PyTorch and JAX with the same weights in the same
+//! invocation (through `$HINT_PYTHON bench/torch_plan.py` and `jax_plan.py`, when that
+//! interpreter has them) so they are compared side by side, or (`--profile`) where the time
+//! goes; `throughput` and `load` measure a real server; `precision` compares the bf16
+//! evaluator's plans with the float32 ones; `abuse` attacks a server. The experiments
+//! (`hint_experiments`): `navigate`, `paper`, `tune`, `turning`, `rank`, `closed-loop`.
 
 mod attack;
-mod closed_loop;
 mod load;
-mod margin;
-mod memory;
-mod navigate;
-mod oracle;
-mod paper;
 mod plan;
 mod precision;
 mod profile;
-mod rank;
-mod reshape;
-mod riskmap;
-mod stride;
-#[cfg(test)]
-mod testkit;
 mod throughput;
-mod tune;
-mod turning;
 
 use clap::{Parser, Subcommand};
+use hint_experiments::{closed_loop, navigate, paper, rank, tune, turning};
 
 /// Benchmarks of the HInt planner.
 #[derive(Parser)]

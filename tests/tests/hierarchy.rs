@@ -5,12 +5,12 @@
 
 use std::sync::Arc;
 
-use hint_bench::local::LocalPlanner;
 use hint_engine::eval::cpu::CpuEvaluator;
 use hint_engine::eval::{Evaluator, ImageInput};
 use hint_engine::models::{PlanModels, default_repository};
 use hint_engine::planner::{HierarchyBaseline, Mppi, PlanRequest, Planner};
 use hint_engine::reward::{Reward, RewardKind};
+use hint_experiments::local::LocalPlanner;
 use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::texture::{Material, Pattern};
 use hint_sim::world::{Obstacle, Shape};
@@ -119,7 +119,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             dynamics: robot.dynamics.clone(),
             planner,
             reward: RewardKind::GoalHeading,
-            weights: hint_bench::local::profile_weights(robot),
+            weights: hint_experiments::local::profile_weights(robot),
             views: hint_engine::eval::views::Views::ALL,
             warm_start: true,
         };

@@ -3,9 +3,9 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use crate::local::LocalPlanner;
 use anyhow::Context;
 use clap::Args;
-use hint_bench::local::LocalPlanner;
 use hint_engine::eval::cpu::CpuEvaluator;
 use hint_engine::eval::device::Ensemble;
 use hint_engine::models::{PlanModels, default_repository};

@@ -10,9 +10,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
+use crate::local::LocalPlanner;
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_bench::local::LocalPlanner;
 use hint_engine::eval::blocks::{self, BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::device::Ensemble;
@@ -130,7 +130,7 @@ pub struct NavigateArgs {
     /// probability replacing the current one; poses no image looked at keep the current view's.
     #[arg(long, requires = "memory")]
     memory_seen: bool,
-    /// An experiment, not served: a risk map of the last FRAMES plans (bench/src/riskmap.rs).
+    /// An experiment, not served: a risk map of the last FRAMES plans (experiments/src/riskmap.rs).
     /// A pose the current camera does not look at, in a cell of the odometry frame an earlier
     /// plan's camera did, takes the smallest collision probability that plan gave the cell
     /// (learned rows only; no extra network work).
@@ -618,7 +618,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             dynamics,
                             planner: planner::build(&settings_of(planner, rm)),
                             reward: rm.reward_kind(),
-                            weights: hint_bench::local::profile_weights(rm)
+                            weights: crate::local::profile_weights(rm)
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),

@@ -22,9 +22,9 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
+use crate::local::LocalPlanner;
 use anyhow::{Context, bail};
 use clap::Args;
-use hint_bench::local::LocalPlanner;
 use hint_engine::eval::Evaluator;
 use hint_engine::eval::blocks::{BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
