@@ -11,7 +11,7 @@ use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use hint_format::profile::{RewardPreset, ServingProfile};
+use hint_format::profile::{PlannerProfile, RewardPreset, ServingProfile};
 use hint_format::repo::{ModelError, ModelManifest, RepositoryFiles};
 
 use crate::eval::blocks::BlockRobot;
@@ -111,19 +111,24 @@ impl RobotModel {
 
     /// Its MPPI defaults: its profile's planner settings over BADGR's.
     pub fn mppi(&self) -> MppiConfig {
-        let (p, d) = (&self.profile.planner, MppiConfig::default());
-        MppiConfig {
-            samples: p.samples.unwrap_or(d.samples),
-            iterations: p.iterations.unwrap_or(d.iterations),
-            noise: p.noise.unwrap_or(d.noise),
-            temperature: p.temperature.unwrap_or(d.temperature),
-            smoothing: p.smoothing.unwrap_or(d.smoothing),
-        }
+        mppi_config(&self.profile.planner)
     }
 
     /// The horizon of `planner`'s plans for this robot.
     pub fn horizon(&self, planner: PlannerKind) -> usize {
         self.planned(self.in_blocks(planner)).horizon
+    }
+}
+
+/// The MPPI settings a profile's `[planner]` gives: its settings over BADGR's.
+pub fn mppi_config(p: &PlannerProfile) -> MppiConfig {
+    let d = MppiConfig::default();
+    MppiConfig {
+        samples: p.samples.unwrap_or(d.samples),
+        iterations: p.iterations.unwrap_or(d.iterations),
+        noise: p.noise.unwrap_or(d.noise),
+        temperature: p.temperature.unwrap_or(d.temperature),
+        smoothing: p.smoothing.unwrap_or(d.smoothing),
     }
 }
 

@@ -10,6 +10,7 @@ use hint_engine::eval::{Evaluator, ImageInput, PackedDynamics};
 use hint_engine::models::RobotModel;
 use hint_engine::planner::{PlanRequest, Planner};
 use hint_engine::reward::{Reward, RewardKind};
+use hint_format::profile::RewardProfile;
 use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
 
 /// Plans in-process with an evaluator, one robot's dynamics model and a planner.
@@ -46,16 +47,16 @@ impl LocalPlanner {
             dynamics: robot.dynamics.clone(),
             planner,
             reward: robot.reward_kind(),
-            weights: profile_weights(robot),
+            weights: profile_weights(&robot.profile.reward),
             views: ensemble.views_for(robot.views()),
             warm_start: true,
         }
     }
 }
 
-/// The weights `robot`'s serving profile sets, as [`LocalPlanner::weights`] holds them.
-pub fn profile_weights(robot: &RobotModel) -> Vec<(String, f32)> {
-    robot.profile.reward.weights().into_iter().map(|(n, v)| (n.to_string(), v)).collect()
+/// The weights a serving profile's `[reward]` sets, as [`LocalPlanner::weights`] holds them.
+pub fn profile_weights(reward: &RewardProfile) -> Vec<(String, f32)> {
+    reward.weights().into_iter().map(|(n, v)| (n.to_string(), v)).collect()
 }
 
 impl PlanSource for LocalPlanner {

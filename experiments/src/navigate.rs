@@ -618,7 +618,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                             dynamics,
                             planner: planner::build(&settings_of(planner, rm)),
                             reward: rm.reward_kind(),
-                            weights: crate::local::profile_weights(rm)
+                            weights: crate::local::profile_weights(&rm.profile.reward)
                                 .into_iter()
                                 .chain(weights.iter().cloned())
                                 .collect(),

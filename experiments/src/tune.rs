@@ -22,21 +22,21 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::local::LocalPlanner;
 use anyhow::{Context, bail};
 use clap::Args;
 use hint_engine::eval::Evaluator;
 use hint_engine::eval::blocks::{BlockEvaluator, BlockRobot};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::views::Views;
-use hint_engine::models::{PlanModels, RobotModel, default_repository, reward_kind};
+use hint_engine::models::{PlanModels, RobotModel, default_repository, mppi_config, reward_kind};
 use hint_engine::planner::{self, PlannerSettings};
-use hint_format::profile::{PROFILE, RewardPreset, ServingProfile};
+use hint_format::profile::{PROFILE, RewardPreset, ServingProfile, WEIGHT_NAMES};
 use hint_sim::closed_loop::{Scenario, run_episode};
 use hint_sim::{EnvKind, RobotKind, WorldSplit};
 use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{Value, json};
 
+use crate::local::{LocalPlanner, profile_weights};
 use crate::navigate::wilson95;
 
 /// Arguments of `hint-bench tune`.
@@ -108,15 +108,10 @@ fn apply(p: &mut ServingProfile, name: &str, value: &str) -> anyhow::Result<()> 
     let num = || -> anyhow::Result<f64> {
         value.parse::<f64>().with_context(|| format!("--try {name}={value}: not a number"))
     };
-    let r = &mut p.reward;
     match name {
-        "collision" => r.collision = Some(num()? as f32),
-        "heading" => r.heading = Some(num()? as f32),
-        "angle" => r.angle = Some(num()? as f32),
-        "progress" => r.progress = Some(num()? as f32),
-        "action" => r.action = Some(num()? as f32),
-        "pose" => r.pose = Some(num()? as f32),
-        "cost_to_go" => r.cost_to_go = Some(num()? as f32),
+        w if WEIGHT_NAMES.contains(&w) => {
+            p.reward.set(w, num()? as f32);
+        }
         "samples" => p.planner.samples = Some(num()? as usize),
         "iterations" => p.planner.iterations = Some(num()? as usize),
         "temperature" => p.planner.temperature = Some(num()? as f32),
@@ -138,7 +133,7 @@ fn apply(p: &mut ServingProfile, name: &str, value: &str) -> anyhow::Result<()> 
             p.horizon.perception = (b > 1).then(|| "perception-long".to_string());
         }
         "preset" => {
-            r.preset = match value {
+            p.reward.preset = match value {
                 "goal-heading" => RewardPreset::GoalHeading,
                 "goal-angle" => RewardPreset::GoalAngle,
                 "no-goal" => RewardPreset::NoGoal,
@@ -146,8 +141,9 @@ fn apply(p: &mut ServingProfile, name: &str, value: &str) -> anyhow::Result<()> 
             }
         }
         other => bail!(
-            "--try {other}: not a factor (collision, heading, angle, progress, action, pose, \
-             cost_to_go, samples, iterations, temperature, noise, views, blocks, preset)"
+            "--try {other}: not a factor ({}, samples, iterations, temperature, noise, views, \
+             blocks, preset)",
+            WEIGHT_NAMES.join(", ")
         ),
     }
     p.check().map_err(|e| anyhow::anyhow!("--try {name}={value}: {e}"))
@@ -251,22 +247,15 @@ impl Bench {
             }
             (_, None) => bail!("blocks > 1: the repository has no perception-long/"),
         };
-        let d = r.mppi();
-        let pl = &p.planner;
-        let mppi = planner::MppiConfig {
-            samples: pl.samples.unwrap_or(d.samples),
-            iterations: pl.iterations.unwrap_or(d.iterations),
-            noise: pl.noise.unwrap_or(d.noise),
-            temperature: pl.temperature.unwrap_or(d.temperature),
-            smoothing: pl.smoothing.unwrap_or(d.smoothing),
-        };
+        // The candidate's own planner settings over BADGR's, as the server reads a profile.
+        let mppi = mppi_config(&p.planner);
         // A fresh planner per episode, as navigate builds one: its episodes pair with tune's.
         let local = || LocalPlanner {
             evaluator: evaluator.clone(),
             dynamics: dynamics.clone(),
             planner: planner::build(&PlannerSettings::Mppi(mppi.clone())),
             reward: reward_kind(p.reward.preset),
-            weights: p.reward.weights().into_iter().map(|(n, v)| (n.to_string(), v)).collect(),
+            weights: profile_weights(&p.reward),
             views,
             warm_start: true,
         };

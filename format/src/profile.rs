@@ -92,7 +92,28 @@ pub struct RewardProfile {
     pub cost_to_go: Option<f32>,
 }
 
+/// The names of the reward weights a profile may set (those `Reward::set_weight` takes).
+pub const WEIGHT_NAMES: [&str; 7] =
+    ["collision", "heading", "angle", "progress", "action", "pose", "cost_to_go"];
+
 impl RewardProfile {
+    /// Sets the weight called `name` (one of [`WEIGHT_NAMES`]); false for a name that is not a
+    /// weight.
+    pub fn set(&mut self, name: &str, value: f32) -> bool {
+        let slot = match name {
+            "collision" => &mut self.collision,
+            "heading" => &mut self.heading,
+            "angle" => &mut self.angle,
+            "progress" => &mut self.progress,
+            "action" => &mut self.action,
+            "pose" => &mut self.pose,
+            "cost_to_go" => &mut self.cost_to_go,
+            _ => return false,
+        };
+        *slot = Some(value);
+        true
+    }
+
     /// The weights the profile sets, by name (the names `Reward::set_weight` takes).
     pub fn weights(&self) -> Vec<(&'static str, f32)> {
         [

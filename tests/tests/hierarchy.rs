@@ -119,7 +119,7 @@ fn hierarchy_swerves_left_where_a_right_only_car_must_loop_right() {
             dynamics: robot.dynamics.clone(),
             planner,
             reward: RewardKind::GoalHeading,
-            weights: hint_experiments::local::profile_weights(robot),
+            weights: hint_experiments::local::profile_weights(&robot.profile.reward),
             views: hint_engine::eval::views::Views::ALL,
             warm_start: true,
         };

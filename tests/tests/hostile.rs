@@ -4,7 +4,8 @@
 //! attacks themselves are `hint_bench::abuse`'s, which `hint-bench abuse` runs against a
 //! deployment. No case may see a panic on a server thread (a hook counts them).
 
-use std::path::Path;
+mod common;
+
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::{Duration, Instant};
@@ -329,26 +330,6 @@ async fn a_light_robot_is_neither_held_up_nor_refused_beside_a_heavy_identity() 
     no_server_panic();
 }
 
-/// Copies the shipped repository into `dir` (weights included), to break it.
-fn copy_repository(dir: &Path) -> std::path::PathBuf {
-    let from = hint_engine::models::default_repository();
-    let to = dir.join("models");
-    fn copy(a: &Path, b: &Path) {
-        std::fs::create_dir_all(b).unwrap();
-        for e in std::fs::read_dir(a).unwrap() {
-            let e = e.unwrap();
-            let (p, q) = (e.path(), b.join(e.file_name()));
-            if p.is_dir() {
-                copy(&p, &q);
-            } else if p.extension().is_some_and(|x| x == "json" || x == "safetensors") {
-                std::fs::copy(&p, &q).unwrap();
-            }
-        }
-    }
-    copy(&from, &to);
-    to
-}
-
 /// Finding 4: a revoked token kept planning on a PlanStream opened before the revocation, and a
 /// broken repository kept a revoked token alive. Now credentials reload on their own and each
 /// message is checked.
@@ -356,7 +337,7 @@ fn copy_repository(dir: &Path) -> std::path::PathBuf {
 async fn a_revoked_token_is_refused_on_its_open_stream_with_the_repository_broken() {
     let _serial = SERIAL.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let repo = copy_repository(dir.path());
+    let repo = common::copy_repository(dir.path());
     let tokens = dir.path().join("tokens.toml");
     let entry = hint_server::service::auth::credentials_entry;
     let both = format!(
@@ -399,7 +380,7 @@ async fn a_revoked_token_is_refused_on_its_open_stream_with_the_repository_broke
 async fn a_weights_file_changed_without_its_manifest_is_refused_on_reload() {
     let _serial = SERIAL.lock().await;
     let dir = tempfile::tempdir().unwrap();
-    let repo = copy_repository(dir.path());
+    let repo = common::copy_repository(dir.path());
     let s = start(ServerConfig { models: repo.clone(), ..config() }).await;
     let path = repo.join("dynamics/jackal/weights.safetensors");
     let mut tensors = hint_format::weights::decode(&std::fs::read(&path).unwrap()).unwrap();

@@ -2,33 +2,13 @@
 //! directory (dynamics model and serving profile) and a Reload, is served with its profile; a
 //! broken profile is refused as a whole and the old repository keeps serving.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use hint_client::{Client, ClientConfig, image, pb};
 use hint_server::service::{DeviceChoice, Precision, Server, ServerConfig};
-
-/// The shipped repository copied into `dir`.
-fn copy_repository(dir: &Path) -> PathBuf {
-    fn copy(a: &Path, b: &Path) {
-        std::fs::create_dir_all(b).unwrap();
-        for e in std::fs::read_dir(a).unwrap() {
-            let e = e.unwrap();
-            let (p, q) = (e.path(), b.join(e.file_name()));
-            if p.is_dir() {
-                copy(&p, &q);
-            } else if p
-                .extension()
-                .is_some_and(|x| x == "json" || x == "safetensors" || x == "toml")
-            {
-                std::fs::copy(&p, &q).unwrap();
-            }
-        }
-    }
-    let to = dir.join("models");
-    copy(&hint_engine::models::default_repository(), &to);
-    to
-}
 
 /// A new robot, `name`, in `repo`: the Jackal's dynamics model under another name, with
 /// `profile` as its serving profile.
@@ -63,7 +43,7 @@ fn plan_for(robot: &str) -> pb::PlanRequest {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_robot_no_code_names_is_served_with_its_profile_after_reload() {
     let dir = tempfile::tempdir().unwrap();
-    let repo = copy_repository(dir.path());
+    let repo = common::copy_repository(dir.path());
     let config = ServerConfig {
         models: repo.clone(),
         device: DeviceChoice::Cpu,
