@@ -434,23 +434,41 @@ async fn latencies(c: &mut Client, req: &pb::PlanRequest, n: usize) -> (Vec<f64>
     (out, failed)
 }
 
+/// What the two neighbour attacks start from: a legitimate robot's client (calls time out
+/// after `legit_timeout`), its K = 1024 request and that request's unloaded median latency, the
+/// state of its robot, and a client of the other identity (`other_timeout`).
+struct Neighbours {
+    legit: Client,
+    small: pb::PlanRequest,
+    unloaded: f64,
+    state: Vec<f32>,
+    other: Client,
+}
+
+async fn neighbours(
+    target: &Target,
+    legit_timeout: Duration,
+    other_timeout: Duration,
+) -> Result<Neighbours, String> {
+    let mut legit =
+        client(target, target.token.as_ref(), legit_timeout).await.map_err(|e| e.to_string())?;
+    let state = robot_state(&mut legit, &target.robot).await;
+    let small = pb::PlanRequest { state: state.clone(), ..plan_request(target, 1024) };
+    let (base, _) = latencies(&mut legit, &small, 5).await;
+    let token = target.other_token.as_ref().or(target.token.as_ref());
+    let other = client(target, token, other_timeout).await.map_err(|e| e.to_string())?;
+    Ok(Neighbours { legit, small, unloaded: median(base), state, other })
+}
+
 /// 40 requests sent and cancelled within a second by one identity, then a legitimate plan:
 /// held when it is answered within 3x its unloaded latency (cancelled requests cost no plan).
 pub async fn cancel_flood(target: &Target) -> Outcome {
     let what = "40 requests sent and cancelled";
-    let mut legit = match client(target, target.token.as_ref(), Duration::from_secs(10)).await {
-        Ok(c) => c,
-        Err(e) => return Outcome::new(what, false, e.to_string()),
-    };
-    let state = robot_state(&mut legit, &target.robot).await;
-    let small = pb::PlanRequest { state: state.clone(), ..plan_request(target, 1024) };
-    let (base, _) = latencies(&mut legit, &small, 5).await;
-    let unloaded = median(base);
-    let token = target.other_token.as_ref().or(target.token.as_ref());
-    let flooder = match client(target, token, Duration::from_millis(20)).await {
-        Ok(c) => c,
-        Err(e) => return Outcome::new(what, false, e.to_string()),
-    };
+    let Neighbours { mut legit, small, unloaded, state, other: flooder } =
+        match neighbours(target, Duration::from_secs(10), Duration::from_millis(20)).await {
+            Ok(n) => n,
+            Err(e) => return Outcome::new(what, false, e),
+        };
     let big = pb::PlanRequest { state, ..plan_request(target, 16_384) };
     let mut tasks = Vec::new();
     for _ in 0..40 {
@@ -478,19 +496,11 @@ pub async fn cancel_flood(target: &Target) -> Outcome {
 /// held when the robot's plans are answered, none refused, within 3x their unloaded latency.
 pub async fn heavy_neighbour(target: &Target) -> Outcome {
     let what = "8 maximal requests beside a K=1024 robot";
-    let mut legit = match client(target, target.token.as_ref(), Duration::from_millis(200)).await {
-        Ok(c) => c,
-        Err(e) => return Outcome::new(what, false, e.to_string()),
-    };
-    let state = robot_state(&mut legit, &target.robot).await;
-    let small = pb::PlanRequest { state: state.clone(), ..plan_request(target, 1024) };
-    let (base, _) = latencies(&mut legit, &small, 5).await;
-    let unloaded = median(base);
-    let token = target.other_token.as_ref().or(target.token.as_ref());
-    let heavy = match client(target, token, Duration::from_secs(60)).await {
-        Ok(c) => c,
-        Err(e) => return Outcome::new(what, false, e.to_string()),
-    };
+    let Neighbours { mut legit, small, unloaded, state, other: heavy } =
+        match neighbours(target, Duration::from_millis(200), Duration::from_secs(60)).await {
+            Ok(n) => n,
+            Err(e) => return Outcome::new(what, false, e),
+        };
     // The largest request the server admits: its sample limit, iterations until it refuses
     // one over its per-request cost cap.
     let mut iterations = 8;
