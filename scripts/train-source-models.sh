@@ -19,14 +19,16 @@
 # model 51 min (16,000 steps at 167 windows/s), stage 2 74 min on a shared machine: about two
 # hours per model, ten for all five, plus ~10 minutes of collection.
 #
-# The models are trained into target/source-models/ (--out) and copied into
-# assets/models/sources/ (--ship) only when all five are complete, so the shipped table never
-# mixes two recipes.
+# The models and their first stages are trained into assets/models/sources-training/ (--out),
+# which is tracked: a session that is cut off commits the stages it finished and the next one
+# resumes from them (the data is regenerated, deterministically, in ~10 minutes). They are copied
+# into assets/models/sources/ (--ship) only when all five are complete, so the shipped table
+# never mixes two recipes.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 data=target/source-model-data
-out=target/source-models
+out=assets/models/sources-training
 ship=assets/models/sources
 only=""
 while [ $# -gt 0 ]; do
@@ -35,7 +37,7 @@ while [ $# -gt 0 ]; do
     --out) out="$2"; shift 2 ;;
     --ship) ship="$2"; shift 2 ;;
     --only) only="$2"; shift 2 ;;
-    -h|--help) sed -n 2,27p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,29p "$0"; exit 0 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
@@ -65,7 +67,7 @@ collect person industrial 60000 40000 100 "$data/mw-person-industrial"
 model() { # name dataset...
   local name=$1; shift
   [ -z "$only" ] || [ "$only" = "$name" ] || return 0
-  local stage1="$data/$name-stage1"
+  local stage1="$out/$name-stage1"
   if [ ! -f "$stage1/manifest.json" ]; then
     "$train" perception --force --out "$stage1" --name "perception-$name" --attention \
       --data "$@" --steps 16000 --lr 3e-4 --val-every 4000 --seed 5 \

@@ -16,6 +16,7 @@ use clap::Args;
 use hint_client::{Client, ClientConfig, ClientError, image, pb};
 use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::{DeviceChoice, Ensemble};
+use hint_server::service::capture::CaptureConfig;
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
 use rand::SeedableRng;
@@ -83,6 +84,20 @@ pub struct LoadArgs {
     /// Where --chart draws (PNG).
     #[arg(long, default_value = "load-search.png")]
     chart_out: std::path::PathBuf,
+    /// Capture plans on the server into DIR (`hint-server --capture`), and have every robot
+    /// report each answered plan's step (the Report RPC), as a fleet that teaches the server.
+    #[arg(long, value_name = "DIR")]
+    capture: Option<std::path::PathBuf>,
+    /// Share of plans the server captures with --capture.
+    #[arg(long, default_value_t = 0.1)]
+    capture_fraction: f64,
+    /// Measure the fleet with capture off and on, alternating, --pairs times each (capture
+    /// into --capture, or a temporary directory), and give the medians and their ratios.
+    #[arg(long)]
+    capture_compare: bool,
+    /// Measurements of each setting for --capture-compare.
+    #[arg(long, default_value_t = 2)]
+    pairs: usize,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -200,7 +215,7 @@ async fn measure(
     samples: u32,
     max_batch: usize,
 ) -> anyhow::Result<Value> {
-    measure_with(args, robots, samples, max_batch, None).await
+    measure_with(args, robots, samples, max_batch, None, args.capture.as_deref()).await
 }
 
 /// Resident memory (MiB) and open file descriptors of this process (server and clients).
@@ -265,7 +280,12 @@ async fn measure_with(
     samples: u32,
     max_batch: usize,
     flood: Option<f64>,
+    capture: Option<&std::path::Path>,
 ) -> anyhow::Result<Value> {
+    let capture_config = capture.map(|dir| CaptureConfig {
+        fraction: args.capture_fraction,
+        ..CaptureConfig::new(dir.to_string_lossy())
+    });
     let config = ServerConfig {
         device: args.device,
         precision: args.precision,
@@ -274,10 +294,12 @@ async fn measure_with(
         max_queue: 4 * robots.max(16),
         max_queued_per_identity: args.max_queued_per_identity,
         max_rate_per_identity: args.max_rate_per_identity,
+        capture: capture_config,
         ..ServerConfig::default()
     };
     let server = Server::new(config)?;
     let backend = server.handle().backend();
+    let server_capture = server.handle().capture();
     let local = server.spawn("127.0.0.1:0".parse()?).await?;
     let url = local.url();
     let world = World::generate(EnvKind::Urban, 1);
@@ -297,6 +319,7 @@ async fn measure_with(
         process_usage()
     });
     let mut tasks = Vec::new();
+    let mut reporters = Vec::new();
     for i in 0..robots + usize::from(flood.is_some()) {
         let flooder = i == robots;
         let (robot, img, state) = observation(&world, i);
@@ -308,6 +331,23 @@ async fn measure_with(
         // One connection per robot, no retries: a refusal is counted, not hidden.
         let config = ClientConfig { timeout: period, attempts: 1, ..ClientConfig::default() };
         let client = Client::connect(&url, config).await?;
+        // With capture, each answered plan's step is reported on the robot's report stream.
+        let reports = match capture {
+            Some(_) => {
+                let (tx, mut rx) = tokio::sync::mpsc::channel::<pb::StepReport>(256);
+                let mut reporter = client.reporter();
+                reporters.push(tokio::spawn(async move {
+                    while let Some(r) = rx.recv().await {
+                        if reporter.send(r).await.is_err() {
+                            break;
+                        }
+                    }
+                    reporter.finish().await.ok()
+                }));
+                Some(tx)
+            }
+            None => None,
+        };
         tasks.push(tokio::spawn(async move {
             // Robots start spread over one period, as a real fleet's clocks would be.
             let offset = period.mul_f64(i as f64 / robots as f64);
@@ -332,7 +372,7 @@ async fn measure_with(
                     ..Default::default()
                 };
                 seed += 1;
-                let (mut c, tally) = (client.clone(), tally.clone());
+                let (mut c, tally, reports) = (client.clone(), tally.clone(), reports.clone());
                 let counted = tick >= t0;
                 // Open loop: each request in its own task, the ticker does not wait for it.
                 while inflight.try_join_next().is_some() {}
@@ -340,6 +380,14 @@ async fn measure_with(
                     let sent = Instant::now();
                     let r = c.plan(req).await;
                     let ms = sent.elapsed().as_secs_f64() * 1e3;
+                    if let (Some(tx), Ok(resp)) = (&reports, &r) {
+                        let _ = tx.try_send(pb::StepReport {
+                            plan_id: resp.plan_id.clone(),
+                            action: resp.first_action.clone(),
+                            dy: 0.2,
+                            ..Default::default()
+                        });
+                    }
                     if !counted {
                         return;
                     }
@@ -387,7 +435,32 @@ async fn measure_with(
         t.await?;
     }
     let (usage_start, usage_end) = (usage_start.await?, usage_end.await?);
+    let mut reported = pb::ReportSummary::default();
+    for r in reporters {
+        if let Some(s) = r.await? {
+            reported.accepted += s.accepted;
+            reported.uncaptured += s.uncaptured;
+            reported.unknown += s.unknown;
+            reported.invalid += s.invalid;
+        }
+    }
     local.stop().await?;
+    let capture_out = match &server_capture {
+        Some(c) => {
+            use std::sync::atomic::Ordering::Relaxed;
+            json!({
+                "fraction": args.capture_fraction,
+                "dropped": c.dropped(),
+                "rows_written": c.written.rows.load(Relaxed),
+                "shards_written": c.written.shards.load(Relaxed),
+                "reports_joined": reported.accepted,
+                "reports_not_captured": reported.uncaptured,
+                "reports_unknown": reported.unknown,
+                "reports_invalid": reported.invalid,
+            })
+        }
+        None => Value::Null,
+    };
     let t = tally.lock().await;
     let flooder = match flood {
         Some(f) => {
@@ -415,6 +488,7 @@ async fn measure_with(
         "round_samples_p50": finite_or_null(percentile(&sorted(&t.round_samples), 0.5)),
         "round_samples_min": t.round_samples.iter().cloned().fold(f64::INFINITY, f64::min),
         "flooder": flooder,
+        "capture": capture_out,
         "windows": windows(&t.series, args.window_s, args.duration),
         "rss_mib_after_warmup_and_at_end": [usage_start.0, usage_end.0],
         "open_fds_after_warmup_and_at_end": [usage_start.1, usage_end.1],
@@ -551,7 +625,7 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
         } else if let Some(f) = args.flood {
             let calm = measure(&args, args.robots, args.samples, args.max_batch).await?;
             report_line(&calm);
-            let flooded = measure_with(&args, args.robots, args.samples, args.max_batch, Some(f)).await?;
+            let flooded = measure_with(&args, args.robots, args.samples, args.max_batch, Some(f), None).await?;
             report_line(&flooded);
             let ratio = |k: &str| {
                 flooded[k].as_f64().zip(calm[k].as_f64()).map(|(a, b)| a / b)
@@ -573,6 +647,8 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
                 "success_ratio": ok,
                 "machine": machine(),
             }))
+        } else if args.capture_compare {
+            capture_compare(&args).await
         } else {
             let m = measure(&args, args.robots, args.samples, args.max_batch).await?;
             report_line(&m);
@@ -596,6 +672,59 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// The fleet with capture off and on, alternating (off, on, off, on, ...), and the medians'
+/// ratios: what capture and reports cost the fleet's latency.
+async fn capture_compare(args: &LoadArgs) -> anyhow::Result<Value> {
+    if args.pairs == 0 {
+        bail!("--pairs must be at least 1");
+    }
+    let temp = tempfile::tempdir()?;
+    let dir = args.capture.clone().unwrap_or_else(|| temp.path().join("capture"));
+    let (mut off, mut on) = (Vec::new(), Vec::new());
+    for _ in 0..args.pairs {
+        let m = measure_with(args, args.robots, args.samples, args.max_batch, None, None).await?;
+        report_line(&m);
+        off.push(m);
+        let m =
+            measure_with(args, args.robots, args.samples, args.max_batch, None, Some(&dir)).await?;
+        report_line(&m);
+        on.push(m);
+    }
+    let median = |runs: &[Value], k: &str| {
+        let v: Vec<f64> = runs.iter().filter_map(|m| m[k].as_f64()).collect();
+        percentile(&sorted(&v), 0.5)
+    };
+    let ratio = |k: &str| median(&on, k) / median(&off, k);
+    let dropped: u64 = on.iter().filter_map(|m| m["capture"]["dropped"].as_u64()).sum();
+    eprintln!(
+        "capture at {} robots x {} Hz, K = {}: p50 x{:.3}, p99 x{:.3} (medians of {} runs \
+         each, alternating); {} plans or reports dropped",
+        args.robots,
+        args.rate,
+        args.samples,
+        ratio("p50_ms"),
+        ratio("p99_ms"),
+        args.pairs,
+        dropped
+    );
+    Ok(json!({
+        "robots": args.robots,
+        "rate_hz": args.rate,
+        "samples": args.samples,
+        "capture_fraction": args.capture_fraction,
+        "p50_ms_off": finite_or_null(median(&off, "p50_ms")),
+        "p50_ms_on": finite_or_null(median(&on, "p50_ms")),
+        "p99_ms_off": finite_or_null(median(&off, "p99_ms")),
+        "p99_ms_on": finite_or_null(median(&on, "p99_ms")),
+        "p50_ratio": finite_or_null(ratio("p50_ms")),
+        "p99_ratio": finite_or_null(ratio("p99_ms")),
+        "dropped": dropped,
+        "off": off,
+        "on": on,
+        "machine": machine(),
+    }))
 }
 
 /// The CPU model and core count, for the report.

@@ -7,7 +7,7 @@
 //! invocation (through `$HINT_PYTHON bench/torch_plan.py` and `jax_plan.py`, when that
 //! interpreter has them) so they are compared side by side, or (`--profile`) where the time
 //! goes; `throughput` and `load` measure a real server; `precision` compares the bf16
-//! evaluator's plans with the float32 ones; `abuse` attacks a server. The experiments
+//! evaluator's plans with the float32 ones; `abuse` attacks a server; `shadow` reads a server's shadow evaluation. The experiments
 //! (`hint_experiments`): `navigate`, `paper`, `tune`, `turning`, `rank`, `closed-loop`.
 
 mod attack;
@@ -15,10 +15,11 @@ mod load;
 mod plan;
 mod precision;
 mod profile;
+mod shadow;
 mod throughput;
 
 use clap::{Parser, Subcommand};
-use hint_experiments::{closed_loop, navigate, paper, rank, tune, turning};
+use hint_experiments::{closed_loop, flywheel, navigate, paper, rank, tune, turning};
 
 /// Benchmarks of the HInt planner.
 #[derive(Parser)]
@@ -59,6 +60,14 @@ enum Command {
     /// paired dev episodes (screen on one half, confirm the best on the others, adopt by a rule
     /// given before the run); writes the profile, the evidence (JSON) and a plot.
     Tune(tune::TuneArgs),
+    /// A server's shadow evaluation: its candidate's and its served models' collision
+    /// predictions against what the fleet then experienced (AUC, Brier, calibration), and the
+    /// promotion rule's verdict (`--promote-if-better` acts on it).
+    Shadow(shadow::ShadowArgs),
+    /// The fleet teaches the server, end to end: drive with capture and reports, train a
+    /// candidate from the captures, shadow it on further drives, promote it by a rule fixed
+    /// beforehand, and compare dev-world success before and after (paired).
+    Flywheel(flywheel::FlywheelArgs),
     /// Measure how tightly each robot turns each way and (--write) cache it in its serving
     /// profile, for the reward's cost-to-go.
     Turning(turning::TurningArgs),
@@ -83,5 +92,7 @@ fn main() -> anyhow::Result<()> {
         Command::Abuse(args) => attack::run(args),
         Command::Turning(args) => turning::run(args),
         Command::Tune(args) => tune::run(args),
+        Command::Shadow(args) => shadow::run(args),
+        Command::Flywheel(args) => flywheel::run(args),
     }
 }

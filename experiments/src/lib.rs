@@ -7,9 +7,11 @@
 //! - [`paper`]: the paper's tables through a real server and `hint-robot` clients;
 //! - [`tune`]: the dev-world tuner of a robot's serving profile; [`turning`]: its turning radii;
 //! - [`rank`]: how well the perception model ranks the paths of one image;
-//! - [`closed_loop`]: closed-loop episodes in-process, over [`local::LocalPlanner`].
+//! - [`closed_loop`]: closed-loop episodes in-process, over [`local::LocalPlanner`];
+//! - [`flywheel`]: the fleet teaches the server (capture, training, shadow, promotion) end to end.
 
 pub mod closed_loop;
+pub mod flywheel;
 pub mod local;
 pub mod margin;
 pub mod memory;

@@ -11,6 +11,36 @@ use rand::RngExt;
 
 use hint_sim::dataset::Dataset;
 
+/// `data` with each capture directory (`hint-server --capture`) replaced by its robots'
+/// datasets, one per robot folder, in name order; other paths stay as they are.
+///
+/// # Errors
+/// A capture directory that cannot be listed, or that holds no shards yet.
+pub fn expand_captures(data: &[std::path::PathBuf]) -> Result<Vec<std::path::PathBuf>> {
+    let mut out = Vec::with_capacity(data.len());
+    for d in data {
+        match hint_sim::dataset::capture::robot_datasets(d)? {
+            Some(robots) if robots.is_empty() => {
+                bail!("{}: a capture directory with no shards written yet", d.display())
+            }
+            Some(robots) => {
+                eprintln!(
+                    "{}: capture directory, one dataset per robot: {}",
+                    d.display(),
+                    robots
+                        .iter()
+                        .filter_map(|r| r.file_name().map(|n| n.to_string_lossy().into_owned()))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                );
+                out.extend(robots);
+            }
+            None => out.push(d.clone()),
+        }
+    }
+    Ok(out)
+}
+
 /// Every `HOLDOUT`-th episode is validation data.
 pub const HOLDOUT: u32 = 10;
 

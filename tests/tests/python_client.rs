@@ -48,6 +48,13 @@ async fn python_client_talks_to_a_real_server() {
         device: DeviceChoice::Cpu,
         tls: Some(TlsFiles { cert: certs.server_cert, key: certs.server_key, client_ca: None }),
         tokens: Some(tokens),
+        // Every plan captured, so that the client's report is joined to one.
+        capture: Some(hint_server::service::capture::CaptureConfig {
+            fraction: 1.0,
+            ..hint_server::service::capture::CaptureConfig::new(
+                dir.path().join("capture").to_str().unwrap(),
+            )
+        }),
         ..ServerConfig::default()
     };
     let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();

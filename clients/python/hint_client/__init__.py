@@ -110,5 +110,20 @@ class PlannerClient:
         for response in self.stub.PlanStream(iter(requests), timeout=timeout_s, metadata=self.metadata):
             yield response
 
+    def report(self, steps, timeout_s=None):
+        """Outcome reports (the client-streaming Report RPC): sends one StepReport per executed
+        step of the iterable `steps` and returns the server's ReportSummary (accepted,
+        uncaptured, unknown, invalid) once the iterable ends. Each item is a StepReport or a
+        dict of its fields: plan_id (the PlanResponse's plan_id whose first action was
+        executed), action (as executed), dx, dy, dyaw (odometry: the pose after the step in the
+        robot frame before it) and collision (the bump sensor fired). A server started with
+        --capture joins them to the plans it captured into training data; one without answers
+        FAILED_PRECONDITION, and a report on another robot's plan PERMISSION_DENIED
+        (grpc.RpcError)."""
+        def messages():
+            for s in steps:
+                yield s if isinstance(s, pb.StepReport) else pb.StepReport(**s)
+        return self.stub.Report(messages(), timeout=timeout_s, metadata=self.metadata)
+
     def close(self):
         self.channel.close()

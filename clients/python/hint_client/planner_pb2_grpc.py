@@ -54,6 +54,11 @@ class PlannerStub:
                 request_serializer=planner__pb2.ReloadRequest.SerializeToString,
                 response_deserializer=planner__pb2.ReloadResponse.FromString,
                 _registered_method=True)
+        self.Report = channel.stream_unary(
+                '/hint.planner.v1.Planner/Report',
+                request_serializer=planner__pb2.StepReport.SerializeToString,
+                response_deserializer=planner__pb2.ReportSummary.FromString,
+                _registered_method=True)
 
 
 class PlannerServicer:
@@ -87,6 +92,17 @@ class PlannerServicer:
         context.set_details('Method not implemented!')
         raise NotImplementedError('Method not implemented!')
 
+    def Report(self, request_iterator, context):
+        """Outcome reports (client-streaming): each step a robot executed from one of its own plans,
+        with what its odometry and bump sensor measured. A server started with --capture joins them
+        to the plans it captured into training windows (docs/FLEET.md). A report on another
+        identity's plan ends the stream with PERMISSION_DENIED; one on an unknown or expired plan id
+        is counted and dropped.
+        """
+        context.set_code(grpc.StatusCode.UNIMPLEMENTED)
+        context.set_details('Method not implemented!')
+        raise NotImplementedError('Method not implemented!')
+
 
 def add_PlannerServicer_to_server(servicer, server):
     rpc_method_handlers = {
@@ -109,6 +125,11 @@ def add_PlannerServicer_to_server(servicer, server):
                     servicer.Reload,
                     request_deserializer=planner__pb2.ReloadRequest.FromString,
                     response_serializer=planner__pb2.ReloadResponse.SerializeToString,
+            ),
+            'Report': grpc.stream_unary_rpc_method_handler(
+                    servicer.Report,
+                    request_deserializer=planner__pb2.StepReport.FromString,
+                    response_serializer=planner__pb2.ReportSummary.SerializeToString,
             ),
     }
     generic_handler = grpc.method_handlers_generic_handler(
@@ -219,6 +240,33 @@ class Planner:
             '/hint.planner.v1.Planner/Reload',
             planner__pb2.ReloadRequest.SerializeToString,
             planner__pb2.ReloadResponse.FromString,
+            options,
+            channel_credentials,
+            insecure,
+            call_credentials,
+            compression,
+            wait_for_ready,
+            timeout,
+            metadata,
+            _registered_method=True)
+
+    @staticmethod
+    def Report(request_iterator,
+            target,
+            options=(),
+            channel_credentials=None,
+            call_credentials=None,
+            insecure=False,
+            compression=None,
+            wait_for_ready=None,
+            timeout=None,
+            metadata=None):
+        return grpc.experimental.stream_unary(
+            request_iterator,
+            target,
+            '/hint.planner.v1.Planner/Report',
+            planner__pb2.StepReport.SerializeToString,
+            planner__pb2.ReportSummary.FromString,
             options,
             channel_credentials,
             insecure,

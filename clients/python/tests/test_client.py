@@ -60,6 +60,17 @@ class ClientTest(unittest.TestCase):
         self.assertIn("tank", replies[1].error.message)
         self.assertEqual(len(replies[2].actions), 20, "the stream went on after the error")
 
+    def test_report_outcomes(self):
+        """The server captures every plan here: a report on the client's own plan is joined to
+        it; one on a plan id the server never issued is counted as unknown, not an error."""
+        r = self.client.plan("jackal", IMAGE, state=[0.0, 0.0], goal=(1.0, 5.0), samples=256, seed=2)
+        self.assertTrue(r.plan_id)
+        summary = self.client.report([
+            dict(plan_id=r.plan_id, action=list(r.first_action), dx=0.0, dy=0.2, dyaw=0.01),
+            dict(plan_id="0-never-issued", action=[0.0, 0.0], dy=0.1),
+        ], timeout_s=20.0)
+        self.assertEqual((summary.accepted, summary.unknown), (1, 1))
+
     def test_bad_input_statuses(self):
         with self.assertRaises(grpc.RpcError) as e:
             self.client.plan("tank", IMAGE)

@@ -1,12 +1,15 @@
 //! The adapter between the simulator's closed loop and a `hint-server`: [`GrpcPlanner`] is a
 //! [`PlanSource`] that answers each observation with a Plan request through a `hint-client`
 //! [`Client`] (one server or several replicas). `hint-robot` drives its fleet with it, and the
-//! end-to-end tests drive theirs with the same code.
+//! end-to-end tests drive theirs with the same code. [`OutcomeReporter`] turns the rows of a
+//! recorded drive into outcome reports (the Report RPC), as a real robot reports from its bump
+//! sensor and odometry.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
-use hint_client::{Client, image, pb};
+use hint_client::{Client, ClientError, Reporter, image, pb};
+use hint_sim::dataset::Step;
 use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
 
 /// Plans over gRPC for one robot.
@@ -28,6 +31,10 @@ pub struct GrpcPlanner {
     pub backends: Vec<String>,
     /// Plans answered so far (shared, so that others can watch a fleet's progress).
     pub plans: Arc<AtomicUsize>,
+    /// Where each answered plan's id goes, in order (for the robot's outcome reports).
+    pub plan_ids: Option<std::sync::mpsc::Sender<String>>,
+    /// Every perception model version that answered, in the order first seen.
+    pub versions: Vec<String>,
 }
 
 impl GrpcPlanner {
@@ -42,6 +49,8 @@ impl GrpcPlanner {
             stack_previous: false,
             backends: Vec::new(),
             plans: Arc::default(),
+            plan_ids: None,
+            versions: Vec::new(),
         }
     }
 }
@@ -65,9 +74,69 @@ impl PlanSource for GrpcPlanner {
             .block_on(self.client.plan(req))
             .map_err(|e| format!("plan for {}: {e}", self.robot))?;
         self.plans.fetch_add(1, Ordering::SeqCst);
+        if let Some(ids) = &self.plan_ids {
+            let _ = ids.send(reply.plan_id.clone());
+        }
+        if !self.versions.contains(&reply.perception_version) {
+            self.versions.push(reply.perception_version.clone());
+        }
         if !self.backends.contains(&reply.backend) {
             self.backends.push(reply.backend.clone());
         }
         Ok(PlanReply { first_action: reply.first_action, plan: reply.actions })
+    }
+}
+
+/// Reports each executed step of a drive: feed it every recorded row of the episode
+/// ([`hint_sim::closed_loop::run_episode_recorded`]); it pairs each row with the id of the plan
+/// it executed and reports it once the next row says whether the step ended in a bump.
+pub struct OutcomeReporter {
+    reporter: Reporter,
+    runtime: tokio::runtime::Handle,
+    ids: std::sync::mpsc::Receiver<String>,
+    pending: Option<pb::StepReport>,
+}
+
+impl OutcomeReporter {
+    /// Reports the plans `planner` makes from now on.
+    pub fn new(planner: &mut GrpcPlanner) -> Self {
+        let (tx, ids) = std::sync::mpsc::channel();
+        planner.plan_ids = Some(tx);
+        let reporter = planner.client.reporter();
+        Self { reporter, runtime: planner.runtime.clone(), ids, pending: None }
+    }
+
+    /// Takes the next recorded row (blocking on the runtime while a report is sent).
+    ///
+    /// # Errors
+    /// The report stream's status (PERMISSION_DENIED, or FAILED_PRECONDITION from a server
+    /// that does not capture).
+    pub fn row(&mut self, row: &Step) -> Result<(), ClientError> {
+        if let Some(mut p) = self.pending.take() {
+            p.collision = row.done && row.collision;
+            // The simulator starts its next episode elsewhere.
+            p.episode_end = row.done;
+            self.runtime.block_on(self.reporter.send(p))?;
+        }
+        if !row.done {
+            self.pending = Some(pb::StepReport {
+                plan_id: self.ids.try_recv().unwrap_or_default(),
+                action: row.action.clone(),
+                dx: row.pose_change.x,
+                dy: row.pose_change.y,
+                dyaw: row.pose_change.yaw,
+                collision: false,
+                episode_end: false,
+            });
+        }
+        Ok(())
+    }
+
+    /// Closes the reports and returns the server's tally.
+    ///
+    /// # Errors
+    /// The stream's status.
+    pub fn finish(self) -> Result<pb::ReportSummary, ClientError> {
+        self.runtime.block_on(self.reporter.finish())
     }
 }

@@ -12,7 +12,7 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use clap::Parser;
 use hint_client::{Client, ClientConfig, TlsOptions, pb, read_token};
-use hint_robot::GrpcPlanner;
+use hint_robot::{GrpcPlanner, OutcomeReporter};
 use hint_sim::closed_loop::{
     Episode, Scenario, draw_episode, median_episode, run_episode_recorded,
 };
@@ -93,9 +93,15 @@ struct Args {
     #[arg(long)]
     record: Option<PathBuf>,
     /// Exploration noise added to each executed action, as a fraction of half the action
-    /// range (Gaussian, clipped to the bounds); for --record.
+    /// range (Gaussian, clipped to the bounds); for --record and --report.
     #[arg(long, default_value_t = 0.0)]
     explore: f32,
+    /// Report every executed step to the server (the Report RPC), as a real robot reports from
+    /// its sensors: the plan it came from, the action executed, the odometry pose change and
+    /// whether the bump sensor fired. A server started with --capture joins them to the plans
+    /// it captured into training data.
+    #[arg(long)]
+    report: bool,
     /// Print JSON only.
     #[arg(long)]
     json: bool,
@@ -286,27 +292,35 @@ fn main() -> anyhow::Result<()> {
                         Some(dir) => Some(Log::create(dir, m, a)?),
                         None => None,
                     };
+                    let mut reporter = a.report.then(|| OutcomeReporter::new(&mut source));
                     for (i, s) in scenarios.iter().enumerate() {
                         for t in 0..a.trials {
                             let seed = (i + 1000 * t) as u64;
-                            let e = match &mut log {
-                                Some(log) => {
-                                    let ep = log.episode;
-                                    let mut rec = |row: Step| {
+                            let e = if log.is_some() || reporter.is_some() {
+                                let ep = log.as_ref().map_or(0, |l| l.episode);
+                                let mut rec = |row: Step| -> Result<(), String> {
+                                    if let Some(r) = reporter.as_mut() {
+                                        r.row(&row).map_err(|e| format!("reporting: {e}"))?;
+                                    }
+                                    if let Some(log) = log.as_mut() {
                                         let row = Step { episode: ep, ..row };
-                                        log.writer.write(&row).map_err(|e| e.to_string())
-                                    };
-                                    let e = run_episode_recorded(
-                                        s,
-                                        &mut source,
-                                        seed,
-                                        a.explore,
-                                        Some(&mut rec),
-                                    );
+                                        log.writer.write(&row).map_err(|e| e.to_string())?;
+                                    }
+                                    Ok(())
+                                };
+                                let e = run_episode_recorded(
+                                    s,
+                                    &mut source,
+                                    seed,
+                                    a.explore,
+                                    Some(&mut rec),
+                                );
+                                if let Some(log) = log.as_mut() {
                                     log.episode += 1;
-                                    e
                                 }
-                                None => run_episode_recorded(s, &mut source, seed, 0.0, None),
+                                e
+                            } else {
+                                run_episode_recorded(s, &mut source, seed, 0.0, None)
                             }
                             .map_err(anyhow::Error::msg)?;
                             if let (Some(dir), false) = (&a.png, a.png_median) {
@@ -322,6 +336,19 @@ fn main() -> anyhow::Result<()> {
                         eprintln!(
                             "recorded {} steps ({} episodes, {} collisions) of {} in {}",
                             manifest.steps, manifest.episodes, manifest.collisions, m.robot, m.env
+                        );
+                    }
+                    if let Some(r) = reporter {
+                        let t = r.finish().context("reporting")?;
+                        eprintln!(
+                            "{}: reported {} steps: {} joined to captured plans, {} not captured, \
+                             {} unknown, {} invalid",
+                            m.robot,
+                            t.accepted + t.uncaptured + t.unknown + t.invalid,
+                            t.accepted,
+                            t.uncaptured,
+                            t.unknown,
+                            t.invalid
                         );
                     }
                     let result = summarize(m, &episodes, a.trials, &source.backends);

@@ -123,6 +123,9 @@ impl Drop for Watches {
 pub struct Client {
     replicas: Arc<Vec<Replica>>,
     next: Arc<AtomicUsize>,
+    /// Which replica issued the plan ids of each server process (the part of a plan id before
+    /// its `-`): a report goes where its plan was made, since only that process knows it.
+    origins: Arc<std::sync::Mutex<std::collections::HashMap<String, usize>>>,
     token: Option<MetadataValue<tonic::metadata::Ascii>>,
     config: ClientConfig,
     _watches: Arc<Watches>,
@@ -314,6 +317,7 @@ impl Client {
         Ok(Self {
             replicas: Arc::new(replicas),
             next: Arc::new(AtomicUsize::new(0)),
+            origins: Arc::default(),
             token,
             config,
             _watches: Arc::new(Watches(watches)),
@@ -370,7 +374,18 @@ impl Client {
             let replica = &self.replicas[i];
             let reply = replica.planner.clone().plan(self.request(request.clone(), left)).await;
             match reply {
-                Ok(r) => return Ok(r.into_inner()),
+                Ok(r) => {
+                    let r = r.into_inner();
+                    if n > 1
+                        && let Some((process, _)) = r.plan_id.split_once('-')
+                    {
+                        let mut o = self.origins.lock().unwrap_or_else(|e| e.into_inner());
+                        if o.len() < 1024 && !o.contains_key(process) {
+                            o.insert(process.to_string(), i);
+                        }
+                    }
+                    return Ok(r);
+                }
                 Err(s) if retryable(&s) && attempt < attempts => {
                     if n > 1 {
                         replica.healthy.store(false, Ordering::Relaxed);
@@ -417,6 +432,28 @@ impl Client {
         Ok(self.replicas[0].planner.clone().reload(req).await?.into_inner())
     }
 
+    /// The shadow evaluation's figures (the server's `--shadow` candidate against its served
+    /// models, on the outcomes robots reported); needs an `admin` token. Asks the first replica.
+    ///
+    /// # Errors
+    /// FAILED_PRECONDITION from a server without a shadow candidate.
+    pub async fn shadow(&mut self) -> Result<pb::ShadowReport, ClientError> {
+        let req = self.request(pb::ShadowRequest {}, self.config.timeout);
+        Ok(self.replicas[0].planner.clone().shadow(req).await?.into_inner())
+    }
+
+    /// Promotes the shadow candidate (the first replica): it is loaded again, plans once per
+    /// robot and is swapped in; needs an `admin` token.
+    ///
+    /// # Errors
+    /// FAILED_PRECONDITION with the reason (no candidate, or it does not load or plan; the
+    /// served models keep serving).
+    pub async fn promote(&mut self) -> Result<pb::PromoteResponse, ClientError> {
+        let req =
+            self.request(pb::PromoteRequest {}, self.config.timeout.max(Duration::from_secs(60)));
+        Ok(self.replicas[0].planner.clone().promote(req).await?.into_inner())
+    }
+
     /// Opens a plan stream on one replica: send requests on the returned sender, read one
     /// response per request, in order, from the returned stream. A request that fails (invalid,
     /// refused under load, past its deadline) is answered in the stream with `error` set
@@ -436,6 +473,87 @@ impl Client {
         let i = self.pick();
         let responses = self.replicas[i].planner.clone().plan_stream(req).await?.into_inner();
         Ok((tx, responses))
+    }
+}
+
+impl Client {
+    /// Opens outcome reporting: send each executed step with [`Reporter::send`] (it does not
+    /// wait for the server), then [`Reporter::finish`] for the server's tally. Each report goes
+    /// to the replica that made its plan, on a stream of its own opened at the first report.
+    pub fn reporter(&self) -> Reporter {
+        Reporter { client: self.clone(), streams: Vec::new() }
+    }
+}
+
+/// A robot's outcome reports in flight ([`Client::reporter`]).
+pub struct Reporter {
+    client: Client,
+    streams: Vec<(
+        usize,
+        mpsc::Sender<pb::StepReport>,
+        tokio::task::JoinHandle<Result<pb::ReportSummary, Status>>,
+    )>,
+}
+
+impl Reporter {
+    /// Queues one step's report: `plan_id` of the plan whose first action it executed, the
+    /// action, the odometry pose change `[dx, dy, dyaw]` and whether it bumped.
+    ///
+    /// # Errors
+    /// The stream's status when the server ended it (PERMISSION_DENIED for another robot's plan,
+    /// FAILED_PRECONDITION from a server that does not capture).
+    pub async fn send(&mut self, report: pb::StepReport) -> Result<(), ClientError> {
+        let c = &self.client;
+        let replica = match report.plan_id.split_once('-') {
+            Some((process, _)) if c.replicas.len() > 1 => {
+                let o = c.origins.lock().unwrap_or_else(|e| e.into_inner());
+                o.get(process).copied().unwrap_or(0)
+            }
+            _ => 0,
+        };
+        let k = match self.streams.iter().position(|s| s.0 == replica) {
+            Some(k) => k,
+            None => {
+                let (tx, rx) = mpsc::channel(256);
+                let mut req = Request::new(ReceiverStream::new(rx));
+                if let Some(t) = &c.token {
+                    req.metadata_mut().insert("authorization", t.clone());
+                }
+                let mut planner = c.replicas[replica].planner.clone();
+                let task = tokio::spawn(async move {
+                    planner.report(req).await.map(tonic::Response::into_inner)
+                });
+                self.streams.push((replica, tx, task));
+                self.streams.len() - 1
+            }
+        };
+        if self.streams[k].1.send(report).await.is_err() {
+            // The stream has ended: its status says why.
+            let (_, _, task) = self.streams.swap_remove(k);
+            return Err(match task.await {
+                Ok(Err(s)) => s.into(),
+                Ok(Ok(_)) => Status::aborted("the report stream ended early").into(),
+                Err(e) => Status::internal(format!("report task: {e}")).into(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Closes the streams and adds up what the servers made of the reports.
+    ///
+    /// # Errors
+    /// The first stream's error status.
+    pub async fn finish(self) -> Result<pb::ReportSummary, ClientError> {
+        let mut total = pb::ReportSummary::default();
+        for (_, tx, task) in self.streams {
+            drop(tx);
+            let s = task.await.map_err(|e| Status::internal(format!("report task: {e}")))??;
+            total.accepted += s.accepted;
+            total.uncaptured += s.uncaptured;
+            total.unknown += s.unknown;
+            total.invalid += s.invalid;
+        }
+        Ok(total)
     }
 }
 

@@ -8,7 +8,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::json;
 
 use burn::prelude::Device;
-use hint_models::data::{Source, pose_change_std};
+use hint_models::data::{Source, expand_captures, pose_change_std};
 use hint_models::device::TrainDevice;
 use hint_models::dynamics::{DynamicsArch, DynamicsConfig};
 use hint_models::perception::{PerceptionConfig, PerceptionModel};
@@ -88,7 +88,8 @@ struct Common {
 enum Command {
     /// Train the shared perception model on datasets from any robots and environments.
     Perception {
-        /// Dataset directories (hint-sim collect or converted logs).
+        /// Dataset directories (hint-sim collect or converted logs). A capture directory
+        /// (`hint-server --capture`) counts as one dataset per robot in it.
         #[arg(long, num_args = 1.., required = true)]
         data: Vec<PathBuf>,
         /// Sampling ratio per dataset, in --data order (default: equal).
@@ -117,7 +118,8 @@ enum Command {
     },
     /// Train one robot's dynamics model on its own data.
     Dynamics {
-        /// Dataset directories, all of that one robot (e.g. a uniform and a correlated walk).
+        /// Dataset directories, all of that one robot (e.g. a uniform and a correlated walk, or
+        /// its folder of a capture directory, `CAPTURE/<robot>`).
         #[arg(long, num_args = 1.., required = true)]
         data: Vec<PathBuf>,
         /// Network: mlp (what the planners run) or lstm.
@@ -518,6 +520,7 @@ fn perception(
         None => None,
     };
     prepare_out(&c.out, c.force)?;
+    let data = &expand_captures(data)?;
     let sources: Vec<Source> =
         data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
     for s in &sources {
@@ -783,6 +786,7 @@ fn dynamics(data: &[PathBuf], arch: DynamicsArch, c: &Common) -> Result<()> {
         bail!("--steps and --batch-size must be at least 1");
     }
     prepare_out(&c.out, c.force)?;
+    let data = &expand_captures(data)?;
     let sources: Vec<Source> =
         data.iter().map(|d| Source::load(d, c.horizon)).collect::<Result<_>>()?;
     let meta = sources[0].data.meta().clone();

@@ -9,8 +9,9 @@ use std::time::Duration;
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 use hint_server::service::auth::credentials_entry;
+use hint_server::service::capture::CaptureConfig;
 use hint_server::service::{
-    DeviceChoice, Ensemble, Listeners, Precision, Server, ServerConfig, TlsFiles,
+    DeviceChoice, Ensemble, Listeners, Precision, Server, ServerConfig, ShadowConfig, TlsFiles,
 };
 use tokio::net::TcpListener;
 
@@ -204,6 +205,39 @@ struct Args {
     /// See --keepalive-interval.
     #[arg(long, default_value_t = 10.0)]
     keepalive_timeout: f64,
+    /// Capture a share of the plans as training data, joined to the outcomes robots report
+    /// (the Report RPC): Parquet shards in the dataset schema, one folder per robot, that
+    /// `hint-train perception --data DIR` reads. A local directory, file:///path or
+    /// s3://bucket/prefix (in a build with the `s3` feature). Written off the request path: when
+    /// the writer falls behind, captures are dropped and counted (hint_capture_dropped_total),
+    /// never waited for.
+    #[arg(long, value_name = "DIR")]
+    capture: Option<String>,
+    /// Share of plans captured (0 to 1), in runs of --capture-segment consecutive plans of a
+    /// robot.
+    #[arg(long, default_value_t = 0.1, requires = "capture")]
+    capture_fraction: f64,
+    /// Size cap of the capture in GB: beyond it the oldest shards are deleted.
+    #[arg(long, default_value_t = 10.0, requires = "capture")]
+    capture_max_gb: f64,
+    /// Consecutive plans of a robot captured once it is sampled (one training episode).
+    #[arg(long, default_value_t = 32, requires = "capture")]
+    capture_segment: usize,
+    /// Seconds a shard collects rows at most before it is written (also written at 512 rows,
+    /// and at shutdown).
+    #[arg(long, default_value_t = 60.0, requires = "capture")]
+    capture_shard_seconds: f64,
+    /// A candidate model repository judged beside the served one on what the fleet then
+    /// experienced (needs --capture): both predict collision for the action sequences robots
+    /// executed from each captured plan, at the lowest priority, never delaying a plan. The
+    /// Shadow RPC (`hint-bench shadow`) and /metrics give each version's AUC, Brier score and
+    /// calibration; the Promote RPC swaps the candidate in.
+    #[arg(long, value_name = "REPO", requires = "capture")]
+    shadow: Option<PathBuf>,
+    /// Share of judged steps whose captured request both models also plan, to count how often
+    /// the candidate's first action would differ.
+    #[arg(long, default_value_t = 0.25, requires = "shadow")]
+    shadow_plan_fraction: f64,
 }
 
 /// `v` seconds of flag `name` as a duration, refusing what is not a positive finite number.
@@ -347,6 +381,32 @@ async fn main() -> anyhow::Result<()> {
         max_concurrent_streams: a.max_concurrent_streams,
         keepalive_interval: seconds("keepalive-interval", a.keepalive_interval)?,
         keepalive_timeout: seconds("keepalive-timeout", a.keepalive_timeout)?,
+        capture: match a.capture {
+            Some(dir) => {
+                if !(a.capture_max_gb.is_finite() && a.capture_max_gb > 0.0) {
+                    anyhow::bail!("--capture-max-gb must be a positive number of GB");
+                }
+                Some(CaptureConfig {
+                    fraction: a.capture_fraction,
+                    max_bytes: (a.capture_max_gb * 1e9) as u64,
+                    segment: a.capture_segment,
+                    shard_age: seconds("capture-shard-seconds", a.capture_shard_seconds)?,
+                    ..CaptureConfig::new(dir)
+                })
+            }
+            None => None,
+        },
+        shadow: match a.shadow {
+            Some(repository) => {
+                if !(a.shadow_plan_fraction.is_finite()
+                    && (0.0..=1.0).contains(&a.shadow_plan_fraction))
+                {
+                    anyhow::bail!("--shadow-plan-fraction must be in 0..1");
+                }
+                Some(ShadowConfig { repository, plan_fraction: a.shadow_plan_fraction })
+            }
+            None => None,
+        },
         ..ServerConfig::default()
     };
     let server = Server::new(config.clone())?;

@@ -26,6 +26,7 @@ use tokio::sync::oneshot;
 use tonic::Status;
 
 use super::auth::Identity;
+use super::capture::{self, CapturedPlan, Event};
 use super::batcher::Job;
 use super::convert::{self, shown};
 use super::cost::{Lane, LaneStats, cost, samples_of, scaled};
@@ -75,6 +76,7 @@ impl Shared {
     ) -> Result<pb::PlanResponse, Status> {
         let admitted = Instant::now();
         let exact = req.exact_samples;
+        let goal = req.goal.as_ref().map_or([0.0; 3], |g| [g.x, g.y, g.radius]);
         let served = self.served.load_full();
         let request = convert::validate(req, &served, &self.config).inspect_err(|s| {
             metrics::rejected(if s.code() == tonic::Code::NotFound {
@@ -158,6 +160,11 @@ impl Shared {
                 c.max_queued_cost_per_identity
             )));
         };
+        // Capture: the image and state of a sampled plan are kept for the writer.
+        let kept = self.capture.as_ref().and_then(|c| {
+            let starts = c.select(&identity.key, &request.robot.robot)?;
+            Some((starts, request.image.clone(), request.state.clone(), request.robot.clone()))
+        });
         let (tx, rx) = oneshot::channel();
         let job = Job {
             request,
@@ -171,10 +178,32 @@ impl Shared {
         };
         self.enqueue(lane, &stats, job)?;
         drop(_enter);
-        match rx.await {
-            Ok(r) => r,
-            Err(_) => Err(Status::internal("the planner dropped the request")),
+        let mut reply = match rx.await {
+            Ok(r) => r?,
+            Err(_) => return Err(Status::internal("the planner dropped the request")),
+        };
+        if let Some(c) = &self.capture {
+            let dim = reply.action_dim as usize;
+            reply.plan_id = c.issue(&identity.key, kept.is_some(), dim);
+            if let Some((starts_episode, image, state, robot)) = kept {
+                let hw = served.models.perception.image_hw;
+                c.send(Event::Plan(Box::new(CapturedPlan {
+                    plan_id: reply.plan_id.clone(),
+                    owner: identity.key.clone(),
+                    meta: Arc::new(capture::robot_meta(&robot, [hw[0], hw[1], 3])),
+                    starts_episode,
+                    segment: c.config().segment,
+                    image,
+                    state,
+                    goal,
+                    actions: reply.actions.clone(),
+                    collision: reply.collision_probabilities.clone(),
+                    perception_version: reply.perception_version.clone(),
+                    dynamics_version: reply.dynamics_version.clone(),
+                })));
+            }
         }
+        Ok(reply)
     }
 
     /// Puts an admitted job on its lane's queue, unless the queue is full (in requests or cost).

@@ -70,6 +70,20 @@ pub struct ServerConfig {
     pub keepalive_interval: Duration,
     /// See `keepalive_interval`.
     pub keepalive_timeout: Duration,
+    /// Plan-time capture (`--capture`): `None` keeps no record of plans.
+    pub capture: Option<super::capture::CaptureConfig>,
+    /// A candidate repository judged on the captured outcomes (`--shadow`; needs capture).
+    pub shadow: Option<ShadowConfig>,
+}
+
+/// The shadow candidate (`--shadow REPO`).
+#[derive(Clone, Debug)]
+pub struct ShadowConfig {
+    /// The candidate's model repository.
+    pub repository: PathBuf,
+    /// Share of judged steps whose captured request both models also plan, to compare first
+    /// actions (each such step costs two plans at the lowest priority).
+    pub plan_fraction: f64,
 }
 
 /// PEM files of the server's TLS identity.
@@ -116,6 +130,8 @@ impl Default for ServerConfig {
             max_concurrent_streams: 64,
             keepalive_interval: Duration::from_secs(30),
             keepalive_timeout: Duration::from_secs(10),
+            capture: None,
+            shadow: None,
         }
     }
 }

@@ -349,6 +349,7 @@ pub fn response(
         requested_samples: requested as u32,
         round_samples: used as u32,
         error: None,
+        plan_id: String::new(),
     }
 }
 

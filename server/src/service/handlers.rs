@@ -19,6 +19,7 @@ use tokio_stream::{Stream, StreamExt};
 use tonic::{Code, Request, Response, Status, Streaming};
 
 use super::auth::{Identity, Scope};
+use super::capture::ReportOutcome;
 use super::{Shared, convert, metrics};
 
 /// The `hint.planner.v1.Planner` implementation.
@@ -209,6 +210,66 @@ impl PlannerRpc for PlannerService {
             }),
             backend: s.evaluator.backend(),
         }))
+    }
+
+    async fn report(
+        &self,
+        request: Request<Streaming<pb::StepReport>>,
+    ) -> Result<Response<pb::ReportSummary>, Status> {
+        let identity = self.shared.authorize_request(&request, Scope::Plan)?;
+        let Some(capture) = self.shared.capture.clone() else {
+            return Err(Status::failed_precondition(
+                "this server keeps no record of its plans (started without --capture): reports \
+                 are not taken",
+            ));
+        };
+        let mut incoming = request.into_inner();
+        let mut summary = pb::ReportSummary::default();
+        let mut draining = self.shared.draining.subscribe();
+        loop {
+            let next = tokio::select! {
+                next = incoming.next() => next,
+                _ = draining.wait_for(|d| *d) => break,
+            };
+            let Some(next) = next else { break };
+            let step = next?;
+            match capture.report(&identity.key, step) {
+                ReportOutcome::Accepted => summary.accepted += 1,
+                ReportOutcome::Uncaptured => summary.uncaptured += 1,
+                ReportOutcome::Unknown => summary.unknown += 1,
+                ReportOutcome::Invalid => summary.invalid += 1,
+                ReportOutcome::Denied => {
+                    return Err(Status::permission_denied(format!(
+                        "a report on a plan '{}' did not ask for; a robot reports only on its \
+                         own plans",
+                        convert::shown(&identity.name)
+                    )));
+                }
+            }
+        }
+        Ok(Response::new(summary))
+    }
+
+    async fn shadow(
+        &self,
+        request: Request<pb::ShadowRequest>,
+    ) -> Result<Response<pb::ShadowReport>, Status> {
+        self.shared.authorize_request(&request, Scope::Admin)?;
+        match &self.shared.shadow {
+            Some(s) => Ok(Response::new(s.report())),
+            None => Err(Status::failed_precondition(
+                "no shadow candidate: start the server with --capture DIR --shadow REPO",
+            )),
+        }
+    }
+
+    async fn promote(
+        &self,
+        request: Request<pb::PromoteRequest>,
+    ) -> Result<Response<pb::PromoteResponse>, Status> {
+        let who = self.shared.authorize_request(&request, Scope::Admin)?;
+        tracing::info!(identity = %who.name, "promotion requested over gRPC");
+        self.shared.promote().await.map(Response::new)
     }
 
     async fn reload(

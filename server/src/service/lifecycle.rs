@@ -34,7 +34,7 @@ pub struct Listeners {
 
 /// Lowers the calling thread's scheduling priority to the least (the bulk lane's workers).
 #[allow(unsafe_code, reason = "setpriority is libc's; it takes no pointers")]
-fn lowest_priority() {
+pub(super) fn lowest_priority() {
     #[cfg(target_os = "linux")]
     // SAFETY: setpriority reads its three integer arguments only; `gettid` names this thread.
     unsafe {
@@ -218,6 +218,13 @@ impl Server {
         }
         for batcher in [interactive, bulk] {
             let _ = tokio::task::spawn_blocking(move || batcher.join()).await;
+        }
+        // Every plan is answered: the capture writer joins what it has and writes its shards.
+        if let Some(c) = shared.capture.clone() {
+            let _ = tokio::task::spawn_blocking(move || c.shutdown(Duration::from_secs(30))).await;
+        }
+        if let Some(s) = shared.shadow.clone() {
+            let _ = tokio::task::spawn_blocking(move || s.shutdown()).await;
         }
         if let Some(t) = metrics_task {
             t.abort();

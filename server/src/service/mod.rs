@@ -19,6 +19,7 @@
 pub mod admission;
 pub mod auth;
 pub mod batcher;
+pub mod capture;
 pub mod config;
 pub mod conn;
 pub mod convert;
@@ -28,6 +29,7 @@ mod lifecycle;
 mod local;
 pub mod metrics;
 pub mod served;
+pub mod shadow;
 mod tls;
 
 use std::sync::atomic::Ordering;
@@ -41,7 +43,7 @@ use hint_engine::models::{LoadError, PlanModels};
 use hint_engine::planner::PlannerKind;
 use hint_proto::v1 as pb;
 
-pub use config::{DeviceChoice, Ensemble, Precision, ServerConfig, TlsFiles};
+pub use config::{DeviceChoice, Ensemble, Precision, ServerConfig, ShadowConfig, TlsFiles};
 pub use lifecycle::Listeners;
 pub use local::LocalServer;
 pub use served::Served;
@@ -86,7 +88,12 @@ fn load_credentials(config: &ServerConfig) -> Result<Credentials, ServerError> {
 }
 
 fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
-    let models = PlanModels::load(&config.models)?;
+    load_from(&config.models, device)
+}
+
+/// Loads the repository at `path` for `device`, warning about unsealed manifests.
+fn load_from(path: &std::path::Path, device: &Device) -> Result<Served, ServerError> {
+    let models = PlanModels::load(path)?;
     let mut unsealed: Vec<&str> = Vec::new();
     if !models.perception_manifest.is_sealed() {
         unsealed.push("perception");
@@ -102,11 +109,11 @@ fn load(config: &ServerConfig, device: &Device) -> Result<Served, ServerError> {
             models = ?unsealed,
             "manifests without file hashes: a changed weights file would load unnoticed; run \
              `hint-train seal --model {}`",
-            config.models.display()
+            path.display()
         );
     }
     let served = Served::new(models, device)
-        .map_err(|e| ServerError::Config(format!("{}: {e}", config.models.display())))?;
+        .map_err(|e| ServerError::Config(format!("{}: {e}", path.display())))?;
     metrics::evaluator(&served.evaluator.backend(), device.precision.name());
     Ok(served)
 }
@@ -134,6 +141,13 @@ struct Shared {
     connections: Arc<conn::Connections>,
     /// Set when the server stops accepting: streams end after their current message.
     draining: tokio::sync::watch::Sender<bool>,
+    /// Plan-time capture and outcome reports (`--capture`).
+    capture: Option<Arc<capture::Capture>>,
+    /// The candidate judged on the captured outcomes (`--shadow`).
+    shadow: Option<Arc<shadow::Shadow>>,
+    /// The repository served now: `config.models`, or the candidate's once promoted (what a
+    /// reload loads).
+    repository: ArcSwap<std::path::PathBuf>,
 }
 
 /// Reloads the models of a running server (SIGHUP does the same).
@@ -198,12 +212,21 @@ impl ServerHandle {
     pub fn connections(&self) -> usize {
         self.shared.connections.len()
     }
+
+    /// The shadow evaluation, when the server was started with a candidate.
+    pub fn shadow(&self) -> Option<Arc<shadow::Shadow>> {
+        self.shared.shadow.clone()
+    }
+
+    /// The capture side, when the server was started with one.
+    pub fn capture(&self) -> Option<Arc<capture::Capture>> {
+        self.shared.capture.clone()
+    }
 }
 
 impl Shared {
     async fn reload(&self) -> Result<pb::ReloadResponse, ServerError> {
         let _one_at_a_time = self.reload_lock.lock().await;
-        let config = self.config.clone();
         let device = self.device.clone();
         // Credentials first and on their own: a broken repository must not keep a revoked
         // token alive, nor a broken credentials file the old models from being replaced.
@@ -218,7 +241,8 @@ impl Shared {
                 Some(e)
             }
         };
-        let served = tokio::task::spawn_blocking(move || load(&config, &device))
+        let path = self.repository.load_full();
+        let served = tokio::task::spawn_blocking(move || load_from(&path, &device))
             .await
             .map_err(|e| ServerError::Config(format!("reload task failed: {e}")))?;
         let result = match served {
@@ -243,6 +267,81 @@ impl Shared {
     }
 }
 
+/// Plans once for every robot of `s` (a gray image, state zero, a goal ahead): a repository
+/// whose models load but cannot plan is refused before it serves.
+fn warm_up(s: &Arc<Served>, config: &ServerConfig) -> Result<(), ServerError> {
+    let [h, w] = s.models.perception.image_hw;
+    for (name, r) in &s.models.robots {
+        let image = pb::Image { height: h as u32, width: w as u32, channels: 3, data: vec![128; h * w * 3] };
+        let req = pb::PlanRequest {
+            robot: name.clone(),
+            previous_image: (s.models.perception.in_channels == 6).then(|| image.clone()),
+            image: Some(image),
+            state: vec![0.0; r.dynamics.state_dim],
+            goal: Some(pb::Goal { x: 0.0, y: 3.0, radius: 0.5 }),
+            mppi: Some(pb::MppiParams { samples: config.min_samples.min(256) as u32, ..Default::default() }),
+            ..Default::default()
+        };
+        let v = convert::validate(req, s, config)
+            .map_err(|e| ServerError::Config(format!("warm-up plan for {name}: {}", e.message())))?;
+        let planned = batcher::Planned { request: &v, settings: &v.planner, admitted: std::time::Instant::now() };
+        match batcher::plan_batch(&[planned], 1).pop() {
+            Some(Ok(_)) => {}
+            Some(Err(e)) => {
+                return Err(ServerError::Config(format!("warm-up plan for {name}: {}", e.message())));
+            }
+            None => return Err(ServerError::Config(format!("warm-up plan for {name}: no answer"))),
+        }
+    }
+    Ok(())
+}
+
+impl Shared {
+    /// Swaps the shadow candidate in: loaded again from its repository, one warm-up plan per
+    /// robot, then stored; the old models serve until then, and a failure leaves them serving.
+    async fn promote(&self) -> Result<pb::PromoteResponse, tonic::Status> {
+        use tonic::Status;
+        let Some(shadow) = self.shadow.clone() else {
+            return Err(Status::failed_precondition(
+                "no candidate to promote: start the server with --shadow REPO (or Reload to a \
+                 new repository)",
+            ));
+        };
+        let _one_at_a_time = self.reload_lock.lock().await;
+        if shadow.candidate().is_none() {
+            return Err(Status::failed_precondition(format!(
+                "the candidate {} is served already (promoted)",
+                shadow.repository.display()
+            )));
+        }
+        let path = shadow.repository.clone();
+        let (device, config) = (self.device.clone(), self.config.clone());
+        let loaded = tokio::task::spawn_blocking(move || -> Result<Arc<Served>, ServerError> {
+            let s = Arc::new(load_from(&path, &device)?);
+            warm_up(&s, &config)?;
+            Ok(s)
+        })
+        .await
+        .map_err(|e| Status::internal(format!("promotion task failed: {e}")))?
+        .map_err(|e| {
+            Status::failed_precondition(format!(
+                "promotion refused, the served models keep serving: {e}"
+            ))
+        })?;
+        let reply = pb::PromoteResponse {
+            perception_version: loaded.models.perception_manifest.version.clone(),
+            robots: loaded.models.robots.keys().cloned().collect(),
+            repository: shadow.repository.display().to_string(),
+        };
+        self.served.store(loaded);
+        self.repository.store(Arc::new(shadow.repository.clone()));
+        shadow.clear();
+        metrics::evaluator(&self.served.load().evaluator.backend(), self.device.precision.name());
+        tracing::info!(perception = %reply.perception_version, repository = %reply.repository, "candidate promoted");
+        Ok(reply)
+    }
+}
+
 impl Server {
     /// Loads the models and checks the settings.
     ///
@@ -258,12 +357,50 @@ impl Server {
         let credentials = load_credentials(&config)?;
         let tls = tls::server_tls(&config)?;
         metrics::handle();
+        let served = Arc::new(ArcSwap::from_pointee(served));
+        let shadow = match &config.shadow {
+            Some(s) => {
+                if config.capture.is_none() {
+                    return Err(ServerError::Config(
+                        "--shadow needs --capture: the candidate is judged on the outcomes robots \
+                         report for captured plans"
+                            .into(),
+                    ));
+                }
+                let candidate = load_from(&s.repository, &device).map_err(|e| {
+                    ServerError::Config(format!("--shadow {}: {e}", s.repository.display()))
+                })?;
+                tracing::info!(
+                    repository = %s.repository.display(),
+                    perception = %candidate.models.perception_manifest.version,
+                    "shadow candidate loaded"
+                );
+                let shadow = shadow::Shadow::start(
+                    s.repository.clone(),
+                    candidate,
+                    served.clone(),
+                    config.clone(),
+                    s.plan_fraction,
+                )?;
+                Some(shadow)
+            }
+            None => None,
+        };
+        let capture = match &config.capture {
+            Some(c) => {
+                let hook = shadow.clone().map(|s| {
+                    Box::new(move |j: shadow::Joined| s.send(j)) as capture::OnJoin
+                });
+                Some(Arc::new(capture::Capture::start(c.clone(), hook).map_err(ServerError::Config)?))
+            }
+            None => None,
+        };
         let (interactive_tx, interactive_rx) = std::sync::mpsc::sync_channel(config.max_queue);
         let (bulk_tx, bulk_rx) = std::sync::mpsc::sync_channel(config.max_queue);
         let shared = Arc::new(Shared {
             config: config.clone(),
             device,
-            served: Arc::new(ArcSwap::from_pointee(served)),
+            served,
             credentials: ArcSwap::from_pointee(credentials),
             shares: Arc::new(QueueShares::default()),
             rates: RateLimits::default(),
@@ -273,6 +410,9 @@ impl Server {
             reload_lock: tokio::sync::Mutex::new(()),
             connections: Arc::new(conn::Connections::default()),
             draining: tokio::sync::watch::channel(false).0,
+            capture,
+            shadow,
+            repository: ArcSwap::from_pointee(config.models.clone()),
         });
         Ok(Self { config, shared, tls, receivers: Mutex::new(Some((interactive_rx, bulk_rx))) })
     }

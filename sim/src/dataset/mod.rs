@@ -7,9 +7,12 @@
 //!   `chunk_rows` steps and writes the manifest last, so an interrupted collection is detected.
 //! - [`reader`]: [`StepReader`] streams steps chunk by chunk; [`Dataset`] loads a whole
 //!   dataset into memory for training; both validate every chunk against the manifest.
+//! - [`capture`]: the shards `hint-server --capture` writes (a dataset per robot without a
+//!   manifest, with the plans' own columns beside the schema's).
 //! - [`window`]: [`Window`], the training windows `(o_t, s_t, a_{t:t+H}, dp_{t:t+H}, r_{t:t+H},
 //!   mask)` with pose changes relative to the pose at `t`.
 
+pub mod capture;
 pub mod reader;
 pub mod schema;
 pub mod window;

@@ -16,11 +16,13 @@ use super::DatasetError;
 use super::schema::{DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 use crate::geometry::Pose;
 
-/// Reads and validates `DIR/manifest.json`.
+/// Reads and validates `DIR/manifest.json`; for a folder of captured shards without one
+/// ([`super::capture`]), the manifest their metadata makes (episode and collision counts zero:
+/// [`Dataset::load`] counts them).
 ///
 /// # Errors
-/// [`DatasetError::NoManifest`] when it is missing; [`DatasetError::Invalid`] when it does not
-/// parse or is inconsistent (naming the field).
+/// [`DatasetError::NoManifest`] when it is missing and there are no shards;
+/// [`DatasetError::Invalid`] when it does not parse or is inconsistent (naming the field).
 pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     let path = dir.join(MANIFEST);
     if !dir.is_dir() {
@@ -29,7 +31,7 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return Err(DatasetError::NoManifest(dir.to_path_buf()));
+            return shard_manifest(dir)?.ok_or_else(|| DatasetError::NoManifest(dir.to_path_buf()));
         }
         Err(e) => return Err(DatasetError::io(&path, e)),
     };
@@ -54,8 +56,65 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     Ok(m)
 }
 
+/// The manifest of a folder of captured shards: the first shard's metadata, every shard as a
+/// chunk with its row count. `None` when there are no shards.
+fn shard_manifest(dir: &Path) -> Result<Option<Manifest>, DatasetError> {
+    let names = super::capture::shard_files(dir)?;
+    let mut meta = None;
+    let mut chunks = Vec::with_capacity(names.len());
+    for name in names {
+        let path = dir.join(&name);
+        let file = File::open(&path).map_err(|e| DatasetError::io(&path, e))?;
+        let builder = ParquetRecordBatchReaderBuilder::try_new(file)
+            .map_err(|e| DatasetError::Parquet { path: path.clone(), source: e })?;
+        let stored = stored_meta(&path, builder.metadata().file_metadata())?;
+        stored.validate(&path)?;
+        let rows = builder.metadata().file_metadata().num_rows() as u64;
+        match &meta {
+            None => meta = Some(stored),
+            Some(m) if *m != stored => {
+                return Err(DatasetError::invalid(
+                    &path,
+                    "shard metadata differs from the first shard's (mixed datasets?)",
+                ));
+            }
+            Some(_) => {}
+        }
+        chunks.push(super::schema::ChunkInfo { file: name, rows });
+    }
+    Ok(meta.map(|meta| Manifest {
+        meta,
+        steps: chunks.iter().map(|c| c.rows).sum(),
+        episodes: 0,
+        collisions: 0,
+        chunks,
+    }))
+}
+
+fn stored_meta(
+    path: &Path,
+    file_meta: &parquet::file::metadata::FileMetaData,
+) -> Result<DatasetMeta, DatasetError> {
+    let stored = file_meta
+        .key_value_metadata()
+        .and_then(|kv| kv.iter().find(|k| k.key == META_KEY))
+        .and_then(|k| k.value.clone())
+        .ok_or_else(|| {
+            DatasetError::invalid(path, format!("Parquet metadata key '{META_KEY}' is missing"))
+        })?;
+    serde_json::from_str(&stored)
+        .map_err(|e| DatasetError::invalid(path, format!("'{META_KEY}' does not parse: {e}")))
+}
+
 /// Streams the steps of a dataset in order, one chunk at a time.
 pub struct StepReader {
+    /// Shards without a manifest number their episodes each from 0: the reader numbers them
+    /// apart (each shard's after the last one's).
+    renumber: bool,
+    /// Added to the episodes of the current chunk (when renumbering).
+    episode_base: u32,
+    /// One past the largest episode number handed out so far.
+    episode_end: u32,
     dir: PathBuf,
     manifest: Manifest,
     next_chunk: usize,
@@ -73,6 +132,9 @@ impl StepReader {
     pub fn open(dir: &Path) -> Result<Self, DatasetError> {
         let manifest = read_manifest(dir)?;
         Ok(Self {
+            renumber: !dir.join(MANIFEST).is_file(),
+            episode_base: 0,
+            episode_end: 0,
             dir: dir.to_path_buf(),
             manifest,
             next_chunk: 0,
@@ -96,19 +158,8 @@ impl StepReader {
         let builder = ParquetRecordBatchReaderBuilder::try_new(file)
             .map_err(|e| DatasetError::Parquet { path: path.clone(), source: e })?;
         let file_meta = builder.metadata().file_metadata();
-        let stored = file_meta
-            .key_value_metadata()
-            .and_then(|kv| kv.iter().find(|k| k.key == META_KEY))
-            .and_then(|k| k.value.clone())
-            .ok_or_else(|| {
-                DatasetError::invalid(
-                    &path,
-                    format!("Parquet metadata key '{META_KEY}' is missing"),
-                )
-            })?;
-        let stored: DatasetMeta = serde_json::from_str(&stored).map_err(|e| {
-            DatasetError::invalid(&path, format!("'{META_KEY}' does not parse: {e}"))
-        })?;
+        let stored = stored_meta(&path, file_meta)?;
+        self.episode_base = self.episode_end;
         if stored != self.manifest.meta {
             return Err(DatasetError::invalid(
                 &path,
@@ -139,7 +190,15 @@ impl StepReader {
             match reader.next() {
                 Some(Ok(batch)) => {
                     *seen += batch.num_rows() as u64;
-                    let steps = decode(&batch, path, &self.manifest.meta)?;
+                    let mut steps = decode(&batch, path, &self.manifest.meta)?;
+                    if self.renumber {
+                        for s in &mut steps {
+                            s.episode = s.episode.checked_add(self.episode_base).ok_or_else(|| {
+                                DatasetError::invalid(&*path, "more than 2^32 episodes")
+                            })?;
+                            self.episode_end = self.episode_end.max(s.episode.saturating_add(1));
+                        }
+                    }
                     for s in &steps {
                         if self.last_episode.is_some_and(|e| s.episode < e) {
                             return Err(DatasetError::invalid(
@@ -357,6 +416,12 @@ impl Dataset {
             d.episodes.push(s.episode);
             d.collisions.push(s.collision);
             d.done.push(s.done);
+        }
+        if d.manifest.episodes == 0 && !d.is_empty() {
+            // Shards without a manifest: count what was read.
+            d.manifest.episodes =
+                1 + d.episodes.windows(2).filter(|w| w[0] != w[1]).count() as u64;
+            d.manifest.collisions = d.collisions.iter().filter(|&&c| c).count() as u64;
         }
         Ok(d)
     }

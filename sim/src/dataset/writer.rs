@@ -43,7 +43,7 @@ impl Default for WriteOptions {
 
 /// Column buffers of the row group being filled.
 #[derive(Default)]
-struct Columns {
+pub(super) struct Columns {
     episode: Vec<u32>,
     step: Vec<u32>,
     image: Vec<u8>,
@@ -106,15 +106,7 @@ impl DatasetWriter {
         } else {
             fs::create_dir_all(dir).map_err(|e| DatasetError::io(dir, e))?;
         }
-        let level = ZstdLevel::try_new(options.zstd_level)
-            .map_err(|e| DatasetError::invalid(dir, format!("zstd_level: {e}")))?;
-        let meta_json = serde_json::to_string(&meta).expect("metadata serializes");
-        let props = WriterProperties::builder()
-            .set_compression(Compression::ZSTD(level))
-            .set_column_dictionary_enabled(ColumnPath::from("image"), false)
-            .set_max_row_group_row_count(Some(ROW_GROUP))
-            .set_key_value_metadata(Some(vec![KeyValue::new(META_KEY.to_string(), meta_json)]))
-            .build();
+        let props = properties(&meta, options.zstd_level, dir)?;
         Ok(Self {
             dir: dir.to_path_buf(),
             meta,
@@ -147,56 +139,20 @@ impl DatasetWriter {
     /// state or action length, non-finite numbers, episodes out of order); I/O and Parquet
     /// errors naming the chunk.
     pub fn write(&mut self, s: &Step) -> Result<(), DatasetError> {
-        let bad = |m: String| Err(DatasetError::BadStep { index: self.steps, message: m });
-        if s.image.len() != self.meta.image_bytes() {
-            return bad(format!(
-                "image has {} bytes, expected {}",
-                s.image.len(),
-                self.meta.image_bytes()
-            ));
-        }
-        if s.state.len() != self.meta.state_names.len() {
-            return bad(format!(
-                "state has {} values, expected {}",
-                s.state.len(),
-                self.meta.state_names.len()
-            ));
-        }
-        if s.action.len() != self.meta.action_names.len() {
-            return bad(format!(
-                "action has {} values, expected {}",
-                s.action.len(),
-                self.meta.action_names.len()
-            ));
-        }
-        let p =
-            [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
-        if !(p.iter().chain(&s.state).chain(&s.action).all(|v| v.is_finite())) {
-            return bad("pose, pose change, state and action must be finite".into());
-        }
+        check_step(&self.meta, s, self.steps)?;
         match self.last_episode {
             Some(e) if s.episode < e => {
-                return bad(format!("episode {} after episode {e}", s.episode));
+                let message = format!("episode {} after episode {e}", s.episode);
+                return Err(DatasetError::BadStep { index: self.steps, message });
             }
             Some(e) if s.episode == e => {}
             _ => self.episodes += 1,
         }
         self.last_episode = Some(s.episode);
-        let c = &mut self.columns;
-        c.episode.push(s.episode);
-        c.step.push(s.step);
-        c.image.extend_from_slice(&s.image);
-        for (col, v) in [(&mut c.state, &s.state), (&mut c.action, &s.action)] {
-            col.0.extend_from_slice(v);
-            col.1.push(col.0.len() as i32);
-        }
-        for (col, v) in c.pose.iter_mut().zip(p) {
-            col.push(v);
-        }
-        c.collision.push(s.collision);
-        c.done.push(s.done);
+        self.columns.push(s);
         self.steps += 1;
         self.collisions += u64::from(s.collision);
+        let c = &self.columns;
         let in_chunk = self.current.as_ref().map_or(0, |c| c.3) + c.episode.len() as u64;
         if c.episode.len() >= ROW_GROUP || in_chunk >= self.options.chunk_rows {
             self.flush()?;
@@ -234,50 +190,7 @@ impl DatasetWriter {
     }
 
     fn take_batch(&mut self) -> Result<RecordBatch, DatasetError> {
-        let c = std::mem::take(&mut self.columns);
-        let rows = c.episode.len();
-        let path = self.dir.clone();
-        let arrow = |e| DatasetError::Arrow { path: path.clone(), source: e };
-        let image =
-            FixedSizeBinaryArray::try_from_iter(c.image.chunks_exact(self.meta.image_bytes()))
-                .map_err(arrow)?;
-        let text = |s: &str| Arc::new(StringArray::from(vec![s; rows])) as ArrayRef;
-        let [x, y, yaw, dx, dy, dyaw] = c.pose.map(|v| Arc::new(Float32Array::from(v)) as ArrayRef);
-        let schema = arrow_schema(self.meta.image_bytes());
-        let list =
-            |(values, ends): (Vec<f32>, Vec<i32>), i: usize| -> Result<ArrayRef, DatasetError> {
-                let arrow_schema::DataType::List(item) = schema.field(i).data_type() else {
-                    unreachable!("column {i} of the schema is a list")
-                };
-                let offsets =
-                    OffsetBuffer::new(ScalarBuffer::from_iter(std::iter::once(0).chain(ends)));
-                let a = ListArray::try_new(
-                    item.clone(),
-                    offsets,
-                    Arc::new(Float32Array::from(values)),
-                    None,
-                );
-                Ok(Arc::new(a.map_err(arrow)?))
-            };
-        let columns: Vec<ArrayRef> = vec![
-            Arc::new(UInt32Array::from(c.episode)),
-            Arc::new(UInt32Array::from(c.step)),
-            Arc::new(image),
-            list(c.state, 3)?,
-            list(c.action, 4)?,
-            x,
-            y,
-            yaw,
-            dx,
-            dy,
-            dyaw,
-            Arc::new(BooleanArray::from(c.collision)),
-            Arc::new(BooleanArray::from(c.done)),
-            text(&self.meta.robot),
-            text(&self.meta.env),
-        ];
-        RecordBatch::try_new(schema, columns)
-            .map_err(|e| DatasetError::Arrow { path: self.dir.clone(), source: e })
+        batch(&self.meta, std::mem::take(&mut self.columns), &self.dir)
     }
 
     fn close_chunk(&mut self) -> Result<(), DatasetError> {
@@ -311,4 +224,117 @@ impl DatasetWriter {
         fs::rename(&tmp, &path).map_err(|e| DatasetError::io(&path, e))?;
         Ok(manifest)
     }
+}
+
+/// The Parquet settings of a chunk of `meta`'s dataset: zstd at `level`, no dictionary for the
+/// images, row groups of [`ROW_GROUP`], the metadata under [`META_KEY`].
+pub(super) fn properties(
+    meta: &DatasetMeta,
+    level: i32,
+    path: &Path,
+) -> Result<WriterProperties, DatasetError> {
+    let level = ZstdLevel::try_new(level)
+        .map_err(|e| DatasetError::invalid(path, format!("zstd_level: {e}")))?;
+    let meta_json = serde_json::to_string(meta).expect("metadata serializes");
+    Ok(WriterProperties::builder()
+        .set_compression(Compression::ZSTD(level))
+        .set_column_dictionary_enabled(ColumnPath::from("image"), false)
+        .set_max_row_group_row_count(Some(ROW_GROUP))
+        .set_key_value_metadata(Some(vec![KeyValue::new(META_KEY.to_string(), meta_json)]))
+        .build())
+}
+
+/// Checks that step `index` fits `meta`'s layout, naming the field that does not.
+pub(super) fn check_step(meta: &DatasetMeta, s: &Step, index: u64) -> Result<(), DatasetError> {
+    let bad = |m: String| Err(DatasetError::BadStep { index, message: m });
+    if s.image.len() != meta.image_bytes() {
+        return bad(format!("image has {} bytes, expected {}", s.image.len(), meta.image_bytes()));
+    }
+    if s.state.len() != meta.state_names.len() {
+        return bad(format!(
+            "state has {} values, expected {}",
+            s.state.len(),
+            meta.state_names.len()
+        ));
+    }
+    if s.action.len() != meta.action_names.len() {
+        return bad(format!(
+            "action has {} values, expected {}",
+            s.action.len(),
+            meta.action_names.len()
+        ));
+    }
+    let p = [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
+    if !(p.iter().chain(&s.state).chain(&s.action).all(|v| v.is_finite())) {
+        return bad("pose, pose change, state and action must be finite".into());
+    }
+    Ok(())
+}
+
+impl Columns {
+    /// Appends one (checked) step.
+    pub(super) fn push(&mut self, s: &Step) {
+        self.episode.push(s.episode);
+        self.step.push(s.step);
+        self.image.extend_from_slice(&s.image);
+        for (col, v) in [(&mut self.state, &s.state), (&mut self.action, &s.action)] {
+            col.0.extend_from_slice(v);
+            col.1.push(col.0.len() as i32);
+        }
+        let p = [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
+        for (col, v) in self.pose.iter_mut().zip(p) {
+            col.push(v);
+        }
+        self.collision.push(s.collision);
+        self.done.push(s.done);
+    }
+}
+
+/// A `list<float32>` column from flattened values and their end offsets.
+pub(super) fn float_lists(
+    item: &Arc<arrow_schema::Field>,
+    (values, ends): (Vec<f32>, Vec<i32>),
+    path: &Path,
+) -> Result<ArrayRef, DatasetError> {
+    let offsets = OffsetBuffer::new(ScalarBuffer::from_iter(std::iter::once(0).chain(ends)));
+    ListArray::try_new(item.clone(), offsets, Arc::new(Float32Array::from(values)), None)
+        .map(|a| Arc::new(a) as ArrayRef)
+        .map_err(|e| DatasetError::Arrow { path: path.to_path_buf(), source: e })
+}
+
+/// The record batch of buffered columns `c` of `meta`'s dataset (errors name `path`).
+pub(super) fn batch(
+    meta: &DatasetMeta,
+    c: Columns,
+    path: &Path,
+) -> Result<RecordBatch, DatasetError> {
+    let rows = c.episode.len();
+    let arrow = |e| DatasetError::Arrow { path: path.to_path_buf(), source: e };
+    let image = FixedSizeBinaryArray::try_from_iter(c.image.chunks_exact(meta.image_bytes()))
+        .map_err(arrow)?;
+    let text = |s: &str| Arc::new(StringArray::from(vec![s; rows])) as ArrayRef;
+    let [x, y, yaw, dx, dy, dyaw] = c.pose.map(|v| Arc::new(Float32Array::from(v)) as ArrayRef);
+    let schema = arrow_schema(meta.image_bytes());
+    let item = |i: usize| match schema.field(i).data_type() {
+        arrow_schema::DataType::List(item) => item.clone(),
+        _ => unreachable!("column {i} of the schema is a list"),
+    };
+    let columns: Vec<ArrayRef> = vec![
+        Arc::new(UInt32Array::from(c.episode)),
+        Arc::new(UInt32Array::from(c.step)),
+        Arc::new(image),
+        float_lists(&item(3), c.state, path)?,
+        float_lists(&item(4), c.action, path)?,
+        x,
+        y,
+        yaw,
+        dx,
+        dy,
+        dyaw,
+        Arc::new(BooleanArray::from(c.collision)),
+        Arc::new(BooleanArray::from(c.done)),
+        text(&meta.robot),
+        text(&meta.env),
+    ];
+    RecordBatch::try_new(schema, columns).map_err(arrow)
 }

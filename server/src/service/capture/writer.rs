@@ -1,0 +1,480 @@
+//! The capture writer thread: joins reports to captured plans into episodes, and writes them
+//! as Parquet shards through `object_store`.
+//!
+//! An episode is a robot's run of captured plans. It is joined when every plan has its report,
+//! when a report says the robot bumped or stopped (`episode_end`), or when nothing has arrived
+//! for it for a while. Its
+//! rows are the plans that have reports, in order, up to the first one without. Each row holds
+//! the plan's image and state and the reported action and pose change. The poses are integrated
+//! from the odometry. A last row (`done`) holds where the robot ended up and whether it bumped.
+//! Rows collect per robot and are written as a shard every `shard_rows` rows or `shard_age`,
+//! whole, under a `.partial` name renamed when complete. Beyond the size cap the oldest shards
+//! are deleted. A write that fails stops capture for good: it is logged once, and every later
+//! event is counted as dropped. Planning never notices.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
+
+use hint_sim::dataset::capture::{CapturedStep, MARKER, PARTIAL_SUFFIX, SHARD_SUFFIX, encode_shard};
+use hint_sim::dataset::{DatasetMeta, Step};
+use hint_sim::geometry::Pose;
+use object_store::path::Path as ObjectPath;
+use object_store::{ObjectStore, ObjectStoreExt, PutPayload};
+use tokio_stream::StreamExt;
+
+use super::{CaptureConfig, CapturedPlan, Event, Outcome};
+
+/// An episode is joined this long after its last event even if reports are missing.
+const EPISODE_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// What the writer has written (read by tests and the closing log line).
+#[derive(Default)]
+pub struct Written {
+    /// Rows in shards written.
+    pub rows: AtomicU64,
+    /// Shards written.
+    pub shards: AtomicU64,
+    /// Shards deleted at the size cap.
+    pub deleted: AtomicU64,
+    /// Names of the shards written, oldest first (kept for tests; capped).
+    pub names: Mutex<Vec<String>>,
+}
+
+/// Where shards go: an object store and the prefix inside it.
+pub struct Store {
+    store: Arc<dyn ObjectStore>,
+    shown: String,
+    runtime: tokio::runtime::Runtime,
+}
+
+impl Store {
+    /// Opens `dir`: a local directory (created if needed), `file:///path`, or
+    /// `s3://bucket/prefix` (credentials from the usual `AWS_*` environment variables; only in a
+    /// build with the `s3` feature). A store that cannot be written is refused, naming it.
+    ///
+    /// # Errors
+    /// `dir` and why it cannot be used.
+    pub fn open(dir: &str) -> Result<Self, String> {
+        let runtime = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .map_err(|e| format!("capture runtime: {e}"))?;
+        let store: Arc<dyn ObjectStore> = if let Some(rest) = dir.strip_prefix("s3://") {
+            s3(dir, rest)?
+        } else if dir.contains("://") && !dir.starts_with("file://") {
+            return Err(format!(
+                "--capture {dir}: unsupported scheme (a directory, file:///path or s3://bucket/prefix)"
+            ));
+        } else {
+            let path = std::path::Path::new(dir.strip_prefix("file://").unwrap_or(dir));
+            std::fs::create_dir_all(path)
+                .map_err(|e| format!("--capture {dir}: cannot create the directory: {e}"))?;
+            let local = object_store::local::LocalFileSystem::new_with_prefix(path)
+                .map_err(|e| format!("--capture {dir}: {e}"))?;
+            Arc::new(local)
+        };
+        let s = Self { store, shown: dir.to_string(), runtime };
+        // Refuse at start-up what could not be written later.
+        let probe = ObjectPath::from(".hint-capture-probe");
+        s.block(s.store.put(&probe, PutPayload::from_static(b"probe")))
+            .and_then(|_| s.block(s.store.delete(&probe)))
+            .map_err(|e| format!("--capture {dir}: cannot be written: {e}"))?;
+        let marker = ObjectPath::from(MARKER);
+        if s.block(s.store.head(&marker)).is_err() {
+            let text = format!(
+                "{{\"format\": \"hint-capture\", \"version\": 1, \"created_by\": \"hint-server {}\"}}\n",
+                env!("CARGO_PKG_VERSION")
+            );
+            s.block(s.store.put(&marker, PutPayload::from(text.into_bytes())))
+                .map_err(|e| format!("--capture {dir}: cannot be written: {e}"))?;
+        }
+        Ok(s)
+    }
+
+    fn block<T>(
+        &self,
+        f: impl Future<Output = object_store::Result<T>>,
+    ) -> object_store::Result<T> {
+        self.runtime.block_on(f)
+    }
+
+    /// The shards there now, `(name, bytes)` oldest first; half-written ones (`.partial`,
+    /// left by a killed server) are deleted.
+    fn existing(&self) -> object_store::Result<Vec<(ObjectPath, u64)>> {
+        let listed: Vec<_> = self.block(async {
+            let mut out = Vec::new();
+            let mut s = self.store.list(None);
+            while let Some(m) = s.next().await {
+                out.push(m?);
+            }
+            Ok(out)
+        })?;
+        let mut shards = Vec::new();
+        for m in listed {
+            let name = m.location.as_ref();
+            if name.ends_with(PARTIAL_SUFFIX) {
+                tracing::info!(shard = name, "deleting a shard a stopped server left half-written");
+                self.block(self.store.delete(&m.location))?;
+            } else if name.ends_with(SHARD_SUFFIX) {
+                shards.push((m.location, m.size));
+            }
+        }
+        // Shard names start with their time: oldest first across robots.
+        shards.sort_by(|a, b| file_name(&a.0).cmp(file_name(&b.0)));
+        Ok(shards)
+    }
+}
+
+fn file_name(p: &ObjectPath) -> &str {
+    p.as_ref().rsplit('/').next().unwrap_or_default()
+}
+
+#[cfg(feature = "s3")]
+fn s3(dir: &str, _rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
+    let (store, prefix) = {
+        let b = object_store::aws::AmazonS3Builder::from_env()
+            .with_url(dir)
+            .build()
+            .map_err(|e| format!("--capture {dir}: {e}"))?;
+        let prefix = _rest.split_once('/').map(|(_, p)| p.trim_matches('/')).unwrap_or("");
+        (b, prefix.to_string())
+    };
+    let store: Arc<dyn ObjectStore> = if prefix.is_empty() {
+        Arc::new(store)
+    } else {
+        Arc::new(object_store::prefix::PrefixStore::new(store, prefix))
+    };
+    Ok(store)
+}
+
+#[cfg(not(feature = "s3"))]
+fn s3(dir: &str, _rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
+    Err(format!(
+        "--capture {dir}: this hint-server was built without S3 support; build it with \
+         `cargo build --release -p hint-server --features s3`, or capture to a directory"
+    ))
+}
+
+/// One robot's episode being captured.
+struct Episode {
+    meta: Arc<DatasetMeta>,
+    segment: usize,
+    plans: Vec<(CapturedPlan, Option<Outcome>)>,
+    last_event: Instant,
+    /// A report said it bumped or stopped: nothing after that plan belongs to it.
+    ended_at: Option<usize>,
+}
+
+impl Episode {
+    fn complete(&self) -> bool {
+        self.ended_at.is_some()
+            || (self.plans.len() >= self.segment && self.plans.iter().all(|(_, o)| o.is_some()))
+    }
+
+    /// Its rows: the reported prefix, and the last row where the robot ended up.
+    fn rows(self) -> Vec<CapturedStep> {
+        let n = match self.ended_at {
+            Some(i) => i + 1,
+            None => self.plans.iter().take_while(|(_, o)| o.is_some()).count(),
+        };
+        let mut rows = Vec::with_capacity(n + 1);
+        let mut pose = Pose::default();
+        let mut bumped = false;
+        let mut last = None;
+        for (i, (p, o)) in self.plans.into_iter().take(n).enumerate() {
+            let o = o.expect("the prefix is reported");
+            let change = Pose::new(o.pose_change[0], o.pose_change[1], o.pose_change[2]);
+            rows.push(CapturedStep {
+                step: Step {
+                    episode: 0,
+                    step: i as u32,
+                    image: p.image.clone(),
+                    state: p.state.clone(),
+                    action: o.action,
+                    pose,
+                    pose_change: change,
+                    collision: false,
+                    done: false,
+                },
+                plan_id: p.plan_id.clone(),
+                goal: p.goal,
+                planned_actions: p.actions.clone(),
+                predicted_collision: p.collision.clone(),
+                perception_version: p.perception_version.clone(),
+                dynamics_version: p.dynamics_version.clone(),
+                reported: true,
+            });
+            pose = pose.compose(change);
+            bumped = o.collision;
+            last = Some(p);
+        }
+        if let Some(p) = last {
+            // Where it ended: the image is the last plan's (a `done` row starts no window).
+            rows.push(CapturedStep {
+                step: Step {
+                    episode: 0,
+                    step: n as u32,
+                    image: p.image,
+                    state: p.state,
+                    action: vec![0.0; self.meta.action_names.len()],
+                    pose,
+                    pose_change: Pose::default(),
+                    collision: bumped,
+                    done: true,
+                },
+                plan_id: String::new(),
+                goal: p.goal,
+                planned_actions: Vec::new(),
+                predicted_collision: Vec::new(),
+                perception_version: p.perception_version,
+                dynamics_version: p.dynamics_version,
+                reported: false,
+            });
+        }
+        rows
+    }
+}
+
+/// Rows of one robot waiting for their shard.
+struct Pending {
+    meta: Arc<DatasetMeta>,
+    rows: Vec<CapturedStep>,
+    episodes: u32,
+    since: Instant,
+}
+
+struct Writer {
+    store: Store,
+    config: CaptureConfig,
+    failed: Arc<AtomicBool>,
+    written: Arc<Written>,
+    episodes: HashMap<(String, String), Episode>,
+    /// Which episode a captured plan id is in.
+    plan_episode: HashMap<String, (String, String)>,
+    pending: HashMap<String, Pending>,
+    shards: VecDeque<(ObjectPath, u64)>,
+    bytes: u64,
+    sequence: u64,
+    salt: u32,
+    on_join: Option<super::OnJoin>,
+}
+
+/// Starts the writer on its own thread.
+pub(super) fn spawn(
+    store: Store,
+    rx: Receiver<Event>,
+    config: CaptureConfig,
+    failed: Arc<AtomicBool>,
+    written: Arc<Written>,
+    on_join: Option<super::OnJoin>,
+) -> std::io::Result<std::thread::JoinHandle<()>> {
+    let shards = store.existing().map_err(std::io::Error::other)?;
+    let bytes = shards.iter().map(|s| s.1).sum();
+    let salt = (SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().subsec_nanos())
+        ^ std::process::id();
+    let mut w = Writer {
+        store,
+        config,
+        failed,
+        written,
+        episodes: HashMap::new(),
+        plan_episode: HashMap::new(),
+        pending: HashMap::new(),
+        shards: shards.into(),
+        bytes,
+        sequence: 0,
+        salt,
+        on_join,
+    };
+    std::thread::Builder::new().name("hint-capture".into()).spawn(move || w.run(rx))
+}
+
+impl Writer {
+    fn run(&mut self, rx: Receiver<Event>) {
+        loop {
+            match rx.recv_timeout(Duration::from_millis(500)) {
+                Ok(Event::Plan(p)) => self.plan(*p),
+                Ok(Event::Report(o)) => self.report(o),
+                Err(RecvTimeoutError::Timeout) => {}
+                Err(RecvTimeoutError::Disconnected) => break,
+            }
+            self.tick(false);
+        }
+        self.tick(true);
+    }
+
+    fn plan(&mut self, p: CapturedPlan) {
+        let key = (p.owner.clone(), p.meta.robot.clone());
+        // A sampled robot starts a new episode; so does one whose episode ended (a bump, or
+        // it stopped) while its run of captured plans went on.
+        let ended = self.episodes.get(&key).is_some_and(|e| e.ended_at.is_some());
+        if (p.starts_episode || ended)
+            && let Some(old) = self.episodes.remove(&key)
+        {
+            self.join(old);
+        }
+        let e = self.episodes.entry(key.clone()).or_insert_with(|| Episode {
+            meta: p.meta.clone(),
+            segment: p.segment,
+            plans: Vec::new(),
+            last_event: Instant::now(),
+            ended_at: None,
+        });
+        e.last_event = Instant::now();
+        self.plan_episode.insert(p.plan_id.clone(), key);
+        e.plans.push((p, None));
+    }
+
+    fn report(&mut self, o: Outcome) {
+        let Some(key) = self.plan_episode.get(&o.plan_id).cloned() else { return };
+        let Some(e) = self.episodes.get_mut(&key) else { return };
+        let Some(i) = e.plans.iter().position(|(p, _)| p.plan_id == o.plan_id) else { return };
+        e.last_event = Instant::now();
+        if (o.collision || o.episode_end) && e.ended_at.is_none_or(|j| i < j) {
+            e.ended_at = Some(i);
+        }
+        e.plans[i].1 = Some(o);
+    }
+
+    /// Joins the episodes that are complete or stale (all of them at the end) and writes the
+    /// shards that are full or old (all of them at the end).
+    fn tick(&mut self, last: bool) {
+        let ready: Vec<_> = self
+            .episodes
+            .iter()
+            .filter(|(_, e)| last || e.complete() || e.last_event.elapsed() > EPISODE_TIMEOUT)
+            .map(|(k, _)| k.clone())
+            .collect();
+        for k in ready {
+            if let Some(e) = self.episodes.remove(&k) {
+                self.join(e);
+            }
+        }
+        let due: Vec<String> = self
+            .pending
+            .iter()
+            .filter(|(_, p)| {
+                !p.rows.is_empty()
+                    && (last
+                        || p.rows.len() >= self.config.shard_rows
+                        || p.since.elapsed() >= self.config.shard_age)
+            })
+            .map(|(r, _)| r.clone())
+            .collect();
+        for robot in due {
+            self.write(&robot);
+        }
+    }
+
+    fn join(&mut self, e: Episode) {
+        for (p, _) in &e.plans {
+            self.plan_episode.remove(&p.plan_id);
+        }
+        let meta = e.meta.clone();
+        let rows = e.rows();
+        if rows.len() < 2 {
+            return; // no step was reported
+        }
+        let robot = meta.robot.clone();
+        if let Some(hook) = &self.on_join {
+            hook(crate::service::shadow::Joined { robot: robot.clone(), rows: rows.clone() });
+        }
+        if self.pending.get(&robot).is_some_and(|p| p.meta != meta) {
+            // The robot's model changed (a reload): its rows go to a shard of their own.
+            self.write(&robot);
+            self.pending.remove(&robot);
+        }
+        self.pending.entry(robot.clone()).or_insert_with(|| Pending {
+            meta,
+            rows: Vec::new(),
+            episodes: 0,
+            since: Instant::now(),
+        });
+        self.add(&robot, rows);
+    }
+
+    fn add(&mut self, robot: &str, mut rows: Vec<CapturedStep>) {
+        let p = self.pending.get_mut(robot).expect("created by join");
+        if p.rows.is_empty() {
+            p.since = Instant::now();
+        }
+        for r in &mut rows {
+            r.step.episode = p.episodes;
+        }
+        p.episodes += 1;
+        p.rows.append(&mut rows);
+    }
+
+    fn write(&mut self, robot: &str) {
+        let Some(p) = self.pending.get_mut(robot) else { return };
+        let rows = std::mem::take(&mut p.rows);
+        p.episodes = 0;
+        if rows.is_empty() || self.failed.load(Ordering::Relaxed) {
+            return;
+        }
+        let meta = p.meta.clone();
+        let bytes = match encode_shard(&meta, &rows, 1) {
+            Ok(b) => b,
+            Err(e) => {
+                // A row that does not fit is a bug upstream; lose the shard, keep capturing.
+                tracing::error!(robot, "capture shard not encoded, its rows are lost: {e}");
+                metrics::counter!("hint_capture_dropped_total", "reason" => "encode")
+                    .increment(rows.len() as u64);
+                return;
+            }
+        };
+        let ms = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().as_millis();
+        self.sequence += 1;
+        let name = format!("{ms:013}-{:08x}-{:06}", self.salt, self.sequence);
+        let final_path = ObjectPath::from(format!("{robot}/{name}{SHARD_SUFFIX}"));
+        let partial = ObjectPath::from(format!("{robot}/{name}{PARTIAL_SUFFIX}"));
+        let size = bytes.len() as u64;
+        let result = self
+            .store
+            .block(self.store.store.put(&partial, PutPayload::from(bytes)))
+            .and_then(|_| self.store.block(self.store.store.rename(&partial, &final_path)));
+        if let Err(e) = result {
+            self.failed.store(true, Ordering::Relaxed);
+            tracing::error!(
+                dir = %self.store.shown,
+                "capture stopped: writing a shard failed ({e}); planning goes on, later captures \
+                 are counted in hint_capture_dropped_total"
+            );
+            let _ = self.store.block(self.store.store.delete(&partial));
+            metrics::counter!("hint_capture_dropped_total", "reason" => "failed")
+                .increment(rows.len() as u64);
+            return;
+        }
+        self.written.rows.fetch_add(rows.len() as u64, Ordering::Relaxed);
+        self.written.shards.fetch_add(1, Ordering::Relaxed);
+        {
+            let mut names = self.written.names.lock().unwrap_or_else(|e| e.into_inner());
+            if names.len() < 10_000 {
+                names.push(final_path.to_string());
+            }
+        }
+        metrics::counter!("hint_capture_rows_total", "robot" => robot.to_string())
+            .increment(rows.len() as u64);
+        metrics::counter!("hint_capture_shards_total").increment(1);
+        self.shards.push_back((final_path, size));
+        self.bytes += size;
+        while self.bytes > self.config.max_bytes && self.shards.len() > 1 {
+            let (old, size) = self.shards.pop_front().expect("more than one");
+            match self.store.block(self.store.store.delete(&old)) {
+                Ok(()) => {
+                    self.bytes -= size;
+                    self.written.deleted.fetch_add(1, Ordering::Relaxed);
+                    metrics::counter!("hint_capture_deleted_total").increment(1);
+                }
+                Err(e) => {
+                    tracing::warn!(shard = %old, "could not delete a shard at the size cap: {e}");
+                    self.bytes -= size;
+                }
+            }
+        }
+        metrics::gauge!("hint_capture_bytes").set(self.bytes as f64);
+    }
+}

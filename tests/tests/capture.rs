@@ -1,0 +1,254 @@
+//! Plan-time capture and outcome reports end to end: simulated robots drive through a server
+//! started with capture, report every step as hint-robot does, and what the server wrote reads
+//! back as a training dataset whose rows are the robot's own drive. Reports are bound to the
+//! identity that planned; the server process is stopped with SIGTERM (every shard complete) and
+//! killed with SIGKILL (no half file under a final name, and the next start clears it).
+
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use hint_client::{Client, ClientConfig, pb};
+use hint_server::service::auth::credentials_entry;
+use hint_server::service::capture::CaptureConfig;
+use hint_server::service::{DeviceChoice, Server, ServerConfig};
+use hint_sim::closed_loop::{Scenario, run_episode_recorded};
+use hint_sim::dataset::capture::{PARTIAL_SUFFIX, SHARD_SUFFIX};
+use hint_sim::dataset::{Dataset, Step};
+
+fn runtime() -> tokio::runtime::Runtime {
+    tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap()
+}
+
+fn client(rt: &tokio::runtime::Runtime, url: &str, token: &str) -> Client {
+    let cfg = ClientConfig {
+        timeout: Duration::from_secs(20),
+        token: Some(token.into()),
+        ..ClientConfig::default()
+    };
+    rt.block_on(Client::connect(url, cfg)).unwrap()
+}
+
+/// Drives `episodes` car episodes in a room, reporting every step; returns the recorded rows
+/// (the robot's own log) and the server's tally.
+fn drive(url: &str, token: &str, episodes: usize) -> (Vec<Vec<Step>>, pb::ReportSummary) {
+    let rt = runtime();
+    let client = client(&rt, url, token);
+    let mut planner = hint_robot::GrpcPlanner::new(client, rt.handle().clone(), "car", 256);
+    let mut reporter = hint_robot::OutcomeReporter::new(&mut planner);
+    let scenarios =
+        Scenario::fixed(hint_sim::EnvKind::Room, 2_000_000, hint_sim::RobotKind::Car, episodes);
+    let mut logs = Vec::new();
+    for (i, s) in scenarios.iter().enumerate() {
+        let mut rows = Vec::new();
+        let mut rec = |row: Step| -> Result<(), String> {
+            reporter.row(&row).map_err(|e| e.to_string())?;
+            rows.push(row);
+            Ok(())
+        };
+        run_episode_recorded(s, &mut planner, i as u64, 0.0, Some(&mut rec)).unwrap();
+        logs.push(rows);
+    }
+    (logs, reporter.finish().unwrap())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn captured_plans_join_reports_into_the_robots_own_training_data() {
+    let dir = tempfile::tempdir().unwrap();
+    let tokens = dir.path().join("tokens.toml");
+    let entries = [
+        credentials_entry("robot-a", &["plan"], "token-a"),
+        credentials_entry("robot-b", &["plan"], "token-b"),
+    ];
+    std::fs::write(&tokens, entries.concat()).unwrap();
+    let capture_dir = dir.path().join("capture");
+    let config = ServerConfig {
+        device: DeviceChoice::Cpu,
+        tokens: Some(tokens),
+        capture: Some(CaptureConfig {
+            fraction: 1.0,
+            segment: 6,
+            ..CaptureConfig::new(capture_dir.to_str().unwrap())
+        }),
+        ..ServerConfig::default()
+    };
+    let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let url = server.url();
+
+    let u = url.clone();
+    let (logs, summary) = tokio::task::spawn_blocking(move || drive(&u, "token-a", 2)).await.unwrap();
+    let steps: usize = logs.iter().map(|l| l.len() - 1).sum();
+    assert_eq!(summary.accepted as usize, steps, "{summary:?}");
+    assert_eq!((summary.unknown, summary.invalid, summary.uncaptured), (0, 0, 0));
+
+    // Another identity reporting on robot-a's plan is refused; an unknown id is only counted.
+    let u = url.clone();
+    let (unknown, denied) = tokio::task::spawn_blocking(move || {
+        let rt = runtime();
+        let mut a = client(&rt, &u, "token-a");
+        let b = client(&rt, &u, "token-b");
+        let req = pb::PlanRequest {
+            robot: "car".into(),
+            image: Some(hint_client::image(vec![90; 54 * 96 * 3])),
+            goal: Some(pb::Goal { x: 0.0, y: 4.0, radius: 0.5 }),
+            mppi: Some(pb::MppiParams { samples: 256, ..Default::default() }),
+            ..Default::default()
+        };
+        let plan = rt.block_on(a.plan(req)).unwrap();
+        let report = |id: &str| pb::StepReport {
+            plan_id: id.into(),
+            action: vec![0.0],
+            dy: 0.3,
+            ..Default::default()
+        };
+        let mut r = b.reporter();
+        rt.block_on(r.send(report("0-never-issued"))).unwrap();
+        let unknown = rt.block_on(r.finish()).unwrap();
+        let mut r = b.reporter();
+        let _ = rt.block_on(r.send(report(&plan.plan_id)));
+        let denied = rt.block_on(r.finish()).unwrap_err();
+        (unknown, denied)
+    })
+    .await
+    .unwrap();
+    assert_eq!(unknown.unknown, 1, "{unknown:?}");
+    match denied {
+        hint_client::ClientError::Status(s) => {
+            assert_eq!(s.code(), tonic::Code::PermissionDenied, "{s:?}");
+            assert!(s.message().contains("robot-b"), "{}", s.message());
+        }
+        e => panic!("expected PERMISSION_DENIED, got {e}"),
+    }
+    server.stop().await.unwrap();
+
+    // What the server wrote: the robot's drive, step for step, in the dataset schema.
+    let d = Dataset::load(&capture_dir.join("car")).unwrap();
+    let log: Vec<&Step> = logs.iter().flatten().collect();
+    let executed: Vec<&Step> = log.iter().copied().filter(|s| !s.done).collect();
+    let rows: Vec<usize> = (0..d.len()).filter(|&t| !d.done[t]).collect();
+    assert_eq!(rows.len(), executed.len(), "every reported step is a row");
+    for (&t, s) in rows.iter().zip(&executed) {
+        assert_eq!(d.image(t), &s.image[..], "row {t}: the image the plan saw");
+        assert_eq!(d.action(t), &s.action[..], "row {t}: the executed action");
+        assert_eq!(d.state(t), &s.state[..], "row {t}");
+    }
+    // Episodes are segments of 6 captured plans, cut at each drive's end; poses integrate the
+    // reported odometry.
+    assert!(d.manifest.episodes as usize >= logs.len() + steps / 6 - 1, "{}", d.manifest.episodes);
+    let t = rows[0];
+    let w = d.window(t, 1);
+    assert!((w.pose_changes[1] - executed[0].pose_change.y).abs() < 1e-5);
+    // The same directory is a capture directory for training (one dataset per robot).
+    let sources = hint_models::data::expand_captures(&[capture_dir.clone()]).unwrap();
+    assert_eq!(sources, vec![capture_dir.join("car")]);
+    let s = hint_models::data::Source::load(&sources[0], 4).unwrap();
+    assert!(s.train_len() > 0);
+}
+
+/// A `hint-server` process (the binary) capturing into `dir`, and its address.
+fn start_server(dir: &Path) -> (Child, String) {
+    let exe = std::env::current_exe().unwrap();
+    let bin: PathBuf = exe.parent().unwrap().parent().unwrap().join("hint-server");
+    assert!(bin.exists(), "{} missing: run the workspace's tests", bin.display());
+    let mut child = Command::new(bin)
+        .args(["--insecure", "--listen", "127.0.0.1:0", "--device", "cpu", "--capture"])
+        .arg(dir)
+        .args(["--capture-fraction", "1", "--capture-segment", "4", "--capture-shard-seconds", "1"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = child.stdout.take().unwrap();
+    let mut lines = std::io::BufReader::new(stdout).lines();
+    let addr = loop {
+        let line = lines.next().expect("the server printed its address").unwrap();
+        if let Some(rest) = line.strip_prefix("hint-server listening on ") {
+            break rest.split_whitespace().next().unwrap().to_string();
+        }
+    };
+    std::thread::spawn(move || for _ in lines {});
+    (child, format!("http://{addr}"))
+}
+
+/// Plans and reports one step at a time for `how_long`.
+fn plan_and_report(url: &str, how_long: Duration) -> usize {
+    let rt = runtime();
+    let mut c = rt
+        .block_on(Client::connect(
+            url,
+            ClientConfig { timeout: Duration::from_secs(20), ..ClientConfig::default() },
+        ))
+        .unwrap();
+    let mut r = c.reporter();
+    let start = Instant::now();
+    let mut n = 0;
+    while start.elapsed() < how_long {
+        let req = pb::PlanRequest {
+            robot: "car".into(),
+            image: Some(hint_client::image(vec![(n % 200) as u8; 54 * 96 * 3])),
+            goal: Some(pb::Goal { x: 0.0, y: 4.0, radius: 0.5 }),
+            mppi: Some(pb::MppiParams { samples: 128, ..Default::default() }),
+            ..Default::default()
+        };
+        let Ok(plan) = rt.block_on(c.plan(req)) else { break };
+        let report =
+            pb::StepReport { plan_id: plan.plan_id, action: plan.first_action, dy: 0.2, ..Default::default() };
+        if rt.block_on(r.send(report)).is_err() {
+            break;
+        }
+        n += 1;
+    }
+    let _ = rt.block_on(r.finish());
+    n
+}
+
+fn signal(child: &Child, sig: &str) {
+    let ok = Command::new("kill").args([sig, &child.id().to_string()]).status().unwrap();
+    assert!(ok.success());
+}
+
+fn files(dir: &Path, suffix: &str) -> Vec<PathBuf> {
+    let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
+    entries
+        .map(|e| e.unwrap().path())
+        .filter(|p| p.to_string_lossy().ends_with(suffix))
+        .collect()
+}
+
+#[test]
+fn sigterm_writes_every_shard_whole_and_sigkill_leaves_no_half_file_under_a_final_name() {
+    let dir = tempfile::tempdir().unwrap();
+    // SIGTERM: the server answers what it admitted, joins what was reported and writes it all.
+    let term = dir.path().join("term");
+    let (mut server, url) = start_server(&term);
+    let n = plan_and_report(&url, Duration::from_secs(3));
+    assert!(n >= 8, "{n} plans");
+    signal(&server, "-TERM");
+    assert!(server.wait().unwrap().success());
+    assert!(files(&term.join("car"), PARTIAL_SUFFIX).is_empty());
+    let d = Dataset::load(&term.join("car")).unwrap();
+    let reported = (0..d.len()).filter(|&t| !d.done[t]).count();
+    // Every plan was reported: all of them are rows (a last unreported one at most is not).
+    assert!(reported + 1 >= n && reported <= n, "{reported} rows of {n} plans");
+
+    // SIGKILL mid-drive: shards under their final names are whole; at most the open one is lost.
+    let kill = dir.path().join("kill");
+    let (mut server, url) = start_server(&kill);
+    let u = url.clone();
+    let driving = std::thread::spawn(move || plan_and_report(&u, Duration::from_secs(30)));
+    std::thread::sleep(Duration::from_millis(3500));
+    signal(&server, "-KILL");
+    let _ = server.wait();
+    let n = driving.join().unwrap();
+    let shards = files(&kill.join("car"), SHARD_SUFFIX);
+    assert!(!shards.is_empty(), "shards are written every second");
+    let d = Dataset::load(&kill.join("car")).unwrap();
+    let kept = (0..d.len()).filter(|&t| !d.done[t]).count();
+    assert!(kept > 0 && kept <= n, "{kept} of {n}");
+    // A restart clears any half-written shard the kill left.
+    let (mut server, _) = start_server(&kill);
+    assert!(files(&kill.join("car"), PARTIAL_SUFFIX).is_empty());
+    signal(&server, "-TERM");
+    assert!(server.wait().unwrap().success());
+}
