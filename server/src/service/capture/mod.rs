@@ -222,13 +222,17 @@ impl Capture {
     /// The directory and why it cannot be used.
     pub fn start(config: CaptureConfig, on_join: Option<OnJoin>) -> Result<Self, String> {
         config.check()?;
-        let store = Store::open(&config.dir)?;
         let failed = Arc::new(AtomicBool::new(false));
         let written = Arc::new(writer::Written::default());
         let (tx, rx) = std::sync::mpsc::sync_channel(config.queue);
-        let worker =
-            writer::spawn(store, rx, config.clone(), failed.clone(), written.clone(), on_join)
-            .map_err(|e| format!("starting the capture writer: {e}"))?;
+        let worker = writer::spawn(
+            config.dir.clone(),
+            rx,
+            config.clone(),
+            failed.clone(),
+            written.clone(),
+            on_join,
+        )?;
         // Plan ids differ between processes (replicas may share one bucket).
         let salt = {
             use sha2::Digest;

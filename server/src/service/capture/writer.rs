@@ -166,12 +166,31 @@ struct Episode {
     last_event: Instant,
     /// A report said it bumped or stopped: nothing after that plan belongs to it.
     ended_at: Option<usize>,
+    /// A newer episode of the robot has started: no more plans come to this one.
+    closed: bool,
 }
 
 impl Episode {
+    fn new(p: &CapturedPlan) -> Self {
+        Self {
+            meta: p.meta.clone(),
+            segment: p.segment,
+            plans: Vec::new(),
+            last_event: Instant::now(),
+            ended_at: None,
+            closed: false,
+        }
+    }
+
+    /// Every plan it will have is in and reported.
     fn complete(&self) -> bool {
-        self.ended_at.is_some()
-            || (self.plans.len() >= self.segment && self.plans.iter().all(|(_, o)| o.is_some()))
+        let reported = |n: usize| self.plans.iter().take(n).all(|(_, o)| o.is_some());
+        match self.ended_at {
+            Some(i) => reported(i + 1),
+            None => {
+                (self.closed || self.plans.len() >= self.segment) && reported(self.plans.len())
+            }
+        }
     }
 
     /// Its rows: the reported prefix, and the last row where the robot ended up.
@@ -251,9 +270,13 @@ struct Writer {
     config: CaptureConfig,
     failed: Arc<AtomicBool>,
     written: Arc<Written>,
-    episodes: HashMap<(String, String), Episode>,
+    /// Episodes being captured, by id.
+    episodes: HashMap<u64, Episode>,
+    /// Each robot's (identity, robot id) episode that takes its next captured plans.
+    current: HashMap<(String, String), u64>,
+    next_episode: u64,
     /// Which episode a captured plan id is in.
-    plan_episode: HashMap<String, (String, String)>,
+    plan_episode: HashMap<String, u64>,
     pending: HashMap<String, Pending>,
     shards: VecDeque<(ObjectPath, u64)>,
     bytes: u64,
@@ -262,34 +285,64 @@ struct Writer {
     on_join: Option<super::OnJoin>,
 }
 
-/// Starts the writer on its own thread.
+/// Starts the writer on its own thread: it opens the store (`dir`) there, since the store's
+/// calls block on a runtime of their own, and hands back whether that worked.
 pub(super) fn spawn(
-    store: Store,
+    dir: String,
     rx: Receiver<Event>,
     config: CaptureConfig,
     failed: Arc<AtomicBool>,
     written: Arc<Written>,
     on_join: Option<super::OnJoin>,
-) -> std::io::Result<std::thread::JoinHandle<()>> {
-    let shards = store.existing().map_err(std::io::Error::other)?;
-    let bytes = shards.iter().map(|s| s.1).sum();
-    let salt = (SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().subsec_nanos())
-        ^ std::process::id();
-    let mut w = Writer {
-        store,
-        config,
-        failed,
-        written,
-        episodes: HashMap::new(),
-        plan_episode: HashMap::new(),
-        pending: HashMap::new(),
-        shards: shards.into(),
-        bytes,
-        sequence: 0,
-        salt,
-        on_join,
-    };
-    std::thread::Builder::new().name("hint-capture".into()).spawn(move || w.run(rx))
+) -> Result<std::thread::JoinHandle<()>, String> {
+    let (ready_tx, ready) = std::sync::mpsc::channel::<Result<(), String>>();
+    let handle = std::thread::Builder::new()
+        .name("hint-capture".into())
+        .spawn(move || {
+            let opened = Store::open(&dir).and_then(|store| {
+                let shards = store
+                    .existing()
+                    .map_err(|e| format!("--capture {dir}: listing its shards: {e}"))?;
+                Ok((store, shards))
+            });
+            let (store, shards) = match opened {
+                Ok(x) => x,
+                Err(e) => {
+                    let _ = ready_tx.send(Err(e));
+                    return;
+                }
+            };
+            let _ = ready_tx.send(Ok(()));
+            let bytes = shards.iter().map(|s| s.1).sum();
+            let salt = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().subsec_nanos()
+                ^ std::process::id();
+            let mut w = Writer {
+                store,
+                config,
+                failed,
+                written,
+                episodes: HashMap::new(),
+                current: HashMap::new(),
+                next_episode: 0,
+                plan_episode: HashMap::new(),
+                pending: HashMap::new(),
+                shards: shards.into(),
+                bytes,
+                sequence: 0,
+                salt,
+                on_join,
+            };
+            w.run(rx);
+        })
+        .map_err(|e| format!("starting the capture writer: {e}"))?;
+    match ready.recv() {
+        Ok(Ok(())) => Ok(handle),
+        Ok(Err(e)) => {
+            let _ = handle.join();
+            Err(e)
+        }
+        Err(_) => Err("the capture writer ended while starting".into()),
+    }
 }
 
 impl Writer {
@@ -308,35 +361,59 @@ impl Writer {
 
     fn plan(&mut self, p: CapturedPlan) {
         let key = (p.owner.clone(), p.meta.robot.clone());
-        // A sampled robot starts a new episode; so does one whose episode ended (a bump, or
-        // it stopped) while its run of captured plans went on.
-        let ended = self.episodes.get(&key).is_some_and(|e| e.ended_at.is_some());
-        if (p.starts_episode || ended)
-            && let Some(old) = self.episodes.remove(&key)
-        {
-            self.join(old);
-        }
-        let e = self.episodes.entry(key.clone()).or_insert_with(|| Episode {
-            meta: p.meta.clone(),
-            segment: p.segment,
-            plans: Vec::new(),
-            last_event: Instant::now(),
-            ended_at: None,
+        // A sampled robot starts a new episode; so does one whose episode ended (a bump, or it
+        // stopped) while its run of captured plans went on. The old one waits for its last
+        // reports.
+        let open = self.current.get(&key).copied().filter(|id| {
+            self.episodes.get(id).is_some_and(|e| e.ended_at.is_none() && !p.starts_episode)
         });
+        let id = match open {
+            Some(id) => id,
+            None => {
+                if let Some(old) = self.current.get(&key).and_then(|id| self.episodes.get_mut(id)) {
+                    old.closed = true;
+                }
+                let id = self.next_episode;
+                self.next_episode += 1;
+                self.episodes.insert(id, Episode::new(&p));
+                self.current.insert(key, id);
+                id
+            }
+        };
+        let e = self.episodes.get_mut(&id).expect("inserted above");
         e.last_event = Instant::now();
-        self.plan_episode.insert(p.plan_id.clone(), key);
+        self.plan_episode.insert(p.plan_id.clone(), id);
         e.plans.push((p, None));
     }
 
     fn report(&mut self, o: Outcome) {
-        let Some(key) = self.plan_episode.get(&o.plan_id).cloned() else { return };
-        let Some(e) = self.episodes.get_mut(&key) else { return };
+        let Some(&id) = self.plan_episode.get(&o.plan_id) else { return };
+        let Some(e) = self.episodes.get_mut(&id) else { return };
         let Some(i) = e.plans.iter().position(|(p, _)| p.plan_id == o.plan_id) else { return };
         e.last_event = Instant::now();
-        if (o.collision || o.episode_end) && e.ended_at.is_none_or(|j| i < j) {
-            e.ended_at = Some(i);
-        }
+        let ends = (o.collision || o.episode_end) && e.ended_at.is_none_or(|j| i < j);
         e.plans[i].1 = Some(o);
+        if ends {
+            e.ended_at = Some(i);
+            // Plans made after the step that ended it start the robot's next episode.
+            let rest: Vec<_> = e.plans.drain(i + 1..).collect();
+            if let Some((first, _)) = rest.first() {
+                let key = (first.owner.clone(), first.meta.robot.clone());
+                let mut next = Episode::new(first);
+                next.plans = rest;
+                let new_id = self.next_episode;
+                self.next_episode += 1;
+                for (p, _) in &next.plans {
+                    self.plan_episode.insert(p.plan_id.clone(), new_id);
+                }
+                if self.current.get(&key) == Some(&id) {
+                    self.current.insert(key, new_id);
+                } else {
+                    next.closed = true;
+                }
+                self.episodes.insert(new_id, next);
+            }
+        }
     }
 
     /// Joins the episodes that are complete or stale (all of them at the end) and writes the
@@ -350,6 +427,7 @@ impl Writer {
             .collect();
         for k in ready {
             if let Some(e) = self.episodes.remove(&k) {
+                self.current.retain(|_, id| *id != k);
                 self.join(e);
             }
         }
