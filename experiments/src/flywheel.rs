@@ -426,12 +426,8 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     }
     let report = shadow.report();
     let decision = verdict(&report, a.min_windows, a.min_collisions);
-    let mut client = server.runtime.block_on(Client::connect(
-        &server.local.url(),
-        ClientConfig { timeout: Duration::from_secs(120), ..ClientConfig::default() },
-    ))?;
     let promoted = match decision {
-        Ok(true) => Some(server.runtime.block_on(client.promote())?),
+        Ok(true) => Some(server.runtime.block_on(server.local.handle.promote())?),
         _ => None,
     };
     let models: Vec<Value> = report

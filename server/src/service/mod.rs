@@ -167,6 +167,15 @@ impl ServerHandle {
         self.shared.reload().await
     }
 
+    /// Promotes the shadow candidate, as the Promote RPC does (for a program that embeds the
+    /// server).
+    ///
+    /// # Errors
+    /// FAILED_PRECONDITION with the reason; the served models keep serving.
+    pub async fn promote(&self) -> Result<pb::PromoteResponse, tonic::Status> {
+        self.shared.promote().await
+    }
+
     /// The GPU serving plans, if one does (tests lose it on purpose).
     pub fn gpu(&self) -> Option<Arc<GpuContext>> {
         self.shared.device.gpu.clone()
