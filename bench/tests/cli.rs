@@ -521,3 +521,36 @@ fn tune_episodes_pair_with_navigate_at_the_same_precision() {
         .collect();
     assert_eq!(tuned, navigated, "the baseline's episodes are navigate's, episode by episode");
 }
+
+#[test]
+fn flywheel_runs_the_loop_end_to_end_at_ci_size() {
+    // hint-train is another package's binary: `cargo test --workspace` builds it beside this one.
+    let train = std::path::Path::new(env!("CARGO_BIN_EXE_hint-bench")).with_file_name("hint-train");
+    assert!(train.exists(), "{} missing: run the workspace's tests", train.display());
+    let dir = tempfile::tempdir().unwrap();
+    let weak = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models/sources/kobuki");
+    let out = bench(&[
+        "flywheel", "--perception", weak, "--fleet", "car:room", "--episodes", "2", "--worlds",
+        "1", "--shadow-episodes", "2", "--segment", "3", "--train-steps", "20", "--eval-episodes",
+        "2", "--eval-worlds", "1", "--min-windows", "1", "--min-collisions", "0", "--json",
+        "--out", dir.path().to_str().unwrap(),
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let stages = &v["stages"];
+    for s in ["drive", "train", "shadow", "evaluate"] {
+        assert!(stages[s]["seconds"].as_f64().unwrap() > 0.0, "{s}: {stages}");
+    }
+    assert!(stages["drive"]["rows_captured"].as_u64().unwrap() > 10, "{stages}");
+    assert_eq!(stages["train"]["version"], "1-fleet");
+    let models = stages["shadow"]["models"].as_array().unwrap();
+    assert_eq!(models.len(), 2, "served and candidate judged: {stages}");
+    // Promoted or not by the rule; what answers afterwards says which.
+    let promoted = stages["shadow"]["promoted"].as_str();
+    let after: Vec<&str> =
+        v["versions_after_promotion"].as_array().unwrap().iter().map(|x| x.as_str().unwrap()).collect();
+    assert_eq!(after, vec![promoted.unwrap_or("1")]);
+    assert_eq!(v["dev"]["cells"][0]["episodes"], 2);
+    assert!(dir.path().join("flywheel.png").exists() && dir.path().join("flywheel.json").exists());
+    assert!(dir.path().join("capture/car").is_dir());
+}

@@ -72,6 +72,10 @@ pub struct FlywheelArgs {
     /// Exploration noise on the executed actions while capturing (fraction of half the range).
     #[arg(long, default_value_t = 0.3)]
     explore: f32,
+    /// Consecutive plans of a robot captured as one episode (the server's --capture-segment;
+    /// training holds out every tenth episode, so it needs ten at least).
+    #[arg(long, default_value_t = 16)]
+    segment: usize,
     /// Samples per plan (0: each robot's served default).
     #[arg(long, default_value_t = 0)]
     samples: u32,
@@ -174,7 +178,7 @@ struct Running {
 
 fn serve(
     repository: &Path,
-    capture: Option<&Path>,
+    capture: Option<(&Path, usize)>,
     shadow: Option<&Path>,
 ) -> anyhow::Result<Running> {
     let runtime = tokio::runtime::Runtime::new()?;
@@ -182,8 +186,9 @@ fn serve(
         models: repository.to_path_buf(),
         device: DeviceChoice::Cpu,
         max_queue: 256,
-        capture: capture.map(|d| CaptureConfig {
+        capture: capture.map(|(d, segment)| CaptureConfig {
             fraction: 1.0,
+            segment,
             ..CaptureConfig::new(d.to_string_lossy())
         }),
         shadow: shadow.map(|r| ShadowConfig { repository: r.to_path_buf(), plan_fraction: 0.1 }),
@@ -291,8 +296,9 @@ fn training_scenarios(first: u64, worlds: u64, episodes: usize) -> impl Fn(Membe
 /// A missing binary or model, a server that does not start, a failed drive or training run.
 pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     let members = fleet(&a.fleet)?;
-    if members.is_empty() || a.episodes == 0 || a.worlds == 0 || a.eval_episodes == 0 {
-        bail!("--fleet, --episodes, --worlds and --eval-episodes must not be empty or 0");
+    if members.is_empty() || a.episodes == 0 || a.worlds == 0 || a.eval_episodes == 0 || a.segment == 0
+    {
+        bail!("--fleet, --episodes, --worlds, --eval-episodes and --segment must not be empty or 0");
     }
     WorldSplit::Train
         .check_indices(a.world, 2 * a.worlds)
@@ -325,7 +331,7 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     if capture.exists() {
         std::fs::remove_dir_all(&capture)?;
     }
-    let server = serve(&start, Some(&capture), None)?;
+    let server = serve(&start, Some((&capture, a.segment)), None)?;
     let n = (members.len() * a.episodes * a.worlds as usize) as u64;
     let b = bar(n, "drive", quiet);
     let driven = drive(
@@ -335,12 +341,11 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
         (a.samples, a.explore, true),
         &b,
     )?;
-    let written = server.local.handle.capture().map(|c| {
-        (c.written.rows.load(Ordering::Relaxed), c.dropped())
-    });
+    let capturing = server.local.handle.capture().context("the server captures")?;
     server.stop()?;
     b.finish();
-    let (rows, dropped) = written.unwrap_or_default();
+    // Stopped: the writer has joined and written everything.
+    let (rows, dropped) = (capturing.written.rows.load(Ordering::Relaxed), capturing.dropped());
     stages.insert(
         "drive".into(),
         json!({ "seconds": t.elapsed().as_secs_f64(), "episodes": n, "rows_captured": rows,
@@ -398,7 +403,7 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     if shadow_capture.exists() {
         std::fs::remove_dir_all(&shadow_capture)?;
     }
-    let server = serve(&start, Some(&shadow_capture), Some(&candidate))?;
+    let server = serve(&start, Some((&shadow_capture, a.segment)), Some(&candidate))?;
     let n = (members.len() * a.shadow_episodes * a.worlds as usize) as u64;
     let b = bar(n, "shadow", quiet);
     drive(
@@ -458,7 +463,6 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
             .collect()
     };
     server.stop()?;
-    stages.insert("versions_after_promotion".into(), json!(versions_after));
 
     // 4. Dev-world success before (the start models) and after (what is served now), paired:
     // the same episodes on fresh servers without capture.
@@ -521,6 +525,7 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
             "difference": mean, "difference95": [mean - half, mean + half],
         },
         "rule": RULE,
+        "versions_after_promotion": versions_after,
     });
     std::fs::write(out.join("flywheel.json"), serde_json::to_string_pretty(&result)?)?;
     chart(&result, &out.join("flywheel.png"))?;
