@@ -76,7 +76,8 @@ pub fn run(a: ShadowArgs) -> anyhow::Result<()> {
     let mut promoted = Value::Null;
     if a.promote_if_better && decision == Ok(true) {
         let p = runtime.block_on(client.promote())?;
-        promoted = json!({ "perception_version": p.perception_version, "repository": p.repository });
+        promoted =
+            json!({ "perception_version": p.perception_version, "repository": p.repository });
     }
     let rule = format!(
         "{}, over at least {} windows and {} collided steps each",
@@ -115,7 +116,10 @@ pub fn run(a: ShadowArgs) -> anyhow::Result<()> {
         );
     }
     for m in &report.models {
-        println!("calibration of {} {} (predicted -> observed, count):", m.role, m.perception_version);
+        println!(
+            "calibration of {} {} (predicted -> observed, count):",
+            m.role, m.perception_version
+        );
         for b in m.calibration.iter().filter(|b| b.count > 0) {
             println!(
                 "  [{:.1}, {:.1}): {:.3} -> {:.3}  ({})",
@@ -138,7 +142,10 @@ pub fn run(a: ShadowArgs) -> anyhow::Result<()> {
         Err(why) => println!("verdict: undecided ({why})"),
     }
     if !promoted.is_null() {
-        println!("promoted: perception {} from {}", promoted["perception_version"], promoted["repository"]);
+        println!(
+            "promoted: perception {} from {}",
+            promoted["perception_version"], promoted["repository"]
+        );
     }
     Ok(())
 }

@@ -530,10 +530,32 @@ fn flywheel_runs_the_loop_end_to_end_at_ci_size() {
     let dir = tempfile::tempdir().unwrap();
     let weak = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models/sources/kobuki");
     let out = bench(&[
-        "flywheel", "--perception", weak, "--fleet", "car:room", "--episodes", "2", "--worlds",
-        "1", "--shadow-episodes", "2", "--segment", "3", "--train-steps", "20", "--eval-episodes",
-        "2", "--eval-worlds", "1", "--min-windows", "1", "--min-collisions", "0", "--json",
-        "--out", dir.path().to_str().unwrap(),
+        "flywheel",
+        "--perception",
+        weak,
+        "--fleet",
+        "car:room",
+        "--episodes",
+        "2",
+        "--worlds",
+        "1",
+        "--shadow-episodes",
+        "2",
+        "--segment",
+        "3",
+        "--train-steps",
+        "20",
+        "--eval-episodes",
+        "2",
+        "--eval-worlds",
+        "1",
+        "--min-windows",
+        "1",
+        "--min-collisions",
+        "0",
+        "--json",
+        "--out",
+        dir.path().to_str().unwrap(),
     ]);
     assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
     let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
@@ -547,8 +569,12 @@ fn flywheel_runs_the_loop_end_to_end_at_ci_size() {
     assert_eq!(models.len(), 2, "served and candidate judged: {stages}");
     // Promoted or not by the rule; what answers afterwards says which.
     let promoted = stages["shadow"]["promoted"].as_str();
-    let after: Vec<&str> =
-        v["versions_after_promotion"].as_array().unwrap().iter().map(|x| x.as_str().unwrap()).collect();
+    let after: Vec<&str> = v["versions_after_promotion"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|x| x.as_str().unwrap())
+        .collect();
     assert_eq!(after, vec![promoted.unwrap_or("1")]);
     assert_eq!(v["dev"]["cells"][0]["episodes"], 2);
     assert!(dir.path().join("flywheel.png").exists() && dir.path().join("flywheel.json").exists());

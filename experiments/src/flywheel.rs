@@ -237,7 +237,10 @@ fn drive(
                         .worker_threads(1)
                         .enable_all()
                         .build()?;
-                    let cfg = ClientConfig { timeout: Duration::from_secs(60), ..ClientConfig::default() };
+                    let cfg = ClientConfig {
+                        timeout: Duration::from_secs(60),
+                        ..ClientConfig::default()
+                    };
                     let client = runtime.block_on(Client::connect(url, cfg))?;
                     let mut planner =
                         GrpcPlanner::new(client, runtime.handle().clone(), m.robot.name(), samples);
@@ -280,7 +283,11 @@ fn drive(
     })
 }
 
-fn training_scenarios(first: u64, worlds: u64, episodes: usize) -> impl Fn(Member) -> Vec<Scenario> {
+fn training_scenarios(
+    first: u64,
+    worlds: u64,
+    episodes: usize,
+) -> impl Fn(Member) -> Vec<Scenario> {
     move |m: Member| {
         (0..worlds)
             .flat_map(|w| {
@@ -296,9 +303,15 @@ fn training_scenarios(first: u64, worlds: u64, episodes: usize) -> impl Fn(Membe
 /// A missing binary or model, a server that does not start, a failed drive or training run.
 pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     let members = fleet(&a.fleet)?;
-    if members.is_empty() || a.episodes == 0 || a.worlds == 0 || a.eval_episodes == 0 || a.segment == 0
+    if members.is_empty()
+        || a.episodes == 0
+        || a.worlds == 0
+        || a.eval_episodes == 0
+        || a.segment == 0
     {
-        bail!("--fleet, --episodes, --worlds, --eval-episodes and --segment must not be empty or 0");
+        bail!(
+            "--fleet, --episodes, --worlds, --eval-episodes and --segment must not be empty or 0"
+        );
     }
     WorldSplit::Train
         .check_indices(a.world, 2 * a.worlds)
@@ -362,12 +375,13 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
             .with_context(|| format!("{}", start_perception.display()))?,
     )?;
     let attention = manifest["tensors"].get("head.attend.weight").is_some();
-    let version = format!(
-        "{}-fleet",
-        manifest["version"].as_str().unwrap_or("0")
-    );
+    let version = format!("{}-fleet", manifest["version"].as_str().unwrap_or("0"));
     if !quiet {
-        eprintln!("    train: fine-tuning {} on the captures ({} steps)", start_perception.display(), a.train_steps);
+        eprintln!(
+            "    train: fine-tuning {} on the captures ({} steps)",
+            start_perception.display(),
+            a.train_steps
+        );
     }
     let mut cmd = Command::new(&train_bin);
     cmd.arg("perception")
@@ -421,7 +435,9 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     loop {
         let r = shadow.report();
         let judged = r.episodes;
-        if last.0 == judged && last.1.elapsed() > Duration::from_secs(15) || Instant::now() > deadline {
+        if last.0 == judged && last.1.elapsed() > Duration::from_secs(15)
+            || Instant::now() > deadline
+        {
             break;
         }
         if last.0 != judged {
@@ -438,10 +454,12 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     let models: Vec<Value> = report
         .models
         .iter()
-        .map(|m| json!({ "role": m.role, "version": m.perception_version, "windows": m.windows,
+        .map(|m| {
+            json!({ "role": m.role, "version": m.perception_version, "windows": m.windows,
                          "collisions": m.collisions,
                          "auc": if m.auc.is_finite() { json!(m.auc) } else { Value::Null },
-                         "brier": m.brier }))
+                         "brier": m.brier })
+        })
         .collect();
     stages.insert(
         "shadow".into(),
@@ -496,12 +514,15 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
         let ka = af.iter().filter(|o| o.success).count();
         let w = bs.iter().zip(af).filter(|(x, y)| !x.success && y.success).count();
         let l = bs.iter().zip(af).filter(|(x, y)| x.success && !y.success).count();
-        (all_b, all_a, won, lost, total) = (all_b + kb, all_a + ka, won + w, lost + l, total + bs.len());
+        (all_b, all_a, won, lost, total) =
+            (all_b + kb, all_a + ka, won + w, lost + l, total + bs.len());
         cells.push(json!({
             "robot": m.robot.name(), "env": m.env.name(), "episodes": bs.len(),
             "before": kb as f64 / bs.len() as f64, "before_wilson95": wilson95(kb, bs.len()),
             "after": ka as f64 / af.len() as f64, "after_wilson95": wilson95(ka, af.len()),
             "won": w, "lost": l,
+            "collisions_before": bs.iter().filter(|o| o.collided).count(),
+            "collisions_after": af.iter().filter(|o| o.collided).count(),
             "after_versions": af.iter().flat_map(|o| o.versions.clone()).collect::<std::collections::BTreeSet<_>>(),
         }));
     }
@@ -511,7 +532,10 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
     let mean = (won as f64 - lost as f64) / nn;
     let var = ((won + lost) as f64 / nn - mean * mean).max(0.0);
     let half = 1.959_964 * (var / nn).sqrt();
-    stages.insert("evaluate".into(), json!({ "seconds": t.elapsed().as_secs_f64(), "episodes": 2 * n }));
+    stages.insert(
+        "evaluate".into(),
+        json!({ "seconds": t.elapsed().as_secs_f64(), "episodes": 2 * n }),
+    );
     let result = json!({
         "fleet": a.fleet,
         "start_perception": start_perception.display().to_string(),
@@ -533,7 +557,10 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&result)?);
         return Ok(());
     }
-    println!("{:<16} {:<11} {:>8} {:>8} {:>8} {:>4} {:>4}", "robot", "env", "episodes", "before", "after", "won", "lost");
+    println!(
+        "{:<16} {:<11} {:>8} {:>8} {:>8} {:>4} {:>4}",
+        "robot", "env", "episodes", "before", "after", "won", "lost"
+    );
     for c in result["dev"]["cells"].as_array().into_iter().flatten() {
         println!(
             "{:<16} {:<11} {:>8} {:>7.1}% {:>7.1}% {:>4} {:>4}",
@@ -602,7 +629,9 @@ fn chart(result: &Value, path: &Path) -> anyhow::Result<()> {
     let cells = result["dev"]["cells"].as_array().cloned().unwrap_or_default();
     let mut groups: Vec<String> = cells
         .iter()
-        .map(|c| format!("{} {}", c["robot"].as_str().unwrap_or(""), c["env"].as_str().unwrap_or("")))
+        .map(|c| {
+            format!("{} {}", c["robot"].as_str().unwrap_or(""), c["env"].as_str().unwrap_or(""))
+        })
         .collect();
     groups.push("fleet".into());
     let series = |key: &str| -> Vec<Option<f64>> {
@@ -613,8 +642,16 @@ fn chart(result: &Value, path: &Path) -> anyhow::Result<()> {
         "dev-world success before and after the fleet's data",
         &groups,
         &[
-            BarSeries { name: "start models".into(), colour: RGBColor(150, 150, 150), values: series("before") },
-            BarSeries { name: "after the loop".into(), colour: RGBColor(30, 110, 200), values: series("after") },
+            BarSeries {
+                name: "start models".into(),
+                colour: RGBColor(150, 150, 150),
+                values: series("before"),
+            },
+            BarSeries {
+                name: "after the loop".into(),
+                colour: RGBColor(30, 110, 200),
+                values: series("after"),
+            },
         ],
     )
 }

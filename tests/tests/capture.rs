@@ -77,7 +77,8 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
     let url = server.url();
 
     let u = url.clone();
-    let (logs, summary) = tokio::task::spawn_blocking(move || drive(&u, "token-a", 2)).await.unwrap();
+    let (logs, summary) =
+        tokio::task::spawn_blocking(move || drive(&u, "token-a", 2)).await.unwrap();
     let steps: usize = logs.iter().map(|l| l.len() - 1).sum();
     assert_eq!(summary.accepted as usize, steps, "{summary:?}");
     assert_eq!((summary.unknown, summary.invalid, summary.uncaptured), (0, 0, 0));
@@ -140,7 +141,7 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
     let w = d.window(t, 1);
     assert!((w.pose_changes[1] - executed[0].pose_change.y).abs() < 1e-5);
     // The same directory is a capture directory for training (one dataset per robot).
-    let sources = hint_models::data::expand_captures(&[capture_dir.clone()]).unwrap();
+    let sources = hint_models::data::expand_captures(std::slice::from_ref(&capture_dir)).unwrap();
     assert_eq!(sources, vec![capture_dir.join("car")]);
     let s = hint_models::data::Source::load(&sources[0], 4).unwrap();
     assert!(s.train_len() > 0);
@@ -192,8 +193,12 @@ fn plan_and_report(url: &str, how_long: Duration) -> usize {
             ..Default::default()
         };
         let Ok(plan) = rt.block_on(c.plan(req)) else { break };
-        let report =
-            pb::StepReport { plan_id: plan.plan_id, action: plan.first_action, dy: 0.2, ..Default::default() };
+        let report = pb::StepReport {
+            plan_id: plan.plan_id,
+            action: plan.first_action,
+            dy: 0.2,
+            ..Default::default()
+        };
         if rt.block_on(r.send(report)).is_err() {
             break;
         }
@@ -210,10 +215,7 @@ fn signal(child: &Child, sig: &str) {
 
 fn files(dir: &Path, suffix: &str) -> Vec<PathBuf> {
     let Ok(entries) = std::fs::read_dir(dir) else { return Vec::new() };
-    entries
-        .map(|e| e.unwrap().path())
-        .filter(|p| p.to_string_lossy().ends_with(suffix))
-        .collect()
+    entries.map(|e| e.unwrap().path()).filter(|p| p.to_string_lossy().ends_with(suffix)).collect()
 }
 
 #[test]

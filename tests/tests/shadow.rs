@@ -19,8 +19,11 @@ fn shuffled_repository(base: &Path, into: &Path) {
     for e in std::fs::read_dir(base).unwrap() {
         let e = e.unwrap();
         if e.file_name() != "perception" {
-            std::os::unix::fs::symlink(std::fs::canonicalize(e.path()).unwrap(), into.join(e.file_name()))
-                .unwrap();
+            std::os::unix::fs::symlink(
+                std::fs::canonicalize(e.path()).unwrap(),
+                into.join(e.file_name()),
+            )
+            .unwrap();
         }
     }
     let p = into.join("perception");
@@ -47,7 +50,8 @@ fn shuffled_repository(base: &Path, into: &Path) {
     )
     .unwrap();
     let manifest = p.join("manifest.json");
-    let mut m: serde_json::Value = serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
+    let mut m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
     m["version"] = "4-shuffled".into();
     std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
     hint_format::repo::seal(&p).unwrap();
@@ -61,13 +65,17 @@ async fn server(
     capture: &Path,
 ) -> hint_server::service::LocalServer {
     let tokens = capture.with_extension("tokens.toml");
-    let entry = hint_server::service::auth::credentials_entry("fleet-admin", &["plan", "admin"], TOKEN);
+    let entry =
+        hint_server::service::auth::credentials_entry("fleet-admin", &["plan", "admin"], TOKEN);
     std::fs::write(&tokens, entry).unwrap();
     let config = ServerConfig {
         models: served.to_path_buf(),
         device: DeviceChoice::Cpu,
         tokens: Some(tokens),
-        capture: Some(CaptureConfig { fraction: 1.0, ..CaptureConfig::new(capture.to_str().unwrap()) }),
+        capture: Some(CaptureConfig {
+            fraction: 1.0,
+            ..CaptureConfig::new(capture.to_str().unwrap())
+        }),
         shadow: Some(ShadowConfig { repository: candidate.to_path_buf(), plan_fraction: 0.2 }),
         ..ServerConfig::default()
     };
@@ -77,17 +85,23 @@ async fn server(
 const TOKEN: &str = "fleet-admin-token";
 
 fn config() -> ClientConfig {
-    ClientConfig { timeout: Duration::from_secs(30), token: Some(TOKEN.into()), ..ClientConfig::default() }
+    ClientConfig {
+        timeout: Duration::from_secs(30),
+        token: Some(TOKEN.into()),
+        ..ClientConfig::default()
+    }
 }
 
 /// Cars drive exploring episodes in rooms and report every step.
 fn drive(url: &str, episodes: usize) {
-    let rt = tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
+    let rt =
+        tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
     let cfg = config();
     let client = rt.block_on(Client::connect(url, cfg)).unwrap();
     let mut planner = hint_robot::GrpcPlanner::new(client, rt.handle().clone(), "car", 256);
     let mut reporter = hint_robot::OutcomeReporter::new(&mut planner);
-    let scenarios = Scenario::fixed(hint_sim::EnvKind::Room, 123, hint_sim::RobotKind::Car, episodes);
+    let scenarios =
+        Scenario::fixed(hint_sim::EnvKind::Room, 123, hint_sim::RobotKind::Car, episodes);
     for (i, s) in scenarios.iter().enumerate() {
         let mut rec = |row: Step| reporter.row(&row).map_err(|e| e.to_string());
         run_episode_recorded(s, &mut planner, i as u64, 0.6, Some(&mut rec)).unwrap();
@@ -105,7 +119,9 @@ fn settled(local: &hint_server::service::LocalServer) -> pb::ShadowReport {
         let r = shadow.report();
         if r.episodes != last.0 {
             last = (r.episodes, Instant::now());
-        } else if last.1.elapsed() > Duration::from_secs(12) || start.elapsed() > Duration::from_secs(240) {
+        } else if last.1.elapsed() > Duration::from_secs(12)
+            || start.elapsed() > Duration::from_secs(240)
+        {
             return r;
         }
         std::thread::sleep(Duration::from_millis(200));
@@ -132,7 +148,14 @@ async fn shadow_ranks_a_better_and_a_worse_candidate_and_promotes_the_better() {
     assert_eq!((s.perception_version.as_str(), c.perception_version.as_str()), ("4", "4-shuffled"));
     assert!(s.windows > 50 && s.windows == c.windows, "{report:?}");
     assert!(s.collisions > 0, "the exploring drives bumped: {report:?}");
-    assert!(s.auc > c.auc && s.brier < c.brier, "served {} / {}, candidate {} / {}", s.auc, s.brier, c.auc, c.brier);
+    assert!(
+        s.auc > c.auc && s.brier < c.brier,
+        "served {} / {}, candidate {} / {}",
+        s.auc,
+        s.brier,
+        c.auc,
+        c.brier
+    );
     assert_eq!(hint_experiments::flywheel::verdict(&report, 50, 1), Ok(false));
     assert!(report.plans_compared > 0);
     local.stop().await.unwrap();

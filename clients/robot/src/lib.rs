@@ -9,8 +9,8 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use hint_client::{Client, ClientError, Reporter, image, pb};
-use hint_sim::dataset::Step;
 use hint_sim::closed_loop::{Observation, PlanReply, PlanSource};
+use hint_sim::dataset::Step;
 
 /// Plans over gRPC for one robot.
 pub struct GrpcPlanner {

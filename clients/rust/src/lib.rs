@@ -488,12 +488,15 @@ impl Client {
 /// A robot's outcome reports in flight ([`Client::reporter`]).
 pub struct Reporter {
     client: Client,
-    streams: Vec<(
-        usize,
-        mpsc::Sender<pb::StepReport>,
-        tokio::task::JoinHandle<Result<pb::ReportSummary, Status>>,
-    )>,
+    streams: Vec<ReportStream>,
 }
+
+/// One replica's report stream: the replica, where reports go, and the call's answer.
+type ReportStream = (
+    usize,
+    mpsc::Sender<pb::StepReport>,
+    tokio::task::JoinHandle<Result<pb::ReportSummary, Status>>,
+);
 
 impl Reporter {
     /// Queues one step's report: `plan_id` of the plan whose first action it executed, the

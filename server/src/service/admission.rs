@@ -26,8 +26,8 @@ use tokio::sync::oneshot;
 use tonic::Status;
 
 use super::auth::Identity;
-use super::capture::{self, CapturedPlan, Event};
 use super::batcher::Job;
+use super::capture::{self, CapturedPlan, Event};
 use super::convert::{self, shown};
 use super::cost::{Lane, LaneStats, cost, samples_of, scaled};
 use super::{Shared, metrics};

@@ -281,23 +281,39 @@ impl Shared {
 fn warm_up(s: &Arc<Served>, config: &ServerConfig) -> Result<(), ServerError> {
     let [h, w] = s.models.perception.image_hw;
     for (name, r) in &s.models.robots {
-        let image = pb::Image { height: h as u32, width: w as u32, channels: 3, data: vec![128; h * w * 3] };
+        let image = pb::Image {
+            height: h as u32,
+            width: w as u32,
+            channels: 3,
+            data: vec![128; h * w * 3],
+        };
         let req = pb::PlanRequest {
             robot: name.clone(),
             previous_image: (s.models.perception.in_channels == 6).then(|| image.clone()),
             image: Some(image),
             state: vec![0.0; r.dynamics.state_dim],
             goal: Some(pb::Goal { x: 0.0, y: 3.0, radius: 0.5 }),
-            mppi: Some(pb::MppiParams { samples: config.min_samples.min(256) as u32, ..Default::default() }),
+            mppi: Some(pb::MppiParams {
+                samples: config.min_samples.min(256) as u32,
+                ..Default::default()
+            }),
             ..Default::default()
         };
-        let v = convert::validate(req, s, config)
-            .map_err(|e| ServerError::Config(format!("warm-up plan for {name}: {}", e.message())))?;
-        let planned = batcher::Planned { request: &v, settings: &v.planner, admitted: std::time::Instant::now() };
+        let v = convert::validate(req, s, config).map_err(|e| {
+            ServerError::Config(format!("warm-up plan for {name}: {}", e.message()))
+        })?;
+        let planned = batcher::Planned {
+            request: &v,
+            settings: &v.planner,
+            admitted: std::time::Instant::now(),
+        };
         match batcher::plan_batch(&[planned], 1).pop() {
             Some(Ok(_)) => {}
             Some(Err(e)) => {
-                return Err(ServerError::Config(format!("warm-up plan for {name}: {}", e.message())));
+                return Err(ServerError::Config(format!(
+                    "warm-up plan for {name}: {}",
+                    e.message()
+                )));
             }
             None => return Err(ServerError::Config(format!("warm-up plan for {name}: no answer"))),
         }
@@ -397,10 +413,12 @@ impl Server {
         };
         let capture = match &config.capture {
             Some(c) => {
-                let hook = shadow.clone().map(|s| {
-                    Box::new(move |j: shadow::Joined| s.send(j)) as capture::OnJoin
-                });
-                Some(Arc::new(capture::Capture::start(c.clone(), hook).map_err(ServerError::Config)?))
+                let hook = shadow
+                    .clone()
+                    .map(|s| Box::new(move |j: shadow::Joined| s.send(j)) as capture::OnJoin);
+                Some(Arc::new(
+                    capture::Capture::start(c.clone(), hook).map_err(ServerError::Config)?,
+                ))
             }
             None => None,
         };

@@ -167,7 +167,7 @@ impl Shadow {
                 let every = (1.0 / plan_fraction.max(1e-9)).round().max(1.0) as u64;
                 if let Some(c) = &candidate
                     && plan_fraction > 0.0
-                    && seen % every == 0
+                    && seen.is_multiple_of(every)
                     && let Some(differs) = first_actions_differ(&now, c, &j, t, config)
                 {
                     fresh.plans_compared += 1;

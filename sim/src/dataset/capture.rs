@@ -288,8 +288,11 @@ mod tests {
     fn shards_of_other_datasets_are_refused_naming_the_file() {
         let dir = tempfile::tempdir().unwrap();
         let m = meta();
-        std::fs::write(dir.path().join("a.parquet"), encode_shard(&m, &rows(1, 2, false), 1).unwrap())
-            .unwrap();
+        std::fs::write(
+            dir.path().join("a.parquet"),
+            encode_shard(&m, &rows(1, 2, false), 1).unwrap(),
+        )
+        .unwrap();
         let mut other = m.clone();
         other.robot = "kobuki".into();
         std::fs::write(

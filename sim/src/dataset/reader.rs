@@ -193,9 +193,10 @@ impl StepReader {
                     let mut steps = decode(&batch, path, &self.manifest.meta)?;
                     if self.renumber {
                         for s in &mut steps {
-                            s.episode = s.episode.checked_add(self.episode_base).ok_or_else(|| {
-                                DatasetError::invalid(&*path, "more than 2^32 episodes")
-                            })?;
+                            s.episode =
+                                s.episode.checked_add(self.episode_base).ok_or_else(|| {
+                                    DatasetError::invalid(&*path, "more than 2^32 episodes")
+                                })?;
                             self.episode_end = self.episode_end.max(s.episode.saturating_add(1));
                         }
                     }
@@ -419,8 +420,7 @@ impl Dataset {
         }
         if d.manifest.episodes == 0 && !d.is_empty() {
             // Shards without a manifest: count what was read.
-            d.manifest.episodes =
-                1 + d.episodes.windows(2).filter(|w| w[0] != w[1]).count() as u64;
+            d.manifest.episodes = 1 + d.episodes.windows(2).filter(|w| w[0] != w[1]).count() as u64;
             d.manifest.collisions = d.collisions.iter().filter(|&&c| c).count() as u64;
         }
         Ok(d)

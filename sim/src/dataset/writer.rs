@@ -281,7 +281,8 @@ impl Columns {
             col.0.extend_from_slice(v);
             col.1.push(col.0.len() as i32);
         }
-        let p = [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
+        let p =
+            [s.pose.x, s.pose.y, s.pose.yaw, s.pose_change.x, s.pose_change.y, s.pose_change.yaw];
         for (col, v) in self.pose.iter_mut().zip(p) {
             col.push(v);
         }

@@ -378,7 +378,9 @@ impl Capture {
                 "capture written"
             );
         } else {
-            tracing::warn!("the capture writer did not finish in {deadline:?}; its open shards are lost");
+            tracing::warn!(
+                "the capture writer did not finish in {deadline:?}; its open shards are lost"
+            );
         }
     }
 }

@@ -18,7 +18,9 @@ use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
-use hint_sim::dataset::capture::{CapturedStep, MARKER, PARTIAL_SUFFIX, SHARD_SUFFIX, encode_shard};
+use hint_sim::dataset::capture::{
+    CapturedStep, MARKER, PARTIAL_SUFFIX, SHARD_SUFFIX, encode_shard,
+};
 use hint_sim::dataset::{DatasetMeta, Step};
 use hint_sim::geometry::Pose;
 use object_store::path::Path as ObjectPath;
@@ -187,9 +189,7 @@ impl Episode {
         let reported = |n: usize| self.plans.iter().take(n).all(|(_, o)| o.is_some());
         match self.ended_at {
             Some(i) => reported(i + 1),
-            None => {
-                (self.closed || self.plans.len() >= self.segment) && reported(self.plans.len())
-            }
+            None => (self.closed || self.plans.len() >= self.segment) && reported(self.plans.len()),
         }
     }
 
@@ -314,8 +314,9 @@ pub(super) fn spawn(
             };
             let _ = ready_tx.send(Ok(()));
             let bytes = shards.iter().map(|s| s.1).sum();
-            let salt = SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().subsec_nanos()
-                ^ std::process::id();
+            let salt =
+                SystemTime::now().duration_since(UNIX_EPOCH).unwrap_or_default().subsec_nanos()
+                    ^ std::process::id();
             let mut w = Writer {
                 store,
                 config,
@@ -423,7 +424,7 @@ impl Writer {
             .episodes
             .iter()
             .filter(|(_, e)| last || e.complete() || e.last_event.elapsed() > EPISODE_TIMEOUT)
-            .map(|(k, _)| k.clone())
+            .map(|(k, _)| *k)
             .collect();
         for k in ready {
             if let Some(e) = self.episodes.remove(&k) {
