@@ -207,8 +207,8 @@ struct Args {
     keepalive_timeout: f64,
     /// Capture a share of the plans as training data, joined to the outcomes robots report
     /// (the Report RPC): Parquet shards in the dataset schema, one folder per robot, that
-    /// `hint-train perception --data DIR` reads. A local directory, file:///path or
-    /// s3://bucket/prefix (in a build with the `s3` feature). Written off the request path: when
+    /// `hint-train perception --data DIR` reads. A local directory or file:///path (S3 is not
+    /// built in: sync the directory to a bucket). Written off the request path: when
     /// the writer falls behind, captures are dropped and counted (hint_capture_dropped_total),
     /// never waited for.
     #[arg(long, value_name = "DIR")]

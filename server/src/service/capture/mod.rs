@@ -33,7 +33,7 @@ pub type OnJoin = Box<dyn Fn(super::shadow::Joined) + Send>;
 /// How the server captures (the `--capture*` flags).
 #[derive(Clone, Debug)]
 pub struct CaptureConfig {
-    /// Where shards go: a local directory, `file:///path` or `s3://bucket/prefix`.
+    /// Where shards go: a local directory or `file:///path`.
     pub dir: String,
     /// Share of plans captured, 0 to 1.
     pub fraction: f64,

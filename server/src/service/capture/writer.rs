@@ -53,9 +53,9 @@ pub struct Store {
 }
 
 impl Store {
-    /// Opens `dir`: a local directory (created if needed), `file:///path`, or
-    /// `s3://bucket/prefix` (credentials from the usual `AWS_*` environment variables; only in a
-    /// build with the `s3` feature). A store that cannot be written is refused, naming it.
+    /// Opens `dir`: a local directory (created if needed) or `file:///path`. `s3://bucket/prefix`
+    /// is refused with how to get it ([`s3`]). A store that cannot be written is refused,
+    /// naming it.
     ///
     /// # Errors
     /// `dir` and why it cannot be used.
@@ -68,7 +68,7 @@ impl Store {
             s3(dir, rest)?
         } else if dir.contains("://") && !dir.starts_with("file://") {
             return Err(format!(
-                "--capture {dir}: unsupported scheme (a directory, file:///path or s3://bucket/prefix)"
+                "--capture {dir}: unsupported scheme (a directory or file:///path)"
             ));
         } else {
             let path = std::path::Path::new(dir.strip_prefix("file://").unwrap_or(dir));
@@ -134,29 +134,13 @@ fn file_name(p: &ObjectPath) -> &str {
     p.as_ref().rsplit('/').next().unwrap_or_default()
 }
 
-#[cfg(feature = "s3")]
-fn s3(dir: &str, _rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
-    let (store, prefix) = {
-        let b = object_store::aws::AmazonS3Builder::from_env()
-            .with_url(dir)
-            .build()
-            .map_err(|e| format!("--capture {dir}: {e}"))?;
-        let prefix = _rest.split_once('/').map(|(_, p)| p.trim_matches('/')).unwrap_or("");
-        (b, prefix.to_string())
-    };
-    let store: Arc<dyn ObjectStore> = if prefix.is_empty() {
-        Arc::new(store)
-    } else {
-        Arc::new(object_store::prefix::PrefixStore::new(store, prefix))
-    };
-    Ok(store)
-}
-
-#[cfg(not(feature = "s3"))]
+/// S3 needs object_store's AWS client (its `aws` feature), which this workspace does not build:
+/// it brings reqwest and aws-lc-rs, and the workspace-hack would compile them for every member.
 fn s3(dir: &str, _rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
     Err(format!(
-        "--capture {dir}: this hint-server was built without S3 support; build it with \
-         `cargo build --release -p hint-server --features s3`, or capture to a directory"
+        "--capture {dir}: this hint-server is built without S3 support (object_store's `aws` \
+         feature, left out of the workspace build); capture to a directory and sync it to the \
+         bucket (`aws s3 sync`), or build hint-server with object_store's `aws` feature"
     ))
 }
 
