@@ -95,6 +95,10 @@ pub struct LoadArgs {
     /// into --capture, or a temporary directory), and give the medians and their ratios.
     #[arg(long)]
     capture_compare: bool,
+    /// With --capture: the robots do not report their steps (to tell the reports' cost from the
+    /// capture's; nothing is joined, so nothing is written).
+    #[arg(long)]
+    no_reports: bool,
     /// Measurements of each setting for --capture-compare.
     #[arg(long, default_value_t = 2)]
     pairs: usize,
@@ -333,7 +337,7 @@ async fn measure_with(
         let client = Client::connect(&url, config).await?;
         // With capture, each answered plan's step is reported on the robot's report stream.
         let reports = match capture {
-            Some(_) => {
+            Some(_) if !args.no_reports => {
                 let (tx, mut rx) = tokio::sync::mpsc::channel::<pb::StepReport>(256);
                 let mut reporter = client.reporter();
                 reporters.push(tokio::spawn(async move {
@@ -346,7 +350,7 @@ async fn measure_with(
                 }));
                 Some(tx)
             }
-            None => None,
+            _ => None,
         };
         tasks.push(tokio::spawn(async move {
             // Robots start spread over one period, as a real fleet's clocks would be.
