@@ -249,8 +249,52 @@ fn sigterm_writes_every_shard_whole_and_sigkill_leaves_no_half_file_under_a_fina
     let kept = (0..d.len()).filter(|&t| !d.done[t]).count();
     assert!(kept > 0 && kept <= n, "{kept} of {n}");
     // A restart clears any half-written shard the kill left.
-    let (mut server, _) = start_server(&kill);
+    let (mut server, url) = start_server(&kill);
     assert!(files(&kill.join("car"), PARTIAL_SUFFIX).is_empty());
+    // Serving (its signal handlers are in place) before it is stopped.
+    assert!(plan_and_report(&url, Duration::from_millis(500)) > 0);
     signal(&server, "-TERM");
     assert!(server.wait().unwrap().success());
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_store_that_fails_mid_run_stops_capture_and_planning_goes_on() {
+    let dir = tempfile::tempdir().unwrap();
+    let capture_dir = dir.path().join("capture");
+    let config = ServerConfig {
+        device: DeviceChoice::Cpu,
+        capture: Some(CaptureConfig {
+            fraction: 1.0,
+            segment: 2,
+            shard_age: Duration::from_millis(300),
+            ..CaptureConfig::new(capture_dir.to_str().unwrap())
+        }),
+        ..ServerConfig::default()
+    };
+    let server = Server::new(config).unwrap().spawn("127.0.0.1:0".parse().unwrap()).await.unwrap();
+    let capture = server.handle.capture().unwrap();
+    let url = server.url();
+    // A first shard is written; then the robot's folder becomes a file, as a full disk or a
+    // vanished mount makes every later write fail.
+    let u = url.clone();
+    tokio::task::spawn_blocking(move || plan_and_report(&u, Duration::from_secs(2))).await.unwrap();
+    let start = Instant::now();
+    while capture.written.shards.load(std::sync::atomic::Ordering::Relaxed) == 0 {
+        assert!(start.elapsed() < Duration::from_secs(20), "no shard written");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    std::fs::remove_dir_all(capture_dir.join("car")).unwrap();
+    std::fs::write(capture_dir.join("car"), b"not a directory").unwrap();
+    let u = url.clone();
+    let n = tokio::task::spawn_blocking(move || plan_and_report(&u, Duration::from_secs(3)))
+        .await
+        .unwrap();
+    assert!(n >= 8, "planning went on: {n} plans");
+    let u = url.clone();
+    let n = tokio::task::spawn_blocking(move || plan_and_report(&u, Duration::from_secs(1)))
+        .await
+        .unwrap();
+    assert!(n >= 2, "and goes on after capture stopped: {n} plans");
+    assert!(capture.dropped() > 0, "later captures are counted as dropped");
+    server.stop().await.unwrap();
 }

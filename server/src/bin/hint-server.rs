@@ -426,6 +426,9 @@ async fn main() -> anyhow::Result<()> {
         ),
         None => None,
     };
+    // SIGTERM is taken from here on: a supervisor that stops the server as soon as it says it
+    // listens gets the graceful shutdown, not the default action.
+    let term = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()).ok();
     println!(
         "hint-server listening on {} ({}, models {})",
         listener.local_addr()?,
@@ -455,12 +458,8 @@ async fn main() -> anyhow::Result<()> {
             }
         }
     });
-    let shutdown = async {
-        let mut term =
-            match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                Ok(t) => t,
-                Err(_) => return std::future::pending().await,
-            };
+    let shutdown = async move {
+        let Some(mut term) = term else { return std::future::pending().await };
         tokio::select! {
             _ = tokio::signal::ctrl_c() => {},
             _ = term.recv() => {},

@@ -266,9 +266,19 @@ impl Capture {
     /// A robot is sampled with probability `fraction / segment` per plan, so that about
     /// `fraction` of its plans are captured, `segment` in a row.
     pub fn select(&self, owner: &str, robot: &str) -> Option<bool> {
-        if self.failed.load(Ordering::Relaxed) || self.config.fraction <= 0.0 {
+        if self.config.fraction <= 0.0 {
             return None;
         }
+        let chosen = self.choose(owner, robot)?;
+        if self.failed.load(Ordering::Relaxed) {
+            // Capture stopped after a failed write: what it would have kept is counted.
+            self.drop_one("failed");
+            return None;
+        }
+        Some(chosen)
+    }
+
+    fn choose(&self, owner: &str, robot: &str) -> Option<bool> {
         let mut selected = self.selected.lock().unwrap_or_else(|e| e.into_inner());
         let key = (owner.to_string(), robot.to_string());
         if let Some(left) = selected.get_mut(&key)
