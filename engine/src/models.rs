@@ -314,12 +314,20 @@ mod tests {
     }
 
     #[test]
-    fn a_profile_s_cached_turning_is_what_measuring_gives_bit_for_bit() {
+    fn a_profile_s_cached_turning_is_what_measuring_gives() {
+        // To float rounding: the kernels' summation order differs between CPUs (AVX-512 and AVX2
+        // measured 1.4243821 and 1.4243797 for the car), a stale cache by far more.
         let m = shipped();
         for (name, r) in &m.robots {
             let measured = super::measure_turning(&r.dynamics, &m.perception).unwrap();
             if r.profile.turning.is_some() {
-                assert_eq!(r.dynamics.turning, measured, "{name}: the cache is stale");
+                for (cached, now) in r.dynamics.turning.iter().zip(measured) {
+                    assert!(
+                        (cached - now).abs() <= 1e-4 * now.abs().max(1.0),
+                        "{name}: the cache is stale: {:?} cached, {measured:?} measured",
+                        r.dynamics.turning
+                    );
+                }
             }
         }
     }

@@ -20,6 +20,7 @@ use super::batcher::{self, Batching};
 use super::conn::{Incoming, TrackStreamsLayer};
 use super::cost::Lane;
 use super::handlers::PlannerService;
+use super::threads;
 use super::{Server, ServerError, metrics};
 
 /// The sockets [`Server::run_with`] serves.
@@ -30,17 +31,6 @@ pub struct Listeners {
     pub metrics: Option<TcpListener>,
     /// Plaintext gRPC health only.
     pub health: Option<TcpListener>,
-}
-
-/// Lowers the calling thread's scheduling priority to the least (the bulk lane's workers).
-#[allow(unsafe_code, reason = "setpriority is libc's; it takes no pointers")]
-pub(super) fn lowest_priority() {
-    #[cfg(target_os = "linux")]
-    // SAFETY: setpriority reads its three integer arguments only; `gettid` names this thread.
-    unsafe {
-        let tid = libc::gettid();
-        libc::setpriority(libc::PRIO_PROCESS, tid as libc::id_t, 19);
-    }
 }
 
 impl Server {
@@ -97,11 +87,11 @@ impl Server {
             let stats = shared.bulk.clone();
             let pool = rayon::ThreadPoolBuilder::new()
                 .thread_name(|i| format!("hint-bulk-{i}"))
-                .start_handler(|_| lowest_priority())
+                .start_handler(|_| threads::lowest_priority())
                 .build()
                 .map_err(|e| ServerError::Config(format!("the bulk lane's threads: {e}")))?;
             std::thread::Builder::new().name("hint-bulk".into()).spawn(move || {
-                lowest_priority();
+                threads::lowest_priority();
                 pool.install(|| batcher::run(bulk_rx, Lane::Bulk, batching, stats));
             })?
         };

@@ -30,6 +30,7 @@ mod local;
 pub mod metrics;
 pub mod served;
 pub mod shadow;
+mod threads;
 mod tls;
 
 use std::sync::atomic::Ordering;

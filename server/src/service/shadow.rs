@@ -25,19 +25,12 @@ use std::time::Instant;
 use arc_swap::ArcSwap;
 use hint_engine::eval::{EvalOutput, EvalRequest, ImageInput, Samples};
 use hint_proto::v1 as pb;
-use hint_sim::dataset::capture::CapturedStep;
+
+pub use super::capture::Joined;
 
 use super::batcher::{Planned, plan_batch};
 use super::config::ServerConfig;
 use super::{Served, convert};
-
-/// A joined episode of one robot, as the capture writer hands it over.
-pub struct Joined {
-    /// The robot id.
-    pub robot: String,
-    /// Its rows in order; the last is `done`.
-    pub rows: Vec<CapturedStep>,
-}
 
 /// Predictions and outcomes of one model version.
 #[derive(Default)]
@@ -94,12 +87,12 @@ impl Shadow {
         });
         let s = shadow.clone();
         let worker = std::thread::Builder::new().name("hint-shadow".into()).spawn(move || {
-            super::lifecycle::lowest_priority();
+            super::threads::lowest_priority();
             // One thread of its own at the lowest priority: the evaluator's parallel loops run
             // here, not on the serving pool.
             match rayon::ThreadPoolBuilder::new()
                 .num_threads(1)
-                .start_handler(|_| super::lifecycle::lowest_priority())
+                .start_handler(|_| super::threads::lowest_priority())
                 .build()
             {
                 Ok(pool) => pool.install(|| s.run(rx, &served, &config, plan_fraction)),

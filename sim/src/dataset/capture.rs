@@ -195,7 +195,7 @@ pub fn shard_files(dir: &Path) -> Result<Vec<String>, DatasetError> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::dataset::{Dataset, StepReader};
+    use crate::dataset::{Dataset, DatasetError, StepReader};
     use crate::geometry::Pose;
 
     fn meta() -> DatasetMeta {
@@ -241,18 +241,28 @@ mod tests {
         out
     }
 
+    /// A capture directory with a robot folder; the folder.
+    fn capture_dir(root: &Path) -> std::path::PathBuf {
+        std::fs::write(root.join(MARKER), "{}").unwrap();
+        let robot = root.join("jackal");
+        std::fs::create_dir_all(&robot).unwrap();
+        robot
+    }
+
     #[test]
     fn shards_read_back_as_one_dataset_with_episodes_apart() {
-        let dir = tempfile::tempdir().unwrap();
+        let root = tempfile::tempdir().unwrap();
+        let dir = capture_dir(root.path());
+        let dir = &dir;
         let m = meta();
         // Two shards that both number their episodes from 0.
         for (i, collide) in [(0, true), (1, false)] {
             let bytes = encode_shard(&m, &rows(3, 4, collide), 1).unwrap();
-            std::fs::write(dir.path().join(format!("{i:03}{SHARD_SUFFIX}")), bytes).unwrap();
+            std::fs::write(dir.join(format!("{i:03}{SHARD_SUFFIX}")), bytes).unwrap();
         }
         // A shard cut off mid-write never counts.
-        std::fs::write(dir.path().join(format!("002{PARTIAL_SUFFIX}")), b"PAR1 half").unwrap();
-        let d = Dataset::load(dir.path()).unwrap();
+        std::fs::write(dir.join(format!("002{PARTIAL_SUFFIX}")), b"PAR1 half").unwrap();
+        let d = Dataset::load(dir).unwrap();
         assert_eq!(d.len(), 30);
         assert_eq!(d.manifest.chunks.len(), 2);
         assert_eq!(d.manifest.episodes, 6);
@@ -265,8 +275,7 @@ mod tests {
         let w = d.window(0, 4);
         assert_eq!(w.mask, vec![1.0; 4]);
         assert_eq!(w.collisions, vec![0.0, 0.0, 0.0, 1.0]);
-        let steps: Vec<Step> =
-            StepReader::open(dir.path()).unwrap().collect::<Result<_, _>>().unwrap();
+        let steps: Vec<Step> = StepReader::open(dir).unwrap().collect::<Result<_, _>>().unwrap();
         assert_eq!(steps[5].step, 0);
         assert_eq!(steps[5].image, rows(3, 4, true)[5].step.image);
     }
@@ -286,21 +295,19 @@ mod tests {
 
     #[test]
     fn shards_of_other_datasets_are_refused_naming_the_file() {
-        let dir = tempfile::tempdir().unwrap();
+        let root = tempfile::tempdir().unwrap();
+        let dir = capture_dir(root.path());
         let m = meta();
-        std::fs::write(
-            dir.path().join("a.parquet"),
-            encode_shard(&m, &rows(1, 2, false), 1).unwrap(),
-        )
-        .unwrap();
+        std::fs::write(dir.join("a.parquet"), encode_shard(&m, &rows(1, 2, false), 1).unwrap())
+            .unwrap();
         let mut other = m.clone();
         other.robot = "kobuki".into();
-        std::fs::write(
-            dir.path().join("b.parquet"),
-            encode_shard(&other, &rows(1, 2, false), 1).unwrap(),
-        )
-        .unwrap();
-        let e = Dataset::load(dir.path()).unwrap_err().to_string();
+        std::fs::write(dir.join("b.parquet"), encode_shard(&other, &rows(1, 2, false), 1).unwrap())
+            .unwrap();
+        let e = Dataset::load(&dir).unwrap_err().to_string();
         assert!(e.contains("b.parquet") && e.contains("differs"), "{e}");
+        // Outside a capture directory a folder without a manifest is an unfinished collection.
+        std::fs::remove_file(root.path().join(MARKER)).unwrap();
+        assert!(matches!(Dataset::load(&dir).unwrap_err(), DatasetError::NoManifest(_)));
     }
 }

@@ -16,9 +16,10 @@ use super::DatasetError;
 use super::schema::{DatasetMeta, MANIFEST, META_KEY, Manifest, Step, arrow_schema};
 use crate::geometry::Pose;
 
-/// Reads and validates `DIR/manifest.json`; for a folder of captured shards without one
-/// ([`super::capture`]), the manifest their metadata makes (episode and collision counts zero:
-/// [`Dataset::load`] counts them).
+/// Reads and validates `DIR/manifest.json`; for a robot's folder of a capture directory (its
+/// parent holds [`super::capture::MARKER`]; [`super::capture`]), the manifest its shards'
+/// metadata makes (episode and collision counts zero: [`Dataset::load`] counts them). A dataset
+/// folder elsewhere without a manifest is one whose collection did not finish.
 ///
 /// # Errors
 /// [`DatasetError::NoManifest`] when it is missing and there are no shards;
@@ -31,7 +32,9 @@ pub fn read_manifest(dir: &Path) -> Result<Manifest, DatasetError> {
     let text = match std::fs::read_to_string(&path) {
         Ok(t) => t,
         Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
-            return shard_manifest(dir)?.ok_or_else(|| DatasetError::NoManifest(dir.to_path_buf()));
+            let captured = dir.parent().is_some_and(|p| p.join(super::capture::MARKER).is_file());
+            let shards = if captured { shard_manifest(dir)? } else { None };
+            return shards.ok_or_else(|| DatasetError::NoManifest(dir.to_path_buf()));
         }
         Err(e) => return Err(DatasetError::io(&path, e)),
     };

@@ -2,7 +2,7 @@
 //! becomes training data.
 //!
 //! On the request path only bookkeeping happens. Every answered plan gets a `plan_id`, bound to
-//! the identity that asked for it ([`Registry`]). A sampled share of plans is captured: a robot
+//! the identity that asked for it (the registry). A sampled share of plans is captured: a robot
 //! that is sampled has its next `segment` plans captured in a row ([`Capture::select`]), so that
 //! they join into an episode of consecutive steps, as training windows need. A captured plan
 //! (image, state, goal, the chosen sequence and its predicted collisions, model versions) and
@@ -10,7 +10,7 @@
 //! queue is full the event is dropped and counted (`hint_capture_dropped_total`), never waited
 //! for.
 //!
-//! The writer thread ([`writer`]) joins reports to captured plans into dataset rows, writes them
+//! The writer thread (`writer.rs`) joins reports to captured plans into dataset rows, writes them
 //! as Parquet shards through `object_store`, rotates them by size and age, and deletes the
 //! oldest beyond the size cap. See `hint_sim::dataset::capture` for the layout.
 
@@ -24,11 +24,20 @@ use std::time::{Duration, Instant};
 
 use hint_proto::v1 as pb;
 use hint_sim::dataset::DatasetMeta;
+use hint_sim::dataset::capture::CapturedStep;
 
 pub use writer::Store;
 
 /// Called with every episode the writer joins (the shadow evaluation's input).
-pub type OnJoin = Box<dyn Fn(super::shadow::Joined) + Send>;
+pub type OnJoin = Box<dyn Fn(Joined) + Send>;
+
+/// A joined episode of one robot, as the capture writer hands it over.
+pub struct Joined {
+    /// The robot id.
+    pub robot: String,
+    /// Its rows in order; the last is `done`.
+    pub rows: Vec<CapturedStep>,
+}
 
 /// How the server captures (the `--capture*` flags).
 #[derive(Clone, Debug)]

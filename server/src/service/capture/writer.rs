@@ -54,7 +54,7 @@ pub struct Store {
 
 impl Store {
     /// Opens `dir`: a local directory (created if needed) or `file:///path`. `s3://bucket/prefix`
-    /// is refused with how to get it ([`s3`]). A store that cannot be written is refused,
+    /// is refused with how to get it (see `s3`). A store that cannot be written is refused,
     /// naming it.
     ///
     /// # Errors
@@ -443,7 +443,7 @@ impl Writer {
         }
         let robot = meta.robot.clone();
         if let Some(hook) = &self.on_join {
-            hook(crate::service::shadow::Joined { robot: robot.clone(), rows: rows.clone() });
+            hook(super::Joined { robot: robot.clone(), rows: rows.clone() });
         }
         if self.pending.get(&robot).is_some_and(|p| p.meta != meta) {
             // The robot's model changed (a reload): its rows go to a shard of their own.
