@@ -57,20 +57,20 @@ pub struct FlywheelArgs {
     #[arg(long, default_value = "jackal:urban,car:room,kobuki:office")]
     fleet: String,
     /// Episodes per robot per training world while capturing (stage 1).
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     episodes: usize,
     /// Training worlds per robot while capturing (stage 1); the shadow drives use as many
     /// further ones.
-    #[arg(long, default_value_t = 4)]
+    #[arg(long, default_value_t = 8)]
     worlds: u64,
     /// Episodes per robot per training world on the shadow drives (stage 3).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 3)]
     shadow_episodes: usize,
     /// First training world index (worlds `--world .. --world + 2 * --worlds` are used).
     #[arg(long, default_value_t = 700_000)]
     world: u64,
     /// Exploration noise on the executed actions while capturing (fraction of half the range).
-    #[arg(long, default_value_t = 0.3)]
+    #[arg(long, default_value_t = 0.6)]
     explore: f32,
     /// Consecutive plans of a robot captured as one episode (the server's --capture-segment;
     /// training holds out every tenth episode, so it needs ten at least).
@@ -80,7 +80,7 @@ pub struct FlywheelArgs {
     #[arg(long, default_value_t = 0)]
     samples: u32,
     /// Fine-tuning steps of the candidate (stage 2).
-    #[arg(long, default_value_t = 2000)]
+    #[arg(long, default_value_t = 4000)]
     train_steps: usize,
     /// Learning rate of the fine-tuning.
     #[arg(long, default_value_t = 1e-4)]

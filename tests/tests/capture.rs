@@ -68,7 +68,7 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
         tokens: Some(tokens),
         capture: Some(CaptureConfig {
             fraction: 1.0,
-            segment: 6,
+            segment: 4,
             ..CaptureConfig::new(capture_dir.to_str().unwrap())
         }),
         ..ServerConfig::default()
@@ -134,9 +134,9 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
         assert_eq!(d.action(t), &s.action[..], "row {t}: the executed action");
         assert_eq!(d.state(t), &s.state[..], "row {t}");
     }
-    // Episodes are segments of 6 captured plans, cut at each drive's end; poses integrate the
+    // Episodes are segments of 4 captured plans, cut at each drive's end; poses integrate the
     // reported odometry.
-    assert!(d.manifest.episodes as usize >= logs.len() + steps / 6 - 1, "{}", d.manifest.episodes);
+    assert!(d.manifest.episodes as usize >= logs.len() + steps / 4 - 1, "{}", d.manifest.episodes);
     let t = rows[0];
     let w = d.window(t, 1);
     assert!((w.pose_changes[1] - executed[0].pose_change.y).abs() < 1e-5);
@@ -145,6 +145,20 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
     assert_eq!(sources, vec![capture_dir.join("car")]);
     let s = hint_models::data::Source::load(&sources[0], 4).unwrap();
     assert!(s.train_len() > 0);
+    // A robot's dynamics model trains from its reports (hint-train, as a team would run it).
+    let train =
+        std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().join("hint-train");
+    assert!(train.exists(), "{} missing: run the workspace's tests", train.display());
+    let out = std::process::Command::new(train)
+        .args(["dynamics", "--data"])
+        .arg(capture_dir.join("car"))
+        .arg("--out")
+        .arg(dir.path().join("dynamics-car"))
+        .args(["--steps", "20", "--force"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(dir.path().join("dynamics-car/manifest.json").exists());
 }
 
 /// A `hint-server` process (the binary) capturing into `dir`, and its address.
