@@ -149,7 +149,7 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
     let train =
         std::env::current_exe().unwrap().parent().unwrap().parent().unwrap().join("hint-train");
     assert!(train.exists(), "{} missing: run the workspace's tests", train.display());
-    let out = std::process::Command::new(train)
+    let out = Command::new(train)
         .args(["dynamics", "--data"])
         .arg(capture_dir.join("car"))
         .arg("--out")
