@@ -320,16 +320,8 @@ pub fn run(a: FlywheelArgs) -> anyhow::Result<()> {
         .check_indices(a.dev_world, a.eval_worlds)
         .map_err(|e| anyhow::anyhow!("--dev-world: {e}"))?;
     let base = a.from.clone().unwrap_or_else(hint_engine::models::default_repository);
-    let train_bin = match &a.train_bin {
-        Some(b) => b.clone(),
-        None => std::env::current_exe()?.with_file_name("hint-train"),
-    };
-    if !train_bin.exists() {
-        bail!(
-            "{} not found: build it with `cargo build --release -p hint-models` (or pass --train-bin)",
-            train_bin.display()
-        );
-    }
+    let train_bin =
+        crate::sibling_binary(a.train_bin.as_deref(), "hint-train", "hint-models", "--train-bin")?;
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let out = std::fs::canonicalize(&a.out)?;
     let start_perception = a.perception.clone().unwrap_or_else(|| base.join("perception"));

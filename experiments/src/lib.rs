@@ -28,3 +28,27 @@ pub mod tune;
 pub mod turning;
 
 pub(crate) use hint_sim::report::percentile;
+
+/// The program `name` of package `package`: `given` (its `--FLAG` value) or the one built beside
+/// this one.
+///
+/// # Errors
+/// When it does not exist, saying how to build it.
+pub(crate) fn sibling_binary(
+    given: Option<&std::path::Path>,
+    name: &str,
+    package: &str,
+    flag: &str,
+) -> anyhow::Result<std::path::PathBuf> {
+    let bin = match given {
+        Some(b) => b.to_path_buf(),
+        None => std::env::current_exe()?.with_file_name(name),
+    };
+    if !bin.exists() {
+        anyhow::bail!(
+            "{} not found: build it with `cargo build --release -p {package}` (or pass {flag})",
+            bin.display()
+        );
+    }
+    Ok(bin)
+}

@@ -150,20 +150,6 @@ fn source_repository(base: &Path, perception: &Path, into: &Path) -> anyhow::Res
     Ok(dir)
 }
 
-fn robot_binary(args: &PaperArgs) -> anyhow::Result<PathBuf> {
-    let bin = match &args.robot_bin {
-        Some(b) => b.clone(),
-        None => std::env::current_exe()?.with_file_name("hint-robot"),
-    };
-    if !bin.exists() {
-        bail!(
-            "{} not found: build it with `cargo build --release -p hint-robot` (or pass --robot-bin)",
-            bin.display()
-        );
-    }
-    Ok(bin)
-}
-
 /// Starts a server on `run.repository`, drives the fleet through it with hint-robot, returns
 /// hint-robot's JSON.
 fn drive(args: &PaperArgs, bin: &Path, run: &Run) -> anyhow::Result<FleetReport> {
@@ -219,7 +205,12 @@ pub fn run(args: PaperArgs) -> anyhow::Result<()> {
         print!("{md}");
         return Ok(());
     }
-    let bin = robot_binary(&args)?;
+    let bin = crate::sibling_binary(
+        args.robot_bin.as_deref(),
+        "hint-robot",
+        "hint-robot",
+        "--robot-bin",
+    )?;
     let base = args.models.clone().unwrap_or_else(default_repository);
     let sources = args.sources.clone().unwrap_or_else(|| base.join("../sources"));
     let scratch = tempfile::tempdir()?;

@@ -141,6 +141,8 @@ impl Shadow {
         plan_fraction: f64,
     ) {
         let mut seen = 0u64;
+        // Every 1/fraction-th step is planned by both (deterministic, so reruns agree).
+        let every = (1.0 / plan_fraction.max(1e-9)).round().max(1.0) as u64;
         while let Ok(j) = rx.recv() {
             let now = served.load_full();
             let candidate = self.candidate();
@@ -156,8 +158,6 @@ impl Shadow {
                     merge(fresh.candidate.entry(version).or_default(), tally);
                 }
                 seen += 1;
-                // Every 1/fraction-th step (deterministic, so reruns agree).
-                let every = (1.0 / plan_fraction.max(1e-9)).round().max(1.0) as u64;
                 if let Some(c) = &candidate
                     && plan_fraction > 0.0
                     && seen.is_multiple_of(every)
@@ -208,18 +208,22 @@ fn merge(into: &mut Tally, from: Tally) {
     into.pairs.extend(from.pairs.into_iter().take(room));
 }
 
-/// The captured request of row `t` as a plan request (its robot's served defaults).
-fn request_of(j: &Joined, t: usize) -> pb::PlanRequest {
+/// The captured request of row `t` as a plan request to snapshot `s` (its robot's served
+/// defaults; the previous frame when `s`'s perception model stacks frames, the image itself at
+/// an episode's first row).
+fn request_of(s: &Served, j: &Joined, t: usize) -> pb::PlanRequest {
+    let [h, w] = s.models.perception.image_hw;
+    let image = |row: usize| pb::Image {
+        height: h as u32,
+        width: w as u32,
+        channels: 3,
+        data: j.rows[row].step.image.clone(),
+    };
     let r = &j.rows[t];
     pb::PlanRequest {
         robot: j.robot.clone(),
-        image: Some(pb::Image { height: 54, width: 96, channels: 3, data: r.step.image.clone() }),
-        previous_image: (t > 0).then(|| pb::Image {
-            height: 54,
-            width: 96,
-            channels: 3,
-            data: j.rows[t - 1].step.image.clone(),
-        }),
+        image: Some(image(t)),
+        previous_image: (s.models.perception.in_channels == 6).then(|| image(t.saturating_sub(1))),
         state: r.step.state.clone(),
         goal: Some(pb::Goal { x: r.goal[0], y: r.goal[1], radius: r.goal[2] }),
         ..Default::default()
@@ -228,17 +232,7 @@ fn request_of(j: &Joined, t: usize) -> pb::PlanRequest {
 
 /// One model's predictions for the sequence executed from row `t`, with the outcomes.
 fn judge(s: &Arc<Served>, j: &Joined, t: usize, config: &ServerConfig) -> Option<(String, Tally)> {
-    let mut req = request_of(j, t);
-    let dims = s.models.perception.image_hw;
-    if let Some(im) = req.image.as_mut() {
-        (im.height, im.width) = (dims[0] as u32, dims[1] as u32);
-    }
-    if s.models.perception.in_channels != 6 {
-        req.previous_image = None;
-    } else if req.previous_image.is_none() {
-        req.previous_image = req.image.clone();
-    }
-    let v = convert::validate(req, s, config).ok()?;
+    let v = convert::validate(request_of(s, j, t), s, config).ok()?;
     let dynamics = v.robot.planned(v.in_blocks);
     let (h, a) = (dynamics.horizon, dynamics.action_dim);
     let last = j.rows.len() - 1; // the `done` row
@@ -286,11 +280,7 @@ fn first_actions_differ(
     config: &ServerConfig,
 ) -> Option<bool> {
     let first = |s: &Arc<Served>| -> Option<(Vec<f32>, Vec<f32>)> {
-        let mut req = request_of(j, t);
-        if s.models.perception.in_channels != 6 {
-            req.previous_image = None;
-        }
-        req.seed = 7 + t as u64;
+        let req = pb::PlanRequest { seed: 7 + t as u64, ..request_of(s, j, t) };
         let v = convert::validate(req, s, config).ok()?;
         let range: Vec<f32> = v
             .robot

@@ -186,7 +186,6 @@ impl Episode {
         let mut rows = Vec::with_capacity(n + 1);
         let mut pose = Pose::default();
         let mut bumped = false;
-        let mut last = None;
         for (i, (p, o)) in self.plans.into_iter().take(n).enumerate() {
             let o = o.expect("the prefix is reported");
             let change = Pose::new(o.pose_change[0], o.pose_change[1], o.pose_change[2]);
@@ -194,34 +193,33 @@ impl Episode {
                 step: Step {
                     episode: 0,
                     step: i as u32,
-                    image: p.image.clone(),
-                    state: p.state.clone(),
+                    image: p.image,
+                    state: p.state,
                     action: o.action,
                     pose,
                     pose_change: change,
                     collision: false,
                     done: false,
                 },
-                plan_id: p.plan_id.clone(),
+                plan_id: p.plan_id,
                 goal: p.goal,
-                planned_actions: p.actions.clone(),
-                predicted_collision: p.collision.clone(),
-                perception_version: p.perception_version.clone(),
-                dynamics_version: p.dynamics_version.clone(),
+                planned_actions: p.actions,
+                predicted_collision: p.collision,
+                perception_version: p.perception_version,
+                dynamics_version: p.dynamics_version,
                 reported: true,
             });
             pose = pose.compose(change);
             bumped = o.collision;
-            last = Some(p);
         }
-        if let Some(p) = last {
+        if let Some(l) = rows.last() {
             // Where it ended: the image is the last plan's (a `done` row starts no window).
-            rows.push(CapturedStep {
+            let end = CapturedStep {
                 step: Step {
                     episode: 0,
                     step: n as u32,
-                    image: p.image,
-                    state: p.state,
+                    image: l.step.image.clone(),
+                    state: l.step.state.clone(),
                     action: vec![0.0; self.meta.action_names.len()],
                     pose,
                     pose_change: Pose::default(),
@@ -229,13 +227,14 @@ impl Episode {
                     done: true,
                 },
                 plan_id: String::new(),
-                goal: p.goal,
+                goal: l.goal,
                 planned_actions: Vec::new(),
                 predicted_collision: Vec::new(),
-                perception_version: p.perception_version,
-                dynamics_version: p.dynamics_version,
+                perception_version: l.perception_version.clone(),
+                dynamics_version: l.dynamics_version.clone(),
                 reported: false,
-            });
+            };
+            rows.push(end);
         }
         rows
     }
