@@ -272,8 +272,10 @@ impl Capture {
     }
 
     /// Whether `owner`'s next plan for `robot` is captured, and whether it starts an episode.
-    /// A robot is sampled with probability `fraction / segment` per plan, so that about
-    /// `fraction` of its plans are captured, `segment` in a row.
+    /// A robot not in a run starts one with probability `p` per plan, and a run captures
+    /// `segment` plans in a row. A cycle is then a geometric wait of mean `(1 - p) / p` plans
+    /// and a run of `segment`, so the captured share is `s p / (s p + 1 - p)`; `p = f / (s (1 -
+    /// f) + f)` makes it `fraction` (`start_probability`).
     pub fn select(&self, owner: &str, robot: &str) -> Option<bool> {
         if self.config.fraction <= 0.0 {
             return None;
@@ -298,7 +300,9 @@ impl Capture {
         }
         let n = self.counter.load(Ordering::Relaxed);
         let u = unit(self.salt ^ n.wrapping_mul(0x9e37_79b9_7f4a_7c15) ^ hash(&key.0, &key.1));
-        if u < self.config.fraction / self.config.segment as f64 || self.config.fraction >= 1.0 {
+        if u < start_probability(self.config.fraction, self.config.segment)
+            || self.config.fraction >= 1.0
+        {
             if selected.len() > 100_000 {
                 selected.retain(|_, left| *left > 0);
             }
@@ -404,6 +408,13 @@ impl Capture {
     }
 }
 
+/// The probability that a plan outside a run starts one, so that runs of `segment` plans make
+/// up `fraction` of a robot's plans in the long run (see [`Capture::select`]).
+fn start_probability(fraction: f64, segment: usize) -> f64 {
+    let s = segment.max(1) as f64;
+    fraction / (s * (1.0 - fraction) + fraction)
+}
+
 fn hash(a: &str, b: &str) -> u64 {
     // FNV-1a: only spreads the sampling between robots.
     let mut h: u64 = 0xcbf2_9ce4_8422_2325;
@@ -467,9 +478,20 @@ mod tests {
             starts += usize::from(s == Some(true));
         }
         let share = picked as f64 / n as f64;
-        assert!((0.2..0.3).contains(&share), "{share}");
+        // About 1,250 runs: the share's standard deviation is about 0.006.
+        assert!((0.225..0.275).contains(&share), "{share}");
         assert!(picked >= 4 * starts - 4 && picked <= 4 * starts, "{picked} {starts}");
         c.shutdown(Duration::from_secs(5));
+    }
+
+    #[test]
+    fn the_start_probability_makes_the_share_the_fraction() {
+        for (f, s) in [(0.1, 8), (0.25, 4), (0.5, 1), (0.9, 16)] {
+            let p = start_probability(f, s);
+            let s = s as f64;
+            let share = s * p / (s * p + 1.0 - p);
+            assert!((share - f).abs() < 1e-12, "{f} {s} {share}");
+        }
     }
 
     #[test]
