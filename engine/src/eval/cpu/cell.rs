@@ -1,13 +1,14 @@
 //! The head's element-wise work for a block of samples: the LSTM cell update (four gate
-//! activations, the new cell and hidden state) and the output logits. Written twice: plain loops
-//! over [`super::math`] (any CPU; the compiler vectorizes them but keeps every division and
-//! cannot fuse multiply-adds), and explicit AVX-512 with fused multiply-adds and the division
-//! replaced by `rcp14` plus one Newton step (relative error about 2^-28, below float32's
-//! rounding of the rational itself). Both compute the same functions; the AVX-512 one is taken
-//! where the CPU has it.
+//! activations, the new cell and hidden state) and the output logits. Written three times: plain
+//! loops over [`super::math`] (any CPU; the compiler vectorizes them for the baseline's SSE2,
+//! four lanes, keeps every division and cannot fuse multiply-adds); explicit AVX-512 with fused
+//! multiply-adds and the division replaced by `rcp14` plus one Newton step (relative error about
+//! 2^-28, below float32's rounding of the rational itself); and the same in AVX2 with FMA, eight
+//! lanes, for the many servers without AVX-512 (`rcp` is good to 2^-12, so one Newton step
+//! leaves about 2^-23). All compute the same functions; the widest the CPU has is taken.
 #![allow(
     unsafe_code,
-    reason = "the AVX-512 kernels use std::arch intrinsics behind a runtime feature check"
+    reason = "the SIMD kernels use std::arch intrinsics behind a runtime feature check"
 )]
 
 use super::math::{sigmoid, tanh};
@@ -37,6 +38,18 @@ fn avx512() -> bool {
     }
 }
 
+/// Whether the AVX2 kernels run here (AVX2 and FMA: every x86 server CPU since 2013-2015).
+fn avx2() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma")
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 /// For every sample `i`: gates `g[i] = [i | f | g | o]` (each `hidden` wide) update the cell
 /// `c[i]` and write the new `h` into `xh[i][embed..]`.
 pub fn lstm_cell(gates: &[f32], cell: &mut [f32], xh: &mut [f32], s: CellShape) {
@@ -47,6 +60,12 @@ pub fn lstm_cell(gates: &[f32], cell: &mut [f32], xh: &mut [f32], s: CellShape) 
     if avx512() && hid.is_multiple_of(16) {
         // SAFETY: the CPU has avx512f; the slices were checked to hold the extents above.
         unsafe { x86::lstm_cell(gates, cell, xh, s) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if avx2() && hid.is_multiple_of(8) {
+        // SAFETY: the CPU has avx2 and fma; the slices were checked to hold the extents above.
+        unsafe { x86::lstm_cell_avx2(gates, cell, xh, s) };
         return;
     }
     lstm_cell_portable(gates, cell, xh, s);
@@ -82,6 +101,17 @@ pub fn logits(hidden: &[f32], w2: &[f32], b2: f32, n: usize, out: &mut [f32], st
         unsafe { x86::logits(hidden, w2, b2, n, out, stride) };
         return;
     }
+    #[cfg(target_arch = "x86_64")]
+    if avx2() && o.is_multiple_of(8) {
+        // SAFETY: the CPU has avx2 and fma; extents checked above.
+        unsafe { x86::logits_avx2(hidden, w2, b2, n, out, stride) };
+        return;
+    }
+    logits_portable(hidden, w2, b2, n, out, stride);
+}
+
+fn logits_portable(hidden: &[f32], w2: &[f32], b2: f32, n: usize, out: &mut [f32], stride: usize) {
+    let o = w2.len();
     for i in 0..n {
         let row = &hidden[i * o..(i + 1) * o];
         let mut logit = b2;
@@ -180,11 +210,104 @@ mod x86 {
             out[i * stride] = super::sigmoid(logit);
         }
     }
+
+    /// [`tanh16`] in eight lanes: `rcp` (2^-12) and a Newton step (about 2^-23).
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn tanh8(x: __m256) -> __m256 {
+        let c = _mm256_set1_ps;
+        let x = _mm256_min_ps(c(7.905_311), _mm256_max_ps(c(-7.905_311), x));
+        let x2 = _mm256_mul_ps(x, x);
+        let p = _mm256_fmadd_ps(x2, c(-2.760_768_5e-16), c(2.000_188e-13));
+        let p = _mm256_fmadd_ps(x2, p, c(-8.604_672e-11));
+        let p = _mm256_fmadd_ps(x2, p, c(5.122_297e-8));
+        let p = _mm256_fmadd_ps(x2, p, c(1.485_722_4e-5));
+        let p = _mm256_fmadd_ps(x2, p, c(6.372_619_3e-4));
+        let p = _mm256_fmadd_ps(x2, p, c(4.893_524_6e-3));
+        let p = _mm256_mul_ps(x, p);
+        let q = _mm256_fmadd_ps(x2, c(1.198_258_4e-6), c(1.185_347_1e-4));
+        let q = _mm256_fmadd_ps(x2, q, c(2.268_434_6e-3));
+        let q = _mm256_fmadd_ps(x2, q, c(4.893_525e-3));
+        // q >= 4.89e-3 > 0, so rcp is finite and one Newton step is enough.
+        let r = _mm256_rcp_ps(q);
+        let r = _mm256_mul_ps(r, _mm256_fnmadd_ps(q, r, c(2.0)));
+        _mm256_mul_ps(p, r)
+    }
+
+    #[target_feature(enable = "avx2,fma")]
+    #[inline]
+    fn sigmoid8(x: __m256) -> __m256 {
+        let half = _mm256_set1_ps(0.5);
+        _mm256_fmadd_ps(half, tanh8(_mm256_mul_ps(half, x)), half)
+    }
+
+    /// # Safety
+    /// avx2 and fma present; extents as checked by [`super::lstm_cell`]; `hidden % 8 == 0`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn lstm_cell_avx2(
+        gates: &[f32],
+        cell: &mut [f32],
+        xh: &mut [f32],
+        s: CellShape,
+    ) {
+        let (hid, g4, w) = (s.hidden, 4 * s.hidden, s.row);
+        for i in 0..s.n {
+            let g = unsafe { gates.as_ptr().add(i * g4) };
+            let c = unsafe { cell.as_mut_ptr().add(i * hid) };
+            let h = unsafe { xh.as_mut_ptr().add(i * w + s.embed) };
+            for j in (0..hid).step_by(8) {
+                // SAFETY: j + 8 <= hid, so every load and store lies in sample i's rows.
+                unsafe {
+                    let ig = sigmoid8(_mm256_loadu_ps(g.add(j)));
+                    let fg = sigmoid8(_mm256_loadu_ps(g.add(hid + j)));
+                    let gv = tanh8(_mm256_loadu_ps(g.add(2 * hid + j)));
+                    let og = sigmoid8(_mm256_loadu_ps(g.add(3 * hid + j)));
+                    let cn = _mm256_fmadd_ps(fg, _mm256_loadu_ps(c.add(j)), _mm256_mul_ps(ig, gv));
+                    _mm256_storeu_ps(c.add(j), cn);
+                    _mm256_storeu_ps(h.add(j), _mm256_mul_ps(og, tanh8(cn)));
+                }
+            }
+        }
+    }
+
+    /// # Safety
+    /// avx2 and fma present; extents as checked by [`super::logits`]; `w2.len() % 8 == 0`.
+    #[target_feature(enable = "avx2,fma")]
+    pub(super) unsafe fn logits_avx2(
+        hidden: &[f32],
+        w2: &[f32],
+        b2: f32,
+        n: usize,
+        out: &mut [f32],
+        stride: usize,
+    ) {
+        let o = w2.len();
+        let zero = _mm256_setzero_ps();
+        for i in 0..n {
+            let mut acc = zero;
+            for j in (0..o).step_by(8) {
+                // SAFETY: row i holds o values; j + 8 <= o.
+                unsafe {
+                    let v = _mm256_max_ps(_mm256_loadu_ps(hidden.as_ptr().add(i * o + j)), zero);
+                    acc = _mm256_fmadd_ps(v, _mm256_loadu_ps(w2.as_ptr().add(j)), acc);
+                }
+            }
+            // Horizontal sum of the eight lanes.
+            let quad = _mm_add_ps(_mm256_castps256_ps128(acc), _mm256_extractf128_ps(acc, 1));
+            let pair = _mm_add_ps(quad, _mm_movehl_ps(quad, quad));
+            let one = _mm_add_ss(pair, _mm_shuffle_ps(pair, pair, 1));
+            out[i * stride] = super::sigmoid(b2 + _mm_cvtss_f32(one));
+        }
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn worst(a: &[f32], b: &[f32]) -> f32 {
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
+    }
 
     #[test]
     fn simd_and_portable_cells_agree() {
@@ -192,17 +315,24 @@ mod tests {
         let gates: Vec<f32> =
             (0..s.n * 4 * s.hidden).map(|i| (i as f32 * 0.173).sin() * 9.0).collect();
         let cell0: Vec<f32> = (0..s.n * s.hidden).map(|i| (i as f32 * 0.311).cos() * 2.0).collect();
-        let (mut c1, mut c2) = (cell0.clone(), cell0);
+        let (mut c1, mut c2) = (cell0.clone(), cell0.clone());
         let (mut x1, mut x2) = (vec![7.0f32; s.n * s.row], vec![7.0f32; s.n * s.row]);
         lstm_cell(&gates, &mut c1, &mut x1, s);
         lstm_cell_portable(&gates, &mut c2, &mut x2, s);
-        let worst = |a: &[f32], b: &[f32]| {
-            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max)
-        };
         assert!(worst(&c1, &c2) < 1e-6, "cells differ by {}", worst(&c1, &c2));
         assert!(worst(&x1, &x2) < 1e-6, "hidden states differ by {}", worst(&x1, &x2));
         for i in 0..s.n {
             assert!(x1[i * s.row..i * s.row + s.embed].iter().all(|&v| v == 7.0), "embedding kept");
+        }
+        // The AVX2 kernel too where this CPU has it (the dispatch above takes AVX-512 first).
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            let (mut c3, mut x3) = (cell0, vec![7.0f32; s.n * s.row]);
+            // SAFETY: the CPU has avx2 and fma; the buffers hold the extents lstm_cell checks.
+            unsafe { x86::lstm_cell_avx2(&gates, &mut c3, &mut x3, s) };
+            assert!(worst(&c3, &c2) < 1e-6, "AVX2 cells differ by {}", worst(&c3, &c2));
+            assert!(worst(&x3, &x2) < 1e-6, "AVX2 hidden states differ by {}", worst(&x3, &x2));
+            assert!(x3[..s.embed].iter().all(|&v| v == 7.0), "embedding kept");
         }
     }
 
@@ -222,6 +352,15 @@ mod tests {
                     .sum::<f32>();
             assert!((out[2 * i] - sigmoid(logit)).abs() < 1e-6);
             assert_eq!(out[2 * i + 1], 0.0);
+        }
+        let mut portable = vec![0.0f32; 2 * n];
+        logits_portable(&hidden, &w2, 0.3, n, &mut portable, 2);
+        #[cfg(target_arch = "x86_64")]
+        if avx2() {
+            let mut wide = vec![0.0f32; 2 * n];
+            // SAFETY: the CPU has avx2 and fma; o = 32 is a multiple of 8.
+            unsafe { x86::logits_avx2(&hidden, &w2, 0.3, n, &mut wide, 2) };
+            assert!(worst(&wide, &portable) < 1e-6, "AVX2 logits differ");
         }
     }
 }
