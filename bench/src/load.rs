@@ -16,6 +16,7 @@ use clap::Args;
 use hint_client::{Client, ClientConfig, ClientError, image, pb};
 use hint_engine::eval::cpu::Precision;
 use hint_engine::eval::device::{DeviceChoice, Ensemble};
+use hint_experiments::paced;
 use hint_server::service::capture::CaptureConfig;
 use hint_server::service::{Server, ServerConfig};
 use hint_sim::{Camera, EnvKind, RobotKind, RobotSim, World};
@@ -43,10 +44,13 @@ pub struct LoadArgs {
     /// Largest batch (1 turns batching off).
     #[arg(long, default_value_t = 16)]
     max_batch: usize,
-    /// Search the largest N with p99 under --p99-bound-ms for K = 1024 and 4096, batching on
-    /// (max batch 16) and off, instead of one measurement.
+    /// Search the largest N with p99 under --p99-bound-ms for each of --search-samples,
+    /// batching on (max batch 16) and off, instead of one measurement.
     #[arg(long)]
     search: bool,
+    /// Sample counts the search tries, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "1024,4096")]
+    search_samples: Vec<u32>,
     /// The p99 bound of the search, milliseconds (failed requests count as over it).
     #[arg(long, default_value_t = 100.0)]
     p99_bound_ms: f64,
@@ -74,6 +78,20 @@ pub struct LoadArgs {
     /// The server's --max-rate-per-identity (plans per second; 0: no limit).
     #[arg(long, default_value_t = 0.0)]
     max_rate_per_identity: f64,
+    /// Of the --robots, this many drive closed loop instead of sending open-loop requests:
+    /// dev-world episodes through the server, one plan per period with that deadline, the
+    /// previous plan's next step when an answer is missing. The fleet's success is then
+    /// measured twice, calm (the drivers alone) and loaded (beside the others), on the same
+    /// episodes; the load runs until the drivers finish (--duration is not used).
+    #[arg(long, default_value_t = 0)]
+    drive: usize,
+    /// Episodes per driving robot (fixed scenarios in its robot's home: the room for cars, the
+    /// city for the others).
+    #[arg(long, default_value_t = 3)]
+    drive_episodes: usize,
+    /// First dev world of the drivers (driver i drives world FIRST + i / 4).
+    #[arg(long, default_value_t = 0)]
+    drive_first_world: u64,
     /// Width of the p99-over-time windows, seconds.
     #[arg(long, default_value_t = 30.0)]
     window_s: f64,
@@ -312,20 +330,45 @@ async fn measure_with(
     let flood_tally = Arc::new(Mutex::new(Tally::default()));
     let warmup = Duration::from_secs(1);
     let t0 = Instant::now() + warmup;
-    let end = t0 + Duration::from_secs_f64(args.duration);
+    let drivers = args.drive.min(robots);
+    // With drivers the load lasts until they finish (`stop`), not --duration.
+    let end = t0 + Duration::from_secs_f64(if drivers > 0 { 86_400.0 } else { args.duration });
+    let stop = Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let driving: Vec<_> = (0..drivers)
+        .map(|i| {
+            let robot = FLEET[i % FLEET.len()];
+            let list = paced::scenarios(
+                robot,
+                i,
+                FLEET.len(),
+                args.drive_first_world,
+                args.drive_episodes,
+            );
+            let (url, rate) = (url.clone(), args.rate);
+            let (tx, rx) = tokio::sync::oneshot::channel();
+            std::thread::spawn(move || {
+                std::thread::sleep(t0.saturating_duration_since(Instant::now()));
+                let _ = tx.send(paced::drive(&url, robot, &list, rate, samples));
+            });
+            rx
+        })
+        .collect();
     // Usage once the fleet is connected and warm, and again as the load ends (still connected).
     let usage_start = tokio::spawn(async move {
         tokio::time::sleep_until(t0.into()).await;
         process_usage()
     });
-    let usage_end = tokio::spawn(async move {
-        tokio::time::sleep_until(end.into()).await;
-        process_usage()
+    let usage_end = (drivers == 0).then(|| {
+        tokio::spawn(async move {
+            tokio::time::sleep_until(end.into()).await;
+            process_usage()
+        })
     });
     let mut tasks = Vec::new();
     let mut reporters = Vec::new();
-    for i in 0..robots + usize::from(flood.is_some()) {
+    for i in drivers..robots + usize::from(flood.is_some()) {
         let flooder = i == robots;
+        let stop = stop.clone();
         let (robot, img, state) = observation(&world, i);
         let period = match flood {
             Some(f) if flooder => period.div_f64(f),
@@ -363,7 +406,7 @@ async fn measure_with(
             let mut seed = 0u64;
             loop {
                 let tick = ticker.tick().await.into_std();
-                if tick >= end {
+                if tick >= end || stop.load(std::sync::atomic::Ordering::Relaxed) {
                     break;
                 }
                 let req = pb::PlanRequest {
@@ -435,10 +478,21 @@ async fn measure_with(
             while inflight.join_next().await.is_some() {}
         }));
     }
+    let mut driven = Vec::new();
+    for d in driving {
+        driven.extend(d.await.map_err(|_| anyhow::anyhow!("a driving robot's thread ended"))??);
+    }
+    let measured = if drivers > 0 { t0.elapsed().as_secs_f64() } else { args.duration };
+    let usage_end_now = (drivers > 0).then(process_usage);
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
     for t in tasks {
         t.await?;
     }
-    let (usage_start, usage_end) = (usage_start.await?, usage_end.await?);
+    let usage_start = usage_start.await?;
+    let usage_end = match usage_end {
+        Some(u) => u.await?,
+        None => usage_end_now.unwrap_or((f64::NAN, 0)),
+    };
     let mut reported = pb::ReportSummary::default();
     for r in reporters {
         if let Some(s) = r.await? {
@@ -474,16 +528,19 @@ async fn measure_with(
         None => Value::Null,
     };
     let mean_batch = t.batches.iter().sum::<f64>() / t.batches.len().max(1) as f64;
-    let mut out = summary(&t, args.duration, robots);
+    let open_loop = robots - drivers;
+    let mut out = summary(&t, measured, open_loop.max(1));
     let extra = json!({
         "robots": robots,
+        "open_loop_robots": open_loop,
+        "driving": (drivers > 0).then(|| paced::summary(&driven)),
         "rate_hz": args.rate,
         "samples": samples,
         "max_batch": max_batch,
         "batching": max_batch > 1,
-        "duration_s": args.duration,
+        "duration_s": measured,
         "backend": backend,
-        "achieved_total_hz": t.ok as f64 / args.duration,
+        "achieved_total_hz": t.ok as f64 / measured,
         "deadline_misses": t.deadline + t.late,
         "rejected": t.rejected,
         "errors": t.other,
@@ -493,7 +550,7 @@ async fn measure_with(
         "round_samples_min": t.round_samples.iter().cloned().fold(f64::INFINITY, f64::min),
         "flooder": flooder,
         "capture": capture_out,
-        "windows": windows(&t.series, args.window_s, args.duration),
+        "windows": windows(&t.series, args.window_s, measured),
         "rss_mib_after_warmup_and_at_end": [usage_start.0, usage_end.0],
         "open_fds_after_warmup_and_at_end": [usage_start.1, usage_end.1],
     });
@@ -607,12 +664,27 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
     if args.robots == 0 || !positive(args.rate) || !positive(args.duration) || args.max_batch == 0 {
         bail!("--robots, --rate, --duration and --max-batch must be positive");
     }
+    if args.drive > args.robots {
+        bail!(
+            "--drive {} is more than --robots {}: the drivers are part of the fleet",
+            args.drive,
+            args.robots
+        );
+    }
+    if args.drive > 0 && (args.search || args.flood.is_some() || args.capture_compare) {
+        bail!(
+            "--drive measures one fleet calm and loaded: not with --search, --flood or --capture-compare"
+        );
+    }
+    if args.drive > 0 && args.drive_episodes == 0 {
+        bail!("--drive-episodes must be at least 1");
+    }
     let runtime = tokio::runtime::Runtime::new()?;
     let out = runtime.block_on(async {
         if args.search {
             let mut trace = Vec::new();
             let mut results = Vec::new();
-            for samples in [1024u32, 4096] {
+            for &samples in &args.search_samples {
                 for max_batch in [16usize, 1] {
                     results.push(search(&args, samples, max_batch, &mut trace).await?);
                 }
@@ -653,6 +725,8 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
             }))
         } else if args.capture_compare {
             capture_compare(&args).await
+        } else if args.drive > 0 && args.robots > args.drive {
+            drive_compare(&args).await
         } else {
             let m = measure(&args, args.robots, args.samples, args.max_batch).await?;
             report_line(&m);
@@ -676,6 +750,59 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string_pretty(&out)?);
     }
     Ok(())
+}
+
+/// The drivers alone (calm), then beside the open-loop rest of --robots (loaded), on the same
+/// episodes: the fleet's success and what the load did to its plans, with the paired
+/// difference (episodes won and lost).
+async fn drive_compare(args: &LoadArgs) -> anyhow::Result<Value> {
+    let calm = measure(args, args.drive, args.samples, args.max_batch).await?;
+    drive_line("calm", &calm);
+    let loaded = measure(args, args.robots, args.samples, args.max_batch).await?;
+    report_line(&loaded);
+    drive_line("loaded", &loaded);
+    let outcomes = |m: &Value| -> Vec<bool> {
+        m["driving"]["outcomes"]
+            .as_array()
+            .map(|a| a.iter().map(|v| v.as_bool() == Some(true)).collect())
+            .unwrap_or_default()
+    };
+    let (c, l) = (outcomes(&calm), outcomes(&loaded));
+    let won = c.iter().zip(&l).filter(|(c, l)| !**c && **l).count();
+    let lost = c.iter().zip(&l).filter(|(c, l)| **c && !**l).count();
+    eprintln!(
+        "paired: {won} episodes won and {lost} lost under load (of {})",
+        c.len().min(l.len())
+    );
+    Ok(json!({
+        "calm": calm,
+        "loaded": loaded,
+        "paired": { "won": won, "lost": lost, "episodes": c.len().min(l.len()) },
+        "machine": machine(),
+    }))
+}
+
+fn drive_line(label: &str, m: &Value) {
+    let d = &m["driving"];
+    let ci = |i: usize| 100.0 * d["success_wilson95"][i].as_f64().unwrap_or(f64::NAN);
+    eprintln!(
+        "{label}: {} robots ({} driving): success {}/{} (95 % {:.0}-{:.0} %), collisions {}, steps {}, missed {}, degraded {}, samples p50 {}",
+        m["robots"],
+        args_drivers(m),
+        d["success"],
+        d["episodes"],
+        ci(0),
+        ci(1),
+        d["collisions"],
+        d["steps"],
+        d["missed_steps"],
+        d["degraded_steps"],
+        d["samples_p50"],
+    );
+}
+
+fn args_drivers(m: &Value) -> u64 {
+    m["robots"].as_u64().unwrap_or(0) - m["open_loop_robots"].as_u64().unwrap_or(0)
 }
 
 /// The fleet with capture off and on, alternating (off, on, off, on, ...), and the medians'

@@ -8,7 +8,8 @@
 //! - [`tune`]: the dev-world tuner of a robot's serving profile; [`turning`]: its turning radii;
 //! - [`rank`]: how well the perception model ranks the paths of one image;
 //! - [`closed_loop`]: closed-loop episodes in-process, over [`local::LocalPlanner`];
-//! - [`flywheel`]: the fleet teaches the server (capture, training, shadow, promotion) end to end.
+//! - [`flywheel`]: the fleet teaches the server (capture, training, shadow, promotion) end to end;
+//! - [`paced`]: robots that drive through a server at a control rate, inside a loaded fleet.
 
 pub mod closed_loop;
 pub mod flywheel;
@@ -17,6 +18,7 @@ pub mod margin;
 pub mod memory;
 pub mod navigate;
 pub mod oracle;
+pub mod paced;
 pub mod paper;
 pub mod rank;
 pub mod reshape;

@@ -35,6 +35,10 @@ pub struct GrpcPlanner {
     pub plan_ids: Option<std::sync::mpsc::Sender<String>>,
     /// Every perception model version that answered, in the order first seen.
     pub versions: Vec<String>,
+    /// Answers the server planned with fewer samples than asked (`degraded`: it was loaded).
+    pub degraded: usize,
+    /// The samples each answer was planned with (`round_samples`), in order.
+    pub samples_used: Vec<u32>,
 }
 
 impl GrpcPlanner {
@@ -51,6 +55,8 @@ impl GrpcPlanner {
             plans: Arc::default(),
             plan_ids: None,
             versions: Vec::new(),
+            degraded: 0,
+            samples_used: Vec::new(),
         }
     }
 }
@@ -74,6 +80,8 @@ impl PlanSource for GrpcPlanner {
             .block_on(self.client.plan(req))
             .map_err(|e| format!("plan for {}: {e}", self.robot))?;
         self.plans.fetch_add(1, Ordering::SeqCst);
+        self.degraded += usize::from(reply.degraded);
+        self.samples_used.push(reply.round_samples);
         if let Some(ids) = &self.plan_ids {
             let _ = ids.send(reply.plan_id.clone());
         }
