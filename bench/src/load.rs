@@ -484,7 +484,10 @@ async fn measure_with(
     }
     let measured = if drivers > 0 { t0.elapsed().as_secs_f64() } else { args.duration };
     let usage_end_now = (drivers > 0).then(process_usage);
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    if drivers > 0 {
+        // The drivers are done: so is the load.
+        stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
     for t in tasks {
         t.await?;
     }

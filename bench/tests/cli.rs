@@ -86,6 +86,38 @@ fn load_prints_the_documented_json() {
     assert!(v["p50_ms"].as_f64().unwrap() <= v["p99_ms"].as_f64().unwrap());
     let out = bench(&["load", "--rate", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--rate"));
+    let out = bench(&["load", "--robots", "2", "--drive", "3"]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--drive 3 is more than --robots 2"));
+}
+
+#[test]
+fn load_drives_robots_calm_and_loaded_on_the_same_episodes() {
+    let out = bench(&[
+        "load",
+        "--robots",
+        "3",
+        "--drive",
+        "1",
+        "--drive-episodes",
+        "1",
+        "--samples",
+        "128",
+        "--device",
+        "cpu",
+        "--json",
+    ]);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+    for side in ["calm", "loaded"] {
+        let d = &v[side]["driving"];
+        assert_eq!(d["episodes"], 1, "{side}: {d}");
+        assert!(d["steps"].as_u64().unwrap() > 0, "{side} drove: {d}");
+        assert_eq!(d["outcomes"].as_array().unwrap().len(), 1);
+    }
+    assert_eq!(v["calm"]["open_loop_robots"], 0);
+    assert_eq!(v["loaded"]["open_loop_robots"], 2);
+    assert!(v["loaded"]["sent"].as_u64().unwrap() > 0, "the others loaded the server");
+    assert_eq!(v["paired"]["episodes"], 1);
 }
 
 #[test]

@@ -85,21 +85,26 @@ impl PlanSource for Paced {
             }
             Err(_) => {
                 self.missed += 1;
-                let a = self.action_dim;
-                if self.previous.len() < 2 * a {
-                    // No plan yet (or it is spent): stand still for this step.
-                    return Ok(PlanReply { first_action: vec![0.0; a], plan: Vec::new() });
-                }
-                // Execute the previous plan's next step; the rest of it is the warm start,
-                // which the server shifts by the step that passed.
-                let mut shifted = self.previous[a..].to_vec();
-                shifted.extend_from_slice(&self.previous[self.previous.len() - a..]);
-                let first = shifted[..a].to_vec();
-                self.previous.clone_from(&shifted);
-                Ok(PlanReply { first_action: first, plan: shifted })
+                Ok(hold(&mut self.previous, self.action_dim))
             }
         }
     }
+}
+
+/// What a robot executes when a plan does not come: the previous plan's next step, with the
+/// previous plan shifted by that step (its last action repeated) as the warm start, which the
+/// server shifts once more for the step that passes meanwhile. Without a plan of two steps or
+/// more, it stands still. `previous` becomes the shifted plan.
+fn hold(previous: &mut Vec<f32>, action_dim: usize) -> PlanReply {
+    let a = action_dim;
+    if a == 0 || previous.len() < 2 * a {
+        previous.clear();
+        return PlanReply { first_action: vec![0.0; a], plan: Vec::new() };
+    }
+    let mut shifted = previous[a..].to_vec();
+    shifted.extend_from_slice(&previous[previous.len() - a..]);
+    previous.clone_from(&shifted);
+    PlanReply { first_action: shifted[..a].to_vec(), plan: shifted }
 }
 
 /// Drives `scenarios` with `robot` through the server at `url`, one plan per `1 / rate` seconds
@@ -170,4 +175,34 @@ pub fn summary(episodes: &[PacedEpisode]) -> Value {
         "samples_p50": if used.is_empty() { Value::Null } else { json!(crate::percentile(&used, 0.5)) },
         "outcomes": episodes.iter().map(|e| e.success).collect::<Vec<_>>(),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_missing_plan_executes_the_previous_plans_next_step() {
+        // Three steps of two actions.
+        let mut previous = vec![1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let r = hold(&mut previous, 2);
+        assert_eq!(r.first_action, [3.0, 4.0]);
+        assert_eq!(r.plan, [3.0, 4.0, 5.0, 6.0, 5.0, 6.0]);
+        let r = hold(&mut previous, 2);
+        assert_eq!(r.first_action, [5.0, 6.0], "a second miss goes one step further");
+        let mut none = Vec::new();
+        let r = hold(&mut none, 2);
+        assert_eq!(r.first_action, [0.0, 0.0], "no plan yet: stand still");
+        assert!(r.plan.is_empty());
+    }
+
+    #[test]
+    fn cars_drive_in_the_room_and_the_others_in_the_city() {
+        assert_eq!(home(RobotKind::CarLag), EnvKind::Room);
+        assert_eq!(home(RobotKind::DroneFast), EnvKind::Urban);
+        let a = scenarios(RobotKind::Jackal, 1, 4, 0, 2);
+        let b = scenarios(RobotKind::Jackal, 1, 4, 0, 2);
+        assert_eq!(a.len(), 2);
+        assert_eq!((a[0].start, a[0].goal), (b[0].start, b[0].goal), "the same episodes twice");
+    }
 }
