@@ -92,7 +92,9 @@ fn config() -> ClientConfig {
     }
 }
 
-/// Cars drive exploring episodes in rooms and report every step.
+/// Cars drive exploring episodes in rooms and report every step: `episodes` of them, and more
+/// (up to four times as many) until one has bumped, so that the collision AUC is defined on any
+/// CPU (which episodes bump depends on the evaluator's last bits: AVX-512, AVX2 or neither).
 fn drive(url: &str, episodes: usize) {
     let rt =
         tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap();
@@ -101,10 +103,15 @@ fn drive(url: &str, episodes: usize) {
     let mut planner = hint_robot::GrpcPlanner::new(client, rt.handle().clone(), "car", 256);
     let mut reporter = hint_robot::OutcomeReporter::new(&mut planner);
     let scenarios =
-        Scenario::fixed(hint_sim::EnvKind::Room, 123, hint_sim::RobotKind::Car, episodes);
+        Scenario::fixed(hint_sim::EnvKind::Room, 123, hint_sim::RobotKind::Car, 4 * episodes);
+    let mut bumped = false;
     for (i, s) in scenarios.iter().enumerate() {
+        if i >= episodes && bumped {
+            break;
+        }
         let mut rec = |row: Step| reporter.row(&row).map_err(|e| e.to_string());
-        run_episode_recorded(s, &mut planner, i as u64, 0.6, Some(&mut rec)).unwrap();
+        let e = run_episode_recorded(s, &mut planner, i as u64, 0.6, Some(&mut rec)).unwrap();
+        bumped |= e.collided;
     }
     reporter.finish().unwrap();
 }
