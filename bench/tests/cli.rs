@@ -10,6 +10,13 @@ fn bench(args: &[&str]) -> std::process::Output {
         .expect("runs")
 }
 
+/// `hint-bench ARGS` that must succeed, its standard output parsed as JSON.
+fn bench_json(args: &[&str]) -> serde_json::Value {
+    let out = bench(args);
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).expect("JSON")
+}
+
 #[test]
 fn plan_prints_the_documented_json() {
     let out =
@@ -42,7 +49,7 @@ fn bad_arguments_are_named() {
 
 #[test]
 fn closed_loop_reports_episodes() {
-    let out = bench(&[
+    let v = bench_json(&[
         "closed-loop",
         "--robot",
         "drone-fast",
@@ -52,15 +59,13 @@ fn closed_loop_reports_episodes() {
         "1",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(v["episodes"], 1);
     assert!(v["success_rate"].as_f64().unwrap() <= 1.0);
 }
 
 #[test]
 fn load_prints_the_documented_json() {
-    let out = bench(&[
+    let v = bench_json(&[
         "load",
         "--robots",
         "2",
@@ -74,8 +79,6 @@ fn load_prints_the_documented_json() {
         "cpu",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     for key in
         ["achieved_hz", "p50_ms", "p95_ms", "p99_ms", "deadline_misses", "rejected", "mean_batch"]
     {
@@ -92,7 +95,7 @@ fn load_prints_the_documented_json() {
 
 #[test]
 fn load_drives_robots_calm_and_loaded_on_the_same_episodes() {
-    let out = bench(&[
+    let v = bench_json(&[
         "load",
         "--robots",
         "3",
@@ -106,8 +109,6 @@ fn load_drives_robots_calm_and_loaded_on_the_same_episodes() {
         "cpu",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     for side in ["calm", "loaded"] {
         let d = &v[side]["driving"];
         assert_eq!(d["episodes"], 1, "{side}: {d}");
@@ -123,7 +124,7 @@ fn load_drives_robots_calm_and_loaded_on_the_same_episodes() {
 #[test]
 fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
     let dir = tempfile::tempdir().unwrap();
-    let out = bench(&[
+    let v = bench_json(&[
         "navigate",
         "--cells",
         "car:room,drone-fast:urban",
@@ -141,8 +142,6 @@ fn navigate_reports_cells_with_intervals_spl_and_oracle_rows() {
         "--out",
         dir.path().to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     assert_eq!(v["split"], "dev");
     assert_eq!(v["worlds"][0], 1_000_000, "the first dev world");
     let cells = v["cells"].as_array().unwrap();
@@ -220,7 +219,7 @@ fn paper_runs_a_table_through_server_and_robots() {
     std::fs::copy(shipped, dir.path().join("paper.json")).unwrap();
     let earlier: serde_json::Value =
         serde_json::from_slice(&std::fs::read(shipped).unwrap()).unwrap();
-    let out = bench(&[
+    let v = bench_json(&[
         "paper",
         "--tables",
         "new-platforms",
@@ -238,8 +237,6 @@ fn paper_runs_a_table_through_server_and_robots() {
         "--out",
         dir.path().to_str().unwrap(),
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     let t = &v["tables"]["new_platforms"];
     for row in ["hint", "hierarchy"] {
         for robot in ["jackal", "jackal-limited", "drone-slow", "drone-fast"] {
@@ -269,9 +266,7 @@ fn navigate_plans_each_robot_over_its_served_horizon() {
         let mut args = vec!["navigate", "--planners", "hint-mppi,hierarchy"];
         args.extend_from_slice(extra);
         args.extend_from_slice(&["--worlds", "1", "--starts", "1", "--samples", "128", "--json"]);
-        let out = bench(&args);
-        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-        let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
+        let v = bench_json(&args);
         v["cells"]
             .as_array()
             .unwrap()
@@ -342,7 +337,7 @@ fn navigate_runs_a_second_opinion_a_reshaped_collision_term_and_a_margin() {
 
 #[test]
 fn rank_reports_within_image_and_pooled_aucs() {
-    let out = bench(&[
+    let v = bench_json(&[
         "rank",
         "--cells",
         "car:room",
@@ -354,8 +349,6 @@ fn rank_reports_within_image_and_pooled_aucs() {
         "64",
         "--json",
     ]);
-    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
-    let v: serde_json::Value = serde_json::from_slice(&out.stdout).expect("JSON");
     let c = &v["cells"][0];
     assert_eq!((c["robot"].as_str(), c["images"].as_u64()), (Some("car"), Some(3)));
     for key in ["pooled_auc", "base_collision_rate"] {
