@@ -2,7 +2,9 @@
 //! started with capture, report every step as hint-robot does, and what the server wrote reads
 //! back as a training dataset whose rows are the robot's own drive. Reports are bound to the
 //! identity that planned; the server process is stopped with SIGTERM (every shard complete) and
-//! killed with SIGKILL (no half file under a final name, and the next start clears it).
+//! killed with SIGKILL (no half file under a final name, and the next start clears it). The
+//! same capture goes to an S3 bucket: a local S3 server (moto, from `$HINT_PYTHON`; where that
+//! has none the test says so and passes, unless `HINT_REQUIRE_S3=1`, as CI sets it).
 
 use std::io::BufRead;
 use std::path::{Path, PathBuf};
@@ -163,10 +165,16 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
 
 /// A `hint-server` process (the binary) capturing into `dir`, and its address.
 fn start_server(dir: &Path) -> (Child, String) {
+    start_server_with(dir.as_os_str(), &[])
+}
+
+/// A `hint-server` process capturing into `dir` (a path or URL), with `env` set.
+fn start_server_with(dir: &std::ffi::OsStr, env: &[(&str, String)]) -> (Child, String) {
     let exe = std::env::current_exe().unwrap();
     let bin: PathBuf = exe.parent().unwrap().parent().unwrap().join("hint-server");
     assert!(bin.exists(), "{} missing: run the workspace's tests", bin.display());
     let mut child = Command::new(bin)
+        .envs(env.iter().map(|(k, v)| (k, v)))
         .args(["--insecure", "--listen", "127.0.0.1:0", "--device", "cpu", "--capture"])
         .arg(dir)
         .args(["--capture-fraction", "1", "--capture-segment", "4", "--capture-shard-seconds", "1"])
@@ -311,4 +319,119 @@ async fn a_store_that_fails_mid_run_stops_capture_and_planning_goes_on() {
     assert!(n >= 2, "and goes on after capture stopped: {n} plans");
     assert!(capture.dropped() > 0, "later captures are counted as dropped");
     server.stop().await.unwrap();
+}
+
+/// A local S3 server (moto's), killed when dropped.
+struct S3Server {
+    child: Child,
+    endpoint: String,
+}
+
+impl Drop for S3Server {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Starts moto's S3 server from `$HINT_PYTHON` (default `python3`) and creates `bucket` in it;
+/// `None` where that Python has no moto (a failure instead under `HINT_REQUIRE_S3`).
+fn s3_server(bucket: &str) -> Option<S3Server> {
+    let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
+    let has = Command::new(&python).args(["-c", "import moto.server"]).output();
+    if !has.as_ref().is_ok_and(|o| o.status.success()) {
+        let why = match has {
+            Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
+            Err(e) => e.to_string(),
+        };
+        assert!(
+            std::env::var("HINT_REQUIRE_S3").is_err(),
+            "HINT_REQUIRE_S3 is set but {python} has no moto: {why}"
+        );
+        eprintln!(
+            "skipped: {python} has no moto ({why}); pip install -r tests/requirements-s3.txt"
+        );
+        return None;
+    }
+    let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
+    let child = Command::new(&python)
+        .args(["-m", "moto.server", "-H", "127.0.0.1", "-p", &port.to_string()])
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    let server = S3Server { child, endpoint: format!("http://127.0.0.1:{port}") };
+    // Create the bucket once the server listens (moto takes no credentials for it).
+    let start = Instant::now();
+    loop {
+        use std::io::{Read, Write};
+        if let Ok(mut c) = std::net::TcpStream::connect(("127.0.0.1", port)) {
+            let req = format!(
+                "PUT /{bucket} HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Length: 0\r\n\
+                 Connection: close\r\n\r\n"
+            );
+            let mut answer = String::new();
+            if c.write_all(req.as_bytes()).is_ok() && c.read_to_string(&mut answer).is_ok() {
+                assert!(answer.starts_with("HTTP/1.1 200"), "creating the bucket: {answer}");
+                return Some(server);
+            }
+        }
+        assert!(start.elapsed() < Duration::from_secs(30), "moto did not start on port {port}");
+        std::thread::sleep(Duration::from_millis(200));
+    }
+}
+
+#[test]
+fn capture_goes_to_an_s3_bucket_whole() {
+    let Some(s3) = s3_server("hint-capture") else { return };
+    let env = [
+        ("AWS_ENDPOINT", s3.endpoint.clone()),
+        ("AWS_ALLOW_HTTP", "true".to_string()),
+        ("AWS_ACCESS_KEY_ID", "test".to_string()),
+        ("AWS_SECRET_ACCESS_KEY", "test".to_string()),
+        ("AWS_REGION", "us-east-1".to_string()),
+    ];
+    let (mut server, url) = start_server_with("s3://hint-capture/fleet/a".as_ref(), &env);
+    let n = plan_and_report(&url, Duration::from_secs(3));
+    assert!(n >= 8, "{n} plans");
+    signal(&server, "-TERM");
+    assert!(server.wait().unwrap().success());
+
+    // What the bucket holds under the prefix, copied down as `aws s3 sync` would.
+    #[allow(deprecated)] // ring: the provider the server uses (decision 035)
+    let _ = rustls::crypto::ring::default_provider().install_default();
+    let store = object_store::aws::AmazonS3Builder::new()
+        .with_endpoint(&s3.endpoint)
+        .with_allow_http(true)
+        .with_bucket_name("hint-capture")
+        .with_access_key_id("test")
+        .with_secret_access_key("test")
+        .with_region("us-east-1")
+        .build()
+        .unwrap();
+    let local = tempfile::tempdir().unwrap();
+    let rt = runtime();
+    let names = rt.block_on(async {
+        use object_store::{ObjectStore, ObjectStoreExt};
+        use tokio_stream::StreamExt;
+        let prefix = object_store::path::Path::from("fleet/a");
+        let mut listed = store.list(Some(&prefix));
+        let mut names = Vec::new();
+        while let Some(m) = listed.next().await {
+            let m = m.unwrap();
+            let key = m.location.as_ref().strip_prefix("fleet/a/").unwrap().to_string();
+            let bytes = store.get(&m.location).await.unwrap().bytes().await.unwrap();
+            let path = local.path().join(&key);
+            std::fs::create_dir_all(path.parent().unwrap()).unwrap();
+            std::fs::write(path, bytes).unwrap();
+            names.push(key);
+        }
+        names
+    });
+    assert!(names.iter().any(|k| k == "capture.json"), "{names:?}");
+    assert!(names.iter().all(|k| !k.ends_with(PARTIAL_SUFFIX)), "{names:?}");
+    assert!(names.iter().any(|k| k.starts_with("car/") && k.ends_with(SHARD_SUFFIX)), "{names:?}");
+    let d = Dataset::load(&local.path().join("car")).unwrap();
+    let reported = (0..d.len()).filter(|&t| !d.done[t]).count();
+    assert!(reported + 1 >= n && reported <= n, "{reported} rows of {n} plans");
 }

@@ -207,8 +207,9 @@ struct Args {
     keepalive_timeout: f64,
     /// Capture a share of the plans as training data, joined to the outcomes robots report
     /// (the Report RPC): Parquet shards in the dataset schema, one folder per robot, that
-    /// `hint-train perception --data DIR` reads. A local directory or file:///path (S3 is not
-    /// built in: sync the directory to a bucket). Written off the request path: when
+    /// `hint-train perception --data DIR` reads. A local directory, file:///path, or
+    /// s3://bucket/prefix (replicas may share one; credentials, region and AWS_ENDPOINT from
+    /// the environment, as the AWS tools take them). Written off the request path: when
     /// the writer falls behind, captures are dropped and counted (hint_capture_dropped_total),
     /// never waited for.
     #[arg(long, value_name = "DIR")]

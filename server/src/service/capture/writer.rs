@@ -53,9 +53,8 @@ pub struct Store {
 }
 
 impl Store {
-    /// Opens `dir`: a local directory (created if needed) or `file:///path`. `s3://bucket/prefix`
-    /// is refused with how to get it (see `s3`). A store that cannot be written is refused,
-    /// naming it.
+    /// Opens `dir`: a local directory (created if needed), `file:///path` or
+    /// `s3://bucket/prefix` (see `s3`). A store that cannot be written is refused, naming it.
     ///
     /// # Errors
     /// `dir` and why it cannot be used.
@@ -68,7 +67,7 @@ impl Store {
             s3(dir, rest)?
         } else if dir.contains("://") && !dir.starts_with("file://") {
             return Err(format!(
-                "--capture {dir}: unsupported scheme (a directory or file:///path)"
+                "--capture {dir}: unsupported scheme (a directory, file:///path or s3://bucket/prefix)"
             ));
         } else {
             let path = std::path::Path::new(dir.strip_prefix("file://").unwrap_or(dir));
@@ -134,14 +133,32 @@ fn file_name(p: &ObjectPath) -> &str {
     p.as_ref().rsplit('/').next().unwrap_or_default()
 }
 
-/// S3 needs object_store's AWS client (its `aws` feature), which this workspace does not build:
-/// it brings reqwest and aws-lc-rs, and the workspace-hack would compile them for every member.
-fn s3(dir: &str, _rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
-    Err(format!(
-        "--capture {dir}: this hint-server is built without S3 support (object_store's `aws` \
-         feature, left out of the workspace build); capture to a directory and sync it to the \
-         bucket (`aws s3 sync`), or build hint-server with object_store's `aws` feature"
-    ))
+/// `s3://bucket/prefix`: an S3 bucket or any S3-compatible store, configured as the AWS tools
+/// are, from the environment (`AWS_ACCESS_KEY_ID`, `AWS_SECRET_ACCESS_KEY`, `AWS_SESSION_TOKEN`,
+/// `AWS_REGION`; `AWS_ENDPOINT` for MinIO and the like, with `AWS_ALLOW_HTTP=true` for a plain
+/// HTTP endpoint). Replicas capturing to one prefix never collide: shard names carry a
+/// per-process salt.
+fn s3(dir: &str, rest: &str) -> Result<Arc<dyn ObjectStore>, String> {
+    let (bucket, prefix) = rest.split_once('/').unwrap_or((rest, ""));
+    if bucket.is_empty() {
+        return Err(format!("--capture {dir}: no bucket (s3://bucket/prefix)"));
+    }
+    // The HTTPS client's rustls is built with ring alone; make it the process's provider
+    // (a provider installed earlier stays). Deprecated since rustls 0.23.48 for lacking
+    // post-quantum key exchange, which only aws-lc-rs has: the second provider decision 035
+    // explains we do not build. tonic's `tls-ring` uses the same.
+    #[allow(deprecated)]
+    let _ = rustls::crypto::ring::default_provider().install_default();
+    let store = object_store::aws::AmazonS3Builder::from_env()
+        .with_bucket_name(bucket)
+        .build()
+        .map_err(|e| format!("--capture {dir}: {e}"))?;
+    let prefix = prefix.trim_matches('/');
+    Ok(if prefix.is_empty() {
+        Arc::new(store)
+    } else {
+        Arc::new(object_store::prefix::PrefixStore::new(store, prefix))
+    })
 }
 
 /// One robot's episode being captured.
