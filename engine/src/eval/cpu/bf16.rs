@@ -140,7 +140,8 @@ fn cpu_vendor_is_amd() -> bool {
 /// the module docs).
 #[derive(Clone, Debug)]
 pub struct PackedBf16 {
-    data: Vec<u32>,
+    /// Shared by [`PackedBf16::prefix`]es.
+    data: std::sync::Arc<[u32]>,
     rows: usize,
     cols: usize,
     /// Pairs holding rows (`ceil(rows / 2)`).
@@ -160,19 +161,39 @@ impl PackedBf16 {
         let stride = pairs.div_ceil(TILE_PAIRS).max(1) * TILE_PAIRS;
         let panels = cols.div_ceil(LANES);
         let mut data = vec![0u32; panels * stride * LANES];
-        let at = |r: usize, c: usize| if r < rows { w[r * cols + c] } else { 0.0 };
-        for panel in 0..panels {
-            for p in 0..pairs {
-                for lane in 0..LANES {
-                    let c = panel * LANES + lane;
-                    if c < cols {
-                        data[(panel * stride + p) * LANES + lane] =
-                            pair(at(2 * p, c), at(2 * p + 1, c));
-                    }
+        // Row pair by row pair, a panel's run of columns at a time: contiguous on both sides.
+        let zeros = vec![0.0f32; cols];
+        for p in 0..pairs {
+            let lo = &w[2 * p * cols..(2 * p + 1) * cols];
+            let hi =
+                if 2 * p + 1 < rows { &w[(2 * p + 1) * cols..(2 * p + 2) * cols] } else { &zeros };
+            for panel in 0..panels {
+                let c0 = panel * LANES;
+                let c1 = (c0 + LANES).min(cols);
+                let out = &mut data[(panel * stride + p) * LANES..][..c1 - c0];
+                for ((o, &l), &h) in out.iter_mut().zip(&lo[c0..c1]).zip(&hi[c0..c1]) {
+                    *o = pair(l, h);
                 }
             }
         }
+        let data = data.into();
         Self { data, rows, cols, pairs, stride }
+    }
+
+    /// The first `rows` rows alone, sharing the packing (no copy). A last pair that holds a row
+    /// past `rows` multiplies it by the activations' zero padding.
+    ///
+    /// # Panics
+    /// If `rows` is more than this packing holds (a bug in the caller).
+    pub fn prefix(&self, rows: usize) -> Self {
+        assert!(rows <= self.rows, "a prefix of {rows} rows of {}", self.rows);
+        Self {
+            data: self.data.clone(),
+            rows,
+            cols: self.cols,
+            pairs: rows.div_ceil(2),
+            stride: self.stride,
+        }
     }
 
     /// Rows (the inner dimension of a product).
@@ -801,5 +822,24 @@ mod tests {
             }
         }
         assert_eq!((p.rows(), p.cols()), (5, 19));
+    }
+
+    #[test]
+    fn a_prefix_computes_what_the_first_rows_packed_alone_do() {
+        // Even and odd prefixes (an odd one's last pair holds a row past it).
+        let (k, n, m) = (13, 37, 9);
+        let w: Vec<f32> = (0..k * n).map(|i| (i as f32 * 0.13).cos()).collect();
+        let full = PackedBf16::pack(&w, k, n);
+        for rows in [1, 6, 7, 13] {
+            let lhs: Vec<f32> = (0..m * rows).map(|i| (i as f32 * 0.41).sin()).collect();
+            let view = Mat::dense(&lhs, m, rows);
+            let alone = PackedBf16::pack(&w[..rows * n], rows, n);
+            let bias = vec![0.5f32; n];
+            let mut scratch = Bf16Scratch::default();
+            let (mut a, mut b) = (vec![0.0f32; m * n], vec![0.0f32; m * n]);
+            matmul_bias(&mut a, n, view, &full.prefix(rows), &bias, &mut scratch);
+            matmul_bias(&mut b, n, view, &alone, &bias, &mut scratch);
+            assert_eq!(a, b, "{rows} rows");
+        }
     }
 }

@@ -33,7 +33,7 @@ use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request,
 };
 use encode::{EncodeScratch, encode_image};
-use rollout::{BLOCK, BlockJob, HeadBf16, Scratch, run_block};
+use rollout::{BLOCK, BlockJob, HeadBf16, ImageGates, Scratch, run_block};
 
 /// Arithmetic of the rollout's matrix products (`--precision`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
@@ -186,14 +186,35 @@ impl Evaluator for CpuEvaluator {
                 .zip(o.reward.chunks_mut(BLOCK))
                 .enumerate();
             for (b, ((pose_changes, collision), reward)) in blocks {
-                jobs.push((r, b * BLOCK, pose_changes, collision, reward));
+                jobs.push((i, r, b * BLOCK, pose_changes, collision, reward));
             }
         }
         let half = self.bf16.as_deref();
         let views = self.views.list();
+        // With attention, each request's image gates, per view that judges (ImageGates).
+        let len = p.embedding_len();
+        let gates: Vec<Vec<Option<ImageGates>>> = if p.attend.is_some() {
+            batch
+                .par_iter()
+                .map(|r| {
+                    if !r.reward.needs_perception() {
+                        return Vec::new();
+                    }
+                    let judges = |v: usize| v == 0 || r.views.holds(views[v]);
+                    (0..views.len())
+                        .map(|v| {
+                            let init = &r.embedding[v * len..(v + 1) * len];
+                            judges(v).then(|| ImageGates::new(p, half.is_some(), init)).flatten()
+                        })
+                        .collect()
+                })
+                .collect()
+        } else {
+            vec![Vec::new(); batch.len()]
+        };
         jobs.into_par_iter().for_each_init(
             Scratch::default,
-            |scratch, (request, start, pose_changes, collision, reward)| {
+            |scratch, (i, request, start, pose_changes, collision, reward)| {
                 run_block(BlockJob {
                     perception: p,
                     request,
@@ -204,6 +225,7 @@ impl Evaluator for CpuEvaluator {
                     scratch,
                     bf16: half,
                     views: &views,
+                    gates: &gates[i],
                 });
             },
         );

@@ -65,11 +65,57 @@ impl HeadBf16 {
         let buf = &p.buffer;
         let (e, hid) = (p.embed, p.hidden);
         let w = p.lstm.weight(buf);
+        let lstm = PackedBf16::pack(w, e + hid, 4 * hid);
         Self {
-            lstm: PackedBf16::pack(w, e + hid, 4 * hid),
-            lstm_embed: PackedBf16::pack(&w[..e * 4 * hid], e, 4 * hid),
+            lstm_embed: lstm.prefix(e),
+            lstm,
             out1: PackedBf16::pack(p.out1.weight(buf), hid, p.out1.output),
         }
+    }
+}
+
+/// The LSTM's input weights for one image (a request's view) of a model with attention.
+///
+/// The attended features enter the gates only as `features x W_f`, and the features are the
+/// attention's convex combination of the map's cells: `features = a x map`. So
+/// `features x W_f = a x (map x W_f)`: with the map's cells projected onto the gates once per
+/// image (`cells x 4 hidden`, one small product per request), every sample's row of the LSTM's
+/// input holds its attention weights instead of its attended features, and the per-sample
+/// product of the features (`cells x features`) is gone. The gates' inner dimension becomes
+/// `pose_embed + cells + hidden` (130 for the served model) instead of
+/// `pose_embed + features + hidden` (144). Exact up to float rounding.
+#[derive(Clone, Debug)]
+pub struct ImageGates {
+    /// `[(pose_embed + cells + hidden)][4 hidden]`: the pose embedding's rows of the LSTM's
+    /// weight, `map x W_f`, then the rows of `h`.
+    weight: Vec<f32>,
+    /// Rows before `h`: `pose_embed + cells`.
+    input: usize,
+    /// In bf16 when the evaluator runs so: every row, and the rows before `h` (the first step,
+    /// where `h0`'s share is one row's product).
+    bf16: Option<(PackedBf16, PackedBf16)>,
+}
+
+impl ImageGates {
+    /// For the image whose embedding is `init` (`[h0 | c0 | map]`); `None` without attention.
+    pub fn new(p: &PackedPerception, bf16: bool, init: &[f32]) -> Option<Self> {
+        let layer = p.attend.as_ref()?;
+        let (ep, cells, f, hid) = (p.pose_embed, layer.output, p.features, p.hidden);
+        let g4 = 4 * hid;
+        let w = p.lstm.weight(&p.buffer);
+        let input = ep + cells;
+        let mut weight = vec![0.0; (input + hid) * g4];
+        weight[..ep * g4].copy_from_slice(&w[..ep * g4]);
+        let map = Mat::dense(&init[2 * hid..2 * hid + cells * f], cells, f);
+        let w_f = Mat::dense(&w[ep * g4..(ep + f) * g4], f, g4);
+        matmul(&mut weight[ep * g4..input * g4], g4, map, w_f, false);
+        weight[input * g4..].copy_from_slice(&w[(ep + f) * g4..(ep + f + hid) * g4]);
+        let bf16 = bf16.then(|| {
+            let all = PackedBf16::pack(&weight, input + hid, g4);
+            let first = all.prefix(input);
+            (all, first)
+        });
+        Some(Self { weight, input, bf16 })
     }
 }
 
@@ -94,6 +140,9 @@ pub struct BlockJob<'a> {
     /// The evaluator's views ([`crate::eval::views`]), in embedding order: the embedding holds
     /// one image embedding per view; those the request names ([`EvalRequest::views`]) judge.
     pub views: &'a [View],
+    /// With attention, the request's [`ImageGates`] per view, in the same order (`None` for a
+    /// view that does not judge); empty without attention.
+    pub gates: &'a [Option<ImageGates>],
 }
 
 impl WithSimd for BlockJob<'_> {
@@ -169,6 +218,7 @@ fn rollout_block(job: BlockJob<'_>) {
         scratch: s,
         bf16: half,
         views,
+        gates,
     } = job;
     let h = p.horizon;
     let n = reward.len();
@@ -189,7 +239,8 @@ fn rollout_block(job: BlockJob<'_>) {
     s.laps.lap(Part::Dynamics);
     if r.reward.needs_perception() {
         let len = p.embedding_len();
-        head(p, half, &r.embedding[..len], pose_changes, n, s, collision);
+        let gates_of = |v: usize| gates.get(v).and_then(Option::as_ref);
+        head(p, half, gates_of(0), &r.embedding[..len], pose_changes, n, s, collision);
         let judged = views.iter().enumerate().skip(1).filter(|(_, w)| r.views.holds(**w));
         for (v, view) in judged {
             let mut dp = std::mem::take(&mut s.view_dp);
@@ -197,7 +248,8 @@ fn rollout_block(job: BlockJob<'_>) {
             view.poses(pose_changes, h, &mut dp);
             other.resize(collision.len(), 0.0);
             s.laps.lap(Part::Views);
-            head(p, half, &r.embedding[v * len..(v + 1) * len], &dp, n, s, &mut other);
+            let init = &r.embedding[v * len..(v + 1) * len];
+            head(p, half, gates_of(v), init, &dp, n, s, &mut other);
             for (j, (c, &o)) in collision.iter_mut().zip(&other).enumerate() {
                 if view.judges(j % h) {
                     *c = c.max(o);
@@ -269,10 +321,12 @@ fn dynamics_mlp(
 }
 
 /// Perception head for `n` samples: pose changes `[n][H][3]` -> collision probabilities `[n][H]`.
+/// A model with attention needs its image's `gates` ([`ImageGates`]).
 #[inline(always)]
 fn head(
     p: &PackedPerception,
     half: Option<&HeadBf16>,
+    gates: Option<&ImageGates>,
     init: &[f32],
     dp: &[f32],
     n: usize,
@@ -280,8 +334,20 @@ fn head(
     collision: &mut [f32],
 ) {
     let buf = &p.buffer;
-    let (h, hid, e, ep) = (p.horizon, p.hidden, p.embed, p.pose_embed);
-    let w = e + hid; // one row of [pose embedding | attended features | h]
+    let (h, hid, ep) = (p.horizon, p.hidden, p.pose_embed);
+    debug_assert_eq!(p.attend.is_some(), gates.is_some(), "attention needs the image's gates");
+    // The LSTM's input and its weights: [pose embedding | h] without attention,
+    // [pose embedding | attention weights | h] with it (ImageGates).
+    let (e, weight, packed, packed_embed) = match gates {
+        Some(g) => {
+            let b = g.bf16.as_ref();
+            (g.input, &g.weight[..], b.map(|b| &b.0), b.map(|b| &b.1))
+        }
+        None => {
+            (p.embed, p.lstm.weight(buf), half.map(|hb| &hb.lstm), half.map(|hb| &hb.lstm_embed))
+        }
+    };
+    let w = e + hid; // one row of the LSTM's input
     let g4 = 4 * hid;
     let o1 = p.out1.output;
     s.xh.resize(n * w, 0.0);
@@ -328,11 +394,10 @@ fn head(
             }
         }
         s.laps.lap(Part::PoseEmbed);
-        if let Some(layer) = &p.attend {
-            attend(p, layer, init, n, w, s);
+        if let (Some(layer), Some(_)) = (&p.attend, gates) {
+            attend(p, layer, n, w, s);
         }
         // Gates: [embedding | h] x W + b, gate order i, f, g, o.
-        let weight = p.lstm.weight(buf);
         if t == 0 {
             // Every sample starts from the same h0 (the image's), so its share of the gates,
             // b + h0 x W_hh, is one row's product instead of n; only the embeddings differ.
@@ -341,11 +406,10 @@ fn head(
             let h0 = Mat::dense(&init[..hid], 1, hid);
             matmul(&mut s.gates0, g4, h0, Mat::dense(&weight[e * g4..], hid, g4), true);
             let emb = Mat { data: &s.xh, rows: n, cols: e, stride: w };
-            let packed = half.map(|hb| &hb.lstm_embed);
-            dense_block(&mut s.gates, g4, emb, &weight[..e * g4], packed, &s.gates0, &mut s.bf16);
+            let we = &weight[..e * g4];
+            dense_block(&mut s.gates, g4, emb, we, packed_embed, &s.gates0, &mut s.bf16);
         } else {
             let xh = Mat::dense(&s.xh, n, w);
-            let packed = half.map(|hb| &hb.lstm);
             dense_block(&mut s.gates, g4, xh, weight, packed, p.lstm.bias(buf), &mut s.bf16);
         }
         s.laps.lap(Part::Gates);
@@ -363,22 +427,15 @@ fn head(
 }
 
 /// Attention for `n` samples at one step: a softmax over the map's cells from each sample's
-/// pose embedding (the first `pose_embed` columns of its `[embedding | h]` row), then the cells'
-/// features weighted by it into the next `features` columns. The logits are computed transposed,
-/// `[cells][n]`, so that the softmax over each sample's cells runs as full-width vector passes
-/// across the block's samples: row by row (50 cells, a reduction each) it cost as much as the
-/// LSTM gates (`hint-bench plan --profile`).
+/// pose embedding (the first `pose_embed` columns of its LSTM input row), written into the
+/// next `cells` columns, where [`ImageGates`] turns them into the attended features' share of
+/// the gates. The logits are computed transposed, `[cells][n]`, so that the softmax over each
+/// sample's cells runs as full-width vector passes across the block's samples: row by row (50
+/// cells, a reduction each) it cost as much as the LSTM gates (`hint-bench plan --profile`).
 #[inline(always)]
-fn attend(
-    p: &PackedPerception,
-    layer: &DenseRef,
-    init: &[f32],
-    n: usize,
-    w: usize,
-    s: &mut Scratch,
-) {
+fn attend(p: &PackedPerception, layer: &DenseRef, n: usize, w: usize, s: &mut Scratch) {
     let buf = &p.buffer;
-    let (ep, cells, f) = (p.pose_embed, layer.output, p.features);
+    let (ep, cells) = (p.pose_embed, layer.output);
     s.attention.resize(cells * n, 0.0);
     for (row, &b) in s.attention.chunks_exact_mut(n).zip(layer.bias(buf)) {
         row.fill(b);
@@ -390,14 +447,25 @@ fn attend(
     s.laps.lap(Part::AttentionLogits);
     softmax_columns(&mut s.attention, n, &mut s.attention_max, &mut s.attention_sum);
     s.laps.lap(Part::Softmax);
-    let map = Mat::dense(&init[2 * p.hidden..2 * p.hidden + cells * f], cells, f);
-    let weights = Strided::transposed(&s.attention, cells, n);
-    matmul_strided(&mut s.xh[ep..], (w, 1), weights, Strided::of(map), false);
+    // Normalised and transposed into the rows, [cells][n] -> [n][cells], a tile of samples at a
+    // time: a tile's rows stay in L1 while every cell's run of the tile is read.
+    const TILE: usize = 16;
+    let inv = &s.attention_sum;
+    for i0 in (0..n).step_by(TILE) {
+        let i1 = (i0 + TILE).min(n);
+        for (c, col) in s.attention.chunks_exact(n).enumerate() {
+            for (i, (&a, &t)) in col[i0..i1].iter().zip(&inv[i0..i1]).enumerate() {
+                s.xh[(i0 + i) * w + ep + c] = a * t;
+            }
+        }
+    }
     s.laps.lap(Part::AttentionFeatures);
 }
 
 /// The softmax of every column of `a` (`[cells][n]`: column `i` is sample `i`'s logits), in
-/// place; `max` and `sum` are scratch.
+/// place but for the normalisation: `a` is left holding the exponentials and `sum` the
+/// reciprocals of their column sums, which the caller multiplies in as it reads `a`; `max` is
+/// scratch.
 #[inline(always)]
 fn softmax_columns(a: &mut [f32], n: usize, max: &mut Vec<f32>, sum: &mut Vec<f32>) {
     max.clear();
@@ -416,11 +484,6 @@ fn softmax_columns(a: &mut [f32], n: usize, max: &mut Vec<f32>, sum: &mut Vec<f3
         }
     }
     sum.iter_mut().for_each(|t| *t = 1.0 / *t);
-    for row in a.chunks_exact_mut(n) {
-        for (v, &t) in row.iter_mut().zip(sum.iter()) {
-            *v *= t;
-        }
-    }
 }
 
 /// The yaw that faces `(x, y)` in the robot frame (x left, y forward, yaw positive right).
