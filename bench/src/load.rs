@@ -109,8 +109,8 @@ pub struct LoadArgs {
     /// Share of plans the server captures with --capture.
     #[arg(long, default_value_t = 0.1)]
     capture_fraction: f64,
-    /// Measure the fleet with capture off and on, alternating, --pairs times each (capture
-    /// into --capture, or a temporary directory), and give the medians and their ratios.
+    /// Measure the fleet with capture off and on, alternating in ABBA order, --pairs times each
+    /// (capture into --capture, or a temporary directory), and give the medians and their ratios.
     #[arg(long)]
     capture_compare: bool,
     /// With --capture: the robots do not report their steps (to tell the reports' cost from the
@@ -817,14 +817,15 @@ async fn capture_compare(args: &LoadArgs) -> anyhow::Result<Value> {
     let temp = tempfile::tempdir()?;
     let dir = args.capture.clone().unwrap_or_else(|| temp.path().join("capture"));
     let (mut off, mut on) = (Vec::new(), Vec::new());
-    for _ in 0..args.pairs {
-        let m = measure_with(args, args.robots, args.samples, args.max_batch, None, None).await?;
-        report_line(&m);
-        off.push(m);
-        let m =
-            measure_with(args, args.robots, args.samples, args.max_batch, None, Some(&dir)).await?;
-        report_line(&m);
-        on.push(m);
+    // ABBA order (off-on, then on-off, ...), so that neither setting always goes first.
+    for pair in 0..args.pairs {
+        for capture_on in [pair % 2 == 1, pair % 2 == 0] {
+            let capture = capture_on.then_some(dir.as_path());
+            let m = measure_with(args, args.robots, args.samples, args.max_batch, None, capture)
+                .await?;
+            report_line(&m);
+            if capture_on { on.push(m) } else { off.push(m) }
+        }
     }
     let median = |runs: &[Value], k: &str| {
         let v: Vec<f64> = runs.iter().filter_map(|m| m[k].as_f64()).collect();
