@@ -136,9 +136,10 @@ async fn captured_plans_join_reports_into_the_robots_own_training_data() {
         assert_eq!(d.action(t), &s.action[..], "row {t}: the executed action");
         assert_eq!(d.state(t), &s.state[..], "row {t}");
     }
-    // Episodes are segments of 4 captured plans, cut at each drive's end; poses integrate the
-    // reported odometry.
-    assert!(d.manifest.episodes as usize >= logs.len() + steps / 4 - 1, "{}", d.manifest.episodes);
+    // Episodes are segments of 4 captured plans, cut at each drive's end (and at a bump); poses
+    // integrate the reported odometry.
+    let segments: usize = logs.iter().map(|l| (l.len() - 1).div_ceil(4)).sum();
+    assert!(d.manifest.episodes as usize >= segments, "{} < {segments}", d.manifest.episodes);
     let t = rows[0];
     let w = d.window(t, 1);
     assert!((w.pose_changes[1] - executed[0].pose_change.y).abs() < 1e-5);
