@@ -1,9 +1,10 @@
-# Paired success difference of two `hint-bench navigate --json` outputs in this folder:
-#   python3 pair.py A B   (A.json, B.json; B minus A, per episode, with a normal 95 % interval)
+# Paired success difference of two `hint-bench navigate --json` outputs, cell by cell:
+#   python3 docs/results/pair.py DIR/A.json DIR/B.json
+# B minus A, per episode (world, start, trial), with a normal 95 % interval.
 import json, math, os, sys
-here = os.path.dirname(os.path.abspath(__file__))
-a_name, b_name = sys.argv[1], sys.argv[2]
-A = json.load(open(os.path.join(here, a_name + '.json'))); B = json.load(open(os.path.join(here, b_name + '.json')))
+a_path, b_path = sys.argv[1], sys.argv[2]
+a_name = os.path.basename(a_path).removesuffix('.json'); b_name = os.path.basename(b_path).removesuffix('.json')
+A = json.load(open(a_path)); B = json.load(open(b_path))
 for ca, cb in zip(A['cells'], B['cells']):
     assert ca['env'] == cb['env']
     ra = {(r['world'], r['start'], r['trial']): r['success'] for r in ca['runs']}
