@@ -1,10 +1,13 @@
 #!/usr/bin/env bash
 # Regenerates the shipped model repository assets/models/default/ (and, with --single-source,
-# the single-source perception models of the paper experiments in assets/models/sources/).
+# the five data-source models of the first, small-scale recipe, one world and 8,000 steps each,
+# into target/small-source-models/: their kobuki is assets/models/weak/kobuki, the flywheel's
+# weak start. The shipped data-source models, assets/models/sources/, are
+# scripts/train-source-models.sh's).
 #
 #   scripts/train-default-models.sh [--data DIR] [--single-source] [--only perception|dynamics|sources]
 #
-# --only sources trains just the single-source models (implies --single-source).
+# --only sources trains just the small-scale data-source models (implies --single-source).
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
@@ -152,7 +155,7 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
 fi
 
 if [ "$single" = 1 ]; then
-  src=assets/models/sources
+  src=target/small-source-models
   # 8,000 steps each (about 9 minutes on 2 cores): the single-source jackal model trained for
   # 20,000 peaked near 10,000 and then overfit; every mix gets the same recipe.
   p() { local name=$1; shift; "$train" perception --force --out "$src/$name" --name "perception-$name" --data "$@" --steps 8000 --val-every 2000 --seed 1; }

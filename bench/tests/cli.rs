@@ -553,7 +553,7 @@ fn flywheel_runs_the_loop_end_to_end_at_ci_size() {
     let train = std::path::Path::new(env!("CARGO_BIN_EXE_hint-bench")).with_file_name("hint-train");
     assert!(train.exists(), "{} missing: run the workspace's tests", train.display());
     let dir = tempfile::tempdir().unwrap();
-    let weak = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models/sources/kobuki");
+    let weak = concat!(env!("CARGO_MANIFEST_DIR"), "/../assets/models/weak/kobuki");
     let out = bench(&[
         "flywheel",
         "--perception",

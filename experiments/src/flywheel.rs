@@ -15,8 +15,8 @@
 //!    candidate's version.
 //!
 //! Each stage has a progress bar and its compute time. The result goes to `flywheel.json`, with
-//! a chart, `flywheel.png`. Start from a weak model (e.g. a data-source model of
-//! `assets/models/sources`, `--perception`), so that there is room to show a gain.
+//! a chart, `flywheel.png`. Start from a weak model (e.g. `assets/models/weak/kobuki`, `--perception`), so that there is
+//! room to show a gain.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -50,7 +50,7 @@ pub struct FlywheelArgs {
     #[arg(long)]
     from: Option<PathBuf>,
     /// Start from this perception model instead of the repository's (a weaker one shows the
-    /// loop's gain: e.g. assets/models/sources/kobuki, trained on office random walks only).
+    /// loop's gain: e.g. assets/models/weak/kobuki, trained on office random walks only).
     #[arg(long)]
     perception: Option<PathBuf>,
     /// The fleet: ROBOT:ENV, comma separated.
