@@ -19,6 +19,8 @@ use hint_sim::closed_loop::{Scenario, run_episode_recorded};
 use hint_sim::dataset::capture::{PARTIAL_SUFFIX, SHARD_SUFFIX};
 use hint_sim::dataset::{Dataset, Step};
 
+mod common;
+
 fn runtime() -> tokio::runtime::Runtime {
     tokio::runtime::Builder::new_multi_thread().worker_threads(1).enable_all().build().unwrap()
 }
@@ -336,24 +338,15 @@ impl Drop for S3Server {
 }
 
 /// Starts moto's S3 server from `$HINT_PYTHON` (default `python3`) and creates `bucket` in it;
-/// `None` where that Python has no moto (a failure instead under `HINT_REQUIRE_S3`).
+/// `None` where that Python has no moto (a failure instead under `HINT_REQUIRE_S3`,
+/// [`common::python_with`]).
 fn s3_server(bucket: &str) -> Option<S3Server> {
-    let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
-    let has = Command::new(&python).args(["-c", "import moto.server"]).output();
-    if !has.as_ref().is_ok_and(|o| o.status.success()) {
-        let why = match has {
-            Ok(o) => String::from_utf8_lossy(&o.stderr).trim().to_string(),
-            Err(e) => e.to_string(),
-        };
-        assert!(
-            std::env::var("HINT_REQUIRE_S3").is_err(),
-            "HINT_REQUIRE_S3 is set but {python} has no moto: {why}"
-        );
-        eprintln!(
-            "skipped: {python} has no moto ({why}); pip install -r tests/requirements-s3.txt"
-        );
-        return None;
-    }
+    let python = common::python_with(
+        "moto.server",
+        "HINT_REQUIRE_S3",
+        "capture_goes_to_an_s3_bucket_whole",
+        "pip install -r tests/requirements-s3.txt",
+    )?;
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let child = Command::new(&python)
         .args(["-m", "moto.server", "-H", "127.0.0.1", "-p", &port.to_string()])

@@ -5,37 +5,20 @@
 
 use std::process::Command;
 
+mod common;
+
 use hint_server::service::{DeviceChoice, Server, ServerConfig, TlsFiles};
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn python_client_talks_to_a_real_server() {
-    let python = std::env::var("HINT_PYTHON").unwrap_or_else(|_| "python3".into());
-    // The import's own error, if any, is the reason given; no traceback is printed.
-    let missing = match Command::new(&python)
-        .args(["-c", "import grpc, google.protobuf, grpc_reflection"])
-        .output()
-    {
-        Ok(o) if o.status.success() => None,
-        Ok(o) => Some(
-            String::from_utf8_lossy(&o.stderr)
-                .lines()
-                .last()
-                .unwrap_or("the import failed")
-                .to_string(),
-        ),
-        Err(e) => Some(format!("cannot run it: {e}")),
-    };
-    if let Some(why) = missing {
-        assert!(
-            std::env::var("HINT_REQUIRE_PYTHON").is_err(),
-            "HINT_REQUIRE_PYTHON is set but {python} has no grpcio/protobuf/grpcio-reflection: {why}"
-        );
-        eprintln!(
-            "SKIPPED: python_client_talks_to_a_real_server: {python} has no grpcio/protobuf/grpcio-reflection \
-             ({why}); pip install -r clients/python/requirements.txt, or set HINT_PYTHON"
-        );
+    let Some(python) = common::python_with(
+        "grpc, google.protobuf, grpc_reflection",
+        "HINT_REQUIRE_PYTHON",
+        "python_client_talks_to_a_real_server",
+        "pip install -r clients/python/requirements.txt, or set HINT_PYTHON",
+    ) else {
         return;
-    }
+    };
     let dir = tempfile::tempdir().unwrap();
     let certs = hint_server::certs::make(dir.path(), &["localhost".into()], &[], false).unwrap();
     let tokens = dir.path().join("tokens.toml");

@@ -193,25 +193,21 @@ impl Evaluator for CpuEvaluator {
         let views = self.views.list();
         // With attention, each request's image gates, per view that judges (ImageGates).
         let len = p.embedding_len();
-        let gates: Vec<Vec<Option<ImageGates>>> = if p.attend.is_some() {
-            batch
-                .par_iter()
-                .map(|r| {
-                    if !r.reward.needs_perception() {
-                        return Vec::new();
-                    }
-                    let judges = |v: usize| v == 0 || r.views.holds(views[v]);
-                    (0..views.len())
-                        .map(|v| {
-                            let init = &r.embedding[v * len..(v + 1) * len];
-                            judges(v).then(|| ImageGates::new(p, half.is_some(), init)).flatten()
-                        })
-                        .collect()
-                })
-                .collect()
-        } else {
-            vec![Vec::new(); batch.len()]
-        };
+        let gates: Vec<Vec<Option<ImageGates>>> = batch
+            .par_iter()
+            .map(|r| {
+                if p.attend.is_none() || !r.reward.needs_perception() {
+                    return Vec::new();
+                }
+                let judges = |v: usize| v == 0 || r.views.holds(views[v]);
+                (0..views.len())
+                    .map(|v| {
+                        let init = &r.embedding[v * len..(v + 1) * len];
+                        judges(v).then(|| ImageGates::new(p, half.is_some(), init)).flatten()
+                    })
+                    .collect()
+            })
+            .collect();
         jobs.into_par_iter().for_each_init(
             Scratch::default,
             |scratch, (i, request, start, pose_changes, collision, reward)| {
