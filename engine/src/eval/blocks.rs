@@ -210,9 +210,9 @@ impl BlockRollout {
                 short.evaluate(&[req], &mut o)?;
                 std::mem::take(&mut o[0].pose_changes)
             } else {
-                // Each sample left the robot in its own state: a request per sample.
-                let states: Vec<Vec<f32>> = (0..k)
-                    .map(|i| {
+                // Each sample left the robot in its own state.
+                let states: Vec<f32> = (0..k)
+                    .flat_map(|i| {
                         self.state_for(
                             &a[i * n * adim..(i + 1) * n * adim],
                             &poses[i * n..(i + 1) * n],
@@ -221,18 +221,7 @@ impl BlockRollout {
                         )
                     })
                     .collect();
-                let reqs: Vec<EvalRequest<'_>> = (0..k)
-                    .map(|i| EvalRequest {
-                        dynamics,
-                        state: &states[i],
-                        samples: Samples::Actions(&block[i * h * adim..(i + 1) * h * adim]),
-                        reward: &no_perception,
-                        ..*r
-                    })
-                    .collect();
-                let mut o = vec![EvalOutput::default(); k];
-                short.evaluate(&reqs, &mut o)?;
-                o.into_iter().flat_map(|o| o.pose_changes).collect()
+                short.pose_changes(dynamics, &states, &block)?
             };
             for i in 0..k {
                 let start = if b == 0 { Pose::default() } else { poses[i * n + b * h - 1] };

@@ -151,6 +151,36 @@ pub trait Evaluator: Send + Sync {
     /// [`EvalError::Invalid`] naming what does not fit (state or sample length, embedding).
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError>;
 
+    /// Pose changes `[K][H][3]` of the action sequences `actions` (`[K][H][A]`) through
+    /// `dynamics`, sample `i` from its own state `states[i]` (`[K][state_dim]`): the blocks after
+    /// the first of a robot planned past its model's horizon ([`blocks`]). The default asks
+    /// [`Evaluator::evaluate`] once per sample; the CPU evaluator runs them as one batch.
+    ///
+    /// # Errors
+    /// [`EvalError::Invalid`] if the lengths do not fit `dynamics` or each other.
+    fn pose_changes(
+        &self,
+        dynamics: &PackedDynamics,
+        states: &[f32],
+        actions: &[f32],
+    ) -> Result<Vec<f32>, EvalError> {
+        let (k, per) = check_states(dynamics, states, actions)?;
+        let reward = Reward { collision: 0.0, ..Reward::default() };
+        let requests: Vec<EvalRequest<'_>> = (0..k)
+            .map(|i| EvalRequest {
+                embedding: &[],
+                dynamics,
+                state: &states[i * dynamics.state_dim..(i + 1) * dynamics.state_dim],
+                samples: Samples::Actions(&actions[i * per..(i + 1) * per]),
+                reward: &reward,
+                views: views::Views::ONE,
+            })
+            .collect();
+        let mut out = vec![EvalOutput::default(); k];
+        self.evaluate(&requests, &mut out)?;
+        Ok(out.into_iter().flat_map(|o| o.pose_changes).collect())
+    }
+
     /// Runs a whole HInt plan on the device — sampling, rollouts, rewards, the MPPI or CEM
     /// update of every iteration and the chosen plan's rollout — reading back one result per
     /// request. `None`: this evaluator cannot, and the planner drives [`Evaluator::evaluate`]
@@ -177,6 +207,36 @@ pub fn check_outputs(batch: &[EvalRequest<'_>], out: &[EvalOutput]) -> Result<()
         )));
     }
     Ok(())
+}
+
+/// Checks an [`Evaluator::pose_changes`] call: returns K and the values of one sample's
+/// actions.
+///
+/// # Errors
+/// [`EvalError::Invalid`] naming the lengths that do not fit.
+pub fn check_states(
+    d: &PackedDynamics,
+    states: &[f32],
+    actions: &[f32],
+) -> Result<(usize, usize), EvalError> {
+    let per = d.horizon * d.action_dim;
+    if actions.is_empty() || !actions.len().is_multiple_of(per) {
+        return Err(EvalError::Invalid(format!(
+            "actions have {} values, expected a positive multiple of {} steps x {}",
+            actions.len(),
+            d.horizon,
+            d.action_dim
+        )));
+    }
+    let k = actions.len() / per;
+    if states.len() != k * d.state_dim {
+        return Err(EvalError::Invalid(format!(
+            "states have {} values, expected {k} samples x {}",
+            states.len(),
+            d.state_dim
+        )));
+    }
+    Ok((k, per))
 }
 
 /// Checks the images of an encode call against the perception model.

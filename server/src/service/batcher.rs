@@ -11,10 +11,12 @@
 //!
 //! Before planning, requests whose caller has gone (cancelled, disconnected, timed out) are
 //! dropped without costing compute, and the batch is fitted to its deadlines: when the lane's
-//! measured time per unit of cost says the batch would finish after a request's deadline, the
-//! requests that may be degraded are planned with fewer samples (down to `--min-samples`), and
-//! those that cannot be met even so (or asked for `exact_samples`) are answered
-//! DEADLINE_EXCEEDED. A degraded plan says so in its response (`degraded`,
+//! measured time per unit of cost says the batch would finish after a request's deadline, or
+//! that the requests still queued behind it would finish after theirs, the requests that may be
+//! degraded are planned with fewer samples (down to `--min-samples`; the queue's cut is shared
+//! with the batch, so an overloaded lane degrades every plan a little before the queue's last
+//! ones are lost), and those of the batch that cannot be met even so (or asked for
+//! `exact_samples`) are answered DEADLINE_EXCEEDED. A degraded plan says so in its response (`degraded`,
 //! `requested_samples`). Each request is planned with the model snapshot it was validated
 //! against (a reload meanwhile splits the batch by snapshot); a backend failure is logged once
 //! per batch and answered UNAVAILABLE or INTERNAL ([`convert::backend_status`]).
@@ -172,6 +174,43 @@ impl Fair<Job> {
         let owner = j.owner.clone();
         self.push_for(owner, j);
     }
+
+    /// What still waits ([`Backlog`]).
+    fn backlog(&self) -> Backlog {
+        self.queues.values().flatten().fold(Backlog::default(), |b, j| Backlog {
+            cost: b.cost + j.cost,
+            fixed: b.fixed + j.fixed_cost(),
+            tightest: match (b.tightest, j.deadline) {
+                (Some(a), Some(d)) => Some(a.min(d)),
+                (a, d) => a.or(d),
+            },
+        })
+    }
+}
+
+impl Job {
+    /// The part of its cost that does not shrink with its samples: its encodes, or all of it
+    /// when it asked for exact samples.
+    fn fixed_cost(&self) -> f64 {
+        if self.exact {
+            self.cost
+        } else {
+            cost::cost(&self.request, &cost::scaled(&self.request.planner, 0.0, 0))
+        }
+    }
+}
+
+/// The requests waiting behind a batch when it is planned: their cost at the samples they asked
+/// for, the part of it that does not shrink with samples, and their tightest deadline. A batch
+/// is degraded for them too (`fit`): when the queue has grown so long that it cannot be planned
+/// in full by its own deadlines, this batch and the queue share the cut, instead of this batch
+/// planning in full and the requests at the queue's end missing their deadlines even at the
+/// floor.
+#[derive(Clone, Copy, Debug, Default)]
+struct Backlog {
+    cost: f64,
+    fixed: f64,
+    tightest: Option<Instant>,
 }
 
 /// Gives a job's place in the lane's waiting count back.
@@ -227,8 +266,9 @@ pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
         for j in &jobs {
             left_queue(&stats, j);
         }
+        let backlog = fair.backlog();
         let t0 = Instant::now();
-        let cost = run_batch(jobs, lane, &b, &stats);
+        let cost = run_batch(jobs, backlog, lane, &b, &stats);
         stats.record(cost, t0.elapsed());
         if !open && fair.len == 0 {
             break;
@@ -249,47 +289,83 @@ struct Fitted {
     cost: f64,
 }
 
-/// Fits a batch to its deadlines (module docs): returns the jobs to plan with their settings,
-/// and answers the others DEADLINE_EXCEEDED.
-fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitted> {
+/// Work in reference plans of cost: the part that does not shrink with samples (encodes, exact
+/// requests) and the part in proportion to them.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+struct Work {
+    fixed: f64,
+    scalable: f64,
+}
+
+/// The factor the samples of `work`'s scalable part are scaled by so that it fits `budget` (1
+/// when it fits as asked); `None` when it would not fit with no samples at all.
+fn factor_for(stats: &LaneStats, budget: Duration, work: Work) -> Option<f64> {
+    let Work { fixed, scalable } = work;
+    if stats.estimate(fixed + scalable) <= budget {
+        return Some(1.0);
+    }
+    let per_unit = stats.estimate(1.0).as_secs_f64().max(1e-9);
+    let room = budget.as_secs_f64() / per_unit;
+    (scalable > 0.0 && room > fixed).then(|| (room - fixed) / scalable)
+}
+
+/// The factor a batch's degradable samples are scaled by (at most 1 meaning as asked; the
+/// floor is applied after): the batch must fit `own`, its tightest deadline's budget, and
+/// should, with the `behind` queue, fit `queue`, the queue's tightest budget, the cut shared
+/// alike. Where even no samples would not save the queue, 0 (this batch at the floor helps it
+/// most). `None`: the batch cannot meet its own deadline even with no samples.
+fn batch_factor(
+    stats: &LaneStats,
+    own: Option<Duration>,
+    queue: Option<Duration>,
+    batch: Work,
+    behind: Work,
+) -> Option<f64> {
+    let own = match own {
+        None => 1.0,
+        Some(budget) => factor_for(stats, budget, batch)?,
+    };
+    let all =
+        Work { fixed: batch.fixed + behind.fixed, scalable: batch.scalable + behind.scalable };
+    let queue = queue.map_or(1.0, |budget| factor_for(stats, budget, all).unwrap_or(0.0));
+    Some(own.min(queue))
+}
+
+/// Fits a batch to its deadlines (module docs) and to the [`Backlog`] behind it: returns the
+/// jobs to plan with their settings, and answers the others DEADLINE_EXCEEDED.
+fn fit(
+    jobs: Vec<Job>,
+    backlog: Backlog,
+    lane: Lane,
+    b: &Batching,
+    stats: &LaneStats,
+) -> Vec<Fitted> {
     let now = Instant::now();
     let mut live: Vec<Fitted> = jobs
         .into_iter()
         .map(|job| Fitted { settings: job.request.planner.clone(), cost: job.cost, job })
         .collect();
+    // The time per unit of cost is measured on whole batches and a smaller plan pays relatively
+    // more overhead: aim below the budgets.
+    let budget_until = |d: Instant| d.saturating_duration_since(now).mul_f64(FIT_MARGIN);
     loop {
-        let budget = live
-            .iter()
-            .filter_map(|f| f.job.deadline)
-            .map(|d| d.saturating_duration_since(now))
-            .min();
-        let Some(budget) = budget else { return live };
-        // The time per unit of cost is measured on whole batches and a smaller plan pays
-        // relatively more overhead: aim below the budget.
-        let budget = budget.mul_f64(FIT_MARGIN);
-        let total = stats.estimate(live.iter().map(|f| f.cost).sum());
-        if total <= budget {
-            return live;
-        }
-        // Scale the degradable jobs' samples so that the whole batch fits the tightest budget:
-        // a job's cost is its encodes (fixed) plus a part in proportion to its samples.
-        let per_unit = stats.estimate(1.0).as_secs_f64().max(1e-9);
-        let room = budget.as_secs_f64() / per_unit;
         let (mut fixed, mut scalable) = (0.0, 0.0);
         for f in &live {
-            if f.job.exact {
-                fixed += f.cost;
-            } else {
-                let at_zero =
-                    cost::cost(&f.job.request, &cost::scaled(&f.job.request.planner, 0.0, 0));
-                fixed += at_zero;
-                scalable += f.job.cost - at_zero;
-            }
+            let at_zero = f.job.fixed_cost();
+            fixed += at_zero;
+            scalable += f.job.cost - at_zero;
         }
-        if scalable > 0.0 && room > fixed {
+        let own = live.iter().filter_map(|f| f.job.deadline).min().map(budget_until);
+        let queue = backlog.tightest.map(budget_until);
+        let batch = Work { fixed, scalable };
+        let behind = Work { fixed: backlog.fixed, scalable: backlog.cost - backlog.fixed };
+        if let Some(factor) = batch_factor(stats, own, queue, batch, behind) {
+            if factor >= 1.0 {
+                return live;
+            }
             // The floor and the rounding to whole blocks of samples can leave it a little
-            // over: a few tries, each a tenth lower.
-            let mut factor = (room - fixed) / scalable;
+            // over its own budget: a few tries, each a tenth lower.
+            let mut factor = factor;
             for _ in 0..4 {
                 let fitted: Vec<(PlannerSettings, f64)> = live
                     .iter()
@@ -303,7 +379,9 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
                         }
                     })
                     .collect();
-                if stats.estimate(fitted.iter().map(|x| x.1).sum()) <= budget {
+                if own
+                    .is_none_or(|budget| stats.estimate(fitted.iter().map(|x| x.1).sum()) <= budget)
+                {
                     for (f, (s, c)) in live.iter_mut().zip(fitted) {
                         (f.settings, f.cost) = (s, c);
                     }
@@ -346,8 +424,8 @@ fn fit(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> Vec<Fitte
 }
 
 /// Runs a batch (module docs); returns the cost it planned.
-fn run_batch(jobs: Vec<Job>, lane: Lane, b: &Batching, stats: &LaneStats) -> f64 {
-    let live = fit(jobs, lane, b, stats);
+fn run_batch(jobs: Vec<Job>, backlog: Backlog, lane: Lane, b: &Batching, stats: &LaneStats) -> f64 {
+    let live = fit(jobs, backlog, lane, b, stats);
     if live.is_empty() {
         return 0.0;
     }
@@ -513,7 +591,36 @@ pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResp
 
 #[cfg(test)]
 mod tests {
-    use super::Fair;
+    use std::time::Duration;
+
+    use super::{Fair, LaneStats, Work, batch_factor};
+
+    #[test]
+    fn a_batch_is_cut_for_the_queue_behind_it_as_well_as_for_its_own_deadline() {
+        // 1 ms per reference plan of cost.
+        let stats = LaneStats::default();
+        stats.record(10.0, Duration::from_millis(10));
+        let ms = Duration::from_millis;
+        let batch = Work { fixed: 1.0, scalable: 9.0 };
+        let none = Work::default();
+        let factor = |own, queue, behind| batch_factor(&stats, own, queue, batch, behind);
+        assert_eq!(factor(None, None, none), Some(1.0), "no deadlines: as asked");
+        assert_eq!(factor(Some(ms(50)), None, none), Some(1.0), "its own deadline is met");
+        // 10 ms of work in 5.5 ms: the 9 scalable units get 4.5 ms.
+        let own = factor(Some(ms(5) + Duration::from_micros(500)), None, none).unwrap();
+        assert!((own - 0.5).abs() < 1e-9, "{own}");
+        assert_eq!(factor(Some(ms(1)), None, none), None, "not even its encodes fit");
+        // Its own deadline is far, but 40 more units wait behind it with 30 ms left: batch and
+        // queue (2 fixed, 48 scalable) share the cut, (30 - 2) / 48.
+        let behind = Work { fixed: 1.0, scalable: 39.0 };
+        let shared = factor(Some(ms(50)), Some(ms(30)), behind).unwrap();
+        assert!((shared - 28.0 / 48.0).abs() < 1e-9, "{shared}");
+        assert_eq!(factor(Some(ms(50)), Some(ms(80)), behind), Some(1.0), "the queue fits");
+        // A queue that not even the floor saves puts the batch at the floor; the batch's own
+        // deadline still decides whether it is refused.
+        assert_eq!(factor(Some(ms(50)), Some(ms(1)), behind), Some(0.0));
+        assert_eq!(factor(Some(ms(1)), Some(ms(1)), behind), None);
+    }
 
     #[test]
     fn batches_take_one_request_per_owner_in_turn() {

@@ -30,10 +30,11 @@ use rayon::prelude::*;
 
 use super::views::Views;
 use super::{
-    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, check_request,
+    EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedDynamics, PackedPerception,
+    check_request,
 };
 use encode::{EncodeScratch, encode_image};
-use rollout::{BLOCK, BlockJob, HeadBf16, ImageGates, Scratch, run_block};
+use rollout::{BLOCK, BlockJob, HeadBf16, ImageGates, Scratch, StatesJob, run_block};
 
 /// Arithmetic of the rollout's matrix products (`--precision`).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
@@ -166,6 +167,35 @@ impl Evaluator for CpuEvaluator {
                 },
             )
             .collect())
+    }
+
+    /// One batch: blocks of [`BLOCK`] samples over the cores, each sample's state its row's first
+    /// values (the default's one request per sample paid a request's overhead per sample).
+    fn pose_changes(
+        &self,
+        dynamics: &PackedDynamics,
+        states: &[f32],
+        actions: &[f32],
+    ) -> Result<Vec<f32>, EvalError> {
+        let (k, per) = super::check_states(dynamics, states, actions)?;
+        let (h, sd) = (dynamics.horizon, dynamics.state_dim);
+        let mut out = vec![0.0; k * h * 3];
+        let bf16 = self.bf16.is_some();
+        out.par_chunks_mut(BLOCK * h * 3).enumerate().for_each_init(
+            Scratch::default,
+            |scratch, (b, pose_changes)| {
+                let (i, n) = (b * BLOCK, pose_changes.len() / (h * 3));
+                rollout::run_states(StatesJob {
+                    dynamics,
+                    states: &states[i * sd..(i + n) * sd],
+                    actions: &actions[i * per..(i + n) * per],
+                    pose_changes,
+                    scratch,
+                    bf16,
+                });
+            },
+        );
+        Ok(out)
     }
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
@@ -644,6 +674,68 @@ pub(crate) mod tests {
         );
         let e = e.unwrap_err().to_string();
         assert!(e.contains(&format!("expected {}", 4 * n)), "{e}");
+    }
+
+    /// An evaluator that keeps [`Evaluator::pose_changes`]'s default (one request per sample).
+    struct PerRequest(CpuEvaluator);
+
+    impl Evaluator for PerRequest {
+        fn backend(&self) -> String {
+            self.0.backend()
+        }
+        fn perception(&self) -> &PackedPerception {
+            self.0.perception()
+        }
+        fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+            self.0.encode(images)
+        }
+        fn evaluate(&self, b: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
+            self.0.evaluate(b, out)
+        }
+    }
+
+    /// The batched per-sample-state rollout against the default's one request per sample, in
+    /// float32 and bf16, over two full blocks and a partial one; and its errors.
+    #[test]
+    fn pose_changes_from_each_samples_state_match_one_request_per_sample() {
+        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
+            .expect("shipped repository loads");
+        let p = Arc::new(
+            PackedPerception::pack("p", &repo.perception.config, &repo.perception.tensors)
+                .expect("packs"),
+        );
+        let d = &repo.dynamics["jackal"];
+        let packed = PackedDynamics::pack("d", &d.config, &d.tensors).expect("packs");
+        let c = &d.config;
+        let (h, k) = (c.horizon, 300);
+        let mut rng = Pcg64::seed_from_u64(4);
+        let actions: Vec<f32> = (0..k * h * c.action_dim)
+            .map(|i| {
+                rng.random_range(c.action_low[i % c.action_dim]..c.action_high[i % c.action_dim])
+            })
+            .collect();
+        let states: Vec<f32> = (0..k * c.state_dim).map(|_| rng.random_range(-0.5..1.0)).collect();
+        let fp32 = CpuEvaluator::new(p.clone());
+        // bf16 built directly: the AVX-512 BF16 kernel where the CPU has it, the portable loop
+        // elsewhere.
+        let half = CpuEvaluator { bf16: Some(Arc::new(HeadBf16::pack(&p))), ..fp32.clone() };
+        for (what, eval) in [("fp32", fp32), ("bf16", half)] {
+            let batched = eval.pose_changes(&packed, &states, &actions).expect("fits");
+            let one_by_one = PerRequest(eval.clone()).pose_changes(&packed, &states, &actions);
+            assert_eq!(batched.len(), k * h * 3);
+            let d = max_diff(&batched, &one_by_one.unwrap());
+            assert!(d < 1e-5, "{what}: batched pose changes differ by {d}");
+            // Each sample's own state matters: the first sample from the second's state moves.
+            let mut swapped = states.clone();
+            swapped[..c.state_dim].copy_from_slice(&states[c.state_dim..2 * c.state_dim]);
+            let moved = eval.pose_changes(&packed, &swapped, &actions).unwrap();
+            assert!(max_diff(&moved[..h * 3], &batched[..h * 3]) > 1e-4, "{what}: state ignored");
+            assert_eq!(moved[h * 3..], batched[h * 3..], "{what}: another sample changed");
+            let e = eval.pose_changes(&packed, &states[1..], &actions).unwrap_err().to_string();
+            assert!(e.contains(&format!("states have {} values", k * c.state_dim - 1)), "{e}");
+            let e = eval.pose_changes(&packed, &states, &actions[1..]).unwrap_err().to_string();
+            assert!(e.contains("actions have"), "{e}");
+        }
     }
 
     #[test]

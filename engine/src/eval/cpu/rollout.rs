@@ -17,7 +17,7 @@ use super::cell::{CellShape, logits, lstm_cell};
 use super::gemm::{Mat, Strided, matmul, matmul_strided};
 use super::math::{atan2, exp, wrap};
 use super::profile::{Laps, Part};
-use crate::eval::packed::{DenseRef, PackedPerception};
+use crate::eval::packed::{DenseRef, PackedDynamics, PackedPerception};
 use crate::eval::views::View;
 use crate::eval::{EvalRequest, Samples};
 use crate::reward::{Reward, cost_to_go};
@@ -154,6 +154,43 @@ impl WithSimd for BlockJob<'_> {
     }
 }
 
+/// One block of samples through the dynamics MLP alone, each sample from its own state: the
+/// blocks after the first of a robot planned past its model's horizon
+/// ([`crate::eval::blocks`], [`crate::eval::Evaluator::pose_changes`]).
+pub struct StatesJob<'a> {
+    /// The dynamics model.
+    pub dynamics: &'a PackedDynamics,
+    /// `[n][state_dim]`.
+    pub states: &'a [f32],
+    /// `[n][H][A]`.
+    pub actions: &'a [f32],
+    /// `[n][H][3]`.
+    pub pose_changes: &'a mut [f32],
+    /// Buffers.
+    pub scratch: &'a mut Scratch,
+    /// Products in bf16 (the dynamics model's packed layers).
+    pub bf16: bool,
+}
+
+impl WithSimd for StatesJob<'_> {
+    type Output = ();
+
+    #[inline(always)]
+    fn with_simd<S: Simd>(self, _simd: S) {
+        let Self { dynamics, states, actions, pose_changes, scratch: s, bf16 } = self;
+        let n = pose_changes.len() / (3 * dynamics.horizon);
+        s.laps.start();
+        dynamics_mlp(dynamics, states, actions, n, s, bf16, pose_changes);
+        s.laps.lap(Part::Dynamics);
+        s.laps.finish();
+    }
+}
+
+/// Runs a [`StatesJob`] with the best SIMD level of this CPU.
+pub fn run_states(job: StatesJob<'_>) {
+    pulp::Arch::new().dispatch(job);
+}
+
 /// Runs a block with the best SIMD level of this CPU.
 pub fn run_block(job: BlockJob<'_>) {
     pulp::Arch::new().dispatch(job);
@@ -225,7 +262,8 @@ fn rollout_block(job: BlockJob<'_>) {
     s.laps.start();
     match r.samples {
         Samples::Actions(actions) => dynamics_mlp(
-            r,
+            r.dynamics,
+            r.state,
             &actions[start * h * r.dynamics.action_dim..],
             n,
             s,
@@ -280,25 +318,29 @@ fn rollout_block(job: BlockJob<'_>) {
 }
 
 /// Dynamics MLP for `n` samples: `[state, actions]` -> `[n][H][3]` into `out` (products in bf16
-/// with `half`).
+/// with `half`). `state` is one state for every sample (`state_dim` values) or one per sample
+/// (`[n][state_dim]`, [`StatesJob`]).
 #[inline(always)]
 fn dynamics_mlp(
-    r: &EvalRequest<'_>,
+    d: &PackedDynamics,
+    state: &[f32],
     actions: &[f32],
     n: usize,
     s: &mut Scratch,
     half: bool,
     out: &mut [f32],
 ) {
-    let d = r.dynamics;
     let buf = &d.buffer;
+    let sd = d.state_dim;
     let seq = d.horizon * d.action_dim;
-    let inp = d.state_dim + seq;
+    let inp = sd + seq;
+    let per_sample = state.len() != sd;
+    debug_assert!(!per_sample || state.len() == n * sd, "one state, or one per sample");
     s.x.resize(n * inp, 0.0);
     for i in 0..n {
         let row = &mut s.x[i * inp..(i + 1) * inp];
-        row[..d.state_dim].copy_from_slice(r.state);
-        row[d.state_dim..].copy_from_slice(&actions[i * seq..(i + 1) * seq]);
+        row[..sd].copy_from_slice(if per_sample { &state[i * sd..(i + 1) * sd] } else { state });
+        row[sd..].copy_from_slice(&actions[i * seq..(i + 1) * seq]);
     }
     let layers = d.layers.len();
     for (li, layer) in d.layers.iter().enumerate() {
