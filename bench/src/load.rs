@@ -54,6 +54,12 @@ pub struct LoadArgs {
     /// The p99 bound of the search, milliseconds (failed requests count as over it).
     #[arg(long, default_value_t = 100.0)]
     p99_bound_ms: f64,
+    /// Let the search count plans the server degraded (planned with fewer samples than asked,
+    /// to meet their deadlines) as held. By default a fleet is held at K only when at most 1 %
+    /// of its plans were degraded: an overloaded server answers nearly every request in time at
+    /// fewer samples, so counting them would find the fleet the floor holds, not K.
+    #[arg(long)]
+    search_allow_degraded: bool,
     /// Largest N the search tries.
     #[arg(long, default_value_t = 128)]
     max_robots: usize,
@@ -126,7 +132,8 @@ pub struct LoadArgs {
 }
 
 /// Fleet size against p99 (every request counted, refused ones as over the bound) of two
-/// searches, before (dashed) and after (solid), a panel per sample count, batching on and off.
+/// searches, before (thin) and after (thick), a panel per sample count, batching on and off;
+/// hollow markers where more than 1 % of the plans were degraded.
 fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> anyhow::Result<()> {
     use plotters::prelude::*;
     hint_models::plot::register_font();
@@ -134,8 +141,9 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
     let root = BitMapBackend::new(path, (1200, 480)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let panels = root.split_evenly((1, 2));
-    let points = |run: &Value, k: u64, batching: bool| -> Vec<(f64, f64)> {
-        let mut v: Vec<(f64, f64)> = run["measurements"]
+    // (robots, p99, more than 1 % of the plans degraded)
+    let measured = |run: &Value, k: u64, batching: bool| -> Vec<(f64, f64, bool)> {
+        let mut v: Vec<(f64, f64, bool)> = run["measurements"]
             .as_array()
             .into_iter()
             .flatten()
@@ -144,11 +152,16 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
             })
             .map(|m| {
                 let p99 = m["p99_all_ms"].as_f64().unwrap_or(10_000.0).min(10_000.0);
-                (m["robots"].as_f64().unwrap_or(0.0), p99.max(1.0))
+                let sent = m["sent"].as_u64().unwrap_or(0);
+                let degraded = m["degraded"].as_u64().unwrap_or(0) * 100 > sent;
+                (m["robots"].as_f64().unwrap_or(0.0), p99.max(1.0), degraded)
             })
             .collect();
         v.sort_by(|a, b| a.0.total_cmp(&b.0));
         v
+    };
+    let points = |run: &Value, k: u64, batching: bool| -> Vec<(f64, f64)> {
+        measured(run, k, batching).into_iter().map(|(n, p, _)| (n, p)).collect()
     };
     for (panel, k) in panels.iter().zip([1024u64, 4096]) {
         let all: Vec<(f64, f64)> = [before, after]
@@ -158,7 +171,10 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
             .collect();
         let max_n = all.iter().map(|p| p.0).fold(8.0, f64::max) * 1.05;
         let mut c = ChartBuilder::on(panel)
-            .caption(format!("K = {k}: fleet at 5 Hz against p99"), ("sans-serif", 20))
+            .caption(
+                format!("K = {k}: fleet at 5 Hz against p99 (hollow: > 1 % degraded)"),
+                ("sans-serif", 20),
+            )
             .margin(12)
             .x_label_area_size(36)
             .y_label_area_size(56)
@@ -181,8 +197,12 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
                     .map_err(|e| err(&e))?
                     .label(label)
                     .legend(move |(x, y)| PathElement::new([(x, y), (x + 16, y)], style));
-                c.draw_series(pts.iter().map(|&p| Circle::new(p, 3, colour.filled())))
-                    .map_err(|e| err(&e))?;
+                // Filled: held at K; hollow: more than 1 % of the plans degraded.
+                let marks = measured(run, k, batching).into_iter().map(|(n, p, degraded)| {
+                    let style = if degraded { colour.stroke_width(1) } else { colour.filled() };
+                    Circle::new((n, p), 3, style)
+                });
+                c.draw_series(marks).map_err(|e| err(&e))?;
             }
         }
         c.configure_series_labels()
@@ -573,9 +593,14 @@ fn finite_or_null(v: f64) -> Value {
     if v.is_finite() { json!(v) } else { Value::Null }
 }
 
-/// Whether a measurement holds the bound: p99 over all sent requests under it.
-fn holds(m: &Value, bound: f64) -> bool {
-    m["p99_all_ms"].as_f64().is_some_and(|p| p < bound) && m["sent"].as_u64().unwrap_or(0) > 0
+/// Whether a measurement holds the bound: p99 over all sent requests under it and, unless
+/// `allow_degraded`, at most 1 % of them planned with fewer samples than asked.
+fn holds(m: &Value, bound: f64, allow_degraded: bool) -> bool {
+    let sent = m["sent"].as_u64().unwrap_or(0);
+    let degraded = m["degraded"].as_u64().unwrap_or(0);
+    m["p99_all_ms"].as_f64().is_some_and(|p| p < bound)
+        && sent > 0
+        && (allow_degraded || degraded * 100 <= sent)
 }
 
 /// The largest N in [1, max] that holds the bound: doubling, then bisection.
@@ -595,7 +620,7 @@ async fn search(
     while n < bad {
         let m = probe(n).await?;
         report_line(&m);
-        let ok = holds(&m, args.p99_bound_ms);
+        let ok = holds(&m, args.p99_bound_ms, args.search_allow_degraded);
         trace.push(m.clone());
         if ok {
             good = n;
@@ -697,7 +722,12 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
                 "rate_hz": args.rate,
                 "p99_bound_ms": args.p99_bound_ms,
                 "duration_s": args.duration,
-                "criterion": "p99 over every request sent (failed or refused ones count as over the bound)",
+                "criterion": if args.search_allow_degraded {
+                    "p99 over every request sent (failed or refused ones count as over the bound)"
+                } else {
+                    "p99 over every request sent (failed or refused ones count as over the bound), \
+                     and at most 1 % of them degraded (planned with fewer samples than asked)"
+                },
                 "measurements": trace,
                 "machine": machine(),
             }))
@@ -876,4 +906,20 @@ pub(crate) fn machine() -> Value {
         "cpu": cpu,
         "cores": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::holds;
+    use serde_json::json;
+
+    #[test]
+    fn a_fleet_is_held_at_k_only_when_its_plans_were_planned_at_k() {
+        let m = |p99: f64, degraded: u64| json!({ "p99_all_ms": p99, "sent": 1000, "degraded": degraded });
+        assert!(holds(&m(80.0, 10), 100.0, false), "1 % degraded is held");
+        assert!(!holds(&m(80.0, 11), 100.0, false), "more than 1 % is not, by default");
+        assert!(holds(&m(80.0, 1000), 100.0, true), "unless degraded plans count");
+        assert!(!holds(&m(120.0, 0), 100.0, true), "p99 over the bound");
+        assert!(!holds(&json!({ "p99_all_ms": 1.0, "sent": 0 }), 100.0, true), "nothing sent");
+    }
 }
