@@ -41,8 +41,13 @@ pub fn sigmoid(x: f32) -> f32 {
 /// no subnormals). NaN gives NaN.
 #[inline(always)]
 pub fn exp(x: f32) -> f32 {
+    // Adding 1.5 x 2^23 rounds to the nearest integer `k`, which then sits in the sum's low
+    // mantissa bits: no floor and no (saturating) float-to-int conversion in the vector loops.
+    const SHIFT: f32 = 12_582_912.0;
+    const SHIFT_BITS: i32 = 0x4B40_0000;
     let t = x.clamp(-87.0, 88.0) * std::f32::consts::LOG2_E;
-    let k = (t + 0.5).floor();
+    let r = t + SHIFT;
+    let k = r - SHIFT;
     // 2^f = e^(f ln 2), Taylor to degree 6: the remainder is below 1.3e-7 for |f| <= 0.5.
     let g = (t - k) * std::f32::consts::LN_2;
     let p = g * (1.0 / 720.0) + 1.0 / 120.0;
@@ -51,7 +56,7 @@ pub fn exp(x: f32) -> f32 {
     let p = g * p + 0.5;
     let p = g * p + 1.0;
     let p = g * p + 1.0;
-    p * f32::from_bits(((k as i32 + 127) as u32) << 23)
+    p * f32::from_bits(((r.to_bits() as i32).wrapping_sub(SHIFT_BITS - 127) << 23) as u32)
 }
 
 /// `atan(z)` for `z` in `[0, 1]` (Abramowitz & Stegun 4.4.49, error below 1e-5 rad).
