@@ -26,7 +26,7 @@ use tokio::sync::oneshot;
 use tonic::Status;
 
 use super::auth::Identity;
-use super::batcher::Job;
+use super::batcher::{Job, fixed_cost};
 use super::capture::{self, CapturedPlan, Event};
 use super::convert::{self, shown};
 use super::cost::{Lane, LaneStats, cost, samples_of, scaled};
@@ -166,12 +166,14 @@ impl Shared {
             Some((starts, request.image.clone(), request.state.clone(), request.robot.clone()))
         });
         let (tx, rx) = oneshot::channel();
+        let fixed_cost = fixed_cost(&request, cost, exact);
         let job = Job {
             request,
             deadline,
             admitted,
             owner: identity.key.clone(),
             cost,
+            fixed_cost,
             exact,
             reply: tx,
             _share: share,

@@ -51,6 +51,9 @@ pub struct Job {
     pub owner: String,
     /// Its cost, reference plans ([`cost::cost`]).
     pub cost: f64,
+    /// The part of `cost` that does not shrink with its samples: its encodes, or all of it
+    /// with `exact` ([`fixed_cost`]).
+    pub fixed_cost: f64,
     /// Planned with exactly its samples or not at all (`exact_samples`).
     pub exact: bool,
     /// Where the answer goes.
@@ -179,7 +182,7 @@ impl Fair<Job> {
     fn backlog(&self) -> Backlog {
         self.queues.values().flatten().fold(Backlog::default(), |b, j| Backlog {
             cost: b.cost + j.cost,
-            fixed: b.fixed + j.fixed_cost(),
+            fixed: b.fixed + j.fixed_cost,
             tightest: match (b.tightest, j.deadline) {
                 (Some(a), Some(d)) => Some(a.min(d)),
                 (a, d) => a.or(d),
@@ -188,16 +191,10 @@ impl Fair<Job> {
     }
 }
 
-impl Job {
-    /// The part of its cost that does not shrink with its samples: its encodes, or all of it
-    /// when it asked for exact samples.
-    fn fixed_cost(&self) -> f64 {
-        if self.exact {
-            self.cost
-        } else {
-            cost::cost(&self.request, &cost::scaled(&self.request.planner, 0.0, 0))
-        }
-    }
+/// The part of a request's cost that does not shrink with its samples: its encodes, or all of
+/// `cost` when it asked for exact samples. Computed once, at admission.
+pub fn fixed_cost(request: &ValidRequest, cost: f64, exact: bool) -> f64 {
+    if exact { cost } else { cost::cost(request, &cost::scaled(&request.planner, 0.0, 0)) }
 }
 
 /// The requests waiting behind a batch when it is planned: their cost at the samples they asked
@@ -351,7 +348,7 @@ fn fit(
     loop {
         let (mut fixed, mut scalable) = (0.0, 0.0);
         for f in &live {
-            let at_zero = f.job.fixed_cost();
+            let at_zero = f.job.fixed_cost;
             fixed += at_zero;
             scalable += f.job.cost - at_zero;
         }
