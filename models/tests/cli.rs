@@ -56,6 +56,7 @@ fn train_eval_round_trip_and_refusals() {
             seed: 3,
             policy: hint_sim::Policy::Uniform,
             worlds: 1,
+            exact_odometry: false,
         };
         let out = data.join(robot);
         let mut w =

@@ -67,6 +67,7 @@ pub fn run(frames: usize, steps: u64) -> anyhow::Result<BenchReport> {
         seed: 3,
         policy: Policy::Correlated,
         worlds: 1,
+        exact_odometry: false,
     };
     let start = Instant::now();
     let mut writer = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;

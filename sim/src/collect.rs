@@ -157,6 +157,9 @@ pub struct CollectConfig {
     pub policy: Policy,
     /// Worlds to spread the steps over (seeds `seed .. seed + worlds`); at least 1.
     pub worlds: u64,
+    /// **Diagnosis only**: record the person's true poses instead of its drifting IMU-like
+    /// estimate ([`RobotSim::set_exact_odometry`]); other kinds record the truth anyway.
+    pub exact_odometry: bool,
 }
 
 impl CollectConfig {
@@ -167,7 +170,11 @@ impl CollectConfig {
             self.env,
             self.policy.name(),
             (self.seed, self.worlds),
-            &format!("hint-sim {}", env!("CARGO_PKG_VERSION")),
+            &format!(
+                "hint-sim {}{}",
+                env!("CARGO_PKG_VERSION"),
+                if self.exact_odometry { ", exact odometry (diagnosis)" } else { "" }
+            ),
         )
     }
 }
@@ -197,8 +204,10 @@ impl Collector {
         let mut rng = rand_pcg::Pcg64::seed_from_u64(config.seed.wrapping_add(0x5eed));
         let spec = config.robot.spec();
         let start = world.random_free_pose(spec.footprint_radius, spec.collides_above, &mut rng);
+        let mut robot = RobotSim::new(config.robot, start);
+        robot.set_exact_odometry(config.exact_odometry);
         Self {
-            robot: RobotSim::new(config.robot, start),
+            robot,
             camera: Camera::new(spec.camera),
             walk: RandomWalk::new(config.robot, config.policy),
             world,
@@ -316,7 +325,15 @@ mod tests {
     use super::*;
 
     fn config(robot: RobotKind, env: EnvKind, seed: u64) -> CollectConfig {
-        CollectConfig { robot, env, steps: 400, seed, policy: Policy::Correlated, worlds: 1 }
+        CollectConfig {
+            robot,
+            env,
+            steps: 400,
+            seed,
+            policy: Policy::Correlated,
+            worlds: 1,
+            exact_odometry: false,
+        }
     }
 
     #[test]
@@ -346,6 +363,34 @@ mod tests {
         assert_eq!(a, b);
         assert_ne!(a, c);
         assert_eq!(a.len(), 400);
+    }
+
+    #[test]
+    fn exact_odometry_changes_the_persons_poses_only() {
+        let person = config(RobotKind::Person, EnvKind::Industrial, 40_011);
+        let noisy: Vec<Step> = Collector::new(person.clone()).collect();
+        let mut exact = Collector::new(CollectConfig { exact_odometry: true, ..person });
+        let mut steps = Vec::new();
+        let mut step = Step::default();
+        while exact.next_into(&mut step) {
+            // The recorded pose is the truth, all along (resets included).
+            let (m, t) = (exact.robot.measured, exact.robot.pose);
+            assert!((m.x - t.x).abs() < 1e-3 && (m.y - t.y).abs() < 1e-3, "{m:?} vs {t:?}");
+            steps.push(step.clone());
+        }
+        assert_eq!(steps.len(), noisy.len());
+        for (a, b) in steps.iter().zip(&noisy) {
+            assert!(a.image == b.image && a.action == b.action, "the same images and actions");
+            assert_eq!((a.collision, a.episode, a.step), (b.collision, b.episode, b.step));
+        }
+        assert!(steps.iter().zip(&noisy).any(|(a, b)| a.pose_change != b.pose_change));
+        assert!(noisy.iter().any(|s| s.collision), "the walk collides somewhere");
+        // Other robots record the truth anyway: the flag changes nothing for them.
+        let jackal = config(RobotKind::Jackal, EnvKind::Urban, 4);
+        let a: Vec<Step> = Collector::new(jackal.clone()).collect();
+        let b: Vec<Step> =
+            Collector::new(CollectConfig { exact_odometry: true, ..jackal }).collect();
+        assert_eq!(a, b);
     }
 
     #[test]
@@ -410,6 +455,7 @@ mod tests {
                     seed: 2,
                     policy,
                     worlds: 1,
+                    exact_odometry: false,
                 };
                 for s in Collector::new(c) {
                     assert_eq!(s.state.len(), spec.state_dim());

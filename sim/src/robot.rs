@@ -289,12 +289,28 @@ pub struct RobotSim {
     internal: [f32; 3],
     /// Walking phase for the camera bob, radians.
     bob_phase: f32,
+    /// Record the true pose even for the person ([`RobotSim::set_exact_odometry`]).
+    exact_odometry: bool,
 }
 
 impl RobotSim {
     /// A robot of `kind` at rest at `pose`.
     pub fn new(kind: RobotKind, pose: Pose) -> Self {
-        Self { spec: kind.spec(), pose, measured: pose, internal: [0.0; 3], bob_phase: 0.0 }
+        Self {
+            spec: kind.spec(),
+            pose,
+            measured: pose,
+            internal: [0.0; 3],
+            bob_phase: 0.0,
+            exact_odometry: false,
+        }
+    }
+
+    /// Diagnosis only: the person's recorded pose follows the truth. Its IMU-like noise is
+    /// still drawn, so that everything else random (actions, gait, restarts) stays the same and
+    /// a dataset differs from the noisy one only in its poses and pose changes.
+    pub fn set_exact_odometry(&mut self, exact: bool) {
+        self.exact_odometry = exact;
     }
 
     /// A robot of `kind` at `pose` with internal state `state` (the layout of
@@ -314,7 +330,9 @@ impl RobotSim {
 
     /// Puts the robot at rest at `pose` (used after a collision).
     pub fn reset(&mut self, pose: Pose) {
+        let exact = self.exact_odometry;
         *self = Self::new(self.spec.kind, pose);
+        self.exact_odometry = exact;
     }
 
     /// The state vector `s_t` in the layout of [`RobotSpec::state_names`].
@@ -379,7 +397,8 @@ impl RobotSim {
                 truth_delta.y * (1.0 + 0.03 * gauss(rng)),
                 truth_delta.yaw + 0.01 * gauss(rng),
             );
-            self.measured = self.measured.compose(noisy);
+            self.measured =
+                self.measured.compose(if self.exact_odometry { truth_delta } else { noisy });
         } else {
             self.measured = end;
         }

@@ -22,6 +22,7 @@ fn documented_schema_is_what_is_on_disk() -> anyhow::Result<()> {
         seed: 1,
         policy: Policy::Uniform,
         worlds: 1,
+        exact_odometry: false,
     };
     let mut w = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;
     for s in Collector::new(config) {

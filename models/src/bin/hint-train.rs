@@ -992,6 +992,7 @@ fn fresh_source(
         seed,
         policy,
         worlds: 1,
+        exact_odometry: false,
     };
     let dir = tempfile::tempdir()?;
     let mut w = DatasetWriter::create(dir.path(), config.meta(), WriteOptions::default())?;

@@ -1,7 +1,8 @@
 //! Dynamic batching, one batcher per lane ([`super::cost::Lane`]): admitted requests wait in
 //! a bounded queue; the lane's worker thread takes the first, gathers whoever else arrives
 //! within `max_queue_delay` (up to `max_batch`, and only while requests keep arriving less than
-//! `batch_gap` apart), and fills the batch **fairly by cost over identities**: one request of
+//! `batch_gap` apart; a first request that came after the lane sat idle for longer than a gap
+//! is planned at once with whatever is queued), and fills the batch **fairly by cost over identities**: one request of
 //! each identity in turn, a heavy one only once its identity has waited as many turns as it
 //! costs reference plans, so a robot that floods the queue waits behind its own requests and a
 //! heavy identity gets no more compute per turn than a light one. It encodes all their images
@@ -230,34 +231,21 @@ pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
     let mut fair = Fair::default();
     let mut open = true;
     loop {
+        // How long the batcher sat idle before this batch's first request came (none when
+        // requests were already waiting).
+        let mut idle = None;
         if fair.len == 0 {
+            let since = Instant::now();
             match rx.recv() {
                 Ok(j) => fair.push(j),
                 Err(_) => break,
             }
+            idle = Some(since.elapsed());
         }
-        let until = Instant::now() + b.delay;
-        // Everything already queued, then whoever arrives within the window.
-        while open {
-            match rx.try_recv() {
-                Ok(j) => fair.push(j),
-                Err(TryRecvError::Empty) => break,
-                Err(TryRecvError::Disconnected) => open = false,
-            }
-        }
-        while open && fair.len < b.max_batch {
-            let now = Instant::now();
-            if now >= until {
-                break;
-            }
-            // Wait for the next request only while requests keep coming: a quiet gap ends the
-            // batch early, so fewer robots than `max_batch` do not pay the whole window.
-            match rx.recv_timeout((until - now).min(b.gap)) {
-                Ok(j) => fair.push(j),
-                Err(RecvTimeoutError::Timeout) => break,
-                Err(RecvTimeoutError::Disconnected) => open = false,
-            }
-        }
+        open = gather(&rx, &b, idle, open, fair.len, |j| {
+            fair.push(j);
+            fair.len
+        });
         drop_cancelled(lane, &stats, fair.purge(Job::cancelled));
         let jobs = fair.take(b.max_batch, |j| j.cost);
         for j in &jobs {
@@ -271,6 +259,48 @@ pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
             break;
         }
     }
+}
+
+/// Gathers a batch behind its first request: everything already queued, then whoever arrives
+/// within the window (`b.delay`, up to `b.max_batch`) while requests keep coming less than
+/// `b.gap` apart. A first request that ended an idle wait longer than the gap (`idle`) came
+/// to a lightly loaded lane: nobody arrived for a whole gap before it, so waiting would add
+/// the gap to its latency and gather nobody, and it is planned at once with what is queued.
+/// `len` requests are gathered already; `push` adds one and returns how many there are then.
+/// Returns whether the channel is still open.
+fn gather<T>(
+    rx: &Receiver<T>,
+    b: &Batching,
+    idle: Option<Duration>,
+    mut open: bool,
+    mut len: usize,
+    mut push: impl FnMut(T) -> usize,
+) -> bool {
+    let until = Instant::now() + b.delay;
+    while open {
+        match rx.try_recv() {
+            Ok(j) => len = push(j),
+            Err(TryRecvError::Empty) => break,
+            Err(TryRecvError::Disconnected) => open = false,
+        }
+    }
+    if idle.is_some_and(|w| w > b.gap) {
+        return open;
+    }
+    while open && len < b.max_batch {
+        let now = Instant::now();
+        if now >= until {
+            break;
+        }
+        // Wait for the next request only while requests keep coming: a quiet gap ends the
+        // batch early, so fewer robots than `max_batch` do not pay the whole window.
+        match rx.recv_timeout((until - now).min(b.gap)) {
+            Ok(j) => len = push(j),
+            Err(RecvTimeoutError::Timeout) => break,
+            Err(RecvTimeoutError::Disconnected) => open = false,
+        }
+    }
+    open
 }
 
 /// Share of a batch's tightest remaining deadline its estimated compute may fill when it is
@@ -590,7 +620,47 @@ pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResp
 mod tests {
     use std::time::Duration;
 
-    use super::{Fair, LaneStats, Work, batch_factor};
+    use super::{Batching, Fair, LaneStats, Work, batch_factor, gather};
+
+    /// Gathers behind a first request with a long window and gap, a second request sent 50 ms
+    /// later from another thread: what the batch holds, and how long gathering took.
+    fn gathered(idle: Option<Duration>) -> (Vec<u32>, Duration) {
+        let b = Batching {
+            max_batch: 8,
+            delay: Duration::from_secs(20),
+            gap: Duration::from_secs(10),
+            min_samples: 256,
+        };
+        let (tx, rx) = std::sync::mpsc::channel();
+        tx.send(1).unwrap();
+        let sender = std::thread::spawn(move || {
+            std::thread::sleep(Duration::from_millis(50));
+            tx.send(2).unwrap();
+        });
+        let mut batch = vec![rx.recv().unwrap()];
+        let t0 = std::time::Instant::now();
+        gather(&rx, &b, idle, true, 1, |j| {
+            batch.push(j);
+            batch.len()
+        });
+        let took = t0.elapsed();
+        sender.join().unwrap();
+        (batch, took)
+    }
+
+    #[test]
+    fn a_busy_lane_gathers_and_an_idle_one_plans_at_once() {
+        // Requests were waiting (or the first came within a gap): the batch waits for the next.
+        let (busy, _) = gathered(None);
+        assert_eq!(busy, [1, 2]);
+        let (close, _) = gathered(Some(Duration::from_secs(1)));
+        assert_eq!(close, [1, 2], "an idle wait shorter than the gap still gathers");
+        // The first request ended an idle wait longer than the gap: it goes with what is
+        // queued, without waiting the gap (10 s) or the 50 ms for the second.
+        let (alone, took) = gathered(Some(Duration::from_secs(11)));
+        assert_eq!(alone, [1]);
+        assert!(took < Duration::from_secs(5), "gathered for {took:?}");
+    }
 
     #[test]
     fn a_batch_is_cut_for_the_queue_behind_it_as_well_as_for_its_own_deadline() {

@@ -76,6 +76,11 @@ enum Command {
         /// Print a JSON summary on stdout.
         #[arg(long)]
         json: bool,
+        /// Diagnosis only, never a product recipe: record the person's true poses instead of
+        /// its drifting IMU-like estimate (its noise is still drawn, so actions, images and
+        /// collisions are those of the noisy collection). Other robots record the truth anyway.
+        #[arg(long)]
+        exact_odometry: bool,
     },
     /// Validate a dataset (every chunk is read) and print its summary.
     Inspect {
@@ -155,9 +160,10 @@ fn run(cli: Cli) -> Result<()> {
             force,
             chunk_rows,
             json,
+            exact_odometry,
         } => {
             WorldSplit::check_training(seed, worlds).map_err(anyhow::Error::msg)?;
-            let config = CollectConfig { robot, env, steps, seed, policy, worlds };
+            let config = CollectConfig { robot, env, steps, seed, policy, worlds, exact_odometry };
             let options = WriteOptions { force, chunk_rows, ..WriteOptions::default() };
             let summary = collect(config, &out, options, true)?;
             if json {
@@ -416,6 +422,7 @@ fn demo(out: &Path, steps: u64, json: bool) -> Result<()> {
             seed: i as u64,
             policy: Policy::Correlated,
             worlds: 1,
+            exact_odometry: false,
         };
         let options = WriteOptions { force: true, ..WriteOptions::default() };
         collect(config, &data, options, true)?;

@@ -104,6 +104,7 @@ mod tests {
             steps,
             seed: 9,
             policy: Policy::Correlated,
+            exact_odometry: false,
         };
         let mut w = DatasetWriter::create(
             dir,
