@@ -241,4 +241,47 @@ fn train_eval_round_trip_and_refusals() {
     assert_eq!(config["horizon"], 6);
     let out = continued(&["--far-weight=-1"]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--far-weight"));
+
+    // The units of a mix measured on one of its datasets: those of a model of that one alone.
+    let scale = |dir: &std::path::Path| -> serde_json::Value {
+        let config = std::fs::read(dir.join("config.json")).unwrap();
+        serde_json::from_slice::<serde_json::Value>(&config).unwrap()["pose_scale"].clone()
+    };
+    let jackal_alone = dir.path().join("jackal-alone");
+    let mix = dir.path().join("mix-in-jackal-units");
+    for (out, data, from) in [(&jackal_alone, vec![j], None), (&mix, vec![j, k], Some(j))] {
+        let mut args = vec!["perception", "--data"];
+        args.extend(data);
+        args.extend(["--out", out.to_str().unwrap(), "--steps", "1", "--batch-size", "4"]);
+        args.extend(["--horizon", "4"]);
+        if let Some(from) = from {
+            args.extend(["--pose-scale-from", from]);
+        }
+        let run = hint_train(&args);
+        assert!(run.status.success(), "{}", String::from_utf8_lossy(&run.stderr));
+    }
+    assert_eq!(scale(&mix), scale(&jackal_alone));
+    assert_ne!(scale(&perception), scale(&jackal_alone), "the mix's own units differ");
+    let out = continued(&["--pose-scale-from", j]);
+    assert!(
+        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--pose-scale-from"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let out = hint_train(&[
+        "perception",
+        "--data",
+        j,
+        "--out",
+        dir.path().join("nowhere").to_str().unwrap(),
+        "--steps",
+        "1",
+        "--pose-scale-from",
+        dir.path().join("missing").to_str().unwrap(),
+    ]);
+    assert!(
+        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("missing"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

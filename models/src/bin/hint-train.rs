@@ -109,6 +109,12 @@ enum Command {
         /// zero, so training starts from what it computed.
         #[arg(long)]
         attention: bool,
+        /// Measure the pose-change units (`pose_scale`, the spread each input is divided by)
+        /// on this dataset alone instead of on all of --data: a mix then sees the deployed
+        /// platform's paths in the units a model of that platform alone would. For fresh
+        /// models only (--init and --teacher keep theirs).
+        #[arg(long, value_name = "DATASET")]
+        pose_scale_from: Option<PathBuf>,
         #[command(flatten)]
         augment: Augment,
         #[command(flatten)]
@@ -201,11 +207,12 @@ fn run(cli: Cli) -> Result<()> {
             collision_fraction,
             stack_previous,
             attention,
+            pose_scale_from,
             augment,
             distill,
             common,
         } => perception(
-            &data,
+            (&data, pose_scale_from.as_deref()),
             env_ratio,
             collision_fraction,
             augment,
@@ -431,7 +438,7 @@ struct Augment {
 }
 
 fn perception(
-    data: &[PathBuf],
+    (data, pose_scale_from): (&[PathBuf], Option<&Path>),
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
     a: Augment,
@@ -481,6 +488,12 @@ fn perception(
     }
     if distill.lstm_hidden == Some(0) {
         bail!("--lstm-hidden must be at least 1");
+    }
+    if pose_scale_from.is_some() && (c.init.is_some() || distill.teacher.is_some()) {
+        bail!(
+            "--pose-scale-from sets a fresh model's units; --init and --teacher keep the units \
+             of the model they start from"
+        );
     }
     if distill.lstm_hidden.is_some() && c.init.is_some() {
         bail!(
@@ -659,7 +672,14 @@ fn perception(
                 );
                 o.init = Some(tensors);
             } else {
-                config.pose_scale = pose_change_std(&sources, c.horizon, 2000);
+                config.pose_scale = match pose_scale_from {
+                    Some(dir) => {
+                        let one = Source::load(dir, c.horizon)
+                            .with_context(|| format!("--pose-scale-from {}", dir.display()))?;
+                        pose_change_std(std::slice::from_ref(&one), c.horizon, 2000)
+                    }
+                    None => pose_change_std(&sources, c.horizon, 2000),
+                };
             }
             config
         }

@@ -117,7 +117,9 @@ struct Args {
     /// Longest a request waits for others to join its batch, milliseconds.
     #[arg(long, default_value_t = 2.0)]
     max_queue_delay_ms: f64,
-    /// A batch stops gathering once no request arrived for this long, microseconds.
+    /// A batch stops gathering once no request arrived for this long, microseconds. A request
+    /// that comes after the lane sat idle for longer than this is planned at once, with
+    /// whatever is queued (a lone robot does not wait the gap for nobody).
     #[arg(long, default_value_t = 300)]
     batch_gap_us: u64,
     /// Admitted requests waiting at most; beyond that RESOURCE_EXHAUSTED.
