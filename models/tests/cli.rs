@@ -75,12 +75,7 @@ fn train_eval_round_trip_and_refusals() {
 
     // One robot's data only.
     let out = hint_train(&["dynamics", "--data", j, k, "--out", m, "--steps", "5"]);
-    assert!(!out.status.success());
-    assert!(
-        String::from_utf8_lossy(&out.stderr).contains("one robot"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    refused(&out, "one robot");
 
     let out = hint_train(&[
         "dynamics",
@@ -262,12 +257,7 @@ fn train_eval_round_trip_and_refusals() {
     }
     assert_eq!(scale(&mix), scale(&jackal_alone));
     assert_ne!(scale(&perception), scale(&jackal_alone), "the mix's own units differ");
-    let out = continued(&["--pose-scale-from", j]);
-    assert!(
-        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("--pose-scale-from"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    refused(&continued(&["--pose-scale-from", j]), "--pose-scale-from");
     let out = hint_train(&[
         "perception",
         "--data",
@@ -279,9 +269,11 @@ fn train_eval_round_trip_and_refusals() {
         "--pose-scale-from",
         dir.path().join("missing").to_str().unwrap(),
     ]);
-    assert!(
-        !out.status.success() && String::from_utf8_lossy(&out.stderr).contains("missing"),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    refused(&out, "missing");
+}
+
+/// `out` failed, and its error says `text`.
+fn refused(out: &std::process::Output, text: &str) {
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains(text), "wanted a refusal naming {text}: {err}");
 }
