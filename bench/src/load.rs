@@ -248,6 +248,10 @@ struct Tally {
     degraded: usize,
     /// Samples per round each answer was planned with.
     round_samples: Vec<f64>,
+    /// What each answer's server timings say: waiting in the queue (gathering included) and
+    /// computing (encodes and rollouts), milliseconds.
+    queue_ms: Vec<f64>,
+    compute_ms: Vec<f64>,
 }
 
 /// One measurement: N robots at `rate` Hz with K samples against a fresh server.
@@ -474,6 +478,10 @@ async fn measure_with(
                             t.latencies_ms.push(ms);
                             t.batches.push(resp.batch_size as f64);
                             t.round_samples.push(resp.round_samples as f64);
+                            let timings = resp.timings.unwrap_or_default();
+                            t.queue_ms.push(timings.queue_us as f64 / 1e3);
+                            let compute_us = timings.encode_us + timings.rollout_us;
+                            t.compute_ms.push(compute_us as f64 / 1e3);
                             if resp.degraded {
                                 t.degraded += 1;
                             }
@@ -571,6 +579,8 @@ async fn measure_with(
         "degraded": t.degraded,
         "round_samples_p50": finite_or_null(percentile(&sorted(&t.round_samples), 0.5)),
         "round_samples_min": t.round_samples.iter().cloned().fold(f64::INFINITY, f64::min),
+        "server_queue_ms_p50": finite_or_null(percentile(&sorted(&t.queue_ms), 0.5)),
+        "server_compute_ms_p50": finite_or_null(percentile(&sorted(&t.compute_ms), 0.5)),
         "flooder": flooder,
         "capture": capture_out,
         "windows": windows(&t.series, args.window_s, measured),
@@ -657,7 +667,7 @@ async fn search(
 /// One measurement as a line on stderr (progress; stdout keeps the JSON clean).
 fn report_line(m: &Value) {
     eprintln!(
-        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}, degraded {} (samples p50 {}, min {})",
+        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}, degraded {} (samples p50 {}, min {}), in the server p50 {:.2} ms queued + {:.2} computing",
         m["robots"],
         m["samples"],
         if m["batching"].as_bool() == Some(true) { "on" } else { "off" },
@@ -671,6 +681,8 @@ fn report_line(m: &Value) {
         m["degraded"],
         m["round_samples_p50"],
         m["round_samples_min"],
+        m["server_queue_ms_p50"].as_f64().unwrap_or(f64::NAN),
+        m["server_compute_ms_p50"].as_f64().unwrap_or(f64::NAN),
     );
 }
 
