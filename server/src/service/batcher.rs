@@ -2,13 +2,13 @@
 //! a bounded queue; the lane's worker thread takes the first, gathers whoever else arrives
 //! within `max_queue_delay` (up to `max_batch`, and only while requests keep arriving less than
 //! `batch_gap` apart; a first request that came after the lane sat idle for longer than a gap
-//! is planned at once with whatever is queued), and fills the batch **fairly by cost over identities**: one request of
-//! each identity in turn, a heavy one only once its identity has waited as many turns as it
-//! costs reference plans, so a robot that floods the queue waits behind its own requests and a
-//! heavy identity gets no more compute per turn than a light one. It encodes all their images
-//! in one call and plans every group of requests with the same planner settings in one
-//! evaluator pass: robots of different kinds together, each request with its own dynamics
-//! model.
+//! is planned at once with whatever is queued), and fills the batch **fairly by cost over
+//! identities**: one request of each identity in turn, a heavy one only once its identity has
+//! waited as many turns as it costs reference plans, so a robot that floods the queue waits
+//! behind its own requests and a heavy identity gets no more compute per turn than a light one.
+//! It encodes all their images in one call and plans every group of requests with the same
+//! planner settings in one evaluator pass: robots of different kinds together, each request
+//! with its own dynamics model.
 //!
 //! Before planning, requests whose caller has gone (cancelled, disconnected, timed out) are
 //! dropped without costing compute, and the batch is fitted to its deadlines: when the lane's
