@@ -30,8 +30,9 @@ while [ $# -gt 0 ]; do
 done
 
 cargo build --release -p hint-sim -p hint-models
-sim=target/release/hint-sim
-train=target/release/hint-train
+bin=${CARGO_TARGET_DIR:-target}/release
+sim=$bin/hint-sim
+train=$bin/hint-train
 out=assets/models/default
 
 collect() { # robot env steps seed policy dir
@@ -106,12 +107,12 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
     ln -s "$(realpath "$out/dynamics")" "$repo/dynamics"
     ln -s "$(realpath "$out/perception-long")" "$repo/perception-long"
     # Plaintext on loopback, for this script's own robots only.
-    target/release/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
+    "$bin"/hint-server --device cpu --precision "${HINT_PRECISION:-bf16}" --models "$repo" \
       --ensemble "${views:-tuned}" --listen 127.0.0.1:50061 --insecure &
     local server=$!
     sleep 4
     rm -rf "$data/$3"
-    target/release/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
+    "$bin"/hint-robot --server http://127.0.0.1:50061 --fleet "$fleet" --world-seed "$2" \
       --worlds 60 --episodes 3 --samples 1024 --record "$data/$3" --explore 0.3 --timeout-ms 30000
     kill $server; wait $server 2>/dev/null || true
   }

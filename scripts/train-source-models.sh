@@ -4,6 +4,7 @@
 # kobuki+jackal+person) that `hint-bench paper --tables data-sources` deploys on the Jackal.
 #
 #   scripts/train-source-models.sh [--data DIR] [--out DIR] [--ship DIR] [--only NAME]
+#                                  [--pose-units deployed|own]
 #
 # Each source drives only in its own environment, as in the paper: kobuki in offices, jackal in
 # the city, person (a hand-held camera) in warehouses, over 100 training worlds each (the same
@@ -13,6 +14,13 @@
 # time stretch 3 on half the windows, collision rebalancing 50:50, the same seeds. Mixes sample
 # their sources equally (the paper's environment rebalancing, 50:50 and 33:33:33). So the five
 # differ in their data alone.
+#
+# Pose units (--pose-units, default deployed): every model measures its pose-change inputs in the
+# units of the robot the table deploys, the Jackal (`hint-train --pose-scale-from` the Jackal's
+# data), whatever data it trains on. A model is conditioned on the pose changes of the robot
+# that uses it, so a mix should not rescale them by its other sources' stride (the person's long
+# steps widened the three-source mix's forward unit from 0.54 to 0.85 m). Decided on dev worlds,
+# docs/RESULTS.md section 11. `own` is the earlier recipe: the spread of the model's own data.
 #
 # Resumable: a stage whose model directory is complete (manifest.json) is skipped, so an
 # interrupted run loses at most the stage it was in. Measured on 2 cores: stage 1 of the jackal
@@ -31,16 +39,23 @@ data=target/source-model-data
 out=assets/models/sources-training
 ship=assets/models/sources
 only=""
+pose_units=deployed
 while [ $# -gt 0 ]; do
   case "$1" in
     --data) data="$2"; shift 2 ;;
     --out) out="$2"; shift 2 ;;
     --ship) ship="$2"; shift 2 ;;
     --only) only="$2"; shift 2 ;;
-    -h|--help) sed -n 2,29p "$0"; exit 0 ;;
+    --pose-units) pose_units="$2"; shift 2 ;;
+    -h|--help) sed -n 2,36p "$0"; exit 0 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
+
+case "$pose_units" in
+  deployed|own) ;;
+  *) echo "--pose-units takes deployed or own, not '$pose_units'" >&2; exit 2 ;;
+esac
 
 # HINT_BIN: a folder holding hint-sim and hint-train already built (a long run in the background
 # keeps its own copy, so that rebuilding the workspace meanwhile does not change them).
@@ -49,10 +64,19 @@ if [ -n "${HINT_BIN:-}" ]; then
   train=$HINT_BIN/hint-train
 else
   cargo build --release -p hint-sim -p hint-models
-  sim=target/release/hint-sim
-  train=target/release/hint-train
+  sim=${CARGO_TARGET_DIR:-target}/release/hint-sim
+  train=${CARGO_TARGET_DIR:-target}/release/hint-train
 fi
 mkdir -p "$data" "$out"
+
+# The stages in --out are resumed only under the recipe that trained them.
+recipe="pose-units $pose_units"
+if [ -f "$out/RECIPE" ] && [ "$(cat "$out/RECIPE")" != "$recipe" ]; then
+  echo "$out was trained with '$(cat "$out/RECIPE")', not '$recipe': pass another --out, or" \
+    "the --pose-units it was trained with" >&2
+  exit 2
+fi
+echo "$recipe" > "$out/RECIPE"
 
 collect() { # robot env steps seed worlds dir
   [ -f "$6/manifest.json" ] || "$sim" collect --robot "$1" --env "$2" --steps "$3" --seed "$4" \
@@ -67,10 +91,11 @@ collect person industrial 60000 40000 100 "$data/mw-person-industrial"
 model() { # name dataset...
   local name=$1; shift
   [ -z "$only" ] || [ "$only" = "$name" ] || return 0
-  local stage1="$out/$name-stage1"
+  local stage1="$out/$name-stage1" units=()
+  [ "$pose_units" = own ] || units=(--pose-scale-from "$data/mw-jackal-urban")
   if [ ! -f "$stage1/manifest.json" ]; then
     "$train" perception --force --out "$stage1" --name "perception-$name" --attention \
-      --data "$@" --steps 16000 --lr 3e-4 --val-every 4000 --seed 5 \
+      --data "$@" "${units[@]}" --steps 16000 --lr 3e-4 --val-every 4000 --seed 5 \
       --time-stretch 3 --stretch-fraction 0.5
   fi
   if [ ! -f "$out/$name/manifest.json" ] || [ "$out/$name/manifest.json" -ot "$stage1/manifest.json" ]; then
