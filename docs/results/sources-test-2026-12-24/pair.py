@@ -1,9 +1,10 @@
 # The data-source table's comparisons on the 75 test episodes per cell (first25 + replication50),
 # paired by episode, with a normal 95 % interval of the mean difference:
-#   python3 docs/results/sources-test-2026-12-24/pair.py
-import json, math, os
+#   python3 docs/results/sources-test-2026-12-24/pair.py [DIR]
+# DIR: a run's folder holding first25/ and replication50/ (default: this script's own).
+import json, math, os, sys
 
-here = os.path.dirname(os.path.abspath(__file__))
+here = sys.argv[1] if len(sys.argv) > 1 else os.path.dirname(os.path.abspath(__file__))
 runs = {}  # (model, env) -> success per episode, both runs in order
 for part in ("first25", "replication50"):
     for c in json.load(open(os.path.join(here, part, "paper.json")))["cells"]:
