@@ -20,7 +20,8 @@
 # data), whatever data it trains on. A model is conditioned on the pose changes of the robot
 # that uses it, so a mix should not rescale them by its other sources' stride (the person's long
 # steps widened the three-source mix's forward unit from 0.54 to 0.85 m). Decided on dev worlds,
-# docs/RESULTS.md section 11. `own` is the earlier recipe: the spread of the model's own data.
+# docs/RESULTS.md section 11; on test worlds the mixes' gain stayed inside its interval (section
+# 1). `own` is the earlier recipe: the spread of the model's own data.
 #
 # Resumable: a stage whose model directory is complete (manifest.json) is skipped, so an
 # interrupted run loses at most the stage it was in. Measured on 2 cores: stage 1 of the jackal
@@ -47,7 +48,7 @@ while [ $# -gt 0 ]; do
     --ship) ship="$2"; shift 2 ;;
     --only) only="$2"; shift 2 ;;
     --pose-units) pose_units="$2"; shift 2 ;;
-    -h|--help) sed -n 2,36p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,37p "$0"; exit 0 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
