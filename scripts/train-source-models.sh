@@ -48,7 +48,7 @@ while [ $# -gt 0 ]; do
     --ship) ship="$2"; shift 2 ;;
     --only) only="$2"; shift 2 ;;
     --pose-units) pose_units="$2"; shift 2 ;;
-    -h|--help) sed -n 2,37p "$0"; exit 0 ;;
+    -h|--help) sed -n 2,35p "$0"; exit 0 ;;
     *) echo "unknown argument $1" >&2; exit 2 ;;
   esac
 done
