@@ -437,6 +437,14 @@ struct Augment {
     shift_fraction: f32,
 }
 
+/// Whether two paths name the same directory (compared resolved, so `./d` and `d` agree).
+fn same_dir(a: &Path, b: &Path) -> bool {
+    match (a.canonicalize(), b.canonicalize()) {
+        (Ok(a), Ok(b)) => a == b,
+        _ => a == b,
+    }
+}
+
 fn perception(
     (data, pose_scale_from): (&[PathBuf], Option<&Path>),
     env_ratio: Option<Vec<f32>>,
@@ -673,11 +681,15 @@ fn perception(
                 o.init = Some(tensors);
             } else {
                 config.pose_scale = match pose_scale_from {
-                    Some(dir) => {
-                        let one = Source::load(dir, c.horizon)
-                            .with_context(|| format!("--pose-scale-from {}", dir.display()))?;
-                        pose_change_std(std::slice::from_ref(&one), c.horizon, 2000)
-                    }
+                    // Usually one of --data, already loaded: measured on that source alone.
+                    Some(dir) => match data.iter().position(|d| same_dir(d, dir)) {
+                        Some(i) => pose_change_std(&sources[i..=i], c.horizon, 2000),
+                        None => {
+                            let one = Source::load(dir, c.horizon)
+                                .with_context(|| format!("--pose-scale-from {}", dir.display()))?;
+                            pose_change_std(std::slice::from_ref(&one), c.horizon, 2000)
+                        }
+                    },
                     None => pose_change_std(&sources, c.horizon, 2000),
                 };
             }
