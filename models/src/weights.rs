@@ -304,9 +304,145 @@ pub fn dynamics_from(
     Ok(m)
 }
 
+/// Narrows a trained perception model's LSTM to `hidden` of its units, the student's start for
+/// a smaller head (`hint-train perception --teacher DIR --lstm-hidden N --narrow`): the units
+/// kept are those with the largest outgoing weights (the norm of a unit's column in
+/// `head.lstm.weight_hh` and `head.out1.weight` together: how much its output moves the gates and
+/// the output layer), in their order. Their rows of the four gates, their columns of the
+/// recurrent and output weights, and their `h0` and `c0` rows of the encoder's last dense layer
+/// are kept; the rest is dropped. A unit whose outgoing weights are all zero never changes the
+/// model's output, so a model whose dropped units are such computes what it did. Returns the
+/// kept units.
+///
+/// # Errors
+/// When a tensor is missing or not of the shape `config` (the model's own) gives it, or
+/// `hidden` is not between 1 and the model's units.
+pub fn narrow_lstm(
+    tensors: &mut TensorMap,
+    config: &PerceptionConfig,
+    hidden: usize,
+) -> anyhow::Result<Vec<usize>> {
+    let units = config.lstm_hidden;
+    if hidden == 0 || hidden > units {
+        anyhow::bail!("cannot narrow an LSTM of {units} units to {hidden}");
+    }
+    let shapes = config.tensor_shapes();
+    let last = format!("encoder.dense.{}", config.dense.len().saturating_sub(1));
+    let names = [
+        "head.lstm.weight_ih".to_string(),
+        "head.lstm.weight_hh".to_string(),
+        "head.lstm.bias".to_string(),
+        "head.out1.weight".to_string(),
+        format!("{last}.weight"),
+        format!("{last}.bias"),
+    ];
+    for name in &names {
+        let t = tensors.get(name).ok_or_else(|| anyhow::anyhow!("no tensor {name}"))?;
+        if Some(&t.shape) != shapes.get(name.as_str()) {
+            anyhow::bail!("{name} is {:?}, expected {:?}", t.shape, shapes.get(name.as_str()));
+        }
+    }
+    if shapes[&format!("{last}.bias")] != [2 * units] {
+        anyhow::bail!("{last} does not give the LSTM's h0 ++ c0");
+    }
+    let hh = &tensors["head.lstm.weight_hh"];
+    let out1 = &tensors["head.out1.weight"];
+    let column_norm = |t: &NamedTensor, j: usize| -> f64 {
+        t.data.iter().skip(j).step_by(units).map(|&v| f64::from(v) * f64::from(v)).sum()
+    };
+    let mut order: Vec<usize> = (0..units).collect();
+    let score: Vec<f64> = (0..units).map(|j| column_norm(hh, j) + column_norm(out1, j)).collect();
+    order.sort_by(|&a, &b| score[b].total_cmp(&score[a]).then(a.cmp(&b)));
+    let mut kept = order[..hidden].to_vec();
+    kept.sort_unstable();
+
+    // Rows of the four gates (i, f, g, o, each `units` rows) and of h0 ++ c0.
+    let gate_rows: Vec<usize> =
+        (0..4).flat_map(|g| kept.iter().map(move |&j| g * units + j)).collect();
+    let state_rows: Vec<usize> =
+        (0..2).flat_map(|s| kept.iter().map(move |&j| s * units + j)).collect();
+    let rows = |t: &mut NamedTensor, which: &[usize]| {
+        let width = t.data.len() / t.shape[0];
+        t.data = which.iter().flat_map(|&r| t.data[r * width..(r + 1) * width].to_vec()).collect();
+        t.shape[0] = which.len();
+    };
+    let columns = |t: &mut NamedTensor| {
+        let width = t.shape[1];
+        t.data = t.data.chunks(width).flat_map(|row| kept.iter().map(|&j| row[j])).collect();
+        t.shape[1] = kept.len();
+    };
+    let get = |tensors: &mut TensorMap, name: &str| -> NamedTensor {
+        tensors.remove(name).expect("checked above")
+    };
+    let mut ih = get(tensors, &names[0]);
+    rows(&mut ih, &gate_rows);
+    let mut hh = get(tensors, &names[1]);
+    rows(&mut hh, &gate_rows);
+    columns(&mut hh);
+    let mut bias = get(tensors, &names[2]);
+    rows(&mut bias, &gate_rows);
+    let mut out1 = get(tensors, &names[3]);
+    columns(&mut out1);
+    let mut dense_w = get(tensors, &names[4]);
+    rows(&mut dense_w, &state_rows);
+    let mut dense_b = get(tensors, &names[5]);
+    rows(&mut dense_b, &state_rows);
+    for t in [ih, hh, bias, out1, dense_w, dense_b] {
+        tensors.insert(t.name.clone(), t);
+    }
+    Ok(kept)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_model_narrowed_past_units_without_outgoing_weights_computes_what_it_did() {
+        let device = Device::flex();
+        let config = PerceptionConfig::new().with_horizon(3).with_attention(true);
+        let model = PerceptionModel::init(&config, &device);
+        let mut tensors: TensorMap =
+            perception_tensors(&model).into_iter().map(|t| (t.name.clone(), t)).collect();
+        // The odd units move nothing: their columns of the recurrent and output weights are 0.
+        let units = config.lstm_hidden;
+        for name in ["head.lstm.weight_hh", "head.out1.weight"] {
+            let t = tensors.get_mut(name).unwrap();
+            for (i, v) in t.data.iter_mut().enumerate() {
+                if i % units % 2 == 1 {
+                    *v = 0.0;
+                }
+            }
+        }
+        let teacher = perception_from(&config, &tensors, &device).unwrap();
+        let kept = narrow_lstm(&mut tensors, &config, units / 2).unwrap();
+        assert_eq!(kept, (0..units).step_by(2).collect::<Vec<_>>());
+        let mut narrow = config.clone();
+        narrow.lstm_hidden = units / 2;
+        *narrow.dense.last_mut().unwrap() = units;
+        let student = perception_from(&narrow, &tensors, &device).unwrap();
+
+        let [h, w] = config.image_hw;
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 11 % 253) as u8).collect();
+        let mut pixels = Vec::new();
+        crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut pixels);
+        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.15 - 0.5).collect();
+        let run = |m: &PerceptionModel| {
+            values(m.forward(
+                Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device),
+                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
+            ))
+        };
+        let (a, b) = (run(&teacher), run(&student));
+        for (x, y) in a.iter().zip(&b) {
+            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
+        }
+        // A narrowed model's tensors no longer fit the wide config; nor does a wider request.
+        let err = narrow_lstm(&mut tensors, &config, 8).unwrap_err().to_string();
+        assert!(err.contains("head.lstm.weight_ih"), "{err}");
+        let err = narrow_lstm(&mut tensors, &narrow, units).unwrap_err().to_string();
+        assert!(err.contains("cannot narrow"), "{err}");
+    }
 
     #[test]
     fn a_widened_model_ignores_the_previous_frame_until_trained() {

@@ -388,6 +388,11 @@ struct Distill {
     /// smaller head costs less per sampled path at plan time.
     #[arg(long, value_name = "N")]
     lstm_hidden: Option<usize>,
+    /// With --lstm-hidden below the teacher's: the student's LSTM starts as the teacher's,
+    /// narrowed to its N units with the largest outgoing weights (their gates, recurrent and
+    /// output weights and initial state), instead of fresh.
+    #[arg(long)]
+    narrow: bool,
 }
 
 /// `--max-shift` stays below half the image's width.
@@ -502,6 +507,9 @@ fn perception(
             "--pose-scale-from sets a fresh model's units; --init and --teacher keep the units \
              of the model they start from"
         );
+    }
+    if distill.narrow && (distill.teacher.is_none() || distill.lstm_hidden.is_none()) {
+        bail!("--narrow cuts a student from its --teacher to --lstm-hidden units; give both");
     }
     if distill.lstm_hidden.is_some() && c.init.is_some() {
         bail!(
@@ -656,8 +664,9 @@ fn perception(
             if let Some(dir) = &distill.teacher {
                 // A fresh student starts from its teacher wherever the two agree in name and
                 // shape (the convolutions, the first dense layers, the pose branch, the
-                // attention logits); the rest (the LSTM, the output layers, the encoder's
-                // last layer when the LSTM is smaller) starts fresh.
+                // attention logits, and with --narrow the teacher's narrowed LSTM, output layer
+                // and encoder's last layer); the rest (without it the LSTM, the output layers, the
+                // encoder's last layer when the LSTM is smaller) starts fresh.
                 let device = Device::flex();
                 Device::seed(&device, c.seed);
                 let mut tensors: weights::TensorMap =
@@ -665,7 +674,16 @@ fn perception(
                         .into_iter()
                         .map(|t| (t.name.clone(), t))
                         .collect();
-                let from = repo::load_perception(dir, &device)?;
+                let mut from = repo::load_perception(dir, &device)?;
+                if distill.narrow {
+                    let units =
+                        weights::narrow_lstm(&mut from.tensors, &from.config, config.lstm_hidden)
+                            .with_context(|| format!("--narrow: --teacher {}", dir.display()))?;
+                    eprintln!(
+                        "--narrow: the student's LSTM is the teacher's units {units:?} of {}",
+                        from.config.lstm_hidden
+                    );
+                }
                 let mut kept = Vec::new();
                 for (name, t) in tensors.iter_mut() {
                     if let Some(src) = from.tensors.get(name).filter(|s| s.shape == t.shape) {
