@@ -540,6 +540,10 @@ fn perception(
                 "{teacher_ref} ({} {}, {})",
                 t.manifest.name, t.manifest.version, distill.teacher_views
             );
+            if let (true, Some(n)) = (distill.narrow, distill.lstm_hidden) {
+                teacher_ref
+                    .push_str(&format!("; the student's LSTM narrowed from it to {n} units"));
+            }
             Some(train::Teacher {
                 model: t.model,
                 config: t.config,
