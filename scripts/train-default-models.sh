@@ -11,9 +11,10 @@
 #
 # Every dataset is collected from a fixed seed, so the data are identical on every machine;
 # training is seeded too (burn flex on the CPU; results can differ in the last bits between
-# machines because of threading). Takes about an hour and a half on a 2-core machine for the
-# defaults (perception 18 + 12 min, the 20-step model ~14 min, two on-policy rounds of ~12 min
-# and their fine-tunes of 5-7 min, dynamics 9 x 13 s, plus collection).
+# machines because of threading). Takes about two and a half hours on a 2-core machine for the
+# defaults (perception 18 + 12 min, the 20-step model ~14 min, three on-policy rounds of ~5-12 min,
+# two fine-tunes of 5-7 min, the version 4 student ~17 min and version 5 ~27 min, dynamics
+# 9 x 13 s, plus collection).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -131,7 +132,7 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   }
   round "$data/perception-v3-stage2" 60000 v3op1 "$data/perception-v3-stage3" 81
   round "$data/perception-v3-stage3" 60060 v3op2 "$data/perception-v3-stage4" 82
-  # Version 4 (shipped since 2026-12-21, docs/decisions/031): a student distilled from stage 4
+  # Version 4 (shipped 2026-12-21 to 2026-12-25, docs/decisions/031): a student distilled from stage 4
   # judged in two views (the image and its mirror, each step's probability the larger), so that
   # one view judges as they did. One more on-policy round through a server holding stage 4 in
   # those views (training worlds 60,180-60,239; the shipped round's server also zoomed the
@@ -143,15 +144,27 @@ if [ "$only" = all ] || [ "$only" = perception ]; then
   logs=()
   ratios=(2 1 1 1)
   add_round v4op1
-  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 4 \
+  "$train" perception --force --out "$data/perception-v4" --name perception-shared --model-version 4 \
     --attention --init "$data/perception-v3-stage4" --teacher "$data/perception-v3-stage4" \
     --teacher-views mirror --distill-paths 3 --distill-weight 0.8 --data "${mw4[@]}" "${logs[@]}" \
     --env-ratio "${ratios[@]}" --steps 6000 --lr 1e-4 --val-every 3000 --seed 91 \
+    --time-stretch 3 --stretch-fraction 0.5
+  # Version 5 (shipped since 2026-12-25, docs/decisions/038): the same teacher, data and
+  # distillation, but the student's LSTM has 32 units instead of 64, started as the teacher's
+  # narrowed to its 32 units with the largest outgoing weights (--narrow); 12,000 steps at
+  # lr 1.5e-4 (~27 min on 2 cores). Half the LSTM's work per sampled path.
+  "$train" perception --force --out "$out/perception" --name perception-shared --model-version 5 \
+    --attention --teacher "$data/perception-v3-stage4" --teacher-views mirror --lstm-hidden 32 \
+    --narrow --distill-paths 3 --distill-weight 0.8 --data "${mw4[@]}" "${logs[@]}" \
+    --env-ratio "${ratios[@]}" --steps 12000 --lr 1.5e-4 --val-every 3000 --seed 93 \
     --time-stretch 3 --stretch-fraction 0.5
   for st in 1 2 3 4; do
     for f in manifest.json training.json training-curve.png; do
       cp "$data/perception-v3-stage$st/$f" "$out/perception/stage$st-$f"
     done
+  done
+  for f in manifest.json training.json training-curve.png; do
+    cp "$data/perception-v4/$f" "$out/perception/v4-$f"
   done
 fi
 

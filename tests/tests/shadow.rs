@@ -12,8 +12,16 @@ use hint_server::service::{DeviceChoice, Server, ServerConfig, ShadowConfig};
 use hint_sim::closed_loop::{Scenario, run_episode_recorded};
 use hint_sim::dataset::Step;
 
+/// The shipped perception model's version.
+fn shipped_version(repo: &Path) -> String {
+    let m: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(repo.join("perception/manifest.json")).unwrap())
+            .unwrap();
+    m["version"].as_str().unwrap().to_string()
+}
+
 /// A copy of `base` whose perception weights are permuted within each tensor (a model that
-/// predicts nothing useful), as version `4-shuffled`.
+/// predicts nothing useful), as version `<its version>-shuffled`.
 fn shuffled_repository(base: &Path, into: &Path) {
     std::fs::create_dir_all(into).unwrap();
     for e in std::fs::read_dir(base).unwrap() {
@@ -52,7 +60,7 @@ fn shuffled_repository(base: &Path, into: &Path) {
     let manifest = p.join("manifest.json");
     let mut m: serde_json::Value =
         serde_json::from_slice(&std::fs::read(&manifest).unwrap()).unwrap();
-    m["version"] = "4-shuffled".into();
+    m["version"] = format!("{}-shuffled", shipped_version(base)).into();
     std::fs::write(&manifest, serde_json::to_vec_pretty(&m).unwrap()).unwrap();
     hint_format::repo::seal(&p).unwrap();
 }
@@ -152,7 +160,11 @@ async fn shadow_ranks_a_better_and_a_worse_candidate_and_promotes_the_better() {
     tokio::task::spawn_blocking(move || drive(&url, 4)).await.unwrap();
     let report = tokio::task::block_in_place(|| settled(&local));
     let (s, c) = (model(&report, "served"), model(&report, "candidate"));
-    assert_eq!((s.perception_version.as_str(), c.perception_version.as_str()), ("4", "4-shuffled"));
+    let version = shipped_version(&good);
+    assert_eq!(
+        (s.perception_version.clone(), c.perception_version.clone()),
+        (version.clone(), format!("{version}-shuffled"))
+    );
     assert!(s.windows > 50 && s.windows == c.windows, "{report:?}");
     assert!(s.collisions > 0, "the exploring drives bumped: {report:?}");
     assert!(
@@ -181,7 +193,7 @@ async fn shadow_ranks_a_better_and_a_worse_candidate_and_promotes_the_better() {
     // The Shadow RPC says what the handle says.
     assert_eq!(client.shadow().await.unwrap().episodes, report.episodes);
     let promoted = client.promote().await.unwrap();
-    assert_eq!(promoted.perception_version, "4");
+    assert_eq!(promoted.perception_version, version);
     let req = pb::PlanRequest {
         robot: "car".into(),
         image: Some(hint_client::image(vec![100; 54 * 96 * 3])),
@@ -189,7 +201,7 @@ async fn shadow_ranks_a_better_and_a_worse_candidate_and_promotes_the_better() {
         mppi: Some(pb::MppiParams { samples: 128, ..Default::default() }),
         ..Default::default()
     };
-    assert_eq!(client.plan(req).await.unwrap().perception_version, "4");
+    assert_eq!(client.plan(req).await.unwrap().perception_version, version);
     let again = client.promote().await.unwrap_err().to_string();
     assert!(again.contains("promoted"), "{again}");
     local.stop().await.unwrap();
