@@ -397,6 +397,27 @@ pub fn narrow_lstm(
 mod tests {
     use super::*;
 
+    /// Asserts that two single-frame models of `config`'s camera and 3-step horizon give the same
+    /// logits (within 1e-5) for a generated image and path.
+    fn assert_same_logits(config: &PerceptionConfig, a: &PerceptionModel, b: &PerceptionModel) {
+        let device = Device::flex();
+        let [h, w] = config.image_hw;
+        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
+        let mut pixels = Vec::new();
+        crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut pixels);
+        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.1 - 0.3).collect();
+        let run = |m: &PerceptionModel| {
+            values(m.forward(
+                Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device),
+                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
+            ))
+        };
+        let (x, y) = (run(a), run(b));
+        for (p, q) in x.iter().zip(&y) {
+            assert!((p - q).abs() < 1e-5, "{x:?} vs {y:?}");
+        }
+    }
+
     #[test]
     fn a_model_narrowed_past_units_without_outgoing_weights_computes_what_it_did() {
         let device = Device::flex();
@@ -422,21 +443,7 @@ mod tests {
         *narrow.dense.last_mut().unwrap() = units;
         let student = perception_from(&narrow, &tensors, &device).unwrap();
 
-        let [h, w] = config.image_hw;
-        let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 11 % 253) as u8).collect();
-        let mut pixels = Vec::new();
-        crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut pixels);
-        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.15 - 0.5).collect();
-        let run = |m: &PerceptionModel| {
-            values(m.forward(
-                Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device),
-                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
-            ))
-        };
-        let (a, b) = (run(&teacher), run(&student));
-        for (x, y) in a.iter().zip(&b) {
-            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
-        }
+        assert_same_logits(&config, &teacher, &student);
         // A narrowed model's tensors no longer fit the wide config; nor does a wider request.
         let err = narrow_lstm(&mut tensors, &config, 8).unwrap_err().to_string();
         assert!(err.contains("head.lstm.weight_ih"), "{err}");
@@ -491,23 +498,13 @@ mod tests {
         assert_eq!(tensors["head.attend.weight"], fresh["head.attend.weight"]);
         let wide = perception_from(&attending, &tensors, &device).unwrap();
 
+        assert_same_logits(&config, &model, &wide);
         let [h, w] = config.image_hw;
         let frame: Vec<u8> = (0..h * w * 3).map(|i| (i * 7 % 251) as u8).collect();
         let mut pixels = Vec::new();
         crate::perception::images_to_chw(&[&frame], config.image_hw, 3, &mut pixels);
-        let dp: Vec<f32> = (0..9).map(|i| i as f32 * 0.1 - 0.3).collect();
-        let run = |m: &PerceptionModel| {
-            values(m.forward(
-                Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device),
-                Tensor::from_data(TensorData::new(dp.clone(), [1, 3, 3]), &device),
-            ))
-        };
-        let (a, b) = (run(&model), run(&wide));
-        for (x, y) in a.iter().zip(&b) {
-            assert!((x - y).abs() < 1e-5, "{a:?} vs {b:?}");
-        }
         // The embedding carries the map after h0 ++ c0: 50 cells of 64 channels.
-        let image = Tensor::from_data(TensorData::new(pixels.clone(), [1, 3, h, w]), &device);
+        let image = Tensor::from_data(TensorData::new(pixels, [1, 3, h, w]), &device);
         assert_eq!(wide.encoder.forward(image).dims(), [1, 128 + 50 * 64]);
         let err = widen_to_attention(&mut tensors, &attending, &fresh).unwrap_err();
         assert!(err.to_string().contains("already"), "{err}");
