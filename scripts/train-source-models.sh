@@ -65,8 +65,9 @@ if [ -n "${HINT_BIN:-}" ]; then
   train=$HINT_BIN/hint-train
 else
   cargo build --release -p hint-sim -p hint-models
-  sim=${CARGO_TARGET_DIR:-target}/release/hint-sim
-  train=${CARGO_TARGET_DIR:-target}/release/hint-train
+  bin=${CARGO_TARGET_DIR:-target}/release
+  sim=$bin/hint-sim
+  train=$bin/hint-train
 fi
 mkdir -p "$data" "$out"
 

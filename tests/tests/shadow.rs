@@ -14,10 +14,7 @@ use hint_sim::dataset::Step;
 
 /// The shipped perception model's version.
 fn shipped_version(repo: &Path) -> String {
-    let m: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(repo.join("perception/manifest.json")).unwrap())
-            .unwrap();
-    m["version"].as_str().unwrap().to_string()
+    hint_format::repo::read_manifest(&repo.join("perception")).unwrap().version
 }
 
 /// A copy of `base` whose perception weights are permuted within each tensor (a model that

@@ -517,6 +517,8 @@ fn perception(
         );
     }
     let mut teacher_ref = distill.teacher.as_ref().map(|d| d.display().to_string());
+    // The teacher's raw tensors, where a fresh student starts from them.
+    let mut teacher_tensors = None;
     let teacher = match &distill.teacher {
         Some(dir) => {
             let t = repo::load_perception(dir, &c.device.device())
@@ -544,6 +546,7 @@ fn perception(
                 teacher_ref
                     .push_str(&format!("; the student's LSTM narrowed from it to {n} units"));
             }
+            teacher_tensors = Some(t.tensors);
             Some(train::Teacher {
                 model: t.model,
                 config: t.config,
@@ -665,7 +668,9 @@ fn perception(
                 }
             }
             config.check().map_err(anyhow::Error::msg)?;
-            if let Some(dir) = &distill.teacher {
+            if let (Some(dir), Some(teacher), Some(mut from)) =
+                (&distill.teacher, &teacher, teacher_tensors.take())
+            {
                 // A fresh student starts from its teacher wherever the two agree in name and
                 // shape (the convolutions, the first dense layers, the pose branch, the
                 // attention logits, and with --narrow the teacher's narrowed LSTM, output layer
@@ -678,20 +683,19 @@ fn perception(
                         .into_iter()
                         .map(|t| (t.name.clone(), t))
                         .collect();
-                let mut from = repo::load_perception(dir, &device)?;
                 if distill.narrow {
                     let units =
-                        weights::narrow_lstm(&mut from.tensors, &from.config, config.lstm_hidden)
+                        weights::narrow_lstm(&mut from, &teacher.config, config.lstm_hidden)
                             .with_context(|| format!("--narrow: --teacher {}", dir.display()))?;
                     eprintln!(
                         "--narrow: the student's LSTM is the teacher's units {units:?} of {}",
-                        from.config.lstm_hidden
+                        teacher.config.lstm_hidden
                     );
                 }
                 let mut kept = Vec::new();
                 for (name, t) in tensors.iter_mut() {
-                    if let Some(src) = from.tensors.get(name).filter(|s| s.shape == t.shape) {
-                        *t = src.clone();
+                    if let Some(src) = from.remove(name).filter(|s| s.shape == t.shape) {
+                        *t = src;
                         kept.push(name.as_str());
                     }
                 }
