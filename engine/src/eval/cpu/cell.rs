@@ -1,5 +1,6 @@
-//! The head's element-wise work for a block of samples: the LSTM cell update (four gate
-//! activations, the new cell and hidden state) and the output logits. Written three times: plain
+//! The head's element-wise work for a block of samples: the attention weights written into the
+//! LSTM's input rows, the LSTM cell update (four gate activations, the new cell and hidden state)
+//! and the output logits. Written three times: plain
 //! loops over [`super::math`] (any CPU; the compiler vectorizes them for the baseline's SSE2,
 //! four lanes, keeps every division and cannot fuse multiply-adds); explicit AVX-512 with fused
 //! multiply-adds and the division replaced by `rcp14` plus one Newton step (relative error about
@@ -47,6 +48,57 @@ fn avx2() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+/// The attention's softmax finished and turned into the LSTM's input rows: for the `n` samples
+/// and `cells` cells of `a` (`[cells][n]`: the exponentials, column `i` sample `i`'s) and the
+/// reciprocals `inv` of each sample's sum, `xh[i * row + col + c] = a[c * n + i] * inv[i]`.
+/// Normalising and transposing in one pass; with AVX-512 a 16 x 16 tile at a time in registers
+/// (one product and one store per 16 values, where the plain loop stores each value alone), with
+/// AVX2 an 8 x 8 one. The same products either way, so the same bits.
+pub fn attention_rows(
+    a: &[f32],
+    inv: &[f32],
+    (n, cells): (usize, usize),
+    xh: &mut [f32],
+    (row, col): (usize, usize),
+) {
+    assert!(a.len() >= cells * n && inv.len() >= n, "attention buffers too short");
+    assert!(col + cells <= row && xh.len() >= n * row, "LSTM input rows too short");
+    #[cfg(target_arch = "x86_64")]
+    if avx512() {
+        // SAFETY: the CPU has avx512f; the slices were checked to hold the extents above.
+        unsafe { x86::attention_rows(a, inv, (n, cells), xh, (row, col)) };
+        return;
+    }
+    #[cfg(target_arch = "x86_64")]
+    if avx2() {
+        // SAFETY: the CPU has avx2; the slices were checked to hold the extents above.
+        unsafe { x86::attention_rows_avx2(a, inv, (n, cells), xh, (row, col)) };
+        return;
+    }
+    attention_rows_portable(a, inv, (0, n), (n, cells), xh, (row, col));
+}
+
+/// [`attention_rows`] for the samples `from..to` (of `n`), a tile of 16 samples at a time: a
+/// tile's rows stay in L1 while every cell's run of the tile is read.
+fn attention_rows_portable(
+    a: &[f32],
+    inv: &[f32],
+    (from, to): (usize, usize),
+    (n, cells): (usize, usize),
+    xh: &mut [f32],
+    (row, col): (usize, usize),
+) {
+    const TILE: usize = 16;
+    for i0 in (from..to).step_by(TILE) {
+        let i1 = (i0 + TILE).min(to);
+        for (c, run) in a[..cells * n].chunks_exact(n).enumerate() {
+            for (i, (&v, &t)) in run[i0..i1].iter().zip(&inv[i0..i1]).enumerate() {
+                xh[(i0 + i) * row + col + c] = v * t;
+            }
+        }
     }
 }
 
@@ -127,6 +179,77 @@ mod x86 {
     use std::arch::x86_64::*;
 
     use super::CellShape;
+
+    /// Transposes the 16 x 16 tile `r` (`r[k]` lane `j` is element `(k, j)`) in place:
+    /// afterwards `r[j]` lane `k` is that element. Four rounds of shuffles: 32-bit pairs,
+    /// 64-bit pairs, then two of 128-bit lanes.
+    #[target_feature(enable = "avx512f")]
+    #[inline]
+    fn transpose16(r: &mut [__m512; 16]) {
+        let mut t = [_mm512_setzero_ps(); 16];
+        for p in 0..8 {
+            t[2 * p] = _mm512_unpacklo_ps(r[2 * p], r[2 * p + 1]);
+            t[2 * p + 1] = _mm512_unpackhi_ps(r[2 * p], r[2 * p + 1]);
+        }
+        // u[4g + m], lane L: rows 4g..4g+4 of column 4L + m.
+        let mut u = [_mm512_setzero_ps(); 16];
+        for g in 0..4 {
+            let (x0, x1) = (_mm512_castps_pd(t[4 * g]), _mm512_castps_pd(t[4 * g + 1]));
+            let (y0, y1) = (_mm512_castps_pd(t[4 * g + 2]), _mm512_castps_pd(t[4 * g + 3]));
+            u[4 * g] = _mm512_castpd_ps(_mm512_unpacklo_pd(x0, y0));
+            u[4 * g + 1] = _mm512_castpd_ps(_mm512_unpackhi_pd(x0, y0));
+            u[4 * g + 2] = _mm512_castpd_ps(_mm512_unpacklo_pd(x1, y1));
+            u[4 * g + 3] = _mm512_castpd_ps(_mm512_unpackhi_pd(x1, y1));
+        }
+        for m in 0..4 {
+            let a = _mm512_shuffle_f32x4::<0x88>(u[m], u[4 + m]);
+            let b = _mm512_shuffle_f32x4::<0xdd>(u[m], u[4 + m]);
+            let c = _mm512_shuffle_f32x4::<0x88>(u[8 + m], u[12 + m]);
+            let d = _mm512_shuffle_f32x4::<0xdd>(u[8 + m], u[12 + m]);
+            r[m] = _mm512_shuffle_f32x4::<0x88>(a, c);
+            r[8 + m] = _mm512_shuffle_f32x4::<0xdd>(a, c);
+            r[4 + m] = _mm512_shuffle_f32x4::<0x88>(b, d);
+            r[12 + m] = _mm512_shuffle_f32x4::<0xdd>(b, d);
+        }
+    }
+
+    /// # Safety
+    /// avx512f present; extents as checked by [`super::attention_rows`].
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn attention_rows(
+        a: &[f32],
+        inv: &[f32],
+        (n, cells): (usize, usize),
+        xh: &mut [f32],
+        (row, col): (usize, usize),
+    ) {
+        let (full_n, full_c) = (n - n % 16, cells - cells % 16);
+        let mut r = [_mm512_setzero_ps(); 16];
+        for i0 in (0..full_n).step_by(16) {
+            // SAFETY: i0 + 16 <= n, and every cell's run holds n values.
+            let t = unsafe { _mm512_loadu_ps(inv.as_ptr().add(i0)) };
+            for c0 in (0..full_c).step_by(16) {
+                for (k, v) in r.iter_mut().enumerate() {
+                    // SAFETY: c0 + k < cells, i0 + 16 <= n.
+                    *v = _mm512_mul_ps(
+                        unsafe { _mm512_loadu_ps(a.as_ptr().add((c0 + k) * n + i0)) },
+                        t,
+                    );
+                }
+                transpose16(&mut r);
+                for (j, v) in r.iter().enumerate() {
+                    // SAFETY: sample i0 + j < n, and col + c0 + 16 <= col + cells <= row.
+                    unsafe { _mm512_storeu_ps(xh.as_mut_ptr().add((i0 + j) * row + col + c0), *v) };
+                }
+            }
+            for c in full_c..cells {
+                for i in i0..i0 + 16 {
+                    xh[i * row + col + c] = a[c * n + i] * inv[i];
+                }
+            }
+        }
+        super::attention_rows_portable(a, inv, (full_n, n), (n, cells), xh, (row, col));
+    }
 
     /// [`super::super::math::tanh`]'s rational, 16 lanes, with the division as `rcp14` and a
     /// Newton step. NaN propagates (`max`/`min` return their second operand on NaN).
@@ -209,6 +332,68 @@ mod x86 {
             let logit = b2 + _mm512_reduce_add_ps(acc);
             out[i * stride] = super::sigmoid(logit);
         }
+    }
+
+    /// [`transpose16`] for an 8 x 8 tile of eight-lane vectors: 32-bit pairs, then pairs of
+    /// pairs, then the two 128-bit halves.
+    #[target_feature(enable = "avx2")]
+    #[inline]
+    fn transpose8(r: &mut [__m256; 8]) {
+        let mut t = [_mm256_setzero_ps(); 8];
+        for p in 0..4 {
+            t[2 * p] = _mm256_unpacklo_ps(r[2 * p], r[2 * p + 1]);
+            t[2 * p + 1] = _mm256_unpackhi_ps(r[2 * p], r[2 * p + 1]);
+        }
+        // u[4g + m], half L: rows 4g..4g+4 of column 4L + m.
+        let mut u = [_mm256_setzero_ps(); 8];
+        for g in 0..2 {
+            u[4 * g] = _mm256_shuffle_ps::<0x44>(t[4 * g], t[4 * g + 2]);
+            u[4 * g + 1] = _mm256_shuffle_ps::<0xee>(t[4 * g], t[4 * g + 2]);
+            u[4 * g + 2] = _mm256_shuffle_ps::<0x44>(t[4 * g + 1], t[4 * g + 3]);
+            u[4 * g + 3] = _mm256_shuffle_ps::<0xee>(t[4 * g + 1], t[4 * g + 3]);
+        }
+        for m in 0..4 {
+            r[m] = _mm256_permute2f128_ps::<0x20>(u[m], u[4 + m]);
+            r[4 + m] = _mm256_permute2f128_ps::<0x31>(u[m], u[4 + m]);
+        }
+    }
+
+    /// # Safety
+    /// avx2 present; extents as checked by [`super::attention_rows`].
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn attention_rows_avx2(
+        a: &[f32],
+        inv: &[f32],
+        (n, cells): (usize, usize),
+        xh: &mut [f32],
+        (row, col): (usize, usize),
+    ) {
+        let (full_n, full_c) = (n - n % 8, cells - cells % 8);
+        let mut r = [_mm256_setzero_ps(); 8];
+        for i0 in (0..full_n).step_by(8) {
+            // SAFETY: i0 + 8 <= n, and every cell's run holds n values.
+            let t = unsafe { _mm256_loadu_ps(inv.as_ptr().add(i0)) };
+            for c0 in (0..full_c).step_by(8) {
+                for (k, v) in r.iter_mut().enumerate() {
+                    // SAFETY: c0 + k < cells, i0 + 8 <= n.
+                    *v = _mm256_mul_ps(
+                        unsafe { _mm256_loadu_ps(a.as_ptr().add((c0 + k) * n + i0)) },
+                        t,
+                    );
+                }
+                transpose8(&mut r);
+                for (j, v) in r.iter().enumerate() {
+                    // SAFETY: sample i0 + j < n, and col + c0 + 8 <= col + cells <= row.
+                    unsafe { _mm256_storeu_ps(xh.as_mut_ptr().add((i0 + j) * row + col + c0), *v) };
+                }
+            }
+            for c in full_c..cells {
+                for i in i0..i0 + 8 {
+                    xh[i * row + col + c] = a[c * n + i] * inv[i];
+                }
+            }
+        }
+        super::attention_rows_portable(a, inv, (full_n, n), (n, cells), xh, (row, col));
     }
 
     /// [`tanh16`] in eight lanes: `rcp` (2^-12) and a Newton step (about 2^-23).
@@ -333,6 +518,45 @@ mod tests {
             assert!(worst(&c3, &c2) < 1e-6, "AVX2 cells differ by {}", worst(&c3, &c2));
             assert!(worst(&x3, &x2) < 1e-6, "AVX2 hidden states differ by {}", worst(&x3, &x2));
             assert!(x3[..s.embed].iter().all(|&v| v == 7.0), "embedding kept");
+        }
+    }
+
+    #[test]
+    fn attention_rows_normalise_and_transpose() {
+        // Sizes off the 16 x 16 tiles on both sides, as the served model's 50 cells are.
+        for (n, cells) in [(37, 50), (16, 16), (128, 50), (5, 3)] {
+            let (row, col) = (cells + 11, 7);
+            let a: Vec<f32> = (0..cells * n).map(|i| (i as f32 * 0.37).sin().abs() + 0.1).collect();
+            let inv: Vec<f32> = (0..n).map(|i| 1.0 / (1.0 + i as f32)).collect();
+            let want = |i: usize, c: usize| {
+                if (col..col + cells).contains(&c) { a[(c - col) * n + i] * inv[i] } else { -1.0 }
+            };
+            let check = |got: &[f32], kernel: &str| {
+                for i in 0..n {
+                    for c in 0..row {
+                        let (g, w) = (got[i * row + c], want(i, c));
+                        assert_eq!(
+                            g.to_bits(),
+                            w.to_bits(),
+                            "{kernel}, n {n} cells {cells}: ({i}, {c})"
+                        );
+                    }
+                }
+            };
+            let mut out = vec![-1.0f32; n * row];
+            attention_rows(&a, &inv, (n, cells), &mut out, (row, col));
+            check(&out, "dispatched");
+            let mut out = vec![-1.0f32; n * row];
+            attention_rows_portable(&a, &inv, (0, n), (n, cells), &mut out, (row, col));
+            check(&out, "portable");
+            // The AVX2 kernel too where this CPU has it (the dispatch above takes AVX-512 first).
+            #[cfg(target_arch = "x86_64")]
+            if avx2() {
+                let mut out = vec![-1.0f32; n * row];
+                // SAFETY: the CPU has avx2; the buffers hold the extents attention_rows checks.
+                unsafe { x86::attention_rows_avx2(&a, &inv, (n, cells), &mut out, (row, col)) };
+                check(&out, "AVX2");
+            }
         }
     }
 

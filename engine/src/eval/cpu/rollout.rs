@@ -13,7 +13,7 @@
 use pulp::{Simd, WithSimd};
 
 use super::bf16::{self, Bf16Scratch, PackedBf16};
-use super::cell::{CellShape, logits, lstm_cell};
+use super::cell::{CellShape, attention_rows, logits, lstm_cell};
 use super::gemm::{Mat, Strided, matmul, matmul_strided};
 use super::math::{atan2, exp, wrap};
 use super::profile::{Laps, Part};
@@ -489,18 +489,8 @@ fn attend(p: &PackedPerception, layer: &DenseRef, n: usize, w: usize, s: &mut Sc
     s.laps.lap(Part::AttentionLogits);
     softmax_columns(&mut s.attention, n, &mut s.attention_max, &mut s.attention_sum);
     s.laps.lap(Part::Softmax);
-    // Normalised and transposed into the rows, [cells][n] -> [n][cells], a tile of samples at a
-    // time: a tile's rows stay in L1 while every cell's run of the tile is read.
-    const TILE: usize = 16;
-    let inv = &s.attention_sum;
-    for i0 in (0..n).step_by(TILE) {
-        let i1 = (i0 + TILE).min(n);
-        for (c, col) in s.attention.chunks_exact(n).enumerate() {
-            for (i, (&a, &t)) in col[i0..i1].iter().zip(&inv[i0..i1]).enumerate() {
-                s.xh[(i0 + i) * w + ep + c] = a * t;
-            }
-        }
-    }
+    // Normalised and transposed into the rows, [cells][n] -> [n][cells].
+    attention_rows(&s.attention, &s.attention_sum, (n, cells), &mut s.xh, (w, ep));
     s.laps.lap(Part::AttentionFeatures);
 }
 
