@@ -70,6 +70,16 @@ impl Evaluator for Timed<'_> {
         self.encode_ns.fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
         out
     }
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        let t0 = Instant::now();
+        let out = self.inner.encode_judged(images, judged);
+        self.encode_ns.fetch_add(t0.elapsed().as_nanos() as u64, Ordering::Relaxed);
+        out
+    }
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {
         let t0 = Instant::now();
         let r = self.inner.evaluate(batch, out);
@@ -132,7 +142,9 @@ fn profile_one(
             timed.evaluate_ns.store(0, Ordering::Relaxed);
         }
         let t0 = Instant::now();
-        let embedding = timed.encode(&[ImageInput { current: &img, previous: None }])?.remove(0);
+        // As the server encodes it: in the views that judge this robot.
+        let image = [ImageInput { current: &img, previous: None }];
+        let embedding = timed.encode_judged(&image, &[views])?.remove(0);
         let req = PlanRequest {
             views,
             embedding: &embedding,
@@ -166,7 +178,7 @@ fn profile_one(
         "robot": robot,
         "samples": k,
         "views": views.and(served.views).count(),
-        "encoded_views": served.views.count(),
+        "encoded_views": views.count(),
         "in_blocks": in_blocks,
         "horizon": dynamics.horizon,
         "backend": served.backend_for(model, in_blocks),

@@ -18,6 +18,7 @@
 
 use std::sync::Arc;
 
+use super::views::Views;
 use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedDynamics, PackedPerception,
     Samples, check_outputs, check_request, learned_collisions, rescore,
@@ -318,6 +319,14 @@ impl Evaluator for BlockEvaluator {
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         self.long.encode(images)
+    }
+
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.long.encode_judged(images, judged)
     }
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {

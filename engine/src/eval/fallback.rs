@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use super::cpu::CpuEvaluator;
 use super::gpu::GpuEvaluator;
+use super::views::Views;
 use super::{EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception};
 use crate::plan::{DevicePlanner, Plan, PlanRequest};
 
@@ -107,7 +108,7 @@ pub fn self_check(
         reward: &reward,
         warm_start: None,
         seed: 7,
-        views: super::views::Views::ALL,
+        views: Views::ALL,
     };
     let mppi = Mppi::new(MppiConfig { samples: 256, iterations: 1, ..MppiConfig::default() });
     let g = mppi.plan(gpu, &[request(&g_emb)]).map_err(fail("the GPU's plan"))?.remove(0);
@@ -180,6 +181,19 @@ impl Evaluator for FallbackEvaluator {
             return r;
         }
         self.cpu.encode(images)
+    }
+
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        if self.on_gpu()
+            && let Some(r) = self.settle(self.gpu.encode_judged(images, judged))
+        {
+            return r;
+        }
+        self.cpu.encode_judged(images, judged)
     }
 
     fn evaluate(&self, batch: &[EvalRequest<'_>], out: &mut [EvalOutput]) -> Result<(), EvalError> {

@@ -145,6 +145,23 @@ pub trait Evaluator: Send + Sync {
     /// [`EvalError::Invalid`] if an image has the wrong size or lacks its previous frame.
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError>;
 
+    /// [`Evaluator::encode`] for requests that are judged in `judged[i]` only
+    /// ([`EvalRequest::views`]): an evaluator with several views may skip the views a request is
+    /// not judged in, their part of its embedding then zeros that its evaluation does not read.
+    /// So a view one robot's profile asks for costs the other robots' requests nothing. By default
+    /// every view is encoded.
+    ///
+    /// # Errors
+    /// As [`Evaluator::encode`]; `judged` not one per image.
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[views::Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        check_judged(images, judged)?;
+        self.encode(images)
+    }
+
     /// Evaluates every request of the batch; `out[i]` receives request `i`'s results.
     ///
     /// # Errors
@@ -237,6 +254,18 @@ pub fn check_states(
         )));
     }
     Ok((k, per))
+}
+
+/// `judged` holds one set of views per image ([`Evaluator::encode_judged`]).
+fn check_judged(images: &[ImageInput<'_>], judged: &[views::Views]) -> Result<(), EvalError> {
+    if judged.len() != images.len() {
+        return Err(EvalError::Invalid(format!(
+            "{} images but views for {}: one set of views per image",
+            images.len(),
+            judged.len()
+        )));
+    }
+    Ok(())
 }
 
 /// Checks the images of an encode call against the perception model.

@@ -8,6 +8,7 @@
 
 use std::sync::Arc;
 
+use super::views::Views;
 use super::{EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedPerception, rescore};
 
 /// How an experiment derives the values its reward's collision term scores.
@@ -71,6 +72,16 @@ impl<T: CollisionTerm> Evaluator for Rescored<T> {
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
         let out = self.inner.encode(images)?;
+        self.term.encoded(&out);
+        Ok(out)
+    }
+
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
+        let out = self.inner.encode_judged(images, judged)?;
         self.term.encoded(&out);
         Ok(out)
     }

@@ -521,8 +521,8 @@ pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResp
     );
     let served = &jobs[0].request.served;
     let batch_start = Instant::now();
-    // Each request's images are encoded by the evaluator that plans it: the robots planned in
-    // blocks have their own perception model.
+    // Each request's images are encoded by the evaluator that plans it (the robots planned in
+    // blocks have their own perception model), in the views that judge it.
     let evaluators: Vec<&Arc<dyn Evaluator>> =
         jobs.iter().map(|j| served.evaluator_for(j.request.in_blocks)).collect();
     let mut embeddings: Vec<Vec<f32>> = vec![Vec::new(); jobs.len()];
@@ -541,7 +541,10 @@ pub fn plan_batch(jobs: &[Planned<'_>], batch: usize) -> Vec<Result<pb::PlanResp
                 ImageInput { current: &r.image, previous: r.previous.as_deref() }
             })
             .collect();
-        match e.encode(&images) {
+        // Only the views that judge each request: a view one robot's profile asks for costs
+        // the other robots' requests nothing.
+        let judged: Vec<_> = members.iter().map(|&i| jobs[i].request.views()).collect();
+        match e.encode_judged(&images, &judged) {
             Ok(out) => {
                 for (&i, emb) in members.iter().zip(out) {
                     embeddings[i] = emb;

@@ -141,19 +141,35 @@ impl Evaluator for CpuEvaluator {
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
+        self.encode_judged(images, &vec![Views::ALL; images.len()])
+    }
+
+    /// Encodes each image in the views its request is judged in (and as taken), the other
+    /// views' parts of the embedding left zero.
+    fn encode_judged(
+        &self,
+        images: &[ImageInput<'_>],
+        judged: &[Views],
+    ) -> Result<Vec<Vec<f32>>, EvalError> {
         let p = &*self.perception;
         super::check_images(p, images)?;
+        super::check_judged(images, judged)?;
         let views = self.views.list();
         Ok(images
             .par_iter()
+            .zip(judged)
             .map_init(
                 || (EncodeScratch::default(), Vec::new(), Vec::new(), Vec::new()),
-                |(scratch, stacked, cur, prev), im| {
+                |(scratch, stacked, cur, prev), (im, &judged)| {
                     let mut out = Vec::with_capacity(self.embedding_len());
                     let bytes = network_input(p, im.current, im.previous, stacked);
                     encode_image(p, bytes, scratch, &mut out);
                     let [rows, cols] = p.image_hw;
                     for view in views.iter().filter(|v| !v.is_identity()) {
+                        if !judged.holds(*view) {
+                            out.resize(out.len() + p.embedding_len(), 0.0);
+                            continue;
+                        }
                         view.frame(im.current, rows, cols, cur);
                         let prev = im.previous.map(|f| {
                             view.frame(f, rows, cols, prev);
@@ -660,6 +676,23 @@ pub(crate) mod tests {
         // (Which fails if a request's views were ignored, or the zoomed ones never counted.)
         assert_ne!(want(Views::ONE), got);
         assert_ne!(want(Views::ONE), want(zoom_only));
+        // Encoded in its own views only, a request's embedding holds those views as before and
+        // zeros for the others, and it is judged to the bit as with every view encoded.
+        let image = [ImageInput { current: &img, previous: None }];
+        for named in [Views::ONE, Views { mirror: true, zoom: false }, zoom_only, all] {
+            let lean = ensemble.encode_judged(&image, &[named]).unwrap().remove(0);
+            for (v, view) in views.iter().enumerate() {
+                let part = &lean[v * n..(v + 1) * n];
+                if named.holds(*view) {
+                    assert_eq!(part, &emb[v * n..(v + 1) * n], "{named:?}: view {v} encoded");
+                } else {
+                    assert!(part.iter().all(|&x| x == 0.0), "{named:?}: view {v} skipped");
+                }
+            }
+            assert_eq!(run_in(&ensemble, named, &lean, &dp), want(named), "{named:?}");
+        }
+        let e = ensemble.encode_judged(&image, &[]).unwrap_err().to_string();
+        assert!(e.contains("one set of views per image"), "{e}");
         // A single view's embedding does not fit the ensemble.
         let e = ensemble.evaluate(
             &[EvalRequest {
