@@ -496,6 +496,13 @@ fn plot(out: &Value, path: &std::path::Path) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (1000, 500)).into_drawing_area();
     root.fill(&WHITE).map_err(|e| err(&e))?;
     let n = cands.len() as f64;
+    // The axis from a tenth below the lowest interval, so that a few points' difference shows.
+    let lowest = cands
+        .iter()
+        .flat_map(|c| c["halves"].as_array().into_iter().flatten())
+        .filter_map(|h| h["wilson95"][0].as_f64())
+        .fold(1.0f64, f64::min);
+    let floor = ((lowest - 0.05) * 10.0).floor().clamp(0.0, 9.0) / 10.0;
     let mut c = ChartBuilder::on(&root)
         .caption(
             format!(
@@ -508,7 +515,7 @@ fn plot(out: &Value, path: &std::path::Path) -> anyhow::Result<()> {
         .margin(12)
         .x_label_area_size(110)
         .y_label_area_size(50)
-        .build_cartesian_2d(-0.5..n - 0.5, 0.0..1.0)
+        .build_cartesian_2d(-0.5..n - 0.5, floor..1.0)
         .map_err(|e| err(&e))?;
     let labels: Vec<String> =
         cands.iter().map(|c| c["label"].as_str().unwrap_or("").to_string()).collect();
@@ -525,6 +532,9 @@ fn plot(out: &Value, path: &std::path::Path) -> anyhow::Result<()> {
         RGBColor(40, 160, 70),
         RGBColor(150, 60, 170),
     ];
+    let (first, per) =
+        (out["first_world"].as_u64().unwrap_or(0), out["worlds_per_half"].as_u64().unwrap_or(0));
+    let mut labelled = Vec::new();
     for (i, cand) in cands.iter().enumerate() {
         for (h, half) in cand["halves"].as_array().into_iter().flatten().enumerate() {
             let x = i as f64 + (h as f64 - 1.0) * 0.15;
@@ -534,10 +544,29 @@ fn plot(out: &Value, path: &std::path::Path) -> anyhow::Result<()> {
             let colour = colours[h % colours.len()];
             c.draw_series(std::iter::once(PathElement::new([(x, lo), (x, hi)], colour)))
                 .map_err(|e| err(&e))?;
-            c.draw_series(std::iter::once(Circle::new((x, rate), 4, colour.filled())))
+            let dot = c
+                .draw_series(std::iter::once(Circle::new((x, rate), 4, colour.filled())))
                 .map_err(|e| err(&e))?;
+            if !labelled.contains(&h) {
+                labelled.push(h);
+                let from = first + h as u64 * per;
+                let role = if h == 0 { "screen" } else { "confirm" };
+                dot.label(format!(
+                    "half {} ({role}): dev worlds {from}-{}",
+                    h + 1,
+                    from + per.max(1) - 1
+                ))
+                .legend(move |(x, y)| Circle::new((x, y), 4, colour.filled()));
+            }
         }
     }
+    c.configure_series_labels()
+        .position(SeriesLabelPosition::LowerRight)
+        .background_style(WHITE.mix(0.85))
+        .border_style(BLACK)
+        .label_font(("sans-serif", 13))
+        .draw()
+        .map_err(|e| err(&e))?;
     root.present().map_err(|e| err(&e))?;
     Ok(())
 }
@@ -559,5 +588,24 @@ mod tests {
         assert!(apply(&mut base.clone(), "collision", "-1").is_err(), "ranges are checked");
         assert!(apply(&mut base.clone(), "fisheye", "1").is_err());
         assert!(parse_tries(&["collision".into()]).is_err());
+    }
+
+    #[test]
+    fn the_plot_is_drawn_with_a_legend_of_halves() {
+        let half = |rate: f64| json!({"success_rate": rate, "wilson95": [rate - 0.1, rate + 0.05]});
+        let out = json!({
+            "robot": "drone-fast", "env": "urban", "first_world": 5, "worlds_per_half": 10,
+            "candidates": [
+                {"label": "baseline", "halves": [half(0.8), half(0.78), half(0.94)]},
+                {"label": "collision=5", "halves": [half(0.84)]},
+            ],
+        });
+        let dir = std::env::temp_dir().join(format!("hint-tune-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("tune.png");
+        plot(&out, &path).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert!(bytes.starts_with(b"\x89PNG"), "a PNG");
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }
