@@ -717,11 +717,12 @@ async fn a_server_judges_the_views_its_ensemble_names() {
         assert_eq!(replies[a].actions.len(), replies[b].actions.len());
         assert_ne!(replies[a].collision_probabilities, replies[b].collision_probabilities);
     }
-    // The tuned ensemble (the default) judges each robot in its own views: since perception
-    // version 4 every robot in the image as taken, to the value as the `none` ensemble does.
+    // The tuned ensemble (the default) judges each robot in its own views: with perception
+    // version 5 the car in the image as taken and the lagged car in its mirror too (decision
+    // 039), to the value as the `none` and `mirror` ensembles do.
     let lag = request("car-lag", 3);
     let mut by = Vec::new();
-    for ensemble in [Ensemble::None, Ensemble::MirrorZoom, Ensemble::Tuned] {
+    for ensemble in [Ensemble::None, Ensemble::Mirror, Ensemble::MirrorZoom, Ensemble::Tuned] {
         let server = start(ServerConfig { ensemble, ..cpu() }).await;
         let mut c = client(&server.url()).await;
         by.push((c.plan(request("car", 0)).await.unwrap(), c.plan(lag.clone()).await.unwrap()));
@@ -731,21 +732,22 @@ async fn a_server_judges_the_views_its_ensemble_names() {
             let of = |robot: &str| {
                 info.robots.iter().find(|r| r.robot == robot).map(|r| r.backend.clone())
             };
-            assert_eq!(info.backend, "cpu", "nothing encoded that no robot uses");
+            assert_eq!(info.backend, "cpu+mirror", "the views some robot uses, no more");
             assert_eq!(of("car").as_deref(), Some("cpu"));
-            assert_eq!(of("car-lag").as_deref(), Some("cpu"));
+            assert_eq!(of("car-lag").as_deref(), Some("cpu+mirror"));
         }
         server.stop().await.expect("server stops cleanly");
     }
-    let (tuned_car, tuned_lag) = &by[2];
+    let (tuned_car, tuned_lag) = &by[3];
     assert_eq!(ServerConfig::default().ensemble, Ensemble::Tuned);
-    assert_eq!((tuned_car.backend.as_str(), tuned_lag.backend.as_str()), ("cpu", "cpu"));
+    assert_eq!((tuned_car.backend.as_str(), tuned_lag.backend.as_str()), ("cpu", "cpu+mirror"));
     let same = |a: &pb::PlanResponse, b: &pb::PlanResponse| {
         a.actions == b.actions && a.collision_probabilities == b.collision_probabilities
     };
     assert!(same(tuned_car, &by[0].0), "the car as under no ensemble");
-    assert!(same(tuned_lag, &by[0].1), "the lagged car as under no ensemble");
-    assert!(!same(&by[0].1, &by[1].1), "the zoomed views change the lagged car's plan");
+    assert!(same(tuned_lag, &by[1].1), "the lagged car as under the mirror ensemble");
+    assert!(!same(&by[0].1, &by[1].1), "the mirror changes the lagged car's plan");
+    assert!(!same(&by[1].1, &by[2].1), "the zoomed views change it again");
 }
 
 async fn futures_join<T>(tasks: Vec<tokio::task::JoinHandle<T>>) -> Vec<T> {

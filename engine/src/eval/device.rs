@@ -40,8 +40,9 @@ pub enum Ensemble {
     MirrorZoom,
     /// Each robot's views as its serving profile gives them (`[views]` of
     /// `dynamics/<robot>/serving.toml`; since perception version 4, a student distilled from
-    /// version 3's mirror ensemble, the image as taken for every shipped robot). The evaluator
-    /// encodes only the views some robot uses.
+    /// version 3's mirror ensemble, the image as taken for the shipped robots but the lagged car,
+    /// which version 5 judges in its mirror too). The evaluator holds only the views some robot
+    /// uses, and encodes each request in its robot's alone ([`super::Evaluator::encode_judged`]).
     #[default]
     Tuned,
 }
