@@ -182,10 +182,11 @@ fn navigate_one_car(extra: &[&str]) -> serde_json::Value {
 
 #[test]
 fn navigate_runs_the_mirror_ensemble_under_the_oracle_rows_too() {
-    // The tuned views are navigate's default, as the server's: since perception version 4 the
-    // image as taken for every robot (navigate's arithmetic is float32 unless asked).
+    // The tuned views are navigate's default, as the server's: with perception version 5 the
+    // image as taken for the car, and its mirror too for the lagged car (decision 039), so the
+    // evaluator holds the mirror (navigate's arithmetic is float32 unless asked).
     let v = navigate_one_car(&["--oracle", "learned,oracle-dynamics"]);
-    assert_eq!((&v["backend"], &v["ensemble"]), (&"cpu".into(), &"tuned".into()));
+    assert_eq!((&v["backend"], &v["ensemble"]), (&"cpu+mirror".into(), &"tuned".into()));
     assert_eq!(v["views"]["car"], "cpu");
     assert_eq!(v["cells"].as_array().unwrap().len(), 2);
     assert_eq!(navigate_one_car(&["--ensemble", "none"])["backend"], "cpu");

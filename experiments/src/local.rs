@@ -63,7 +63,12 @@ impl PlanSource for LocalPlanner {
     fn plan(&mut self, obs: &Observation<'_>) -> Result<PlanReply, String> {
         let stacked = self.evaluator.perception().in_channels == 6;
         let input = ImageInput { current: obs.image, previous: stacked.then_some(obs.previous) };
-        let embedding = self.evaluator.encode(&[input]).map_err(|e| e.to_string())?.remove(0);
+        // In this robot's views alone, as the server encodes it.
+        let embedding = self
+            .evaluator
+            .encode_judged(&[input], &[self.views])
+            .map_err(|e| e.to_string())?
+            .remove(0);
         let mut reward = Reward::preset(self.reward, obs.goal).with_goal_radius(obs.goal_radius);
         for (name, v) in &self.weights {
             reward.set_weight(name, *v)?;
