@@ -249,7 +249,7 @@ fn judge(s: &Arc<Served>, j: &Joined, t: usize, config: &ServerConfig) -> Option
     }
     let evaluator = s.evaluator_for(v.in_blocks);
     let image = ImageInput { current: &v.image, previous: v.previous.as_deref() };
-    let embedding = evaluator.encode(&[image]).ok()?.pop()?;
+    let embedding = evaluator.encode_judged(&[image], &[v.views()]).ok()?.pop()?;
     let request = EvalRequest {
         embedding: &embedding,
         dynamics,
