@@ -175,12 +175,7 @@ impl Evaluator for FallbackEvaluator {
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        if self.on_gpu()
-            && let Some(r) = self.settle(self.gpu.encode(images))
-        {
-            return r;
-        }
-        self.cpu.encode(images)
+        self.encode_judged(images, &vec![Views::ALL; images.len()])
     }
 
     fn encode_judged(

@@ -71,9 +71,7 @@ impl<T: CollisionTerm> Evaluator for Rescored<T> {
     }
 
     fn encode(&self, images: &[ImageInput<'_>]) -> Result<Vec<Vec<f32>>, EvalError> {
-        let out = self.inner.encode(images)?;
-        self.term.encoded(&out);
-        Ok(out)
+        self.encode_judged(images, &vec![Views::ALL; images.len()])
     }
 
     fn encode_judged(

@@ -249,14 +249,15 @@ fn judge(s: &Arc<Served>, j: &Joined, t: usize, config: &ServerConfig) -> Option
     }
     let evaluator = s.evaluator_for(v.in_blocks);
     let image = ImageInput { current: &v.image, previous: v.previous.as_deref() };
-    let embedding = evaluator.encode_judged(&[image], &[v.views()]).ok()?.pop()?;
+    let views = v.views();
+    let embedding = evaluator.encode_judged(&[image], &[views]).ok()?.pop()?;
     let request = EvalRequest {
         embedding: &embedding,
         dynamics,
         state: &v.state,
         samples: Samples::Actions(&actions),
         reward: &v.reward,
-        views: v.views(),
+        views,
     };
     let mut out = [EvalOutput::default()];
     evaluator.evaluate(&[request], &mut out).ok()?;

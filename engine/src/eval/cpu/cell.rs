@@ -78,24 +78,26 @@ pub fn attention_rows(
         unsafe { x86::attention_rows_avx2(a, inv, (n, cells), xh, (row, col)) };
         return;
     }
-    attention_rows_portable(a, inv, (0, n), (n, cells), xh, (row, col));
+    attention_rows_portable(a, inv, (0..n, 0..cells), n, xh, (row, col));
 }
 
-/// [`attention_rows`] for the samples `from..to` (of `n`), a tile of 16 samples at a time: a
-/// tile's rows stay in L1 while every cell's run of the tile is read.
+/// [`attention_rows`] for the samples `samples` and the cells `cells` (each cell's run in `a`
+/// is `n` long), a tile of 16 samples at a time: a tile's rows stay in L1 while every cell's run
+/// of the tile is read. The SIMD kernels leave it the cells and samples past their full tiles.
 fn attention_rows_portable(
     a: &[f32],
     inv: &[f32],
-    (from, to): (usize, usize),
-    (n, cells): (usize, usize),
+    (samples, cells): (std::ops::Range<usize>, std::ops::Range<usize>),
+    n: usize,
     xh: &mut [f32],
     (row, col): (usize, usize),
 ) {
     const TILE: usize = 16;
-    for i0 in (from..to).step_by(TILE) {
-        let i1 = (i0 + TILE).min(to);
-        for (c, run) in a[..cells * n].chunks_exact(n).enumerate() {
-            for (i, (&v, &t)) in run[i0..i1].iter().zip(&inv[i0..i1]).enumerate() {
+    for i0 in samples.clone().step_by(TILE) {
+        let i1 = (i0 + TILE).min(samples.end);
+        for c in cells.clone() {
+            let run = &a[c * n + i0..c * n + i1];
+            for (i, (&v, &t)) in run.iter().zip(&inv[i0..i1]).enumerate() {
                 xh[(i0 + i) * row + col + c] = v * t;
             }
         }
@@ -242,13 +244,10 @@ mod x86 {
                     unsafe { _mm512_storeu_ps(xh.as_mut_ptr().add((i0 + j) * row + col + c0), *v) };
                 }
             }
-            for c in full_c..cells {
-                for i in i0..i0 + 16 {
-                    xh[i * row + col + c] = a[c * n + i] * inv[i];
-                }
-            }
         }
-        super::attention_rows_portable(a, inv, (full_n, n), (n, cells), xh, (row, col));
+        // The cells past the full tiles, then the samples past them.
+        super::attention_rows_portable(a, inv, (0..full_n, full_c..cells), n, xh, (row, col));
+        super::attention_rows_portable(a, inv, (full_n..n, 0..cells), n, xh, (row, col));
     }
 
     /// [`super::super::math::tanh`]'s rational, 16 lanes, with the division as `rcp14` and a
@@ -387,13 +386,10 @@ mod x86 {
                     unsafe { _mm256_storeu_ps(xh.as_mut_ptr().add((i0 + j) * row + col + c0), *v) };
                 }
             }
-            for c in full_c..cells {
-                for i in i0..i0 + 8 {
-                    xh[i * row + col + c] = a[c * n + i] * inv[i];
-                }
-            }
         }
-        super::attention_rows_portable(a, inv, (full_n, n), (n, cells), xh, (row, col));
+        // The cells past the full tiles, then the samples past them.
+        super::attention_rows_portable(a, inv, (0..full_n, full_c..cells), n, xh, (row, col));
+        super::attention_rows_portable(a, inv, (full_n..n, 0..cells), n, xh, (row, col));
     }
 
     /// [`tanh16`] in eight lanes: `rcp` (2^-12) and a Newton step (about 2^-23).
@@ -547,7 +543,7 @@ mod tests {
             attention_rows(&a, &inv, (n, cells), &mut out, (row, col));
             check(&out, "dispatched");
             let mut out = vec![-1.0f32; n * row];
-            attention_rows_portable(&a, &inv, (0, n), (n, cells), &mut out, (row, col));
+            attention_rows_portable(&a, &inv, (0..n, 0..cells), n, &mut out, (row, col));
             check(&out, "portable");
             // The AVX2 kernel too where this CPU has it (the dispatch above takes AVX-512 first).
             #[cfg(target_arch = "x86_64")]
