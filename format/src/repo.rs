@@ -120,6 +120,11 @@ pub struct TrainingSummary {
     /// Weight of the teacher's probabilities on the windows' own paths.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub distill_weight: f32,
+    /// With an input that says which platform (perception, `hint-train perception
+    /// --platform-input`): the dataset, counted from 0 in the datasets' order, whose platform the
+    /// model was folded for.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub platform_input: Option<usize>,
 }
 
 fn is_zero_usize(v: &usize) -> bool {

@@ -137,6 +137,19 @@ impl PerceptionHead {
     /// `init` `[B, 2 * hidden]` (from the encoder; with attention followed by the map),
     /// `pose_changes` `[B, H, 3]` already divided by `pose_scale` -> logits `[B, H]`.
     pub fn forward(&self, init: Tensor<2>, pose_changes: Tensor<3>) -> Tensor<2> {
+        self.forward_offset(init, pose_changes, None)
+    }
+
+    /// [`Self::forward`] with `offset` `[B, width]` added to each window's first pose-branch
+    /// layer at every step (before its activation): a one-hot input of the window's platform
+    /// beside its pose changes, as `hint-train perception --platform-input` trains it. Folded
+    /// into that layer's bias for one platform ([`Self::fold_offset`]) it is the plain head.
+    pub fn forward_offset(
+        &self,
+        init: Tensor<2>,
+        pose_changes: Tensor<3>,
+        offset: Option<Tensor<2>>,
+    ) -> Tensor<2> {
         let [batch, horizon, _] = pose_changes.dims();
         let hidden = self.lstm.hidden_size();
         let mut h = init.clone().narrow(1, 0, hidden);
@@ -149,6 +162,11 @@ impl PerceptionHead {
                 last_input = x.clone();
             }
             x = layer.forward(x);
+            if let (0, Some(offset)) = (i, &offset) {
+                let width = offset.dims()[1];
+                let per_step: Tensor<3> = offset.clone().unsqueeze_dim(1);
+                x = x + per_step.repeat_dim(1, horizon).reshape([batch * horizon, width]);
+            }
             if i + 1 < n {
                 x = relu(x);
             }
@@ -172,6 +190,19 @@ impl PerceptionHead {
             outs.push(self.out2.forward(relu(self.out1.forward(h.clone())))); // [B, 1]
         }
         Tensor::cat(outs, 1) // [B, H]
+    }
+}
+
+impl PerceptionHead {
+    /// Adds `offset` `[width]` to the first pose-branch layer's bias: the head as
+    /// [`Self::forward_offset`] runs it with that offset on every window.
+    pub fn fold_offset(&mut self, offset: Tensor<1>) {
+        let first = &mut self.pose[0];
+        let bias = match first.bias.take() {
+            Some(b) => b.val() + offset,
+            None => offset,
+        };
+        first.bias = Some(burn::module::Param::from_tensor(bias));
     }
 }
 
@@ -211,6 +242,52 @@ pub fn images_to_chw(
                 for p in 0..plane {
                     out[base + p] = frame[p * 3 + ch] as f32 * (2.0 / 255.0) - 1.0;
                 }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::weights::values;
+
+    #[test]
+    fn an_offset_folded_into_the_first_layer_is_the_head_run_with_that_offset() {
+        let device = Device::flex();
+        let config = PerceptionConfig::new().with_horizon(3).with_attention(true);
+        let model = PerceptionModel::init(&config, &device);
+        let [h, w] = config.image_hw;
+        let frames: Vec<Vec<u8>> = (0..2)
+            .map(|k| (0..h * w * 3).map(|i| ((i * 7 + k * 31) % 251) as u8).collect())
+            .collect();
+        let mut pixels = Vec::new();
+        images_to_chw(&[&frames[0], &frames[1]], config.image_hw, 3, &mut pixels);
+        let init = model
+            .encoder
+            .forward(Tensor::from_data(TensorData::new(pixels, [2, 3, h, w]), &device));
+        let dp: Vec<f32> = (0..18).map(|i| i as f32 * 0.07 - 0.5).collect();
+        let dp = Tensor::<3>::from_data(TensorData::new(dp, [2, 3, 3]), &device);
+        let width = config.pose_embed[0];
+        let rows: Vec<f32> = (0..2 * width).map(|i| ((i * 13 % 17) as f32 - 8.0) * 0.1).collect();
+        let offset = Tensor::<2>::from_data(TensorData::new(rows.clone(), [2, width]), &device);
+        let with = values(model.head.forward_offset(init.clone(), dp.clone(), Some(offset)));
+        let plain = values(model.head.forward(init.clone(), dp.clone()));
+        assert!(
+            with.iter().zip(&plain).any(|(a, b)| (a - b).abs() > 1e-3),
+            "the offset changed no logit: {with:?}"
+        );
+        for i in 0..2 {
+            let mut head = model.head.clone();
+            let row = Tensor::<1>::from_data(
+                TensorData::new(rows[i * width..(i + 1) * width].to_vec(), [width]),
+                &device,
+            );
+            head.fold_offset(row);
+            let one = |t: Tensor<2>| t.narrow(0, i, 1);
+            let folded = values(head.forward(one(init.clone()), dp.clone().narrow(0, i, 1)));
+            for (a, b) in folded.iter().zip(&with[i * 3..(i + 1) * 3]) {
+                assert!((a - b).abs() < 1e-5, "window {i}: folded {folded:?}, offset {with:?}");
             }
         }
     }

@@ -109,6 +109,14 @@ pub struct TrainOptions {
     /// only, 0 the labels only.
     #[serde(default)]
     pub distill_weight: f32,
+    /// An input that says which platform (perception): each window's source, one-hot over the
+    /// sources, beside its pose changes at the pose branch's first layer, learned as one offset
+    /// of that layer per source. The model is served to the platform of source `N`: its offset
+    /// is folded into the layer's bias, so the saved model has the plain architecture (and the
+    /// held-out evaluation judges every source's windows as that platform's). `None`: no such
+    /// input.
+    #[serde(default)]
+    pub platform_input: Option<usize>,
 }
 
 /// A perception model whose per-step collision probabilities a student learns: with `mirror`,
@@ -487,6 +495,37 @@ fn distill_batch(
     }
 }
 
+/// The model being trained and, with [`TrainOptions::platform_input`], its per-source offsets
+/// of the pose branch's first layer (`[sources, width]`).
+#[derive(Module, Debug)]
+struct Trainee {
+    model: PerceptionModel,
+    platform: Option<burn::module::Param<Tensor<2>>>,
+}
+
+impl Trainee {
+    /// Logits of a batch whose windows come from the sources `sources_of`.
+    fn forward(&self, images: Tensor<4>, pose_changes: Tensor<3>, sources_of: &[i64]) -> Tensor<2> {
+        let init = self.model.encoder.forward(images);
+        let offset = self.platform.as_ref().map(|p| {
+            let device = pose_changes.device();
+            let idx = TensorData::new(sources_of.to_vec(), [sources_of.len()]);
+            p.val().select(0, Tensor::<1, Int>::from_data(idx, &device))
+        });
+        self.model.head.forward_offset(init, pose_changes, offset)
+    }
+
+    /// The model without autodiff, as served to the platform of source `deployed`.
+    fn served(&self, deployed: Option<usize>) -> PerceptionModel {
+        let Trainee { mut model, platform } = self.valid();
+        if let (Some(p), Some(d)) = (platform, deployed) {
+            let [_, width] = p.val().dims();
+            model.head.fold_offset(p.val().narrow(0, d, 1).reshape([width]));
+        }
+        model
+    }
+}
+
 /// Trains a perception model on `sources`.
 ///
 /// # Errors
@@ -508,12 +547,29 @@ pub fn train_perception(
     let mut rng = rand_pcg::Pcg64::seed_from_u64(o.seed);
     let train_device = device.clone().autodiff();
     Device::seed(&train_device, o.seed);
-    let mut model = match &o.init {
+    let model = match &o.init {
         Some(t) => {
             crate::weights::perception_from(config, t, &train_device).map_err(anyhow::Error::msg)?
         }
         None => PerceptionModel::init(config, &train_device),
     };
+    let platform = match o.platform_input {
+        None => None,
+        Some(_) if o.teacher.is_some() => {
+            bail!("--platform-input trains on the labels alone; it does not take a --teacher")
+        }
+        Some(d) if d >= sources.len() || sources.len() < 2 => bail!(
+            "--platform-input {d}: the platform the model is served to is one of its {} \
+             datasets, counted from 0, and a one-hot of the platform needs at least two",
+            sources.len()
+        ),
+        Some(_) => {
+            let width = config.pose_embed[0];
+            let zeros = Tensor::<2>::zeros([sources.len(), width], &train_device);
+            Some(burn::module::Param::from_tensor(zeros))
+        }
+    };
+    let mut trainee = Trainee { model, platform };
     let mut optim = adam(o);
     let step_weights = far_step_weights(config.horizon, o.far_weight).map(|w| {
         Tensor::<1>::from_data(TensorData::new(w, [config.horizon]), &train_device)
@@ -524,9 +580,10 @@ pub fn train_perception(
     let start = Instant::now();
     pb.set_length(o.steps as u64);
     for step in 1..=o.steps {
-        let items: Vec<WindowItem<'_>> = (0..o.batch_size)
+        let (items, sources_of): (Vec<WindowItem<'_>>, Vec<i64>) = (0..o.batch_size)
             .map(|_| {
-                let s = &sources[sampler.sample(&mut rng)];
+                let source = sampler.sample(&mut rng);
+                let s = &sources[source];
                 let t = s.sample_train(o.collision_fraction, &mut rng);
                 let stride = if o.time_stretch > 1 && rng.random::<f32>() < o.stretch_fraction {
                     rng.random_range(2..=o.time_stretch)
@@ -549,9 +606,9 @@ pub fn train_perception(
                 } else {
                     0
                 };
-                WindowItem { source: s, t, stride, offset, mirror, shift }
+                (WindowItem { source: s, t, stride, offset, mirror, shift }, source as i64)
             })
-            .collect();
+            .unzip();
         let weigh = |mask: Tensor<2>| match &step_weights {
             Some(w) => mask * w.clone(),
             None => mask,
@@ -559,7 +616,7 @@ pub fn train_perception(
         let loss = match &o.teacher {
             None => {
                 let batch = perception_batch(config, &items, &train_device);
-                let logits = model.forward(batch.images, batch.pose_changes);
+                let logits = trainee.forward(batch.images, batch.pose_changes, &sources_of);
                 masked_bce(logits, batch.labels, weigh(batch.mask))
             }
             Some(teacher) => {
@@ -575,8 +632,8 @@ pub fn train_perception(
                 );
                 let b = items.len();
                 let images = Tensor::<4>::from_data(inner.images.into_data(), &train_device);
-                let emb = model.encoder.forward(images).select(0, d.image_of);
-                let logits = model.head.forward(emb, d.pose_changes);
+                let emb = trainee.model.encoder.forward(images).select(0, d.image_of);
+                let logits = trainee.model.head.forward(emb, d.pose_changes);
                 let soft = masked_bce(logits.clone(), d.targets, weigh(d.mask));
                 let w = o.distill_weight as f64;
                 if w >= 1.0 {
@@ -589,13 +646,13 @@ pub fn train_perception(
                 }
             }
         };
-        let grads = GradientsParams::from_grads(loss.backward(), &model);
-        model = optim.step(o.learning_rate, model, grads);
+        let grads = GradientsParams::from_grads(loss.backward(), &trainee);
+        trainee = optim.step(o.learning_rate, trainee, grads);
         loss_sum += scalar(loss);
         loss_n += 1;
         let validate = step == o.steps || (o.val_every > 0 && step % o.val_every == 0);
         if validate {
-            let valid = model.valid();
+            let valid = trainee.served(o.platform_input);
             let (_, overall) =
                 evaluate_perception(&valid, config, sources, o.val_windows, true, device);
             let train_loss = loss_sum / loss_n as f64;
@@ -611,7 +668,7 @@ pub fn train_perception(
         pb.inc(1);
     }
     let seconds = start.elapsed().as_secs_f64();
-    let model = model.valid();
+    let model = trainee.served(o.platform_input);
     let (per_source, overall) =
         evaluate_perception(&model, config, sources, o.final_val_windows, true, device);
     let report = PerceptionReport {
@@ -866,6 +923,7 @@ mod tests {
             teacher: None,
             distill_paths: 0,
             distill_weight: 0.0,
+            platform_input: None,
         }
     }
 
@@ -903,6 +961,35 @@ mod tests {
             report.overall.loss,
             before.loss
         );
+    }
+
+    #[test]
+    fn a_platform_input_is_learned_and_folded_for_the_served_platform() {
+        let dirs = [tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap()];
+        collect(dirs[0].path(), RobotKind::Car, EnvKind::Room, 800, Policy::Correlated);
+        collect(dirs[1].path(), RobotKind::Jackal, EnvKind::Urban, 800, Policy::Correlated);
+        let horizon = 4;
+        let sources: Vec<Source> =
+            dirs.iter().map(|d| Source::load(d.path(), horizon).unwrap()).collect();
+        let mut config = PerceptionConfig::new().with_horizon(horizon);
+        config.pose_scale = pose_change_std(&sources, horizon, 500);
+        let device = Device::flex();
+        let train = |platform_input: Option<usize>, sources: &[Source]| {
+            let o = TrainOptions { platform_input, ..options(30, 16, 1e-3) };
+            train_perception(&config, sources, &o, &device, &ProgressBar::hidden())
+        };
+        let first_bias = |m: &PerceptionModel| values(m.head.pose[0].bias.as_ref().unwrap().val());
+        let (plain, _) = train(None, &sources).unwrap();
+        let (as_car, _) = train(Some(0), &sources).unwrap();
+        let (as_jackal, _) = train(Some(1), &sources).unwrap();
+        // The same draws and initialisation: the folded offsets are what sets them apart.
+        let (p, c, j) = (first_bias(&plain), first_bias(&as_car), first_bias(&as_jackal));
+        assert!(c.iter().zip(&j).any(|(a, b)| (a - b).abs() > 1e-5), "{c:?} vs {j:?}");
+        assert!(p.iter().zip(&j).any(|(a, b)| (a - b).abs() > 1e-5), "{p:?} vs {j:?}");
+        let e = train(Some(2), &sources).err().expect("a third platform of two").to_string();
+        assert!(e.contains("--platform-input 2") && e.contains("2 datasets"), "{e}");
+        let e = train(Some(0), &sources[..1]).err().expect("one dataset").to_string();
+        assert!(e.contains("at least two"), "{e}");
     }
 
     #[test]

@@ -115,6 +115,14 @@ enum Command {
         /// models only (--init and --teacher keep theirs).
         #[arg(long, value_name = "DATASET")]
         pose_scale_from: Option<PathBuf>,
+        /// An input that says which platform: each window's dataset, one-hot, beside its pose
+        /// changes at the pose branch's first layer (learned as one offset of that layer per
+        /// dataset). The model is saved for the platform of dataset N of --data (counted from
+        /// 0): its offset folded into the layer's bias, so the saved model is served as any
+        /// other, and its held-out figures judge every dataset's windows as that platform's.
+        /// Needs two datasets or more; not with --teacher.
+        #[arg(long, value_name = "N")]
+        platform_input: Option<usize>,
         #[command(flatten)]
         augment: Augment,
         #[command(flatten)]
@@ -208,11 +216,12 @@ fn run(cli: Cli) -> Result<()> {
             stack_previous,
             attention,
             pose_scale_from,
+            platform_input,
             augment,
             distill,
             common,
         } => perception(
-            (&data, pose_scale_from.as_deref()),
+            (&data, pose_scale_from.as_deref(), platform_input),
             env_ratio,
             collision_fraction,
             augment,
@@ -332,6 +341,7 @@ fn options(c: &Common, steps: usize, batch: usize, lr: f64, wd: f64) -> TrainOpt
         teacher: None,
         distill_paths: 0,
         distill_weight: 0.0,
+        platform_input: None,
     }
 }
 
@@ -359,6 +369,7 @@ fn summary(o: &TrainOptions, c: &Common, seconds: f64, samples_per_s: f64) -> Tr
         teacher: None,
         distill_paths: o.distill_paths,
         distill_weight: o.distill_weight,
+        platform_input: o.platform_input,
     }
 }
 
@@ -451,7 +462,7 @@ fn same_dir(a: &Path, b: &Path) -> bool {
 }
 
 fn perception(
-    (data, pose_scale_from): (&[PathBuf], Option<&Path>),
+    (data, pose_scale_from, platform_input): (&[PathBuf], Option<&Path>, Option<usize>),
     env_ratio: Option<Vec<f32>>,
     collision_fraction: f32,
     a: Augment,
@@ -728,6 +739,7 @@ fn perception(
         bail!("--teacher takes images of {:?}, the model {:?}", t.config.image_hw, config.image_hw);
     }
     o.env_ratios = env_ratio;
+    o.platform_input = platform_input;
     o.collision_fraction = collision_fraction;
     o.time_stretch = time_stretch;
     o.stretch_fraction = if time_stretch > 1 { stretch_fraction } else { 0.0 };
