@@ -986,9 +986,9 @@ mod tests {
         let (p, c, j) = (first_bias(&plain), first_bias(&as_car), first_bias(&as_jackal));
         assert!(c.iter().zip(&j).any(|(a, b)| (a - b).abs() > 1e-5), "{c:?} vs {j:?}");
         assert!(p.iter().zip(&j).any(|(a, b)| (a - b).abs() > 1e-5), "{p:?} vs {j:?}");
-        let e = train(Some(2), &sources).err().expect("a third platform of two").to_string();
+        let e = train(Some(2), &sources).expect_err("a third platform of two").to_string();
         assert!(e.contains("--platform-input 2") && e.contains("2 datasets"), "{e}");
-        let e = train(Some(0), &sources[..1]).err().expect("one dataset").to_string();
+        let e = train(Some(0), &sources[..1]).expect_err("one dataset").to_string();
         assert!(e.contains("at least two"), "{e}");
     }
 
