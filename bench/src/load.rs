@@ -344,7 +344,8 @@ async fn measure_with(
         ..ServerConfig::default()
     };
     let server = Server::new(config)?;
-    let backend = server.handle().backend();
+    let handle = server.handle();
+    let backend = handle.backend();
     let server_capture = server.handle().capture();
     let local = server.spawn("127.0.0.1:0".parse()?).await?;
     let url = local.url();
@@ -378,14 +379,19 @@ async fn measure_with(
         })
         .collect();
     // Usage once the fleet is connected and warm, and again as the load ends (still connected).
-    let usage_start = tokio::spawn(async move {
-        tokio::time::sleep_until(t0.into()).await;
-        process_usage()
-    });
+    // With the lane's busy time, whose growth over the counted time is the share it computed.
+    let usage_start = {
+        let handle = handle.clone();
+        tokio::spawn(async move {
+            tokio::time::sleep_until(t0.into()).await;
+            (process_usage(), handle.busy(), Instant::now())
+        })
+    };
     let usage_end = (drivers == 0).then(|| {
+        let handle = handle.clone();
         tokio::spawn(async move {
             tokio::time::sleep_until(end.into()).await;
-            process_usage()
+            (process_usage(), handle.busy(), Instant::now())
         })
     });
     let mut tasks = Vec::new();
@@ -511,7 +517,7 @@ async fn measure_with(
         driven.extend(d.await.map_err(|_| anyhow::anyhow!("a driving robot's thread ended"))??);
     }
     let measured = if drivers > 0 { t0.elapsed().as_secs_f64() } else { args.duration };
-    let usage_end_now = (drivers > 0).then(process_usage);
+    let usage_end_now = (drivers > 0).then(|| (process_usage(), handle.busy(), Instant::now()));
     if drivers > 0 {
         // The drivers are done: so is the load.
         stop.store(true, std::sync::atomic::Ordering::Relaxed);
@@ -519,11 +525,13 @@ async fn measure_with(
     for t in tasks {
         t.await?;
     }
-    let usage_start = usage_start.await?;
-    let usage_end = match usage_end {
+    let (usage_start, busy_start, from) = usage_start.await?;
+    let (usage_end, busy_end, to) = match usage_end {
         Some(u) => u.await?,
-        None => usage_end_now.unwrap_or((f64::NAN, 0)),
+        None => usage_end_now.unwrap_or(((f64::NAN, 0), busy_start, from)),
     };
+    let span = to.saturating_duration_since(from).as_secs_f64();
+    let busy_share = (busy_end.saturating_sub(busy_start)).as_secs_f64() / span;
     let mut reported = pb::ReportSummary::default();
     for r in reporters {
         if let Some(s) = r.await? {
@@ -581,6 +589,9 @@ async fn measure_with(
         "round_samples_min": t.round_samples.iter().cloned().fold(f64::INFINITY, f64::min),
         "server_queue_ms_p50": finite_or_null(percentile(&sorted(&t.queue_ms), 0.5)),
         "server_compute_ms_p50": finite_or_null(percentile(&sorted(&t.compute_ms), 0.5)),
+        // The share of the counted time the server's interactive lane spent planning batches:
+        // near 1 the server is bound by compute, well below it by something else.
+        "server_busy_share": finite_or_null(busy_share),
         "flooder": flooder,
         "capture": capture_out,
         "windows": windows(&t.series, args.window_s, measured),
@@ -667,7 +678,7 @@ async fn search(
 /// One measurement as a line on stderr (progress; stdout keeps the JSON clean).
 fn report_line(m: &Value) {
     eprintln!(
-        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}, degraded {} (samples p50 {}, min {}), in the server p50 {:.2} ms queued + {:.2} computing",
+        "N = {:>3}, K = {:>4}, batching {:>3}: {:>6.2} Hz/robot, p50 {:>7.1} ms, p95 {:>7.1}, p99 {:>7.1}, misses {:>4}, rejected {:>4}, mean batch {:.1}, degraded {} (samples p50 {}, min {}), in the server p50 {:.2} ms queued + {:.2} computing, busy {:.0} % of the time",
         m["robots"],
         m["samples"],
         if m["batching"].as_bool() == Some(true) { "on" } else { "off" },
@@ -683,6 +694,7 @@ fn report_line(m: &Value) {
         m["round_samples_min"],
         m["server_queue_ms_p50"].as_f64().unwrap_or(f64::NAN),
         m["server_compute_ms_p50"].as_f64().unwrap_or(f64::NAN),
+        100.0 * m["server_busy_share"].as_f64().unwrap_or(f64::NAN),
     );
 }
 

@@ -87,6 +87,9 @@ fn load_prints_the_documented_json() {
     let hz = v["achieved_hz"].as_f64().unwrap();
     assert!(hz > 2.0 && hz <= 5.5, "two robots at 5 Hz achieved {hz} Hz each");
     assert!(v["p50_ms"].as_f64().unwrap() <= v["p99_ms"].as_f64().unwrap());
+    // Two robots at 5 Hz plan for some of the time, and the share is one of the time.
+    let busy = v["server_busy_share"].as_f64().expect("server_busy_share");
+    assert!(busy > 0.0 && busy <= 1.05, "busy share {busy}");
     let out = bench(&["load", "--rate", "0"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--rate"));
     let out = bench(&["load", "--robots", "2", "--drive", "3"]);

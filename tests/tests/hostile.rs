@@ -264,7 +264,7 @@ async fn cancelled_requests_cost_no_plan() {
         assert!(g.await.unwrap().is_err(), "the quitter gave up");
     }
     assert!(!running.is_finished(), "the long plan outlasts the quitters");
-    running.await.unwrap().expect("the long plan is answered");
+    let long_plan = running.await.unwrap().expect("the long plan is answered");
     // A quitter whose request the server had not yet taken in when it gave up was never admitted.
     let admitted_quitters = s.handle.admitted() - 1;
     // One more plan, so the batcher has passed the cancelled ones.
@@ -276,6 +276,18 @@ async fn cancelled_requests_cost_no_plan() {
         "every quitter admitted was dropped unplanned"
     );
     assert!(admitted_quitters >= 1, "the case was exercised");
+    // The lane's busy time holds at least the long plan's compute (what load reports as the
+    // server's busy share).
+    let t = long_plan.timings.expect("timings");
+    let computed = Duration::from_micros(t.encode_us + t.rollout_us);
+    assert!(s.handle.busy() >= computed, "busy {:?} < {computed:?}", s.handle.busy());
+    let metrics = hint_server::service::metrics::handle().render();
+    assert!(
+        metrics
+            .lines()
+            .any(|l| l.starts_with("hint_lane_busy_microseconds_total{lane=\"interactive\"}")),
+        "{metrics}"
+    );
     s.stop().await.unwrap();
     no_server_panic();
 }

@@ -254,7 +254,9 @@ pub fn run(rx: Receiver<Job>, lane: Lane, b: Batching, stats: Arc<LaneStats>) {
         let backlog = fair.backlog();
         let t0 = Instant::now();
         let cost = run_batch(jobs, backlog, lane, &b, &stats);
-        stats.record(cost, t0.elapsed());
+        let took = t0.elapsed();
+        stats.record(cost, took);
+        m::busy(lane.name(), took);
         if !open && fair.len == 0 {
             break;
         }

@@ -56,6 +56,9 @@ pub struct LaneStats {
     pub planned: AtomicU64,
     /// Requests dropped unplanned because their caller had gone.
     pub cancelled: AtomicU64,
+    /// Time spent planning batches since the server started, nanoseconds: its rate is the share
+    /// of the time the lane computes (1: no headroom left).
+    pub busy_ns: AtomicU64,
 }
 
 impl LaneStats {
@@ -64,8 +67,9 @@ impl LaneStats {
         Duration::from_nanos((self.ns_per_unit.load(Ordering::Relaxed) as f64 * cost) as u64)
     }
 
-    /// Folds a batch of `cost` that took `took` into the running mean.
+    /// Folds a batch of `cost` that took `took` into the running mean and the busy time.
     pub fn record(&self, cost: f64, took: Duration) {
+        self.busy_ns.fetch_add(took.as_nanos() as u64, Ordering::Relaxed);
         if cost <= 0.0 {
             return;
         }

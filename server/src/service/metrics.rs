@@ -48,6 +48,14 @@ pub fn evaluator(backend: &str, precision: &str) {
     *last = Some(now);
 }
 
+/// Counts the time `lane` spent planning a batch, in microseconds (the counters are whole
+/// numbers): `rate(hint_lane_busy_microseconds_total[1m]) / 1e6` is the share of the time it
+/// computes, so a fleet that keeps it near 1 has no headroom left.
+pub fn busy(lane: &'static str, took: std::time::Duration) {
+    metrics::counter!("hint_lane_busy_microseconds_total", "lane" => lane)
+        .increment(took.as_micros() as u64);
+}
+
 /// Records a batch's size.
 pub fn batch_size(n: usize) {
     metrics::histogram!("hint_batch_size").record(n as f64);

@@ -206,6 +206,12 @@ impl ServerHandle {
         self.shared.served.load().evaluator.backend()
     }
 
+    /// Time the interactive lane has spent planning batches since the server started: sampled
+    /// twice, the difference over the wall time between is the share of it the lane computed.
+    pub fn busy(&self) -> Duration {
+        Duration::from_nanos(self.shared.interactive.busy_ns.load(Ordering::Relaxed))
+    }
+
     /// Requests planned since the server started (both lanes).
     pub fn planned(&self) -> u64 {
         let s = &self.shared;
