@@ -346,7 +346,7 @@ async fn measure_with(
     let server = Server::new(config)?;
     let handle = server.handle();
     let backend = handle.backend();
-    let server_capture = server.handle().capture();
+    let server_capture = handle.capture();
     let local = server.spawn("127.0.0.1:0".parse()?).await?;
     let url = local.url();
     let world = World::generate(EnvKind::Urban, 1);

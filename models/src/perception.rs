@@ -191,9 +191,7 @@ impl PerceptionHead {
         }
         Tensor::cat(outs, 1) // [B, H]
     }
-}
 
-impl PerceptionHead {
     /// Adds `offset` `[width]` to the first pose-branch layer's bias: the head as
     /// [`Self::forward_offset`] runs it with that offset on every window.
     pub fn fold_offset(&mut self, offset: Tensor<1>) {
