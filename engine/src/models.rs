@@ -234,6 +234,7 @@ impl PlanModels {
                     let blocks = profile.horizon.blocks;
                     let dt = m.manifest.dt.unwrap_or_default();
                     let b = BlockRobot::new(dynamics.clone(), blocks, &m.manifest.state_names, dt)
+                        .and_then(|b| b.continuing(profile.horizon.continued.unwrap_or(1.0)))
                         .map_err(|e| {
                             LoadError::Blocks(format!(
                                 "{name}: planned over the {}-step horizon of perception-long/: {e}",

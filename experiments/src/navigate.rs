@@ -161,6 +161,11 @@ pub struct NavigateArgs {
     /// repository's `perception-long/` when its horizon is B horizons, else `unrolled`.
     #[arg(long, value_name = "DIR|unrolled")]
     long_perception: Option<PathBuf>,
+    /// For the robots planned in blocks: the share of each plan's samples judged past the first
+    /// block, the best by their first block's judgement (`[horizon] continued` of a serving
+    /// profile, in (0, 1]; 1 judges all of them whole). Default: as each robot's profile says.
+    #[arg(long, value_name = "SHARE")]
+    continued: Option<f32>,
     /// An experiment, not served: a committee of perception models
     /// ([`hint_engine::eval::ensemble`]). Every path is judged by the repository's perception
     /// model and by this one too (a model directory, or `long` for the repository's
@@ -413,6 +418,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
     }
     // --stride, --memory and --risk-map plan every robot one horizon of their own.
     let horizon_blocks = if one_horizon { Some(1) } else { args.horizon_blocks };
+    if let Some(c) = args.continued {
+        if !(c > 0.0 && c <= 1.0) {
+            bail!("--continued: a share in (0, 1], got {c}");
+        }
+        if horizon_blocks == Some(1) {
+            bail!("--continued is for plans of several blocks (--horizon-blocks 2 or more)");
+        }
+    }
     if args.risk_map == Some(0) {
         bail!("--risk-map: at least 1 earlier plan");
     }
@@ -510,6 +523,15 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         Some(b) => Some(cpu_of(Arc::new(long_perception_for(&args, &models, b)?))?),
         None => models.long_perception.as_ref().map(|(_, p)| cpu_of(p.clone())).transpose()?,
     };
+    // The same model over the first block alone, for a plan that continues a share of its
+    // samples past it.
+    let first_cpu: Option<Arc<dyn Evaluator>> = long_cpu
+        .as_ref()
+        .map(|long| {
+            let h = models.perception.horizon;
+            cpu_of(Arc::new(blocks::long_perception(long.perception(), h)))
+        })
+        .transpose()?;
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -541,6 +563,12 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                     .map_err(|e| anyhow::anyhow!("--horizon-blocks: {robot}: {e}"))?,
             ),
             (None, Some(_)) => rm.blocks.clone(),
+        };
+        let block_robot = match (block_robot, args.continued) {
+            (Some(b), Some(share)) => {
+                Some(b.continuing(share).map_err(|e| anyhow::anyhow!("--continued: {e}"))?)
+            }
+            (b, _) => b,
         };
         let scenarios: Vec<(u64, usize, Scenario)> = worlds
             .iter()
@@ -602,8 +630,13 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                         ),
                         (None, None) => match (&long_cpu, &block_robot) {
                             (Some(long), Some(b)) => Arc::new(
-                                BlockEvaluator::new(cpu.clone(), long.clone(), vec![b.clone()])
-                                    .map_err(|e| anyhow::anyhow!("--horizon-blocks: {e}"))?,
+                                BlockEvaluator::new(
+                                    cpu.clone(),
+                                    long.clone(),
+                                    first_cpu.clone(),
+                                    vec![b.clone()],
+                                )
+                                .map_err(|e| anyhow::anyhow!("--horizon-blocks: {e}"))?,
                             ),
                             _ => cpu.clone(),
                         },
@@ -706,6 +739,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "seen_frames": args.seen_frames,
         "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
+        "continued": args.continued,
         "second_opinion": args.second_opinion,
         "collision_power": args.collision_power,
         "far_collision": args.far_collision,

@@ -16,6 +16,7 @@
 //! [horizon]
 //! blocks = 2                       # plan this many horizons of its dynamics model (1: one)
 //! perception = "perception-long"   # the repository's perception model that judges them
+//! continued = 0.25                 # the share of samples judged past the first block (1: all)
 //!
 //! [planner]                # MPPI defaults for its requests (a request's own fields win)
 //! samples = 4096
@@ -144,7 +145,7 @@ pub struct ViewsProfile {
 }
 
 /// `[horizon]`: how many horizons of its dynamics model the robot's HInt plans look ahead.
-#[derive(Clone, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HorizonProfile {
     /// Horizons of the dynamics model rolled out block after block (1: one horizon).
@@ -154,6 +155,11 @@ pub struct HorizonProfile {
     /// of more than one block; its horizon must be `blocks` times the dynamics model's.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub perception: Option<String>,
+    /// The share of a plan's samples judged over every block, in (0, 1]: every sample's first
+    /// block is judged, and only the best share by that judgement the whole way (the engine's
+    /// `eval::blocks`). Absent: all of them.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub continued: Option<f32>,
 }
 
 fn one() -> usize {
@@ -162,7 +168,7 @@ fn one() -> usize {
 
 impl Default for HorizonProfile {
     fn default() -> Self {
-        Self { blocks: 1, perception: None }
+        Self { blocks: 1, perception: None, continued: None }
     }
 }
 
@@ -303,6 +309,14 @@ impl ServingProfile {
         {
             return Err(format!("horizon.perception is '{dir}': a directory of the repository"));
         }
+        if let Some(c) = h.continued
+            && !(c > 0.0 && c <= 1.0)
+        {
+            return Err(format!("horizon.continued is {c}, must be in (0, 1]"));
+        }
+        if h.continued.is_some() && h.blocks < 2 {
+            return Err("horizon.continued is for a plan of several blocks (horizon.blocks)".into());
+        }
         let p = &self.planner;
         if let Some(s) = p.samples
             && !(1..=MAX_SAMPLES).contains(&s)
@@ -368,6 +382,7 @@ mod tests {
             [horizon]
             blocks = 2
             perception = "perception-long"
+            continued = 0.25
             [planner]
             samples = 2048
             iterations = 2
@@ -381,6 +396,7 @@ mod tests {
         assert_eq!(p.reward.weights(), [("collision", 3.0), ("heading", 0.0), ("cost_to_go", 0.2)]);
         assert_eq!((p.views.mirror, p.views.zoom), (true, false));
         assert_eq!(p.block_perception(), Some("perception-long"));
+        assert_eq!(p.horizon.continued, Some(0.25));
         assert_eq!(parse(&p.to_toml()).unwrap(), p, "what it writes it reads");
         assert_eq!(parse("").unwrap().horizon.blocks, 1, "every section is optional");
     }
@@ -396,6 +412,9 @@ mod tests {
             ("[horizon]\nblocks = 0", "horizon.blocks"),
             ("[horizon]\nblocks = 2", "horizon.perception"),
             ("[horizon]\nblocks = 2\nperception = \"../elsewhere\"", "horizon.perception"),
+            ("[horizon]\nblocks = 2\nperception = \"p\"\ncontinued = 0.0", "horizon.continued"),
+            ("[horizon]\nblocks = 2\nperception = \"p\"\ncontinued = 1.5", "horizon.continued"),
+            ("[horizon]\ncontinued = 0.5", "horizon.continued"),
             ("[planner]\nsamples = 0", "planner.samples"),
             ("[planner]\nsmoothing = 1.5", "planner.smoothing"),
             ("[walking]\nspeed = 1", "walking"),

@@ -580,7 +580,7 @@ async fn shutdown_finishes_admitted_requests() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let _serial = SERIAL.lock().await;
-    use hint_engine::eval::blocks::BlockEvaluator;
+    use hint_engine::eval::blocks::{BlockEvaluator, long_perception};
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::eval::{Evaluator, ImageInput};
     use hint_engine::models::PlanModels;
@@ -615,12 +615,15 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let views = Ensemble::default().views(models.tuned_views());
     let plain: Arc<dyn Evaluator> =
         Arc::new(CpuEvaluator::new(models.perception.clone()).with_views(views));
-    // The limited Jackal is planned in blocks, judged by the long perception model.
+    // The limited Jackal is planned in blocks, judged by the long perception model: every
+    // sample's first block by it over one block, the share its profile continues over both.
     let (_, long) = models.long_perception.clone().expect("the shipped perception-long/");
+    let first = Arc::new(long_perception(&long, models.perception.horizon));
     let blocks: Arc<dyn Evaluator> = Arc::new(
         BlockEvaluator::new(
             plain.clone(),
             Arc::new(CpuEvaluator::new(long).with_views(views)),
+            Some(Arc::new(CpuEvaluator::new(first).with_views(views))),
             models.block_robots(),
         )
         .unwrap(),

@@ -15,9 +15,20 @@
 //! Which robots the service plans in blocks their serving profiles say
 //! ([`crate::models::RobotModel::in_blocks`]);
 //! `hint-bench navigate --horizon-blocks` tries it on any.
+//!
+//! **Continued share.** The long model's recurrent head is most of such a plan's cost, and its
+//! work grows with the steps it judges. A robot whose profile continues only a share of its
+//! samples (`[horizon] continued`, [`BlockRobot::continued`]) has every sample's first block
+//! judged by the long model unrolled over that block alone (causal: the same probabilities it
+//! gives those steps over the whole horizon), each sample scored with its first block's last
+//! probability held over the blocks after, and only the best share by that score judged over the
+//! whole horizon. Those get exactly the probabilities and rewards a plan of all samples gives
+//! them; the rest get the reward `-inf` (no weight in MPPI's average, never a CEM elite) and their
+//! held probabilities.
 
 use std::sync::Arc;
 
+use super::cpu::rollout::task_reward;
 use super::views::Views;
 use super::{
     EvalError, EvalOutput, EvalRequest, Evaluator, ImageInput, PackedDynamics, PackedPerception,
@@ -247,6 +258,9 @@ pub struct BlockRobot {
     pub planned: Arc<PackedDynamics>,
     /// How its blocks follow one another.
     pub rollout: BlockRollout,
+    /// The share of a plan's samples judged over every block (module docs), in (0, 1]; 1 judges
+    /// all of them whole.
+    pub continued: f32,
 }
 
 impl BlockRobot {
@@ -266,7 +280,25 @@ impl BlockRobot {
         }
         let rollout = BlockRollout::new(blocks, state_names, trained.action_dim, dt)?;
         let planned = Arc::new(long_dynamics(&trained, blocks));
-        Ok(Self { trained, planned, rollout })
+        Ok(Self { trained, planned, rollout, continued: 1.0 })
+    }
+
+    /// The same robot with only the share `continued` of its samples judged past the first
+    /// block (module docs).
+    ///
+    /// # Errors
+    /// A share outside (0, 1].
+    pub fn continuing(mut self, continued: f32) -> Result<Self, String> {
+        if !(continued > 0.0 && continued <= 1.0) {
+            return Err(format!("continued share {continued} is not in (0, 1]"));
+        }
+        self.continued = continued;
+        Ok(self)
+    }
+
+    /// How many of `k` samples are judged over every block: at least 1, at most `k`.
+    pub fn kept(&self, k: usize) -> usize {
+        ((k as f64 * f64::from(self.continued)).ceil() as usize).clamp(1, k.max(1))
     }
 }
 
@@ -278,18 +310,25 @@ pub struct BlockEvaluator {
     short: Arc<dyn Evaluator>,
     /// Judges the whole path: a perception model of the long horizon.
     long: Arc<dyn Evaluator>,
+    /// The same model unrolled over the first block alone, for the robots that continue only a
+    /// share of their samples (module docs).
+    first: Option<Arc<dyn Evaluator>>,
     robots: Vec<BlockRobot>,
 }
 
 impl BlockEvaluator {
     /// `short` evaluates the dynamics models as trained, `long` judges paths of the long
-    /// horizon; `robots` are the robots it plans.
+    /// horizon; `robots` are the robots it plans. `first`, the long model unrolled over one
+    /// block ([`long_perception`]), judges the first blocks of the robots that continue only a
+    /// share of their samples ([`BlockRobot::continued`]).
     ///
     /// # Errors
-    /// A robot whose blocks do not span `long`'s horizon.
+    /// A robot whose blocks do not span `long`'s horizon; one that continues a share with no
+    /// `first`, or a `first` whose horizon is not one block.
     pub fn new(
         short: Arc<dyn Evaluator>,
         long: Arc<dyn Evaluator>,
+        first: Option<Arc<dyn Evaluator>>,
         robots: Vec<BlockRobot>,
     ) -> Result<Self, String> {
         let h = long.perception().horizon;
@@ -300,7 +339,68 @@ impl BlockEvaluator {
                 r.rollout.blocks, r.trained.horizon
             ));
         }
-        Ok(Self { short, long, robots })
+        for r in robots.iter().filter(|r| r.continued < 1.0) {
+            match &first {
+                None => {
+                    return Err(format!(
+                        "a robot continues {} of its samples past the first block, and no \
+                         evaluator judges first blocks",
+                        r.continued
+                    ));
+                }
+                Some(f) if f.perception().horizon != r.trained.horizon => {
+                    return Err(format!(
+                        "the first-block evaluator judges {} steps, a block is {}",
+                        f.perception().horizon,
+                        r.trained.horizon
+                    ));
+                }
+                Some(_) => {}
+            }
+        }
+        Ok(Self { short, long, first, robots })
+    }
+
+    /// The collision probabilities `[K][B H]` of the paths `dp` (`[K][B H][3]`) when only the
+    /// best `kept` of the `k` samples are judged whole (module docs), and every sample's reward
+    /// into `reward`: the exact one for those, `-inf` for the rest.
+    fn judge_best(
+        &self,
+        first: &dyn Evaluator,
+        r: &EvalRequest<'_>,
+        a: &[f32],
+        dp: &[f32],
+        (k, kept, h): (usize, usize, usize),
+        reward: &mut [f32],
+    ) -> Result<Vec<f32>, EvalError> {
+        let n = self.long.perception().horizon;
+        let heads: Vec<f32> =
+            (0..k).flat_map(|i| dp[i * n * 3..(i * n + h) * 3].iter().copied()).collect();
+        let early = learned_collisions(first, r, &heads)?;
+        // Each sample's first block, its last probability held over the blocks after.
+        let mut collision: Vec<f32> = early
+            .chunks_exact(h)
+            .flat_map(|c| c.iter().copied().chain(std::iter::repeat_n(c[h - 1], n - h)))
+            .collect();
+        rescore(r.reward, r.dynamics.turning, a, dp, &collision, n, reward);
+        let mut order: Vec<usize> = (0..k).collect();
+        if kept < k {
+            order.select_nth_unstable_by(kept - 1, |&x, &y| reward[y].total_cmp(&reward[x]));
+        }
+        let best = &mut order[..kept];
+        best.sort_unstable();
+        let paths: Vec<f32> =
+            best.iter().flat_map(|&i| dp[i * n * 3..(i + 1) * n * 3].iter().copied()).collect();
+        let whole = learned_collisions(&*self.long, r, &paths)?;
+        // The rest take no part; those judged whole are rescored alone.
+        reward.fill(f32::NEG_INFINITY);
+        let adim = a.len() / k;
+        for (&i, c) in best.iter().zip(whole.chunks_exact(n)) {
+            collision[i * n..(i + 1) * n].copy_from_slice(c);
+            let (path, seq) = (&dp[i * n * 3..(i + 1) * n * 3], &a[i * adim..(i + 1) * adim]);
+            reward[i] = task_reward(r.reward, r.dynamics.turning, path, c, seq);
+        }
+        Ok(collision)
     }
 }
 
@@ -348,13 +448,27 @@ impl Evaluator for BlockEvaluator {
                 )?;
             let k = check_request(self.long.perception(), self.long.embedding_len(), r)?;
             let dp = robot.rollout.poses(&*self.short, &robot.trained, r, a, k)?;
-            let collision = if r.reward.needs_perception() {
-                learned_collisions(&*self.long, r, &dp)?
-            } else {
-                vec![0.0; k * n]
-            };
             o.resize(k, n);
-            rescore(r.reward, r.dynamics.turning, a, &dp, &collision, n, &mut o.reward);
+            let kept = robot.kept(k);
+            let collision = match &self.first {
+                Some(first) if kept < k && r.reward.needs_perception() => self.judge_best(
+                    &**first,
+                    r,
+                    a,
+                    &dp,
+                    (k, kept, robot.trained.horizon),
+                    &mut o.reward,
+                )?,
+                _ => {
+                    let collision = if r.reward.needs_perception() {
+                        learned_collisions(&*self.long, r, &dp)?
+                    } else {
+                        vec![0.0; k * n]
+                    };
+                    rescore(r.reward, r.dynamics.turning, a, &dp, &collision, n, &mut o.reward);
+                    collision
+                }
+            };
             o.pose_changes = dp;
             o.collision = collision;
         }
@@ -417,7 +531,7 @@ mod tests {
         let mut one = [EvalOutput::default()];
         s.short.evaluate(&[req(&car.trained, Samples::Actions(&actions[..h]))], &mut one).unwrap();
         let blocks =
-            BlockEvaluator::new(s.short.clone(), s.long.clone(), vec![car.clone()]).unwrap();
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![car.clone()]).unwrap();
         assert_eq!(blocks.perception().horizon, 2 * h);
         let mut two = [EvalOutput::default()];
         blocks.evaluate(&[req(&car.planned, Samples::Actions(&actions))], &mut two).unwrap();
@@ -466,14 +580,111 @@ mod tests {
             views: Views::ONE,
         };
         let blocks =
-            BlockEvaluator::new(s.short.clone(), s.long.clone(), vec![jackal.clone()]).unwrap();
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![jackal.clone()])
+                .unwrap();
         let mut o = [EvalOutput::default()];
         blocks.evaluate(&[req], &mut o).unwrap();
         let y = |t: usize| o[0].pose_changes[t * 3 + 1];
         let (first, second) = (y(h - 1), y(2 * h - 1) - y(h - 1));
         assert!(first > 0.5 && second > first, "{first} {second}");
         // 2 blocks need a long evaluator of twice the horizon.
-        assert!(BlockEvaluator::new(s.short.clone(), s.short.clone(), vec![jackal]).is_err());
+        assert!(BlockEvaluator::new(s.short.clone(), s.short.clone(), None, vec![jackal]).is_err());
+    }
+
+    #[test]
+    fn a_continued_share_judges_the_best_samples_whole_and_drops_the_rest() {
+        let s = setup();
+        let jackal = block_robot(&s, "jackal");
+        let h = jackal.trained.horizon;
+        let n = 2 * h;
+        let k = 64;
+        // Samples that differ: speeds and turns of a fixed pattern.
+        let actions: Vec<f32> = (0..k)
+            .flat_map(|i| {
+                let (v, w) = (0.2 + (i % 8) as f32 * 0.15, ((i / 8) as f32 - 3.5) * 0.25);
+                (0..n).flat_map(move |t| [v, if t < h { w } else { -w }])
+            })
+            .collect();
+        let reward = Reward::preset(RewardKind::GoalAngle, [1.0, 5.0]);
+        let req = EvalRequest {
+            embedding: &s.embedding,
+            dynamics: &jackal.planned,
+            state: &[0.0, 0.0],
+            samples: Samples::Actions(&actions),
+            reward: &reward,
+            views: Views::ONE,
+        };
+        let first: Arc<dyn Evaluator> =
+            Arc::new(CpuEvaluator::new(Arc::new(long_perception(s.long.perception(), h))));
+        let whole =
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![jackal.clone()])
+                .unwrap();
+        let quarter = jackal.clone().continuing(0.25).unwrap();
+        assert_eq!(quarter.kept(k), 16);
+        assert_eq!((quarter.kept(1), quarter.kept(3)), (1, 1), "at least one, rounded up");
+        let part = BlockEvaluator::new(
+            s.short.clone(),
+            s.long.clone(),
+            Some(first.clone()),
+            vec![quarter.clone()],
+        )
+        .unwrap();
+        let (mut a, mut b) = ([EvalOutput::default()], [EvalOutput::default()]);
+        whole.evaluate(&[req], &mut a).unwrap();
+        part.evaluate(&[req], &mut b).unwrap();
+        assert_eq!(a[0].pose_changes, b[0].pose_changes, "the same paths");
+        let kept: Vec<usize> = (0..k).filter(|&i| b[0].reward[i].is_finite()).collect();
+        assert_eq!(kept.len(), 16);
+        for i in 0..k {
+            let (ca, cb) =
+                (&a[0].collision[i * n..(i + 1) * n], &b[0].collision[i * n..(i + 1) * n]);
+            // The first block is judged the same for every sample (the long head is causal).
+            for t in 0..h {
+                assert!((ca[t] - cb[t]).abs() < 1e-5, "sample {i} step {t}: {} {}", ca[t], cb[t]);
+            }
+            if kept.contains(&i) {
+                // Judged whole: today's probabilities and reward.
+                for t in h..n {
+                    assert!((ca[t] - cb[t]).abs() < 1e-5, "sample {i} step {t}");
+                }
+                assert!((a[0].reward[i] - b[0].reward[i]).abs() < 1e-4, "sample {i}");
+            } else {
+                assert_eq!(b[0].reward[i], f32::NEG_INFINITY, "sample {i} takes no part");
+                assert!(cb[h..].iter().all(|&c| c == cb[h - 1]), "its last probability held");
+            }
+        }
+        // The kept are the best by the first block's judgement, the rest held: every dropped
+        // sample scores no better so than the worst kept.
+        let mut held = vec![0.0; k];
+        rescore(
+            &reward,
+            jackal.planned.turning,
+            &actions,
+            &b[0].pose_changes,
+            &{
+                let mut c = b[0].collision.clone();
+                for i in 0..k {
+                    let last = c[i * n + h - 1];
+                    c[i * n + h..(i + 1) * n].fill(last);
+                }
+                c
+            },
+            n,
+            &mut held,
+        );
+        let worst_kept = kept.iter().map(|&i| held[i]).fold(f32::INFINITY, f32::min);
+        assert!((0..k).filter(|i| !kept.contains(i)).all(|i| held[i] <= worst_kept + 1e-5));
+        // A plan in MPPI runs on what is kept; a share with no first-block evaluator is refused.
+        let e = BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![quarter.clone()]);
+        assert!(e.err().unwrap().contains("first blocks"));
+        let e = BlockEvaluator::new(
+            s.short.clone(),
+            s.long.clone(),
+            Some(s.long.clone()),
+            vec![quarter],
+        );
+        assert!(e.err().unwrap().contains("a block is"));
+        assert!(jackal.clone().continuing(0.0).is_err() && jackal.continuing(f32::NAN).is_err());
     }
 
     #[test]

@@ -363,9 +363,12 @@ pub fn rescore(
     h: usize,
     rewards: &mut [f32],
 ) {
+    use rayon::prelude::*;
     let k = rewards.len();
     let a = if actions.is_empty() { 0 } else { actions.len() / k };
-    for (i, out) in rewards.iter_mut().enumerate() {
+    // Over the cores: a sample's reward takes an arctangent a step (K = 4,096 over 20 steps is
+    // about 1.6 ms on one core).
+    rewards.par_iter_mut().enumerate().with_min_len(128).for_each(|(i, out)| {
         let seq = if a == 0 { &[][..] } else { &actions[i * a..(i + 1) * a] };
         *out = cpu::rollout::task_reward(
             reward,
@@ -374,7 +377,7 @@ pub fn rescore(
             &collision[i * h..(i + 1) * h],
             seq,
         );
-    }
+    });
 }
 
 /// The learned collision probabilities `[K][H]` of the pose-change sequences `dp` (`[K][H][3]`)

@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use hint_engine::eval::Evaluator;
-use hint_engine::eval::blocks::BlockEvaluator;
+use hint_engine::eval::blocks::{BlockEvaluator, long_perception};
 use hint_engine::eval::device::Device;
 use hint_engine::eval::views::Views;
 use hint_engine::models::{PlanModels, RobotModel};
@@ -56,8 +56,14 @@ impl Served {
         let robots = models.block_robots();
         let blocks = match &models.long_perception {
             Some((_, long)) if !robots.is_empty() => {
+                // The long model over one block, for the robots that continue only a share of
+                // their samples past it.
+                let first = robots.iter().find(|r| r.continued < 1.0).map(|r| {
+                    let h = r.trained.horizon;
+                    device.evaluator(Arc::new(long_perception(long, h)), views)
+                });
                 let long = device.evaluator(long.clone(), views);
-                let b = BlockEvaluator::new(evaluator.clone(), long, robots)?;
+                let b = BlockEvaluator::new(evaluator.clone(), long, first, robots)?;
                 Some(Arc::new(b) as Arc<dyn Evaluator>)
             }
             _ => None,

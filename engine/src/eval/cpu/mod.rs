@@ -218,21 +218,28 @@ impl Evaluator for CpuEvaluator {
         let p = &*self.perception;
         super::check_outputs(batch, out)?;
         let h = p.horizon;
+        let ks = batch
+            .iter()
+            .enumerate()
+            .map(|(i, r)| {
+                check_request(p, self.embedding_len(), r).map_err(|e| match e {
+                    EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
+                    other => other,
+                })
+            })
+            .collect::<Result<Vec<usize>, EvalError>>()?;
+        let block = block_len(ks.iter().sum(), rayon::current_num_threads());
         let mut jobs = Vec::new();
-        for (i, (r, o)) in batch.iter().zip(out.iter_mut()).enumerate() {
-            let k = check_request(p, self.embedding_len(), r).map_err(|e| match e {
-                EvalError::Invalid(m) => EvalError::Invalid(format!("request {i}: {m}")),
-                other => other,
-            })?;
+        for (i, ((r, o), &k)) in batch.iter().zip(out.iter_mut()).zip(&ks).enumerate() {
             o.resize(k, h);
             let blocks = o
                 .pose_changes
-                .chunks_mut(BLOCK * h * 3)
-                .zip(o.collision.chunks_mut(BLOCK * h))
-                .zip(o.reward.chunks_mut(BLOCK))
+                .chunks_mut(block * h * 3)
+                .zip(o.collision.chunks_mut(block * h))
+                .zip(o.reward.chunks_mut(block))
                 .enumerate();
             for (b, ((pose_changes, collision), reward)) in blocks {
-                jobs.push((i, r, b * BLOCK, pose_changes, collision, reward));
+                jobs.push((i, r, b * block, pose_changes, collision, reward));
             }
         }
         let half = self.bf16.as_deref();
@@ -273,6 +280,18 @@ impl Evaluator for CpuEvaluator {
         );
         Ok(())
     }
+}
+
+/// Samples per job for a batch of `total` samples on `threads` threads: [`BLOCK`], or fewer (a
+/// multiple of 16, at least 16) when the batch has too few samples to give every thread a whole
+/// block. A request of 128 samples alone would otherwise run on one core of two (the samples a
+/// robot planned in blocks continues past its first block, [`super::blocks`]).
+fn block_len(total: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    if total >= threads * BLOCK {
+        return BLOCK;
+    }
+    total.div_ceil(threads).next_multiple_of(16).clamp(16, BLOCK)
 }
 
 /// The encoder's input bytes: the current frame, or both frames stacked (in `stacked`) when the
@@ -403,6 +422,22 @@ pub(crate) mod tests {
             // 300 samples: two full blocks and a partial one.
             compare(&p.config, &p.model, &p.tensors, &d.config, &d.model, &d.tensors, 300, 2e-4);
         }
+    }
+
+    #[test]
+    fn small_batches_are_cut_so_that_every_thread_has_a_block() {
+        assert_eq!(block_len(1024, 2), BLOCK, "a served request: whole blocks");
+        assert_eq!(block_len(2 * BLOCK, 2), BLOCK);
+        assert_eq!(block_len(128, 2), 64, "a request of 128 samples on both cores");
+        assert_eq!(block_len(200, 2), 112, "a multiple of 16");
+        assert_eq!(block_len(1, 2), 16, "at least 16");
+        assert_eq!(block_len(100, 0), 112, "no threads is one");
+        // The samples of a small batch come out as they do in whole blocks.
+        let repo = ModelRepository::load(&crate::models::default_repository(), &Device::flex())
+            .expect("shipped repository loads");
+        let p = &repo.perception;
+        let d = &repo.dynamics["jackal"];
+        compare(&p.config, &p.model, &p.tensors, &d.config, &d.model, &d.tensors, 40, 2e-4);
     }
 
     #[test]

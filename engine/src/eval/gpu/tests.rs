@@ -471,13 +471,23 @@ fn blocks_agree_with_the_cpu() {
         Arc::new(GpuEvaluator::build(ctx.clone(), p, views).expect("the shaders build"))
     };
     let on_cpu = |p| -> Arc<dyn Evaluator> { Arc::new(CpuEvaluator::new(p).with_views(views)) };
-    let robots = m.block_robots();
+    // Every sample judged whole first; then a quarter of them past the first block.
+    let robots: Vec<_> = m.block_robots().into_iter().map(|r| r.continuing(1.0).unwrap()).collect();
     assert_eq!(robots.len(), 1, "the limited Jackal alone");
-    let gpu =
-        BlockEvaluator::new(on_gpu(m.perception.clone()), on_gpu(long.clone()), robots.clone())
-            .unwrap();
-    let cpu =
-        BlockEvaluator::new(on_cpu(m.perception.clone()), on_cpu(long), robots.clone()).unwrap();
+    let gpu = BlockEvaluator::new(
+        on_gpu(m.perception.clone()),
+        on_gpu(long.clone()),
+        None,
+        robots.clone(),
+    )
+    .unwrap();
+    let cpu = BlockEvaluator::new(
+        on_cpu(m.perception.clone()),
+        on_cpu(long.clone()),
+        None,
+        robots.clone(),
+    )
+    .unwrap();
     let img = image(9);
     let input = [ImageInput { current: &img, previous: None }];
     let emb = cpu.encode(&input).unwrap().remove(0);
@@ -502,6 +512,32 @@ fn blocks_agree_with_the_cpu() {
     compare("blocks collision", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
     compare("blocks reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
     assert_eq!(c[0].collision.len(), k * 20);
+    let quarter: Vec<_> = robots.iter().map(|r| r.clone().continuing(0.25).unwrap()).collect();
+    let first = || crate::eval::blocks::long_perception(&long, 10).into();
+    let gpu = BlockEvaluator::new(
+        on_gpu(m.perception.clone()),
+        on_gpu(long.clone()),
+        Some(on_gpu(first())),
+        quarter.clone(),
+    )
+    .unwrap();
+    let cpu = BlockEvaluator::new(
+        on_cpu(m.perception.clone()),
+        on_cpu(long.clone()),
+        Some(on_cpu(first())),
+        quarter,
+    )
+    .unwrap();
+    let (mut g, mut c) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
+    gpu.evaluate(&[req], &mut g).expect("gpu evaluates");
+    cpu.evaluate(&[req], &mut c).expect("cpu evaluates");
+    // The same samples judged whole (a finite reward), with the same probabilities and rewards.
+    let finite = |o: &EvalOutput| o.reward.iter().map(|r| r.is_finite()).collect::<Vec<_>>();
+    assert_eq!(finite(&g[0]), finite(&c[0]), "the same samples continued");
+    assert_eq!(finite(&c[0]).iter().filter(|f| **f).count(), k / 4);
+    let shown = |o: &EvalOutput| o.reward.iter().map(|r| r.max(-1e6)).collect::<Vec<_>>();
+    compare("blocks collision, a quarter continued", &g[0].collision, &c[0].collision, TOL_ROLLOUT);
+    compare("blocks reward, a quarter continued", &shown(&g[0]), &shown(&c[0]), TOL_ROLLOUT);
 }
 
 #[test]
