@@ -166,6 +166,11 @@ pub struct NavigateArgs {
     /// profile, in (0, 1]; 1 judges all of them whole). Default: as each robot's profile says.
     #[arg(long, value_name = "SHARE")]
     continued: Option<f32>,
+    /// For the robots planned in blocks that continue a share: how many first steps of every
+    /// sample are judged to rank them (`[horizon] first_steps`; 1 to a horizon). Default: as
+    /// each robot's profile says, else one horizon.
+    #[arg(long, value_name = "N")]
+    first_steps: Option<usize>,
     /// An experiment, not served: a committee of perception models
     /// ([`hint_engine::eval::ensemble`]). Every path is judged by the repository's perception
     /// model and by this one too (a model directory, or `long` for the repository's
@@ -426,6 +431,9 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             bail!("--continued is for plans of several blocks (--horizon-blocks 2 or more)");
         }
     }
+    if args.first_steps == Some(0) {
+        bail!("--first-steps: at least 1");
+    }
     if args.risk_map == Some(0) {
         bail!("--risk-map: at least 1 earlier plan");
     }
@@ -523,15 +531,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         Some(b) => Some(cpu_of(Arc::new(long_perception_for(&args, &models, b)?))?),
         None => models.long_perception.as_ref().map(|(_, p)| cpu_of(p.clone())).transpose()?,
     };
-    // The same model over the first block alone, for a plan that continues a share of its
-    // samples past it.
-    let first_cpu: Option<Arc<dyn Evaluator>> = long_cpu
-        .as_ref()
-        .map(|long| {
-            let h = models.perception.horizon;
-            cpu_of(Arc::new(blocks::long_perception(long.perception(), h)))
-        })
-        .transpose()?;
+    // The same model over the first steps alone, for a plan that ranks its samples on them
+    // and continues a share past them (a profile's first_steps, or --first-steps).
+    let first_of = |steps: usize| -> anyhow::Result<Option<Arc<dyn Evaluator>>> {
+        long_cpu
+            .as_ref()
+            .map(|long| cpu_of(Arc::new(blocks::long_perception(long.perception(), steps))))
+            .transpose()
+    };
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -569,6 +576,16 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
                 Some(b.continuing(share).map_err(|e| anyhow::anyhow!("--continued: {e}"))?)
             }
             (b, _) => b,
+        };
+        let block_robot = match (block_robot, args.first_steps) {
+            (Some(b), Some(n)) => {
+                Some(b.ranked_on(n).map_err(|e| anyhow::anyhow!("--first-steps: {e}"))?)
+            }
+            (b, _) => b,
+        };
+        let first_cpu = match &block_robot {
+            Some(b) if b.continued < 1.0 => first_of(b.first_steps)?,
+            _ => None,
         };
         let scenarios: Vec<(u64, usize, Scenario)> = worlds
             .iter()
@@ -740,6 +757,7 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         "horizon_blocks": horizon_blocks,
         "long_perception": args.long_perception,
         "continued": args.continued,
+        "first_steps": args.first_steps,
         "second_opinion": args.second_opinion,
         "collision_power": args.collision_power,
         "far_collision": args.far_collision,

@@ -238,10 +238,14 @@ impl Bench {
                     r.manifest.dt.unwrap_or(0.25),
                 )
                 .and_then(|b| b.continuing(p.horizon.continued.unwrap_or(1.0)))
+                .and_then(|b| match p.horizon.first_steps {
+                    Some(n) => b.ranked_on(n),
+                    None => Ok(b),
+                })
                 .map_err(anyhow::Error::msg)?;
                 let planned = block.planned.clone();
                 let first = if block.continued < 1.0 {
-                    Some(cpu(Arc::new(long_perception(long, block.trained.horizon)))?)
+                    Some(cpu(Arc::new(long_perception(long, block.first_steps)))?)
                 } else {
                     None
                 };

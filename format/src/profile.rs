@@ -17,6 +17,7 @@
 //! blocks = 2                       # plan this many horizons of its dynamics model (1: one)
 //! perception = "perception-long"   # the repository's perception model that judges them
 //! continued = 0.25                 # the share of samples judged past the first block (1: all)
+//! first_steps = 5                  # the steps of every sample judged to rank them (a block)
 //!
 //! [planner]                # MPPI defaults for its requests (a request's own fields win)
 //! samples = 4096
@@ -160,6 +161,11 @@ pub struct HorizonProfile {
     /// `eval::blocks`). Absent: all of them.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub continued: Option<f32>,
+    /// With `continued`: how many first steps of every sample are judged to rank them, at most
+    /// one horizon of the dynamics model (checked when the repository is loaded). Absent: one
+    /// horizon.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub first_steps: Option<usize>,
 }
 
 fn one() -> usize {
@@ -168,7 +174,7 @@ fn one() -> usize {
 
 impl Default for HorizonProfile {
     fn default() -> Self {
-        Self { blocks: 1, perception: None, continued: None }
+        Self { blocks: 1, perception: None, continued: None, first_steps: None }
     }
 }
 
@@ -317,6 +323,16 @@ impl ServingProfile {
         if h.continued.is_some() && h.blocks < 2 {
             return Err("horizon.continued is for a plan of several blocks (horizon.blocks)".into());
         }
+        if let Some(n) = h.first_steps {
+            if h.continued.is_none() {
+                return Err("horizon.first_steps ranks the samples of horizon.continued, which \
+                            is missing"
+                    .into());
+            }
+            if !(1..=64).contains(&n) {
+                return Err(format!("horizon.first_steps is {n}, must be 1 to a horizon"));
+            }
+        }
         let p = &self.planner;
         if let Some(s) = p.samples
             && !(1..=MAX_SAMPLES).contains(&s)
@@ -383,6 +399,7 @@ mod tests {
             blocks = 2
             perception = "perception-long"
             continued = 0.25
+            first_steps = 5
             [planner]
             samples = 2048
             iterations = 2
@@ -396,7 +413,7 @@ mod tests {
         assert_eq!(p.reward.weights(), [("collision", 3.0), ("heading", 0.0), ("cost_to_go", 0.2)]);
         assert_eq!((p.views.mirror, p.views.zoom), (true, false));
         assert_eq!(p.block_perception(), Some("perception-long"));
-        assert_eq!(p.horizon.continued, Some(0.25));
+        assert_eq!((p.horizon.continued, p.horizon.first_steps), (Some(0.25), Some(5)));
         assert_eq!(parse(&p.to_toml()).unwrap(), p, "what it writes it reads");
         assert_eq!(parse("").unwrap().horizon.blocks, 1, "every section is optional");
     }
@@ -415,6 +432,11 @@ mod tests {
             ("[horizon]\nblocks = 2\nperception = \"p\"\ncontinued = 0.0", "horizon.continued"),
             ("[horizon]\nblocks = 2\nperception = \"p\"\ncontinued = 1.5", "horizon.continued"),
             ("[horizon]\ncontinued = 0.5", "horizon.continued"),
+            ("[horizon]\nblocks = 2\nperception = \"p\"\nfirst_steps = 5", "horizon.first_steps"),
+            (
+                "[horizon]\nblocks = 2\nperception = \"p\"\ncontinued = 0.5\nfirst_steps = 0",
+                "horizon.first_steps",
+            ),
             ("[planner]\nsamples = 0", "planner.samples"),
             ("[planner]\nsmoothing = 1.5", "planner.smoothing"),
             ("[walking]\nspeed = 1", "walking"),

@@ -18,13 +18,13 @@
 //!
 //! **Continued share.** The long model's recurrent head is most of such a plan's cost, and its
 //! work grows with the steps it judges. A robot whose profile continues only a share of its
-//! samples (`[horizon] continued`, [`BlockRobot::continued`]) has every sample's first block
-//! judged by the long model unrolled over that block alone (causal: the same probabilities it
-//! gives those steps over the whole horizon), each sample scored with its first block's last
-//! probability held over the blocks after, and only the best share by that score judged over the
-//! whole horizon. Those get exactly the probabilities and rewards a plan of all samples gives
-//! them; the rest get the reward `-inf` (no weight in MPPI's average, never a CEM elite) and their
-//! held probabilities.
+//! samples (`[horizon] continued`, [`BlockRobot::continued`]) has every sample's first steps
+//! judged by the long model unrolled over them alone (a block, or `[horizon] first_steps`,
+//! [`BlockRobot::first_steps`]; causal: the same probabilities it gives those steps over the
+//! whole horizon), each sample scored with the last of them held over the steps after, and only
+//! the best share by that score judged over the whole horizon. Those get exactly the
+//! probabilities and rewards a plan of all samples gives them; the rest get the reward `-inf` (no
+//! weight in MPPI's average, never a CEM elite) and their held probabilities.
 
 use std::sync::Arc;
 
@@ -261,6 +261,9 @@ pub struct BlockRobot {
     /// The share of a plan's samples judged over every block (module docs), in (0, 1]; 1 judges
     /// all of them whole.
     pub continued: f32,
+    /// How many first steps of every sample are judged to rank them when only a share is
+    /// continued: one block unless the profile says fewer.
+    pub first_steps: usize,
 }
 
 impl BlockRobot {
@@ -280,7 +283,24 @@ impl BlockRobot {
         }
         let rollout = BlockRollout::new(blocks, state_names, trained.action_dim, dt)?;
         let planned = Arc::new(long_dynamics(&trained, blocks));
-        Ok(Self { trained, planned, rollout, continued: 1.0 })
+        let first_steps = trained.horizon;
+        Ok(Self { trained, planned, rollout, continued: 1.0, first_steps })
+    }
+
+    /// The same robot with its samples ranked on their first `steps` steps (at most one block)
+    /// when only a share is continued.
+    ///
+    /// # Errors
+    /// No steps, or more than a block.
+    pub fn ranked_on(mut self, steps: usize) -> Result<Self, String> {
+        if steps == 0 || steps > self.trained.horizon {
+            return Err(format!(
+                "{steps} first steps to rank on: 1 to a block's {}",
+                self.trained.horizon
+            ));
+        }
+        self.first_steps = steps;
+        Ok(self)
     }
 
     /// The same robot with only the share `continued` of its samples judged past the first
@@ -310,7 +330,7 @@ pub struct BlockEvaluator {
     short: Arc<dyn Evaluator>,
     /// Judges the whole path: a perception model of the long horizon.
     long: Arc<dyn Evaluator>,
-    /// The same model unrolled over the first block alone, for the robots that continue only a
+    /// The same model unrolled over the first steps alone, for the robots that continue only a
     /// share of their samples (module docs).
     first: Option<Arc<dyn Evaluator>>,
     robots: Vec<BlockRobot>,
@@ -318,13 +338,14 @@ pub struct BlockEvaluator {
 
 impl BlockEvaluator {
     /// `short` evaluates the dynamics models as trained, `long` judges paths of the long
-    /// horizon; `robots` are the robots it plans. `first`, the long model unrolled over one
-    /// block ([`long_perception`]), judges the first blocks of the robots that continue only a
-    /// share of their samples ([`BlockRobot::continued`]).
+    /// horizon; `robots` are the robots it plans. `first`, the long model unrolled over the
+    /// first steps those robots rank on ([`long_perception`], [`BlockRobot::first_steps`]),
+    /// judges them for the robots that continue only a share of their samples
+    /// ([`BlockRobot::continued`]).
     ///
     /// # Errors
     /// A robot whose blocks do not span `long`'s horizon; one that continues a share with no
-    /// `first`, or a `first` whose horizon is not one block.
+    /// `first`, or a `first` whose horizon is not the steps it ranks on.
     pub fn new(
         short: Arc<dyn Evaluator>,
         long: Arc<dyn Evaluator>,
@@ -344,15 +365,15 @@ impl BlockEvaluator {
                 None => {
                     return Err(format!(
                         "a robot continues {} of its samples past the first block, and no \
-                         evaluator judges first blocks",
+                         evaluator judges first steps",
                         r.continued
                     ));
                 }
-                Some(f) if f.perception().horizon != r.trained.horizon => {
+                Some(f) if f.perception().horizon != r.first_steps => {
                     return Err(format!(
-                        "the first-block evaluator judges {} steps, a block is {}",
+                        "the first-block evaluator judges {} steps, the robot ranks on {}",
                         f.perception().horizon,
-                        r.trained.horizon
+                        r.first_steps
                     ));
                 }
                 Some(_) => {}
@@ -362,8 +383,9 @@ impl BlockEvaluator {
     }
 
     /// The collision probabilities `[K][B H]` of the paths `dp` (`[K][B H][3]`) when only the
-    /// best `kept` of the `k` samples are judged whole (module docs), and every sample's reward
-    /// into `reward`: the exact one for those, `-inf` for the rest.
+    /// best `kept` of the `k` samples, ranked on their first `h` steps, are judged whole (module
+    /// docs), and every sample's reward into `reward`: the exact one for those, `-inf` for the
+    /// rest.
     fn judge_best(
         &self,
         first: &dyn Evaluator,
@@ -377,7 +399,7 @@ impl BlockEvaluator {
         let heads: Vec<f32> =
             (0..k).flat_map(|i| dp[i * n * 3..(i * n + h) * 3].iter().copied()).collect();
         let early = learned_collisions(first, r, &heads)?;
-        // Each sample's first block, its last probability held over the blocks after.
+        // Each sample's first steps, the last one's probability held over the steps after.
         let mut collision: Vec<f32> = early
             .chunks_exact(h)
             .flat_map(|c| c.iter().copied().chain(std::iter::repeat_n(c[h - 1], n - h)))
@@ -456,7 +478,7 @@ impl Evaluator for BlockEvaluator {
                     r,
                     a,
                     &dp,
-                    (k, kept, robot.trained.horizon),
+                    (k, kept, robot.first_steps),
                     &mut o.reward,
                 )?,
                 _ => {
@@ -676,15 +698,48 @@ mod tests {
         assert!((0..k).filter(|i| !kept.contains(i)).all(|i| held[i] <= worst_kept + 1e-5));
         // A plan in MPPI runs on what is kept; a share with no first-block evaluator is refused.
         let e = BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![quarter.clone()]);
-        assert!(e.err().unwrap().contains("first blocks"));
+        assert!(e.err().unwrap().contains("first steps"));
         let e = BlockEvaluator::new(
             s.short.clone(),
             s.long.clone(),
             Some(s.long.clone()),
             vec![quarter],
         );
-        assert!(e.err().unwrap().contains("a block is"));
-        assert!(jackal.clone().continuing(0.0).is_err() && jackal.continuing(f32::NAN).is_err());
+        assert!(e.err().unwrap().contains("ranks on"));
+        assert!(
+            jackal.clone().continuing(0.0).is_err() && jackal.clone().continuing(f32::NAN).is_err()
+        );
+        // Ranked on the first 5 steps: those judged for every sample, the best quarter whole.
+        let five = jackal.clone().continuing(0.25).unwrap().ranked_on(5).unwrap();
+        assert!(jackal.clone().ranked_on(0).is_err() && jackal.clone().ranked_on(h + 1).is_err());
+        let first5: Arc<dyn Evaluator> =
+            Arc::new(CpuEvaluator::new(Arc::new(long_perception(s.long.perception(), 5))));
+        let e = BlockEvaluator::new(
+            s.short.clone(),
+            s.long.clone(),
+            Some(first.clone()),
+            vec![five.clone()],
+        );
+        assert!(e.err().unwrap().contains("ranks on 5"), "a first evaluator of a whole block");
+        let part =
+            BlockEvaluator::new(s.short.clone(), s.long.clone(), Some(first5), vec![five]).unwrap();
+        let mut c = [EvalOutput::default()];
+        part.evaluate(&[req], &mut c).unwrap();
+        let kept: Vec<usize> = (0..k).filter(|&i| c[0].reward[i].is_finite()).collect();
+        assert_eq!(kept.len(), 16);
+        for i in 0..k {
+            let (ca, cc) =
+                (&a[0].collision[i * n..(i + 1) * n], &c[0].collision[i * n..(i + 1) * n]);
+            let judged = if kept.contains(&i) { n } else { 5 };
+            for t in 0..judged {
+                assert!((ca[t] - cc[t]).abs() < 1e-5, "sample {i} step {t}: {} {}", ca[t], cc[t]);
+            }
+            if kept.contains(&i) {
+                assert!((a[0].reward[i] - c[0].reward[i]).abs() < 1e-4, "sample {i}");
+            } else {
+                assert!(cc[5..].iter().all(|&v| v == cc[4]), "its 5th step's probability held");
+            }
+        }
     }
 
     #[test]

@@ -56,11 +56,11 @@ impl Served {
         let robots = models.block_robots();
         let blocks = match &models.long_perception {
             Some((_, long)) if !robots.is_empty() => {
-                // The long model over one block, for the robots that continue only a share of
-                // their samples past it.
+                // The long model over the first steps that rank the samples of the robots that
+                // continue only a share of them (one number for every such robot: checked by
+                // BlockEvaluator::new).
                 let first = robots.iter().find(|r| r.continued < 1.0).map(|r| {
-                    let h = r.trained.horizon;
-                    device.evaluator(Arc::new(long_perception(long, h)), views)
+                    device.evaluator(Arc::new(long_perception(long, r.first_steps)), views)
                 });
                 let long = device.evaluator(long.clone(), views);
                 let b = BlockEvaluator::new(evaluator.clone(), long, first, robots)?;
