@@ -616,9 +616,10 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let plain: Arc<dyn Evaluator> =
         Arc::new(CpuEvaluator::new(models.perception.clone()).with_views(views));
     // The limited Jackal is planned in blocks, judged by the long perception model: every
-    // sample's first block by it over one block, the share its profile continues over both.
+    // sample's first steps by it over those steps, the share its profile continues over both.
     let (_, long) = models.long_perception.clone().expect("the shipped perception-long/");
-    let first = Arc::new(long_perception(&long, models.perception.horizon));
+    let ranked_on = models.block_robots()[0].first_steps;
+    let first = Arc::new(long_perception(&long, ranked_on));
     let blocks: Arc<dyn Evaluator> = Arc::new(
         BlockEvaluator::new(
             plain.clone(),
