@@ -528,6 +528,23 @@ mod tests {
         Setup { models, short, long, embedding }
     }
 
+    /// A request for a differential drive at rest, planned in blocks, on the setup's image.
+    fn drive_request<'a>(
+        s: &'a Setup,
+        robot: &'a BlockRobot,
+        actions: &'a [f32],
+        reward: &'a Reward,
+    ) -> EvalRequest<'a> {
+        EvalRequest {
+            embedding: &s.embedding,
+            dynamics: &robot.planned,
+            state: &[0.0, 0.0],
+            samples: Samples::Actions(actions),
+            reward,
+            views: Views::ONE,
+        }
+    }
+
     fn block_robot(s: &Setup, robot: &str) -> BlockRobot {
         let m = s.models.robot(robot).unwrap();
         BlockRobot::new(m.dynamics.clone(), 2, &m.manifest.state_names, m.manifest.dt.unwrap())
@@ -593,14 +610,7 @@ mod tests {
         // block's last step shows, covers more ground than the first (which accelerated).
         let actions: Vec<f32> = (0..2 * h).flat_map(|_| [1.2, 0.0]).collect();
         let reward = Reward::preset(RewardKind::GoalHeading, [0.0, 5.0]);
-        let req = EvalRequest {
-            embedding: &s.embedding,
-            dynamics: &jackal.planned,
-            state: &[0.0, 0.0],
-            samples: Samples::Actions(&actions),
-            reward: &reward,
-            views: Views::ONE,
-        };
+        let req = drive_request(&s, &jackal, &actions, &reward);
         let blocks =
             BlockEvaluator::new(s.short.clone(), s.long.clone(), None, vec![jackal.clone()])
                 .unwrap();
@@ -628,14 +638,7 @@ mod tests {
             })
             .collect();
         let reward = Reward::preset(RewardKind::GoalAngle, [1.0, 5.0]);
-        let req = EvalRequest {
-            embedding: &s.embedding,
-            dynamics: &jackal.planned,
-            state: &[0.0, 0.0],
-            samples: Samples::Actions(&actions),
-            reward: &reward,
-            views: Views::ONE,
-        };
+        let req = drive_request(&s, &jackal, &actions, &reward);
         let first: Arc<dyn Evaluator> =
             Arc::new(CpuEvaluator::new(Arc::new(long_perception(s.long.perception(), h))));
         let whole =

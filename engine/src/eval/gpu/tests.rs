@@ -474,20 +474,16 @@ fn blocks_agree_with_the_cpu() {
     // Every sample judged whole first; then a quarter of them past the first block.
     let robots: Vec<_> = m.block_robots().into_iter().map(|r| r.continuing(1.0).unwrap()).collect();
     assert_eq!(robots.len(), 1, "the limited Jackal alone");
-    let gpu = BlockEvaluator::new(
-        on_gpu(m.perception.clone()),
-        on_gpu(long.clone()),
-        None,
-        robots.clone(),
-    )
-    .unwrap();
-    let cpu = BlockEvaluator::new(
-        on_cpu(m.perception.clone()),
-        on_cpu(long.clone()),
-        None,
-        robots.clone(),
-    )
-    .unwrap();
+    // Both evaluators of a block plan on one side (`on`), and the one of the steps the robots
+    // rank on (the shipped profile's) if asked.
+    let side = |on: &dyn Fn(Arc<crate::eval::PackedPerception>) -> Arc<dyn Evaluator>,
+                first: bool,
+                robots: Vec<crate::eval::blocks::BlockRobot>| {
+        let steps = robots[0].first_steps;
+        let first = first.then(|| on(crate::eval::blocks::long_perception(&long, steps).into()));
+        BlockEvaluator::new(on(m.perception.clone()), on(long.clone()), first, robots).unwrap()
+    };
+    let (gpu, cpu) = (side(&on_gpu, false, robots.clone()), side(&on_cpu, false, robots.clone()));
     let img = image(9);
     let input = [ImageInput { current: &img, previous: None }];
     let emb = cpu.encode(&input).unwrap().remove(0);
@@ -513,21 +509,7 @@ fn blocks_agree_with_the_cpu() {
     compare("blocks reward", &g[0].reward, &c[0].reward, TOL_ROLLOUT);
     assert_eq!(c[0].collision.len(), k * 20);
     let quarter: Vec<_> = robots.iter().map(|r| r.clone().continuing(0.25).unwrap()).collect();
-    let first = || crate::eval::blocks::long_perception(&long, 10).into();
-    let gpu = BlockEvaluator::new(
-        on_gpu(m.perception.clone()),
-        on_gpu(long.clone()),
-        Some(on_gpu(first())),
-        quarter.clone(),
-    )
-    .unwrap();
-    let cpu = BlockEvaluator::new(
-        on_cpu(m.perception.clone()),
-        on_cpu(long.clone()),
-        Some(on_cpu(first())),
-        quarter,
-    )
-    .unwrap();
+    let (gpu, cpu) = (side(&on_gpu, true, quarter.clone()), side(&on_cpu, true, quarter));
     let (mut g, mut c) = (vec![EvalOutput::default()], vec![EvalOutput::default()]);
     gpu.evaluate(&[req], &mut g).expect("gpu evaluates");
     cpu.evaluate(&[req], &mut c).expect("cpu evaluates");
