@@ -33,8 +33,20 @@ pub struct ThroughputArgs {
 }
 
 async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serde_json::Value> {
-    let server =
-        Server::new(ServerConfig { max_batch, max_queue: 256, ..ServerConfig::default() })?;
+    // Every client shares one connection, so one identity: its share of the queue must hold
+    // all of them, or the server's per-identity limits (sized for one robot per identity)
+    // refuse the clients past the eighth instead of measuring them.
+    let d = ServerConfig::default();
+    let clients = args.clients as f64;
+    let server = Server::new(ServerConfig {
+        max_batch,
+        max_queue: args.clients.max(256),
+        max_queued_per_identity: args.clients.max(d.max_queued_per_identity),
+        max_queued_cost_per_identity: (clients * d.max_request_cost)
+            .max(d.max_queued_cost_per_identity),
+        max_queue_cost: (clients * d.max_request_cost).max(d.max_queue_cost),
+        ..d
+    })?;
     let running = server.spawn("127.0.0.1:0".parse()?).await?;
     let url = running.url();
     let client = Client::connect(

@@ -609,3 +609,24 @@ fn flywheel_runs_the_loop_end_to_end_at_ci_size() {
     assert!(dir.path().join("flywheel.png").exists() && dir.path().join("flywheel.json").exists());
     assert!(dir.path().join("capture/car").is_dir());
 }
+
+#[test]
+fn throughput_measures_more_clients_than_one_identity_may_queue_by_default() {
+    // The clients share one connection, one identity; the server's default share of the
+    // queue is 8 requests, so 12 clients measure only if the benchmark sizes it to them.
+    let v = bench_json(&[
+        "throughput",
+        "--clients",
+        "12",
+        "--samples",
+        "64",
+        "--duration",
+        "0.5",
+        "--json",
+    ]);
+    assert_eq!(v["clients"], 12);
+    for side in ["batching_off", "batching_on"] {
+        let plans = v[side]["plans"].as_u64().unwrap_or(0);
+        assert!(plans >= 12, "{side}: every client planned at least once: {v}");
+    }
+}
