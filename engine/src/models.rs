@@ -234,11 +234,7 @@ impl PlanModels {
                     let blocks = profile.horizon.blocks;
                     let dt = m.manifest.dt.unwrap_or_default();
                     let b = BlockRobot::new(dynamics.clone(), blocks, &m.manifest.state_names, dt)
-                        .and_then(|b| b.continuing(profile.horizon.continued.unwrap_or(1.0)))
-                        .and_then(|b| match profile.horizon.first_steps {
-                            Some(n) => b.ranked_on(n),
-                            None => Ok(b),
-                        })
+                        .and_then(|b| b.following(&profile.horizon))
                         .map_err(|e| {
                             LoadError::Blocks(format!(
                                 "{name}: planned over the {}-step horizon of perception-long/: {e}",

@@ -531,14 +531,6 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
         Some(b) => Some(cpu_of(Arc::new(long_perception_for(&args, &models, b)?))?),
         None => models.long_perception.as_ref().map(|(_, p)| cpu_of(p.clone())).transpose()?,
     };
-    // The same model over the first steps alone, for a plan that ranks its samples on them
-    // and continues a share past them (a profile's first_steps, or --first-steps).
-    let first_of = |steps: usize| -> anyhow::Result<Option<Arc<dyn Evaluator>>> {
-        long_cpu
-            .as_ref()
-            .map(|long| cpu_of(Arc::new(blocks::long_perception(long.perception(), steps))))
-            .transpose()
-    };
     let worlds: Vec<u64> =
         (args.first_world..args.first_world + args.worlds).map(|i| args.split.seed(i)).collect();
     let per_cell = worlds.len() * args.starts * args.trials;
@@ -583,8 +575,14 @@ pub fn run(args: NavigateArgs) -> anyhow::Result<()> {
             }
             (b, _) => b,
         };
-        let first_cpu = match &block_robot {
-            Some(b) if b.continued < 1.0 => first_of(b.first_steps)?,
+        // The long model over the first steps alone, for a plan that ranks its samples on them
+        // and continues a share past them (a profile's first_steps, or --first-steps).
+        let first_cpu = match (&long_cpu, &block_robot) {
+            (Some(long), Some(b)) => {
+                blocks::ranking_perception(long.perception(), std::slice::from_ref(b))
+                    .map(|f| cpu_of(Arc::new(f)))
+                    .transpose()?
+            }
             _ => None,
         };
         let scenarios: Vec<(u64, usize, Scenario)> = worlds

@@ -25,7 +25,7 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::Args;
 use hint_engine::eval::Evaluator;
-use hint_engine::eval::blocks::{BlockEvaluator, BlockRobot, long_perception};
+use hint_engine::eval::blocks::{BlockEvaluator, BlockRobot, ranking_perception};
 use hint_engine::eval::cpu::{CpuEvaluator, Precision};
 use hint_engine::eval::views::Views;
 use hint_engine::models::{PlanModels, RobotModel, default_repository, mppi_config, reward_kind};
@@ -237,18 +237,12 @@ impl Bench {
                     &r.manifest.state_names,
                     r.manifest.dt.unwrap_or(0.25),
                 )
-                .and_then(|b| b.continuing(p.horizon.continued.unwrap_or(1.0)))
-                .and_then(|b| match p.horizon.first_steps {
-                    Some(n) => b.ranked_on(n),
-                    None => Ok(b),
-                })
+                .and_then(|b| b.following(&p.horizon))
                 .map_err(anyhow::Error::msg)?;
                 let planned = block.planned.clone();
-                let first = if block.continued < 1.0 {
-                    Some(cpu(Arc::new(long_perception(long, block.first_steps)))?)
-                } else {
-                    None
-                };
+                let first = ranking_perception(long, std::slice::from_ref(&block))
+                    .map(|f| cpu(Arc::new(f)))
+                    .transpose()?;
                 let e: Arc<dyn Evaluator> = Arc::new(
                     BlockEvaluator::new(short, cpu(long.clone())?, first, vec![block])
                         .map_err(anyhow::Error::msg)?,

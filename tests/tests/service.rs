@@ -580,7 +580,7 @@ async fn shutdown_finishes_admitted_requests() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     let _serial = SERIAL.lock().await;
-    use hint_engine::eval::blocks::{BlockEvaluator, long_perception};
+    use hint_engine::eval::blocks::{BlockEvaluator, ranking_perception};
     use hint_engine::eval::cpu::CpuEvaluator;
     use hint_engine::eval::{Evaluator, ImageInput};
     use hint_engine::models::PlanModels;
@@ -618,8 +618,7 @@ async fn a_mixed_fleet_gets_plans_from_its_own_dynamics_models() {
     // The limited Jackal is planned in blocks, judged by the long perception model: every
     // sample's first steps by it over those steps, the share its profile continues over both.
     let (_, long) = models.long_perception.clone().expect("the shipped perception-long/");
-    let ranked_on = models.block_robots()[0].first_steps;
-    let first = Arc::new(long_perception(&long, ranked_on));
+    let first = Arc::new(ranking_perception(&long, &models.block_robots()).expect("a share"));
     let blocks: Arc<dyn Evaluator> = Arc::new(
         BlockEvaluator::new(
             plain.clone(),

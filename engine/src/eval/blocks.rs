@@ -28,6 +28,8 @@
 
 use std::sync::Arc;
 
+use hint_format::profile::HorizonProfile;
+
 use super::cpu::rollout::task_reward;
 use super::views::Views;
 use super::{
@@ -49,6 +51,16 @@ pub fn long_perception(p: &PackedPerception, horizon: usize) -> PackedPerception
     let mut long = p.clone();
     long.horizon = horizon;
     long
+}
+
+/// The long model unrolled over the first steps that rank the samples of those of `robots` that
+/// continue only a share of them: [`BlockEvaluator::new`]'s `first`, `None` when none does. One
+/// count serves them all (the evaluator refuses robots that rank on another).
+pub fn ranking_perception(
+    long: &PackedPerception,
+    robots: &[BlockRobot],
+) -> Option<PackedPerception> {
+    robots.iter().find(|r| r.continued < 1.0).map(|r| long_perception(long, r.first_steps))
 }
 
 /// A planar pose relative to the start (x left, y forward, yaw right), as the models predict.
@@ -314,6 +326,19 @@ impl BlockRobot {
         }
         self.continued = continued;
         Ok(self)
+    }
+
+    /// The same robot with the share it continues and the steps it ranks on as a serving
+    /// profile's `[horizon]` says (absent keys: every sample whole, ranked on a block).
+    ///
+    /// # Errors
+    /// A share or a step count [`Self::continuing`] or [`Self::ranked_on`] refuses.
+    pub fn following(self, horizon: &HorizonProfile) -> Result<Self, String> {
+        let b = self.continuing(horizon.continued.unwrap_or(1.0))?;
+        match horizon.first_steps {
+            Some(n) => b.ranked_on(n),
+            None => Ok(b),
+        }
     }
 
     /// How many of `k` samples are judged over every block: at least 1, at most `k`.

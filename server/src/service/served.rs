@@ -4,7 +4,7 @@
 use std::sync::Arc;
 
 use hint_engine::eval::Evaluator;
-use hint_engine::eval::blocks::{BlockEvaluator, long_perception};
+use hint_engine::eval::blocks::{BlockEvaluator, ranking_perception};
 use hint_engine::eval::device::Device;
 use hint_engine::eval::views::Views;
 use hint_engine::models::{PlanModels, RobotModel};
@@ -57,11 +57,9 @@ impl Served {
         let blocks = match &models.long_perception {
             Some((_, long)) if !robots.is_empty() => {
                 // The long model over the first steps that rank the samples of the robots that
-                // continue only a share of them (one number for every such robot: checked by
-                // BlockEvaluator::new).
-                let first = robots.iter().find(|r| r.continued < 1.0).map(|r| {
-                    device.evaluator(Arc::new(long_perception(long, r.first_steps)), views)
-                });
+                // continue only a share of them.
+                let first =
+                    ranking_perception(long, &robots).map(|f| device.evaluator(Arc::new(f), views));
                 let long = device.evaluator(long.clone(), views);
                 let b = BlockEvaluator::new(evaluator.clone(), long, first, robots)?;
                 Some(Arc::new(b) as Arc<dyn Evaluator>)
