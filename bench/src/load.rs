@@ -219,8 +219,8 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
 const FLEET: [RobotKind; 4] =
     [RobotKind::Jackal, RobotKind::Car, RobotKind::DroneFast, RobotKind::JackalLimited];
 
-/// A camera frame and state of robot `i`, from a random free pose in the city.
-fn observation(world: &World, i: usize) -> (RobotKind, Vec<u8>, Vec<f32>) {
+/// A camera frame and state of robot `i` of the mixed fleet, from a random free pose in the city.
+pub(crate) fn observation(world: &World, i: usize) -> (RobotKind, Vec<u8>, Vec<f32>) {
     let robot = FLEET[i % FLEET.len()];
     let spec = robot.spec();
     let mut rng = rand_pcg::Pcg64::seed_from_u64(i as u64);

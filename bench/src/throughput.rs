@@ -1,5 +1,7 @@
 //! `hint-bench throughput`: plans per second through a real server (in this process, on a
-//! loopback port) with C clients sending back to back, batching on and off in the same run.
+//! loopback port) with C clients sending back to back, batching on and off in the same run. The
+//! clients are the mixed fleet of `hint-bench load` (the same robots, frames and states), so this
+//! closed-loop throughput and that open-loop search measure the same plans.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -10,6 +12,9 @@ use hint_client::{Client, ClientConfig, image, pb};
 use hint_server::service::{Server, ServerConfig};
 use serde_json::json;
 
+use hint_sim::{EnvKind, World};
+
+use crate::load::observation;
 use crate::percentile;
 
 /// Arguments of `hint-bench throughput`.
@@ -54,30 +59,25 @@ async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serd
         ClientConfig { timeout: Duration::from_secs(30), ..ClientConfig::default() },
     )
     .await?;
-    let robots = ["car-right-only", "jackal-limited", "drone-fast", "car"];
-    let state_dim = |r: &str| match r {
-        "jackal-limited" => 2,
-        "drone-fast" => 1,
-        _ => 0,
-    };
+    // The fleet `hint-bench load` measures, each client one of its robots with a camera frame and
+    // state from the same city, so the two benchmarks' plans cost alike.
+    let world = World::generate(EnvKind::Urban, 1);
     let stop = Arc::new(AtomicBool::new(false));
     let t0 = Instant::now();
     let mut tasks = Vec::new();
     for i in 0..args.clients {
         let (mut c, stop, samples) = (client.clone(), stop.clone(), args.samples);
-        let robot = robots[i % robots.len()];
+        let (robot, img, state) = observation(&world, i);
         tasks.push(tokio::spawn(async move {
-            let img: Vec<u8> =
-                (0..hint_sim::IMAGE_BYTES).map(|k| ((k * 31 + i * 7) % 256) as u8).collect();
             let mut lat = Vec::new();
             let mut batches = Vec::new();
             let mut seed = 0u64;
             while !stop.load(Ordering::Relaxed) {
                 let req = pb::PlanRequest {
-                    robot: robot.into(),
+                    robot: robot.name().into(),
                     image: Some(image(img.clone())),
-                    state: vec![0.0; state_dim(robot)],
-                    goal: Some(pb::Goal { x: 0.0, y: 5.0, radius: 0.0 }),
+                    state: state.clone(),
+                    goal: Some(pb::Goal { x: 1.0, y: 6.0, radius: 0.0 }),
                     mppi: Some(pb::MppiParams { samples, ..Default::default() }),
                     seed,
                     ..Default::default()
