@@ -10,9 +10,8 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use hint_client::{Client, ClientConfig, image, pb};
 use hint_server::service::{Server, ServerConfig};
-use serde_json::json;
-
 use hint_sim::{EnvKind, World};
+use serde_json::json;
 
 use crate::load::observation;
 use crate::percentile;
