@@ -63,6 +63,11 @@ pub struct LoadArgs {
     /// Largest N the search tries.
     #[arg(long, default_value_t = 128)]
     max_robots: usize,
+    /// Measure each N the search tries this many times and count it held when more than half
+    /// held: on a shared host one slow minute can fail a fleet that holds, and the search then
+    /// bisects below it. Odd values decide every N; each repeat costs a whole measurement.
+    #[arg(long, default_value_t = 1)]
+    search_repeats: usize,
     /// Evaluator of the server: auto, cpu or gpu.
     #[arg(long, value_enum, default_value = "auto")]
     device: DeviceChoice,
@@ -624,7 +629,13 @@ fn holds(m: &Value, bound: f64, allow_degraded: bool) -> bool {
         && (allow_degraded || degraded * 100 <= sent)
 }
 
-/// The largest N in [1, max] that holds the bound: doubling, then bisection.
+/// Whether more than half of a probe's repeats held.
+fn majority(held: &[bool]) -> bool {
+    2 * held.iter().filter(|h| **h).count() > held.len()
+}
+
+/// The largest N in [1, max] that holds the bound: doubling, then bisection, each N measured
+/// `--search-repeats` times and held by the majority ([`majority`]).
 async fn search(
     args: &LoadArgs,
     samples: u32,
@@ -639,13 +650,26 @@ async fn search(
     let mut best = Value::Null;
     let mut n = 4usize.min(args.max_robots);
     while n < bad {
-        let m = probe(n).await?;
-        report_line(&m);
-        let ok = holds(&m, args.p99_bound_ms, args.search_allow_degraded);
-        trace.push(m.clone());
-        if ok {
+        let mut held = Vec::new();
+        for _ in 0..args.search_repeats {
+            let m = probe(n).await?;
+            report_line(&m);
+            held.push(holds(&m, args.p99_bound_ms, args.search_allow_degraded));
+            trace.push(m);
+        }
+        if majority(&held) {
             good = n;
-            best = m;
+            // The held measurement of this N with the median p99, as the one reported.
+            let mut kept: Vec<&Value> = trace[trace.len() - held.len()..]
+                .iter()
+                .zip(&held)
+                .filter_map(|(m, h)| h.then_some(m))
+                .collect();
+            kept.sort_by(|a, b| {
+                let p = |m: &Value| m["p99_all_ms"].as_f64().unwrap_or(f64::INFINITY);
+                p(a).total_cmp(&p(b))
+            });
+            best = kept[kept.len() / 2].clone();
             if bad > args.max_robots {
                 n = (2 * n).min(args.max_robots);
                 if n == good {
@@ -671,6 +695,7 @@ async fn search(
         "batching": max_batch > 1,
         "max_batch": max_batch,
         "largest_robots": good,
+        "repeats": args.search_repeats,
         "at_largest": best,
     }))
 }
@@ -715,6 +740,9 @@ pub fn run(args: LoadArgs) -> anyhow::Result<()> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
     if args.robots == 0 || !positive(args.rate) || !positive(args.duration) || args.max_batch == 0 {
         bail!("--robots, --rate, --duration and --max-batch must be positive");
+    }
+    if args.search_repeats == 0 {
+        bail!("--search-repeats must be at least 1 (each N measured once or more)");
     }
     if args.drive > args.robots {
         bail!(
@@ -936,6 +964,17 @@ pub(crate) fn machine() -> Value {
 mod tests {
     use super::holds;
     use serde_json::json;
+
+    #[test]
+    fn a_repeated_probe_is_held_by_its_majority() {
+        use super::majority;
+        assert!(majority(&[true]));
+        assert!(!majority(&[false]));
+        assert!(majority(&[true, false, true]), "one slow minute of three does not fail it");
+        assert!(!majority(&[false, true, false]), "one lucky minute of three does not hold it");
+        assert!(!majority(&[true, false]), "a tie is not a majority");
+        assert!(!majority(&[]));
+    }
 
     #[test]
     fn a_fleet_is_held_at_k_only_when_its_plans_were_planned_at_k() {

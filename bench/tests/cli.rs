@@ -94,6 +94,9 @@ fn load_prints_the_documented_json() {
     assert!(String::from_utf8_lossy(&out.stderr).contains("--rate"));
     let out = bench(&["load", "--robots", "2", "--drive", "3"]);
     assert!(String::from_utf8_lossy(&out.stderr).contains("--drive 3 is more than --robots 2"));
+    let out = bench(&["load", "--search", "--search-repeats", "0"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--search-repeats must be at least 1"));
 }
 
 #[test]
