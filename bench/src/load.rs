@@ -65,7 +65,8 @@ pub struct LoadArgs {
     max_robots: usize,
     /// Measure each N the search tries this many times and count it held when more than half
     /// held: on a shared host one slow minute can fail a fleet that holds, and the search then
-    /// bisects below it. Odd values decide every N; each repeat costs a whole measurement.
+    /// bisects below it. An N stops being measured once a majority either way is reached; each
+    /// repeat costs a whole measurement.
     #[arg(long, default_value_t = 1)]
     search_repeats: usize,
     /// Evaluator of the server: auto, cpu or gpu.
@@ -634,6 +635,12 @@ fn majority(held: &[bool]) -> bool {
     2 * held.iter().filter(|h| **h).count() > held.len()
 }
 
+/// Whether the first repeats of `repeats` already hold a majority either way.
+fn decided(held: &[bool], repeats: usize) -> bool {
+    let yes = held.iter().filter(|h| **h).count();
+    2 * yes > repeats || 2 * (held.len() - yes) >= repeats
+}
+
 /// The largest N in [1, max] that holds the bound: doubling, then bisection, each N measured
 /// `--search-repeats` times and held by the majority ([`majority`]).
 async fn search(
@@ -651,7 +658,8 @@ async fn search(
     let mut n = 4usize.min(args.max_robots);
     while n < bad {
         let mut held = Vec::new();
-        for _ in 0..args.search_repeats {
+        // Repeats stop once a majority either way is reached: the rest could not change it.
+        while held.len() < args.search_repeats && !decided(&held, args.search_repeats) {
             let m = probe(n).await?;
             report_line(&m);
             held.push(holds(&m, args.p99_bound_ms, args.search_allow_degraded));
@@ -974,6 +982,19 @@ mod tests {
         assert!(!majority(&[false, true, false]), "one lucky minute of three does not hold it");
         assert!(!majority(&[true, false]), "a tie is not a majority");
         assert!(!majority(&[]));
+    }
+
+    #[test]
+    fn repeats_stop_once_the_majority_is_reached() {
+        use super::decided;
+        assert!(!decided(&[], 3));
+        assert!(!decided(&[true], 3));
+        assert!(decided(&[true, true], 3), "two of three held: the third cannot fail it");
+        assert!(decided(&[false, false], 3), "two of three failed: the third cannot hold it");
+        assert!(!decided(&[true, false], 3));
+        assert!(decided(&[true], 1) && decided(&[false], 1));
+        // With an even count a tie fails, so half failing decides it.
+        assert!(decided(&[false, false], 4) && !decided(&[true, true], 4));
     }
 
     #[test]
