@@ -225,6 +225,17 @@ fn chart(before: &Value, after: &Value, bound: f64, path: &std::path::Path) -> a
 const FLEET: [RobotKind; 4] =
     [RobotKind::Jackal, RobotKind::Car, RobotKind::DroneFast, RobotKind::JackalLimited];
 
+/// The city the mixed fleet's frames are taken in.
+pub(crate) fn city() -> World {
+    World::generate(EnvKind::Urban, 1)
+}
+
+/// The goal every request of the mixed fleet asks for (the benchmarks time plans, not where they
+/// lead).
+pub(crate) fn fleet_goal() -> pb::Goal {
+    pb::Goal { x: 1.0, y: 6.0, radius: 0.0 }
+}
+
 /// A camera frame and state of robot `i` of the mixed fleet, from a random free pose in the city.
 pub(crate) fn observation(world: &World, i: usize) -> (RobotKind, Vec<u8>, Vec<f32>) {
     let robot = FLEET[i % FLEET.len()];
@@ -355,7 +366,7 @@ async fn measure_with(
     let server_capture = handle.capture();
     let local = server.spawn("127.0.0.1:0".parse()?).await?;
     let url = local.url();
-    let world = World::generate(EnvKind::Urban, 1);
+    let world = city();
     let period = Duration::from_secs_f64(1.0 / args.rate);
     let tally = Arc::new(Mutex::new(Tally::default()));
     let flood_tally = Arc::new(Mutex::new(Tally::default()));
@@ -449,7 +460,7 @@ async fn measure_with(
                     robot: robot.name().into(),
                     image: Some(image(img.clone())),
                     state: state.clone(),
-                    goal: Some(pb::Goal { x: 1.0, y: 6.0, radius: 0.0 }),
+                    goal: Some(fleet_goal()),
                     mppi: Some(pb::MppiParams { samples, ..Default::default() }),
                     seed,
                     ..Default::default()
@@ -657,27 +668,27 @@ async fn search(
     let mut best = Value::Null;
     let mut n = 4usize.min(args.max_robots);
     while n < bad {
-        let mut held = Vec::new();
-        // Repeats stop once a majority either way is reached: the rest could not change it.
+        // This N's measurements that held, and whether each repeat held. Repeats stop once a
+        // majority either way is reached: the rest could not change it.
+        let (mut kept, mut held) = (Vec::new(), Vec::new());
         while held.len() < args.search_repeats && !decided(&held, args.search_repeats) {
             let m = probe(n).await?;
             report_line(&m);
-            held.push(holds(&m, args.p99_bound_ms, args.search_allow_degraded));
+            let ok = holds(&m, args.p99_bound_ms, args.search_allow_degraded);
+            held.push(ok);
+            if ok {
+                kept.push(m.clone());
+            }
             trace.push(m);
         }
         if majority(&held) {
             good = n;
-            // The held measurement of this N with the median p99, as the one reported.
-            let mut kept: Vec<&Value> = trace[trace.len() - held.len()..]
-                .iter()
-                .zip(&held)
-                .filter_map(|(m, h)| h.then_some(m))
-                .collect();
+            // The held measurement with the median p99, as the one reported.
             kept.sort_by(|a, b| {
                 let p = |m: &Value| m["p99_all_ms"].as_f64().unwrap_or(f64::INFINITY);
                 p(a).total_cmp(&p(b))
             });
-            best = kept[kept.len() / 2].clone();
+            best = kept.swap_remove(kept.len() / 2);
             if bad > args.max_robots {
                 n = (2 * n).min(args.max_robots);
                 if n == good {

@@ -10,10 +10,10 @@ use std::time::{Duration, Instant};
 use clap::Args;
 use hint_client::{Client, ClientConfig, image, pb};
 use hint_server::service::{Server, ServerConfig};
-use hint_sim::{EnvKind, World};
+use hint_sim::RobotKind;
 use serde_json::json;
 
-use crate::load::observation;
+use crate::load::{city, fleet_goal, observation};
 use crate::percentile;
 
 /// Arguments of `hint-bench throughput`.
@@ -36,7 +36,14 @@ pub struct ThroughputArgs {
     json: bool,
 }
 
-async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serde_json::Value> {
+/// What a client sends: its robot, camera frame and state.
+type Observation = (RobotKind, Vec<u8>, Vec<f32>);
+
+async fn measure(
+    args: &ThroughputArgs,
+    fleet: &[Observation],
+    max_batch: usize,
+) -> anyhow::Result<serde_json::Value> {
     // Every client shares one connection, so one identity: its share of the queue must hold
     // all of them, or the server's per-identity limits (sized for one robot per identity)
     // refuse the clients past the eighth instead of measuring them.
@@ -58,15 +65,11 @@ async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serd
         ClientConfig { timeout: Duration::from_secs(30), ..ClientConfig::default() },
     )
     .await?;
-    // The fleet `hint-bench load` measures, each client one of its robots with a camera frame and
-    // state from the same city, so the two benchmarks' plans cost alike.
-    let world = World::generate(EnvKind::Urban, 1);
     let stop = Arc::new(AtomicBool::new(false));
     let t0 = Instant::now();
     let mut tasks = Vec::new();
-    for i in 0..args.clients {
+    for (robot, img, state) in fleet.iter().cloned() {
         let (mut c, stop, samples) = (client.clone(), stop.clone(), args.samples);
-        let (robot, img, state) = observation(&world, i);
         tasks.push(tokio::spawn(async move {
             let mut lat = Vec::new();
             let mut batches = Vec::new();
@@ -76,7 +79,7 @@ async fn measure(args: &ThroughputArgs, max_batch: usize) -> anyhow::Result<serd
                     robot: robot.name().into(),
                     image: Some(image(img.clone())),
                     state: state.clone(),
-                    goal: Some(pb::Goal { x: 1.0, y: 6.0, radius: 0.0 }),
+                    goal: Some(fleet_goal()),
                     mppi: Some(pb::MppiParams { samples, ..Default::default() }),
                     seed,
                     ..Default::default()
@@ -119,9 +122,14 @@ pub fn run(args: ThroughputArgs) -> anyhow::Result<()> {
     if args.clients == 0 || args.duration <= 0.0 {
         anyhow::bail!("--clients and --duration must be positive");
     }
+    // The fleet `hint-bench load` measures, each client one of its robots with a camera frame and
+    // state from the same city, so the two benchmarks' plans cost alike; taken once for both
+    // configurations.
+    let world = city();
+    let fleet: Vec<Observation> = (0..args.clients).map(|i| observation(&world, i)).collect();
     let rt = tokio::runtime::Runtime::new()?;
-    let off = rt.block_on(measure(&args, 1))?;
-    let on = rt.block_on(measure(&args, args.max_batch))?;
+    let off = rt.block_on(measure(&args, &fleet, 1))?;
+    let on = rt.block_on(measure(&args, &fleet, args.max_batch))?;
     let gain =
         on["plans_per_s"].as_f64().unwrap_or(0.0) / off["plans_per_s"].as_f64().unwrap_or(f64::NAN);
     let out = json!({ "clients": args.clients, "samples": args.samples, "batching_off": off, "batching_on": on, "throughput_gain": gain });
